@@ -1,0 +1,365 @@
+"""The Decision Transformer: return-to-go, state and action tokens through a GPT-2 backbone.
+
+The model knows nothing about chemistry. It sees float return vectors ``R̂_t`` [R], float state
+vectors ``s_t`` [D] and integer action ids ``a_t`` in ``0..num_actions-1``, and predicts a
+distribution over the next action. Two token layouts are supported:
+
+- ``"triple"``: three tokens per step, ``(R̂_1, s_1, a_1, R̂_2, s_2, a_2, ...)``, as in the
+  original Decision Transformer; ``a_t`` is predicted from the ``s_t`` token.
+- ``"single"``: one token per step, ``embed(R̂_t) + embed(s_t) + embed(a_{t-1})`` with
+  ``a_0`` a learned BOS id (``num_actions``); ``a_t`` is predicted from token ``t``. The
+  sequence is a third as long, so attention is about nine times cheaper.
+
+Time is carried only by a learned timestep embedding added to every token of a step. GPT-2's
+own position embedding (``wpe``) is replaced by a parameter-free zero: a training window starts at
+an arbitrary step of a trajectory, so "token 0 of the window" means nothing, while the timestep
+does. Without it the same step gets the same embedding in a training window and in a long cached
+rollout.
+
+A checkpoint directory (``save_pretrained``) holds ``config.json`` (with the free-form
+``metadata`` dict the training code fills: grammar vocabulary, objectives, return scaling) and
+``model.safetensors``; :func:`load_model` is the one way to read it back.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import GPT2Config, GPT2Model, PretrainedConfig, PreTrainedModel
+from transformers.utils import ModelOutput
+
+MODEL_TYPE = "moldt_decision_transformer"
+TOKEN_LAYOUTS = ("triple", "single")
+IGNORE_INDEX = -100
+
+# transformers 5.x renamed GPT2Model's ``past_key_values=`` to ``cache=`` (the old name warns and
+# goes in 5.40); 4.x only knows the old name. Use whichever this install's GPT2Model declares.
+_BACKBONE_CACHE_KWARG = (
+    "cache" if "cache" in inspect.signature(GPT2Model.forward).parameters else "past_key_values"
+)
+
+
+class DecisionTransformerConfig(PretrainedConfig):
+    """Configuration of :class:`DecisionTransformerModel`.
+
+    Args:
+        state_dim: size D of a state feature vector.
+        num_actions: size of the action vocabulary (ids ``0..num_actions-1``; STOP is one of them).
+        return_dim: size R of a return-to-go vector (one entry per objective).
+        hidden_size: width H of every token embedding and of the backbone.
+        n_layer: number of transformer blocks.
+        n_head: attention heads per block (must divide ``hidden_size``).
+        max_timestep: size of the timestep embedding table; larger timesteps are clamped to
+            ``max_timestep - 1`` (steps past it share the last embedding).
+        context_steps: the most steps T one training forward sees.
+        token_layout: ``"triple"`` (3 tokens per step) or ``"single"`` (1 token per step).
+        dropout: dropout of embeddings, attention and residual paths.
+        metadata: free-form JSON-serialisable dict stored in ``config.json``.
+    """
+
+    model_type = MODEL_TYPE
+
+    def __init__(
+        self,
+        state_dim: int = 32,
+        num_actions: int = 64,
+        return_dim: int = 1,
+        hidden_size: int = 128,
+        n_layer: int = 4,
+        n_head: int = 4,
+        max_timestep: int = 256,
+        context_steps: int = 64,
+        token_layout: str = "triple",
+        dropout: float = 0.1,
+        metadata: dict | None = None,
+        **kwargs,
+    ):
+        if token_layout not in TOKEN_LAYOUTS:
+            raise ValueError(f"token_layout must be one of {TOKEN_LAYOUTS}, got {token_layout!r}")
+        if hidden_size % n_head != 0:
+            raise ValueError(f"hidden_size ({hidden_size}) must be divisible by n_head ({n_head})")
+        self.state_dim = state_dim
+        self.num_actions = num_actions
+        self.return_dim = return_dim
+        self.hidden_size = hidden_size
+        self.n_layer = n_layer
+        self.n_head = n_head
+        self.max_timestep = max_timestep
+        self.context_steps = context_steps
+        self.token_layout = token_layout
+        self.dropout = dropout
+        self.metadata = dict(metadata) if metadata else {}
+        self.initializer_range = kwargs.pop("initializer_range", 0.02)
+        super().__init__(**kwargs)
+
+    @property
+    def tokens_per_step(self) -> int:
+        return 3 if self.token_layout == "triple" else 1
+
+    @property
+    def n_positions(self) -> int:
+        """Backbone sequence capacity: a full training window or a ``max_timestep``-step rollout.
+
+        Nominal in transformers 5.x (the position embedding is a zero with no table, masks are
+        built on the fly); kept so that GPT2Config stays truthful.
+        """
+        return self.tokens_per_step * max(self.context_steps, self.max_timestep)
+
+
+@dataclass
+class DecisionTransformerOutput(ModelOutput):
+    """Output of :class:`DecisionTransformerModel`.
+
+    loss: mean cross-entropy over labels != -100 (None without labels).
+    logits: [B, T, num_actions] scores for the action of each step.
+    past_key_values: the backbone's key/value cache (``use_cache=True`` only).
+    """
+
+    loss: torch.Tensor | None = None
+    logits: torch.Tensor | None = None
+    past_key_values: object | None = None
+
+
+class _ZeroPositionEmbedding(nn.Module):
+    """Stands in for GPT-2's ``wpe``: a position embedding that is always zero.
+
+    Training windows start at arbitrary steps of a trajectory, so a token's place in the window
+    means nothing; the timestep embedding is the position. Having no parameter (rather than a
+    zeroed, frozen table) means no optimizer, weight decay or checkpoint load can make it
+    non-zero, and it takes no room in ``model.safetensors``.
+    """
+
+    def forward(self, position_ids: torch.Tensor) -> torch.Tensor:
+        # [..., L, 1] integer zeros: they broadcast over H and adding them keeps the dtype of
+        # inputs_embeds. No buffer, as from_pretrained leaves non-persistent buffers uninitialised.
+        return position_ids.new_zeros(*position_ids.shape, 1)
+
+
+class DecisionTransformerModel(PreTrainedModel):
+    """Decision Transformer over (return-to-go, state, action) steps with a discrete action head."""
+
+    config_class = DecisionTransformerConfig
+    base_model_prefix = "moldt"
+    main_input_name = "states"
+
+    def __init__(self, config: DecisionTransformerConfig):
+        super().__init__(config)
+        h = config.hidden_size
+        self.bos_action = config.num_actions  # also the id padded action inputs are mapped to
+        self.embed_return = nn.Linear(config.return_dim, h)
+        # A plain Linear: ``embed_ln`` below normalises every token after the sum anyway.
+        self.embed_state = nn.Linear(config.state_dim, h)
+        self.embed_action = nn.Embedding(config.num_actions + 1, h)
+        self.embed_timestep = nn.Embedding(config.max_timestep, h)
+        self.embed_ln = nn.LayerNorm(h)
+        backbone_config = GPT2Config(
+            vocab_size=1,  # wte is never used: the backbone is fed inputs_embeds
+            n_positions=config.n_positions,
+            n_embd=h,
+            n_layer=config.n_layer,
+            n_head=config.n_head,
+            resid_pdrop=config.dropout,
+            embd_pdrop=config.dropout,
+            attn_pdrop=config.dropout,
+            initializer_range=config.initializer_range,
+            use_cache=False,
+            bos_token_id=None,
+            eos_token_id=None,
+        )
+        self.backbone = GPT2Model(backbone_config)
+        self.backbone.wpe = _ZeroPositionEmbedding()
+        self.action_head = nn.Linear(h, config.num_actions)
+        self.post_init()
+
+    # -- embeddings --------------------------------------------------------------------------
+
+    def _time(self, timesteps: torch.Tensor) -> torch.Tensor:
+        return self.embed_timestep(timesteps.long().clamp(0, self.config.max_timestep - 1))
+
+    def _action_inputs(self, actions: torch.Tensor, attention_mask: torch.Tensor | None):
+        """Map padded (mask 0) or negative (e.g. -100) action inputs to the BOS/pad id."""
+        invalid = actions < 0
+        if attention_mask is not None:
+            invalid = invalid | (attention_mask == 0)
+        return actions.masked_fill(invalid, self.bos_action)
+
+    def _embed(self, returns_to_go, states, actions, timesteps, attention_mask):
+        """Token embeddings [B, tokens_per_step * T, H] and their mask (or None)."""
+        b, t = actions.shape
+        time = self._time(timesteps)  # [B, T, H]
+        r = self.embed_return(returns_to_go.to(self.dtype)) + time
+        s = self.embed_state(states.to(self.dtype)) + time
+        actions = self._action_inputs(actions, attention_mask)
+        if self.config.token_layout == "single":
+            bos = actions.new_full((b, 1), self.bos_action)
+            prev = torch.cat([bos, actions[:, :-1]], dim=1)  # a_{t-1}, BOS at the window start
+            tokens = r + s + self.embed_action(prev)
+            mask = attention_mask
+        else:
+            a = self.embed_action(actions) + time
+            # (R̂_1, s_1, a_1, R̂_2, s_2, a_2, ...): [B, T, 3, H] -> [B, 3T, H]
+            tokens = torch.stack([r, s, a], dim=2).reshape(b, 3 * t, -1)
+            mask = None if attention_mask is None else attention_mask.repeat_interleave(3, dim=1)
+        return self.embed_ln(tokens), mask
+
+    def _backbone(self, tokens, attention_mask, past_key_values, use_cache):
+        out = self.backbone(
+            inputs_embeds=tokens,
+            attention_mask=attention_mask,
+            use_cache=use_cache,
+            **{_BACKBONE_CACHE_KWARG: past_key_values},
+        )
+        cache = getattr(out, _BACKBONE_CACHE_KWARG) if use_cache else None
+        return out.last_hidden_state, cache
+
+    # -- training / scoring ------------------------------------------------------------------
+
+    def forward(
+        self,
+        returns_to_go: torch.Tensor,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        timesteps: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        labels: torch.Tensor | None = None,
+        past_key_values=None,
+        use_cache: bool = False,
+        return_dict: bool = True,
+        num_items_in_batch: int | torch.Tensor | None = None,
+        **kwargs,
+    ) -> DecisionTransformerOutput | tuple:
+        """Score T steps at once.
+
+        Args:
+            returns_to_go: [B, T, R] float.
+            states: [B, T, D] float.
+            actions: [B, T] long, the action taken at each step (an input token).
+            timesteps: [B, T] long, 0-based step index (clamped to ``max_timestep - 1``).
+            attention_mask: [B, T], 1 for a real step and 0 for padding (right padding).
+                With ``past_key_values`` it covers the new steps only.
+            labels: [B, T] long, -100 where ignored.
+            past_key_values: a cache from an earlier call; the new steps follow it (single
+                layout: the first new step's a_{t-1} is BOS, so closed-loop rollouts should use
+                :meth:`generation_step`).
+            use_cache: return the key/value cache.
+            num_items_in_batch: set by ``Trainer`` (because ``forward`` takes ``**kwargs``): the
+                number of non-ignored labels over all gradient-accumulation micro-batches. The
+                loss is then the summed cross-entropy divided by it, so accumulation gives the
+                same gradient as one large batch.
+
+        Returns:
+            :class:`DecisionTransformerOutput` with logits [B, T, num_actions], or a tuple
+            ``(loss, logits, past_key_values)`` without the None entries if ``return_dict`` is
+            False. Other ``kwargs`` are ignored.
+        """
+        b, t = actions.shape
+        tokens, mask = self._embed(returns_to_go, states, actions, timesteps, attention_mask)
+        if mask is not None and past_key_values is not None:
+            past = past_key_values.get_seq_length()
+            mask = torch.cat([mask.new_ones(b, past), mask], dim=1)
+        hidden, cache = self._backbone(tokens, mask, past_key_values, use_cache)
+        if self.config.token_layout == "triple":
+            hidden = hidden.reshape(b, t, 3, -1)[:, :, 1]  # the s_t tokens predict a_t
+        logits = self.action_head(hidden)  # [B, T, num_actions]
+
+        loss = None
+        if labels is not None:
+            loss = F.cross_entropy(
+                logits.reshape(-1, logits.shape[-1]).float(),
+                labels.reshape(-1).long(),
+                ignore_index=IGNORE_INDEX,
+                reduction="mean" if num_items_in_batch is None else "sum",
+            )
+            if num_items_in_batch is not None:
+                loss = loss / num_items_in_batch
+        output = DecisionTransformerOutput(loss=loss, logits=logits, past_key_values=cache)
+        return output if return_dict else output.to_tuple()
+
+    # -- closed-loop generation --------------------------------------------------------------
+
+    @torch.no_grad()
+    def generation_step(
+        self,
+        returns_to_go: torch.Tensor,
+        states: torch.Tensor,
+        prev_actions: torch.Tensor | None,
+        timesteps: torch.Tensor,
+        past_key_values=None,
+    ):
+        """Advance B lockstep rollouts by one step and score the action of that step.
+
+        Args:
+            returns_to_go: [B, R] float, R̂_t.
+            states: [B, D] float, s_t.
+            prev_actions: [B] long, a_{t-1}; None at t == 0.
+            timesteps: [B] long, t.
+            past_key_values: the cache returned by the previous step (None at t == 0).
+
+        Returns:
+            ``(logits [B, num_actions] for a_t, cache)``. Only the new tokens (triple layout:
+            ``a_{t-1}`` when t > 0, then ``R̂_t, s_t``; single layout: the one token of step t)
+            go through the backbone.
+        """
+        b = states.shape[0]
+        time = self._time(timesteps)  # [B, H]
+        r = self.embed_return(returns_to_go.to(self.dtype)) + time
+        s = self.embed_state(states.to(self.dtype)) + time
+        if self.config.token_layout == "single":
+            if prev_actions is None:
+                prev_actions = torch.full((b,), self.bos_action, device=states.device)
+            tokens = (r + s + self.embed_action(prev_actions.long()))[:, None]  # [B, 1, H]
+        else:
+            parts = [r, s]
+            if prev_actions is not None:
+                a = self.embed_action(prev_actions.long()) + self._time(timesteps.long() - 1)
+                parts.insert(0, a)
+            tokens = torch.stack(parts, dim=1)  # [B, 2 or 3, H]
+        hidden, cache = self._backbone(self.embed_ln(tokens), None, past_key_values, True)
+        return self.action_head(hidden[:, -1]), cache
+
+
+def select_cache(past_key_values, index: torch.LongTensor):
+    """Keep only the batch rows ``index`` of a cache (e.g. drop finished rollouts).
+
+    A transformers ``Cache`` (``DynamicCache``) is changed in place and returned; a legacy tuple of
+    per-layer ``(key, value)`` tensors [B, heads, tokens, head_dim] gives a new tuple.
+    """
+    if past_key_values is None:
+        return None
+    if hasattr(past_key_values, "batch_select_indices"):
+        past_key_values.batch_select_indices(index)
+        return past_key_values
+    return tuple(tuple(t[index.to(t.device)] for t in layer) for layer in past_key_values)
+
+
+def load_model(path: str, device: str | torch.device = "cpu") -> DecisionTransformerModel:
+    """Load a molDT checkpoint directory (config.json + model.safetensors) in eval mode.
+
+    Raises ValueError with a one-line message when the directory is missing, lacks either
+    file, or holds a checkpoint of another model type.
+    """
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        raise ValueError(f"model directory not found: {path}")
+    config_path = os.path.join(path, "config.json")
+    if not os.path.isfile(config_path):
+        raise ValueError(f"not a molDT checkpoint: {path} has no config.json")
+    try:
+        with open(config_path, encoding="utf-8") as f:
+            model_type = json.load(f).get("model_type")
+    except (OSError, ValueError, AttributeError) as err:
+        raise ValueError(f"unreadable config.json in {path}: {err}") from None
+    if model_type != MODEL_TYPE:
+        raise ValueError(
+            f"not a molDT checkpoint: {path} has model_type {model_type!r}, expected {MODEL_TYPE!r}"
+        )
+    if not os.path.isfile(os.path.join(path, "model.safetensors")):
+        raise ValueError(f"not a molDT checkpoint: {path} has no model.safetensors")
+    model = DecisionTransformerModel.from_pretrained(path, use_safetensors=True)
+    return model.to(device).eval()

@@ -1,0 +1,359 @@
+"""Known-answer and behaviour tests for dt/objectives.py."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rdkit.Chem import QED, Crippen
+
+from dt import objectives
+from dt.chem import canonical_smiles, to_mol
+from dt.objectives import (
+    SCORE_NAMES,
+    Component,
+    Objective,
+    ObjectiveError,
+    ObjectiveSet,
+    Scorer,
+    _sascorer,
+    apply_transform,
+    describe,
+    score_mol,
+)
+
+ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"
+CAFFEINE = "Cn1c(=O)c2c(ncn2C)n(C)c1=O"
+ERYTHROMYCIN = (
+    "CCC1C(C(C(C(=O)C(CC(C(C(C(C(C(=O)O1)C)OC2CC(C(C(O2)C)O)(C)OC)C)"
+    "OC3C(C(CC(O3)C)N(C)C)O)(C)O)C)C)O)(C)O"
+)
+DRUGS = [
+    ASPIRIN,
+    CAFFEINE,
+    "CC(C)Cc1ccc(cc1)C(C)C(=O)O",  # ibuprofen
+    "CC(=O)Nc1ccc(O)cc1",  # paracetamol
+    "CN1CCC[C@H]1c1cccnc1",  # nicotine
+    "OC(=O)c1ccccc1O",  # salicylic acid
+    "c1ccc2ccccc2c1",
+]
+EXAMPLE_SPEC = Path(__file__).resolve().parents[1] / "examples" / "objective_spec.json"
+
+
+def mol(smiles: str):
+    m = to_mol(smiles)
+    assert m is not None
+    return m
+
+
+# ----------------------------------------------------------------------------- raw scores
+
+
+def test_qed_aspirin_matches_rdkit_and_literal():
+    q = score_mol("qed", mol(ASPIRIN))
+    assert q == pytest.approx(QED.qed(mol(ASPIRIN)), abs=1e-12)
+    assert q == pytest.approx(0.550, abs=5e-4)
+
+
+def test_descriptor_known_answers():
+    assert score_mol("logp", mol(CAFFEINE)) == pytest.approx(-1.0293, abs=1e-4)
+    assert score_mol("logp", mol(ASPIRIN)) == pytest.approx(1.3101, abs=1e-4)
+    assert score_mol("tpsa", mol(ASPIRIN)) == pytest.approx(63.6, abs=1e-6)
+    assert score_mol("mw", mol("CCO")) == pytest.approx(46.07, abs=5e-3)
+    assert score_mol("hbd", mol(ASPIRIN)) == 1.0
+    assert score_mol("hba", mol(ASPIRIN)) == 3.0
+    assert score_mol("hbd", mol(CAFFEINE)) == 0.0
+    assert score_mol("rotb", mol(ASPIRIN)) == 2.0
+    assert score_mol("rings", mol("c1ccc2ccccc2c1")) == 2.0
+
+
+def test_sa_simple_vs_complex():
+    assert score_mol("sa", mol("c1ccccc1")) < 2.0
+    assert score_mol("sa", mol(ERYTHROMYCIN)) > 5.0
+
+
+@pytest.mark.parametrize("smiles", [ASPIRIN, "C1CCCCCCCC1"])  # the macrocycle gets a penalty
+def test_plogp_hand_computation(smiles):
+    m = mol(smiles)
+    logp = Crippen.MolLogP(m)
+    sa = _sascorer().calculateScore(m)
+    largest = max(len(r) for r in m.GetRingInfo().AtomRings())
+    cycle = max(0, largest - 6)
+    expected = (
+        (logp - 2.4570953396190123) / 1.434324401111988
+        + (-sa + 3.0525811293166134) / 0.8335207024513095
+        + (-cycle + 0.0485696876403053) / 0.2860212110245455
+    )
+    assert score_mol("plogp", m) == pytest.approx(expected, abs=1e-9)
+
+
+def test_similarity():
+    assert score_mol("similarity", mol(ASPIRIN), reference=mol(ASPIRIN)) == 1.0
+    assert score_mol("similarity", mol(ASPIRIN), reference=mol("CCCCCCCCCC")) < 0.3
+    with pytest.raises(ObjectiveError, match="reference"):
+        score_mol("similarity", mol(ASPIRIN))
+
+
+def test_failed_score_is_nan_not_zero():
+    assert math.isnan(score_mol("qed", None))
+    assert all(math.isnan(v) for v in describe("not a smiles").values())
+
+
+def test_unknown_score_lists_known_names():
+    with pytest.raises(ObjectiveError) as e:
+        score_mol("potency", mol(ASPIRIN))
+    assert all(n in str(e.value) for n in SCORE_NAMES)
+
+
+def test_describe_keys_and_values():
+    d = describe(ASPIRIN)
+    assert list(d) == ["qed", "logp", "sa", "mw", "tpsa", "hbd", "hba"]
+    assert d["tpsa"] == pytest.approx(63.6)
+    assert describe(mol(ASPIRIN)) == d
+
+
+# ----------------------------------------------------------------------------- transforms
+
+
+def test_transforms_at_known_points():
+    sig = {"type": "sigmoid", "low": 2, "high": 6}
+    assert apply_transform(sig, 4.0) == pytest.approx(0.5)
+    assert apply_transform(sig, 2.0) == pytest.approx(1 / (1 + math.exp(5)))
+    assert apply_transform(sig, 6.0) == pytest.approx(1 / (1 + math.exp(-5)))
+    assert apply_transform({**sig, "k": 2}, 6.0) == pytest.approx(1 / (1 + math.exp(-1)))
+    rev = {"type": "reverse_sigmoid", "low": 2, "high": 6}
+    assert apply_transform(rev, 3.0) == pytest.approx(1 - apply_transform(sig, 3.0))
+    win = {"type": "window", "low": 200, "high": 500}
+    assert apply_transform(win, 350.0) > 0.98
+    assert apply_transform(win, 200.0) == pytest.approx(0.5, abs=1e-4)
+    assert apply_transform(win, 1000.0) < 1e-6
+    assert apply_transform({**win, "type": "double_sigmoid"}, 321.0) == apply_transform(win, 321.0)
+    step = {"type": "step", "low": 1, "high": 3}
+    assert [apply_transform(step, x) for x in (0.5, 1, 2, 3, 3.5)] == [0, 1, 1, 1, 0]
+    assert apply_transform({"type": "step", "high": 3}, -1e9) == 1.0
+    assert math.isnan(apply_transform(sig, math.nan))
+    assert apply_transform(sig, 1e6) == 1.0 and apply_transform(sig, -1e6) == 0.0  # no overflow
+
+
+@pytest.mark.parametrize(
+    "transform, match",
+    [
+        ({"type": "cubic"}, "unknown"),
+        ({"type": "sigmoid", "low": 1}, "needs 'high'"),
+        ({"type": "sigmoid", "low": 5, "high": 1}, "low < high"),
+        ({"type": "sigmoid", "low": 1, "high": "x"}, "number"),
+        ({"type": "sigmoid", "low": 1, "high": 2, "k": -1}, "k > 0"),
+        ({"type": "step"}, "low' and/or 'high"),
+        ({"type": "window", "low": 1, "high": 2, "width": 3}, "unknown parameter"),
+    ],
+)
+def test_malformed_transform(transform, match):
+    with pytest.raises(ObjectiveError, match=match):
+        Component("logp", transform=transform)
+
+
+# ----------------------------------------------------------------------------- aggregates
+
+
+def test_aggregates_on_hand_numbers():
+    # Transforms with known outputs on aspirin (logp 1.3101): sigmoid mid 1.3101 -> 0.5,
+    # step -> 1, and qed ~0.5501 raw.
+    m = mol(ASPIRIN)
+    half = Component("logp", weight=3, transform={"type": "sigmoid", "low": 0.3101, "high": 2.3101})
+    one = Component("logp", weight=1, transform={"type": "step", "low": 0})
+    q = Component("qed", weight=2)
+    qv = QED.qed(m)
+    arith = Objective("a", [half, one, q])(m)
+    geo = Objective("g", [half, one, q], aggregate="geometric")(m)
+    assert arith == pytest.approx((3 * 0.5 + 1 * 1 + 2 * qv) / 6)
+    assert geo == pytest.approx((0.5**3 * 1 * qv**2) ** (1 / 6))
+    zero = Component("logp", transform={"type": "step", "high": 0})
+    assert Objective("z", [q, zero], aggregate="geometric")(m) == 0.0
+
+
+def test_nan_component_makes_aggregate_nan(monkeypatch):
+    o = Objective("a", [Component("qed"), Component("logp")])
+    assert math.isnan(o(None))
+
+    def broken(m):
+        raise RuntimeError("RDKit failed")
+
+    monkeypatch.setitem(objectives._SCORERS, "logp", broken)  # a score that raises -> NaN
+    assert math.isnan(score_mol("logp", mol(ASPIRIN)))
+    assert math.isnan(o(mol(ASPIRIN)))
+    assert math.isnan(Objective("g", [Component("qed")] * 2, aggregate="geometric")(None))
+
+
+def test_geometric_needs_unit_values():
+    with pytest.raises(ObjectiveError, match="transform"):
+        Objective("g", [Component("qed"), Component("mw")], aggregate="geometric")
+    with pytest.raises(ObjectiveError, match="aggregate"):
+        Objective("g", [Component("qed")], aggregate="harmonic")
+
+
+# ----------------------------------------------------------------------------- spec parsing
+
+
+def test_parse_names_and_similarity():
+    assert ObjectiveSet.parse("qed").names == ["qed"]
+    s = ObjectiveSet.parse("qed, logp,sa")
+    assert s.names == ["qed", "logp", "sa"]
+    sim = ObjectiveSet.parse(f"qed,similarity={ASPIRIN}")
+    assert sim.names == ["qed", "similarity"]
+    assert sim.objectives[1].components[0].reference == ASPIRIN  # '=' inside SMILES kept
+    np.testing.assert_allclose(sim.score_mol(mol(ASPIRIN)), [QED.qed(mol(ASPIRIN)), 1.0])
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("qed,potency", "known scores: qed, logp"),
+        ("qed,,logp", "empty"),
+        ("qed,qed", "twice"),
+        ("logp=3", "only 'similarity'"),
+        ("similarity=C1CC", "not a valid SMILES"),
+        ("similarity", "reference"),
+        ("missing_file.json", "not found"),
+    ],
+)
+def test_parse_errors(spec, match):
+    with pytest.raises(ObjectiveError, match=match) as e:
+        ObjectiveSet.parse(spec)
+    assert "\n" not in str(e.value)
+
+
+def test_example_json_spec():
+    s = ObjectiveSet.parse(str(EXAMPLE_SPEC))
+    assert s.names == ["drug_likeness", "logp", "similarity"]
+    dl = s.objectives[0]
+    assert dl.aggregate == "geometric"
+    assert [c.name for c in dl.components] == ["qed", "sa", "mw"]
+    assert [c.weight for c in dl.components] == [2, 1, 1]
+    v = s.score_mol(mol(ASPIRIN))
+    assert v.shape == (3,) and v.dtype == np.float64
+    assert 0 < v[0] < 1 and v[1] == pytest.approx(1.3101) and v[2] == 1.0
+
+
+TOML_SPEC = """
+[[objectives]]
+name = "drug_likeness"
+aggregate = "geometric"
+
+  [[objectives.components]]
+  name = "qed"
+  weight = 2
+
+  [[objectives.components]]
+  name = "sa"
+  weight = 1
+  transform = { type = "reverse_sigmoid", low = 2, high = 5 }
+
+  [[objectives.components]]
+  name = "mw"
+  transform = { type = "window", low = 200, high = 500 }
+
+[[objectives]]
+name = "logp"
+
+[[objectives]]
+name = "similarity"
+reference = "CC(=O)Oc1ccccc1C(=O)O"
+"""
+
+
+def test_toml_spec_equals_json_spec(tmp_path):
+    path = tmp_path / "spec.toml"
+    path.write_text(TOML_SPEC)
+    assert ObjectiveSet.parse(str(path)) == ObjectiveSet.parse(str(EXAMPLE_SPEC))
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ('{"objectives": [{"name": "qed"}', "malformed JSON"),
+        ('{"objective": []}', "'objectives' list"),
+        ('{"objectives": [{"name": "qed", "wieght": 2}]}', r"objectives\[0\].*wieght"),
+        (
+            '{"objectives": [{"name": "x", "components": [{"name": "qed"}, {"name": "pot"}]}]}',
+            r"objectives\[0\]: components\[1\]: unknown score 'pot'",
+        ),
+    ],
+)
+def test_malformed_json_file(tmp_path, text, match):
+    path = tmp_path / "bad.json"
+    path.write_text(text)
+    with pytest.raises(ObjectiveError, match=match) as e:
+        ObjectiveSet.parse(str(path))
+    assert str(path) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_malformed_toml_file(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("[[objectives]\nname = 'qed'\n")
+    with pytest.raises(ObjectiveError, match="malformed TOML"):
+        ObjectiveSet.parse(str(path))
+
+
+def test_json_round_trip():
+    s = ObjectiveSet.parse(str(EXAMPLE_SPEC))
+    d = s.to_json()
+    assert "_doc" not in d
+    d2 = json.loads(json.dumps(d))
+    assert ObjectiveSet.from_json(d2) == s
+    assert ObjectiveSet.from_json(d2).to_json() == d
+    assert ObjectiveSet.parse("qed,logp").to_json() == {
+        "objectives": [{"name": "qed"}, {"name": "logp"}]
+    }
+
+
+# ----------------------------------------------------------------------------- scorer
+
+
+def test_scorer_shapes_nan_and_cache():
+    scorer = Scorer(ObjectiveSet.parse("qed,logp"))
+    smiles = [ASPIRIN, "not a smiles", CAFFEINE, "", "OC(=O)c1ccccc1OC(C)=O"]  # last: aspirin
+    out = scorer.score(smiles)
+    assert out.shape == (5, 2) and out.dtype == np.float64
+    assert np.isnan(out[1]).all() and np.isnan(out[3]).all()
+    np.testing.assert_array_equal(out[0], out[4])
+    assert out[0, 1] == pytest.approx(1.3101)
+    assert (scorer.hits, scorer.misses) == (1, 2)  # the second aspirin is served from the batch
+    again = scorer.score(smiles)
+    np.testing.assert_array_equal(again, out)
+    assert (scorer.hits, scorer.misses) == (4, 2)
+
+
+def test_score_canonical_and_score_mols_agree():
+    objs = ObjectiveSet.parse("qed,logp,rings")
+    keys = [canonical_smiles(s) for s in DRUGS]
+    a = Scorer(objs).score(DRUGS)
+    b = Scorer(objs).score_canonical(keys)
+    c = Scorer(objs).score_mols([to_mol(k) for k in keys], keys)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, c)
+
+
+def test_scorer_cache_is_bounded():
+    scorer = Scorer(ObjectiveSet.parse("mw"), cache_size=3)
+    scorer.score(["C", "CC", "CCC", "CCCC"])
+    assert len(scorer._cache) == 3
+    scorer.score(["C"])  # evicted first, so a miss again
+    assert scorer.misses == 5
+
+
+def test_parallel_matches_serial():
+    smiles = [
+        "C" * n + suffix for n in range(1, 60) for suffix in ("O", "N", "c1ccccc1", "C(=O)O", "")
+    ]
+    smiles += DRUGS
+    assert len(set(smiles)) >= 256
+    objs = ObjectiveSet.parse("qed,logp,tpsa")
+    serial = Scorer(objs).score(smiles)
+    with Scorer(objs, workers=2) as par:
+        parallel = par.score(smiles)
+        assert par._pool is not None  # enough misses to use the pool
+    assert par._pool is None
+    np.testing.assert_array_equal(serial, parallel)
