@@ -141,6 +141,17 @@ class _ZeroPositionEmbedding(nn.Module):
         return position_ids.new_zeros(*position_ids.shape, 1)
 
 
+class _NoTokenEmbedding(nn.Module):
+    """Stands in for GPT-2's ``wte``: the backbone only ever gets ``inputs_embeds``.
+
+    A real (unused) table would be a parameter without a gradient, which distributed data
+    parallel training reports as an error unless told to search for unused parameters.
+    """
+
+    def forward(self, input_ids: torch.Tensor) -> torch.Tensor:
+        raise TypeError("the Decision Transformer backbone takes inputs_embeds, not input_ids")
+
+
 class DecisionTransformerModel(PreTrainedModel):
     """Decision Transformer over (return-to-go, state, action) steps with a discrete action head."""
 
@@ -159,7 +170,7 @@ class DecisionTransformerModel(PreTrainedModel):
         self.embed_timestep = nn.Embedding(config.max_timestep, h)
         self.embed_ln = nn.LayerNorm(h)
         backbone_config = GPT2Config(
-            vocab_size=1,  # wte is never used: the backbone is fed inputs_embeds
+            vocab_size=1,  # wte is replaced below: the backbone is fed inputs_embeds
             n_positions=config.n_positions,
             n_embd=h,
             n_layer=config.n_layer,
@@ -173,6 +184,7 @@ class DecisionTransformerModel(PreTrainedModel):
             eos_token_id=None,
         )
         self.backbone = GPT2Model(backbone_config)
+        self.backbone.wte = _NoTokenEmbedding()
         self.backbone.wpe = _ZeroPositionEmbedding()
         self.action_head = nn.Linear(h, config.num_actions)
         self.post_init()

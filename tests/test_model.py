@@ -218,8 +218,9 @@ def test_timesteps_beyond_table_are_clamped(layout):
 def test_training_step_gives_gradients():
     model = make_model("triple").train()
     model(**make_batch()).loss.backward()
-    grads = {n: p.grad for n, p in model.named_parameters()}
-    assert all(g is not None for n, g in grads.items() if not n.startswith("backbone.wte"))
+    # Every parameter gets a gradient (no unused tables), as distributed training requires.
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert missing == []
 
 
 def test_bad_config_is_rejected():
