@@ -192,12 +192,15 @@ class GrammarState:
         return self._smiles
 
     def _build_mol(self) -> Chem.Mol | None:
-        rw = Chem.RWMol(self._rw)
-        if self.rings:
+        if not self.rings:
+            mol = Chem.Mol(self._rw)
+        else:
+            mol = Chem.RWMol(self._rw)
             # Mirrors selfies' _form_rings_bilocally: ring bonds are formed after the chain,
             # in order, each limited by the free bonds both ends still have.
             count = list(self.bond_count)
-            bonds = dict(self.bonds)
+            bonds = self.bonds
+            raised: dict[tuple[int, int], int] = {}  # ring-raised orders of existing bonds
             for left, right, order in self.rings:
                 if left == right:
                     continue
@@ -207,18 +210,17 @@ class GrammarState:
                     continue
                 order = min(order, lfree, rfree)
                 key = (left, right) if left < right else (right, left)
-                if key in bonds:
-                    new_order = min(order + bonds[key], 3)
-                    delta = new_order - bonds[key]
-                    bonds[key] = new_order
-                    rw.GetBondBetweenAtoms(*key).SetBondType(_BOND_TYPES[new_order])
+                current = raised.get(key, bonds.get(key))
+                if current is not None:
+                    new_order = min(order + current, 3)
+                    order = new_order - current
+                    raised[key] = new_order
+                    mol.GetBondBetweenAtoms(*key).SetBondType(_BOND_TYPES[new_order])
                 else:
-                    delta = order
-                    bonds[key] = order
-                    rw.AddBond(key[0], key[1], _BOND_TYPES[order])
-                count[left] += delta
-                count[right] += delta
-        mol = rw.GetMol()
+                    raised[key] = order
+                    mol.AddBond(key[0], key[1], _BOND_TYPES[order])
+                count[left] += order
+                count[right] += order
         with quiet_rdkit():
             try:
                 Chem.SanitizeMol(mol)
@@ -272,6 +274,9 @@ class GrammarState:
         if self.pending is None:
             while len(frames) > 1 and frames[-1].remaining <= 0:
                 frames.pop()
+        if changed:
+            self._mol = None
+            self._smiles = None
         return changed
 
     def _add_atom(self, tok: _Token) -> int:
@@ -388,11 +393,7 @@ class Grammar:
         if action == STOP:
             state.stopped = True
             return False
-        changed = state._consume(self._info[action], self.tokens[action])
-        if changed:
-            state._mol = None
-            state._smiles = None
-        return changed
+        return state._consume(self._info[action], self.tokens[action])
 
     def decode(self, actions: Sequence[int]) -> str | None:
         """Canonical SMILES of an action prefix ('' for the empty molecule); stops at STOP."""
@@ -469,6 +470,18 @@ def token_roles(symbols: Sequence[str]) -> list[tuple[str, str]]:
         state._consume(tok, s)
         out.append((s, role))
     return out
+
+
+def decode_symbols(symbols: Sequence[str]) -> str | None:
+    """Canonical SMILES of a SELFIES symbol sequence, decoded by the incremental decoder
+    without a vocabulary (None if RDKit rejects it). GrammarError for unsupported symbols."""
+    state = GrammarState(None)
+    for s in symbols:
+        tok = _parse_token(s)
+        if tok is None:
+            raise GrammarError(f"unsupported token {s}")
+        state._consume(tok, s)
+    return state.smiles()
 
 
 def selfies_orderings(canonical: str, orderings: int, seed: int) -> list[list[str]]:

@@ -1,0 +1,44 @@
+#!/usr/bin/env python
+"""Build a logged molecular-edit trajectory dataset from a molecule corpus.
+
+    python data/build_dataset.py --input molecules.smi --objective qed --out data/qed-traj
+
+With no flags: the embedded default corpus, objective qed, output data/default-traj.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
+
+from transformers import HfArgumentParser  # noqa: E402
+
+from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = HfArgumentParser(BuildConfig, description=__doc__.split("\n\n")[0])
+    (cfg,) = parser.parse_args_into_dataclasses(args=argv)
+    try:
+        summary = build_dataset(cfg)
+    except BuildError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: nothing was written to the output directory", file=sys.stderr)
+        return 130
+    t = summary.trajectories
+    print(f"wrote {cfg.out}: {summary.molecules_accepted}/{summary.molecules_read} molecules, "
+          f"{t['train']} train + {t['validation']} validation trajectories")
+    for name, q in summary.returns.items():
+        print(f"  return {name}: min {q['min']}  median {q['p50']}  max {q['max']}")
+    if summary.rejected:
+        print("  rejected: " + ", ".join(f"{r} {n} (e.g. {summary.rejected_examples[r][0]})"
+                                         for r, n in summary.rejected.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,612 @@
+"""Trajectories: corpus molecules -> logged edit episodes -> a Hugging Face dataset directory.
+
+Each accepted molecule becomes one episode per atom ordering (canonical first, then seeded
+random orders). Step t has the state s_t (the partial molecule before action a_t, as a
+feature vector, see ``dt.features``), the action a_t (a grammar id; the last one is STOP)
+and the reward r_t = f(s_{t+1}) - f(s_t). f of the empty molecule is defined as 0 for every
+objective, and STOP leaves the molecule unchanged (r = 0), so the rewards of an episode sum
+to the score of its final molecule. With K objectives f and r are vectors of K entries.
+
+The build streams: the input is read lazily, molecules go through a process pool in
+chunks, and rows are written to Parquet shards as they come, into a temporary directory
+that is renamed into place only when everything is written.
+
+Output layout (the Hugging Face Hub layout; ``datasets.load_dataset(DIR)`` reads it)::
+
+    DIR/README.md                    dataset card (YAML header names the splits)
+    DIR/data/train-00000-of-0000N.parquet, DIR/data/validation-....parquet
+    DIR/grammar.json  objectives.json  features.json  build.json
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import io
+import json
+import multiprocessing
+import os
+import shutil
+import tempfile
+import zlib
+from collections import Counter
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from itertools import islice
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from rdkit import Chem
+from tqdm.auto import tqdm
+
+from dt.chem import canonical_smiles, quiet_rdkit
+from dt.features import chem_features, describe_features, state_features
+from dt.grammar import STOP, Grammar, GrammarError, decode_symbols, selfies_orderings
+from dt.objectives import ObjectiveSet, Scorer
+
+DATASET_FORMAT = "moldt-trajectories"
+DATASET_VERSION = 1
+SPLITS = ("train", "validation")
+DEFAULT_CORPUS = Path(__file__).resolve().parent.parent / "data" / "default_corpus.smi.gz"
+META_FILES = ("grammar.json", "objectives.json", "features.json", "build.json")
+
+
+class BuildError(ValueError):
+    """A user-facing, one-line error that stops a dataset build."""
+
+
+# -- reading corpora ---------------------------------------------------------------------------
+
+
+def _open_text(path: Path) -> io.TextIOBase:
+    if path.suffix == ".gz":
+        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8", errors="replace")
+    return open(path, encoding="utf-8", errors="replace")
+
+
+def read_smiles(path: str | Path) -> Iterator[str | None]:
+    """Stream SMILES strings from a corpus file, one per molecule, without loading it.
+
+    Formats, optionally gzipped: ``.smi``/``.txt`` (first whitespace-separated field of each
+    line; a header line "smiles" is skipped), ``.csv`` (the column named smiles, any case)
+    and ``.sdf`` (records RDKit cannot read yield None, counted as unparseable).
+    Raises BuildError for a missing or unreadable file or an unknown format.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise BuildError(f"input not found: {path}")
+    suffixes = [s.lower() for s in path.suffixes if s.lower() != ".gz"]
+    kind = suffixes[-1] if suffixes else ""
+    if kind not in (".smi", ".txt", ".csv", ".sdf"):
+        raise BuildError(f"unknown input format {path.name}: use .smi, .csv or .sdf (optionally .gz)")
+    try:
+        if kind == ".sdf":
+            handle = gzip.open(path, "rb") if path.suffix == ".gz" else open(path, "rb")
+            with handle, quiet_rdkit():
+                for mol in Chem.ForwardSDMolSupplier(handle):
+                    yield None if mol is None else Chem.MolToSmiles(mol)
+        elif kind == ".csv":
+            with _open_text(path) as f:
+                reader = csv.reader(f)
+                header = next(reader, None)
+                if header is None:
+                    return
+                cols = [h.strip().lower() for h in header]
+                if "smiles" not in cols:
+                    raise BuildError(f"{path.name}: no 'smiles' column (columns: {', '.join(header)})")
+                col = cols.index("smiles")
+                for row in reader:
+                    yield row[col].strip() if len(row) > col else None
+        else:
+            with _open_text(path) as f:
+                for i, line in enumerate(f):
+                    fields = line.split()
+                    if not fields or (i == 0 and fields[0].lower() == "smiles"):
+                        continue
+                    yield fields[0]
+    except (OSError, EOFError, UnicodeError, gzip.BadGzipFile) as err:
+        raise BuildError(f"cannot read {path}: {err}") from None
+
+
+# -- per-molecule work (runs in worker processes) ------------------------------------------------
+
+
+def _molecule_seed(seed: int, canonical: str) -> int:
+    """Seed for one molecule's random orderings: independent of chunking and worker count."""
+    return (zlib.crc32(canonical.encode()) ^ (seed * 2654435761)) & 0x7FFFFFFF
+
+
+def split_of(canonical: str, val_fraction: float, seed: int) -> str:
+    """Deterministic split by molecule: the same molecule always lands in the same split."""
+    h = zlib.crc32(f"{seed}:{canonical}".encode()) / 2**32
+    return "validation" if h < val_fraction else "train"
+
+
+def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: int
+                    ) -> tuple[str, list[list[str]]]:
+    """Canonicalise one molecule and give up to ``orderings`` SELFIES symbol lists for it.
+
+    Raises GrammarError with the rejection reason (a short phrase counted in the card).
+    """
+    if not smiles:
+        raise GrammarError("unparseable SMILES")
+    canonical = canonical_smiles(smiles)
+    if canonical is None:
+        raise GrammarError("unparseable SMILES")
+    symbol_lists = selfies_orderings(canonical, orderings, _molecule_seed(seed, canonical))
+    if not symbol_lists:
+        raise GrammarError("SELFIES cannot encode it")
+    for symbols in symbol_lists:
+        if len(symbols) > max_length:
+            raise GrammarError(f"longer than {max_length} tokens")
+        if decode_symbols(symbols) != canonical:
+            raise GrammarError("no exact round trip")
+    return canonical, symbol_lists
+
+
+@dataclass
+class Episode:
+    """One logged trajectory: T steps, D features, K objectives."""
+
+    smiles: str
+    actions: list[int]  # [T], ends with STOP
+    states: np.ndarray  # [T, D] float32, s_t is the state before a_t
+    rewards: np.ndarray  # [T, K] float64
+    final: np.ndarray  # [K] objective values of the final molecule
+
+
+def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) -> Episode:
+    """Replay ``actions`` through the grammar, scoring each new state.
+
+    A state is rescored only when the action changed the molecule. Raises GrammarError if a
+    score is NaN or RDKit rejects an intermediate state.
+    """
+    k = len(scorer.names)
+    state = grammar.new_state()
+    values = np.zeros(k)  # f(empty molecule) = 0
+    chem = chem_features(state, values)
+    states, rewards = [], []
+    for a in actions:
+        states.append(state_features(state, chem))
+        changed = grammar.apply(state, a)
+        new_values = values
+        if changed:
+            mol = state.mol()
+            if mol is None:
+                raise GrammarError("RDKit rejects an intermediate state")
+            new_values = scorer.score_mols([mol], [state.smiles()])[0]
+            if np.isnan(new_values).any():
+                raise GrammarError("objective is NaN")
+            chem = chem_features(state, new_values)
+        rewards.append(new_values - values)
+        values = new_values
+    if actions[-1] != STOP:
+        raise GrammarError("episode does not end with STOP")
+    return Episode(state.smiles(), list(actions), np.stack(states), np.stack(rewards), values)
+
+
+_WORKER: dict = {}
+
+
+def _init_encode_worker(orderings: int, seed: int, max_length: int) -> None:
+    _WORKER.update(orderings=orderings, seed=seed, max_length=max_length)
+
+
+def _encode_chunk(chunk: list[str | None]) -> list[tuple]:
+    out = []
+    for smi in chunk:
+        try:
+            canonical, symbol_lists = encode_molecule(smi, _WORKER["orderings"], _WORKER["seed"],
+                                                      _WORKER["max_length"])
+            out.append(("ok", canonical, symbol_lists))
+        except GrammarError as err:
+            out.append(("reject", str(err), smi))
+    return out
+
+
+def _init_rollout_worker(grammar_json: dict, objectives_json: dict) -> None:
+    _WORKER["grammar"] = Grammar.from_json(grammar_json)
+    _WORKER["scorer"] = Scorer(ObjectiveSet.from_json(objectives_json), workers=1)
+
+
+def _rollout_chunk(chunk: list[tuple[str, list[list[str]]]]) -> list[tuple]:
+    grammar, scorer = _WORKER["grammar"], _WORKER["scorer"]
+    out = []
+    for canonical, symbol_lists in chunk:
+        try:
+            eps = [rollout_episode(grammar, grammar.encode_symbols(s), scorer) for s in symbol_lists]
+            out.append(("ok", canonical, eps))
+        except GrammarError as err:
+            out.append(("reject", str(err), canonical))
+    return out
+
+
+def _chunks(items: Iterable, size: int) -> Iterator[list]:
+    it = iter(items)
+    while chunk := list(islice(it, size)):
+        yield chunk
+
+
+def _pool_map(fn, chunks: Iterable[list], workers: int, initializer, initargs) -> Iterator[list]:
+    """Ordered map over chunks: in-process for one worker, a process pool otherwise."""
+    if workers <= 1:
+        initializer(*initargs)
+        yield from map(fn, chunks)
+        return
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    with ctx.Pool(workers, initializer=initializer, initargs=initargs) as pool:
+        # imap (not imap_unordered) keeps the output order independent of scheduling.
+        yield from pool.imap(fn, chunks)
+
+
+# -- the build ------------------------------------------------------------------------------------
+
+
+def _arg(default, help: str):
+    """A dataclass field with --help text (read by HfArgumentParser)."""
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class BuildConfig:
+    """Everything that determines a dataset build (recorded in build.json)."""
+
+    input: str = _arg(str(DEFAULT_CORPUS), "Corpus: .smi, .csv (a 'smiles' column) or .sdf, "
+                      "optionally .gz. Default: the embedded corpus (30,000 MOSES molecules).")
+    objective: str = _arg("qed", "One score name (qed), several separated by commas "
+                          "(qed,logp: vector rewards), similarity=SMILES, or a .json/.toml spec "
+                          "file. Names: qed logp sa plogp tpsa mw hbd hba rotb rings similarity.")
+    out: str = _arg("data/default-traj", "Output dataset directory (Hugging Face Hub layout).")
+    max_molecules: int | None = _arg(None, "Read at most this many molecules of the corpus.")
+    augment: int = _arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
+                        "seeded random ones (data augmentation).")
+    workers: int = _arg(1, "Worker processes for encoding, scoring and featurising.")
+    seed: int = _arg(0, "Seed for random orderings and the train/validation split.")
+    val_fraction: float = _arg(0.05, "Fraction of molecules in the validation split.")
+    max_length: int = _arg(60, "Longest SELFIES (in tokens) accepted; longer molecules are "
+                           "skipped and counted.")
+    shard_rows: int = _arg(20_000, "Rows per Parquet shard.")
+    chunk_size: int = _arg(32, "Molecules per work item sent to a worker.")
+    overwrite: bool = _arg(False, "Replace an existing output directory.")
+    progress: bool = _arg(True, "Show progress bars (--progress false to hide them).")
+
+
+class _ShardWriter:
+    """Writes rows of one split to numbered Parquet shards, rolling every ``shard_rows``."""
+
+    def __init__(self, directory: Path, split: str, schema: pa.Schema, shard_rows: int):
+        self.directory, self.split, self.schema, self.shard_rows = directory, split, schema, shard_rows
+        self.rows: list[dict] = []
+        self.files: list[Path] = []
+        self.count = 0
+
+    def add(self, row: dict) -> None:
+        self.rows.append(row)
+        self.count += 1
+        if len(self.rows) >= self.shard_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.rows:
+            return
+        path = self.directory / f"{self.split}-{len(self.files):05d}.parquet"
+        table = pa.Table.from_pylist(self.rows, schema=self.schema)
+        pq.write_table(table, path, compression="zstd")
+        self.files.append(path)
+        self.rows = []
+
+    def finish(self) -> None:
+        self.flush()
+        n = len(self.files)
+        for i, path in enumerate(self.files):  # Hub shard names: train-00000-of-00003.parquet
+            path.rename(path.with_name(f"{self.split}-{i:05d}-of-{n:05d}.parquet"))
+
+
+def _schema(k: int) -> pa.Schema:
+    reward_type = pa.list_(pa.float32()) if k == 1 else pa.list_(pa.list_(pa.float32()))
+    return pa.schema([
+        ("smiles", pa.string()),
+        ("actions", pa.list_(pa.int32())),
+        ("rewards", reward_type),
+        ("states", pa.list_(pa.list_(pa.float32()))),
+        ("returns", pa.list_(pa.float32())),
+        ("length", pa.int32()),
+        ("ordering", pa.int32()),
+    ])
+
+
+class _Stats:
+    """Streaming mean / std of state features over the training split (float64 sums)."""
+
+    def __init__(self) -> None:
+        self.n, self.s, self.ss = 0, None, None
+
+    def add(self, x: np.ndarray) -> None:
+        x = x.astype(np.float64)
+        if self.s is None:
+            self.s, self.ss = np.zeros(x.shape[1]), np.zeros(x.shape[1])
+        self.n += len(x)
+        self.s += x.sum(0)
+        self.ss += (x * x).sum(0)
+
+    def result(self) -> dict:
+        mean = self.s / max(self.n, 1)
+        std = np.sqrt(np.maximum(self.ss / max(self.n, 1) - mean**2, 0.0))
+        return {"mean": mean.tolist(), "std": np.where(std < 1e-6, 1.0, std).tolist(), "count": self.n}
+
+
+@dataclass
+class BuildSummary:
+    """What a build did: counts, rejections by reason (with examples), return quantiles."""
+
+    out: str
+    molecules_read: int = 0
+    molecules_accepted: int = 0
+    trajectories: dict = field(default_factory=dict)
+    molecules_per_split: dict = field(default_factory=dict)
+    rejected: dict = field(default_factory=dict)
+    rejected_examples: dict = field(default_factory=dict)
+    returns: dict = field(default_factory=dict)
+    steps: dict = field(default_factory=dict)
+
+
+def _quantiles(x: np.ndarray) -> dict:
+    qs = [0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0]
+    names = ["min", "p05", "p25", "p50", "p75", "p95", "max"]
+    vals = np.quantile(x, qs) if len(x) else [float("nan")] * len(qs)
+    out = {n: round(float(v), 4) for n, v in zip(names, vals)}
+    out["mean"] = round(float(np.mean(x)), 4) if len(x) else float("nan")
+    return out
+
+
+def build_dataset(cfg: BuildConfig) -> BuildSummary:
+    """Build a trajectory dataset directory from a corpus (see the module docstring).
+
+    Raises BuildError (one line) for bad input: missing input, unknown objective, existing
+    output without ``overwrite``, or a corpus with no encodable molecule.
+    """
+    from dt.objectives import ObjectiveError
+
+    try:
+        objectives = ObjectiveSet.parse(cfg.objective)
+    except ObjectiveError as err:
+        raise BuildError(str(err)) from None
+    out = Path(cfg.out)
+    if out.exists() and not cfg.overwrite:
+        raise BuildError(f"output exists: {out} (pass --overwrite to replace it)")
+    if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
+        raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
+    smiles_iter = read_smiles(cfg.input)
+    if cfg.max_molecules is not None:
+        smiles_iter = islice(smiles_iter, cfg.max_molecules)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        summary = _build_into(cfg, objectives, smiles_iter, tmp)
+        tmp.chmod(0o755)  # mkdtemp makes it private; a dataset is meant to be shared
+        if out.exists():  # --overwrite: swap in the new build, then drop the old one
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+        return summary
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterator, tmp: Path
+                ) -> BuildSummary:
+    summary = BuildSummary(out=cfg.out)
+    rejected: Counter = Counter()
+    examples: dict[str, list[str]] = {}
+
+    def reject(reason: str, smi: str | None) -> None:
+        rejected[reason] += 1
+        ex = examples.setdefault(reason, [])
+        if len(ex) < 3:
+            ex.append(str(smi))
+
+    # Pass 1: canonicalise and encode; learn the vocabulary; spool accepted molecules.
+    spool_path = tmp / "encoded.jsonl"
+    n_spooled = 0
+    bar = tqdm(desc="encoding", unit="mol", disable=not cfg.progress)
+    with open(spool_path, "w") as spool:
+        results = _pool_map(_encode_chunk, _chunks(smiles_iter, cfg.chunk_size * 4), cfg.workers,
+                            _init_encode_worker, (cfg.augment, cfg.seed, cfg.max_length))
+        for chunk in results:
+            for status, a, b in chunk:
+                summary.molecules_read += 1
+                if status == "reject":
+                    reject(a, b)
+                    continue
+                spool.write(json.dumps([a, b]) + "\n")
+                n_spooled += 1
+            bar.update(len(chunk))
+    bar.close()
+    if summary.molecules_read == 0:
+        raise BuildError(f"empty corpus: no molecules in {cfg.input}")
+    if n_spooled == 0:
+        raise BuildError(f"no molecule of {cfg.input} could be encoded "
+                         f"(reasons: {dict(rejected)})")
+    grammar = _learn_grammar(spool_path, cfg.max_length)
+
+    # Pass 2: replay, score and featurise every trajectory; write shards.
+    data_dir = tmp / "data"
+    data_dir.mkdir()
+    schema = _schema(len(objectives))
+    writers = {s: _ShardWriter(data_dir, s, schema, cfg.shard_rows) for s in SPLITS}
+    stats = _Stats()
+    returns: dict[str, list] = {s: [] for s in SPLITS}
+    lengths: list[int] = []
+    mol_counts: Counter = Counter()
+
+    def spooled() -> Iterator[tuple[str, list[list[str]]]]:
+        with open(spool_path) as f:
+            for line in f:
+                yield tuple(json.loads(line))
+
+    bar = tqdm(total=n_spooled, desc="trajectories", unit="mol", disable=not cfg.progress)
+    results = _pool_map(_rollout_chunk, _chunks(spooled(), cfg.chunk_size), cfg.workers,
+                        _init_rollout_worker, (grammar.to_json(), objectives.to_json()))
+    for chunk in results:
+        for status, canonical, eps in chunk:
+            if status == "reject":
+                reject(eps, canonical)
+                continue
+            split = split_of(canonical, cfg.val_fraction, cfg.seed)
+            mol_counts[split] += 1
+            returns[split].append(eps[0].final)
+            for i, ep in enumerate(eps):
+                rewards = ep.rewards[:, 0] if len(objectives) == 1 else ep.rewards
+                writers[split].add({
+                    "smiles": ep.smiles, "actions": ep.actions,
+                    "rewards": rewards.astype(np.float32).tolist(),
+                    "states": ep.states.tolist(), "returns": ep.final.astype(np.float32).tolist(),
+                    "length": len(ep.actions), "ordering": i,
+                })
+                lengths.append(len(ep.actions))
+                if split == "train":
+                    stats.add(ep.states)
+        bar.update(len(chunk))
+    bar.close()
+    for w in writers.values():
+        w.finish()
+    spool_path.unlink()
+    summary.molecules_accepted = sum(mol_counts.values())
+    if summary.molecules_accepted == 0 or writers["train"].count == 0:
+        raise BuildError(f"no trajectories for the training split (rejected: {dict(rejected)})")
+
+    summary.trajectories = {s: writers[s].count for s in SPLITS}
+    summary.molecules_per_split = {s: mol_counts[s] for s in SPLITS}
+    summary.rejected = dict(rejected.most_common())
+    summary.rejected_examples = examples
+    all_returns = np.array(returns["train"] + returns["validation"]).reshape(-1, len(objectives))
+    summary.returns = {n: _quantiles(all_returns[:, j]) for j, n in enumerate(objectives.names)}
+    summary.steps = _quantiles(np.array(lengths))
+    features = describe_features(objectives.names)
+    features["normalization"] = stats.result()
+    _write_json(tmp / "grammar.json", grammar.to_json())
+    _write_json(tmp / "objectives.json", objectives.to_json())
+    _write_json(tmp / "features.json", features)
+    build_cfg = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "overwrite")}
+    _write_json(tmp / "build.json", {"format": DATASET_FORMAT, "version": DATASET_VERSION,
+                                     "config": build_cfg, "summary": asdict(summary)})
+    (tmp / "README.md").write_text(dataset_card(cfg, objectives, grammar, summary))
+    return summary
+
+
+def _learn_grammar(spool_path: Path, max_length: int) -> Grammar:
+    """Vocabulary and token roles from every accepted symbol list (one streaming read)."""
+    def sequences() -> Iterator[list[str]]:
+        with open(spool_path) as f:
+            for line in f:
+                yield from json.loads(line)[1]
+    return Grammar.from_token_sequences(sequences(), max_length=max_length)
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    path.write_text(json.dumps(obj, indent=1))
+
+
+def dataset_card(cfg: BuildConfig, objectives: ObjectiveSet, grammar: Grammar,
+                 summary: BuildSummary) -> str:
+    """The dataset card (README.md): YAML header for `datasets`, then what was built."""
+    lines = ["---", "configs:", "- config_name: default", "  data_files:"]
+    for s in SPLITS:  # `datasets` cannot read a zero-row shard: an empty split is left out
+        if summary.trajectories.get(s, 0):
+            lines += [f"  - split: {s}", f"    path: data/{s}-*"]
+    lines += [
+        "tags:",
+        "- chemistry",
+        "- decision-transformer",
+        "- molDT",
+        "---",
+        "",
+        f"# molDT trajectory dataset: {', '.join(objectives.names)}",
+        "",
+        "Logged molecular-edit trajectories built by `data/build_dataset.py` (molDT). Each row",
+        "is one episode that builds a molecule one SELFIES token at a time; the reward of a",
+        "step is the change of the objective, so the rewards of a row sum to the score of its",
+        "final molecule (f of the empty molecule is 0).",
+        "",
+        "## Source",
+        "",
+        f"- corpus: `{Path(cfg.input).name}`",
+        f"- molecules read: {summary.molecules_read}, accepted: {summary.molecules_accepted}",
+        f"- orderings per molecule (--augment): {cfg.augment}, seed: {cfg.seed}",
+        f"- grammar: {grammar.num_actions} actions (STOP = 0), max length {grammar.max_length}"
+        " tokens",
+        f"- objectives: {json.dumps(objectives.to_json())}",
+        "",
+        "## Splits (by molecule: no molecule is in both)",
+        "",
+        "| split | molecules | trajectories |",
+        "|---|---|---|",
+    ]
+    for s in SPLITS:
+        lines.append(f"| {s} | {summary.molecules_per_split.get(s, 0)} | "
+                     f"{summary.trajectories.get(s, 0)} |")
+    lines += ["", "## Return distribution (final-molecule score, per objective)", "",
+              "| objective | min | p05 | p25 | p50 | p75 | p95 | max | mean |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for name, q in summary.returns.items():
+        lines.append(f"| {name} | " + " | ".join(str(q[k]) for k in
+                     ("min", "p05", "p25", "p50", "p75", "p95", "max", "mean")) + " |")
+    s = summary.steps
+    lines += ["", f"Episode length (steps incl. STOP): min {s.get('min')}, median {s.get('p50')},"
+              f" max {s.get('max')}.", "", "## Rejected molecules", ""]
+    if summary.rejected:
+        lines += ["| reason | count | examples |", "|---|---|---|"]
+        for reason, n in summary.rejected.items():
+            ex = ", ".join(f"`{e}`" for e in summary.rejected_examples.get(reason, []))
+            lines.append(f"| {reason} | {n} | {ex} |")
+    else:
+        lines.append("None.")
+    lines += ["", "## Columns", "",
+              "- `smiles`: canonical SMILES of the final molecule (RDKit, no stereochemistry)",
+              "- `actions`: grammar action ids, ending with STOP (0); see `grammar.json`",
+              "- `rewards`: per-step reward (a list of K values per step when K > 1)",
+              "- `states`: per-step state feature vectors; see `features.json`",
+              "- `returns`: objective values of the final molecule",
+              "- `length`, `ordering`: steps, and which atom ordering (0 = canonical)", ""]
+    return "\n".join(lines)
+
+
+# -- reading a built dataset ------------------------------------------------------------------
+
+
+@dataclass
+class DatasetMeta:
+    """The JSON metadata that makes a dataset directory self-describing."""
+
+    grammar: dict
+    objectives: dict
+    features: dict
+    build: dict
+
+
+def load_meta(directory: str | Path) -> DatasetMeta:
+    """Read grammar/objectives/features/build JSON of a dataset directory.
+
+    Raises BuildError naming the first missing or unreadable file.
+    """
+    d = Path(directory)
+    if not d.is_dir():
+        raise BuildError(f"dataset not found: {d}")
+    parts = {}
+    for name in META_FILES:
+        p = d / name
+        if not p.is_file():
+            raise BuildError(f"dataset {d} lacks {name} (was it built by data/build_dataset.py?)")
+        try:
+            parts[name.removesuffix(".json")] = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise BuildError(f"cannot read {p}: {err}") from None
+    return DatasetMeta(**parts)

@@ -1,0 +1,178 @@
+"""Trajectories and the dataset builder: telescoping rewards, card, metadata, bad input."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import datasets
+import numpy as np
+import pytest
+from rdkit import Chem
+
+from dt.chem import canonical_smiles
+from dt.grammar import STOP, Grammar
+from dt.objectives import ObjectiveSet
+from dt.trajectories import (BuildConfig, BuildError, build_dataset, load_meta, read_smiles,
+                             split_of)
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _load(path):
+    return datasets.load_dataset(str(path))
+
+
+def test_hub_layout_and_splits_by_molecule(tiny_dataset):
+    ds = _load(tiny_dataset)
+    assert set(ds) == {"train", "validation"}
+    assert len(ds["train"]) > 0 and len(ds["validation"]) > 0
+    train = set(ds["train"]["smiles"])
+    assert not train & set(ds["validation"]["smiles"])
+    assert sorted(p.name for p in (tiny_dataset / "data").iterdir())[0].endswith("-of-00001.parquet")
+
+
+def test_rewards_telescope_to_the_final_score_for_every_row(tiny_dataset):
+    ds = _load(tiny_dataset)
+    objectives = ObjectiveSet.from_json(json.loads((tiny_dataset / "objectives.json").read_text()))
+    grammar = Grammar.load(tiny_dataset / "grammar.json")
+    for split in ds.values():
+        for row in split:
+            final = objectives.score_mol(Chem.MolFromSmiles(row["smiles"]))[0]
+            assert sum(row["rewards"]) == pytest.approx(final, abs=1e-5)
+            assert row["returns"][0] == pytest.approx(final, abs=1e-6)
+            assert row["actions"][-1] == STOP and row["rewards"][-1] == 0.0
+            assert grammar.decode(row["actions"]) == row["smiles"]
+            assert len(row["states"]) == len(row["actions"]) == row["length"]
+
+
+def test_vector_rewards_for_several_objectives(tiny_dataset_multi):
+    ds = _load(tiny_dataset_multi)
+    meta = load_meta(tiny_dataset_multi)
+    assert [o["name"] for o in meta.objectives["objectives"]] == ["logp", "tpsa"]
+    row = ds["train"][0]
+    r = np.array(row["rewards"])
+    assert r.shape == (row["length"], 2)
+    mol = Chem.MolFromSmiles(row["smiles"])
+    from rdkit.Chem import Crippen, rdMolDescriptors
+    assert r.sum(0) == pytest.approx([Crippen.MolLogP(mol), rdMolDescriptors.CalcTPSA(mol)],
+                                     abs=1e-3)
+
+
+def test_metadata_and_card_are_consistent(tiny_dataset):
+    meta = load_meta(tiny_dataset)
+    ds = _load(tiny_dataset)
+    dim = meta.features["dim"]
+    assert len(ds["train"][0]["states"][0]) == dim == len(meta.features["names"])
+    norm = meta.features["normalization"]
+    assert len(norm["mean"]) == len(norm["std"]) == dim
+    assert norm["count"] == sum(ds["train"]["length"])
+    # mean over train states, recomputed from the data
+    states = np.concatenate([np.array(s) for s in ds["train"]["states"]])
+    assert np.allclose(states.mean(0), norm["mean"], atol=1e-4)
+    grammar = Grammar.from_json(meta.grammar)
+    assert max(max(a) for a in ds["train"]["actions"]) < grammar.num_actions
+    summary = meta.build["summary"]
+    assert summary["trajectories"] == {"train": len(ds["train"]),
+                                       "validation": len(ds["validation"])}
+    card = (tiny_dataset / "README.md").read_text()
+    assert card.startswith("---\nconfigs:")
+    assert f"| train | {summary['molecules_per_split']['train']} | {len(ds['train'])} |" in card
+    q = summary["returns"]["qed"]
+    finals = np.array([r[0] for r in list(ds["train"]["returns"]) + list(ds["validation"]["returns"])])
+    # returns are recorded once per molecule (ordering 0)
+    assert q["max"] == pytest.approx(finals.max(), abs=1e-4)
+    assert q["min"] == pytest.approx(finals.min(), abs=1e-4)
+    assert "| qed |" in card
+
+
+def test_split_is_deterministic_by_molecule():
+    assert split_of("CCO", 0.5, 1) == split_of("CCO", 0.5, 1)
+    splits = [split_of(f"C{'C' * i}O", 0.3, 0) for i in range(400)]
+    assert 0.2 < splits.count("validation") / 400 < 0.4
+
+
+def test_same_seed_same_dataset(tmp_path):
+    rows = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        build_dataset(BuildConfig(max_molecules=12, augment=3, out=str(out), progress=False,
+                                  objective="logp"))
+        rows.append(_load(out)["train"].to_dict())
+    assert rows[0] == rows[1]
+
+
+def test_two_workers_give_the_same_rows(tmp_path):
+    outs = []
+    for w in (1, 2):
+        out = tmp_path / f"w{w}"
+        build_dataset(BuildConfig(max_molecules=70, workers=w, out=str(out), progress=False,
+                                  objective="logp", chunk_size=8))
+        outs.append(_load(out)["train"].to_dict())
+    assert outs[0] == outs[1]
+
+
+def test_readers_csv_sdf_gzip_and_rejections(tmp_path):
+    csv = tmp_path / "m.csv.gz"
+    with gzip.open(csv, "wt") as f:
+        f.write("id,SMILES\n1,CCO\n2,not_a_smiles\n3,CCN.Cl\n4,c1ccccc1O\n5," + "C" * 90 + "\n")
+    assert list(read_smiles(csv))[:2] == ["CCO", "not_a_smiles"]
+    sdf = tmp_path / "m.sdf"
+    w = Chem.SDWriter(str(sdf))
+    for s in ("CCO", "c1ccccc1"):
+        w.write(Chem.MolFromSmiles(s))
+    w.close()
+    assert [canonical_smiles(s) for s in read_smiles(sdf)] == ["CCO", "c1ccccc1"]
+    out = tmp_path / "o"
+    summary = build_dataset(BuildConfig(input=str(csv), out=str(out), progress=False,
+                                        val_fraction=0.0))
+    assert summary.molecules_read == 5 and summary.molecules_accepted == 2
+    assert summary.rejected == {"unparseable SMILES": 1, "several fragments": 1,
+                                "longer than 60 tokens": 1}
+    card = (out / "README.md").read_text()
+    assert "| several fragments | 1 | `CCN.Cl` |" in card
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, str(ROOT / "data" / "build_dataset.py"), *args,
+                           "--progress", "false"], capture_output=True, text=True, cwd=ROOT)
+
+
+def test_script_smoke(tmp_path):
+    out = tmp_path / "smoke"
+    r = _run("--max_molecules", "8", "--objective", "qed,logp", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "wrote" in r.stdout and (out / "README.md").is_file()
+    r = _run("--max_molecules", "8", "--out", str(out))  # exists, no --overwrite
+    assert r.returncode != 0 and "--overwrite" in r.stderr
+    r = _run("--max_molecules", "8", "--out", str(out), "--overwrite", "true")
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--input", "/nonexistent/file.smi"], "input not found"),
+    (["--objective", "potency"], "known"),
+    (["--input", "EMPTY"], "empty corpus"),
+    (["--objective", "BADSPEC"], "malformed JSON"),
+    (["--input", "NOSMILES"], "no 'smiles' column"),
+    (["--input", "ALLBAD"], "could be encoded"),
+])
+def test_bad_input_is_one_line_error(tmp_path, args, message):
+    files = {"EMPTY": ("e.smi", ""), "BADSPEC": ("s.json", "{oops"),
+             "NOSMILES": ("n.csv", "a,b\n1,2\n"), "ALLBAD": ("bad.smi", "xx\nyy\n")}
+    args = list(args)
+    for i, a in enumerate(args):
+        if a in files:
+            name, text = files[a]
+            (tmp_path / name).write_text(text)
+            args[i] = str(tmp_path / name)
+    r = _run(*args, "--out", str(tmp_path / "o"))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "o").exists()
+    assert not list(tmp_path.glob(".o.tmp-*"))  # no half-written output left behind
