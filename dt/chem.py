@@ -40,3 +40,16 @@ def canonical_smiles(mol_or_smiles: Chem.Mol | str, stereo: bool = False) -> str
     if mol is None:
         return None
     return Chem.MolToSmiles(mol, isomericSmiles=stereo)
+
+
+def molecule_hashes(smiles: list[str]) -> "np.ndarray":
+    """Stable 64-bit hashes (int64 [N]) of SMILES strings, for compact membership records.
+
+    Pass canonical SMILES (see :func:`canonical_smiles`); the hash is of the string itself.
+    """
+    import hashlib
+
+    import numpy as np
+
+    return np.array([int.from_bytes(hashlib.blake2b(s.encode(), digest_size=8).digest(), "little",
+                                    signed=True) for s in smiles], dtype=np.int64)

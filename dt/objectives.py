@@ -578,7 +578,7 @@ class Scorer:
 
     def score_canonical(self, keys: Sequence[str | None]) -> np.ndarray:
         """[N, K] scores of SMILES already in ``dt.chem.canonical_smiles`` form (None -> NaN)."""
-        return self._score(keys, lambda todo: self._compute_keys(todo))
+        return self._score(keys, self._compute_keys)
 
     def score_mols(self, mols: Sequence[Chem.Mol | None], keys: Sequence[str | None]) -> np.ndarray:
         """[N, K] scores of molecules whose canonical SMILES are ``keys``; serial, cached.

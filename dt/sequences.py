@@ -1,0 +1,174 @@
+"""Sequences: logged trajectories -> padded (return-to-go, state, action) tensors.
+
+This module is the one place where returns are scaled and states normalised; the
+:class:`SequenceSpec` that does it is saved with the model (in its config metadata) and
+used unchanged at generation time.
+
+One training item is a whole episode when it fits ``context_steps``, otherwise a window
+of ``context_steps`` steps (windows overlap by half). Returns-to-go are computed from the
+rewards: R̂_t = Σ_{t' ≥ t} r_t' = f(final) − f(s_t), one entry per objective.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pyarrow as pa
+import torch
+from torch.utils.data import Dataset
+
+from dt.model import IGNORE_INDEX
+
+
+@dataclass
+class SequenceSpec:
+    """How trajectories become model inputs; JSON-serialisable, saved with the model."""
+
+    return_scale: list[float]  # [K] R̂ is divided by this (the p95 of |final return|)
+    state_mean: list[float]  # [D]
+    state_std: list[float]  # [D]
+    context_steps: int = 64
+    state_clip: float = 10.0
+
+    def scale_returns(self, rtg: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+        """[..., K] raw returns-to-go -> model units."""
+        scale = self.return_scale
+        if isinstance(rtg, torch.Tensor):
+            return rtg / torch.as_tensor(scale, dtype=rtg.dtype, device=rtg.device)
+        return (rtg / np.asarray(scale)).astype(np.float32)
+
+    def normalize_states(self, states: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+        """[..., D] raw features -> standardised, clipped features."""
+        c = self.state_clip
+        if isinstance(states, torch.Tensor):
+            mean = torch.as_tensor(self.state_mean, dtype=states.dtype, device=states.device)
+            std = torch.as_tensor(self.state_std, dtype=states.dtype, device=states.device)
+            return ((states - mean) / std).clamp(-c, c)
+        out = (states - np.asarray(self.state_mean)) / np.asarray(self.state_std)
+        return np.clip(out, -c, c).astype(np.float32)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> SequenceSpec:
+        return cls(**d)
+
+
+class Episodes:
+    """A ragged, in-memory store of episodes read column-wise from Arrow (fast, no Python
+    row objects): N episodes, S steps in all, D features, K objectives."""
+
+    def __init__(self, actions: np.ndarray, rewards: np.ndarray, states: np.ndarray,
+                 offsets: np.ndarray, smiles: list[str], returns: np.ndarray):
+        self.actions = actions  # [S] int64
+        self.rewards = rewards  # [S, K] float32
+        self.states = states  # [S, D] float32
+        self.offsets = offsets  # [N + 1] episode i is steps offsets[i]:offsets[i+1]
+        self.smiles = smiles  # [N]
+        self.returns = returns  # [N, K] final-molecule scores
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.diff(self.offsets)
+
+    @classmethod
+    def from_arrow(cls, table: pa.Table, num_objectives: int) -> Episodes:
+        """Read a trajectory table (a `datasets` split's ``.data.table`` or a Parquet table)."""
+        acts = table.column("actions").combine_chunks()
+        offsets = acts.offsets.to_numpy().astype(np.int64)
+        offsets = offsets - offsets[0]
+        actions = acts.flatten().to_numpy().astype(np.int64)
+        dim = len(table.column("states")[0][0]) if len(table) else 0
+        states = table.column("states").combine_chunks().flatten().flatten().to_numpy()
+        states = states.astype(np.float32).reshape(-1, dim)
+        rewards = table.column("rewards").combine_chunks().flatten()
+        if num_objectives > 1:
+            rewards = rewards.flatten()
+        rewards = rewards.to_numpy().astype(np.float32).reshape(-1, num_objectives)
+        returns = table.column("returns").combine_chunks().flatten().to_numpy()
+        returns = returns.astype(np.float32).reshape(-1, num_objectives)
+        return cls(actions, rewards, states, offsets, table.column("smiles").to_pylist(), returns)
+
+    def returns_to_go(self, i: int) -> np.ndarray:
+        """[T, K] R̂_t of episode i (reverse cumulative sum of its rewards)."""
+        r = self.rewards[self.offsets[i]:self.offsets[i + 1]].astype(np.float64)
+        return np.flip(np.cumsum(np.flip(r, 0), 0), 0).astype(np.float32)
+
+
+def make_spec(train: Episodes, features: dict, context_steps: int) -> SequenceSpec:
+    """The scaling of a training split: p95 of |final return| per objective; the state
+    statistics recorded by the dataset builder."""
+    scale = np.quantile(np.abs(train.returns), 0.95, axis=0)
+    scale = np.where(scale > 1e-6, scale, 1.0)
+    norm = features["normalization"]
+    return SequenceSpec(return_scale=[float(s) for s in scale], state_mean=norm["mean"],
+                        state_std=norm["std"], context_steps=context_steps)
+
+
+class TrajectoryWindows(Dataset):
+    """Torch dataset of model-ready windows over :class:`Episodes`.
+
+    Item i is a dict of returns_to_go [T, K], states [T, D], actions [T], timesteps [T],
+    labels [T] (T <= context_steps), already scaled and normalised by ``spec``.
+    """
+
+    def __init__(self, episodes: Episodes, spec: SequenceSpec):
+        self.episodes, self.spec = episodes, spec
+        k = spec.context_steps
+        index = []
+        for i, n in enumerate(episodes.lengths):
+            if n <= k:
+                index.append((i, 0))
+            else:  # overlapping windows; the last one ends at the episode's end
+                starts = list(range(0, n - k, max(k // 2, 1))) + [n - k]
+                index += [(i, s) for s in starts]
+        self.index = np.array(index, dtype=np.int64).reshape(-1, 2)
+        self.lengths = [int(min(episodes.lengths[i], k)) for i, _ in self.index]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, j: int) -> dict[str, torch.Tensor]:
+        i, start = self.index[j]
+        ep, k = self.episodes, self.spec.context_steps
+        lo = ep.offsets[i] + start
+        hi = min(ep.offsets[i + 1], lo + k)
+        rtg = ep.returns_to_go(i)[start:start + (hi - lo)]
+        actions = torch.from_numpy(ep.actions[lo:hi])
+        return {
+            "returns_to_go": torch.from_numpy(self.spec.scale_returns(rtg)),
+            "states": torch.from_numpy(self.spec.normalize_states(ep.states[lo:hi])),
+            "actions": actions,
+            "timesteps": torch.arange(start, start + (hi - lo), dtype=torch.long),
+            "labels": actions.clone(),
+        }
+
+
+class TrajectoryCollator:
+    """Right-pads a list of items to the longest: [B, T, ...] tensors plus attention_mask
+    [B, T] (1 = real step). Padded labels are IGNORE_INDEX, so the loss skips them. Works as
+    a DataLoader ``collate_fn`` and as a Hugging Face ``Trainer`` data collator."""
+
+    def __call__(self, items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        b, t = len(items), max(len(x["actions"]) for x in items)
+        k = items[0]["returns_to_go"].shape[-1]
+        d = items[0]["states"].shape[-1]
+        out = {
+            "returns_to_go": torch.zeros(b, t, k),
+            "states": torch.zeros(b, t, d),
+            "actions": torch.zeros(b, t, dtype=torch.long),
+            "timesteps": torch.zeros(b, t, dtype=torch.long),
+            "attention_mask": torch.zeros(b, t, dtype=torch.long),
+            "labels": torch.full((b, t), IGNORE_INDEX, dtype=torch.long),
+        }
+        for row, x in enumerate(items):
+            n = len(x["actions"])
+            for key in ("returns_to_go", "states", "actions", "timesteps", "labels"):
+                out[key][row, :n] = x[key]
+            out["attention_mask"][row, :n] = 1
+        return out

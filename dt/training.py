@@ -1,0 +1,324 @@
+"""Offline training on a logged trajectory dataset, with Hugging Face's ``Trainer``.
+
+The trainer knows nothing about chemistry: it reads a dataset directory built by
+``data/build_dataset.py`` (or a Hub dataset of the same layout), turns it into windows
+(``dt.sequences``), and trains :class:`dt.model.DecisionTransformerModel` with
+cross-entropy on the next action. Everything the checkpoint needs to generate is written
+into the model config's ``metadata``; the training molecules are recorded beside the
+weights (``training_molecules.safetensors``) so generation can report novelty.
+
+Several GPUs or machines: launch ``train.py`` with ``torchrun`` or ``accelerate launch``;
+``Trainer`` picks the process group up from the environment (gloo on CPU).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import datasets
+import numpy as np
+import torch
+from safetensors.numpy import load_file, save_file
+from transformers import Trainer, TrainerCallback, TrainingArguments
+from transformers.trainer_pt_utils import LengthGroupedSampler
+
+from dt.chem import molecule_hashes
+from dt.grammar import STOP
+from dt.model import DecisionTransformerConfig, DecisionTransformerModel
+from dt.sequences import Episodes, SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
+from dt.trajectories import BuildError, DatasetMeta, load_meta
+
+TRAINING_MOLECULES = "training_molecules.safetensors"
+DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is calibrated
+
+
+class TrainingError(RuntimeError):
+    """A user-facing, one-line error that stops training."""
+
+
+@dataclass
+class ModelArguments:
+    """Size and layout of the Decision Transformer."""
+
+    hidden_size: int = field(default=128, metadata={"help": "Width of every token embedding."})
+    n_layer: int = field(default=4, metadata={"help": "Transformer blocks."})
+    n_head: int = field(default=4, metadata={"help": "Attention heads (must divide hidden_size)."})
+    dropout: float = field(default=0.1, metadata={"help": "Dropout of embeddings and blocks."})
+    token_layout: str = field(default="triple", metadata={
+        "help": "'triple': tokens (R̂_t, s_t, a_t) per step, as the original Decision "
+                "Transformer; 'single': one token per step, embed(R̂_t)+embed(s_t)+embed(a_{t-1})."})
+    context_steps: int = field(default=64, metadata={
+        "help": "Steps per training window; episodes longer than this are windowed."})
+
+
+@dataclass
+class DTTrainingArguments(TrainingArguments):
+    """Hugging Face ``TrainingArguments`` with defaults that suit a small Decision
+    Transformer on two CPU cores (every standard flag still works)."""
+
+    output_dir: str = field(default="runs/default", metadata={"help": "Where the model goes."})
+    learning_rate: float = field(default=6e-4, metadata={"help": "Peak AdamW learning rate."})
+    weight_decay: float = field(default=0.1, metadata={"help": "AdamW weight decay."})
+    warmup_steps: float = field(default=0.05, metadata={"help": "Warm-up steps (or fraction)."})
+    lr_scheduler_type: str = field(default="cosine", metadata={"help": "Learning-rate schedule."})
+    per_device_train_batch_size: int = field(default=64, metadata={"help": "Batch per device."})
+    per_device_eval_batch_size: int = field(default=128, metadata={"help": "Eval batch."})
+    max_steps: int = field(default=1500, metadata={"help": "Optimiser steps (overrides epochs)."})
+    eval_strategy: str = field(default="steps", metadata={"help": "When to evaluate."})
+    eval_steps: float = field(default=250, metadata={"help": "Evaluate every N steps."})
+    save_steps: float = field(default=250, metadata={"help": "Checkpoint every N steps."})
+    save_total_limit: int | None = field(default=2, metadata={"help": "Checkpoints kept."})
+    logging_steps: float = field(default=25, metadata={"help": "Log every N steps."})
+    train_sampling_strategy: str = field(default="group_by_length", metadata={
+        "help": "'group_by_length' batches episodes of similar length (less padding).",
+        "choices": ["random", "sequential", "group_by_length", "batch_rebalance"]})
+    max_grad_norm: float = field(default=1.0, metadata={"help": "Gradient clipping."})
+    dataloader_pin_memory: bool = field(default=False, metadata={
+        "help": "Pin host memory (only useful with a GPU)."})
+
+
+# -- data ---------------------------------------------------------------------------------------
+
+
+def resolve_dataset(name: str) -> Path:
+    """A local dataset directory, or a Hub dataset id downloaded into the local cache.
+
+    Raises BuildError (one line) when it does not exist.
+    """
+    path = Path(name)
+    if path.exists():
+        return path
+    if name.count("/") == 1 and not name.startswith((".", "/")):
+        try:
+            from huggingface_hub import snapshot_download
+            return Path(snapshot_download(name, repo_type="dataset"))
+        except Exception as err:  # offline, unknown repo, auth: one line either way
+            raise BuildError(f"dataset {name!r} is neither a directory nor a reachable Hub "
+                             f"dataset ({type(err).__name__})") from None
+    raise BuildError(f"dataset not found: {name}")
+
+
+@dataclass
+class LoadedData:
+    meta: DatasetMeta
+    train: Episodes
+    validation: Episodes | None
+
+
+def load_trajectories(name: str) -> LoadedData:
+    """Read a trajectory dataset's metadata and both splits into memory.
+
+    Raises BuildError naming what is missing (directory, metadata file, training rows).
+    """
+    path = resolve_dataset(name)
+    meta = load_meta(path)
+    k = len(meta.objectives.get("objectives", []))
+    try:
+        ds = datasets.load_dataset(str(path))
+    except Exception as err:  # datasets raises many types for a broken layout
+        raise BuildError(f"cannot load dataset {path}: {str(err).splitlines()[0]}") from None
+    if "train" not in ds or len(ds["train"]) == 0:
+        raise BuildError(f"dataset {path} has no training rows")
+    missing = {"actions", "rewards", "states", "returns"} - set(ds["train"].column_names)
+    if missing:
+        raise BuildError(f"dataset {path} lacks columns: {', '.join(sorted(missing))}")
+    train = Episodes.from_arrow(ds["train"].data.table, k)
+    val = ds.get("validation")
+    val = Episodes.from_arrow(val.data.table, k) if val is not None and len(val) else None
+    return LoadedData(meta, train, val)
+
+
+# -- model --------------------------------------------------------------------------------------
+
+
+def build_model(data: LoadedData, args: ModelArguments, spec: SequenceSpec
+                ) -> DecisionTransformerModel:
+    """A fresh model sized for the dataset, with everything generation needs in metadata."""
+    meta = data.meta
+    max_length = int(meta.grammar.get("max_length", 60))
+    summary = meta.build.get("summary", {})
+    metadata = {
+        "grammar": meta.grammar,
+        "objectives": meta.objectives,
+        "features": {k: v for k, v in meta.features.items() if k != "normalization"},
+        "sequence": spec.to_json(),
+        "return_range": summary.get("returns", {}),
+        "dataset": {"config": meta.build.get("config", {}),
+                    "trajectories": summary.get("trajectories", {})},
+        "sampling": {"temperature": DEFAULT_TEMPERATURE, "max_steps": max_length + 1,
+                     "calibrated": False},
+    }
+    config = DecisionTransformerConfig(
+        state_dim=int(meta.features["dim"]), num_actions=len(meta.grammar["tokens"]),
+        return_dim=len(meta.objectives["objectives"]), hidden_size=args.hidden_size,
+        n_layer=args.n_layer, n_head=args.n_head, max_timestep=max_length + 2,
+        context_steps=args.context_steps, token_layout=args.token_layout, dropout=args.dropout,
+        metadata=metadata)
+    return DecisionTransformerModel(config)
+
+
+def save_training_molecules(directory: str | Path, smiles: list[str]) -> None:
+    """The compact novelty record: sorted unique 64-bit hashes of canonical SMILES."""
+    hashes = np.unique(molecule_hashes(smiles))
+    save_file({"hashes": hashes}, str(Path(directory) / TRAINING_MOLECULES))
+
+
+def load_training_molecules(directory: str | Path) -> np.ndarray | None:
+    """Sorted int64 hashes of the training molecules, or None if the record is absent."""
+    p = Path(directory) / TRAINING_MOLECULES
+    return load_file(str(p))["hashes"] if p.is_file() else None
+
+
+# -- the trainer --------------------------------------------------------------------------------
+
+
+class NonFiniteLossError(TrainingError):
+    pass
+
+
+class DTTrainer(Trainer):
+    """``Trainer`` plus: a loss check every step (stop before a NaN reaches a checkpoint),
+    and a length-grouped sampler fed with precomputed lengths."""
+
+    def training_step(self, model, inputs, num_items_in_batch=None):
+        loss = super().training_step(model, inputs, num_items_in_batch)
+        if not torch.isfinite(loss).all():
+            raise NonFiniteLossError(
+                f"training loss became {loss.item()} at step {self.state.global_step + 1}; "
+                f"stopped (last good checkpoint: {last_checkpoint(self.args.output_dir)})")
+        return loss
+
+    def _get_train_sampler(self, train_dataset=None):
+        ds = train_dataset if train_dataset is not None else self.train_dataset
+        if self.args.train_sampling_strategy == "group_by_length" and hasattr(ds, "lengths"):
+            return LengthGroupedSampler(
+                self.args.train_batch_size * self.args.gradient_accumulation_steps,
+                dataset=ds, lengths=ds.lengths)
+        return super()._get_train_sampler(train_dataset)
+
+    def _get_eval_sampler(self, eval_dataset):
+        return torch.utils.data.SequentialSampler(eval_dataset)  # order does not matter here
+
+
+class _NoveltyRecordCallback(TrainerCallback):
+    """Copies the training-molecule record into every checkpoint, so each is complete."""
+
+    def __init__(self, smiles: list[str]):
+        self.smiles = smiles
+
+    def on_save(self, args, state, control, **kwargs):
+        if state.is_world_process_zero:
+            ckpt = Path(args.output_dir) / f"checkpoint-{state.global_step}"
+            if ckpt.is_dir():
+                save_training_molecules(ckpt, self.smiles)
+
+
+def last_checkpoint(output_dir: str | Path) -> str | None:
+    """Path of the newest ``checkpoint-N`` directory, or None."""
+    d = Path(output_dir)
+    ckpts = sorted(d.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[-1])
+                   if p.name.split("-")[-1].isdigit() else -1)
+    return str(ckpts[-1]) if ckpts else None
+
+
+def _preprocess_logits(logits, labels):
+    if isinstance(logits, tuple):
+        logits = logits[0]
+    return logits.argmax(-1)  # [B, T]: keep predictions only, not [B, T, A] logits
+
+
+def _compute_metrics(pred) -> dict[str, float]:
+    preds, labels = pred.predictions, pred.label_ids
+    mask = labels != -100
+    stop = labels == STOP
+    return {"accuracy": float((preds[mask] == labels[mask]).mean()),
+            "stop_accuracy": float((preds[stop] == STOP).mean()) if stop.any() else float("nan")}
+
+
+@dataclass
+class TrainResult:
+    output_dir: str
+    train_loss: float
+    eval: dict
+    steps: int
+    train_runtime_s: float
+    tokens_per_s: float
+    parameters: int
+
+
+def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArguments,
+          resume_from_checkpoint: str | bool | None = None) -> TrainResult:
+    """Train a Decision Transformer on ``data``; writes the final model to ``args.output_dir``.
+
+    Raises NonFiniteLossError (nothing more is saved) when the loss stops being finite.
+    """
+    spec = make_spec(data.train, data.meta.features, model_args.context_steps)
+    model = build_model(data, model_args, spec)
+    train_ds = TrajectoryWindows(data.train, spec)
+    eval_ds = TrajectoryWindows(data.validation, spec) if data.validation is not None else None
+    if eval_ds is None and args.eval_strategy != "no":
+        args.eval_strategy = "no"
+    # torch.Tensor outputs only; our dataset is not a `datasets.Dataset`.
+    args.remove_unused_columns = False
+    args.label_names = ["labels"]
+    trainer = DTTrainer(
+        model=model, args=args, train_dataset=train_ds, eval_dataset=eval_ds,
+        data_collator=TrajectoryCollator(), compute_metrics=_compute_metrics,
+        preprocess_logits_for_metrics=_preprocess_logits,
+        callbacks=[_NoveltyRecordCallback(data.train.smiles)])
+    out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
+    metrics = trainer.evaluate() if eval_ds is not None else {}
+    trainer.save_model(args.output_dir)
+    if trainer.is_world_process_zero():
+        save_training_molecules(args.output_dir, data.train.smiles)
+        write_log(trainer.state.log_history, args.output_dir)
+    steps_per_window = model.config.tokens_per_step
+    tokens = float(np.mean(train_ds.lengths)) * steps_per_window
+    samples_per_s = out.metrics.get("train_samples_per_second", float("nan"))
+    return TrainResult(
+        output_dir=args.output_dir, train_loss=float(out.training_loss), eval=metrics,
+        steps=int(trainer.state.global_step), train_runtime_s=out.metrics.get("train_runtime", 0.0),
+        tokens_per_s=samples_per_s * tokens, parameters=model.num_parameters())
+
+
+def write_log(log_history: list[dict], output_dir: str | Path) -> Path | None:
+    """Write ``training_log.jsonl`` and a ``loss_curve.png`` (train and validation loss)."""
+    out = Path(output_dir)
+    with open(out / "training_log.jsonl", "w") as f:
+        for row in log_history:
+            f.write(json.dumps(row) + "\n")
+    train = [(r["step"], r["loss"]) for r in log_history if "loss" in r]
+    val = [(r["step"], r["eval_loss"]) for r in log_history if "eval_loss" in r]
+    if not train:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    ax.plot(*zip(*train), label="train", lw=1)
+    if val:
+        ax.plot(*zip(*val), "o-", label="validation", lw=1.5)
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("action cross-entropy")
+    ax.set_title("molDT training loss")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = out / "loss_curve.png"
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def load_spec(metadata: dict) -> SequenceSpec:
+    """The sequence spec a checkpoint was trained with."""
+    return SequenceSpec.from_json(metadata["sequence"])
+
+
+def is_main_process() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
+

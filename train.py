@@ -1,0 +1,87 @@
+#!/usr/bin/env python
+"""Train a Decision Transformer offline on a logged trajectory dataset.
+
+    python train.py --dataset data/qed-traj --output_dir runs/qed
+
+With no flags: trains a small model on the embedded default dataset (building it first if
+it is missing) for a few minutes on two CPU cores. Every Hugging Face TrainingArguments
+flag works (--max_steps, --num_train_epochs, --learning_rate, --per_device_train_batch_size,
+--seed, --report_to, --resume_from_checkpoint, ...). Several processes: launch this same
+script with `torchrun --nproc_per_node N train.py ...` or `accelerate launch train.py ...`.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
+
+import transformers  # noqa: E402
+from transformers import HfArgumentParser  # noqa: E402
+
+from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
+from dt.training import (DTTrainingArguments, ModelArguments, TrainingError,  # noqa: E402
+                         is_main_process, last_checkpoint, load_trajectories, train)
+
+DEFAULT_DATASET = "data/default-traj"
+PRESETS = {
+    # Trains to a plateau of validation loss on the default dataset (see README).
+    "plateau": {"max_steps": 12000, "eval_steps": 500, "save_steps": 500},
+}
+
+
+@dataclass
+class ScriptArguments:
+    dataset: str = field(default=DEFAULT_DATASET, metadata={
+        "help": "Trajectory dataset: a directory built by data/build_dataset.py or a Hub "
+                "dataset id of the same layout. The default is built if it is missing."})
+    preset: str | None = field(default=None, metadata={
+        "help": "Named budget: 'plateau' trains to a plateau of validation loss (its values "
+                "override --max_steps/--eval_steps/--save_steps).", "choices": [None, "plateau"]})
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = HfArgumentParser((ScriptArguments, ModelArguments, DTTrainingArguments),
+                              description=__doc__.split("\n\n")[0])
+    try:
+        script, model_args, args = parser.parse_args_into_dataclasses(args=argv)
+    except ValueError as err:  # unknown flags or invalid combinations of TrainingArguments
+        print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
+        return 2
+    transformers.logging.set_verbosity_error()  # keep the console to the progress bar
+    if script.preset:
+        for k, v in PRESETS[script.preset].items():
+            setattr(args, k, v)
+    try:
+        if script.dataset == DEFAULT_DATASET and not Path(DEFAULT_DATASET).exists():
+            if is_main_process():
+                print(f"building the default dataset into {DEFAULT_DATASET} ...")
+                build_dataset(BuildConfig(out=DEFAULT_DATASET, workers=2))
+            else:
+                raise BuildError(f"build {DEFAULT_DATASET} before a multi-process launch")
+        data = load_trajectories(script.dataset)
+        resume = args.resume_from_checkpoint
+        if resume == "last":
+            resume = last_checkpoint(args.output_dir)
+            if resume is None:
+                raise BuildError(f"--resume_from_checkpoint last: no checkpoint in {args.output_dir}")
+        result = train(data, model_args, args, resume_from_checkpoint=resume)
+    except (BuildError, TrainingError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if is_main_process():
+        ev = result.eval
+        print(f"trained {result.parameters:,} parameters for {result.steps} steps "
+              f"({result.train_runtime_s:.0f} s, {result.tokens_per_s:,.0f} tokens/s)")
+        if ev:
+            print(f"validation: loss {ev.get('eval_loss', float('nan')):.4f}, accuracy "
+                  f"{ev.get('eval_accuracy', float('nan')):.3f}, STOP accuracy "
+                  f"{ev.get('eval_stop_accuracy', float('nan')):.3f}")
+        print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
