@@ -1,0 +1,421 @@
+"""Metrics for sets of generated molecules (MOSES-style) and for return calibration.
+
+Every set metric takes a sequence of SMILES that may hold invalid entries (None, "", text
+RDKit cannot parse, non-strings); metrics defined over valid molecules skip them. Molecules
+are identified by ``dt.chem.canonical_smiles`` (stereo dropped), so "OCC" and "CCO" are
+one molecule. Parsing is cached per SMILES string, so calling several metrics on the
+same 10,000 molecules (as ``summarize`` does) parses each string once.
+
+A metric with nothing to average over returns NaN, never 0.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Collection, Sequence
+from typing import Any
+
+import numpy as np
+from rdkit import Chem, DataStructs
+from rdkit.Chem import rdFingerprintGenerator
+from rdkit.Chem.FilterCatalog import FilterCatalog, FilterCatalogParams
+
+from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit, to_mol
+from dt.objectives import score_mol
+
+FILTER_CATALOGS: tuple[str, ...] = ("PAINS", "BRENK", "NIH", "ZINC")
+
+# A training set is either canonical SMILES or the sorted int64 hashes of them
+# (``dt.training.load_training_molecules``).
+Training = np.ndarray | Collection[str]
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+@functools.lru_cache(maxsize=50_000)
+def _parse_one(smiles: str) -> tuple[Chem.Mol | None, str | None]:
+    mol = to_mol(smiles)
+    return mol, (canonical_smiles(mol) if mol is not None else None)
+
+
+def _parse(smiles: Sequence[Any]) -> tuple[list[Chem.Mol | None], list[str | None]]:
+    """Mols and canonical keys aligned with ``smiles`` ([N] each; None where invalid)."""
+    mols: list[Chem.Mol | None] = []
+    keys: list[str | None] = []
+    with quiet_rdkit():
+        for s in smiles:
+            mol, key = _parse_one(s) if isinstance(s, str) and s else (None, None)
+            mols.append(mol)
+            keys.append(key)
+    return mols, keys
+
+
+def _valid(smiles: Sequence[Any]) -> tuple[list[Chem.Mol], list[str]]:
+    """Valid mols and their canonical keys, in input order, duplicates kept."""
+    mols, keys = _parse(smiles)
+    pairs = [(m, k) for m, k in zip(mols, keys) if m is not None]
+    return [m for m, _ in pairs], [k for _, k in pairs]
+
+
+def _mean(x: Sequence[float] | np.ndarray) -> float:
+    x = np.asarray(x, dtype=np.float64)
+    x = x[~np.isnan(x)]
+    return float(x.mean()) if len(x) else math.nan
+
+
+def _sd(x: Sequence[float] | np.ndarray) -> float:
+    """Sample standard deviation (ddof=1) of the non-NaN values; NaN below 2 values."""
+    x = np.asarray(x, dtype=np.float64)
+    x = x[~np.isnan(x)]
+    return float(x.std(ddof=1)) if len(x) >= 2 else math.nan
+
+
+# ----------------------------------------------------------------------------- validity etc.
+
+
+def validity(smiles: Sequence[str | None]) -> float:
+    """Fraction of entries RDKit parses (None, "" and non-strings are invalid); NaN if empty."""
+    if len(smiles) == 0:
+        return math.nan
+    mols, _ = _parse(smiles)
+    return sum(m is not None for m in mols) / len(mols)
+
+
+def uniqueness(smiles: Sequence[str | None], k: int | None = None) -> float:
+    """Fraction of distinct canonical SMILES among the first ``k`` valid molecules.
+
+    MOSES convention: invalid entries are dropped before truncating, so this is
+    "unique@k" over valid molecules. With ``k=None``, or fewer than ``k`` valid molecules,
+    all valid molecules are used. NaN when there is no valid molecule.
+    """
+    if k is not None and k < 1:
+        raise ValueError(f"k must be a positive integer or None, got {k}")
+    _, keys = _valid(smiles)
+    keys = keys[:k] if k is not None else keys
+    return len(set(keys)) / len(keys) if keys else math.nan
+
+
+def unique_at(smiles: Sequence[str | None], ks: Sequence[int] = (1000, 10000)) -> dict[str, float]:
+    """``{"unique@1000": ..., "unique@10000": ...}``: :func:`uniqueness` at each k."""
+    return {f"unique@{k}": uniqueness(smiles, k) for k in ks}
+
+
+# ----------------------------------------------------------------------------- novelty
+
+
+def _in_training(keys: Sequence[str], training: Training) -> np.ndarray:
+    """[N] bool: is each canonical SMILES in ``training`` (see :func:`novelty`)."""
+    if isinstance(training, np.ndarray):
+        hashes = training.astype(np.int64, copy=False)
+        if hashes.ndim != 1:
+            raise ValueError(f"training hashes must be 1-D, got shape {hashes.shape}")
+        if len(hashes) > 1 and not (hashes[:-1] <= hashes[1:]).all():
+            raise ValueError("training hashes must be sorted (np.unique(molecule_hashes(...)))")
+        if len(keys) == 0 or len(hashes) == 0:
+            return np.zeros(len(keys), dtype=bool)
+        query = molecule_hashes(list(keys))
+        pos = np.searchsorted(hashes, query).clip(max=len(hashes) - 1)
+        return hashes[pos] == query
+    known = training if isinstance(training, (set, frozenset)) else set(training)
+    return np.array([k in known for k in keys], dtype=bool)
+
+
+def is_novel(smiles_list: Sequence[str | None], training: Training) -> np.ndarray:
+    """[N] bool, one per input: valid and absent from ``training``.
+
+    Invalid entries are False. Duplicates are judged independently (each copy of a novel
+    molecule is True); this is the per-compound column, not the set metric.
+    """
+    _, keys = _parse(smiles_list)
+    out = np.zeros(len(keys), dtype=bool)
+    rows = [i for i, k in enumerate(keys) if k is not None]
+    if rows:
+        out[rows] = ~_in_training([keys[i] for i in rows], training)
+    return out
+
+
+def novelty(smiles: Sequence[str | None], training: Training) -> float:
+    """Fraction of distinct valid generated molecules that are not in ``training``.
+
+    ``training`` is either a collection of canonical SMILES (``dt.chem.canonical_smiles``)
+    or a sorted int64 array of ``dt.chem.molecule_hashes`` of them (the record saved with a
+    model); both give the same answer, up to 64-bit hash collisions. Raises ValueError for
+    an unsorted hash array. NaN when there is no valid molecule.
+    """
+    distinct = sorted(set(_valid(smiles)[1]))
+    if not distinct:
+        return math.nan
+    return float((~_in_training(distinct, training)).mean())
+
+
+# ----------------------------------------------------------------------------- diversity
+
+
+@functools.lru_cache(maxsize=8)
+def _morgan(radius: int, bits: int) -> Any:
+    return rdFingerprintGenerator.GetMorganGenerator(radius=radius, fpSize=bits)
+
+
+def internal_diversity(
+    smiles: Sequence[str | None],
+    radius: int = 2,
+    bits: int = 2048,
+    max_molecules: int = 5000,
+    seed: int = 0,
+) -> float:
+    """1 - mean Tanimoto similarity over pairs i < j of valid molecules (Morgan bit vectors).
+
+    Duplicates are kept (a set of one molecule repeated has diversity 0) and self-pairs are
+    excluded, unlike MOSES's IntDiv, which averages over the full matrix including the
+    diagonal. Above ``max_molecules`` valid molecules, a seeded random subset of that size is
+    used (the cost is quadratic). NaN with fewer than 2 valid molecules.
+    """
+    mols, _ = _valid(smiles)
+    if len(mols) > max_molecules:
+        rows = np.random.default_rng(seed).choice(len(mols), size=max_molecules, replace=False)
+        mols = [mols[i] for i in np.sort(rows)]
+    n = len(mols)
+    if n < 2:
+        return math.nan
+    gen = _morgan(radius, bits)
+    fps = [gen.GetFingerprint(m) for m in mols]
+    total = 0.0
+    for i in range(n - 1):
+        total += sum(DataStructs.BulkTanimotoSimilarity(fps[i], fps[i + 1:]))
+    return 1.0 - total / (n * (n - 1) / 2)
+
+
+# ----------------------------------------------------------------------------- top-k
+
+
+def top_k(
+    smiles: Sequence[str | None],
+    values: Sequence[float] | np.ndarray,
+    ks: Sequence[int] = (1, 10, 100),
+    largest: bool = True,
+) -> dict[str, float]:
+    """``{"top1": ..., "top10": ..., "top100": ...}``: mean of the k best values.
+
+    ``values`` [N] is aligned with ``smiles``. Each distinct valid molecule counts once,
+    with its best value; invalid molecules and NaN values are skipped. ``largest=False``
+    ranks low values as best (e.g. SA). NaN where fewer than k molecules remain.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape != (len(smiles),):
+        raise ValueError(f"values shape {values.shape} does not match {len(smiles)} SMILES")
+    _, keys = _parse(smiles)
+    best: dict[str, float] = {}
+    for key, v in zip(keys, values):
+        if key is None or math.isnan(v):
+            continue
+        old = best.get(key)
+        if old is None or (v > old if largest else v < old):
+            best[key] = float(v)
+    ranked = np.sort(np.array(list(best.values()), dtype=np.float64))
+    if largest:
+        ranked = ranked[::-1]
+    return {f"top{k}": float(ranked[:k].mean()) if len(ranked) >= k else math.nan for k in ks}
+
+
+# ----------------------------------------------------------------------------- calibration
+
+
+def _rankdata(x: np.ndarray) -> np.ndarray:
+    """1-based ranks of a 1-D array, ties given the mean of the ranks they span."""
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    starts = np.r_[True, xs[1:] != xs[:-1]]  # first position of each run of equal values
+    bounds = np.flatnonzero(np.r_[starts, True])  # run i spans sorted positions [b_i, b_i+1)
+    mean_rank = (bounds[:-1] + 1 + bounds[1:]) / 2.0  # mean of 1-based ranks b_i+1 .. b_(i+1)
+    ranks = np.empty(len(x), dtype=np.float64)
+    ranks[order] = mean_rank[np.cumsum(starts) - 1]
+    return ranks
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman rank correlation (Pearson on tie-averaged ranks) of two finite [N] arrays.
+
+    NaN when N < 2 or either side is constant.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if len(x) < 2:
+        return math.nan
+    rx = _rankdata(x) - (len(x) + 1) / 2.0  # mean rank is (N + 1) / 2, ties included
+    ry = _rankdata(y) - (len(y) + 1) / 2.0
+    denom = math.sqrt(float(rx @ rx) * float(ry @ ry))
+    return float(rx @ ry) / denom if denom > 0 else math.nan
+
+
+def _check_pair(targets: np.ndarray, achieved: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(targets, dtype=np.float64)
+    a = np.asarray(achieved, dtype=np.float64)
+    if t.ndim != 1 or t.shape != a.shape:
+        raise ValueError(f"targets {t.shape} and achieved {a.shape} must both be [N] (one "
+                         "objective); pass one column at a time")
+    if np.isnan(t).any():
+        raise ValueError("targets contain NaN; a requested return must be a number")
+    return t, a
+
+
+def calibration(targets: np.ndarray, achieved: np.ndarray, tolerance: float) -> dict[str, float]:
+    """How well achieved scores follow the requested targets, for one objective.
+
+    ``targets`` and ``achieved`` are [N]. NaN achieved values (failed molecules) are
+    excluded and counted in ``n_nan``. Returns {"mad": mean |target - achieved|,
+    "spearman": rank correlation of target and achieved, "within_tol": fraction with
+    |target - achieved| <= tolerance, "n": pairs used, "n_nan": pairs excluded}; the first
+    three are NaN when no pair remains (spearman also when either side is constant).
+    Raises ValueError on mismatched shapes, NaN targets or a negative tolerance.
+    """
+    if not tolerance >= 0:
+        raise ValueError(f"tolerance must be >= 0, got {tolerance}")
+    t, a = _check_pair(targets, achieved)
+    ok = ~np.isnan(a)
+    t, a = t[ok], a[ok]
+    err = np.abs(t - a)
+    n = len(err)
+    return {
+        "mad": float(err.mean()) if n else math.nan,
+        "spearman": spearman(t, a),
+        "within_tol": float((err <= tolerance).mean()) if n else math.nan,
+        "n": n,
+        "n_nan": int((~ok).sum()),
+    }
+
+
+def calibration_table(targets: np.ndarray, achieved: np.ndarray) -> list[dict[str, float]]:
+    """One row per distinct target, ascending: {"target", "mean", "sd", "mad", "n", "n_nan"}.
+
+    mean / sd (ddof=1, NaN below 2) / mad are over the non-NaN achieved values at that
+    target; n counts them and n_nan the NaN ones. Raises ValueError like :func:`calibration`.
+    """
+    t, a = _check_pair(targets, achieved)
+    rows = []
+    for target in np.unique(t):
+        at = a[t == target]
+        ok = at[~np.isnan(at)]
+        rows.append({
+            "target": float(target),
+            "mean": _mean(ok),
+            "sd": _sd(ok),
+            "mad": _mean(np.abs(ok - target)),
+            "n": len(ok),
+            "n_nan": len(at) - len(ok),
+        })
+    return rows
+
+
+# ----------------------------------------------------------------------------- drift
+
+
+def _profile(smiles: Sequence[str | None], max_molecules: int | None, seed: int) -> dict:
+    """QED, SA and heavy-atom count of the valid molecules (each distinct one scored once)."""
+    mols, keys = _valid(smiles)
+    if max_molecules is not None and len(mols) > max_molecules:
+        rows = np.sort(np.random.default_rng(seed).choice(len(mols), max_molecules, replace=False))
+        mols, keys = [mols[i] for i in rows], [keys[i] for i in rows]
+    scored: dict[str, tuple[float, float]] = {}
+    for m, k in zip(mols, keys):
+        if k not in scored:
+            scored[k] = (score_mol("qed", m), score_mol("sa", m))
+    return {
+        "qed": [scored[k][0] for k in keys],
+        "sa": [scored[k][1] for k in keys],
+        "heavy_atoms": [m.GetNumHeavyAtoms() for m in mols],
+    }
+
+
+def drift(
+    smiles: Sequence[str | None],
+    reference_smiles: Sequence[str | None],
+    max_molecules: int | None = 10_000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Property drift of generated molecules from a reference set (e.g. the training set).
+
+    Returns {"qed_mean", "qed_sd", "ref_qed_mean", "ref_qed_sd", "sa_mean", "sa_sd",
+    "ref_sa_mean", "ref_sa_sd", "heavy_atoms_mean", "ref_heavy_atoms_mean"} over the valid
+    molecules of each side, duplicates kept (it describes what was generated). sd is the
+    sample standard deviation (ddof=1). Failed scores are skipped; an empty side gives NaN.
+    Each side larger than ``max_molecules`` is subsampled (seeded), since SA is slow.
+    """
+    out: dict[str, float] = {}
+    for prefix, side in (("", smiles), ("ref_", reference_smiles)):
+        p = _profile(side, max_molecules, seed)
+        out[f"{prefix}qed_mean"] = _mean(p["qed"])
+        out[f"{prefix}qed_sd"] = _sd(p["qed"])
+        out[f"{prefix}sa_mean"] = _mean(p["sa"])
+        out[f"{prefix}sa_sd"] = _sd(p["sa"])
+        out[f"{prefix}heavy_atoms_mean"] = _mean(p["heavy_atoms"])
+    return out
+
+
+# ----------------------------------------------------------------------------- filters
+
+
+@functools.lru_cache(maxsize=len(FILTER_CATALOGS))
+def _catalog(name: str) -> FilterCatalog:
+    params = FilterCatalogParams()
+    params.AddCatalog(getattr(FilterCatalogParams.FilterCatalogs, name))
+    return FilterCatalog(params)
+
+
+def filter_pass_rate(
+    smiles: Sequence[str | None], catalogs: Sequence[str] = ("PAINS", "BRENK")
+) -> dict[str, float]:
+    """Fraction of valid molecules matching no entry of each RDKit FilterCatalog.
+
+    ``catalogs`` are names from PAINS, BRENK, NIH, ZINC (case-insensitive). Returns one key
+    per catalog (upper-case name) plus "all": passing every listed catalog. MOSES filters
+    with its own MCF list, which RDKit does not ship, so the default here is PAINS + Brenk
+    and the numbers are not MOSES's "Filters". Duplicates are kept. NaN values when there
+    is no valid molecule; ValueError for an unknown catalog name.
+    """
+    names = [c.upper() for c in catalogs]
+    unknown = [c for c in names if c not in FILTER_CATALOGS]
+    if unknown:
+        raise ValueError(f"unknown filter catalog(s) {unknown}; known: {', '.join(FILTER_CATALOGS)}")
+    mols, keys = _valid(smiles)
+    if not mols:
+        return {**{c: math.nan for c in names}, "all": math.nan}
+    hits_by_key: dict[str, list[bool]] = {}  # each distinct molecule matched once
+    for m, k in zip(mols, keys):
+        if k not in hits_by_key:
+            hits_by_key[k] = [_catalog(c).HasMatch(m) for c in names]
+    hits = np.array([hits_by_key[k] for k in keys], dtype=bool)  # [n_valid, n_catalogs]
+    out = {c: float((~hits[:, j]).mean()) for j, c in enumerate(names)}
+    out["all"] = float((~hits.any(axis=1)).mean())
+    return out
+
+
+# ----------------------------------------------------------------------------- summary
+
+
+def summarize(
+    smiles: Sequence[str | None],
+    training: Training | None = None,
+    reference_smiles: Sequence[str | None] | None = None,
+) -> dict[str, float]:
+    """One flat dict of set metrics for a generated batch, ready to log or write as JSON.
+
+    Keys: n, n_valid, validity, uniqueness, internal_diversity, pass_<CATALOG> and pass_all
+    (PAINS, BRENK), plus novelty when ``training`` is given and the :func:`drift` keys when
+    ``reference_smiles`` is given. Invalid entries are tolerated as in each metric.
+    """
+    mols, _ = _valid(smiles)
+    out: dict[str, float] = {
+        "n": len(smiles),
+        "n_valid": len(mols),
+        "validity": validity(smiles),
+        "uniqueness": uniqueness(smiles),
+    }
+    if training is not None:
+        out["novelty"] = novelty(smiles, training)
+    out["internal_diversity"] = internal_diversity(smiles)
+    out.update({f"pass_{k}": v for k, v in filter_pass_rate(smiles).items()})
+    if reference_smiles is not None:
+        out.update(drift(smiles, reference_smiles))
+    return out

@@ -1,0 +1,335 @@
+"""Closed-loop, return-conditioned generation: batched rollouts with a key/value cache.
+
+A rollout starts from the empty molecule with the return-to-go set to the target. At each
+step the model sees (R̂_t, s_t), the legal-action mask of the grammar is applied, an action
+is sampled and applied, the new partial molecule is scored with the objectives the model
+was trained on, and the return-to-go is decremented by the reward actually observed:
+R̂_{t+1} = R̂_t − (f(s_{t+1}) − f(s_t)). STOP ends a rollout; a rollout still running at the
+step limit is cut there (and reported as cut, not as stopped).
+
+Only the new step goes through the model (its cache holds the history); finished rollouts
+are dropped from the batch and from the cache, so they cost nothing further. Randomness
+comes from one seeded generator that draws a fixed-shape block of uniforms per step, so a
+rollout's actions do not depend on when its neighbours finish, and the uncached reference
+path (``use_cache=False``, the whole history re-run every step) draws the same actions.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from dt.features import chem_features, state_features
+from dt.grammar import STOP, Grammar, GrammarError, GrammarState
+from dt.model import DecisionTransformerModel, load_model, select_cache
+from dt.objectives import ObjectiveSet, Scorer
+from dt.sequences import SequenceSpec
+
+
+class SamplingError(ValueError):
+    """A user-facing, one-line error about generation input (model, target, start)."""
+
+
+@dataclass
+class SamplingConfig:
+    """Sampling controls (temperature None = the model's calibrated default)."""
+
+    temperature: float | None = None
+    top_k: int = 0  # 0 = off
+    top_p: float = 1.0  # 1 = off
+    greedy: bool = False
+    max_steps: int | None = None  # None = the model's (grammar max length + 1)
+    batch_size: int = 256
+    seed: int = 0
+    start: str | None = None  # SMILES of a start fragment (scaffold decoration)
+    use_cache: bool = True
+
+
+@dataclass
+class Rollout:
+    smiles: str
+    target: np.ndarray  # [K]
+    achieved: np.ndarray  # [K], the objective values of the final molecule
+    steps: int  # actions taken, STOP included
+    stopped: bool  # False: cut at the step limit
+    actions: list[int] = field(default_factory=list)
+    final_rtg: np.ndarray | None = None  # [K] R̂ after the last step (target − achieved)
+
+
+@dataclass
+class Policy:
+    """A trained model with everything needed to run it: grammar, objectives, scaling."""
+
+    model: DecisionTransformerModel
+    grammar: Grammar
+    objectives: ObjectiveSet
+    spec: SequenceSpec
+    metadata: dict
+    path: str
+
+    @classmethod
+    def load(cls, path: str | Path) -> Policy:
+        """Read a checkpoint directory; SamplingError (one line) if it is missing or not a
+        molDT checkpoint with the metadata generation needs."""
+        try:
+            model = load_model(str(path))
+        except (ValueError, OSError) as err:
+            raise SamplingError(str(err)) from None
+        meta = model.config.metadata
+        missing = [k for k in ("grammar", "objectives", "sequence", "features") if k not in meta]
+        if missing:
+            raise SamplingError(f"model {path} lacks metadata: {', '.join(missing)}")
+        try:
+            grammar = Grammar.from_json(meta["grammar"])
+            objectives = ObjectiveSet.from_json(meta["objectives"])
+            spec = SequenceSpec.from_json(meta["sequence"])
+        except (GrammarError, ValueError, TypeError) as err:
+            raise SamplingError(f"model {path} has incompatible metadata: {err}") from None
+        if model.config.num_actions != grammar.num_actions:
+            raise SamplingError(f"model {path}: {model.config.num_actions} actions but the "
+                                f"grammar has {grammar.num_actions}")
+        return cls(model, grammar, objectives, spec, meta, str(path))
+
+    @property
+    def names(self) -> list[str]:
+        return self.objectives.names
+
+    @property
+    def default_temperature(self) -> float:
+        return float(self.metadata.get("sampling", {}).get("temperature", 1.0))
+
+    @property
+    def default_max_steps(self) -> int:
+        return int(self.metadata.get("sampling", {}).get("max_steps", self.grammar.max_length + 1))
+
+    def return_range(self) -> dict[str, dict]:
+        """Training return distribution per objective (min, p05 ... max)."""
+        return self.metadata.get("return_range", {})
+
+    def start_actions(self, smiles: str) -> list[int]:
+        """Grammar actions of a start fragment (no STOP); SamplingError if it cannot be."""
+        try:
+            return self.grammar.encode(smiles)[0][:-1]
+        except GrammarError as err:
+            raise SamplingError(f"invalid --start {smiles!r}: {err}") from None
+
+
+def _filter_logits(logits: torch.Tensor, cfg: SamplingConfig, temperature: float) -> torch.Tensor:
+    """Temperature, top-k and top-p on masked logits [B, A] (-inf = illegal)."""
+    logits = logits / max(temperature, 1e-6)
+    if cfg.top_k and cfg.top_k < logits.shape[-1]:
+        kth = torch.topk(logits, cfg.top_k, dim=-1).values[:, -1:]
+        logits = logits.masked_fill(logits < kth, float("-inf"))
+    if cfg.top_p < 1.0:
+        sorted_logits, order = torch.sort(logits, descending=True, dim=-1)
+        probs = sorted_logits.softmax(-1)
+        # drop a token when the mass before it already exceeds top_p (the first always stays)
+        drop = (probs.cumsum(-1) - probs) > cfg.top_p
+        sorted_logits = sorted_logits.masked_fill(drop, float("-inf"))
+        logits = torch.full_like(logits, float("-inf")).scatter(-1, order, sorted_logits)
+    return logits
+
+
+def _choose(logits: torch.Tensor, u: torch.Tensor, greedy: bool) -> torch.Tensor:
+    """Inverse-CDF sampling with pre-drawn uniforms u [B] (deterministic given u)."""
+    if greedy:
+        return logits.argmax(-1)
+    probs = logits.float().softmax(-1)
+    cdf = probs.cumsum(-1)
+    idx = torch.searchsorted(cdf, (u * cdf[:, -1]).unsqueeze(-1)).squeeze(-1)
+    return idx.clamp_max(logits.shape[-1] - 1)
+
+
+class _Batch:
+    """Grammar states, objective values and returns-to-go of B lockstep rollouts."""
+
+    def __init__(self, policy: Policy, targets: np.ndarray):
+        self.policy = policy
+        self.states: list[GrammarState] = [policy.grammar.new_state() for _ in targets]
+        k = targets.shape[1]
+        self.values = np.zeros((len(targets), k))  # f(empty molecule) = 0
+        self.chem = [chem_features(self.states[0], self.values[0])] * len(targets)
+        self.rtg = targets.astype(np.float64).copy()  # [B, K] raw returns-to-go
+
+    def features(self, rows: np.ndarray) -> np.ndarray:
+        return np.stack([state_features(self.states[i], self.chem[i]) for i in rows])
+
+    def apply(self, rows: np.ndarray, actions: np.ndarray, scorer: Scorer) -> None:
+        """Apply actions[j] to rollout rows[j]; score changed molecules in one batch and
+        decrement their returns-to-go by the observed reward."""
+        grammar = self.policy.grammar
+        changed, mols, keys = [], [], []
+        for i, a in zip(rows, actions):
+            if grammar.apply(self.states[i], int(a)):
+                mol = self.states[i].mol()
+                changed.append(i)
+                mols.append(mol)
+                keys.append(self.states[i].smiles())
+        if not changed:
+            return
+        new = (scorer.score_canonical(keys) if scorer.workers > 1
+               else scorer.score_mols(mols, keys))  # [C, K], cached by canonical SMILES
+        for j, i in enumerate(changed):
+            reward = np.nan_to_num(new[j] - self.values[i])  # a failed score leaves R̂ as is
+            self.rtg[i] -= reward
+            self.values[i] = new[j]
+            self.chem[i] = chem_features(self.states[i], new[j])
+
+
+@torch.no_grad()
+def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
+            progress: bool = False) -> list[Rollout]:
+    """Run one rollout per row of ``targets`` [N, K] (raw objective units).
+
+    Returns N :class:`Rollout` in input order. Raises SamplingError for a bad start fragment.
+    """
+    targets = np.asarray(targets, dtype=np.float64).reshape(len(targets), -1)
+    if targets.shape[1] != len(policy.names):
+        raise SamplingError(f"targets have {targets.shape[1]} values, the model has "
+                            f"{len(policy.names)} objectives ({', '.join(policy.names)})")
+    start = policy.start_actions(cfg.start) if cfg.start else []
+    gen = torch.Generator().manual_seed(cfg.seed)
+    out: list[Rollout] = []
+    bar = tqdm(total=len(targets), desc="rollouts", unit="mol", disable=not progress)
+    for lo in range(0, len(targets), cfg.batch_size):
+        out += _rollout_batch(policy, targets[lo:lo + cfg.batch_size], cfg, scorer, gen, start)
+        bar.update(min(cfg.batch_size, len(targets) - lo))
+    bar.close()
+    return out
+
+
+def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
+                   gen: torch.Generator, start: list[int]) -> list[Rollout]:
+    model, grammar, spec = policy.model, policy.grammar, policy.spec
+    temperature = policy.default_temperature if cfg.temperature is None else cfg.temperature
+    max_steps = cfg.max_steps or policy.default_max_steps
+    b = len(targets)
+    batch = _Batch(policy, targets)
+    active = np.arange(b)  # rows still running, in cache order
+    stopped = np.zeros(b, dtype=bool)
+    past, prev = None, None
+    # Uncached reference path: the whole history [B, t+1, ...] re-run at every step.
+    hist: dict[str, list[torch.Tensor]] = {"r": [], "s": [], "a": [], "t": []}
+    for t in range(max_steps):
+        u = torch.rand(b, generator=gen)  # fixed shape: independent of who has finished
+        if len(active) == 0:
+            continue
+        feats = torch.from_numpy(spec.normalize_states(batch.features(active)))
+        rtg = torch.from_numpy(spec.scale_returns(batch.rtg[active])).float()
+        steps = torch.full((len(active),), t, dtype=torch.long)
+        if cfg.use_cache:
+            logits, past = model.generation_step(rtg, feats, prev, steps, past)
+        else:
+            logits = _full_history_logits(model, hist, rtg, feats, steps, prev)
+        mask = torch.from_numpy(np.stack([grammar.legal_mask(batch.states[i]) for i in active]))
+        if t < len(start):  # forced start fragment: its actions, whatever the model says
+            actions = torch.full((len(active),), start[t], dtype=torch.long)
+        else:
+            logits = _filter_logits(logits.float().masked_fill(~mask, float("-inf")), cfg,
+                                    temperature)
+            actions = _choose(logits, u[active], cfg.greedy)
+        acts = actions.numpy()
+        batch.apply(active, acts, scorer)
+        done = acts == STOP
+        stopped[active[done]] = True
+        keep = ~done
+        if not keep.all():
+            idx = torch.from_numpy(np.flatnonzero(keep))
+            if cfg.use_cache:
+                past = select_cache(past, idx)
+            else:
+                for key in hist:
+                    hist[key] = [h[idx] for h in hist[key]]
+            active = active[keep]
+            actions = actions[idx]
+        prev = actions
+    results = []
+    for i in range(b):
+        st = batch.states[i]
+        results.append(Rollout(smiles=st.smiles() or "", target=targets[i],
+                               achieved=batch.values[i].copy(), steps=len(st.actions),
+                               stopped=bool(stopped[i]), actions=list(st.actions),
+                               final_rtg=batch.rtg[i].copy()))
+    return results
+
+
+def _full_history_logits(model, hist, rtg, feats, steps, prev) -> torch.Tensor:
+    """The usual Decision Transformer evaluation loop: append the new step to the history
+    and run the whole sequence again. Returns logits [B, A] of the last step."""
+    if prev is not None:
+        hist["a"].append(prev)
+    hist["r"].append(rtg)
+    hist["s"].append(feats)
+    hist["t"].append(steps)
+    n = len(hist["r"])
+    a = hist["a"] + [torch.zeros_like(steps)]  # a_t is unknown: causal attention hides it
+    out = model(returns_to_go=torch.stack(hist["r"], 1), states=torch.stack(hist["s"], 1),
+                actions=torch.stack(a, 1), timesteps=torch.stack(hist["t"], 1))
+    assert out.logits.shape[1] == n
+    return out.logits[:, -1]
+
+
+def parse_target(text: str, names: list[str]) -> np.ndarray:
+    """'0.9' (one objective) or 'qed=0.9,logp=2.5' -> [K] in the model's objective order.
+
+    Raises SamplingError for an unknown name, a missing objective or a non-number.
+    """
+    text = text.strip()
+    try:
+        if "=" not in text:
+            values = [float(x) for x in text.split(",")]
+            if len(values) != len(names):
+                raise SamplingError(f"--target has {len(values)} value(s); this model has "
+                                    f"{len(names)} objectives: give name=value for each of "
+                                    f"{', '.join(names)}")
+            return np.array(values)
+        pairs = dict(p.split("=", 1) for p in text.split(","))
+    except ValueError:
+        raise SamplingError(f"cannot read --target {text!r}: use 0.9 or "
+                            f"{names[0]}=0.9{',...' if len(names) > 1 else ''}") from None
+    unknown = set(pairs) - set(names)
+    if unknown:
+        raise SamplingError(f"--target names unknown objective(s) {', '.join(sorted(unknown))};"
+                            f" this model knows {', '.join(names)}")
+    missing = [n for n in names if n not in pairs]
+    if missing:
+        raise SamplingError(f"--target lacks a value for {', '.join(missing)}")
+    try:
+        return np.array([float(pairs[n]) for n in names])
+    except ValueError:
+        raise SamplingError(f"cannot read --target {text!r}: values must be numbers") from None
+
+
+def extrapolation_warning(policy: Policy, target: np.ndarray) -> str | None:
+    """A warning text when a target lies outside the training return range, else None."""
+    out = []
+    for name, value in zip(policy.names, target):
+        q = policy.return_range().get(name)
+        if q and not q["min"] <= value <= q["max"]:
+            out.append(f"{name}={value:g} is outside the training range "
+                       f"[{q['min']:g}, {q['max']:g}]")
+    if not out:
+        return None
+    return "; ".join(out) + ": this asks the model to extrapolate"
+
+
+def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=(0.5, 0.7, 1.0),
+                          seed: int = 0, scorer: Scorer | None = None) -> dict:
+    """Mean absolute error between target and achieved (averaged over objectives, each in
+    units of its return scale) for each temperature; returns {"best": T, "mad": {T: err}}."""
+    scorer = scorer or Scorer(policy.objectives)
+    scale = np.asarray(policy.spec.return_scale)
+    mads = {}
+    for temp in temperatures:
+        res = rollout(policy, targets, SamplingConfig(temperature=temp, seed=seed), scorer)
+        ach = np.stack([r.achieved for r in res])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mads[temp] = float(np.nanmean(np.abs(ach - targets) / scale))
+    best = min(mads, key=lambda k: (np.nan_to_num(mads[k], nan=np.inf), k))
+    return {"best": best, "mad": mads}

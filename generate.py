@@ -1,0 +1,331 @@
+#!/usr/bin/env python
+"""Propose compounds with a target property profile from a trained molDT model.
+
+    python generate.py --model runs/qed --target 0.9 --num 500 --out hits.csv
+    python generate.py --model runs/multi --target logp=2.5,tpsa=60 --num 200 --out m.csv
+    python generate.py --model runs/qed --sweep 0.5:0.9:5 --out sweep.csv
+
+Without --target it prints what targets make sense (the training return range).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
+
+import numpy as np  # noqa: E402
+from transformers import HfArgumentParser  # noqa: E402
+
+from dt.chem import to_mol  # noqa: E402
+from dt.metrics import calibration, internal_diversity, is_novel, novelty, uniqueness  # noqa: E402
+from dt.objectives import Scorer, describe  # noqa: E402
+from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,  # noqa: E402
+                         parse_target, rollout)
+from dt.training import load_training_molecules  # noqa: E402
+
+DEFAULT_MODEL = "runs/default"
+
+
+@dataclass
+class GenerateArguments:
+    model: str = field(default=DEFAULT_MODEL, metadata={
+        "help": "Checkpoint directory written by train.py (default: the main job's model)."})
+    target: str | None = field(default=None, metadata={
+        "help": "Target return: one number for a one-objective model (0.9), or name=value "
+                "for each objective (qed=0.9,logp=2.5). Omit it to see the training range."})
+    num: int = field(default=100, metadata={"help": "Compounds to return."})
+    out: str | None = field(default=None, metadata={
+        "help": "Output table (.csv). With --sweep: the calibration table."})
+    sdf: str | None = field(default=None, metadata={"help": "Also write the compounds as SDF."})
+    grid: str | None = field(default=None, metadata={
+        "help": "PNG file: a grid of the top compounds (closest to the target) with scores."})
+    sweep: str | None = field(default=None, metadata={
+        "help": "LOW:HIGH:N: N targets across a range (one-objective models, or the first "
+                "objective with the others at their training median); writes a calibration "
+                "table (--out) and plot (PNG beside it)."})
+    temperature: float | None = field(default=None, metadata={
+        "help": "Sampling temperature. Default: the value saved with the model, chosen by "
+                "train.py from a calibration sweep on the validation molecules."})
+    top_k: int = field(default=0, metadata={"help": "Sample from the k most likely actions (0: off)."})
+    top_p: float = field(default=1.0, metadata={"help": "Nucleus sampling mass (1: off)."})
+    greedy: bool = field(default=False, metadata={"help": "Take the most likely action."})
+    max_steps: int | None = field(default=None, metadata={
+        "help": "Step limit per rollout (default: the grammar's max length + 1)."})
+    start: str | None = field(default=None, metadata={
+        "help": "SMILES of a start fragment: every compound begins with its actions."})
+    tolerance: float | None = field(default=None, metadata={
+        "help": "Keep only compounds whose achieved value lies within this of the target "
+                "(every objective), sampling more until --num are found or --max_draws."})
+    max_draws: int | None = field(default=None, metadata={
+        "help": "Cap on rollouts drawn with --tolerance (default 20 x --num)."})
+    batch_size: int = field(default=256, metadata={"help": "Rollouts run together."})
+    workers: int = field(default=1, metadata={"help": "Processes for RDKit scoring."})
+    seed: int = field(default=0, metadata={"help": "Seed: the same seed gives the same compounds."})
+
+
+def _fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _describe_range(policy: Policy) -> str:
+    lines = [f"model {policy.path} is conditioned on: {', '.join(policy.names)}",
+             "training return range (final-molecule scores):"]
+    for name in policy.names:
+        q = policy.return_range().get(name, {})
+        lines.append(f"  {name}: min {q.get('min')}  p05 {q.get('p05')}  median {q.get('p50')}"
+                     f"  p95 {q.get('p95')}  max {q.get('max')}")
+    ex = ",".join(f"{n}={policy.return_range().get(n, {}).get('p95', 1)}" for n in policy.names)
+    lines.append(f"targets between p05 and p95 are well supported; e.g. --target "
+                 f"{policy.return_range().get(policy.names[0], {}).get('p95', 1) if len(policy.names) == 1 else ex}")
+    return "\n".join(lines)
+
+
+def _within(r, tol: float) -> bool:
+    return bool(np.all(np.abs(r.achieved - r.target) <= tol))
+
+
+def _draw(policy, target, args, cfg, scorer) -> tuple[list, int]:
+    """Rollouts for one target vector; with --tolerance, sample until --num pass."""
+    if args.tolerance is None:
+        return rollout(policy, np.tile(target, (args.num, 1)), cfg, scorer, progress=True), args.num
+    cap = args.max_draws or 20 * args.num
+    kept, drawn, rnd = [], 0, 0
+    while len(kept) < args.num and drawn < cap:
+        n = min(max(args.batch_size, args.num), cap - drawn)
+        cfg_r = SamplingConfig(**{**cfg.__dict__, "seed": cfg.seed + 1_000_003 * rnd})
+        batch = rollout(policy, np.tile(target, (n, 1)), cfg_r, scorer, progress=True)
+        drawn += n
+        rnd += 1
+        kept += [r for r in batch if r.smiles and _within(r, args.tolerance)]
+    if len(kept) < args.num:
+        print(f"warning: only {len(kept)} of {drawn} drawn compounds are within "
+              f"{args.tolerance} of the target (cap --max_draws {cap})", file=sys.stderr)
+    return kept[:args.num], drawn
+
+
+def _rows(policy, results, training) -> list[dict]:
+    names = policy.names
+    novel = is_novel([r.smiles for r in results], training) if training is not None else None
+    rows = []
+    for i, r in enumerate(results):
+        row = {"smiles": r.smiles}
+        for j, n in enumerate(names):
+            row[f"target_{n}"] = round(float(r.target[j]), 4)
+        for j, n in enumerate(names):
+            row[n] = round(float(r.achieved[j]), 4)
+        for key, v in describe(r.smiles).items():
+            if key not in names:  # an objective column already holds the same value
+                row[key] = round(float(v), 4)
+        row["novel"] = "" if novel is None else bool(novel[i])
+        row["steps"] = r.steps
+        row["stopped"] = r.stopped
+        rows.append(row)
+    return rows
+
+
+def _write_atomic(path: str, write) -> None:
+    """Write through a temporary file in the same directory, then rename."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _write_csv(path: str, rows: list[dict]) -> None:
+    def write(tmp):
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    if rows:
+        _write_atomic(path, write)
+
+
+def _write_sdf(path: str, rows: list[dict]) -> None:
+    from rdkit import Chem
+
+    def write(tmp):
+        w = Chem.SDWriter(tmp)
+        for row in rows:
+            mol = to_mol(row["smiles"])
+            if mol is None:
+                continue
+            for k, v in row.items():
+                if k != "smiles":
+                    mol.SetProp(k, str(v))
+            w.write(mol)
+        w.close()
+    _write_atomic(path, write)
+
+
+def _write_grid(path: str, rows: list[dict], names: list[str], n: int = 12) -> None:
+    from rdkit.Chem import Draw
+
+    def err(row):
+        return sum(abs(row[k] - row[f"target_{k}"]) for k in names)
+    top = sorted([r for r in rows if r["smiles"]], key=err)[:n]
+    mols = [to_mol(r["smiles"]) for r in top]
+    legends = [", ".join(f"{k} {r[k]:.2f}" for k in names) for r in top]
+    img = Draw.MolsToGridImage(mols, molsPerRow=4, subImgSize=(260, 220), legends=legends)
+    _write_atomic(path, lambda tmp: img.save(tmp, format="PNG"))
+
+
+def _summary(policy, results, training, drawn: int) -> str:
+    smiles = [r.smiles for r in results if r.smiles]
+    n = len(results)
+    stopped = sum(r.stopped for r in results)
+    lines = [f"{n} compounds ({drawn} drawn): {stopped} stopped by themselves, "
+             f"{n - stopped} cut at the step limit",
+             f"validity {len(smiles) / max(n, 1):.3f}  uniqueness {uniqueness(smiles):.3f}"
+             + (f"  novelty {novelty(smiles, training):.3f}" if training is not None else "")
+             + f"  internal diversity {internal_diversity(smiles):.3f}"]
+    ach = np.stack([r.achieved for r in results]) if results else np.zeros((0, len(policy.names)))
+    for j, name in enumerate(policy.names):
+        tgt = results[0].target[j] if results else float("nan")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            lines.append(f"{name}: achieved {np.nanmean(ach[:, j]):.3f} ± {np.nanstd(ach[:, j]):.3f}"
+                         f"  (target {tgt:g}, mean |error| {np.nanmean(np.abs(ach[:, j] - tgt)):.3f})")
+    order = np.argsort(np.abs(ach - np.stack([r.target for r in results])).sum(1)) if results else []
+    lines.append("closest to the target:")
+    for i in list(order)[:5]:
+        r = results[i]
+        lines.append("  " + r.smiles + "  " + " ".join(f"{k}={v:.3f}" for k, v in
+                                                       zip(policy.names, r.achieved)))
+    return "\n".join(lines)
+
+
+def _sweep(policy, args, cfg, scorer, training) -> int:
+    try:
+        lo, hi, n = args.sweep.split(":")
+        lo, hi, n = float(lo), float(hi), int(n)
+        if n < 2 or hi <= lo:
+            raise ValueError
+    except ValueError:
+        return _fail(f"cannot read --sweep {args.sweep!r}: use LOW:HIGH:N with LOW < HIGH, N >= 2")
+    names = policy.names
+    base = np.array([policy.return_range().get(k, {}).get("p50", 0.0) for k in names])
+    table, all_t, all_a = [], [], []
+    for value in np.linspace(lo, hi, n):
+        target = base.copy()
+        target[0] = value
+        res = rollout(policy, np.tile(target, (args.num, 1)), cfg, scorer, progress=True)
+        ach = np.array([r.achieved[0] for r in res])
+        all_t += [value] * len(res)
+        all_a += list(ach)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            table.append({"target": round(float(value), 4), "mean": round(float(np.nanmean(ach)), 4),
+                          "sd": round(float(np.nanstd(ach)), 4),
+                          "mad": round(float(np.nanmean(np.abs(ach - value))), 4),
+                          "stopped": round(float(np.mean([r.stopped for r in res])), 3),
+                          "validity": round(float(np.mean([bool(r.smiles) for r in res])), 3),
+                          "n": len(res)})
+    cal = calibration(np.array(all_t), np.array(all_a), tolerance=args.tolerance or 0.1)
+    print(f"| target | achieved mean | sd | MAD | stopped | n |\n|---|---|---|---|---|---|")
+    for row in table:
+        print(f"| {row['target']} | {row['mean']} | {row['sd']} | {row['mad']} | "
+              f"{row['stopped']} | {row['n']} |")
+    print(f"{names[0]}: MAD {cal['mad']:.4f}, Spearman {cal['spearman']:.3f}, within "
+          f"{args.tolerance or 0.1}: {cal['within']:.3f}")
+    out = args.out or "sweep.csv"
+    _write_csv(out, table)
+    png = str(Path(out).with_suffix(".png"))
+    _plot_calibration(png, policy, np.array(all_t), np.array(all_a), table)
+    print(f"wrote {out} and {png}")
+    return 0
+
+
+def _plot_calibration(path, policy, targets, achieved, table) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    name = policy.names[0]
+    fig, ax = plt.subplots(figsize=(5.5, 5), dpi=120)
+    ax.scatter(targets + np.random.default_rng(0).normal(0, 0.004 * np.ptp(targets), len(targets)),
+               achieved, s=4, alpha=0.25, label="compounds")
+    ax.errorbar([r["target"] for r in table], [r["mean"] for r in table],
+                yerr=[r["sd"] for r in table], fmt="o-", color="C1", label="mean ± sd")
+    lo = min(np.nanmin(achieved), targets.min())
+    hi = max(np.nanmax(achieved), targets.max())
+    ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="achieved = target")
+    q = policy.return_range().get(name, {})
+    if q:
+        ax.axhspan(q["p05"], q["p95"], color="grey", alpha=0.12, label="training p05-p95")
+        ax.axhline(q["p50"], color="grey", lw=0.8)
+    ax.set_xlabel(f"target {name}")
+    ax.set_ylabel(f"achieved {name}")
+    ax.set_title("molDT calibration")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _write_atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = HfArgumentParser(GenerateArguments, description=__doc__.split("\n\n")[0])
+    try:
+        (args,) = parser.parse_args_into_dataclasses(args=argv)
+    except ValueError as err:
+        return _fail(str(err).splitlines()[0])
+    if args.num < 1 or args.batch_size < 1:
+        return _fail("--num and --batch_size must be at least 1")
+    try:
+        policy = Policy.load(args.model)
+    except SamplingError as err:
+        hint = " (run train.py first)" if args.model == DEFAULT_MODEL else ""
+        return _fail(f"{err}{hint}")
+    cfg = SamplingConfig(temperature=args.temperature, top_k=args.top_k, top_p=args.top_p,
+                         greedy=args.greedy, max_steps=args.max_steps, batch_size=args.batch_size,
+                         seed=args.seed, start=args.start)
+    training = load_training_molecules(args.model)
+    scorer = Scorer(policy.objectives, workers=args.workers)
+    try:
+        if args.start:
+            policy.start_actions(args.start)  # fail early, before any rollout
+        if args.sweep:
+            return _sweep(policy, args, cfg, scorer, training)
+        if args.target is None:
+            print(_describe_range(policy))
+            return 0
+        target = parse_target(args.target, policy.names)
+        msg = extrapolation_warning(policy, target)
+        if msg:
+            print(f"warning: {msg}", file=sys.stderr)
+        results, drawn = _draw(policy, target, args, cfg, scorer)
+    except SamplingError as err:
+        return _fail(str(err))
+    finally:
+        scorer.close()
+    rows = _rows(policy, results, training)
+    print(_summary(policy, results, training, drawn))
+    if args.out:
+        _write_csv(args.out, rows)
+        print(f"wrote {args.out}")
+    if args.sdf:
+        _write_sdf(args.sdf, rows)
+        print(f"wrote {args.sdf}")
+    if args.grid and rows:
+        _write_grid(args.grid, rows, policy.names)
+        print(f"wrote {args.grid}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
