@@ -45,11 +45,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-import transformers  # noqa: E402
+import torch
+import torch.nn.functional as F
+import transformers
 
-from dt.model import DecisionTransformerConfig, DecisionTransformerModel  # noqa: E402
+from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 
 STEPS = 50  # steps per trajectory
 STATE_DIM = 32
@@ -113,7 +113,7 @@ def make_model(name: str, args) -> torch.nn.Module:
             state_dim=STATE_DIM, act_dim=NUM_ACTIONS, hidden_size=HIDDEN, n_layer=LAYERS,
             n_head=HEADS, max_ep_len=MAX_TIMESTEP, n_positions=3 * STEPS, action_tanh=False,
             activation_function=act, resid_pdrop=DROPOUT, embd_pdrop=DROPOUT,
-            attn_pdrop=DROPOUT, use_cache=False,
+            attn_pdrop=DROPOUT, use_cache=False, bos_token_id=None, eos_token_id=None,
         )
         model = transformers.DecisionTransformerModel(config)
     else:
@@ -174,8 +174,22 @@ def sync(device) -> None:
 
 
 def rss_mb() -> float:
+    """Peak resident set so far. On Linux a child inherits, through exec, the peak of the
+    process it was forked from, so the memory children are started before this process grows."""
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
     return kb / 1024 if sys.platform != "darwin" else kb / 2**20
+
+
+def hwm_mb() -> float | None:
+    """VmHWM of /proc/self/status (this process's own peak, nothing inherited), as a check."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
 
 
 # -- memory (child process) --------------------------------------------------------------------
@@ -190,18 +204,22 @@ def only(args) -> None:
         base = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
     else:
-        base = rss_mb()
+        base, base_hwm = rss_mb(), hwm_mb()
     t = Trainer(args.only, args, data)
     for _ in range(args.warmup + args.mem_iters):
         t.step()
     sync(args.device)
+    res = {"model": args.only}
     if cuda:
         peak = torch.cuda.max_memory_allocated() / 2**20
         base /= 2**20
     else:
         peak = rss_mb()
-    print(json.dumps({"model": args.only, "peak_mb": peak, "baseline_mb": base,
-                      "increase_mb": peak - base, "loss": float(t.loss)}))
+        hwm = hwm_mb()
+        if hwm is not None and base_hwm is not None:
+            res.update(vmhwm_peak_mb=hwm, vmhwm_increase_mb=hwm - base_hwm)
+    res.update(peak_mb=peak, baseline_mb=base, increase_mb=peak - base, loss=float(t.loss))
+    print(json.dumps(res))
 
 
 def child_argv(args, name: str) -> list[str]:
@@ -242,8 +260,11 @@ def machine(args) -> dict:
 def main(args) -> dict:
     load_before = os.getloadavg()
     t_start = time.perf_counter()
-    data = make_data(args.batch, args.seed, torch.device(args.device))
     names = list(MODELS) + (["triple-compile"] if args.compile else [])
+    # Memory first, one fresh child per model, while this process is still small (see rss_mb).
+    mem = {} if args.no_memory else {name: memory(args, name) for name in names}
+
+    data = make_data(args.batch, args.seed, torch.device(args.device))
 
     trainers, warmup_s = {}, {}
     for name in names:
@@ -289,14 +310,12 @@ def main(args) -> dict:
             "final_loss": float(tr.loss),
         }
     hf = results["hf"]
-    for r in results.values():
+    for name, r in results.items():
         r["tokens_per_s_vs_hf"] = r["tokens_per_s"] / hf["tokens_per_s"]
         r["steps_per_s_vs_hf"] = r["steps_per_s"] / hf["steps_per_s"]
+        if name in mem:
+            r["memory"] = mem[name]
     del trainers
-
-    if not args.no_memory:
-        for name in names:
-            results[name]["memory"] = memory(args, name)
 
     load_after = os.getloadavg()
     report = {
@@ -325,18 +344,19 @@ def print_table(report: dict, args) -> None:
           f"{args.iters} iters x {args.rounds} rounds, median round)\n")
     print("| model | tokens/traj | params (trained) | ms/iter (rounds) | tokens/s | steps/s "
           f"| x3 equiv tokens/s | tokens/s vs HF | steps/s vs HF | peak {mem_kind} MB "
-          "| increase MB |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| increase MB | VmHWM increase MB |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name, r in report["results"].items():
         rounds = "/".join(f"{x:.0f}" for x in r["ms_per_iter_rounds"])
         mem = r.get("memory")
         peak = f"{mem['peak_mb']:.0f}" if mem else "-"
         inc = f"{mem['increase_mb']:.0f}" if mem else "-"
+        hwm = f"{mem['vmhwm_increase_mb']:.0f}" if mem and "vmhwm_increase_mb" in mem else "-"
         print(f"| {name} | {r['tokens_per_trajectory']} | {r['params']:,} "
               f"({r['trained_params']:,}) | {r['ms_per_iter']:.0f} ({rounds}) "
               f"| {r['tokens_per_s']:,.0f} | {r['steps_per_s']:,.0f} "
               f"| {r['equiv_triple_tokens_per_s']:,.0f} | {r['tokens_per_s_vs_hf']:.2f}x "
-              f"| {r['steps_per_s_vs_hf']:.2f}x | {peak} | {inc} |")
+              f"| {r['steps_per_s_vs_hf']:.2f}x | {peak} | {inc} | {hwm} |")
     m = report["machine"]
     print(f"\ncommand: `{report['command']}`")
     print(f"machine: {m['processor']}, {m['cpu_count']} CPUs, {m['platform']}, "

@@ -3,8 +3,9 @@
 Every set metric takes a sequence of SMILES that may hold invalid entries (None, "", text
 RDKit cannot parse, non-strings); metrics defined over valid molecules skip them. Molecules
 are identified by ``dt.chem.canonical_smiles`` (stereo dropped), so "OCC" and "CCO" are
-one molecule. Parsing is cached per SMILES string, so calling several metrics on the
-same 10,000 molecules (as ``summarize`` does) parses each string once.
+one molecule. Each public function parses its input once; ``summarize`` parses once for
+all metrics. Mols are not cached across calls: an RDKit Mol costs ~30 KB, so a
+process-wide cache of a generation run would hold hundreds of MB.
 
 A metric with nothing to average over returns NaN, never 0.
 """
@@ -14,7 +15,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Collection, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from rdkit import Chem, DataStructs
@@ -34,29 +35,29 @@ Training = np.ndarray | Collection[str]
 # ----------------------------------------------------------------------------- parsing
 
 
-@functools.lru_cache(maxsize=50_000)
-def _parse_one(smiles: str) -> tuple[Chem.Mol | None, str | None]:
-    mol = to_mol(smiles)
-    return mol, (canonical_smiles(mol) if mol is not None else None)
+def _parse(smiles: Sequence[Any]) -> list[str | None]:
+    """[N] canonical keys aligned with ``smiles``; None where invalid."""
+    with quiet_rdkit():
+        return [canonical_smiles(s) if isinstance(s, str) and s else None for s in smiles]
 
 
-def _parse(smiles: Sequence[Any]) -> tuple[list[Chem.Mol | None], list[str | None]]:
-    """Mols and canonical keys aligned with ``smiles`` ([N] each; None where invalid)."""
-    mols: list[Chem.Mol | None] = []
-    keys: list[str | None] = []
+class _Valid(NamedTuple):
+    """The valid molecules of a batch, in input order, duplicates kept: [n_valid] each."""
+
+    mols: list[Chem.Mol]
+    keys: list[str]
+
+
+def _valid(smiles: Sequence[Any]) -> _Valid:
+    """Parse ``smiles`` once, keeping the valid molecules and their canonical keys."""
+    mols, keys = [], []
     with quiet_rdkit():
         for s in smiles:
-            mol, key = _parse_one(s) if isinstance(s, str) and s else (None, None)
-            mols.append(mol)
-            keys.append(key)
-    return mols, keys
-
-
-def _valid(smiles: Sequence[Any]) -> tuple[list[Chem.Mol], list[str]]:
-    """Valid mols and their canonical keys, in input order, duplicates kept."""
-    mols, keys = _parse(smiles)
-    pairs = [(m, k) for m, k in zip(mols, keys) if m is not None]
-    return [m for m, _ in pairs], [k for _, k in pairs]
+            mol = to_mol(s) if isinstance(s, str) else None
+            if mol is not None:
+                mols.append(mol)
+                keys.append(canonical_smiles(mol))
+    return _Valid(mols, keys)
 
 
 def _mean(x: Sequence[float] | np.ndarray) -> float:
@@ -79,8 +80,7 @@ def validity(smiles: Sequence[str | None]) -> float:
     """Fraction of entries RDKit parses (None, "" and non-strings are invalid); NaN if empty."""
     if len(smiles) == 0:
         return math.nan
-    mols, _ = _parse(smiles)
-    return sum(m is not None for m in mols) / len(mols)
+    return len(_valid(smiles).mols) / len(smiles)
 
 
 def uniqueness(smiles: Sequence[str | None], k: int | None = None) -> float:
@@ -90,16 +90,20 @@ def uniqueness(smiles: Sequence[str | None], k: int | None = None) -> float:
     "unique@k" over valid molecules. With ``k=None``, or fewer than ``k`` valid molecules,
     all valid molecules are used. NaN when there is no valid molecule.
     """
+    return _uniqueness(_valid(smiles).keys, k)
+
+
+def _uniqueness(keys: list[str], k: int | None) -> float:
     if k is not None and k < 1:
         raise ValueError(f"k must be a positive integer or None, got {k}")
-    _, keys = _valid(smiles)
     keys = keys[:k] if k is not None else keys
     return len(set(keys)) / len(keys) if keys else math.nan
 
 
 def unique_at(smiles: Sequence[str | None], ks: Sequence[int] = (1000, 10000)) -> dict[str, float]:
     """``{"unique@1000": ..., "unique@10000": ...}``: :func:`uniqueness` at each k."""
-    return {f"unique@{k}": uniqueness(smiles, k) for k in ks}
+    keys = _valid(smiles).keys
+    return {f"unique@{k}": _uniqueness(keys, k) for k in ks}
 
 
 # ----------------------------------------------------------------------------- novelty
@@ -128,7 +132,7 @@ def is_novel(smiles_list: Sequence[str | None], training: Training) -> np.ndarra
     Invalid entries are False. Duplicates are judged independently (each copy of a novel
     molecule is True); this is the per-compound column, not the set metric.
     """
-    _, keys = _parse(smiles_list)
+    keys = _parse(smiles_list)
     out = np.zeros(len(keys), dtype=bool)
     rows = [i for i, k in enumerate(keys) if k is not None]
     if rows:
@@ -144,7 +148,11 @@ def novelty(smiles: Sequence[str | None], training: Training) -> float:
     model); both give the same answer, up to 64-bit hash collisions. Raises ValueError for
     an unsorted hash array. NaN when there is no valid molecule.
     """
-    distinct = sorted(set(_valid(smiles)[1]))
+    return _novelty(_valid(smiles).keys, training)
+
+
+def _novelty(keys: list[str], training: Training) -> float:
+    distinct = sorted(set(keys))
     if not distinct:
         return math.nan
     return float((~_in_training(distinct, training)).mean())
@@ -172,7 +180,12 @@ def internal_diversity(
     diagonal. Above ``max_molecules`` valid molecules, a seeded random subset of that size is
     used (the cost is quadratic). NaN with fewer than 2 valid molecules.
     """
-    mols, _ = _valid(smiles)
+    return _internal_diversity(_valid(smiles).mols, radius, bits, max_molecules, seed)
+
+
+def _internal_diversity(
+    mols: list[Chem.Mol], radius: int, bits: int, max_molecules: int, seed: int
+) -> float:
     if len(mols) > max_molecules:
         rows = np.random.default_rng(seed).choice(len(mols), size=max_molecules, replace=False)
         mols = [mols[i] for i in np.sort(rows)]
@@ -205,7 +218,7 @@ def top_k(
     values = np.asarray(values, dtype=np.float64)
     if values.shape != (len(smiles),):
         raise ValueError(f"values shape {values.shape} does not match {len(smiles)} SMILES")
-    _, keys = _parse(smiles)
+    keys = _parse(smiles)
     best: dict[str, float] = {}
     for key, v in zip(keys, values):
         if key is None or math.isnan(v):
@@ -311,9 +324,9 @@ def calibration_table(targets: np.ndarray, achieved: np.ndarray) -> list[dict[st
 # ----------------------------------------------------------------------------- drift
 
 
-def _profile(smiles: Sequence[str | None], max_molecules: int | None, seed: int) -> dict:
+def _profile(valid: _Valid, max_molecules: int | None, seed: int) -> dict:
     """QED, SA and heavy-atom count of the valid molecules (each distinct one scored once)."""
-    mols, keys = _valid(smiles)
+    mols, keys = valid
     if max_molecules is not None and len(mols) > max_molecules:
         rows = np.sort(np.random.default_rng(seed).choice(len(mols), max_molecules, replace=False))
         mols, keys = [mols[i] for i in rows], [keys[i] for i in rows]
@@ -342,8 +355,12 @@ def drift(
     sample standard deviation (ddof=1). Failed scores are skipped; an empty side gives NaN.
     Each side larger than ``max_molecules`` is subsampled (seeded), since SA is slow.
     """
+    return _drift(_valid(smiles), _valid(reference_smiles), max_molecules, seed)
+
+
+def _drift(gen: _Valid, ref: _Valid, max_molecules: int | None, seed: int) -> dict[str, float]:
     out: dict[str, float] = {}
-    for prefix, side in (("", smiles), ("ref_", reference_smiles)):
+    for prefix, side in (("", gen), ("ref_", ref)):
         p = _profile(side, max_molecules, seed)
         out[f"{prefix}qed_mean"] = _mean(p["qed"])
         out[f"{prefix}qed_sd"] = _sd(p["qed"])
@@ -374,11 +391,15 @@ def filter_pass_rate(
     and the numbers are not MOSES's "Filters". Duplicates are kept. NaN values when there
     is no valid molecule; ValueError for an unknown catalog name.
     """
+    return _filter_pass_rate(_valid(smiles), catalogs)
+
+
+def _filter_pass_rate(valid: _Valid, catalogs: Sequence[str]) -> dict[str, float]:
     names = [c.upper() for c in catalogs]
     unknown = [c for c in names if c not in FILTER_CATALOGS]
     if unknown:
         raise ValueError(f"unknown filter catalog(s) {unknown}; known: {', '.join(FILTER_CATALOGS)}")
-    mols, keys = _valid(smiles)
+    mols, keys = valid
     if not mols:
         return {**{c: math.nan for c in names}, "all": math.nan}
     hits_by_key: dict[str, list[bool]] = {}  # each distinct molecule matched once
@@ -405,17 +426,17 @@ def summarize(
     (PAINS, BRENK), plus novelty when ``training`` is given and the :func:`drift` keys when
     ``reference_smiles`` is given. Invalid entries are tolerated as in each metric.
     """
-    mols, _ = _valid(smiles)
+    valid = _valid(smiles)  # parsed once for every metric below
     out: dict[str, float] = {
         "n": len(smiles),
-        "n_valid": len(mols),
-        "validity": validity(smiles),
-        "uniqueness": uniqueness(smiles),
+        "n_valid": len(valid.mols),
+        "validity": len(valid.mols) / len(smiles) if len(smiles) else math.nan,
+        "uniqueness": _uniqueness(valid.keys, None),
     }
     if training is not None:
-        out["novelty"] = novelty(smiles, training)
-    out["internal_diversity"] = internal_diversity(smiles)
-    out.update({f"pass_{k}": v for k, v in filter_pass_rate(smiles).items()})
+        out["novelty"] = _novelty(valid.keys, training)
+    out["internal_diversity"] = _internal_diversity(valid.mols, 2, 2048, 5000, 0)
+    out.update({f"pass_{k}": v for k, v in _filter_pass_rate(valid, ("PAINS", "BRENK")).items()})
     if reference_smiles is not None:
-        out.update(drift(smiles, reference_smiles))
+        out.update(_drift(valid, _valid(reference_smiles), 10_000, 0))
     return out

@@ -32,3 +32,17 @@ def tiny_dataset_multi(tmp_path_factory) -> Path:
     build_dataset(BuildConfig(max_molecules=40, objective="logp,tpsa", val_fraction=0.2,
                               out=str(out), progress=False))
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_dataset, tmp_path_factory) -> Path:
+    """A small model trained for a few steps on ``tiny_dataset`` (chemistry-agnostic checks)."""
+    from dt.training import DTTrainingArguments, ModelArguments, load_trajectories, train
+
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    args = DTTrainingArguments(output_dir=str(out), max_steps=6, eval_steps=3, save_steps=3,
+                               logging_steps=1, per_device_train_batch_size=16, seed=0,
+                               disable_tqdm=True, report_to="none")
+    train(load_trajectories(str(tiny_dataset)),
+          ModelArguments(hidden_size=32, n_layer=2, n_head=2), args)
+    return out

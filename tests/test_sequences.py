@@ -1,0 +1,76 @@
+"""Sequences: returns-to-go, windows, scaling, the collator."""
+
+from __future__ import annotations
+
+import datasets
+import numpy as np
+import pytest
+import torch
+
+from dt.sequences import (IGNORE_INDEX, Episodes, SequenceSpec, TrajectoryCollator,
+                          TrajectoryWindows, make_spec)
+from dt.trajectories import load_meta
+
+
+@pytest.fixture(scope="module")
+def episodes(tiny_dataset) -> Episodes:
+    return Episodes.from_arrow(datasets.load_dataset(str(tiny_dataset))["train"].data.table, 1)
+
+
+def test_episodes_read_column_wise_match_rows(tiny_dataset, episodes):
+    rows = datasets.load_dataset(str(tiny_dataset))["train"]
+    for i in (0, len(rows) - 1):
+        a, b = episodes.offsets[i], episodes.offsets[i + 1]
+        assert episodes.actions[a:b].tolist() == rows[i]["actions"]
+        assert np.allclose(episodes.states[a:b], np.array(rows[i]["states"]))
+        assert np.allclose(episodes.rewards[a:b, 0], rows[i]["rewards"])
+
+
+def test_returns_to_go_start_at_the_final_score_and_end_at_zero(episodes):
+    for i in range(len(episodes)):
+        rtg = episodes.returns_to_go(i)
+        assert rtg[0, 0] == pytest.approx(episodes.returns[i, 0], abs=1e-5)
+        assert rtg[-1, 0] == pytest.approx(0.0, abs=1e-6)  # only STOP is left, reward 0
+        r = episodes.rewards[episodes.offsets[i]:episodes.offsets[i + 1], 0]
+        assert np.allclose(rtg[:-1, 0] - rtg[1:, 0], r[:-1], atol=1e-5)
+
+
+def test_windows_cover_long_episodes(tiny_dataset, episodes):
+    meta = load_meta(tiny_dataset)
+    spec = make_spec(episodes, meta.features, context_steps=7)
+    ds = TrajectoryWindows(episodes, spec)
+    n0 = int(episodes.lengths[0])
+    first = [j for j, (i, _) in enumerate(ds.index) if i == 0]
+    starts = [int(ds.index[j][1]) for j in first]
+    assert starts[0] == 0 and starts[-1] == n0 - 7  # the last window ends at the episode end
+    item = ds[first[-1]]
+    assert item["actions"].shape == (7,) and item["actions"][-1] == 0  # ends with STOP
+    assert item["timesteps"].tolist() == list(range(n0 - 7, n0))
+    assert item["returns_to_go"].shape == (7, 1)
+    assert item["states"].shape == (7, meta.features["dim"])
+    whole = TrajectoryWindows(episodes, make_spec(episodes, meta.features, context_steps=64))
+    assert len(whole) == len(episodes)
+
+
+def test_scaling_and_normalisation_in_one_place(episodes, tiny_dataset):
+    spec = make_spec(episodes, load_meta(tiny_dataset).features, 64)
+    assert spec.return_scale[0] == pytest.approx(np.quantile(np.abs(episodes.returns[:, 0]), 0.95))
+    x = np.array([[2.0]])
+    assert np.allclose(spec.scale_returns(x), 2.0 / spec.return_scale[0])
+    assert torch.allclose(spec.scale_returns(torch.tensor(x)), torch.tensor(2.0 / spec.return_scale[0],
+                                                                            dtype=torch.float64))
+    z = spec.normalize_states(episodes.states)
+    assert np.abs(z).max() <= spec.state_clip
+    assert SequenceSpec.from_json(spec.to_json()) == spec
+
+
+def test_collator_pads_right_and_ignores_padding():
+    items = []
+    for n in (3, 5):
+        a = torch.arange(n)
+        items.append({"returns_to_go": torch.ones(n, 2), "states": torch.ones(n, 4),
+                      "actions": a, "timesteps": a, "labels": a.clone()})
+    batch = TrajectoryCollator()(items)
+    assert batch["states"].shape == (2, 5, 4) and batch["returns_to_go"].shape == (2, 5, 2)
+    assert batch["attention_mask"].tolist() == [[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]]
+    assert batch["labels"][0].tolist() == [0, 1, 2, IGNORE_INDEX, IGNORE_INDEX]

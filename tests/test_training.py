@@ -1,0 +1,120 @@
+"""Training: the real script as a subprocess, resume, NaN stop, bad datasets, two processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from dt.model import load_model
+from dt.training import load_training_molecules
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ["--hidden_size", "32", "--n_layer", "1", "--n_head", "2",
+        "--per_device_train_batch_size", "16", "--disable_tqdm", "true", "--logging_steps", "1"]
+
+
+def _train(*args, cmd=None, timeout=300):
+    env = {**os.environ, "HF_DATASETS_OFFLINE": "1", "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    cmd = cmd or [sys.executable, str(ROOT / "train.py")]
+    return subprocess.run([*cmd, *TINY, *args], capture_output=True, text=True, cwd=ROOT,
+                          env=env, timeout=timeout)
+
+
+def test_train_script_smoke(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    r = _train("--dataset", str(tiny_dataset), "--output_dir", str(out), "--max_steps", "4",
+               "--eval_steps", "2", "--save_steps", "2")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "validation: loss" in r.stdout
+    model = load_model(out)
+    meta = model.config.metadata
+    assert {"grammar", "objectives", "features", "sequence", "return_range", "sampling"} <= set(meta)
+    assert (out / "model.safetensors").is_file() and (out / "loss_curve.png").is_file()
+    log = [json.loads(x) for x in (out / "training_log.jsonl").read_text().splitlines()]
+    assert any("eval_loss" in row and "eval_stop_accuracy" in row for row in log)
+    hashes = load_training_molecules(out)
+    assert hashes is not None and len(hashes) > 0
+    assert load_training_molecules(out / "checkpoint-2") is not None  # every checkpoint complete
+
+
+def test_resume_continues_exactly(tiny_dataset, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    common = ["--dataset", str(tiny_dataset), "--max_steps", "4", "--save_steps", "2",
+              "--eval_strategy", "no", "--seed", "3"]
+    r = _train(*common, "--output_dir", str(a))
+    assert r.returncode == 0, r.stderr[-2000:]
+    # "Killed" after step 2: only its checkpoint survives; resume it in another directory.
+    b.mkdir()
+    shutil.copytree(a / "checkpoint-2", b / "checkpoint-2")
+    r = _train(*common, "--output_dir", str(b), "--resume_from_checkpoint", "last")
+    assert r.returncode == 0, r.stderr[-2000:]
+    wa, wb = load_file(a / "model.safetensors"), load_file(b / "model.safetensors")
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.allclose(wa[k], wb[k], atol=1e-6), k
+    state = json.loads((b / "checkpoint-4" / "trainer_state.json").read_text())
+    assert state["global_step"] == 4
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_path):
+    bad = tmp_path / "bad-ds"
+    shutil.copytree(tiny_dataset, bad)
+    for shard in (bad / "data").glob("train-*.parquet"):
+        t = pq.read_table(shard)
+        states = [[[float("nan")] * len(s) for s in row] for row in t.column("states").to_pylist()]
+        t = t.set_column(t.schema.get_field_index("states"), "states",
+                         pa.array(states, type=t.schema.field("states").type))
+        pq.write_table(t, shard)
+    out = tmp_path / "run"
+    r = _train("--dataset", str(bad), "--output_dir", str(out), "--max_steps", "3")
+    assert r.returncode == 2
+    assert "loss became nan" in r.stderr and "Traceback" not in r.stderr
+    assert not (out / "model.safetensors").exists()
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "dataset not found"),
+    ("no_meta", "lacks grammar.json"),
+    ("no_rows", "cannot load dataset"),
+])
+def test_bad_dataset_is_one_line_error(tiny_dataset, tmp_path, case, message):
+    d = tmp_path / "ds"
+    if case == "no_meta":
+        shutil.copytree(tiny_dataset, d)
+        (d / "grammar.json").unlink()
+    elif case == "no_rows":
+        shutil.copytree(tiny_dataset, d)
+        shutil.rmtree(d / "data")
+    r = _train("--dataset", str(d), "--output_dir", str(tmp_path / "o"), "--max_steps", "1")
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1].startswith("error:") and message in lines[-1], r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+
+
+def test_unknown_flag_is_one_line_error(tmp_path):
+    r = _train("--no_such_flag", "1", "--output_dir", str(tmp_path / "o"))
+    assert r.returncode == 2 and r.stderr.strip().startswith("error:")
+
+
+def test_two_processes_with_torchrun(tiny_dataset, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_port", "29731", str(ROOT / "train.py")]
+    r = _train("--dataset", str(tiny_dataset), "--output_dir", str(out), "--max_steps", "3",
+               "--eval_strategy", "no", "--save_strategy", "no", "--ddp_backend", "gloo",
+               cmd=cmd, timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.count("trained ") == 1  # only rank 0 reports
+    model = load_model(out)
+    assert model.config.metadata["grammar"]["tokens"][0] == "[STOP]"
