@@ -241,7 +241,7 @@ def _sweep(policy, args, cfg, scorer, training) -> int:
         print(f"| {row['target']} | {row['mean']} | {row['sd']} | {row['mad']} | "
               f"{row['stopped']} | {row['n']} |")
     print(f"{names[0]}: MAD {cal['mad']:.4f}, Spearman {cal['spearman']:.3f}, within "
-          f"{args.tolerance or 0.1}: {cal['within']:.3f}")
+          f"{args.tolerance or 0.1}: {cal['within_tol']:.3f}")
     out = args.out or "sweep.csv"
     _write_csv(out, table)
     png = str(Path(out).with_suffix(".png"))

@@ -118,7 +118,7 @@ class GrammarState:
 
     __slots__ = (
         "grammar", "actions", "frames", "pending", "atoms", "bonds", "bond_count", "rings",
-        "stopped", "_rw", "_mol", "_smiles",
+        "stopped", "protected", "_rw", "_mol", "_smiles",
     )
 
     def __init__(self, grammar: Grammar | None):
@@ -131,6 +131,10 @@ class GrammarState:
         self.bond_count: list[int] = []  # selfies bond counts (chain bonds only)
         self.rings: list[tuple[int, int, int]] = []  # (left atom, right atom, order)
         self.stopped = False
+        # Atoms [0, protected) form a start fragment: ring closures may not start from them,
+        # since a SELFIES ring onto an existing bond raises its order and would edit the
+        # fragment (benzene + [Ring1][=C] becomes a cumulene ring).
+        self.protected = 0
         self._rw = Chem.RWMol()
         self._mol: Chem.Mol | None = None
         self._smiles: str | None = ""  # cached canonical SMILES of the current molecule
@@ -148,6 +152,7 @@ class GrammarState:
         new.bond_count = list(self.bond_count)
         new.rings = list(self.rings)
         new.stopped = self.stopped
+        new.protected = self.protected
         new._rw = Chem.RWMol(self._rw)
         new._mol, new._smiles = self._mol, self._smiles
         return new
@@ -445,7 +450,7 @@ class Grammar:
         if top.state is not None:
             if top.state > 1:
                 mask |= self._masks["branch"]
-            if top.state >= 1 and top.prev is not None and top.prev >= 1:
+            if top.state >= 1 and top.prev is not None and top.prev >= max(1, state.protected):
                 mask |= self._masks["ring"]
         mask[STOP] = state.num_atoms > 0
         if len(state.actions) >= self.max_length:

@@ -22,10 +22,14 @@ from rdkit import Chem, DataStructs
 from rdkit.Chem import rdFingerprintGenerator
 from rdkit.Chem.FilterCatalog import FilterCatalog, FilterCatalogParams
 
-from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit, to_mol
+from dt.chem import canonical_smiles, molecule_hashes, to_mol
 from dt.objectives import score_mol
 
 FILTER_CATALOGS: tuple[str, ...] = ("PAINS", "BRENK", "NIH", "ZINC")
+DEFAULT_FILTERS: tuple[str, ...] = ("PAINS", "BRENK")
+# Subsample sizes: diversity is quadratic in molecules, drift's SA score is slow.
+MAX_DIVERSITY_MOLECULES = 5000
+MAX_DRIFT_MOLECULES = 10_000
 
 # A training set is either canonical SMILES or the sorted int64 hashes of them
 # (``dt.training.load_training_molecules``).
@@ -37,8 +41,7 @@ Training = np.ndarray | Collection[str]
 
 def _parse(smiles: Sequence[Any]) -> list[str | None]:
     """[N] canonical keys aligned with ``smiles``; None where invalid."""
-    with quiet_rdkit():
-        return [canonical_smiles(s) if isinstance(s, str) and s else None for s in smiles]
+    return [canonical_smiles(s) if isinstance(s, str) and s else None for s in smiles]
 
 
 class _Valid(NamedTuple):
@@ -51,12 +54,11 @@ class _Valid(NamedTuple):
 def _valid(smiles: Sequence[Any]) -> _Valid:
     """Parse ``smiles`` once, keeping the valid molecules and their canonical keys."""
     mols, keys = [], []
-    with quiet_rdkit():
-        for s in smiles:
-            mol = to_mol(s) if isinstance(s, str) else None
-            if mol is not None:
-                mols.append(mol)
-                keys.append(canonical_smiles(mol))
+    for s in smiles:
+        mol = to_mol(s) if isinstance(s, str) else None  # to_mol silences RDKit's parse errors
+        if mol is not None:
+            mols.append(mol)
+            keys.append(canonical_smiles(mol))
     return _Valid(mols, keys)
 
 
@@ -170,7 +172,7 @@ def internal_diversity(
     smiles: Sequence[str | None],
     radius: int = 2,
     bits: int = 2048,
-    max_molecules: int = 5000,
+    max_molecules: int = MAX_DIVERSITY_MOLECULES,
     seed: int = 0,
 ) -> float:
     """1 - mean Tanimoto similarity over pairs i < j of valid molecules (Morgan bit vectors).
@@ -213,8 +215,11 @@ def top_k(
 
     ``values`` [N] is aligned with ``smiles``. Each distinct valid molecule counts once,
     with its best value; invalid molecules and NaN values are skipped. ``largest=False``
-    ranks low values as best (e.g. SA). NaN where fewer than k molecules remain.
+    ranks low values as best (e.g. SA). NaN where fewer than k molecules remain;
+    ValueError for a k below 1 or misaligned values.
     """
+    if any(k < 1 for k in ks):
+        raise ValueError(f"every k must be >= 1, got {tuple(ks)}")
     values = np.asarray(values, dtype=np.float64)
     if values.shape != (len(smiles),):
         raise ValueError(f"values shape {values.shape} does not match {len(smiles)} SMILES")
@@ -240,7 +245,7 @@ def _rankdata(x: np.ndarray) -> np.ndarray:
     order = np.argsort(x, kind="stable")
     xs = x[order]
     starts = np.r_[True, xs[1:] != xs[:-1]]  # first position of each run of equal values
-    bounds = np.flatnonzero(np.r_[starts, True])  # run i spans sorted positions [b_i, b_i+1)
+    bounds = np.flatnonzero(np.r_[starts, True])  # run i spans sorted positions [b_i, b_(i+1))
     mean_rank = (bounds[:-1] + 1 + bounds[1:]) / 2.0  # mean of 1-based ranks b_i+1 .. b_(i+1)
     ranks = np.empty(len(x), dtype=np.float64)
     ranks[order] = mean_rank[np.cumsum(starts) - 1]
@@ -344,7 +349,7 @@ def _profile(valid: _Valid, max_molecules: int | None, seed: int) -> dict:
 def drift(
     smiles: Sequence[str | None],
     reference_smiles: Sequence[str | None],
-    max_molecules: int | None = 10_000,
+    max_molecules: int | None = MAX_DRIFT_MOLECULES,
     seed: int = 0,
 ) -> dict[str, float]:
     """Property drift of generated molecules from a reference set (e.g. the training set).
@@ -381,7 +386,7 @@ def _catalog(name: str) -> FilterCatalog:
 
 
 def filter_pass_rate(
-    smiles: Sequence[str | None], catalogs: Sequence[str] = ("PAINS", "BRENK")
+    smiles: Sequence[str | None], catalogs: Sequence[str] = DEFAULT_FILTERS
 ) -> dict[str, float]:
     """Fraction of valid molecules matching no entry of each RDKit FilterCatalog.
 
@@ -435,8 +440,8 @@ def summarize(
     }
     if training is not None:
         out["novelty"] = _novelty(valid.keys, training)
-    out["internal_diversity"] = _internal_diversity(valid.mols, 2, 2048, 5000, 0)
-    out.update({f"pass_{k}": v for k, v in _filter_pass_rate(valid, ("PAINS", "BRENK")).items()})
+    out["internal_diversity"] = _internal_diversity(valid.mols, 2, 2048, MAX_DIVERSITY_MOLECULES, 0)
+    out.update({f"pass_{k}": v for k, v in _filter_pass_rate(valid, DEFAULT_FILTERS).items()})
     if reference_smiles is not None:
-        out.update(_drift(valid, _valid(reference_smiles), 10_000, 0))
+        out.update(_drift(valid, _valid(reference_smiles), MAX_DRIFT_MOLECULES, 0))
     return out

@@ -235,6 +235,9 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
             actions = _choose(logits, u[active], cfg.greedy)
         acts = actions.numpy()
         batch.apply(active, acts, scorer)
+        if t == len(start) - 1:
+            for i in active:  # later edits may add to the fragment, never change it
+                batch.states[i].protected = batch.states[i].num_atoms
         done = acts == STOP
         stopped[active[done]] = True
         keep = ~done
@@ -283,15 +286,17 @@ def parse_target(text: str, names: list[str]) -> np.ndarray:
     try:
         if "=" not in text:
             values = [float(x) for x in text.split(",")]
-            if len(values) != len(names):
-                raise SamplingError(f"--target has {len(values)} value(s); this model has "
-                                    f"{len(names)} objectives: give name=value for each of "
-                                    f"{', '.join(names)}")
-            return np.array(values)
-        pairs = dict(p.split("=", 1) for p in text.split(","))
+        else:
+            pairs = dict(p.split("=", 1) for p in text.split(","))
     except ValueError:
         raise SamplingError(f"cannot read --target {text!r}: use 0.9 or "
                             f"{names[0]}=0.9{',...' if len(names) > 1 else ''}") from None
+    if "=" not in text:
+        if len(values) != len(names):
+            raise SamplingError(f"--target has {len(values)} value(s); this model has "
+                                f"{len(names)} objectives: give name=value for each of "
+                                f"{', '.join(names)}")
+        return np.array(values)
     unknown = set(pairs) - set(names)
     if unknown:
         raise SamplingError(f"--target names unknown objective(s) {', '.join(sorted(unknown))};"

@@ -1,0 +1,105 @@
+"""generate.py as a subprocess: the table, its scores, sweep, SDF/grid, and bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from rdkit import Chem
+
+from dt.objectives import describe
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _gen(*args):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, str(ROOT / "generate.py"), *args], capture_output=True,
+                          text=True, cwd=ROOT, env=env, timeout=300)
+
+
+def test_table_scores_match_fresh_rdkit(tiny_model, tmp_path):
+    out, sdf, grid = tmp_path / "hits.csv", tmp_path / "hits.sdf", tmp_path / "grid.png"
+    r = _gen("--model", str(tiny_model), "--target", "0.8", "--num", "12", "--max_steps", "25",
+             "--out", str(out), "--sdf", str(sdf), "--grid", str(grid), "--seed", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "validity" in r.stdout and "stopped by themselves" in r.stdout
+    rows = list(csv.DictReader(open(out)))
+    assert len(rows) == 12
+    assert list(rows[0])[:3] == ["smiles", "target_qed", "qed"]
+    assert {"logp", "sa", "mw", "tpsa", "hbd", "hba", "novel", "steps", "stopped"} <= set(rows[0])
+    for row in rows:
+        mol = Chem.MolFromSmiles(row["smiles"])
+        assert mol is not None
+        fresh = describe(mol)
+        for k in ("qed", "logp", "sa", "mw", "tpsa", "hbd", "hba"):
+            assert float(row[k]) == pytest.approx(fresh[k], abs=1e-3), k
+        assert float(row["target_qed"]) == 0.8
+    assert len([m for m in Chem.SDMolSupplier(str(sdf)) if m is not None]) == 12
+    assert grid.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    again = tmp_path / "again.csv"
+    assert _gen("--model", str(tiny_model), "--target", "0.8", "--num", "12", "--max_steps", "25",
+                "--out", str(again), "--seed", "1").returncode == 0
+    assert again.read_text() == out.read_text()  # seeded
+
+
+def test_without_target_explains_the_range(tiny_model):
+    r = _gen("--model", str(tiny_model))
+    assert r.returncode == 0 and "training return range" in r.stdout and "qed:" in r.stdout
+
+
+def test_sweep_writes_table_and_plot(tiny_model, tmp_path):
+    out = tmp_path / "sweep.csv"
+    r = _gen("--model", str(tiny_model), "--sweep", "0.5:0.9:3", "--num", "4", "--max_steps", "20",
+             "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = list(csv.DictReader(open(out)))
+    assert [float(x["target"]) for x in rows] == [0.5, 0.7, 0.9]
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+    assert "Spearman" in r.stdout
+
+
+def test_tolerance_keeps_only_compounds_within_it(tiny_model, tmp_path):
+    out = tmp_path / "tol.csv"
+    r = _gen("--model", str(tiny_model), "--target", "0.5", "--num", "3", "--tolerance", "0.2",
+             "--max_steps", "20", "--batch_size", "16", "--max_draws", "64", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "drawn" in r.stdout
+    for row in csv.DictReader(open(out)):
+        assert abs(float(row["qed"]) - 0.5) <= 0.2
+
+
+def test_extrapolation_warns_then_runs(tiny_model):
+    r = _gen("--model", str(tiny_model), "--target", "3.0", "--num", "2", "--max_steps", "10")
+    assert r.returncode == 0 and "extrapolate" in r.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--target", "0.8", "--start", "C1CC("], "invalid --start"),
+    (["--target", "logp=2"], "unknown objective"),
+    (["--target", "0.8,0.9"], "objectives"),
+    (["--target", "high"], "cannot read --target"),
+    (["--sweep", "1:0:3"], "--sweep"),
+])
+def test_bad_input_is_one_line_error(tiny_model, args, message):
+    r = _gen("--model", str(tiny_model), *args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1].startswith("error:") and message in lines[-1], r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_missing_or_incompatible_model(tmp_path):
+    r = _gen("--model", str(tmp_path / "nope"), "--target", "0.5")
+    assert r.returncode == 2 and "model directory not found" in r.stderr
+    other = tmp_path / "gpt2"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps({"model_type": "gpt2"}))
+    r = _gen("--model", str(other), "--target", "0.5")
+    assert r.returncode == 2 and "not a molDT checkpoint" in r.stderr
+    assert "Traceback" not in r.stderr

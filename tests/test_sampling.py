@@ -1,0 +1,84 @@
+"""Closed-loop sampling: cache equivalence, return-to-go bookkeeping, masks, seeds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rdkit import Chem
+
+from dt.objectives import Scorer
+from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,
+                         parse_target, rollout)
+
+
+@pytest.fixture(scope="module")
+def policy(tiny_model) -> Policy:
+    return Policy.load(tiny_model)
+
+
+def _run(policy, n=13, **kw):
+    cfg = SamplingConfig(batch_size=kw.pop("batch_size", 8), max_steps=kw.pop("max_steps", 30), **kw)
+    return rollout(policy, np.full((n, 1), 0.8), cfg, Scorer(policy.objectives))
+
+
+def test_cached_rollouts_equal_uncached(policy):
+    a = _run(policy, seed=5)
+    b = _run(policy, seed=5, use_cache=False)
+    assert [r.actions for r in a] == [r.actions for r in b]
+    assert any(not r.stopped for r in a) or any(r.stopped for r in a)
+
+
+def test_same_seed_same_compounds_other_seed_differs(policy):
+    a, b, c = _run(policy, seed=1), _run(policy, seed=1), _run(policy, seed=2)
+    assert [r.smiles for r in a] == [r.smiles for r in b]
+    assert [r.actions for r in a] != [r.actions for r in c]
+
+
+def test_return_to_go_is_decremented_by_observed_rewards(policy):
+    for r in _run(policy, seed=3):
+        # f(empty) = 0, so the rewards sum to the final score: R̂_end = target - achieved.
+        assert r.final_rtg == pytest.approx(r.target - r.achieved, abs=1e-9)
+        mol = Chem.MolFromSmiles(r.smiles)
+        assert r.achieved[0] == pytest.approx(policy.objectives.score_mol(mol)[0], abs=1e-9)
+
+
+def test_every_action_is_legal_and_stop_or_cut(policy):
+    res = _run(policy, seed=4, max_steps=12)
+    g = policy.grammar
+    for r in res:
+        state = g.new_state()
+        for a in r.actions:
+            assert g.legal_mask(state)[a]
+            g.apply(state, a)
+        assert r.stopped == (r.actions[-1] == 0)
+        assert r.steps <= 12
+        assert r.stopped or r.steps == 12
+
+
+def test_start_fragment_is_a_substructure(policy):
+    frag = "c1ccccc1"
+    res = _run(policy, n=40, seed=6, start=frag, batch_size=40)
+    pattern = Chem.MolFromSmiles(frag)
+    for r in res:
+        assert Chem.MolFromSmiles(r.smiles).HasSubstructMatch(pattern), r.smiles
+
+
+def test_greedy_top_k_top_p_run(policy):
+    g = _run(policy, n=3, greedy=True)
+    assert len({tuple(r.actions) for r in g}) == 1  # same target, greedy: identical
+    assert len(_run(policy, n=4, top_k=2, top_p=0.9, temperature=0.7)) == 4
+
+
+def test_bad_start_and_targets(policy):
+    with pytest.raises(SamplingError, match="invalid --start"):
+        _run(policy, n=1, start="C1CC(")
+    with pytest.raises(SamplingError, match="unknown objective"):
+        parse_target("logp=2", policy.names)
+    with pytest.raises(SamplingError, match="1 objectives"):
+        parse_target("0.5,0.7", policy.names)
+    assert parse_target("qed=0.7", policy.names).tolist() == [0.7]
+    assert parse_target("0.7", policy.names).tolist() == [0.7]
+    assert extrapolation_warning(policy, np.array([5.0])) is not None
+    assert extrapolation_warning(policy, np.array([0.8])) is None
+    with pytest.raises(SamplingError, match="model directory not found"):
+        Policy.load("/nonexistent/model")
