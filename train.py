@@ -18,9 +18,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
+import numpy as np  # noqa: E402
 import transformers  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
+from dt.sampling import calibrate_checkpoint  # noqa: E402
 from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
 from dt.training import (DTTrainingArguments, ModelArguments, TrainingError,  # noqa: E402
                          is_main_process, last_checkpoint, load_trajectories, train)
@@ -37,6 +39,9 @@ class ScriptArguments:
     dataset: str = field(default=DEFAULT_DATASET, metadata={
         "help": "Trajectory dataset: a directory built by data/build_dataset.py or a Hub "
                 "dataset id of the same layout. The default is built if it is missing."})
+    calibrate_rollouts: int = field(default=64, metadata={
+        "help": "After training, choose the default sampling temperature (0.5/0.7/1.0) by "
+                "the calibration error on this many validation molecules' returns (0: skip)."})
     preset: str | None = field(default=None, metadata={
         "help": "Named budget: 'plateau' trains to a plateau of validation loss (its values "
                 "override --max_steps/--eval_steps/--save_steps).", "choices": [None, "plateau"]})
@@ -68,6 +73,13 @@ def main(argv: list[str] | None = None) -> int:
             if resume is None:
                 raise BuildError(f"--resume_from_checkpoint last: no checkpoint in {args.output_dir}")
         result = train(data, model_args, args, resume_from_checkpoint=resume)
+        calibration = None
+        if is_main_process() and script.calibrate_rollouts > 0 and data.validation is not None:
+            rng = np.random.default_rng(args.seed)
+            pick = rng.choice(len(data.validation), min(script.calibrate_rollouts,
+                                                        len(data.validation)), replace=False)
+            calibration = calibrate_checkpoint(result.output_dir, data.validation.returns[pick],
+                                               seed=args.seed)
     except (BuildError, TrainingError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -79,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"validation: loss {ev.get('eval_loss', float('nan')):.4f}, accuracy "
                   f"{ev.get('eval_accuracy', float('nan')):.3f}, STOP accuracy "
                   f"{ev.get('eval_stop_accuracy', float('nan')):.3f}")
+        if calibration:
+            mads = ", ".join(f"T={k}: {v:.3f}" for k, v in calibration["mad"].items())
+            print(f"sampling temperature {calibration['best']} (calibration error {mads})")
         print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")
     return 0
 

@@ -338,3 +338,21 @@ def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=(0.5
             mads[temp] = float(np.nanmean(np.abs(ach - targets) / scale))
     best = min(mads, key=lambda k: (np.nan_to_num(mads[k], nan=np.inf), k))
     return {"best": best, "mad": mads}
+
+
+def calibrate_checkpoint(path: str | Path, targets: np.ndarray,
+                         temperatures=(0.5, 0.7, 1.0), seed: int = 0) -> dict:
+    """Choose the default sampling temperature of a checkpoint by a calibration sweep and
+    save it in its config (``metadata.sampling``). ``targets`` [N, K] are returns of
+    held-out (validation) molecules. Returns the sweep result."""
+    policy = Policy.load(path)
+    result = calibrate_temperature(policy, targets, temperatures, seed=seed)
+    config = policy.model.config
+    config.metadata["sampling"] = {**config.metadata.get("sampling", {}),
+                                   "temperature": result["best"], "calibrated": True,
+                                   "calibration_mad": {str(k): v for k, v in result["mad"].items()},
+                                   "calibration_targets": len(targets)}
+    tmp = Path(path) / ".config.json.tmp"
+    tmp.write_text(config.to_json_string())
+    tmp.replace(Path(path) / "config.json")  # atomic: the checkpoint is never half-written
+    return result

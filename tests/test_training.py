@@ -20,7 +20,8 @@ from dt.training import load_training_molecules
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--hidden_size", "32", "--n_layer", "1", "--n_head", "2",
-        "--per_device_train_batch_size", "16", "--disable_tqdm", "true", "--logging_steps", "1"]
+        "--per_device_train_batch_size", "16", "--disable_tqdm", "true", "--logging_steps", "1",
+        "--calibrate_rollouts", "0"]
 
 
 def _train(*args, cmd=None, timeout=300):
@@ -33,12 +34,13 @@ def _train(*args, cmd=None, timeout=300):
 def test_train_script_smoke(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     r = _train("--dataset", str(tiny_dataset), "--output_dir", str(out), "--max_steps", "4",
-               "--eval_steps", "2", "--save_steps", "2")
+               "--eval_steps", "2", "--save_steps", "2", "--calibrate_rollouts", "3")
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "validation: loss" in r.stdout
+    assert "validation: loss" in r.stdout and "sampling temperature" in r.stdout
     model = load_model(out)
     meta = model.config.metadata
     assert {"grammar", "objectives", "features", "sequence", "return_range", "sampling"} <= set(meta)
+    assert meta["sampling"]["calibrated"] and meta["sampling"]["temperature"] in (0.5, 0.7, 1.0)
     assert (out / "model.safetensors").is_file() and (out / "loss_curve.png").is_file()
     log = [json.loads(x) for x in (out / "training_log.jsonl").read_text().splitlines()]
     assert any("eval_loss" in row and "eval_stop_accuracy" in row for row in log)
