@@ -313,6 +313,13 @@ def main(args) -> dict:
     for name, r in results.items():
         r["tokens_per_s_vs_hf"] = r["tokens_per_s"] / hf["tokens_per_s"]
         r["steps_per_s_vs_hf"] = r["steps_per_s"] / hf["steps_per_s"]
+        # Robustness checks for a shared machine: the best round of each (least disturbed) and
+        # the median over rounds of the paired ratio (HF and this model timed in the same round).
+        r["best_ms_per_iter"] = min(r["ms_per_iter_rounds"])
+        r["steps_per_s_vs_hf_best"] = hf["best_ms_per_iter"] / r["best_ms_per_iter"] \
+            if "best_ms_per_iter" in hf else 1.0
+        r["steps_per_s_vs_hf_paired"] = statistics.median(
+            h / m for h, m in zip(hf["ms_per_iter_rounds"], r["ms_per_iter_rounds"]))
         if name in mem:
             r["memory"] = mem[name]
     del trainers
@@ -358,6 +365,12 @@ def print_table(report: dict, args) -> None:
               f"| {r['equiv_triple_tokens_per_s']:,.0f} | {r['tokens_per_s_vs_hf']:.2f}x "
               f"| {r['steps_per_s_vs_hf']:.2f}x | {peak} | {inc} | {hwm} |")
     m = report["machine"]
+    print("\nnoise checks (steps/s vs HF): "
+          + "; ".join(f"{n}: best round {r['best_ms_per_iter']:.0f} ms/iter -> "
+                      f"{r['steps_per_s_vs_hf_best']:.2f}x, median paired per-round "
+                      f"{r['steps_per_s_vs_hf_paired']:.2f}x"
+                      for n, r in report["results"].items() if n != "hf")
+          + "; a large spread between rounds means the machine was contended.")
     print(f"\ncommand: `{report['command']}`")
     print(f"machine: {m['processor']}, {m['cpu_count']} CPUs, {m['platform']}, "
           f"python {m['python']}, torch {m['torch']}, transformers {m['transformers']}, "
