@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         if script.dataset == DEFAULT_DATASET and not Path(DEFAULT_DATASET).exists():
             if is_main_process():
                 print(f"building the default dataset into {DEFAULT_DATASET} ...")
-                build_dataset(BuildConfig(out=DEFAULT_DATASET, workers=2))
+                build_dataset(BuildConfig(out=DEFAULT_DATASET))
             else:
                 raise BuildError(f"build {DEFAULT_DATASET} before a multi-process launch")
         data = load_trajectories(script.dataset)

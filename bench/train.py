@@ -13,7 +13,9 @@ dropout 0.1, AdamW lr 1e-4):
   hf      transformers.DecisionTransformerModel, triple layout (150 tokens per trajectory). The
           action ids go in one-hot as its continuous ``actions`` input (act_dim 64) and
           ``action_preds`` (``action_tanh=False``) is trained as logits with cross-entropy.
-  triple  ours, token_layout="triple" (150 tokens per trajectory).
+  triple  ours, token_layout="triple" (150 tokens per trajectory), its defaults (attention
+          dropout 0; embedding/residual dropout 0.1 as HF).
+  triple-attn0.1  the same with attention dropout 0.1, exactly HF's dropout everywhere.
   single  ours, token_layout="single" (50 tokens per trajectory).
   triple-compile  ours, triple, under torch.compile (only with --compile).
 
@@ -61,7 +63,7 @@ HEADS = 4
 DROPOUT = 0.1
 MAX_TIMESTEP = 256
 LR = 1e-4
-MODELS = ("hf", "triple", "single")
+MODELS = ("hf", "triple", "triple-attn0.1", "single")
 TOKENS_PER_STEP = {"hf": 3, "triple": 3, "single": 1, "triple-compile": 3}
 
 
@@ -118,10 +120,13 @@ def make_model(name: str, args) -> torch.nn.Module:
         model = transformers.DecisionTransformerModel(config)
     else:
         layout = "single" if name == "single" else "triple"
+        # Ours at its defaults (attention dropout 0, which keeps the fused attention kernel),
+        # and "triple-attn0.1" with HF's attention dropout for a like-for-like comparison.
+        attn = DROPOUT if name.startswith("triple-attn") else 0.0
         config = DecisionTransformerConfig(
             state_dim=STATE_DIM, num_actions=NUM_ACTIONS, return_dim=RETURN_DIM,
             hidden_size=HIDDEN, n_layer=LAYERS, n_head=HEADS, max_timestep=MAX_TIMESTEP,
-            context_steps=STEPS, token_layout=layout, dropout=DROPOUT,
+            context_steps=STEPS, token_layout=layout, dropout=DROPOUT, attn_dropout=attn,
         )
         model = DecisionTransformerModel(config)
     return model.to(args.device).train()

@@ -59,7 +59,9 @@ class DecisionTransformerConfig(PretrainedConfig):
             ``max_timestep - 1`` (steps past it share the last embedding).
         context_steps: the most steps T one training forward sees.
         token_layout: ``"triple"`` (3 tokens per step) or ``"single"`` (1 token per step).
-        dropout: dropout of embeddings, attention and residual paths.
+        dropout: dropout of embeddings and residual paths.
+        attn_dropout: dropout of attention weights. 0 by default: any other value pushes
+            PyTorch's CPU attention off its fused kernel (about 1.35x slower training here).
         metadata: free-form JSON-serialisable dict stored in ``config.json``.
     """
 
@@ -77,6 +79,7 @@ class DecisionTransformerConfig(PretrainedConfig):
         context_steps: int = 64,
         token_layout: str = "triple",
         dropout: float = 0.1,
+        attn_dropout: float = 0.0,
         metadata: dict | None = None,
         **kwargs,
     ):
@@ -94,6 +97,7 @@ class DecisionTransformerConfig(PretrainedConfig):
         self.context_steps = context_steps
         self.token_layout = token_layout
         self.dropout = dropout
+        self.attn_dropout = attn_dropout
         self.metadata = dict(metadata) if metadata else {}
         self.initializer_range = kwargs.pop("initializer_range", 0.02)
         super().__init__(**kwargs)
@@ -177,7 +181,9 @@ class DecisionTransformerModel(PreTrainedModel):
             n_head=config.n_head,
             resid_pdrop=config.dropout,
             embd_pdrop=config.dropout,
-            attn_pdrop=config.dropout,
+            attn_pdrop=config.attn_dropout,
+            # The same tanh-approximated GELU as GPT-2's "gelu_new", as one fused kernel.
+            activation_function="gelu_pytorch_tanh",
             initializer_range=config.initializer_range,
             use_cache=False,
             bos_token_id=None,

@@ -47,6 +47,9 @@ class ModelArguments:
     n_layer: int = field(default=4, metadata={"help": "Transformer blocks."})
     n_head: int = field(default=4, metadata={"help": "Attention heads (must divide hidden_size)."})
     dropout: float = field(default=0.1, metadata={"help": "Dropout of embeddings and blocks."})
+    attn_dropout: float = field(default=0.0, metadata={
+        "help": "Dropout of attention weights (non-zero values disable the fused attention "
+                "kernel on CPU)."})
     token_layout: str = field(default="triple", metadata={
         "help": "'triple': tokens (R̂_t, s_t, a_t) per step, as the original Decision "
                 "Transformer; 'single': one token per step, embed(R̂_t)+embed(s_t)+embed(a_{t-1})."})
@@ -156,6 +159,7 @@ def build_model(data: LoadedData, args: ModelArguments, spec: SequenceSpec
         return_dim=len(meta.objectives["objectives"]), hidden_size=args.hidden_size,
         n_layer=args.n_layer, n_head=args.n_head, max_timestep=max_length + 2,
         context_steps=args.context_steps, token_layout=args.token_layout, dropout=args.dropout,
+        attn_dropout=args.attn_dropout,
         metadata=metadata)
     return DecisionTransformerModel(config)
 

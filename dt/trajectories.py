@@ -263,12 +263,13 @@ class BuildConfig:
     max_molecules: int | None = _arg(None, "Read at most this many molecules of the corpus.")
     augment: int = _arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
                         "seeded random ones (data augmentation).")
-    workers: int = _arg(1, "Worker processes for encoding, scoring and featurising.")
+    workers: int = _arg(min(2, os.cpu_count() or 1), "Worker processes for encoding, scoring "
+                        "and featurising (the output does not depend on it).")
     seed: int = _arg(0, "Seed for random orderings and the train/validation split.")
     val_fraction: float = _arg(0.05, "Fraction of molecules in the validation split.")
     max_length: int = _arg(60, "Longest SELFIES (in tokens) accepted; longer molecules are "
                            "skipped and counted.")
-    shard_rows: int = _arg(20_000, "Rows per Parquet shard.")
+    shard_rows: int = _arg(2_000, "Rows per Parquet shard (bounds the builder's memory).")
     chunk_size: int = _arg(32, "Molecules per work item sent to a worker.")
     overwrite: bool = _arg(False, "Replace an existing output directory.")
     progress: bool = _arg(True, "Show progress bars (--progress false to hide them).")
