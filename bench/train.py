@@ -64,7 +64,7 @@ DROPOUT = 0.1
 MAX_TIMESTEP = 256
 LR = 1e-4
 MODELS = ("hf", "triple", "triple-attn0.1", "single")
-TOKENS_PER_STEP = {"hf": 3, "triple": 3, "single": 1, "triple-compile": 3}
+TOKENS_PER_STEP = {"hf": 3, "triple": 3, "triple-attn0.1": 3, "single": 1, "triple-compile": 3}
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -48,6 +48,8 @@ class SamplingConfig:
     seed: int = 0
     start: str | None = None  # SMILES of a start fragment (scaffold decoration)
     use_cache: bool = True
+    closed_loop: bool = True  # False: R̂ stays at the target (the no-decrement ablation)
+    uniform: bool = False  # True: uniform over legal actions (the random-policy baseline)
 
 
 @dataclass
@@ -159,9 +161,10 @@ class _Batch:
     def features(self, rows: np.ndarray) -> np.ndarray:
         return np.stack([state_features(self.states[i], self.chem[i]) for i in rows])
 
-    def apply(self, rows: np.ndarray, actions: np.ndarray, scorer: Scorer) -> None:
+    def apply(self, rows: np.ndarray, actions: np.ndarray, scorer: Scorer,
+              closed_loop: bool = True) -> None:
         """Apply actions[j] to rollout rows[j]; score changed molecules in one batch and
-        decrement their returns-to-go by the observed reward."""
+        (closed loop) decrement their returns-to-go by the observed reward."""
         grammar = self.policy.grammar
         changed, mols, keys = [], [], []
         for i, a in zip(rows, actions):
@@ -176,7 +179,8 @@ class _Batch:
                else scorer.score_mols(mols, keys))  # [C, K], cached by canonical SMILES
         for j, i in enumerate(changed):
             reward = np.nan_to_num(new[j] - self.values[i])  # a failed score leaves R̂ as is
-            self.rtg[i] -= reward
+            if closed_loop:
+                self.rtg[i] -= reward
             self.values[i] = new[j]
             self.chem[i] = chem_features(self.states[i], new[j])
 
@@ -230,11 +234,13 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
         if t < len(start):  # forced start fragment: its actions, whatever the model says
             actions = torch.full((len(active),), start[t], dtype=torch.long)
         else:
+            if cfg.uniform:
+                logits = torch.zeros_like(logits)
             logits = _filter_logits(logits.float().masked_fill(~mask, float("-inf")), cfg,
                                     temperature)
             actions = _choose(logits, u[active], cfg.greedy)
         acts = actions.numpy()
-        batch.apply(active, acts, scorer)
+        batch.apply(active, acts, scorer, cfg.closed_loop)
         if t == len(start) - 1:
             for i in active:  # later edits may add to the fragment, never change it
                 batch.states[i].protected = batch.states[i].num_atoms

@@ -30,13 +30,16 @@ class SequenceSpec:
     state_std: list[float]  # [D]
     context_steps: int = 64
     state_clip: float = 10.0
+    condition: bool = True  # False: the model never sees returns (behaviour cloning)
 
     def scale_returns(self, rtg: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-        """[..., K] raw returns-to-go -> model units."""
+        """[..., K] raw returns-to-go -> model units (all zeros when not conditioning)."""
         scale = self.return_scale
         if isinstance(rtg, torch.Tensor):
-            return rtg / torch.as_tensor(scale, dtype=rtg.dtype, device=rtg.device)
-        return (rtg / np.asarray(scale)).astype(np.float32)
+            out = rtg / torch.as_tensor(scale, dtype=rtg.dtype, device=rtg.device)
+            return out if self.condition else torch.zeros_like(out)
+        out = (rtg / np.asarray(scale)).astype(np.float32)
+        return out if self.condition else np.zeros_like(out)
 
     def normalize_states(self, states: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
         """[..., D] raw features -> standardised, clipped features."""
@@ -94,20 +97,37 @@ class Episodes:
         returns = returns.astype(np.float32).reshape(-1, num_objectives)
         return cls(actions, rewards, states, offsets, table.column("smiles").to_pylist(), returns)
 
+    def subset(self, rows: np.ndarray) -> Episodes:
+        """The episodes ``rows`` (sorted indices) as a new store."""
+        lengths = self.lengths[rows]
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        steps = np.concatenate([np.arange(self.offsets[i], self.offsets[i + 1]) for i in rows])
+        return Episodes(self.actions[steps], self.rewards[steps], self.states[steps], offsets,
+                        [self.smiles[i] for i in rows], self.returns[rows])
+
+    def top_fraction(self, fraction: float) -> Episodes:
+        """The best ``fraction`` of episodes by return (the mean over objectives of each
+        return divided by its p95 magnitude), for behaviour cloning on the top."""
+        scale = np.quantile(np.abs(self.returns), 0.95, axis=0)
+        score = (self.returns / np.where(scale > 1e-6, scale, 1.0)).mean(1)
+        n = max(1, int(round(fraction * len(self))))
+        return self.subset(np.sort(np.argsort(-score, kind="stable")[:n]))
+
     def returns_to_go(self, i: int) -> np.ndarray:
         """[T, K] R̂_t of episode i (reverse cumulative sum of its rewards)."""
         r = self.rewards[self.offsets[i]:self.offsets[i + 1]].astype(np.float64)
         return np.flip(np.cumsum(np.flip(r, 0), 0), 0).astype(np.float32)
 
 
-def make_spec(train: Episodes, features: dict, context_steps: int) -> SequenceSpec:
+def make_spec(train: Episodes, features: dict, context_steps: int, condition: bool = True
+              ) -> SequenceSpec:
     """The scaling of a training split: p95 of |final return| per objective; the state
     statistics recorded by the dataset builder."""
     scale = np.quantile(np.abs(train.returns), 0.95, axis=0)
     scale = np.where(scale > 1e-6, scale, 1.0)
     norm = features["normalization"]
     return SequenceSpec(return_scale=[float(s) for s in scale], state_mean=norm["mean"],
-                        state_std=norm["std"], context_steps=context_steps)
+                        state_std=norm["std"], context_steps=context_steps, condition=condition)
 
 
 class TrajectoryWindows(Dataset):

@@ -55,6 +55,11 @@ class ModelArguments:
                 "Transformer; 'single': one token per step, embed(R̂_t)+embed(s_t)+embed(a_{t-1})."})
     context_steps: int = field(default=64, metadata={
         "help": "Steps per training window; episodes longer than this are windowed."})
+    condition_on_returns: bool = field(default=True, metadata={
+        "help": "Feed returns-to-go to the model (false: behaviour cloning, the baseline)."})
+    top_fraction: float = field(default=1.0, metadata={
+        "help": "Train on this best fraction of training trajectories by return (0.1 with "
+                "--condition_on_returns false is behaviour cloning on the top 10%)."})
 
 
 @dataclass
@@ -259,9 +264,15 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
 
     Raises NonFiniteLossError (nothing more is saved) when the loss stops being finite.
     """
-    spec = make_spec(data.train, data.meta.features, model_args.context_steps)
+    spec = make_spec(data.train, data.meta.features, model_args.context_steps,
+                     condition=model_args.condition_on_returns)
     model = build_model(data, model_args, spec)
-    train_ds = TrajectoryWindows(data.train, spec)
+    episodes = data.train
+    if model_args.top_fraction < 1.0:
+        if not 0 < model_args.top_fraction <= 1:
+            raise TrainingError("--top_fraction must lie in (0, 1]")
+        episodes = episodes.top_fraction(model_args.top_fraction)
+    train_ds = TrajectoryWindows(episodes, spec)
     eval_ds = TrajectoryWindows(data.validation, spec) if data.validation is not None else None
     if eval_ds is None and args.eval_strategy != "no":
         args.eval_strategy = "no"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -46,3 +47,12 @@ def tiny_model(tiny_dataset, tmp_path_factory) -> Path:
     train(load_trajectories(str(tiny_dataset)),
           ModelArguments(hidden_size=32, n_layer=2, n_head=2), args)
     return out
+
+
+def load_script(name: str):
+    """Import a top-level script (train.py, generate.py) as a module, to call its main()
+    in-process: the bad-input checks need its exit code and stderr, not a new interpreter."""
+    spec = importlib.util.spec_from_file_location(name.removesuffix(".py"), ROOT / name)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

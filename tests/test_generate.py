@@ -14,7 +14,15 @@ from rdkit import Chem
 
 from dt.objectives import describe
 
+from conftest import load_script
+
 ROOT = Path(__file__).resolve().parent.parent
+GENERATE = load_script("generate.py")
+
+
+def _main(capsys, *args):
+    code = GENERATE.main(list(args))
+    return code, capsys.readouterr()
 
 
 def _gen(*args):
@@ -86,20 +94,24 @@ def test_extrapolation_warns_then_runs(tiny_model):
     (["--target", "high"], "cannot read --target"),
     (["--sweep", "1:0:3"], "--sweep"),
 ])
-def test_bad_input_is_one_line_error(tiny_model, args, message):
-    r = _gen("--model", str(tiny_model), *args)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert lines[-1].startswith("error:") and message in lines[-1], r.stderr
-    assert "Traceback" not in r.stderr
+def test_bad_input_is_one_line_error(tiny_model, capsys, args, message):
+    code, cap = _main(capsys, "--model", str(tiny_model), *args)
+    assert code == 2
+    lines = cap.err.strip().splitlines()
+    assert lines[-1].startswith("error:") and message in lines[-1], cap.err
 
 
-def test_missing_or_incompatible_model(tmp_path):
-    r = _gen("--model", str(tmp_path / "nope"), "--target", "0.5")
-    assert r.returncode == 2 and "model directory not found" in r.stderr
+def test_missing_or_incompatible_model(tmp_path, capsys):
+    code, cap = _main(capsys, "--model", str(tmp_path / "nope"), "--target", "0.5")
+    assert code == 2 and "model directory not found" in cap.err
     other = tmp_path / "gpt2"
     other.mkdir()
     (other / "config.json").write_text(json.dumps({"model_type": "gpt2"}))
-    r = _gen("--model", str(other), "--target", "0.5")
-    assert r.returncode == 2 and "not a molDT checkpoint" in r.stderr
-    assert "Traceback" not in r.stderr
+    code, cap = _main(capsys, "--model", str(other), "--target", "0.5")
+    assert code == 2 and "not a molDT checkpoint" in cap.err
+
+
+def test_a_bad_input_through_the_real_script_has_no_traceback(tiny_model):
+    r = _gen("--model", str(tiny_model), "--target", "logp=2")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("error: --target names unknown")

@@ -82,3 +82,14 @@ def test_bad_start_and_targets(policy):
     assert extrapolation_warning(policy, np.array([0.8])) is None
     with pytest.raises(SamplingError, match="model directory not found"):
         Policy.load("/nonexistent/model")
+
+
+def test_open_loop_holds_the_return_to_go_and_uniform_policy_is_legal(policy):
+    for r in _run(policy, n=5, seed=7, closed_loop=False):
+        assert r.final_rtg == pytest.approx(r.target)
+    g = policy.grammar
+    for r in _run(policy, n=5, seed=7, uniform=True):
+        state = g.new_state()
+        for a in r.actions:
+            assert g.legal_mask(state)[a]
+            g.apply(state, a)

@@ -74,3 +74,15 @@ def test_collator_pads_right_and_ignores_padding():
     assert batch["states"].shape == (2, 5, 4) and batch["returns_to_go"].shape == (2, 5, 2)
     assert batch["attention_mask"].tolist() == [[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]]
     assert batch["labels"][0].tolist() == [0, 1, 2, IGNORE_INDEX, IGNORE_INDEX]
+
+
+def test_top_fraction_and_unconditioned_spec(episodes, tiny_dataset):
+    top = episodes.top_fraction(0.25)
+    assert len(top) == round(0.25 * len(episodes))
+    assert top.returns[:, 0].min() >= np.sort(episodes.returns[:, 0])[-len(top)] - 1e-9
+    i = 0
+    j = episodes.smiles.index(top.smiles[i])
+    assert np.array_equal(top.actions[top.offsets[i]:top.offsets[i + 1]],
+                          episodes.actions[episodes.offsets[j]:episodes.offsets[j + 1]])
+    spec = make_spec(episodes, load_meta(tiny_dataset).features, 64, condition=False)
+    assert not spec.scale_returns(np.ones((3, 1))).any()

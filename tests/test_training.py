@@ -18,6 +18,8 @@ from safetensors.torch import load_file
 from dt.model import load_model
 from dt.training import load_training_molecules
 
+from conftest import load_script
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--hidden_size", "32", "--n_layer", "1", "--n_head", "2",
         "--per_device_train_batch_size", "16", "--disable_tqdm", "true", "--logging_steps", "1",
@@ -89,7 +91,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_pat
     ("no_meta", "lacks grammar.json"),
     ("no_rows", "cannot load dataset"),
 ])
-def test_bad_dataset_is_one_line_error(tiny_dataset, tmp_path, case, message):
+def test_bad_dataset_is_one_line_error(tiny_dataset, tmp_path, capsys, case, message):
     d = tmp_path / "ds"
     if case == "no_meta":
         shutil.copytree(tiny_dataset, d)
@@ -97,16 +99,18 @@ def test_bad_dataset_is_one_line_error(tiny_dataset, tmp_path, case, message):
     elif case == "no_rows":
         shutil.copytree(tiny_dataset, d)
         shutil.rmtree(d / "data")
-    r = _train("--dataset", str(d), "--output_dir", str(tmp_path / "o"), "--max_steps", "1")
-    assert r.returncode == 2, r.stderr[-2000:]
-    lines = r.stderr.strip().splitlines()
-    assert lines[-1].startswith("error:") and message in lines[-1], r.stderr[-2000:]
-    assert "Traceback" not in r.stderr
+    code = load_script("train.py").main(
+        [*TINY, "--dataset", str(d), "--output_dir", str(tmp_path / "o"), "--max_steps", "1"])
+    err = capsys.readouterr().err
+    assert code == 2, err[-2000:]
+    lines = err.strip().splitlines()
+    assert lines[-1].startswith("error:") and message in lines[-1], err[-2000:]
 
 
 def test_unknown_flag_is_one_line_error(tmp_path):
     r = _train("--no_such_flag", "1", "--output_dir", str(tmp_path / "o"))
     assert r.returncode == 2 and r.stderr.strip().startswith("error:")
+    assert "Traceback" not in r.stderr
 
 
 def test_two_processes_with_torchrun(tiny_dataset, tmp_path):
