@@ -24,7 +24,8 @@ import numpy as np  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
 from dt.chem import to_mol  # noqa: E402
-from dt.metrics import calibration, internal_diversity, is_novel, novelty, uniqueness  # noqa: E402
+from dt.metrics import (calibration, calibration_table, internal_diversity, is_novel,  # noqa: E402
+                        novelty, uniqueness)
 from dt.objectives import Scorer, describe  # noqa: E402
 from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,  # noqa: E402
                          parse_target, rollout)
@@ -76,15 +77,16 @@ def _fail(msg: str) -> int:
 
 
 def _describe_range(policy: Policy) -> str:
+    rng = policy.return_range()
     lines = [f"model {policy.path} is conditioned on: {', '.join(policy.names)}",
              "training return range (final-molecule scores):"]
     for name in policy.names:
-        q = policy.return_range().get(name, {})
+        q = rng.get(name, {})
         lines.append(f"  {name}: min {q.get('min')}  p05 {q.get('p05')}  median {q.get('p50')}"
                      f"  p95 {q.get('p95')}  max {q.get('max')}")
-    ex = ",".join(f"{n}={policy.return_range().get(n, {}).get('p95', 1)}" for n in policy.names)
-    lines.append(f"targets between p05 and p95 are well supported; e.g. --target "
-                 f"{policy.return_range().get(policy.names[0], {}).get('p95', 1) if len(policy.names) == 1 else ex}")
+    p95 = [rng.get(n, {}).get("p95", 1) for n in policy.names]
+    example = str(p95[0]) if len(p95) == 1 else ",".join(f"{n}={v}" for n, v in zip(policy.names, p95))
+    lines.append(f"targets between p05 and p95 are well supported; e.g. --target {example}")
     return "\n".join(lines)
 
 
@@ -219,24 +221,20 @@ def _sweep(policy, args, cfg, scorer, training) -> int:
         return _fail(f"cannot read --sweep {args.sweep!r}: use LOW:HIGH:N with LOW < HIGH, N >= 2")
     names = policy.names
     base = np.array([policy.return_range().get(k, {}).get("p50", 0.0) for k in names])
-    table, all_t, all_a = [], [], []
+    all_t, all_a, stopped = [], [], []
     for value in np.linspace(lo, hi, n):
         target = base.copy()
         target[0] = value
         res = rollout(policy, np.tile(target, (args.num, 1)), cfg, scorer, progress=True)
-        ach = np.array([r.achieved[0] for r in res])
         all_t += [value] * len(res)
-        all_a += list(ach)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            table.append({"target": round(float(value), 4), "mean": round(float(np.nanmean(ach)), 4),
-                          "sd": round(float(np.nanstd(ach)), 4),
-                          "mad": round(float(np.nanmean(np.abs(ach - value))), 4),
-                          "stopped": round(float(np.mean([r.stopped for r in res])), 3),
-                          "validity": round(float(np.mean([bool(r.smiles) for r in res])), 3),
-                          "n": len(res)})
+        all_a += [r.achieved[0] for r in res]
+        stopped.append(round(float(np.mean([r.stopped for r in res])), 3))
+    table = [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
+             for row in calibration_table(np.array(all_t), np.array(all_a))]
+    for row, frac in zip(table, stopped):
+        row["stopped"] = frac
     cal = calibration(np.array(all_t), np.array(all_a), tolerance=args.tolerance or 0.1)
-    print(f"| target | achieved mean | sd | MAD | stopped | n |\n|---|---|---|---|---|---|")
+    print("| target | achieved mean | sd | MAD | stopped | n |\n|---|---|---|---|---|---|")
     for row in table:
         print(f"| {row['target']} | {row['mean']} | {row['sd']} | {row['mad']} | "
               f"{row['stopped']} | {row['n']} |")

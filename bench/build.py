@@ -93,7 +93,7 @@ def main() -> None:
         "scoring_alone_s": round(ts, 2), "build_1_worker_over_scoring": round(t1 / ts, 2),
         "peak_rss_mb": {str(k): round(v, 1) for k, v in rss.items()},
     }
-    print(f"| measure | value |\n|---|---|")
+    print("| measure | value |\n|---|---|")
     for k, v in res.items():
         print(f"| {k} | {v} |")
     if args.json:

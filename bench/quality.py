@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Generation quality: does conditioning on a return deliver it, and better than baselines?
 
-    python bench/quality.py                   # full: 20,000 molecules, 3,000 steps, 9 x 100
-    python bench/quality.py --quick           # smaller budgets (4,000 molecules, 300 steps, 5 x 32)
+    python bench/quality.py                   # full: 10,000 molecules, 800 steps, 7 x 64
+    python bench/quality.py --quick           # 1,500 molecules, 200 steps (batch 32), 5 x 32
     python bench/quality.py --tasks qed,logp  # a subset of the tasks
     python bench/quality.py --device cuda --models_dir runs/quality   # train on a GPU ...
     python bench/quality.py --models_dir runs/quality --reuse         # ... evaluate on CPU
@@ -23,14 +23,24 @@ Rows of the tables (all on the same data):
   DT                 closed loop: R̂ is decremented by the reward observed after each edit.
   DT constant R̂      the same trained DT with R̂ held at the target (closed_loop=False).
   BC top 10%         ignores the target; its MAD/Spearman are of its outputs against the same
-                     target sweep (what a target-blind generator scores).
+                     target sweep (what a target-blind generator scores). "Top" is by the
+                     mean of returns / p95, with SA negated (lower is better); selected here
+                     rather than by ModelArguments.top_fraction, which would keep the
+                     highest-SA 10% for sa.
   uniform random     uniform over the grammar's legal actions, same step limit.
   no conditioning    for each target, a training molecule drawn at random (seeded): the MAD
                      floor any conditioning must beat.
-  best of dataset    the top training molecules (top-1/10/100 only; no calibration).
+  best of dataset    the top training molecules: top-1/10/100 over the whole training set;
+                     its set metrics are of the top N by the (first) objective, N = the
+                     rollouts per method; no calibration.
 
 Also an extrapolation probe (single objectives): a target beyond the dataset's best (max +
 10% of the range; for sa, min - 10%), top-1/10 of what comes back against the dataset's.
+
+Before starting it prints an estimate from rough two-core costs (COST) and revises it after
+each task from what that task measured (also in the JSON). The full run is designed for under
+two hours on two CPU cores (training dominates); on a GPU machine train with --device cuda
+--models_dir D, then evaluate here with --reuse.
 
 The reference points are MolGPT's published numbers on GuacaMol (another dataset, another
 model size): context, not a like-for-like comparison.
@@ -60,6 +70,7 @@ TOLERANCE = {"qed": 0.05, "logp": 0.25, "sa": 0.25, "tpsa": 5.0}
 LOWER_IS_BETTER = frozenset({"sa"})
 TOP_KS = (1, 10, 100)
 EXTRAPOLATE_FRACTION = 0.10  # target = best + 10% of the training range
+BC_FRACTION = 0.10  # behaviour cloning on the best 10% of training trajectories
 STILL_FALLING = 0.01  # last eval loss more than 1% below the previous one
 DRIFT_REFERENCE = 2000  # training molecules sampled for the drift reference
 # MolGPT (Bagal et al. 2021), GuacaMol, as published.
@@ -73,20 +84,20 @@ PROJECT_TARGETS = {"validity": 1.0, "uniqueness": 0.99, "novelty": 0.9,
 
 # Budgets per mode; every entry is also a flag (an explicit flag wins).
 PROFILES = {
-    "full": {"molecules": 20_000, "steps": 3000, "eval_steps": 250, "targets": 9,
-             "per_target": 100, "extrapolate": 100, "calibrate": 64, "batch_size": 64,
+    "full": {"molecules": 10_000, "steps": 800, "eval_steps": 200, "targets": 7,
+             "per_target": 64, "extrapolate": 64, "calibrate": 64, "batch_size": 64,
              "hidden_size": 128, "n_layer": 4, "n_head": 4},
-    "quick": {"molecules": 4000, "steps": 300, "eval_steps": 100, "targets": 5,
-              "per_target": 32, "extrapolate": 32, "calibrate": 32, "batch_size": 64,
+    "quick": {"molecules": 1500, "steps": 200, "eval_steps": 50, "targets": 5,
+              "per_target": 32, "extrapolate": 32, "calibrate": 16, "batch_size": 32,
               "hidden_size": 128, "n_layer": 4, "n_head": 4},
     "smoke": {"molecules": 150, "steps": 10, "eval_steps": 5, "targets": 3, "per_target": 4,
-              "extrapolate": 4, "calibrate": 6, "batch_size": 16, "hidden_size": 32,
+              "extrapolate": 4, "calibrate": 4, "batch_size": 16, "hidden_size": 32,
               "n_layer": 2, "n_head": 2},
 }
 # Rough costs on two CPU cores, for the estimate printed before a run (see --help).
 COST = {
     "build_s_per_molecule": {"qed": 0.030, "logp": 0.015, "sa": 0.030, "tpsa": 0.015},
-    "train_s_per_step": 0.30,  # hidden 128, 4 layers, batch 64, context 64, triple layout
+    "train_s_per_step": 0.50,  # hidden 128, 4 layers, batch 64, context 64, triple layout
     "rollout_s": 0.030,  # one rollout (~30 steps, scored after each edit), batch 256
     "metrics_s_per_molecule": 0.004,
 }
@@ -142,6 +153,20 @@ def extrapolation_target(returns: np.ndarray, lower_is_better: bool,
     return lo - fraction * span if lower_is_better else hi + fraction * span
 
 
+def top_rows(returns: np.ndarray, names: list[str], fraction: float) -> np.ndarray:
+    """Sorted row indices of the best ``fraction`` of episodes: the mean over objectives of
+    each return divided by its p95 magnitude, negated for lower-is-better ones (SA). For one
+    higher-is-better objective this is ``Episodes.top_fraction``'s choice; that method
+    ranks every objective as higher-is-better, which for SA would keep the worst 10%."""
+    returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
+    scale = np.quantile(np.abs(returns), 0.95, axis=0)
+    sign = np.array([-1.0 if n in LOWER_IS_BETTER else 1.0 for n in names])
+    score = np.nan_to_num((returns * sign / np.where(scale > 1e-6, scale, 1.0)).mean(1),
+                          nan=-np.inf)
+    n = max(1, round(fraction * len(returns)))
+    return np.sort(np.argsort(-score, kind="stable")[:n])
+
+
 def eval_trajectory(log_path: Path) -> dict:
     """First/last validation losses of a run's training_log.jsonl and whether it was
     still falling (last more than 1% below the previous one)."""
@@ -192,8 +217,10 @@ def write_json_atomic(path: Path, obj) -> None:
 def fmt(v, digits: int = 3) -> str:
     if v is None or isinstance(v, str):
         return "—" if v is None else v
-    if isinstance(v, bool):
+    if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
     v = float(v)
     if not math.isfinite(v):
         return "—"
@@ -286,17 +313,30 @@ def rollouts_per_task(args, task: str) -> int:
     return n + 2 * 3 * args.calibrate
 
 
-def estimate_s(args, dataset_exists: dict[str, bool]) -> float:
+def estimate_task_s(args, task: str, dataset_built: bool) -> float:
+    """Rough seconds for one task on two CPU cores (COST); a GPU trains much faster."""
     total = 0.0
-    for task in args.task_list:
-        if not dataset_exists.get(task):
-            per = sum(COST["build_s_per_molecule"][n] for n in task.split(","))
-            total += per * args.molecules
-        scale = (args.hidden_size / 128) * (args.n_layer / 4) * (args.batch_size / 64)
-        total += 2 * args.steps * COST["train_s_per_step"] * max(scale, 0.05)
-        total += rollouts_per_task(args, task) * COST["rollout_s"]
-        total += 6 * args.targets * args.per_target * COST["metrics_s_per_molecule"]
-    return total
+    if not dataset_built:
+        total += sum(COST["build_s_per_molecule"][n] for n in task.split(",")) * args.molecules
+    scale = (args.hidden_size / 128) * (args.n_layer / 4) * (args.batch_size / 64)
+    total += 2 * args.steps * COST["train_s_per_step"] * max(scale, 0.05)
+    total += rollouts_per_task(args, task) * COST["rollout_s"]
+    return total + 6 * args.targets * args.per_target * COST["metrics_s_per_molecule"]
+
+
+def measured_rates(res: dict) -> dict:
+    """What one task actually cost: build s per molecule, training s per step, rollout s each."""
+    ds = res["dataset"]
+    train = [m["train"] for m in res["models"].values() if not m["reused"]]
+    roll = [m["rollout_s"] for k, m in res["methods"].items() if k in GENERATIVE]
+    return {
+        "build_s_per_molecule": (ds["build_s"] / max(ds["train_molecules"]
+                                                    + ds["validation_molecules"], 1)
+                                 if not ds["reused"] else math.nan),
+        "train_s_per_step": (sum(t["train_runtime_s"] for t in train)
+                             / max(sum(t["steps"] for t in train), 1) if train else math.nan),
+        "rollout_s": sum(roll) / max(len(roll) * res["targets"]["n"], 1),
+    }
 
 
 # ----------------------------------------------------------------------------- stages
@@ -346,13 +386,15 @@ def training_key(args, dataset_info: dict, kind: str) -> dict:
     return {"dataset": dataset_info["config"], "kind": kind, "steps": args.steps,
             "eval_steps": args.eval_steps, "batch_size": args.batch_size,
             "hidden_size": args.hidden_size, "n_layer": args.n_layer, "n_head": args.n_head,
-            "seed": args.seed, "calibrate": args.calibrate}
+            "seed": args.seed, "calibrate": args.calibrate,
+            "selection": f"top {BC_FRACTION:g}, lower-is-better aware" if kind == "bc" else "all"}
 
 
 def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> dict:
     """Train (or reuse) the DT (kind 'dt') or BC (kind 'bc') model; calibrate it."""
+    from dt.objectives import ObjectiveSet
     from dt.sampling import calibrate_checkpoint
-    from dt.training import DTTrainingArguments, ModelArguments, train
+    from dt.training import DTTrainingArguments, LoadedData, ModelArguments, train
 
     key = training_key(args, dataset_info, kind)
     out = args.models_dir / f"{slug(task)}-{kind}-{config_hash(key)}"
@@ -365,9 +407,13 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
         if record.get("key") == clean(key):
             log(f"  {kind}: reusing {out} (trained {record['train']['steps']} steps)")
             return {**record, "dir": str(out), "reused": True}
+    if kind == "bc":  # the top 10%, chosen here so that "top" means low SA (see top_rows)
+        names = ObjectiveSet.from_json(data.meta.objectives).names
+        rows = top_rows(data.train.returns, names, BC_FRACTION)
+        data = LoadedData(data.meta, data.train.subset(rows), data.validation)
     model_args = ModelArguments(hidden_size=args.hidden_size, n_layer=args.n_layer,
                                 n_head=args.n_head, condition_on_returns=kind == "dt",
-                                top_fraction=1.0 if kind == "dt" else 0.1)
+                                top_fraction=1.0)
     targs = DTTrainingArguments(
         output_dir=str(out), max_steps=args.steps, eval_steps=args.eval_steps,
         save_strategy="no", logging_steps=max(1, min(25, args.eval_steps)),
@@ -713,20 +759,29 @@ def main(argv=None) -> int:
         key = _determining(asdict(build_cfg_for(args, task, Path("."))))
         exists[task] = (args.work_dir / "datasets" / f"{slug(task)}-{config_hash(key)}"
                         / "build.json").is_file()
-    est = estimate_s(args, exists)
+    est = {t: estimate_task_s(args, t, exists[t]) for t in args.task_list}
     log(f"# molDT generation quality ({args.mode})\n")
     log(f"tasks {', '.join(args.task_list)}; {args.molecules} molecules; {args.steps} steps per "
         f"model (batch {args.batch_size}, hidden {args.hidden_size}, {args.n_layer} layers); "
         f"{args.targets} targets x {args.per_target} rollouts; seed {args.seed}; "
         f"training on {args.device}")
-    log(f"estimated time: ~{est / 60:.0f} min on two CPU cores (rough; datasets already built: "
-        f"{sum(exists.values())}/{len(exists)}; {'--reuse' if args.reuse else 'no --reuse'})")
+    log(f"estimated time: ~{sum(est.values()) / 60:.1f} min on two CPU cores (rough; datasets "
+        f"already built: {sum(exists.values())}/{len(exists)}; training "
+        f"{'may be skipped (--reuse)' if args.reuse else 'not reused'}; revised after each task)")
     t0 = time.perf_counter()
     torch.manual_seed(args.seed)
     tasks = {}
-    for task in args.task_list:
+    for i, task in enumerate(args.task_list):
         log(f"\n[{task}]")
-        tasks[task] = run_task(args, task, log)
+        tasks[task] = res = run_task(args, task, log)
+        res["measured"] = measured_rates(res)
+        factor = res["seconds"] / max(est[task], 1e-9)
+        left = sum(est[t] for t in args.task_list[i + 1:]) * factor
+        r = res["measured"]
+        log(f"  took {res['seconds']:.0f} s (estimated {est[task]:.0f} s): build "
+            f"{fmt(r['build_s_per_molecule'] * 1e3)} ms/molecule, training "
+            f"{fmt(r['train_s_per_step'])} s/step, rollouts {fmt(r['rollout_s'] * 1e3)} ms each"
+            + (f"; ~{left / 60:.1f} min left" if i + 1 < len(args.task_list) else ""))
     for res in tasks.values():
         report_task(res, log)
     rows = targets_table(tasks)
@@ -736,7 +791,7 @@ def main(argv=None) -> int:
                   for r in rows]))
     elapsed = time.perf_counter() - t0
     log(f"\n{sum(r['met'] for r in rows)}/{len(rows)} targets met; "
-        f"{elapsed / 60:.1f} min (estimate was {est / 60:.0f} min)")
+        f"{elapsed / 60:.1f} min (estimate was {sum(est.values()) / 60:.1f} min)")
     out = {
         "mode": args.mode, "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
@@ -746,7 +801,8 @@ def main(argv=None) -> int:
         "tasks": tasks, "reference": {"molgpt_guacamol": MOLGPT,
                                       "project_targets": PROJECT_TARGETS},
         "targets_table": rows, "targets_met": sum(r["met"] for r in rows),
-        "targets_total": len(rows), "estimate_s": est, "elapsed_s": elapsed,
+        "targets_total": len(rows), "estimate_s": est, "cost_model": COST,
+        "elapsed_s": elapsed,
     }
     write_json_atomic(args.json, out)
     log(f"wrote {args.json}")

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+import hashlib
+from collections.abc import Iterator
 
+import numpy as np
 from rdkit import Chem, RDLogger
 
 
@@ -42,14 +44,10 @@ def canonical_smiles(mol_or_smiles: Chem.Mol | str, stereo: bool = False) -> str
     return Chem.MolToSmiles(mol, isomericSmiles=stereo)
 
 
-def molecule_hashes(smiles: list[str]) -> "np.ndarray":
+def molecule_hashes(smiles: list[str]) -> np.ndarray:
     """Stable 64-bit hashes (int64 [N]) of SMILES strings, for compact membership records.
 
     Pass canonical SMILES (see :func:`canonical_smiles`); the hash is of the string itself.
     """
-    import hashlib
-
-    import numpy as np
-
     return np.array([int.from_bytes(hashlib.blake2b(s.encode(), digest_size=8).digest(), "little",
                                     signed=True) for s in smiles], dtype=np.int64)

@@ -45,7 +45,7 @@ from rdkit.Chem import QED, Crippen, Descriptors, rdFingerprintGenerator, rdMolD
 from dt.chem import canonical_smiles, quiet_rdkit, to_mol
 
 if TYPE_CHECKING:
-    from typing_extensions import Self
+    from typing import Self
 
 
 class ObjectiveError(ValueError):

@@ -225,6 +225,23 @@ class _NoveltyRecordCallback(TrainerCallback):
                 save_training_molecules(ckpt, self.smiles)
 
 
+class TimeBudgetCallback(TrainerCallback):
+    """Stops training once ``seconds`` of wall time have passed (for equal-time comparisons)."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.start: float | None = None
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        import time
+        self.start = time.perf_counter()
+
+    def on_step_end(self, args, state, control, **kwargs):
+        import time
+        if self.start is not None and time.perf_counter() - self.start > self.seconds:
+            control.should_training_stop = True
+
+
 def last_checkpoint(output_dir: str | Path) -> str | None:
     """Path of the newest ``checkpoint-N`` directory, or None."""
     d = Path(output_dir)
@@ -259,7 +276,8 @@ class TrainResult:
 
 
 def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArguments,
-          resume_from_checkpoint: str | bool | None = None) -> TrainResult:
+          resume_from_checkpoint: str | bool | None = None,
+          callbacks: list[TrainerCallback] | None = None) -> TrainResult:
     """Train a Decision Transformer on ``data``; writes the final model to ``args.output_dir``.
 
     Raises NonFiniteLossError (nothing more is saved) when the loss stops being finite.
@@ -283,9 +301,15 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         model=model, args=args, train_dataset=train_ds, eval_dataset=eval_ds,
         data_collator=TrajectoryCollator(), compute_metrics=_compute_metrics,
         preprocess_logits_for_metrics=_preprocess_logits,
-        callbacks=[_NoveltyRecordCallback(data.train.smiles)])
+        callbacks=[_NoveltyRecordCallback(data.train.smiles), *(callbacks or [])])
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
-    metrics = trainer.evaluate() if eval_ds is not None else {}
+    evals = [r for r in trainer.state.log_history if "eval_loss" in r]
+    if evals and evals[-1]["step"] == trainer.state.global_step:
+        metrics = evals[-1]  # the last step was just evaluated: do not evaluate it twice
+    elif eval_ds is not None:
+        metrics = trainer.evaluate()
+    else:
+        metrics = {}
     trainer.save_model(args.output_dir)
     if trainer.is_world_process_zero():
         save_training_molecules(args.output_dir, data.train.smiles)

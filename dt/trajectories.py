@@ -255,7 +255,7 @@ class BuildConfig:
     """Everything that determines a dataset build (recorded in build.json)."""
 
     input: str = _arg(str(DEFAULT_CORPUS), "Corpus: .smi, .csv (a 'smiles' column) or .sdf, "
-                      "optionally .gz. Default: the embedded corpus (30,000 MOSES molecules).")
+                      "optionally .gz. Default: the embedded corpus (20,000 MOSES molecules).")
     objective: str = _arg("qed", "One score name (qed), several separated by commas "
                           "(qed,logp: vector rewards), similarity=SMILES, or a .json/.toml spec "
                           "file. Names: qed logp sa plogp tpsa mw hbd hba rotb rings similarity.")

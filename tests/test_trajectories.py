@@ -16,7 +16,7 @@ from rdkit import Chem
 from dt.chem import canonical_smiles
 from dt.grammar import STOP, Grammar
 from dt.objectives import ObjectiveSet
-from dt.trajectories import (BuildConfig, BuildError, build_dataset, load_meta, read_smiles,
+from dt.trajectories import (BuildConfig, build_dataset, load_meta, read_smiles,
                              split_of)
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,0 +1,124 @@
+"""bench/quality.py: its pure helpers, and one end-to-end smoke run as a subprocess."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "bench" / "quality.py"
+
+
+@pytest.fixture(scope="module")
+def quality():
+    spec = importlib.util.spec_from_file_location("bench_quality", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_target_sweep_spans_p05_to_p95(quality):
+    returns = np.arange(101, dtype=float)[:, None]  # percentiles are the values themselves
+    t = quality.target_sweep(returns, 5)
+    assert t.shape == (5, 1)
+    np.testing.assert_allclose(t[:, 0], [5, 27.5, 50, 72.5, 95])
+    two = np.c_[np.arange(101.0), -np.arange(101.0)]
+    t2 = quality.target_sweep(two, 3)
+    np.testing.assert_allclose(t2, [[5, -95], [50, -50], [95, -5]])
+    np.testing.assert_allclose(quality.target_sweep(returns, 1), [[50.0]])
+    with_nan = np.r_[returns, [[np.nan]]]
+    np.testing.assert_allclose(quality.target_sweep(with_nan, 2)[:, 0], [5, 95])
+    with pytest.raises(ValueError):
+        quality.target_sweep(returns, 0)
+
+
+def test_sampled_targets_are_real_rows(quality):
+    rng = np.random.default_rng(1)
+    returns = rng.normal(size=(50, 3))
+    t = quality.sampled_targets(returns, 7, seed=0)
+    assert t.shape == (7, 3)
+    rows = {tuple(r) for r in returns}
+    assert all(tuple(r) in rows for r in t)  # each target is one molecule's return vector
+    assert len({tuple(r) for r in t}) == 7  # without replacement when there are enough
+    assert (np.diff(t[:, 0]) >= 0).all()
+    np.testing.assert_array_equal(t, quality.sampled_targets(returns, 7, seed=0))  # seeded
+    assert quality.sampled_targets(returns[:3], 5, seed=0).shape == (5, 3)
+
+
+def test_top_rows_respects_lower_is_better(quality):
+    from dt.sequences import Episodes
+
+    returns = np.arange(20, dtype=float)[:, None]
+    np.testing.assert_array_equal(quality.top_rows(returns, ["qed"], 0.1), [18, 19])
+    np.testing.assert_array_equal(quality.top_rows(returns, ["sa"], 0.1), [0, 1])
+    both = np.c_[np.arange(20.0), np.arange(20.0)]  # high logp and high sa cancel out
+    assert len(quality.top_rows(both, ["logp", "sa"], 0.25)) == 5
+    # one higher-is-better objective: the same choice as Episodes.top_fraction
+    n = len(returns)
+    ep = Episodes(np.zeros(n, dtype=np.int64), np.zeros((n, 1), np.float32),
+                  np.zeros((n, 2), np.float32), np.arange(n + 1), [str(i) for i in range(n)],
+                  returns.astype(np.float32))
+    assert [int(x) for x in ep.top_fraction(0.1).smiles] == [18, 19]
+
+
+def test_extrapolation_target_and_eval_trajectory(quality, tmp_path):
+    x = np.array([1.0, 2.0, 3.0, np.nan])
+    assert quality.extrapolation_target(x, lower_is_better=False) == pytest.approx(3.2)
+    assert quality.extrapolation_target(x, lower_is_better=True) == pytest.approx(0.8)
+    log = tmp_path / "training_log.jsonl"
+    rows = [{"loss": 3.0, "step": 5}, {"eval_loss": 2.0, "step": 5},
+            {"eval_loss": 1.5, "step": 10}, {"eval_loss": 1.5, "step": 10}]
+    log.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    ev = quality.eval_trajectory(log)
+    assert ev["eval_steps"] == [5, 10] and ev["first_eval_loss"] == 2.0
+    assert ev["last_eval_loss"] == 1.5 and ev["still_falling"]
+    log.write_text(json.dumps({"eval_loss": 2.0, "step": 5}) + "\n"
+                   + json.dumps({"eval_loss": 1.995, "step": 10}) + "\n")
+    assert not quality.eval_trajectory(log)["still_falling"]  # within 1%: a plateau
+    assert math.isnan(quality.eval_trajectory(tmp_path / "missing")["last_eval_loss"])
+
+
+def test_json_is_strict_and_atomic(quality, tmp_path):
+    out = tmp_path / "sub" / "q.json"
+    quality.write_json_atomic(out, {"a": math.nan, "b": np.float32(1.5), "c": np.arange(2),
+                                    "d": np.bool_(True)})
+    assert json.loads(out.read_text()) == {"a": None, "b": 1.5, "c": [0, 1], "d": True}
+    assert [p.name for p in out.parent.iterdir()] == ["q.json"]  # no temporary left
+
+
+def test_smoke_run(tmp_path):
+    out = tmp_path / "q.json"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
+    r = subprocess.run([sys.executable, str(SCRIPT), "--smoke", "--tasks", "qed", "--json",
+                        str(out), "--work_dir", str(tmp_path / "work"), "--no_progress"],
+                       check=False, capture_output=True, text=True, cwd=ROOT, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "| method | validity |" in r.stdout and "## Targets" in r.stdout
+    assert "| DT constant R̂ |" in r.stdout and "| best of dataset |" in r.stdout
+    data = json.loads(out.read_text())
+    task = data["tasks"]["qed"]
+    methods = task["methods"]
+    for name in ("DT", "DT constant R̂", "BC top 10%", "uniform random", "no conditioning"):
+        m = methods[name]
+        assert isinstance(m["validity"], float) and 0 <= m["validity"] <= 1, name
+        assert isinstance(m["objectives"]["qed"]["mad"], float), name
+    best = methods["best of dataset"]
+    assert isinstance(best["validity"], float) and best["objectives"]["qed"]["mad"] is None
+    assert isinstance(best["objectives"]["qed"]["top1"], float)
+    for kind in ("dt", "bc"):
+        m = task["models"][kind]
+        assert m["train"]["steps"] == 10
+        assert isinstance(m["eval_trajectory"]["last_eval_loss"], float)
+    assert task["extrapolation"]["target"] > task["dataset"]["returns"]["qed"]["max"]
+    assert data["targets_table"] and {"metric", "ours", "molgpt", "target", "met"} <= set(
+        data["targets_table"][0])
+    assert data["reference"]["molgpt_guacamol"]["mad"]["qed"] == 0.056
