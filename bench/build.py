@@ -60,10 +60,13 @@ def scoring_alone(n: int, objective: str, grammar: Grammar) -> tuple[float, int]
 def peak_rss_mb(n: int, objective: str) -> float:
     """Peak RSS (MB) of a fresh 1-worker build of n molecules, measured in a child."""
     code = (f"import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent.parent)!r});"
-            "import resource, tempfile; from dt.trajectories import BuildConfig, build_dataset;"
+            "import tempfile; from dt.trajectories import BuildConfig, build_dataset;"
             f"d = tempfile.mkdtemp(); build_dataset(BuildConfig(max_molecules={n}, "
             f"objective={objective!r}, out=d + '/o', progress=False));"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+            # VmHWM, not ru_maxrss: ru_maxrss survives exec, so a child would report the
+            # parent's peak; VmHWM is this process image's own high-water mark.
+            "print([int(l.split()[1]) for l in open('/proc/self/status') "
+            "if l.startswith('VmHWM')][0] / 1024)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
 
@@ -76,6 +79,8 @@ def main() -> None:
     ap.add_argument("--json", default=None, help="also write the figures here")
     args = ap.parse_args()
     n = args.molecules
+    sizes = [int(x) for x in args.memory_sizes.split(",")]
+    rss = {s: peak_rss_mb(s, args.objective) for s in sizes}  # first, from a small parent
     with tempfile.TemporaryDirectory() as d:
         t1 = timed_build(n, 1, args.objective, Path(d) / "w1")
         t2 = timed_build(n, 2, args.objective, Path(d) / "w2")
@@ -83,8 +88,6 @@ def main() -> None:
         trajs = sum(meta["trajectories"].values())
         grammar = Grammar.load(Path(d) / "w1" / "grammar.json")
     ts, n_states = scoring_alone(n, args.objective, grammar)
-    sizes = [int(x) for x in args.memory_sizes.split(",")]
-    rss = {s: peak_rss_mb(s, args.objective) for s in sizes}
     res = {
         "molecules": n, "objective": args.objective, "trajectories": trajs,
         "build_1_worker_s": round(t1, 2), "build_2_workers_s": round(t2, 2),

@@ -74,13 +74,14 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default="bench/out/layout.json")
+    ap.add_argument("--layouts", default="triple,single")
     args = ap.parse_args()
     transformers.logging.set_verbosity_error()
     data = load_trajectories(args.dataset)
     first = data.train.returns[:, 0]
     targets = np.linspace(np.quantile(first, 0.05), np.quantile(first, 0.95), args.targets)
     rows = []
-    for layout in ("triple", "single"):
+    for layout in args.layouts.split(","):
         r = run(layout, data, Path(args.out), args.minutes * 60, args.batch, args.seed)
         policy = Policy.load(r["dir"])
         base = np.array([policy.return_range()[n]["p50"] for n in policy.names])

@@ -25,7 +25,7 @@ from dt.model import IGNORE_INDEX
 class SequenceSpec:
     """How trajectories become model inputs; JSON-serialisable, saved with the model."""
 
-    return_scale: list[float]  # [K] R̂ is divided by this (the p95 of |final return|)
+    return_scale: list[float]  # [K] R̂ is divided by this (the std of final returns)
     state_mean: list[float]  # [D]
     state_std: list[float]  # [D]
     context_steps: int = 64
@@ -121,9 +121,11 @@ class Episodes:
 
 def make_spec(train: Episodes, features: dict, context_steps: int, condition: bool = True
               ) -> SequenceSpec:
-    """The scaling of a training split: p95 of |final return| per objective; the state
-    statistics recorded by the dataset builder."""
-    scale = np.quantile(np.abs(train.returns), 0.95, axis=0)
+    """The scaling of a training split: the standard deviation of the final returns per
+    objective (so a target one sd higher is one unit higher: the model sees the spread
+    that conditioning must resolve, not the magnitude), and the state statistics recorded
+    by the dataset builder."""
+    scale = train.returns.std(axis=0)
     scale = np.where(scale > 1e-6, scale, 1.0)
     norm = features["normalization"]
     return SequenceSpec(return_scale=[float(s) for s in scale], state_mean=norm["mean"],

@@ -50,9 +50,11 @@ class ModelArguments:
     attn_dropout: float = field(default=0.0, metadata={
         "help": "Dropout of attention weights (non-zero values disable the fused attention "
                 "kernel on CPU)."})
-    token_layout: str = field(default="triple", metadata={
-        "help": "'triple': tokens (R̂_t, s_t, a_t) per step, as the original Decision "
-                "Transformer; 'single': one token per step, embed(R̂_t)+embed(s_t)+embed(a_{t-1})."})
+    token_layout: str = field(default="single", metadata={
+        "help": "'single' (default): one token per step, embed(R̂_t)+embed(s_t)+embed(a_{t-1}), a "
+                "third of the sequence; 'triple': tokens (R̂_t, s_t, a_t) per step, as the original "
+                "Decision Transformer. Single gave lower validation loss and calibration error "
+                "per minute of training (BENCHMARKS.md)."})
     context_steps: int = field(default=64, metadata={
         "help": "Steps per training window; episodes longer than this are windowed."})
     condition_on_returns: bool = field(default=True, metadata={
@@ -74,10 +76,12 @@ class DTTrainingArguments(TrainingArguments):
     lr_scheduler_type: str = field(default="cosine", metadata={"help": "Learning-rate schedule."})
     per_device_train_batch_size: int = field(default=64, metadata={"help": "Batch per device."})
     per_device_eval_batch_size: int = field(default=128, metadata={"help": "Eval batch."})
-    max_steps: int = field(default=1500, metadata={"help": "Optimiser steps (overrides epochs)."})
+    max_steps: int = field(default=1200, metadata={
+        "help": "Optimiser steps (overrides epochs); the default takes about 4 minutes on two "
+                "CPU cores with the default model."})
     eval_strategy: str = field(default="steps", metadata={"help": "When to evaluate."})
-    eval_steps: float = field(default=250, metadata={"help": "Evaluate every N steps."})
-    save_steps: float = field(default=250, metadata={"help": "Checkpoint every N steps."})
+    eval_steps: float = field(default=300, metadata={"help": "Evaluate every N steps."})
+    save_steps: float = field(default=300, metadata={"help": "Checkpoint every N steps."})
     save_total_limit: int | None = field(default=2, metadata={"help": "Checkpoints kept."})
     logging_steps: float = field(default=25, metadata={"help": "Log every N steps."})
     train_sampling_strategy: str = field(default="group_by_length", metadata={

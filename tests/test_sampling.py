@@ -93,3 +93,21 @@ def test_open_loop_holds_the_return_to_go_and_uniform_policy_is_legal(policy):
         for a in r.actions:
             assert g.legal_mask(state)[a]
             g.apply(state, a)
+
+
+@pytest.mark.parametrize("layout", ["triple", "single"])
+def test_cached_equals_uncached_in_both_layouts(policy, layout):
+    import copy
+
+    import torch
+
+    from dt.model import DecisionTransformerModel
+
+    config = copy.deepcopy(policy.model.config)
+    config.token_layout = layout
+    torch.manual_seed(0)
+    other = copy.copy(policy)
+    other.model = DecisionTransformerModel(config).eval()
+    a = _run(other, n=9, seed=11)
+    b = _run(other, n=9, seed=11, use_cache=False)
+    assert [r.actions for r in a] == [r.actions for r in b]

@@ -54,7 +54,7 @@ def test_windows_cover_long_episodes(tiny_dataset, episodes):
 
 def test_scaling_and_normalisation_in_one_place(episodes, tiny_dataset):
     spec = make_spec(episodes, load_meta(tiny_dataset).features, 64)
-    assert spec.return_scale[0] == pytest.approx(np.quantile(np.abs(episodes.returns[:, 0]), 0.95))
+    assert spec.return_scale[0] == pytest.approx(episodes.returns[:, 0].std(), rel=1e-5)
     x = np.array([[2.0]])
     assert np.allclose(spec.scale_returns(x), 2.0 / spec.return_scale[0])
     assert torch.allclose(spec.scale_returns(torch.tensor(x)), torch.tensor(2.0 / spec.return_scale[0],
