@@ -14,7 +14,7 @@ that is renamed into place only when everything is written.
 Output layout (the Hugging Face Hub layout; ``datasets.load_dataset(DIR)`` reads it)::
 
     DIR/README.md                    dataset card (YAML header names the splits)
-    DIR/data/train-00000-of-0000N.parquet, DIR/data/validation-....parquet
+    DIR/data/train-00000-of-0000N-<digest>.parquet, DIR/data/validation-....parquet
     DIR/grammar.json  objectives.json  features.json  build.json
 """
 
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import gzip
+import hashlib
 import io
 import json
 import multiprocessing
@@ -302,8 +303,13 @@ class _ShardWriter:
     def finish(self) -> None:
         self.flush()
         n = len(self.files)
-        for i, path in enumerate(self.files):  # Hub shard names: train-00000-of-00003.parquet
-            path.rename(path.with_name(f"{self.split}-{i:05d}-of-{n:05d}.parquet"))
+        for i, path in enumerate(self.files):
+            # Hub shard names (train-00000-of-00003) plus a digest of the content: `datasets`
+            # caches a local dataset by its file names, so a rebuild in place must rename.
+            digest = hashlib.blake2b(path.read_bytes(), digest_size=4).hexdigest()
+            final = path.with_name(f"{self.split}-{i:05d}-of-{n:05d}-{digest}.parquet")
+            path.rename(final)
+            self.files[i] = final
 
 
 def _schema(k: int) -> pa.Schema:
@@ -499,7 +505,8 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
     build_cfg = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "overwrite")}
     _write_json(tmp / "build.json", {"format": DATASET_FORMAT, "version": DATASET_VERSION,
                                      "config": build_cfg, "summary": asdict(summary)})
-    (tmp / "README.md").write_text(dataset_card(cfg, objectives, grammar, summary))
+    shards = {s: [p.name for p in w.files] for s, w in writers.items()}
+    (tmp / "README.md").write_text(dataset_card(cfg, objectives, grammar, summary, shards))
     return summary
 
 
@@ -517,12 +524,15 @@ def _write_json(path: Path, obj: dict) -> None:
 
 
 def dataset_card(cfg: BuildConfig, objectives: ObjectiveSet, grammar: Grammar,
-                 summary: BuildSummary) -> str:
+                 summary: BuildSummary, shards: dict[str, list[str]]) -> str:
     """The dataset card (README.md): YAML header for `datasets`, then what was built."""
     lines = ["---", "configs:", "- config_name: default", "  data_files:"]
     for s in SPLITS:  # `datasets` cannot read a zero-row shard: an empty split is left out
         if summary.trajectories.get(s, 0):
-            lines += [f"  - split: {s}", f"    path: data/{s}-*"]
+            # Exact file names, not a glob: `datasets` keys its cache on this configuration,
+            # so a dataset rebuilt in place (new content digests) is never read stale.
+            lines += [f"  - split: {s}", "    path:"]
+            lines += [f"    - data/{name}" for name in shards.get(s, [])]
     lines += [
         "tags:",
         "- chemistry",

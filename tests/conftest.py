@@ -52,7 +52,13 @@ def tiny_model(tiny_dataset, tmp_path_factory) -> Path:
 def load_script(name: str):
     """Import a top-level script (train.py, generate.py) as a module, to call its main()
     in-process: the bad-input checks need its exit code and stderr, not a new interpreter."""
-    spec = importlib.util.spec_from_file_location(name.removesuffix(".py"), ROOT / name)
+    import sys
+
+    mod_name = f"_moldt_script_{name.removesuffix('.py')}"
+    if mod_name in sys.modules:
+        return sys.modules[mod_name]
+    spec = importlib.util.spec_from_file_location(mod_name, ROOT / name)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[mod_name] = module  # dataclasses look their module up while being built
     spec.loader.exec_module(module)
     return module

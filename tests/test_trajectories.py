@@ -32,7 +32,16 @@ def test_hub_layout_and_splits_by_molecule(tiny_dataset):
     assert len(ds["train"]) > 0 and len(ds["validation"]) > 0
     train = set(ds["train"]["smiles"])
     assert not train & set(ds["validation"]["smiles"])
-    assert sorted(p.name for p in (tiny_dataset / "data").iterdir())[0].endswith("-of-00001.parquet")
+    names = sorted(p.name for p in (tiny_dataset / "data").iterdir())
+    assert names[0].startswith("train-00000-of-00001-") and names[0].endswith(".parquet")
+
+
+def test_rebuild_in_place_is_not_read_from_a_stale_cache(tmp_path):
+    out = tmp_path / "ds"
+    for n in (12, 20):
+        build_dataset(BuildConfig(max_molecules=n, out=str(out), progress=False, overwrite=True,
+                                  val_fraction=0.0, objective="logp"))
+        assert len(_load(out)["train"]) == n
 
 
 def test_rewards_telescope_to_the_final_score_for_every_row(tiny_dataset):
