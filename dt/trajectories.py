@@ -276,17 +276,32 @@ class BuildConfig:
     progress: bool = _arg(True, "Show progress bars (--progress false to hide them).")
 
 
+def _nested(offsets: list[int], values: np.ndarray, inner: int | None = None) -> pa.Array:
+    """A list<...> Arrow array from flat numpy values and row offsets (no Python floats):
+    list<float> when ``inner`` is None, else list<list<float>> with ``inner`` per step."""
+    if inner is not None:
+        values = pa.ListArray.from_arrays(
+            pa.array(np.arange(0, len(values) + 1, inner, dtype=np.int32)), pa.array(values))
+    else:
+        values = pa.array(values)
+    return pa.ListArray.from_arrays(pa.array(np.asarray(offsets, dtype=np.int32)), values)
+
+
 class _ShardWriter:
-    """Writes rows of one split to numbered Parquet shards, rolling every ``shard_rows``."""
+    """Writes episodes of one split to numbered Parquet shards, rolling every ``shard_rows``.
+
+    Episodes are buffered as numpy arrays and turned into Arrow columns in one go, so the
+    buffer costs about 4 bytes per float and the main process does little per row.
+    """
 
     def __init__(self, directory: Path, split: str, schema: pa.Schema, shard_rows: int):
         self.directory, self.split, self.schema, self.shard_rows = directory, split, schema, shard_rows
-        self.rows: list[dict] = []
+        self.rows: list[tuple[Episode, int]] = []
         self.files: list[Path] = []
         self.count = 0
 
-    def add(self, row: dict) -> None:
-        self.rows.append(row)
+    def add(self, ep: Episode, ordering: int) -> None:
+        self.rows.append((ep, ordering))
         self.count += 1
         if len(self.rows) >= self.shard_rows:
             self.flush()
@@ -294,8 +309,25 @@ class _ShardWriter:
     def flush(self) -> None:
         if not self.rows:
             return
+        eps = [ep for ep, _ in self.rows]
+        offsets = np.concatenate([[0], np.cumsum([len(ep.actions) for ep in eps])]).tolist()
+        k = eps[0].rewards.shape[1]
+        d = eps[0].states.shape[1]
+        rewards = np.concatenate([ep.rewards for ep in eps]).astype(np.float32)
+        columns = {
+            "smiles": pa.array([ep.smiles for ep in eps], pa.string()),
+            "actions": _nested(offsets, np.concatenate([ep.actions for ep in eps]).astype(np.int32)),
+            "rewards": (_nested(offsets, rewards[:, 0]) if k == 1
+                        else _nested(offsets, rewards.reshape(-1), inner=k)),
+            "states": _nested(offsets, np.concatenate([ep.states for ep in eps]).reshape(-1)
+                              .astype(np.float32), inner=d),
+            "returns": _nested(list(range(0, k * len(eps) + 1, k)),
+                               np.concatenate([ep.final for ep in eps]).astype(np.float32)),
+            "length": pa.array([len(ep.actions) for ep in eps], pa.int32()),
+            "ordering": pa.array([o for _, o in self.rows], pa.int32()),
+        }
+        table = pa.Table.from_pydict(columns).cast(self.schema)
         path = self.directory / f"{self.split}-{len(self.files):05d}.parquet"
-        table = pa.Table.from_pylist(self.rows, schema=self.schema)
         pq.write_table(table, path, compression="zstd")
         self.files.append(path)
         self.rows = []
@@ -471,13 +503,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
             mol_counts[split] += 1
             returns[split].append(eps[0].final)
             for i, ep in enumerate(eps):
-                rewards = ep.rewards[:, 0] if len(objectives) == 1 else ep.rewards
-                writers[split].add({
-                    "smiles": ep.smiles, "actions": ep.actions,
-                    "rewards": rewards.astype(np.float32).tolist(),
-                    "states": ep.states.tolist(), "returns": ep.final.astype(np.float32).tolist(),
-                    "length": len(ep.actions), "ordering": i,
-                })
+                writers[split].add(ep, i)
                 lengths.append(len(ep.actions))
                 if split == "train":
                     stats.add(ep.states)
