@@ -30,7 +30,7 @@ from dt.training import (DTTrainingArguments, ModelArguments, TrainingError,  # 
 DEFAULT_DATASET = "data/default-traj"
 PRESETS = {
     # Trains to a plateau of validation loss on the default dataset (see README).
-    "plateau": {"max_steps": 12000, "eval_steps": 500, "save_steps": 500},
+    "plateau": {"max_steps": 10000, "eval_steps": 500, "save_steps": 500},
 }
 
 
