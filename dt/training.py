@@ -357,11 +357,6 @@ def write_log(log_history: list[dict], output_dir: str | Path) -> Path | None:
     return path
 
 
-def load_spec(metadata: dict) -> SequenceSpec:
-    """The sequence spec a checkpoint was trained with."""
-    return SequenceSpec.from_json(metadata["sequence"])
-
-
 def is_main_process() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
