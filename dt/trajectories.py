@@ -209,7 +209,10 @@ def _encode_chunk(chunk: list[str | None]) -> list[tuple]:
 
 def _init_rollout_worker(grammar_json: dict, objectives_json: dict) -> None:
     _WORKER["grammar"] = Grammar.from_json(grammar_json)
-    _WORKER["scorer"] = Scorer(ObjectiveSet.from_json(objectives_json), workers=1)
+    # A small LRU suffices: the states that repeat across molecules are short common
+    # prefixes, which stay hot; a bounded cache keeps the builder's memory flat.
+    _WORKER["scorer"] = Scorer(ObjectiveSet.from_json(objectives_json), workers=1,
+                               cache_size=20_000)
 
 
 def _rollout_chunk(chunk: list[tuple[str, list[list[str]]]]) -> list[tuple]:
