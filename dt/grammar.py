@@ -139,24 +139,6 @@ class GrammarState:
         self._mol: Chem.Mol | None = None
         self._smiles: str | None = ""  # cached canonical SMILES of the current molecule
 
-    def copy(self) -> GrammarState:
-        """An independent copy (for branching rollouts)."""
-        new = GrammarState.__new__(GrammarState)
-        new.grammar = self.grammar
-        new.actions = list(self.actions)
-        new.frames = [_Frame(f.state, f.remaining, f.prev) for f in self.frames]
-        new.pending = None if self.pending is None else [*self.pending[:2], list(self.pending[2]),
-                                                          self.pending[3]]
-        new.atoms = list(self.atoms)
-        new.bonds = dict(self.bonds)
-        new.bond_count = list(self.bond_count)
-        new.rings = list(self.rings)
-        new.stopped = self.stopped
-        new.protected = self.protected
-        new._rw = Chem.RWMol(self._rw)
-        new._mol, new._smiles = self._mol, self._smiles
-        return new
-
     # -- what the sampler and the featuriser read -------------------------------------------
 
     @property
