@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Generation quality: does conditioning on a return deliver it, and better than baselines?
 
-    python bench/quality.py                   # full: 10,000 molecules, 800 steps, 7 x 64
+    python bench/quality.py                   # full: 10,000 molecules, <= 3000 steps, 7 x 64
     python bench/quality.py --quick           # 1,500 molecules, 200 steps (batch 32), 5 x 32
     python bench/quality.py --tasks qed,logp  # a subset of the tasks
     python bench/quality.py --device cuda --models_dir runs/quality   # train on a GPU ...
@@ -54,6 +54,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import sys
 import time
 import warnings
@@ -84,20 +85,21 @@ PROJECT_TARGETS = {"validity": 1.0, "uniqueness": 0.99, "novelty": 0.9,
 
 # Budgets per mode; every entry is also a flag (an explicit flag wins).
 PROFILES = {
-    "full": {"molecules": 10_000, "steps": 800, "eval_steps": 200, "targets": 7,
+    "full": {"molecules": 10_000, "steps": 3000, "eval_steps": 250, "patience": 3, "targets": 7,
              "per_target": 64, "extrapolate": 64, "calibrate": 64, "batch_size": 64,
              "hidden_size": 128, "n_layer": 4, "n_head": 4},
-    "quick": {"molecules": 1500, "steps": 200, "eval_steps": 50, "targets": 5,
+    "quick": {"molecules": 1500, "steps": 200, "eval_steps": 50, "patience": 0, "targets": 5,
               "per_target": 32, "extrapolate": 32, "calibrate": 16, "batch_size": 32,
               "hidden_size": 128, "n_layer": 4, "n_head": 4},
-    "smoke": {"molecules": 150, "steps": 10, "eval_steps": 5, "targets": 3, "per_target": 4,
+    "smoke": {"molecules": 150, "steps": 10, "eval_steps": 5, "patience": 1, "targets": 3,
+              "per_target": 4,
               "extrapolate": 4, "calibrate": 4, "batch_size": 16, "hidden_size": 32,
               "n_layer": 2, "n_head": 2},
 }
 # Rough costs on two CPU cores, for the estimate printed before a run (see --help).
 COST = {
     "build_s_per_molecule": {"qed": 0.030, "logp": 0.015, "sa": 0.030, "tpsa": 0.015},
-    "train_s_per_step": 0.50,  # hidden 128, 4 layers, batch 64, context 64, triple layout
+    "train_s_per_step": 0.20,  # hidden 128, 4 layers, batch 64, context 64, single layout
     "rollout_s": 0.030,  # one rollout (~30 steps, scored after each edit), batch 256
     "metrics_s_per_molecule": 0.004,
 }
@@ -258,6 +260,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--molecules", type=int, default=None, help="molecules read from the corpus")
     p.add_argument("--steps", type=int, default=None, help="training steps per model")
     p.add_argument("--eval_steps", type=int, default=None, help="validate every N steps")
+    p.add_argument("--patience", type=int, default=None, help="early stopping: stop after N "
+                   "validations without a lower validation loss and keep the best weights "
+                   "(0: train all --steps and keep the last)")
     p.add_argument("--batch_size", type=int, default=None, help="training batch")
     p.add_argument("--hidden_size", type=int, default=None)
     p.add_argument("--n_layer", type=int, default=None)
@@ -384,7 +389,8 @@ def ensure_dataset(args, task: str, log) -> tuple[Path, dict]:
 
 def training_key(args, dataset_info: dict, kind: str) -> dict:
     return {"dataset": dataset_info["config"], "kind": kind, "steps": args.steps,
-            "eval_steps": args.eval_steps, "batch_size": args.batch_size,
+            "eval_steps": args.eval_steps, "patience": args.patience,
+            "batch_size": args.batch_size,
             "hidden_size": args.hidden_size, "n_layer": args.n_layer, "n_head": args.n_head,
             "seed": args.seed, "calibrate": args.calibrate,
             "selection": f"top {BC_FRACTION:g}, lower-is-better aware" if kind == "bc" else "all"}
@@ -394,6 +400,8 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
     """Train (or reuse) the DT (kind 'dt') or BC (kind 'bc') model; calibrate it."""
     from dt.objectives import ObjectiveSet
     from dt.sampling import calibrate_checkpoint
+    from transformers import EarlyStoppingCallback
+
     from dt.training import DTTrainingArguments, LoadedData, ModelArguments, train
 
     key = training_key(args, dataset_info, kind)
@@ -414,15 +422,24 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
     model_args = ModelArguments(hidden_size=args.hidden_size, n_layer=args.n_layer,
                                 n_head=args.n_head, condition_on_returns=kind == "dt",
                                 top_fraction=1.0)
+    # Early stopping keeps each model's best validation loss: a fixed step budget would stop
+    # the DT before its plateau or let the BC model (10% of the data) overfit for most of it.
+    stopping = args.patience > 0
     targs = DTTrainingArguments(
         output_dir=str(out), max_steps=args.steps, eval_steps=args.eval_steps,
-        save_strategy="no", logging_steps=max(1, min(25, args.eval_steps)),
+        save_strategy="steps" if stopping else "no", save_steps=args.eval_steps,
+        save_total_limit=1, load_best_model_at_end=stopping, metric_for_best_model="eval_loss",
+        greater_is_better=False, logging_steps=max(1, min(25, args.eval_steps)),
         per_device_train_batch_size=args.batch_size, seed=args.seed,
         disable_tqdm=args.no_progress, report_to="none", use_cpu=args.device == "cpu")
-    log(f"  {kind}: training {args.steps} steps into {out} ...")
+    callbacks = [EarlyStoppingCallback(early_stopping_patience=args.patience)] if stopping else []
+    log(f"  {kind}: training up to {args.steps} steps into {out}"
+        f"{f' (early stopping, patience {args.patience})' if stopping else ''} ...")
     t0 = time.perf_counter()
-    result = train(data, model_args, targs)
+    result = train(data, model_args, targs, callbacks=callbacks)
     wall = time.perf_counter() - t0
+    for ckpt in out.glob("checkpoint-*"):  # the best weights are already in OUT itself
+        shutil.rmtree(ckpt, ignore_errors=True)
     calibration = None
     if args.calibrate > 0:
         source = data.validation if data.validation is not None else data.train
@@ -617,14 +634,15 @@ def training_table(res: dict) -> str:
         m = res["models"][kind]
         tr, ev, cal = m["train"], m["eval_trajectory"], m.get("calibration") or {}
         final = (tr.get("eval") or {})
-        rows.append([label, tr["steps"], tr.get("train_runtime_s"), tr.get("train_loss"),
-                     ev["first_eval_loss"], ev["last_eval_loss"], final.get("eval_accuracy"),
+        rows.append([label, tr["steps"], tr.get("best_step") or tr["steps"],
+                     tr.get("train_runtime_s"), tr.get("train_loss"), ev["first_eval_loss"],
+                     ev["last_eval_loss"], final.get("eval_loss"), final.get("eval_accuracy"),
                      final.get("eval_stop_accuracy"), cal.get("best"),
                      "yes" if ev["still_falling"] else "no",
                      "reused" if m["reused"] else "trained"])
-    return markdown(["model", "steps", "train s", "train loss", "first val loss",
-                     "last val loss", "val acc", "val STOP acc", "temperature",
-                     "still falling", "checkpoint"], rows)
+    return markdown(["model", "steps run", "weights of step", "train s", "train loss",
+                     "first val loss", "last val loss", "kept val loss", "val acc",
+                     "val STOP acc", "temperature", "still falling", "checkpoint"], rows)
 
 
 def set_table(res: dict) -> str:

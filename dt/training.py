@@ -277,6 +277,7 @@ class TrainResult:
     train_runtime_s: float
     tokens_per_s: float
     parameters: int
+    best_step: int | None = None  # the step whose weights were kept (best-model selection)
 
 
 def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArguments,
@@ -308,7 +309,11 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         callbacks=[_NoveltyRecordCallback(data.train.smiles), *(callbacks or [])])
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     evals = [r for r in trainer.state.log_history if "eval_loss" in r]
-    if evals and evals[-1]["step"] == trainer.state.global_step:
+    best = trainer.state.best_global_step if args.load_best_model_at_end else None
+    if best and any(r["step"] == best for r in evals):
+        # early stopping / best-model selection: the weights saved are those of step `best`
+        metrics = next(r for r in evals if r["step"] == best)
+    elif evals and evals[-1]["step"] == trainer.state.global_step:
         metrics = evals[-1]  # the last step was just evaluated: do not evaluate it twice
     elif eval_ds is not None:
         metrics = trainer.evaluate()
@@ -324,7 +329,8 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     return TrainResult(
         output_dir=args.output_dir, train_loss=float(out.training_loss), eval=metrics,
         steps=int(trainer.state.global_step), train_runtime_s=out.metrics.get("train_runtime", 0.0),
-        tokens_per_s=samples_per_s * tokens, parameters=model.num_parameters())
+        tokens_per_s=samples_per_s * tokens, parameters=model.num_parameters(),
+        best_step=best or None)
 
 
 def write_log(log_history: list[dict], output_dir: str | Path) -> Path | None:
