@@ -3,9 +3,10 @@
 
     python bench/generate.py --model runs/default
 
-(a) model time only: the KV-cached step (one new (R̂, s, a) step per call) against
-    re-running the whole history at every step, as the usual Decision Transformer
-    evaluation loops do; same model, same batch, same number of steps, random inputs.
+(a) model time only: the KV-cached step (one new (R̂, s, a) step per call; our preallocated
+    StaticCache, and transformers' DynamicCache for reference) against re-running the whole
+    history at every step, as the usual Decision Transformer evaluation loops do; same
+    model, same batch, same number of steps, random inputs.
 (b) end to end: real closed-loop rollouts (grammar, masks, RDKit scoring, features), against
     the time RDKit scoring alone takes for the same distinct states (the bound: a rollout
     cannot be faster than scoring what it builds).
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -31,32 +33,52 @@ from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
 
 
 @torch.no_grad()
-def model_only(model, batch: int, steps: int, cached: bool, seed: int = 0) -> float:
-    """Seconds to run `steps` steps of `batch` rollouts through the model alone."""
+def model_only(model, batch: int, steps: int, mode: str, seed: int = 0) -> float:
+    """Seconds to run `steps` steps of `batch` rollouts through the model alone; mode
+    "static" (our preallocated cache, what rollouts use), "dynamic" (transformers'
+    DynamicCache through GPT2Model), "full" (the whole history, unpadded, re-run every step)
+    or "padded" (the reference Decision Transformer evaluation loop, also in transformers'
+    example: the last `context_steps` steps, padded to that length, re-run every step)."""
     cfg = model.config
     g = torch.Generator().manual_seed(seed)
     r = torch.randn(batch, steps, cfg.return_dim, generator=g)
     s = torch.randn(batch, steps, cfg.state_dim, generator=g)
     a = torch.randint(0, cfg.num_actions, (batch, steps), generator=g)
     t0 = time.perf_counter()
-    past = None
+    past = model.new_cache(batch, steps) if mode == "static" else None
     for t in range(steps):
         ts = torch.full((batch,), t, dtype=torch.long)
-        if cached:
+        if mode in ("static", "dynamic"):
             _, past = model.generation_step(r[:, t], s[:, t], a[:, t - 1] if t else None, ts, past)
-        else:
+        elif mode == "full":
             model(returns_to_go=r[:, :t + 1], states=s[:, :t + 1], actions=a[:, :t + 1],
                   timesteps=torch.arange(t + 1).expand(batch, -1)).logits[:, -1]
+        else:  # padded to the context window (right padding: the model's mask convention)
+            k = cfg.context_steps
+            lo, n = max(0, t + 1 - k), min(t + 1, k)
+            pad = k - n
+            mask = torch.cat([torch.ones(batch, n), torch.zeros(batch, pad)], 1).long()
+            rr = torch.cat([r[:, lo:t + 1], r.new_zeros(batch, pad, cfg.return_dim)], 1)
+            ss = torch.cat([s[:, lo:t + 1], s.new_zeros(batch, pad, cfg.state_dim)], 1)
+            aa = torch.cat([a[:, lo:t + 1], a.new_zeros(batch, pad)], 1)
+            ts = torch.cat([torch.arange(lo, t + 1), torch.zeros(pad, dtype=torch.long)])
+            model(returns_to_go=rr, states=ss, actions=aa, timesteps=ts.expand(batch, -1),
+                  attention_mask=mask).logits[:, n - 1]
     return time.perf_counter() - t0
 
 
-def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int) -> dict:
-    """Real rollouts, then scoring alone of every distinct state they scored."""
-    scorer = Scorer(policy.objectives)
+def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int, repeats: int) -> dict:
+    """Real rollouts, then scoring alone of every distinct state they scored; each timed
+    best of `repeats`, with a fresh (empty) scoring cache every time."""
     cfg = SamplingConfig(batch_size=batch, seed=seed)
-    t0 = time.perf_counter()
-    res = rollout(policy, np.tile(target, (batch, 1)), cfg, scorer)
-    t_e2e = time.perf_counter() - t0
+    rollout(policy, np.tile(target, (8, 1)), SamplingConfig(batch_size=8, seed=seed + 1),
+            Scorer(policy.objectives))  # warm-up: first-call costs of torch and RDKit
+    t_e2e = math.inf
+    for _ in range(repeats):
+        scorer = Scorer(policy.objectives)
+        t0 = time.perf_counter()
+        res = rollout(policy, np.tile(target, (batch, 1)), cfg, scorer)
+        t_e2e = min(t_e2e, time.perf_counter() - t0)
     # Every distinct canonical state the rollouts scored, replayed from their actions.
     keys, mols = [], []
     seen = set()
@@ -67,11 +89,12 @@ def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int) -> dic
                 seen.add(state.smiles())
                 keys.append(state.smiles())
                 mols.append(state.mol())
-    fresh = Scorer(policy.objectives)
-    t0 = time.perf_counter()
-    for m, k in zip(mols, keys):
-        fresh.score_mols([m], [k])
-    t_score = time.perf_counter() - t0
+    t_score = math.inf
+    for _ in range(repeats):
+        fresh = Scorer(policy.objectives)
+        t0 = time.perf_counter()
+        fresh.score_mols(mols, keys)  # one batch: the cheapest way to score them
+        t_score = min(t_score, time.perf_counter() - t0)
     return {"e2e_s": t_e2e, "scoring_s": t_score, "states": len(keys),
             "mol_per_s": batch / t_e2e, "bound_mol_per_s": batch / t_score,
             "fraction_of_bound": t_score / t_e2e,
@@ -86,6 +109,7 @@ def main() -> None:
     ap.add_argument("--target", type=float, nargs="*", default=None,
                     help="target per objective for (b); default: the training median")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3, help="best of N runs of each timing")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -99,21 +123,38 @@ def main() -> None:
            "model": args.model, "layout": model.config.token_layout,
            "hidden": model.config.hidden_size, "layers": model.config.n_layer, "runs": {}}
     for b in [int(x) for x in args.batches.split(",")]:
-        model_only(model, b, 3, True)  # warm-up
-        t_cached = model_only(model, b, args.steps, True)
-        t_full = model_only(model, b, args.steps, False)
-        e2e = end_to_end(policy, b, target, args.seed)
-        out["runs"][b] = {"model_cached_mol_per_s": b / t_cached, "model_full_mol_per_s": b / t_full,
-                          "cache_speedup": t_full / t_cached, **e2e}
+        modes = ("static", "dynamic", "full", "padded")
+        for mode in modes:
+            model_only(model, b, 3, mode)  # warm-up
+        # best of `repeats`, the modes interleaved so that machine noise hits all alike
+        times = {m: [] for m in modes}
+        for _ in range(args.repeats):
+            for mode in modes:
+                times[mode].append(model_only(model, b, args.steps, mode))
+        t = {m: min(v) for m, v in times.items()}
+        e2e = end_to_end(policy, b, target, args.seed, args.repeats)
+        out["runs"][b] = {**{f"model_{m}_mol_per_s": b / t[m] for m in modes},
+                          "speedup_vs_full": t["full"] / t["static"],
+                          "speedup_vs_padded": t["padded"] / t["static"],
+                          "dynamic_speedup_vs_full": t["full"] / t["dynamic"], **e2e}
     print(f"machine: {out['machine']}; model {args.model} ({out['layout']}, "
           f"{out['layers']}x{out['hidden']}); (a) {args.steps} steps per rollout\n")
-    print("| batch | (a) cached mol/s | (a) full-history mol/s | speed-up | (b) end-to-end mol/s "
-          "| scoring-only bound mol/s | fraction of bound | stopped |")
+    print("(a) model only, molecules/s; speed-up of the static cache over each baseline\n")
+    print("| batch | static cache | DynamicCache | whole history, unpadded | history padded to "
+          "context (reference DT loop) | vs unpadded | vs padded | DynamicCache vs unpadded |")
     print("|---|---|---|---|---|---|---|---|")
     for b, r in out["runs"].items():
-        print(f"| {b} | {r['model_cached_mol_per_s']:.1f} | {r['model_full_mol_per_s']:.1f} | "
-              f"{r['cache_speedup']:.1f}x | {r['mol_per_s']:.1f} | {r['bound_mol_per_s']:.1f} | "
-              f"{r['fraction_of_bound']:.2f} | {r['stopped']:.2f} |")
+        print(f"| {b} | {r['model_static_mol_per_s']:.1f} | {r['model_dynamic_mol_per_s']:.1f} | "
+              f"{r['model_full_mol_per_s']:.1f} | {r['model_padded_mol_per_s']:.1f} | "
+              f"{r['speedup_vs_full']:.1f}x | {r['speedup_vs_padded']:.1f}x | "
+              f"{r['dynamic_speedup_vs_full']:.1f}x |")
+    print("\n(b) end to end (closed-loop rollouts, RDKit scoring after every edit)\n")
+    print("| batch | end-to-end mol/s | scoring-only bound mol/s | fraction of bound | "
+          "distinct states | stopped |")
+    print("|---|---|---|---|---|---|")
+    for b, r in out["runs"].items():
+        print(f"| {b} | {r['mol_per_s']:.1f} | {r['bound_mol_per_s']:.1f} | "
+              f"{r['fraction_of_bound']:.2f} | {r['states']} | {r['stopped']:.2f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
 

@@ -338,18 +338,104 @@ class DecisionTransformerModel(PreTrainedModel):
                 a = self.embed_action(prev_actions.long()) + self._time(timesteps.long() - 1)
                 parts.insert(0, a)
             tokens = torch.stack(parts, dim=1)  # [B, 2 or 3, H]
+        if isinstance(past_key_values, StaticCache):
+            hidden = self._static_backbone(self.embed_ln(tokens), past_key_values)
+            return self.action_head(hidden[:, -1]), past_key_values
         hidden, cache = self._backbone(self.embed_ln(tokens), None, past_key_values, True)
         return self.action_head(hidden[:, -1]), cache
+
+    def new_cache(self, batch_size: int, max_steps: int) -> StaticCache:
+        """An empty preallocated key/value cache for ``batch_size`` rollouts of at most
+        ``max_steps`` steps, to pass to :meth:`generation_step` as ``past_key_values``."""
+        cfg = self.config
+        return StaticCache(cfg.n_layer, batch_size, cfg.n_head, cfg.hidden_size // cfg.n_head,
+                           cfg.tokens_per_step * max_steps, self.dtype, self.device)
+
+    def _static_backbone(self, x: torch.Tensor, cache: StaticCache) -> torch.Tensor:
+        """The GPT-2 backbone over new tokens ``x`` [B, n, H] that follow ``cache``.
+
+        The same arithmetic as ``GPT2Model`` in eval mode (pre-LayerNorm blocks, SDPA with
+        scale 1/sqrt(head_dim), final ``ln_f``), computed from its own modules, but keys and
+        values are written into preallocated buffers: no per-step mask construction, cache
+        concatenation or cache bookkeeping, which dominate a one-token step of a small model.
+        """
+        b, n, h = x.shape
+        past = cache.length
+        if b != cache.batch_size:
+            raise ValueError(f"{b} new rows but the cache holds {cache.batch_size}")
+        if past + n > cache.capacity:
+            raise ValueError(f"cache full: {past} + {n} tokens > capacity {cache.capacity}")
+        heads, dim = cache.heads, cache.head_dim
+        scale = dim ** -0.5
+        mask = None
+        if n > 1:  # new token i sees the whole past and new tokens 0..i: [n, past + n]
+            mask = torch.ones(n, past + n, dtype=torch.bool, device=x.device).tril(past)
+        x = x.reshape(b * n, h)
+        # Functional calls on the modules' own parameters: the same kernels as GPT2Block, without
+        # nn.Module dispatch, which costs as much as the arithmetic at one token per rollout.
+        for layer, block in enumerate(self.backbone.h):
+            attn, mlp = block.attn, block.mlp
+            a = F.layer_norm(x, (h,), block.ln_1.weight, block.ln_1.bias, block.ln_1.eps)
+            q, k, v = torch.addmm(attn.c_attn.bias, a, attn.c_attn.weight).split(h, dim=1)
+            keys, values = cache.kv[layer, 0, :b], cache.kv[layer, 1, :b]  # [B, heads, T, d]
+            keys[:, :, past:past + n] = k.view(b, n, heads, dim).transpose(1, 2)
+            values[:, :, past:past + n] = v.view(b, n, heads, dim).transpose(1, 2)
+            # Plain matmul attention: for a few query tokens it is faster on CPU than SDPA's
+            # flash kernel and equal to it within 1e-6.
+            w = q.view(b, n, heads, dim).transpose(1, 2) @ keys[:, :, :past + n].transpose(2, 3)
+            w = w.mul_(scale)  # [B, heads, n, past + n]
+            if mask is not None:
+                w = w.masked_fill_(~mask, float("-inf"))
+            y = w.softmax(-1) @ values[:, :, :past + n]  # [B, heads, n, d]
+            x = torch.addmm(x, y.transpose(1, 2).reshape(b * n, h), attn.c_proj.weight).add_(
+                attn.c_proj.bias)
+            a = F.layer_norm(x, (h,), block.ln_2.weight, block.ln_2.bias, block.ln_2.eps)
+            a = F.gelu(torch.addmm(mlp.c_fc.bias, a, mlp.c_fc.weight), approximate="tanh")
+            x = torch.addmm(x, a, mlp.c_proj.weight).add_(mlp.c_proj.bias)
+        cache.length = past + n
+        return self.backbone.ln_f(x).view(b, n, h)
+
+
+class StaticCache:
+    """Preallocated keys and values of lockstep rollouts for :meth:`generation_step`.
+
+    ``kv`` is [layers, 2, batch, heads, capacity, head_dim]; rows ``:batch_size`` and tokens
+    ``:length`` are in use. :meth:`select` compacts the rows still running to the front by
+    copying only the tokens written so far, so finished rollouts cost nothing further.
+    """
+
+    def __init__(self, layers: int, batch_size: int, heads: int, head_dim: int, capacity: int,
+                 dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"):
+        # empty, not zeros: only written slots (tokens :length) are ever read
+        self.kv = torch.empty(layers, 2, batch_size, heads, capacity, head_dim, dtype=dtype,
+                              device=device)
+        self.batch_size, self.heads, self.head_dim = batch_size, heads, head_dim
+        self.capacity = capacity
+        self.length = 0
+
+    def get_seq_length(self) -> int:
+        return self.length
+
+    def select(self, index: torch.LongTensor) -> StaticCache:
+        """Keep only the rows ``index`` (in that order), in place; returns self."""
+        index = index.to(self.kv.device)
+        used = self.kv[:, :, :self.batch_size, :, :self.length]
+        self.kv[:, :, :len(index), :, :self.length] = used.index_select(2, index)
+        self.batch_size = len(index)
+        return self
 
 
 def select_cache(past_key_values, index: torch.LongTensor):
     """Keep only the batch rows ``index`` of a cache (e.g. drop finished rollouts).
 
-    A transformers ``Cache`` (``DynamicCache``) is changed in place and returned; a legacy tuple of
-    per-layer ``(key, value)`` tensors [B, heads, tokens, head_dim] gives a new tuple.
+    A :class:`StaticCache` or a transformers ``Cache`` (``DynamicCache``) is changed in place
+    and returned; a legacy tuple of per-layer ``(key, value)`` tensors [B, heads, tokens,
+    head_dim] gives a new tuple.
     """
     if past_key_values is None:
         return None
+    if isinstance(past_key_values, StaticCache):
+        return past_key_values.select(index)
     if hasattr(past_key_values, "batch_select_indices"):
         past_key_values.batch_select_indices(index)
         return past_key_values

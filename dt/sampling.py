@@ -7,8 +7,9 @@ was trained on, and the return-to-go is decremented by the reward actually obser
 R̂_{t+1} = R̂_t − (f(s_{t+1}) − f(s_t)). STOP ends a rollout; a rollout still running at the
 step limit is cut there (and reported as cut, not as stopped).
 
-Only the new step goes through the model (its cache holds the history); finished rollouts
-are dropped from the batch and from the cache, so they cost nothing further. Randomness
+Only the new step goes through the model (its preallocated key/value cache,
+:class:`dt.model.StaticCache`, holds the history); finished rollouts are dropped from the
+batch and from the cache, so they cost nothing further. Randomness
 comes from one seeded generator that draws a fixed-shape block of uniforms per step, so a
 rollout's actions do not depend on when its neighbours finish, and the uncached reference
 path (``use_cache=False``, the whole history re-run every step) draws the same actions.
@@ -177,11 +178,12 @@ class _Batch:
             return
         new = (scorer.score_canonical(keys) if scorer.workers > 1
                else scorer.score_mols(mols, keys))  # [C, K], cached by canonical SMILES
+        rewards = new - self.values[changed]  # [C, K]
+        rewards[np.isnan(rewards)] = 0.0  # a failed score leaves R̂ as it is
+        if closed_loop:
+            self.rtg[changed] -= rewards
+        self.values[changed] = new
         for j, i in enumerate(changed):
-            reward = np.nan_to_num(new[j] - self.values[i])  # a failed score leaves R̂ as is
-            if closed_loop:
-                self.rtg[i] -= reward
-            self.values[i] = new[j]
             self.chem[i] = chem_features(self.states[i], new[j])
 
 
@@ -216,7 +218,9 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
     batch = _Batch(policy, targets)
     active = np.arange(b)  # rows still running, in cache order
     stopped = np.zeros(b, dtype=bool)
-    past, prev = None, None
+    # Preallocated for the longest rollout; finished rows are compacted out of it.
+    past = model.new_cache(b, max_steps) if cfg.use_cache else None
+    prev = None
     # Uncached reference path: the whole history [B, t+1, ...] re-run at every step.
     hist: dict[str, list[torch.Tensor]] = {"r": [], "s": [], "a": [], "t": []}
     for t in range(max_steps):

@@ -118,9 +118,11 @@ def test_no_labels_no_loss_and_tuple_output():
     torch.testing.assert_close(logits, out.logits)
 
 
-def rollout(model, batch, drop_after=None, keep=None):
-    """Closed-loop generation_step over all T steps; optionally keep only rows `keep` after a step."""
-    cache, rows, logits = None, torch.arange(B), []
+def rollout(model, batch, drop_after=None, keep=None, static=False):
+    """Closed-loop generation_step over all T steps (a DynamicCache, or with `static` our
+    preallocated StaticCache); optionally keep only rows `keep` after step `drop_after`."""
+    cache = model.new_cache(B, T) if static else None
+    rows, logits = torch.arange(B), []
     for t in range(T):
         prev = None if t == 0 else batch["actions"][rows, t - 1]
         step_logits, cache = model.generation_step(
@@ -138,29 +140,47 @@ def rollout(model, batch, drop_after=None, keep=None):
     return logits, cache
 
 
+@pytest.mark.parametrize("static", [False, True], ids=["dynamic", "static"])
 @pytest.mark.parametrize("layout", LAYOUTS)
-def test_cached_generation_matches_full_forward(layout):
+def test_cached_generation_matches_full_forward(layout, static):
     model = make_model(layout)
     batch = make_batch()
     full = model(**batch).logits
-    logits, cache = rollout(model, batch)
+    logits, cache = rollout(model, batch, static=static)
     assert all(step.shape == (B, A) for step in logits)
     torch.testing.assert_close(torch.stack(logits, dim=1), full, atol=1e-5, rtol=0)
     tokens_in_cache = 3 * T - 1 if layout == "triple" else T  # a_T is never fed
     assert cache.get_seq_length() == tokens_in_cache
 
 
+@pytest.mark.parametrize("static", [False, True], ids=["dynamic", "static"])
 @pytest.mark.parametrize("layout", LAYOUTS)
-def test_select_cache_drops_rows(layout):
+def test_select_cache_drops_rows(layout, static):
     model = make_model(layout)
     batch = make_batch()
     reference, _ = rollout(model, batch)
     keep = torch.tensor([0, 2])
-    dropped, _ = rollout(model, batch, drop_after=3, keep=keep)
+    dropped, cache = rollout(model, batch, drop_after=3, keep=keep, static=static)
+    if static:
+        assert cache.batch_size == 2
     for t in range(4, T):
         assert dropped[t].shape == (2, A)
         torch.testing.assert_close(dropped[t], reference[t][keep], atol=1e-5, rtol=0)
     assert select_cache(None, keep) is None
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_static_cache_rejects_overflow_and_wrong_batch(layout):
+    model = make_model(layout)
+    batch = make_batch()
+    args = (batch["returns_to_go"][:, 0], batch["states"][:, 0], None, batch["timesteps"][:, 0])
+    cache = model.new_cache(B, 1)
+    model.generation_step(*args, cache)
+    with pytest.raises(ValueError, match="cache full"):
+        model.generation_step(args[0], args[1], batch["actions"][:, 0], args[3] + 1, cache)
+    with pytest.raises(ValueError, match="rows but the cache holds"):
+        model.generation_step(*(x[:1] if x is not None else None for x in args),
+                              model.new_cache(B, 4))
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
