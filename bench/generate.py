@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import sys
@@ -67,37 +66,44 @@ def model_only(model, batch: int, steps: int, mode: str, seed: int = 0) -> float
     return time.perf_counter() - t0
 
 
-def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int, repeats: int) -> dict:
-    """Real rollouts, then scoring alone of every distinct state they scored; each timed
-    best of `repeats`, with a fresh (empty) scoring cache every time."""
-    cfg = SamplingConfig(batch_size=batch, seed=seed)
-    rollout(policy, np.tile(target, (8, 1)), SamplingConfig(batch_size=8, seed=seed + 1),
-            Scorer(policy.objectives))  # warm-up: first-call costs of torch and RDKit
-    t_e2e = math.inf
-    for _ in range(repeats):
-        scorer = Scorer(policy.objectives)
-        t0 = time.perf_counter()
-        res = rollout(policy, np.tile(target, (batch, 1)), cfg, scorer)
-        t_e2e = min(t_e2e, time.perf_counter() - t0)
-    # Every distinct canonical state the rollouts scored, replayed from their actions.
-    keys, mols = [], []
-    seen = set()
-    for r in res:
+def distinct_states(policy: Policy, results) -> tuple[list, list[str]]:
+    """Mol objects and canonical SMILES of every distinct state the rollouts scored,
+    replayed from their actions."""
+    keys, mols, seen = [], [], set()
+    for r in results:
         state = policy.grammar.new_state()
         for act in r.actions:
             if policy.grammar.apply(state, act) and state.smiles() not in seen:
                 seen.add(state.smiles())
                 keys.append(state.smiles())
                 mols.append(state.mol())
-    t_score = math.inf
+    return mols, keys
+
+
+def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int, repeats: int) -> dict:
+    """Real rollouts against scoring alone of every distinct state they scored. Each repeat
+    times one of each back to back, with fresh (empty) scoring caches, so that the ratio is
+    taken under the same machine load; the median ratio is reported."""
+    cfg = SamplingConfig(batch_size=batch, seed=seed)
+    targets = np.tile(target, (batch, 1))
+    rollout(policy, np.tile(target, (8, 1)), SamplingConfig(batch_size=8, seed=seed + 1),
+            Scorer(policy.objectives))  # warm-up: first-call costs of torch and RDKit
+    res = rollout(policy, targets, cfg, Scorer(policy.objectives))
+    mols, keys = distinct_states(policy, res)
+    t_e2e, t_score = [], []
     for _ in range(repeats):
+        t0 = time.perf_counter()
+        rollout(policy, targets, cfg, Scorer(policy.objectives))
+        t_e2e.append(time.perf_counter() - t0)
         fresh = Scorer(policy.objectives)
         t0 = time.perf_counter()
         fresh.score_mols(mols, keys)  # one batch: the cheapest way to score them
-        t_score = min(t_score, time.perf_counter() - t0)
-    return {"e2e_s": t_e2e, "scoring_s": t_score, "states": len(keys),
-            "mol_per_s": batch / t_e2e, "bound_mol_per_s": batch / t_score,
-            "fraction_of_bound": t_score / t_e2e,
+        t_score.append(time.perf_counter() - t0)
+    ratios = np.array(t_score) / np.array(t_e2e)
+    return {"e2e_s": min(t_e2e), "scoring_s": min(t_score), "states": len(keys),
+            "mol_per_s": batch / min(t_e2e), "bound_mol_per_s": batch / min(t_score),
+            "fraction_of_bound": float(np.median(ratios)),
+            "fraction_runs": ratios.round(3).tolist(),
             "stopped": float(np.mean([r.stopped for r in res]))}
 
 
@@ -149,12 +155,13 @@ def main() -> None:
               f"{r['speedup_vs_full']:.1f}x | {r['speedup_vs_padded']:.1f}x | "
               f"{r['dynamic_speedup_vs_full']:.1f}x |")
     print("\n(b) end to end (closed-loop rollouts, RDKit scoring after every edit)\n")
-    print("| batch | end-to-end mol/s | scoring-only bound mol/s | fraction of bound | "
-          "distinct states | stopped |")
-    print("|---|---|---|---|---|---|")
+    print("| batch | end-to-end mol/s | scoring-only bound mol/s | fraction of bound (median) "
+          "| fraction, each run | distinct states | stopped |")
+    print("|---|---|---|---|---|---|---|")
     for b, r in out["runs"].items():
         print(f"| {b} | {r['mol_per_s']:.1f} | {r['bound_mol_per_s']:.1f} | "
-              f"{r['fraction_of_bound']:.2f} | {r['states']} | {r['stopped']:.2f} |")
+              f"{r['fraction_of_bound']:.2f} | {', '.join(f'{x:.2f}' for x in r['fraction_runs'])} "
+              f"| {r['states']} | {r['stopped']:.2f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
 

@@ -178,6 +178,14 @@ class GrammarState:
             self._smiles = None if mol is None else canonical_smiles(mol)
         return self._smiles
 
+    def share_molecule(self, twin: GrammarState) -> None:
+        """Take ``twin``'s built molecule and SMILES: a state with the same actions has the
+        same molecule (RDKit Mol objects are not modified once built), so lockstep rollouts
+        that reach one prefix build and canonicalise it once."""
+        if twin.actions != self.actions:
+            raise ValueError("share_molecule needs a state with the same actions")
+        self._mol, self._smiles = twin.mol(), twin.smiles()
+
     def _build_mol(self) -> Chem.Mol | None:
         if not self.rings:
             mol = Chem.Mol(self._rw)

@@ -168,23 +168,39 @@ class _Batch:
         (closed loop) decrement their returns-to-go by the observed reward."""
         grammar = self.policy.grammar
         changed, mols, keys = [], [], []
+        # Rollouts in lockstep that took the same actions so far (common in the first steps)
+        # hold the same molecule: build, canonicalise and featurise it once per step.
+        first: dict[tuple[int, ...], int] = {}  # actions -> its position in `changed`
+        twins: list[tuple[int, int]] = []  # (row, position of the row it copies)
         for i, a in zip(rows, actions):
-            if grammar.apply(self.states[i], int(a)):
-                mol = self.states[i].mol()
+            state = self.states[i]
+            if grammar.apply(state, int(a)):
+                pos = first.setdefault(tuple(state.actions), len(changed))
+                if pos < len(changed):
+                    twins.append((i, pos))
+                    continue
                 changed.append(i)
-                mols.append(mol)
-                keys.append(self.states[i].smiles())
+                mols.append(state.mol())
+                keys.append(state.smiles())
         if not changed:
             return
         new = (scorer.score_canonical(keys) if scorer.workers > 1
                else scorer.score_mols(mols, keys))  # [C, K], cached by canonical SMILES
+        for i, pos in twins:
+            self.states[i].share_molecule(self.states[changed[pos]])
+        chem_from = list(range(len(changed))) + [pos for _, pos in twins]
+        changed += [i for i, _ in twins]
+        new = new[chem_from]  # [C + twins, K]
         rewards = new - self.values[changed]  # [C, K]
         rewards[np.isnan(rewards)] = 0.0  # a failed score leaves R̂ as it is
         if closed_loop:
             self.rtg[changed] -= rewards
         self.values[changed] = new
         for j, i in enumerate(changed):
-            self.chem[i] = chem_features(self.states[i], new[j])
+            source = chem_from[j]
+            # a twin gets the very array of the row it copies (never modified in place)
+            self.chem[i] = (chem_features(self.states[i], new[j]) if source == j
+                            else self.chem[changed[source]])
 
 
 @torch.no_grad()
