@@ -321,6 +321,12 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         metrics = {}
     trainer.save_model(args.output_dir)
     if trainer.is_world_process_zero():
+        # Trainer pickles its arguments next to the weights; a model handed to someone should
+        # hold no pickle, so the same record goes out as JSON instead.
+        Path(args.output_dir, "training_args.bin").unlink(missing_ok=True)
+        tmp = Path(args.output_dir, ".training_args.json.tmp")
+        tmp.write_text(args.to_json_string())
+        tmp.replace(Path(args.output_dir, "training_args.json"))
         save_training_molecules(args.output_dir, data.train.smiles)
         write_log(trainer.state.log_history, args.output_dir)
     steps_per_window = model.config.tokens_per_step

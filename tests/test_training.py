@@ -44,6 +44,8 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
     assert {"grammar", "objectives", "features", "sequence", "return_range", "sampling"} <= set(meta)
     assert meta["sampling"]["calibrated"] and meta["sampling"]["temperature"] in (0.5, 0.7, 1.0)
     assert (out / "model.safetensors").is_file() and (out / "loss_curve.png").is_file()
+    assert not (out / "training_args.bin").exists()  # no pickle in a model to hand out
+    assert json.loads((out / "training_args.json").read_text())["max_steps"] == 4
     log = [json.loads(x) for x in (out / "training_log.jsonl").read_text().splitlines()]
     assert any("eval_loss" in row and "eval_stop_accuracy" in row for row in log)
     hashes = load_training_molecules(out)
