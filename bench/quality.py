@@ -65,10 +65,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
+from dt.objectives import LOWER_IS_BETTER
+
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ("qed", "logp", "sa", "tpsa", "logp,tpsa,sa")
 TOLERANCE = {"qed": 0.05, "logp": 0.25, "sa": 0.25, "tpsa": 5.0}
-LOWER_IS_BETTER = frozenset({"sa"})
 TOP_KS = (1, 10, 100)
 EXTRAPOLATE_FRACTION = 0.10  # target = best + 10% of the training range
 BC_FRACTION = 0.10  # behaviour cloning on the best 10% of training trajectories
@@ -153,20 +154,6 @@ def extrapolation_target(returns: np.ndarray, lower_is_better: bool,
     lo, hi = float(x.min()), float(x.max())
     span = hi - lo
     return lo - fraction * span if lower_is_better else hi + fraction * span
-
-
-def top_rows(returns: np.ndarray, names: list[str], fraction: float) -> np.ndarray:
-    """Sorted row indices of the best ``fraction`` of episodes: the mean over objectives of
-    each return divided by its p95 magnitude, negated for lower-is-better ones (SA). For one
-    higher-is-better objective this is ``Episodes.top_fraction``'s choice; that method
-    ranks every objective as higher-is-better, which for SA would keep the worst 10%."""
-    returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
-    scale = np.quantile(np.abs(returns), 0.95, axis=0)
-    sign = np.array([-1.0 if n in LOWER_IS_BETTER else 1.0 for n in names])
-    score = np.nan_to_num((returns * sign / np.where(scale > 1e-6, scale, 1.0)).mean(1),
-                          nan=-np.inf)
-    n = max(1, round(fraction * len(returns)))
-    return np.sort(np.argsort(-score, kind="stable")[:n])
 
 
 def eval_trajectory(log_path: Path) -> dict:
@@ -415,10 +402,9 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
         if record.get("key") == clean(key):
             log(f"  {kind}: reusing {out} (trained {record['train']['steps']} steps)")
             return {**record, "dir": str(out), "reused": True}
-    if kind == "bc":  # the top 10%, chosen here so that "top" means low SA (see top_rows)
-        names = ObjectiveSet.from_json(data.meta.objectives).names
-        rows = top_rows(data.train.returns, names, BC_FRACTION)
-        data = LoadedData(data.meta, data.train.subset(rows), data.validation)
+    if kind == "bc":  # the top 10% by return, low SA counting as better
+        signs = ObjectiveSet.from_json(data.meta.objectives).signs()
+        data = LoadedData(data.meta, data.train.top_fraction(BC_FRACTION, signs), data.validation)
     model_args = ModelArguments(hidden_size=args.hidden_size, n_layer=args.n_layer,
                                 n_head=args.n_head, condition_on_returns=kind == "dt",
                                 top_fraction=1.0)

@@ -69,6 +69,9 @@ SCORE_NAMES: tuple[str, ...] = (
 _UNIT_SCORES = frozenset({"qed", "similarity"})
 AGGREGATES: tuple[str, ...] = ("arithmetic", "geometric")
 DESCRIBE_NAMES: tuple[str, ...] = ("qed", "logp", "sa", "mw", "tpsa", "hbd", "hba")
+# Scores for which a lower value is the better molecule (SA: 1 easy .. 10 hard to make). Every
+# other score, and every composite, counts higher as better when "the best" is asked for.
+LOWER_IS_BETTER = frozenset({"sa"})
 
 # Penalised logP standardisation (ZINC250k statistics used by JT-VAE and GCPN).
 _PLOGP_LOGP_MEAN, _PLOGP_LOGP_STD = 2.4570953396190123, 1.434324401111988
@@ -456,6 +459,10 @@ class ObjectiveSet:
 
     def __len__(self) -> int:
         return len(self.objectives)
+
+    def signs(self) -> np.ndarray:
+        """[K] float: +1 where a higher value is better, -1 where lower is (LOWER_IS_BETTER)."""
+        return np.array([-1.0 if n in LOWER_IS_BETTER else 1.0 for n in self.names])
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, ObjectiveSet) and self.objectives == other.objectives

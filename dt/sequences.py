@@ -105,11 +105,17 @@ class Episodes:
         return Episodes(self.actions[steps], self.rewards[steps], self.states[steps], offsets,
                         [self.smiles[i] for i in rows], self.returns[rows])
 
-    def top_fraction(self, fraction: float) -> Episodes:
-        """The best ``fraction`` of episodes by return (the mean over objectives of each
-        return divided by its p95 magnitude), for behaviour cloning on the top."""
-        scale = np.quantile(np.abs(self.returns), 0.95, axis=0)
-        score = (self.returns / np.where(scale > 1e-6, scale, 1.0)).mean(1)
+    def top_fraction(self, fraction: float, signs: np.ndarray | None = None) -> Episodes:
+        """The best ``fraction`` of episodes by return, for behaviour cloning on the top.
+
+        An episode's score is the mean over objectives of its return divided by that
+        objective's p95 magnitude, times ``signs`` [K] (+1 higher is better, -1 lower is, as
+        from ``ObjectiveSet.signs()``; default all +1). A NaN return ranks last.
+        """
+        scale = np.nanquantile(np.abs(self.returns), 0.95, axis=0)
+        signs = np.ones(self.returns.shape[1]) if signs is None else np.asarray(signs)
+        score = (self.returns * signs / np.where(scale > 1e-6, scale, 1.0)).mean(1)
+        score = np.nan_to_num(score, nan=-np.inf)
         n = max(1, int(round(fraction * len(self))))
         return self.subset(np.sort(np.argsort(-score, kind="stable")[:n]))
 

@@ -28,6 +28,7 @@ from transformers.trainer_pt_utils import LengthGroupedSampler
 from dt.chem import molecule_hashes
 from dt.grammar import STOP
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel
+from dt.objectives import ObjectiveSet
 from dt.sequences import Episodes, SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 from dt.trajectories import BuildError, DatasetMeta, load_meta
 
@@ -60,8 +61,9 @@ class ModelArguments:
     condition_on_returns: bool = field(default=True, metadata={
         "help": "Feed returns-to-go to the model (false: behaviour cloning, the baseline)."})
     top_fraction: float = field(default=1.0, metadata={
-        "help": "Train on this best fraction of training trajectories by return (0.1 with "
-                "--condition_on_returns false is behaviour cloning on the top 10%)."})
+        "help": "Train on this best fraction of training trajectories by return, lower SA "
+                "counting as better (0.1 with --condition_on_returns false is behaviour "
+                "cloning on the top 10%)."})
 
 
 @dataclass
@@ -294,7 +296,8 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     if model_args.top_fraction < 1.0:
         if not 0 < model_args.top_fraction <= 1:
             raise TrainingError("--top_fraction must lie in (0, 1]")
-        episodes = episodes.top_fraction(model_args.top_fraction)
+        signs = ObjectiveSet.from_json(data.meta.objectives).signs()  # top = low SA, etc.
+        episodes = episodes.top_fraction(model_args.top_fraction, signs)
     train_ds = TrajectoryWindows(episodes, spec)
     eval_ds = TrajectoryWindows(data.validation, spec) if data.validation is not None else None
     if eval_ds is None and args.eval_strategy != "no":

@@ -53,22 +53,6 @@ def test_sampled_targets_are_real_rows(quality):
     assert quality.sampled_targets(returns[:3], 5, seed=0).shape == (5, 3)
 
 
-def test_top_rows_respects_lower_is_better(quality):
-    from dt.sequences import Episodes
-
-    returns = np.arange(20, dtype=float)[:, None]
-    np.testing.assert_array_equal(quality.top_rows(returns, ["qed"], 0.1), [18, 19])
-    np.testing.assert_array_equal(quality.top_rows(returns, ["sa"], 0.1), [0, 1])
-    both = np.c_[np.arange(20.0), np.arange(20.0)]  # high logp and high sa cancel out
-    assert len(quality.top_rows(both, ["logp", "sa"], 0.25)) == 5
-    # one higher-is-better objective: the same choice as Episodes.top_fraction
-    n = len(returns)
-    ep = Episodes(np.zeros(n, dtype=np.int64), np.zeros((n, 1), np.float32),
-                  np.zeros((n, 2), np.float32), np.arange(n + 1), [str(i) for i in range(n)],
-                  returns.astype(np.float32))
-    assert [int(x) for x in ep.top_fraction(0.1).smiles] == [18, 19]
-
-
 def test_extrapolation_target_and_eval_trajectory(quality, tmp_path):
     x = np.array([1.0, 2.0, 3.0, np.nan])
     assert quality.extrapolation_target(x, lower_is_better=False) == pytest.approx(3.2)

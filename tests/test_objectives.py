@@ -357,3 +357,7 @@ def test_parallel_matches_serial():
         assert par._pool is not None  # enough misses to use the pool
     assert par._pool is None
     np.testing.assert_array_equal(serial, parallel)
+
+
+def test_signs_mark_lower_is_better():
+    np.testing.assert_array_equal(ObjectiveSet.parse("qed,sa,logp").signs(), [1.0, -1.0, 1.0])

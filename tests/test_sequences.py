@@ -86,3 +86,25 @@ def test_top_fraction_and_unconditioned_spec(episodes, tiny_dataset):
                           episodes.actions[episodes.offsets[j]:episodes.offsets[j + 1]])
     spec = make_spec(episodes, load_meta(tiny_dataset).features, 64, condition=False)
     assert not spec.scale_returns(np.ones((3, 1))).any()
+
+
+def test_top_fraction_respects_lower_is_better():
+    from dt.objectives import ObjectiveSet
+
+    def episodes(returns):
+        n = len(returns)
+        return Episodes(np.zeros(n, dtype=np.int64), np.zeros((n, 1), np.float32),
+                        np.zeros((n, 2), np.float32), np.arange(n + 1),
+                        [str(i) for i in range(n)], np.asarray(returns, np.float32))
+
+    def top(ep, names, fraction):
+        return [int(x) for x in ep.top_fraction(fraction, ObjectiveSet.parse(names).signs()).smiles]
+
+    one = episodes(np.arange(20.0)[:, None])
+    assert top(one, "qed", 0.1) == [18, 19]
+    assert top(one, "sa", 0.1) == [0, 1]  # lower SA is the better molecule
+    assert [int(x) for x in one.top_fraction(0.1).smiles] == [18, 19]  # default: all higher
+    both = episodes(np.c_[np.arange(20.0), np.arange(20.0)])  # high logp and high sa cancel
+    assert len(top(both, "logp,sa", 0.25)) == 5
+    with_nan = episodes(np.r_[np.arange(19.0), np.nan][:, None])
+    assert top(with_nan, "qed", 0.1) == [17, 18]  # a NaN return ranks last
