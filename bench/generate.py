@@ -4,7 +4,7 @@
     python bench/generate.py --model runs/default
 
 (a) model time only: the KV-cached step (one new (R̂, s, a) step per call; our preallocated
-    StaticCache, and transformers' DynamicCache for reference) against re-running the whole
+    RolloutCache, and transformers' DynamicCache for reference) against re-running the whole
     history at every step, as the usual Decision Transformer evaluation loops do; same
     model, same batch, same number of steps, random inputs.
 (b) end to end: real closed-loop rollouts (grammar, masks, RDKit scoring, features), against
@@ -37,7 +37,8 @@ def model_only(model, batch: int, steps: int, mode: str, seed: int = 0) -> float
     "static" (our preallocated cache, what rollouts use), "dynamic" (transformers'
     DynamicCache through GPT2Model), "full" (the whole history, unpadded, re-run every step)
     or "padded" (the reference Decision Transformer evaluation loop, also in transformers'
-    example: the last `context_steps` steps, padded to that length, re-run every step)."""
+    example: the last `context_steps` steps, padded to that length, re-run every step; they
+    pad on the left, we on the right as our mask expects, which costs the same)."""
     cfg = model.config
     g = torch.Generator().manual_seed(seed)
     r = torch.randn(batch, steps, cfg.return_dim, generator=g)
@@ -155,7 +156,8 @@ def main() -> None:
               f"{r['speedup_vs_full']:.1f}x | {r['speedup_vs_padded']:.1f}x | "
               f"{r['dynamic_speedup_vs_full']:.1f}x |")
     print("\n(b) end to end (closed-loop rollouts, RDKit scoring after every edit)\n")
-    print("| batch | end-to-end mol/s | scoring-only bound mol/s | fraction of bound (median) "
+    print("| batch | end-to-end mol/s (best run) | scoring-only bound mol/s (best run) "
+          "| fraction of bound (median of runs) "
           "| fraction, each run | distinct states | stopped |")
     print("|---|---|---|---|---|---|---|")
     for b, r in out["runs"].items():

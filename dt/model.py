@@ -317,13 +317,19 @@ class DecisionTransformerModel(PreTrainedModel):
             states: [B, D] float, s_t.
             prev_actions: [B] long, a_{t-1}; None at t == 0.
             timesteps: [B] long, t.
-            past_key_values: the cache returned by the previous step (None at t == 0).
+            past_key_values: at t == 0 an empty :meth:`new_cache` (the fast path rollouts
+                use) or None (a transformers ``DynamicCache`` is made); after that, the cache
+                returned by the previous step.
 
         Returns:
             ``(logits [B, num_actions] for a_t, cache)``. Only the new tokens (triple layout:
             ``a_{t-1}`` when t > 0, then ``R̂_t, s_t``; single layout: the one token of step t)
             go through the backbone.
         """
+        if isinstance(past_key_values, RolloutCache) and (
+                (prev_actions is None) != (past_key_values.length == 0)):
+            raise ValueError("prev_actions must be None exactly when the cache is empty "
+                             "(t == 0); start each rollout with a new_cache()")
         b = states.shape[0]
         time = self._time(timesteps)  # [B, H]
         r = self.embed_return(returns_to_go.to(self.dtype)) + time
@@ -338,26 +344,35 @@ class DecisionTransformerModel(PreTrainedModel):
                 a = self.embed_action(prev_actions.long()) + self._time(timesteps.long() - 1)
                 parts.insert(0, a)
             tokens = torch.stack(parts, dim=1)  # [B, 2 or 3, H]
-        if isinstance(past_key_values, StaticCache):
+        if isinstance(past_key_values, RolloutCache):
             hidden = self._static_backbone(self.embed_ln(tokens), past_key_values)
             return self.action_head(hidden[:, -1]), past_key_values
         hidden, cache = self._backbone(self.embed_ln(tokens), None, past_key_values, True)
         return self.action_head(hidden[:, -1]), cache
 
-    def new_cache(self, batch_size: int, max_steps: int) -> StaticCache:
+    def new_cache(self, batch_size: int, max_steps: int) -> RolloutCache:
         """An empty preallocated key/value cache for ``batch_size`` rollouts of at most
         ``max_steps`` steps, to pass to :meth:`generation_step` as ``past_key_values``."""
-        cfg = self.config
-        return StaticCache(cfg.n_layer, batch_size, cfg.n_head, cfg.hidden_size // cfg.n_head,
+        cfg, gpt2 = self.config, self.backbone.config
+        # _static_backbone re-implements GPT2Block for inference: hold it to the settings it
+        # assumes rather than silently diverge from the training-time forward.
+        if self.training:
+            raise ValueError("the rollout cache is for inference: call model.eval() first")
+        if (gpt2.activation_function != "gelu_pytorch_tanh" or gpt2.scale_attn_by_inverse_layer_idx
+                or gpt2.reorder_and_upcast_attn or not gpt2.scale_attn_weights):
+            raise ValueError("the rollout cache supports only this model's own GPT-2 settings")
+        return RolloutCache(cfg.n_layer, batch_size, cfg.n_head, cfg.hidden_size // cfg.n_head,
                            cfg.tokens_per_step * max_steps, self.dtype, self.device)
 
-    def _static_backbone(self, x: torch.Tensor, cache: StaticCache) -> torch.Tensor:
+    def _static_backbone(self, x: torch.Tensor, cache: RolloutCache) -> torch.Tensor:
         """The GPT-2 backbone over new tokens ``x`` [B, n, H] that follow ``cache``.
 
-        The same arithmetic as ``GPT2Model`` in eval mode (pre-LayerNorm blocks, SDPA with
-        scale 1/sqrt(head_dim), final ``ln_f``), computed from its own modules, but keys and
-        values are written into preallocated buffers: no per-step mask construction, cache
-        concatenation or cache bookkeeping, which dominate a one-token step of a small model.
+        ``GPT2Model``'s eval-mode arithmetic (pre-LayerNorm blocks, attention scaled by
+        1/sqrt(head_dim), final ``ln_f``; equal to it within ~1e-7, the additions being
+        ordered differently) from its own parameters, but keys and values are written into
+        preallocated buffers: no per-step mask construction, cache concatenation or cache
+        bookkeeping, which dominate a one-token step of a small model. Dropout is not
+        applied (``new_cache`` refuses a model in training mode).
         """
         b, n, h = x.shape
         past = cache.length
@@ -396,12 +411,14 @@ class DecisionTransformerModel(PreTrainedModel):
         return self.backbone.ln_f(x).view(b, n, h)
 
 
-class StaticCache:
+class RolloutCache:
     """Preallocated keys and values of lockstep rollouts for :meth:`generation_step`.
 
-    ``kv`` is [layers, 2, batch, heads, capacity, head_dim]; rows ``:batch_size`` and tokens
-    ``:length`` are in use. :meth:`select` compacts the rows still running to the front by
-    copying only the tokens written so far, so finished rollouts cost nothing further.
+    ``kv`` is [layers, 2, batch, heads, capacity, head_dim], allocated whole up front
+    (float32, 4 layers of width 128, batch 256, 61 steps: 64 MB, three times that in the
+    triple layout); rows ``:batch_size`` and tokens ``:length`` are in use. :meth:`select`
+    compacts the rows still running to the front by copying only the tokens written so far,
+    so finished rollouts cost nothing further.
     """
 
     def __init__(self, layers: int, batch_size: int, heads: int, head_dim: int, capacity: int,
@@ -416,7 +433,7 @@ class StaticCache:
     def get_seq_length(self) -> int:
         return self.length
 
-    def select(self, index: torch.LongTensor) -> StaticCache:
+    def select(self, index: torch.LongTensor) -> RolloutCache:
         """Keep only the rows ``index`` (in that order), in place; returns self."""
         index = index.to(self.kv.device)
         used = self.kv[:, :, :self.batch_size, :, :self.length]
@@ -428,13 +445,13 @@ class StaticCache:
 def select_cache(past_key_values, index: torch.LongTensor):
     """Keep only the batch rows ``index`` of a cache (e.g. drop finished rollouts).
 
-    A :class:`StaticCache` or a transformers ``Cache`` (``DynamicCache``) is changed in place
+    A :class:`RolloutCache` or a transformers ``Cache`` (``DynamicCache``) is changed in place
     and returned; a legacy tuple of per-layer ``(key, value)`` tensors [B, heads, tokens,
     head_dim] gives a new tuple.
     """
     if past_key_values is None:
         return None
-    if isinstance(past_key_values, StaticCache):
+    if isinstance(past_key_values, RolloutCache):
         return past_key_values.select(index)
     if hasattr(past_key_values, "batch_select_indices"):
         past_key_values.batch_select_indices(index)

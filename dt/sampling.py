@@ -8,7 +8,7 @@ R̂_{t+1} = R̂_t − (f(s_{t+1}) − f(s_t)). STOP ends a rollout; a rollout st
 step limit is cut there (and reported as cut, not as stopped).
 
 Only the new step goes through the model (its preallocated key/value cache,
-:class:`dt.model.StaticCache`, holds the history); finished rollouts are dropped from the
+:class:`dt.model.RolloutCache`, holds the history); finished rollouts are dropped from the
 batch and from the cache, so they cost nothing further. Randomness
 comes from one seeded generator that draws a fixed-shape block of uniforms per step, so a
 rollout's actions do not depend on when its neighbours finish, and the uncached reference
@@ -192,7 +192,7 @@ class _Batch:
         changed += [i for i, _ in twins]
         new = new[chem_from]  # [C + twins, K]
         rewards = new - self.values[changed]  # [C, K]
-        rewards[np.isnan(rewards)] = 0.0  # a failed score leaves R̂ as it is
+        rewards[~np.isfinite(rewards)] = 0.0  # a failed score leaves R̂ as it is
         if closed_loop:
             self.rtg[changed] -= rewards
         self.values[changed] = new

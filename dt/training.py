@@ -312,7 +312,13 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         callbacks=[_NoveltyRecordCallback(data.train.smiles), *(callbacks or [])])
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     evals = [r for r in trainer.state.log_history if "eval_loss" in r]
-    best = trainer.state.best_global_step if args.load_best_model_at_end else None
+    # best_global_step is recent (transformers >= 4.51); older ones name the checkpoint only
+    best = None
+    if args.load_best_model_at_end:
+        best = getattr(trainer.state, "best_global_step", None)
+        ckpt = trainer.state.best_model_checkpoint
+        if best is None and ckpt:
+            best = int(Path(ckpt).name.rsplit("-", 1)[-1])
     if best and any(r["step"] == best for r in evals):
         # early stopping / best-model selection: the weights saved are those of step `best`
         metrics = next(r for r in evals if r["step"] == best)
@@ -324,8 +330,9 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         metrics = {}
     trainer.save_model(args.output_dir)
     if trainer.is_world_process_zero():
-        # Trainer pickles its arguments next to the weights; a model handed to someone should
-        # hold no pickle, so the same record goes out as JSON instead.
+        # Trainer pickles its arguments next to the weights; the model files themselves should
+        # hold no pickle, so the same record goes out as JSON instead. (Resumable checkpoints,
+        # checkpoint-*/, keep Trainer's own pickles: optimizer and RNG state.)
         Path(args.output_dir, "training_args.bin").unlink(missing_ok=True)
         tmp = Path(args.output_dir, ".training_args.json.tmp")
         tmp.write_text(args.to_json_string())

@@ -149,3 +149,16 @@ def test_encode_rejections(grammar):
         grammar.apply(state, grammar.token_to_id["[C]"])
         grammar.apply(state, STOP)
         grammar.apply(state, grammar.token_to_id["[C]"])
+
+
+def test_share_molecule_needs_the_same_actions(grammar):
+    actions = grammar.encode("CCO")[0][:-1]  # without STOP
+    a, b, c = grammar.new_state(), grammar.new_state(), grammar.new_state()
+    for act in actions:
+        grammar.apply(a, act)
+        grammar.apply(b, act)
+    b.share_molecule(a)
+    assert b.mol() is a.mol() and b.smiles() == "CCO"
+    grammar.apply(c, actions[0])
+    with pytest.raises(ValueError, match="same actions"):
+        c.share_molecule(a)

@@ -120,7 +120,7 @@ def test_no_labels_no_loss_and_tuple_output():
 
 def rollout(model, batch, drop_after=None, keep=None, static=False):
     """Closed-loop generation_step over all T steps (a DynamicCache, or with `static` our
-    preallocated StaticCache); optionally keep only rows `keep` after step `drop_after`."""
+    preallocated RolloutCache); optionally keep only rows `keep` after step `drop_after`."""
     cache = model.new_cache(B, T) if static else None
     rows, logits = torch.arange(B), []
     for t in range(T):
@@ -248,3 +248,19 @@ def test_bad_config_is_rejected():
         DecisionTransformerConfig(token_layout="pairs")
     with pytest.raises(ValueError, match="divisible"):
         DecisionTransformerConfig(hidden_size=25, n_head=2)
+
+
+def test_rollout_cache_refuses_misuse():
+    model = make_model("single")
+    batch = make_batch()
+    args = (batch["returns_to_go"][:, 0], batch["states"][:, 0])
+    ts = batch["timesteps"][:, 0]
+    cache = model.new_cache(B, 4)
+    with pytest.raises(ValueError, match="exactly when the cache is empty"):
+        model.generation_step(*args, batch["actions"][:, 0], ts, cache)  # a_{t-1} at t == 0
+    model.generation_step(*args, None, ts, cache)
+    with pytest.raises(ValueError, match="exactly when the cache is empty"):
+        model.generation_step(*args, None, ts + 1, cache)  # a second "first" step
+    model.train()
+    with pytest.raises(ValueError, match="model.eval"):
+        model.new_cache(B, 4)

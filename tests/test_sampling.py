@@ -28,6 +28,17 @@ def test_cached_rollouts_equal_uncached(policy):
     assert any(not r.stopped for r in a) or any(r.stopped for r in a)
 
 
+def test_lockstep_twins_equal_lone_rollouts(policy):
+    # Greedy rollouts with one target take the same actions: all 8 rows are twins, built and
+    # scored once per step, and must equal the same rollout run alone.
+    together = _run(policy, n=8, greedy=True, seed=0)
+    alone = _run(policy, n=1, greedy=True, seed=0)[0]
+    for r in together:
+        assert r.actions == alone.actions and r.smiles == alone.smiles
+        np.testing.assert_array_equal(r.achieved, alone.achieved)
+        np.testing.assert_array_equal(r.final_rtg, alone.final_rtg)
+
+
 def test_same_seed_same_compounds_other_seed_differs(policy):
     a, b, c = _run(policy, seed=1), _run(policy, seed=1), _run(policy, seed=2)
     assert [r.smiles for r in a] == [r.smiles for r in b]
