@@ -11,9 +11,7 @@ Without --target it prints what targets make sense (the training return range).
 from __future__ import annotations
 
 import csv
-import os
 import sys
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +22,7 @@ import numpy as np  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
 from dt.chem import to_mol  # noqa: E402
+from dt.files import write_atomic  # noqa: E402
 from dt.metrics import (calibration, calibration_table, internal_diversity, is_novel,  # noqa: E402
                         novelty, uniqueness)
 from dt.objectives import Scorer, describe  # noqa: E402
@@ -133,23 +132,6 @@ def _rows(policy, results, training) -> list[dict]:
     return rows
 
 
-def _write_atomic(path: str, write) -> None:
-    """Write through a temporary file in the same directory, then rename."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual permissions
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _write_csv(path: str, rows: list[dict]) -> None:
     def write(tmp):
         with open(tmp, "w", newline="") as f:
@@ -157,7 +139,7 @@ def _write_csv(path: str, rows: list[dict]) -> None:
             w.writeheader()
             w.writerows(rows)
     if rows:
-        _write_atomic(path, write)
+        write_atomic(path, write)
 
 
 def _write_sdf(path: str, rows: list[dict]) -> None:
@@ -174,7 +156,7 @@ def _write_sdf(path: str, rows: list[dict]) -> None:
                     mol.SetProp(k, str(v))
             w.write(mol)
         w.close()
-    _write_atomic(path, write)
+    write_atomic(path, write)
 
 
 def _write_grid(path: str, rows: list[dict], names: list[str], n: int = 12) -> None:
@@ -186,7 +168,7 @@ def _write_grid(path: str, rows: list[dict], names: list[str], n: int = 12) -> N
     mols = [to_mol(r["smiles"]) for r in top]
     legends = [", ".join(f"{k} {r[k]:.2f}" for k in names) for r in top]
     img = Draw.MolsToGridImage(mols, molsPerRow=4, subImgSize=(260, 220), legends=legends)
-    _write_atomic(path, lambda tmp: img.save(tmp, format="PNG"))
+    write_atomic(path, lambda tmp: img.save(tmp, format="PNG"))
 
 
 def _summary(policy, results, training, drawn: int) -> str:
@@ -274,7 +256,7 @@ def _plot_calibration(path, policy, targets, achieved, table) -> None:
     ax.set_title("molDT calibration")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    _write_atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
+    write_atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
     plt.close(fig)
 
 

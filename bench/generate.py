@@ -89,13 +89,13 @@ def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int, repeat
     targets = np.tile(target, (batch, 1))
     rollout(policy, np.tile(target, (8, 1)), SamplingConfig(batch_size=8, seed=seed + 1),
             Scorer(policy.objectives))  # warm-up: first-call costs of torch and RDKit
-    res = rollout(policy, targets, cfg, Scorer(policy.objectives))
-    mols, keys = distinct_states(policy, res)
-    t_e2e, t_score = [], []
+    t_e2e, t_score, mols = [], [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        rollout(policy, targets, cfg, Scorer(policy.objectives))
+        res = rollout(policy, targets, cfg, Scorer(policy.objectives))  # seeded: same each time
         t_e2e.append(time.perf_counter() - t0)
+        if mols is None:
+            mols, keys = distinct_states(policy, res)
         fresh = Scorer(policy.objectives)
         t0 = time.perf_counter()
         fresh.score_mols(mols, keys)  # one batch: the cheapest way to score them

@@ -65,6 +65,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
+from dt.files import write_text_atomic
 from dt.objectives import LOWER_IS_BETTER
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -197,10 +198,7 @@ def clean(obj):
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(clean(obj), indent=1, allow_nan=False) + "\n")
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(clean(obj), indent=1, allow_nan=False) + "\n")
 
 
 def fmt(v, digits: int = 3) -> str:

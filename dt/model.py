@@ -345,7 +345,7 @@ class DecisionTransformerModel(PreTrainedModel):
                 parts.insert(0, a)
             tokens = torch.stack(parts, dim=1)  # [B, 2 or 3, H]
         if isinstance(past_key_values, RolloutCache):
-            hidden = self._static_backbone(self.embed_ln(tokens), past_key_values)
+            hidden = self._rollout_backbone(self.embed_ln(tokens), past_key_values)
             return self.action_head(hidden[:, -1]), past_key_values
         hidden, cache = self._backbone(self.embed_ln(tokens), None, past_key_values, True)
         return self.action_head(hidden[:, -1]), cache
@@ -354,7 +354,7 @@ class DecisionTransformerModel(PreTrainedModel):
         """An empty preallocated key/value cache for ``batch_size`` rollouts of at most
         ``max_steps`` steps, to pass to :meth:`generation_step` as ``past_key_values``."""
         cfg, gpt2 = self.config, self.backbone.config
-        # _static_backbone re-implements GPT2Block for inference: hold it to the settings it
+        # _rollout_backbone re-implements GPT2Block for inference: hold it to the settings it
         # assumes rather than silently diverge from the training-time forward.
         if self.training:
             raise ValueError("the rollout cache is for inference: call model.eval() first")
@@ -364,7 +364,7 @@ class DecisionTransformerModel(PreTrainedModel):
         return RolloutCache(cfg.n_layer, batch_size, cfg.n_head, cfg.hidden_size // cfg.n_head,
                            cfg.tokens_per_step * max_steps, self.dtype, self.device)
 
-    def _static_backbone(self, x: torch.Tensor, cache: RolloutCache) -> torch.Tensor:
+    def _rollout_backbone(self, x: torch.Tensor, cache: RolloutCache) -> torch.Tensor:
         """The GPT-2 backbone over new tokens ``x`` [B, n, H] that follow ``cache``.
 
         ``GPT2Model``'s eval-mode arithmetic (pre-LayerNorm blocks, attention scaled by

@@ -26,6 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from dt.features import chem_features, state_features
+from dt.files import write_text_atomic
 from dt.grammar import STOP, Grammar, GrammarError, GrammarState
 from dt.model import DecisionTransformerModel, load_model, select_cache
 from dt.objectives import ObjectiveSet, Scorer
@@ -378,7 +379,5 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray,
                                    "temperature": result["best"], "calibrated": True,
                                    "calibration_mad": {str(k): v for k, v in result["mad"].items()},
                                    "calibration_targets": len(targets)}
-    tmp = Path(path) / ".config.json.tmp"
-    tmp.write_text(config.to_json_string())
-    tmp.replace(Path(path) / "config.json")  # atomic: the checkpoint is never half-written
+    write_text_atomic(Path(path) / "config.json", config.to_json_string())  # never half-written
     return result

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from transformers import Trainer, TrainerCallback, TrainingArguments
 from transformers.trainer_pt_utils import LengthGroupedSampler
 
 from dt.chem import molecule_hashes
+from dt.files import write_text_atomic
 from dt.grammar import STOP
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 from dt.objectives import ObjectiveSet
@@ -239,11 +241,9 @@ class TimeBudgetCallback(TrainerCallback):
         self.start: float | None = None
 
     def on_train_begin(self, args, state, control, **kwargs):
-        import time
         self.start = time.perf_counter()
 
     def on_step_end(self, args, state, control, **kwargs):
-        import time
         if self.start is not None and time.perf_counter() - self.start > self.seconds:
             control.should_training_stop = True
 
@@ -334,9 +334,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         # hold no pickle, so the same record goes out as JSON instead. (Resumable checkpoints,
         # checkpoint-*/, keep Trainer's own pickles: optimizer and RNG state.)
         Path(args.output_dir, "training_args.bin").unlink(missing_ok=True)
-        tmp = Path(args.output_dir, ".training_args.json.tmp")
-        tmp.write_text(args.to_json_string())
-        tmp.replace(Path(args.output_dir, "training_args.json"))
+        write_text_atomic(Path(args.output_dir, "training_args.json"), args.to_json_string())
         save_training_molecules(args.output_dir, data.train.smiles)
         write_log(trainer.state.log_history, args.output_dir)
     steps_per_window = model.config.tokens_per_step

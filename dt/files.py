@@ -1,0 +1,39 @@
+"""Atomic file writes: a file a user relies on is either the old one or the complete new one.
+
+Every writer goes through a temporary file in the target's directory (same file system, so
+the final ``os.replace`` is atomic) that is renamed into place only once fully written.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+
+def write_atomic(path: str | os.PathLike, write: Callable[[str], object]) -> None:
+    """Call ``write(tmp_path)`` to produce the file, then rename it onto ``path``.
+
+    Parent directories are created. The result gets the usual permissions (0666 less the
+    umask; ``mkstemp`` alone would leave 0600). If ``write`` raises, ``path`` is untouched
+    and the temporary file is removed.
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`write_atomic`)."""
+    write_atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
