@@ -25,7 +25,8 @@ from dt.chem import to_mol  # noqa: E402
 from dt.files import write_atomic  # noqa: E402
 from dt.metrics import (calibration, calibration_table, internal_diversity, is_novel,  # noqa: E402
                         novelty, uniqueness)
-from dt.objectives import Scorer, describe  # noqa: E402
+from dt.objectives import describe  # noqa: E402
+from dt.scoring import Scorer, default_workers  # noqa: E402
 from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,  # noqa: E402
                          parse_target, rollout)
 from dt.training import load_training_molecules  # noqa: E402
@@ -66,7 +67,11 @@ class GenerateArguments:
     max_draws: int | None = field(default=None, metadata={
         "help": "Cap on rollouts drawn with --tolerance (default 20 x --num)."})
     batch_size: int = field(default=256, metadata={"help": "Rollouts run together."})
-    workers: int = field(default=1, metadata={"help": "Processes for RDKit scoring."})
+    workers: int | None = field(default=None, metadata={
+        "help": "Scoring processes beside the main one (0: score in the main process). With "
+                "workers a batch runs as two lanes, one scored while the other steps, so "
+                "rollouts cost little more than their scoring. Default: one per CPU core "
+                "beside the main process, at most 8."})
     seed: int = field(default=0, metadata={"help": "Seed: the same seed gives the same compounds."})
 
 
@@ -268,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(err).splitlines()[0])
     if args.num < 1 or args.batch_size < 1:
         return _fail("--num and --batch_size must be at least 1")
+    if args.workers is not None and args.workers < 0:
+        return _fail("--workers must be at least 0")
     try:
         policy = Policy.load(args.model)
     except SamplingError as err:
@@ -277,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
                          greedy=args.greedy, max_steps=args.max_steps, batch_size=args.batch_size,
                          seed=args.seed, start=args.start)
     training = load_training_molecules(args.model)
-    scorer = Scorer(policy.objectives, workers=args.workers)
+    workers = default_workers() if args.workers is None else args.workers
+    scorer = Scorer(policy.objectives, workers=workers)
     try:
         if args.start:
             policy.start_actions(args.start)  # fail early, before any rollout

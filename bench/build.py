@@ -24,7 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from dt.grammar import Grammar  # noqa: E402
-from dt.objectives import ObjectiveSet, Scorer  # noqa: E402
+from dt.objectives import ObjectiveSet  # noqa: E402
+from dt.scoring import Scorer  # noqa: E402
 from dt.trajectories import (DEFAULT_CORPUS, BuildConfig, build_dataset,  # noqa: E402
                              encode_molecule, read_smiles)
 

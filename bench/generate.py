@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from dt.objectives import Scorer  # noqa: E402
+from dt.scoring import Scorer  # noqa: E402
 from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
 
 
@@ -81,25 +81,30 @@ def distinct_states(policy: Policy, results) -> tuple[list, list[str]]:
     return mols, keys
 
 
-def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int, repeats: int) -> dict:
-    """Real rollouts against scoring alone of every distinct state they scored. Each repeat
-    times one of each back to back, with fresh (empty) scoring caches, so that the ratio is
-    taken under the same machine load; the median ratio is reported."""
+def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int, repeats: int,
+               workers: int) -> dict:
+    """Real rollouts against scoring alone of every distinct state they scored, both with a
+    scorer of ``workers`` processes (0: in this process). Each repeat times one of each back
+    to back, with fresh (empty) scoring caches and the workers already started, so that the
+    ratio is taken under the same machine load; the median ratio is reported."""
     cfg = SamplingConfig(batch_size=batch, seed=seed)
     targets = np.tile(target, (batch, 1))
-    rollout(policy, np.tile(target, (8, 1)), SamplingConfig(batch_size=8, seed=seed + 1),
-            Scorer(policy.objectives))  # warm-up: first-call costs of torch and RDKit
+    with Scorer(policy.objectives, workers=workers) as warm:  # first-call costs of torch, RDKit
+        rollout(policy, np.tile(target, (8, 1)), SamplingConfig(batch_size=8, seed=seed + 1), warm)
     t_e2e, t_score, mols = [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        res = rollout(policy, targets, cfg, Scorer(policy.objectives))  # seeded: same each time
-        t_e2e.append(time.perf_counter() - t0)
+        with Scorer(policy.objectives, workers=workers) as scorer:
+            scorer.start()
+            t0 = time.perf_counter()
+            res = rollout(policy, targets, cfg, scorer)  # seeded: the same rollouts each time
+            t_e2e.append(time.perf_counter() - t0)
         if mols is None:
             mols, keys = distinct_states(policy, res)
-        fresh = Scorer(policy.objectives)
-        t0 = time.perf_counter()
-        fresh.score_mols(mols, keys)  # one batch: the cheapest way to score them
-        t_score.append(time.perf_counter() - t0)
+        with Scorer(policy.objectives, workers=workers) as fresh:
+            fresh.start()
+            t0 = time.perf_counter()
+            fresh.score_mols(mols, keys)  # one batch (one part per worker): the cheapest way
+            t_score.append(time.perf_counter() - t0)
     ratios = np.array(t_score) / np.array(t_e2e)
     return {"e2e_s": min(t_e2e), "scoring_s": min(t_score), "states": len(keys),
             "mol_per_s": batch / min(t_e2e), "bound_mol_per_s": batch / min(t_score),
@@ -115,6 +120,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=40, help="steps per rollout for (a)")
     ap.add_argument("--target", type=float, nargs="*", default=None,
                     help="target per objective for (b); default: the training median")
+    ap.add_argument("--workers", default="0,1",
+                    help="scoring worker counts for (b), comma-separated (0: score in this "
+                         "process; 1 or more: pipelined lanes, see dt.sampling)")
+    ap.add_argument("--skip_model", action="store_true", help="only (b)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3, help="best of N runs of each timing")
     ap.add_argument("--seed", type=int, default=0)
@@ -129,41 +138,50 @@ def main() -> None:
                       f"torch {torch.__version__}, {args.threads} threads",
            "model": args.model, "layout": model.config.token_layout,
            "hidden": model.config.hidden_size, "layers": model.config.n_layer, "runs": {}}
+    workers = [int(x) for x in args.workers.split(",")]
     for b in [int(x) for x in args.batches.split(",")]:
-        modes = ("static", "dynamic", "full", "padded")
-        for mode in modes:
-            model_only(model, b, 3, mode)  # warm-up
-        # best of `repeats`, the modes interleaved so that machine noise hits all alike
-        times = {m: [] for m in modes}
-        for _ in range(args.repeats):
+        run: dict = {"e2e": {}}
+        if not args.skip_model:
+            modes = ("static", "dynamic", "full", "padded")
             for mode in modes:
-                times[mode].append(model_only(model, b, args.steps, mode))
-        t = {m: min(v) for m, v in times.items()}
-        e2e = end_to_end(policy, b, target, args.seed, args.repeats)
-        out["runs"][b] = {**{f"model_{m}_mol_per_s": b / t[m] for m in modes},
-                          "speedup_vs_full": t["full"] / t["static"],
-                          "speedup_vs_padded": t["padded"] / t["static"],
-                          "dynamic_speedup_vs_full": t["full"] / t["dynamic"], **e2e}
+                model_only(model, b, 3, mode)  # warm-up
+            # best of `repeats`, the modes interleaved so that machine noise hits all alike
+            times = {m: [] for m in modes}
+            for _ in range(args.repeats):
+                for mode in modes:
+                    times[mode].append(model_only(model, b, args.steps, mode))
+            t = {m: min(v) for m, v in times.items()}
+            run.update({**{f"model_{m}_mol_per_s": b / t[m] for m in modes},
+                        "speedup_vs_full": t["full"] / t["static"],
+                        "speedup_vs_padded": t["padded"] / t["static"],
+                        "dynamic_speedup_vs_full": t["full"] / t["dynamic"]})
+        for w in workers:
+            run["e2e"][w] = end_to_end(policy, b, target, args.seed, args.repeats, w)
+        out["runs"][b] = run
     print(f"machine: {out['machine']}; model {args.model} ({out['layout']}, "
           f"{out['layers']}x{out['hidden']}); (a) {args.steps} steps per rollout\n")
     print("(a) model only, molecules/s; speed-up of the static cache over each baseline\n")
+    if args.skip_model:
+        print("(skipped)")
     print("| batch | static cache | DynamicCache | whole history, unpadded | history padded to "
           "context (reference DT loop) | vs unpadded | vs padded | DynamicCache vs unpadded |")
     print("|---|---|---|---|---|---|---|---|")
-    for b, r in out["runs"].items():
+    for b, r in (() if args.skip_model else out["runs"].items()):
         print(f"| {b} | {r['model_static_mol_per_s']:.1f} | {r['model_dynamic_mol_per_s']:.1f} | "
               f"{r['model_full_mol_per_s']:.1f} | {r['model_padded_mol_per_s']:.1f} | "
               f"{r['speedup_vs_full']:.1f}x | {r['speedup_vs_padded']:.1f}x | "
               f"{r['dynamic_speedup_vs_full']:.1f}x |")
     print("\n(b) end to end (closed-loop rollouts, RDKit scoring after every edit)\n")
-    print("| batch | end-to-end mol/s (best run) | scoring-only bound mol/s (best run) "
-          "| fraction of bound (median of runs) "
+    print("| batch | scoring workers | end-to-end mol/s (best run) "
+          "| scoring-only bound mol/s (best run, same scorer) | fraction of bound (median of runs) "
           "| fraction, each run | distinct states | stopped |")
-    print("|---|---|---|---|---|---|---|")
-    for b, r in out["runs"].items():
-        print(f"| {b} | {r['mol_per_s']:.1f} | {r['bound_mol_per_s']:.1f} | "
-              f"{r['fraction_of_bound']:.2f} | {', '.join(f'{x:.2f}' for x in r['fraction_runs'])} "
-              f"| {r['states']} | {r['stopped']:.2f} |")
+    print("|---|---|---|---|---|---|---|---|")
+    for b, run in out["runs"].items():
+        for w, r in run["e2e"].items():
+            print(f"| {b} | {w} | {r['mol_per_s']:.1f} | {r['bound_mol_per_s']:.1f} | "
+                  f"{r['fraction_of_bound']:.2f} | "
+                  f"{', '.join(f'{x:.2f}' for x in r['fraction_runs'])} "
+                  f"| {r['states']} | {r['stopped']:.2f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
 

@@ -25,7 +25,7 @@ import transformers  # noqa: E402
 from transformers import TrainerCallback  # noqa: E402
 
 from dt.metrics import calibration  # noqa: E402
-from dt.objectives import Scorer  # noqa: E402
+from dt.scoring import Scorer  # noqa: E402
 from dt.sampling import Policy, SamplingConfig, calibrate_checkpoint, rollout  # noqa: E402
 from dt.training import (DTTrainingArguments, ModelArguments, TimeBudgetCallback,  # noqa: E402
                          load_trajectories, train)

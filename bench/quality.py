@@ -502,7 +502,8 @@ def drift_warnings(task: str, method: str, m: dict) -> list[str]:
 
 def run_task(args, task: str, log) -> dict:
     from dt import metrics
-    from dt.objectives import ObjectiveSet, Scorer
+    from dt.objectives import ObjectiveSet
+    from dt.scoring import Scorer
     from dt.sampling import Policy
     from dt.training import load_training_molecules, load_trajectories
 

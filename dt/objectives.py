@@ -1,4 +1,4 @@
-"""Objectives: named RDKit scores, desirability transforms, composites, and a cached scorer.
+"""Objectives: named RDKit scores, desirability transforms and composites.
 
 A molDT reward is a vector with one entry per objective. Each objective is one scalar: a
 single raw score ("qed") or a weighted aggregate of scored components, each optionally
@@ -29,23 +29,18 @@ import copy
 import functools
 import json
 import math
-import multiprocessing
 import os
 import sys
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from rdkit import Chem, DataStructs
 from rdkit.Chem import QED, Crippen, Descriptors, rdFingerprintGenerator, rdMolDescriptors
 
-from dt.chem import canonical_smiles, quiet_rdkit, to_mol
-
-if TYPE_CHECKING:
-    from typing import Self
+from dt.chem import to_mol
 
 
 class ObjectiveError(ValueError):
@@ -537,126 +532,6 @@ class ObjectiveSet:
     def score_mol(self, mol: Chem.Mol | None) -> np.ndarray:
         """[K] float64 scores of one molecule; NaN where a score fails (all NaN for None)."""
         return np.array([o(mol) for o in self.objectives], dtype=np.float64)
-
-
-# ----------------------------------------------------------------------------- scorer
-
-_POOL_MIN_MISSES = 256  # below this, pickling round trips cost more than they save
-_WORKER_OBJECTIVES: ObjectiveSet | None = None
-
-
-def _worker_init(objectives: ObjectiveSet) -> None:
-    global _WORKER_OBJECTIVES
-    _WORKER_OBJECTIVES = objectives
-
-
-def _score_key(key: str) -> np.ndarray:
-    """Score one canonical SMILES in a worker process."""
-    assert _WORKER_OBJECTIVES is not None
-    return _WORKER_OBJECTIVES.score_mol(to_mol(key))
-
-
-class Scorer:
-    """Batched scoring of SMILES with an LRU cache keyed by canonical SMILES.
-
-    Only cache misses are computed, each unique key once per batch (``misses`` counts those;
-    ``hits`` counts every other parseable input). With ``workers > 1`` and at least 256
-    misses in a batch they are scored in a process pool, created on first need and reused
-    until ``close()`` (or the end of a ``with`` block). Misses are always scored from the
-    canonical SMILES, so a cached value depends only on its key, whatever the worker count.
-    """
-
-    def __init__(self, objectives: ObjectiveSet, workers: int = 1, cache_size: int = 200_000):
-        self.objectives = objectives
-        self.workers = max(1, int(workers))
-        self.cache_size = int(cache_size)
-        self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
-        self._pool: Any = None
-        self.hits = 0
-        self.misses = 0
-
-    @property
-    def names(self) -> list[str]:
-        return self.objectives.names
-
-    def score(self, smiles: Sequence[str]) -> np.ndarray:
-        """[N, K] float64 scores of arbitrary SMILES; a NaN row for each unparseable one."""
-        return self.score_canonical([canonical_smiles(s) if s else None for s in smiles])
-
-    def score_canonical(self, keys: Sequence[str | None]) -> np.ndarray:
-        """[N, K] scores of SMILES already in ``dt.chem.canonical_smiles`` form (None -> NaN)."""
-        return self._score(keys, self._compute_keys)
-
-    def score_mols(self, mols: Sequence[Chem.Mol | None], keys: Sequence[str | None]) -> np.ndarray:
-        """[N, K] scores of molecules whose canonical SMILES are ``keys``; serial, cached.
-
-        Saves re-parsing when the caller already holds the Mol objects; ``keys[i]`` must be
-        ``canonical_smiles(mols[i])`` (a None mol or key gives a NaN row).
-        """
-        if len(mols) != len(keys):
-            raise ValueError(f"{len(mols)} mols but {len(keys)} keys")
-        by_key = {k: m for m, k in zip(mols, keys) if k is not None and m is not None}
-        keys = [k if k in by_key else None for k in keys]
-        return self._score(keys, lambda todo: [self.objectives.score_mol(by_key[k]) for k in todo])
-
-    def _score(self, keys: Sequence[str | None], compute: Callable) -> np.ndarray:
-        out = np.full((len(keys), len(self.objectives)), np.nan, dtype=np.float64)
-        todo: dict[str, list[int]] = {}  # missed key -> rows wanting it
-        for i, key in enumerate(keys):
-            if key is None:
-                continue
-            row = self._cache.get(key)
-            if row is not None:
-                self._cache.move_to_end(key)
-                out[i] = row
-                self.hits += 1
-            elif key in todo:
-                todo[key].append(i)
-                self.hits += 1
-            else:
-                todo[key] = [i]
-        if todo:
-            self.misses += len(todo)
-            for key, row in zip(todo, compute(list(todo))):
-                out[todo[key]] = row
-                self._store(key, row)
-        return out
-
-    def _compute_keys(self, keys: list[str]) -> list[np.ndarray]:
-        if self.workers > 1 and len(keys) >= _POOL_MIN_MISSES:
-            chunk = max(1, len(keys) // (self.workers * 8))
-            return self._get_pool().map(_score_key, keys, chunksize=chunk)
-        with quiet_rdkit():
-            return [self.objectives.score_mol(to_mol(k)) for k in keys]
-
-    def _store(self, key: str, row: np.ndarray) -> None:
-        if self.cache_size <= 0:
-            return
-        self._cache[key] = row
-        if len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
-
-    def _get_pool(self) -> Any:
-        if self._pool is None:
-            methods = multiprocessing.get_all_start_methods()
-            ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            self._pool = ctx.Pool(
-                self.workers, initializer=_worker_init, initargs=(self.objectives,)
-            )
-        return self._pool
-
-    def close(self) -> None:
-        """Shut the worker pool down (the cache is kept)."""
-        if self._pool is not None:
-            self._pool.close()
-            self._pool.join()
-            self._pool = None
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def describe(smiles_or_mol: str | Chem.Mol | None) -> dict[str, float]:

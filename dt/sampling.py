@@ -10,14 +10,22 @@ step limit is cut there (and reported as cut, not as stopped).
 Only the new step goes through the model (its preallocated key/value cache,
 :class:`dt.model.RolloutCache`, holds the history); finished rollouts are dropped from the
 batch and from the cache, so they cost nothing further. Randomness
-comes from one seeded generator that draws a fixed-shape block of uniforms per step, so a
+comes from one seeded generator that draws a [steps, batch] block of uniforms per batch, so a
 rollout's actions do not depend on when its neighbours finish, and the uncached reference
 path (``use_cache=False``, the whole history re-run every step) draws the same actions.
+
+With scoring workers (``Scorer(workers=N)``, ``generate.py --workers``) a batch runs as two
+lanes stepped in turn: one lane's new molecules are scored in the worker processes while this
+process runs the model, the grammar and the featurisation of the other, so a rollout costs
+little more than its scoring. The lanes run the same arithmetic row by row (a model step's
+output for a row does not depend on which other rows share its batch, checked bit for bit
+in the tests), so the worker count does not change the compounds.
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +37,8 @@ from dt.features import chem_features, state_features
 from dt.files import write_text_atomic
 from dt.grammar import STOP, Grammar, GrammarError, GrammarState
 from dt.model import DecisionTransformerModel, load_model, select_cache
-from dt.objectives import ObjectiveSet, Scorer
+from dt.objectives import ObjectiveSet
+from dt.scoring import PendingScores, Scorer, available_cores
 from dt.sequences import SequenceSpec
 
 
@@ -163,14 +172,13 @@ class _Batch:
     def features(self, rows: np.ndarray) -> np.ndarray:
         return np.stack([state_features(self.states[i], self.chem[i]) for i in rows])
 
-    def apply(self, rows: np.ndarray, actions: np.ndarray, scorer: Scorer,
-              closed_loop: bool = True) -> None:
-        """Apply actions[j] to rollout rows[j]; score changed molecules in one batch and
-        (closed loop) decrement their returns-to-go by the observed reward."""
+    def submit(self, rows: np.ndarray, actions: np.ndarray, scorer: Scorer) -> _Edit | None:
+        """Apply actions[j] to rollout rows[j] and start scoring the molecules that changed,
+        each distinct one once; returns what :meth:`finish` needs (None: nothing changed)."""
         grammar = self.policy.grammar
         changed, mols, keys = [], [], []
         # Rollouts in lockstep that took the same actions so far (common in the first steps)
-        # hold the same molecule: build, canonicalise and featurise it once per step.
+        # hold the same molecule: build, canonicalise, score and featurise it once per step.
         first: dict[tuple[int, ...], int] = {}  # actions -> its position in `changed`
         twins: list[tuple[int, int]] = []  # (row, position of the row it copies)
         for i, a in zip(rows, actions):
@@ -184,13 +192,17 @@ class _Batch:
                 mols.append(state.mol())
                 keys.append(state.smiles())
         if not changed:
-            return
-        new = (scorer.score_canonical(keys) if scorer.workers > 1
-               else scorer.score_mols(mols, keys))  # [C, K], cached by canonical SMILES
+            return None
         for i, pos in twins:
             self.states[i].share_molecule(self.states[changed[pos]])
-        chem_from = list(range(len(changed))) + [pos for _, pos in twins]
-        changed += [i for i, _ in twins]
+        return _Edit(changed, twins, scorer.submit(mols, keys))  # cached by canonical SMILES
+
+    def finish(self, edit: _Edit, closed_loop: bool = True) -> None:
+        """Take the scores of a submitted edit: record the new objective values, (closed loop)
+        decrement the returns-to-go by the observed reward, refresh the chemistry features."""
+        new = edit.scores.result()  # [C, K]
+        chem_from = list(range(len(edit.changed))) + [pos for _, pos in edit.twins]
+        changed = edit.changed + [i for i, _ in edit.twins]
         new = new[chem_from]  # [C + twins, K]
         rewards = new - self.values[changed]  # [C, K]
         rewards[~np.isfinite(rewards)] = 0.0  # a failed score leaves R̂ as it is
@@ -204,12 +216,20 @@ class _Batch:
                             else self.chem[changed[source]])
 
 
+@dataclass
+class _Edit:
+    changed: list[int]  # rows whose molecule changed, one per distinct new molecule
+    twins: list[tuple[int, int]]  # (row, position in `changed` of the row it copies)
+    scores: PendingScores  # [len(changed), K] once ready
+
+
 @torch.no_grad()
 def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
             progress: bool = False) -> list[Rollout]:
     """Run one rollout per row of ``targets`` [N, K] (raw objective units).
 
-    Returns N :class:`Rollout` in input order. Raises SamplingError for a bad start fragment.
+    Returns N :class:`Rollout` in input order. Raises SamplingError for a bad start fragment,
+    ScoringError if a scoring worker process died.
     """
     targets = np.asarray(targets, dtype=np.float64).reshape(len(targets), -1)
     if targets.shape[1] != len(policy.names):
@@ -219,18 +239,53 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     gen = torch.Generator().manual_seed(cfg.seed)
     out: list[Rollout] = []
     bar = tqdm(total=len(targets), desc="rollouts", unit="mol", disable=not progress)
-    for lo in range(0, len(targets), cfg.batch_size):
-        out += _rollout_batch(policy, targets[lo:lo + cfg.batch_size], cfg, scorer, gen, start)
-        bar.update(min(cfg.batch_size, len(targets) - lo))
-    bar.close()
+    threads = torch.get_num_threads()
+    if scorer.workers > 0:
+        # Leave the workers their cores: torch's OpenMP threads spin-wait, and one spinning on
+        # a core a worker needs slows both several-fold (measured: 2 cores, 1 worker).
+        torch.set_num_threads(max(1, min(threads, available_cores() - scorer.workers)))
+    try:
+        for lo in range(0, len(targets), cfg.batch_size):
+            out += _rollout_batch(policy, targets[lo:lo + cfg.batch_size], cfg, scorer, gen,
+                                  start)
+            bar.update(min(cfg.batch_size, len(targets) - lo))
+    finally:
+        torch.set_num_threads(threads)
+        bar.close()
     return out
 
 
 def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
                    gen: torch.Generator, start: list[int]) -> list[Rollout]:
+    max_steps = cfg.max_steps or policy.default_max_steps
+    b = len(targets)
+    # [T, B]: row i's uniform at step t is u[t, i], whoever else has finished or in which lane
+    # it runs (the same numbers as drawing a [B] block per step).
+    u = torch.rand(max_steps, b, generator=gen)
+    # With scoring workers the batch runs as two lanes, stepped in turn: while the workers
+    # score one lane's new molecules, this process runs the model and grammar of the other.
+    n_lanes = 2 if scorer.workers > 0 and b > 1 else 1
+    edges = np.linspace(0, b, n_lanes + 1).astype(int)
+    lanes = {k: _lane(policy, targets[lo:hi], u[:, lo:hi], cfg, scorer, start, max_steps)
+             for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:]))}
+    results: dict[int, list[Rollout]] = {}
+    while lanes:
+        for k, lane in list(lanes.items()):
+            try:
+                next(lane)
+            except StopIteration as done:
+                results[k] = done.value
+                del lanes[k]
+    return [r for k in sorted(results) for r in results[k]]
+
+
+def _lane(policy: Policy, targets: np.ndarray, u: torch.Tensor, cfg: SamplingConfig,
+          scorer: Scorer, start: list[int], max_steps: int) -> Generator[None, None, list[Rollout]]:
+    """Rollouts of ``targets`` [B, K] in lockstep, as a generator: it yields after each step
+    has sent its new molecules to the scorer, and collects their scores when resumed.
+    Returns the B rollouts."""
     model, grammar, spec = policy.model, policy.grammar, policy.spec
     temperature = policy.default_temperature if cfg.temperature is None else cfg.temperature
-    max_steps = cfg.max_steps or policy.default_max_steps
     b = len(targets)
     batch = _Batch(policy, targets)
     active = np.arange(b)  # rows still running, in cache order
@@ -238,12 +293,15 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
     # Preallocated for the longest rollout; finished rows are compacted out of it.
     past = model.new_cache(b, max_steps) if cfg.use_cache else None
     prev = None
+    edit: _Edit | None = None  # the last step's edit, being scored
     # Uncached reference path: the whole history [B, t+1, ...] re-run at every step.
     hist: dict[str, list[torch.Tensor]] = {"r": [], "s": [], "a": [], "t": []}
     for t in range(max_steps):
-        u = torch.rand(b, generator=gen)  # fixed shape: independent of who has finished
+        if edit is not None:
+            batch.finish(edit, cfg.closed_loop)
+            edit = None
         if len(active) == 0:
-            continue
+            break
         feats = torch.from_numpy(spec.normalize_states(batch.features(active)))
         rtg = torch.from_numpy(spec.scale_returns(batch.rtg[active])).float()
         steps = torch.full((len(active),), t, dtype=torch.long)
@@ -259,9 +317,9 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
                 logits = torch.zeros_like(logits)
             logits = _filter_logits(logits.float().masked_fill(~mask, float("-inf")), cfg,
                                     temperature)
-            actions = _choose(logits, u[active], cfg.greedy)
+            actions = _choose(logits, u[t, active], cfg.greedy)
         acts = actions.numpy()
-        batch.apply(active, acts, scorer, cfg.closed_loop)
+        edit = batch.submit(active, acts, scorer)
         if t == len(start) - 1:
             for i in active:  # later edits may add to the fragment, never change it
                 batch.states[i].protected = batch.states[i].num_atoms
@@ -278,6 +336,9 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
             active = active[keep]
             actions = actions[idx]
         prev = actions
+        yield  # the other lane runs while this step's molecules are scored
+    if edit is not None:
+        batch.finish(edit, cfg.closed_loop)
     results = []
     for i in range(b):
         st = batch.states[i]

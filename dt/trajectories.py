@@ -45,7 +45,8 @@ from tqdm.auto import tqdm
 from dt.chem import canonical_smiles, quiet_rdkit
 from dt.features import chem_features, describe_features, state_features
 from dt.grammar import STOP, Grammar, GrammarError, decode_symbols, selfies_orderings
-from dt.objectives import ObjectiveSet, Scorer
+from dt.objectives import ObjectiveSet
+from dt.scoring import Scorer
 
 DATASET_FORMAT = "moldt-trajectories"
 DATASET_VERSION = 1
@@ -211,7 +212,7 @@ def _init_rollout_worker(grammar_json: dict, objectives_json: dict) -> None:
     _WORKER["grammar"] = Grammar.from_json(grammar_json)
     # A small LRU suffices: the states that repeat across molecules are short common
     # prefixes, which stay hot; a bounded cache keeps the builder's memory flat.
-    _WORKER["scorer"] = Scorer(ObjectiveSet.from_json(objectives_json), workers=1,
+    _WORKER["scorer"] = Scorer(ObjectiveSet.from_json(objectives_json), workers=0,
                                cache_size=20_000)
 
 

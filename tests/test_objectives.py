@@ -11,14 +11,13 @@ import pytest
 from rdkit.Chem import QED, Crippen
 
 from dt import objectives
-from dt.chem import canonical_smiles, to_mol
+from dt.chem import to_mol
 from dt.objectives import (
     SCORE_NAMES,
     Component,
     Objective,
     ObjectiveError,
     ObjectiveSet,
-    Scorer,
     _sascorer,
     apply_transform,
     describe,
@@ -307,56 +306,6 @@ def test_json_round_trip():
     assert ObjectiveSet.parse("qed,logp").to_json() == {
         "objectives": [{"name": "qed"}, {"name": "logp"}]
     }
-
-
-# ----------------------------------------------------------------------------- scorer
-
-
-def test_scorer_shapes_nan_and_cache():
-    scorer = Scorer(ObjectiveSet.parse("qed,logp"))
-    smiles = [ASPIRIN, "not a smiles", CAFFEINE, "", "OC(=O)c1ccccc1OC(C)=O"]  # last: aspirin
-    out = scorer.score(smiles)
-    assert out.shape == (5, 2) and out.dtype == np.float64
-    assert np.isnan(out[1]).all() and np.isnan(out[3]).all()
-    np.testing.assert_array_equal(out[0], out[4])
-    assert out[0, 1] == pytest.approx(1.3101)
-    assert (scorer.hits, scorer.misses) == (1, 2)  # the second aspirin is served from the batch
-    again = scorer.score(smiles)
-    np.testing.assert_array_equal(again, out)
-    assert (scorer.hits, scorer.misses) == (4, 2)
-
-
-def test_score_canonical_and_score_mols_agree():
-    objs = ObjectiveSet.parse("qed,logp,rings")
-    keys = [canonical_smiles(s) for s in DRUGS]
-    a = Scorer(objs).score(DRUGS)
-    b = Scorer(objs).score_canonical(keys)
-    c = Scorer(objs).score_mols([to_mol(k) for k in keys], keys)
-    np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(a, c)
-
-
-def test_scorer_cache_is_bounded():
-    scorer = Scorer(ObjectiveSet.parse("mw"), cache_size=3)
-    scorer.score(["C", "CC", "CCC", "CCCC"])
-    assert len(scorer._cache) == 3
-    scorer.score(["C"])  # evicted first, so a miss again
-    assert scorer.misses == 5
-
-
-def test_parallel_matches_serial():
-    smiles = [
-        "C" * n + suffix for n in range(1, 60) for suffix in ("O", "N", "c1ccccc1", "C(=O)O", "")
-    ]
-    smiles += DRUGS
-    assert len(set(smiles)) >= 256
-    objs = ObjectiveSet.parse("qed,logp,tpsa")
-    serial = Scorer(objs).score(smiles)
-    with Scorer(objs, workers=2) as par:
-        parallel = par.score(smiles)
-        assert par._pool is not None  # enough misses to use the pool
-    assert par._pool is None
-    np.testing.assert_array_equal(serial, parallel)
 
 
 def test_signs_mark_lower_is_better():

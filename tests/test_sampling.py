@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from dt.objectives import Scorer
 from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,
                          parse_target, rollout)
+from dt.scoring import Scorer
 
 
 @pytest.fixture(scope="module")
@@ -16,9 +16,10 @@ def policy(tiny_model) -> Policy:
     return Policy.load(tiny_model)
 
 
-def _run(policy, n=13, **kw):
+def _run(policy, n=13, workers=0, **kw):
     cfg = SamplingConfig(batch_size=kw.pop("batch_size", 8), max_steps=kw.pop("max_steps", 30), **kw)
-    return rollout(policy, np.full((n, 1), 0.8), cfg, Scorer(policy.objectives))
+    with Scorer(policy.objectives, workers=workers) as scorer:
+        return rollout(policy, np.full((n, 1), 0.8), cfg, scorer)
 
 
 def test_cached_rollouts_equal_uncached(policy):
@@ -26,6 +27,18 @@ def test_cached_rollouts_equal_uncached(policy):
     b = _run(policy, seed=5, use_cache=False)
     assert [r.actions for r in a] == [r.actions for r in b]
     assert any(not r.stopped for r in a) or any(r.stopped for r in a)
+
+
+def test_scoring_workers_and_lanes_give_the_same_compounds(policy):
+    # With a worker the batch runs as two lanes, scored in another process while the other
+    # lane steps; every rollout must be bit-identical to the single-process run.
+    here = _run(policy, n=21, batch_size=16, seed=6)
+    there = _run(policy, n=21, batch_size=16, seed=6, workers=1)
+    assert [r.actions for r in here] == [r.actions for r in there]
+    for a, b in zip(here, there):
+        assert a.smiles == b.smiles and a.stopped == b.stopped
+        np.testing.assert_array_equal(a.achieved, b.achieved)
+        np.testing.assert_array_equal(a.final_rtg, b.final_rtg)
 
 
 def test_lockstep_twins_equal_lone_rollouts(policy):

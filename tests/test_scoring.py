@@ -1,0 +1,126 @@
+"""The cached, parallel scorer: known values, cache semantics, workers and asynchronous submits."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from dt.chem import canonical_smiles, to_mol
+from dt.objectives import ObjectiveSet
+from dt.scoring import Scorer, ScoringError
+
+ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"
+CAFFEINE = "Cn1c(=O)c2c(ncn2C)n(C)c1=O"
+DRUGS = [ASPIRIN, CAFFEINE, "CC(C)Cc1ccc(cc1)C(C)C(=O)O", "CC(=O)Nc1ccc(O)cc1",
+         "CN1CCC[C@H]1c1cccnc1", "O=C(O)c1ccccc1O", "c1ccc2ccccc2c1"]
+# enough distinct molecules (>= 256) for a synchronous batch to use the workers
+MANY = ["C" * n + suffix for n in range(1, 60) for suffix in ("O", "N", "c1ccccc1", "C(=O)O", "")]
+
+
+def _mols(smiles: list[str]) -> tuple[list, list[str]]:
+    keys = [canonical_smiles(s) for s in smiles]
+    return [to_mol(k) for k in keys], keys
+
+
+def test_scorer_shapes_nan_and_cache():
+    scorer = Scorer(ObjectiveSet.parse("qed,logp"))
+    smiles = [ASPIRIN, "not a smiles", CAFFEINE, "", "OC(=O)c1ccccc1OC(C)=O"]  # last: aspirin
+    out = scorer.score(smiles)
+    assert out.shape == (5, 2) and out.dtype == np.float64
+    assert np.isnan(out[1]).all() and np.isnan(out[3]).all()
+    np.testing.assert_array_equal(out[0], out[4])
+    assert out[0, 1] == pytest.approx(1.3101)  # Crippen logP of aspirin
+    assert (scorer.hits, scorer.misses) == (1, 2)  # the second aspirin is served from the batch
+    again = scorer.score(smiles)
+    np.testing.assert_array_equal(again, out)
+    assert (scorer.hits, scorer.misses) == (4, 2)
+
+
+def test_score_canonical_and_score_mols_agree():
+    objs = ObjectiveSet.parse("qed,logp,rings")
+    mols, keys = _mols(DRUGS)
+    a = Scorer(objs).score(DRUGS)
+    b = Scorer(objs).score_canonical(keys)
+    c = Scorer(objs).score_mols(mols, keys)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, c)
+    with pytest.raises(ValueError, match="2 mols but 1 keys"):
+        Scorer(objs).score_mols(mols[:2], keys[:1])
+
+
+def test_scorer_cache_is_bounded():
+    scorer = Scorer(ObjectiveSet.parse("mw"), cache_size=3)
+    scorer.score(["C", "CC", "CCC", "CCCC"])
+    assert len(scorer._cache) == 3
+    scorer.score(["C"])  # evicted first, so a miss again
+    assert scorer.misses == 5
+
+
+def test_parallel_matches_serial():
+    smiles = MANY + DRUGS
+    assert len(set(smiles)) >= 256
+    objs = ObjectiveSet.parse("qed,logp,tpsa")
+    serial = Scorer(objs).score(smiles)
+    with Scorer(objs, workers=2) as par:
+        parallel = par.score(smiles)
+        assert par._pool is not None  # enough misses to use the pool
+    assert par._pool is None
+    np.testing.assert_array_equal(serial, parallel)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_submit_in_workers_matches_in_process(workers):
+    objs = ObjectiveSet.parse("qed,sa,tpsa")
+    mols, keys = _mols(DRUGS + MANY[:40])
+    here = Scorer(objs).submit(mols, keys).result()
+    with Scorer(objs, workers=workers) as scorer:
+        pending = scorer.submit(mols, keys)
+        assert scorer._pool is not None  # even a small batch goes to the workers
+        np.testing.assert_array_equal(pending.result(), here)  # bit-identical
+        assert scorer.misses == len(set(keys))
+        np.testing.assert_array_equal(scorer.score_mols(mols, keys), here)  # now cached
+        assert scorer.misses == len(set(keys))
+
+
+def test_a_key_in_flight_is_scored_once():
+    objs = ObjectiveSet.parse("qed")
+    mols, keys = _mols(DRUGS)
+    with Scorer(objs, workers=1) as scorer:
+        first = scorer.submit(mols[:4], keys[:4])
+        second = scorer.submit(mols[2:], keys[2:])  # keys 2 and 3 are still being scored
+        assert scorer.misses == len(DRUGS) and scorer.hits == 2
+        b = second.result()  # resolving the later one first must work too
+        a = first.result()
+    np.testing.assert_array_equal(a[2:], b[:2])
+    np.testing.assert_array_equal(np.concatenate([a, b[2:]]), Scorer(objs).score(DRUGS))
+    assert not scorer._inflight
+
+
+def test_none_rows_are_nan_and_not_sent():
+    objs = ObjectiveSet.parse("mw")
+    mols, keys = _mols([ASPIRIN])
+    with Scorer(objs, workers=1) as scorer:
+        out = scorer.submit([None, mols[0], mols[0]], [None, keys[0], None]).result()
+    assert np.isnan(out[0]).all() and np.isnan(out[2]).all()
+    assert out[1, 0] == pytest.approx(180.159, abs=1e-3)  # aspirin's average molecular weight
+    assert scorer.misses == 1
+
+
+def test_a_dead_worker_is_a_clear_error():
+    objs = ObjectiveSet.parse("qed")
+    scorer = Scorer(objs, workers=1)
+    scorer.start()
+    (pid,) = scorer._pool._processes
+    os.kill(pid, signal.SIGKILL)
+    mols, keys = _mols(DRUGS)
+    with pytest.raises(ScoringError, match="worker process died"):
+        scorer.submit(mols, keys).result()
+    assert scorer._pool is None
+
+
+def test_negative_workers_are_refused():
+    with pytest.raises(ValueError, match="workers must be >= 0"):
+        Scorer(ObjectiveSet.parse("qed"), workers=-1)
