@@ -38,7 +38,7 @@ from dt.files import write_text_atomic
 from dt.grammar import STOP, Grammar, GrammarError, GrammarState
 from dt.model import DecisionTransformerModel, load_model, select_cache
 from dt.objectives import ObjectiveSet
-from dt.scoring import PendingScores, Scorer, available_cores
+from dt.scoring import PendingScores, Scorer, available_cores, default_workers
 from dt.sequences import SequenceSpec
 
 
@@ -434,7 +434,8 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray,
     save it in its config (``metadata.sampling``). ``targets`` [N, K] are returns of
     held-out (validation) molecules. Returns the sweep result."""
     policy = Policy.load(path)
-    result = calibrate_temperature(policy, targets, temperatures, seed=seed)
+    with Scorer(policy.objectives, workers=default_workers()) as scorer:
+        result = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer)
     config = policy.model.config
     config.metadata["sampling"] = {**config.metadata.get("sampling", {}),
                                    "temperature": result["best"], "calibrated": True,

@@ -14,18 +14,19 @@ trajectories reach it, and it can hand the work to worker processes:
 RDKit holds Python's GIL while it computes, so threads cannot overlap scoring with anything;
 processes can. Molecules travel to workers as RDKit's binary form (``Mol.ToBinary``, about
 15 µs each, far cheaper than re-parsing SMILES), so a submitted molecule gets bit-identical
-scores whether it is scored here or in a worker.
+scores whether it is scored here or in a worker. Each worker is fed through its own pipe,
+without the feeder and result threads of ``multiprocessing`` pools: a rollout sends a few
+dozen molecules per step, and there a pool's millisecond of round trip would show.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from collections import OrderedDict
 from collections.abc import Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rdkit import Chem
@@ -37,11 +38,11 @@ if TYPE_CHECKING:
     from typing import Self
 
 _POOL_MIN_MISSES = 256  # synchronous batches below this are scored here: IPC would cost more
-_WORKER_OBJECTIVES: ObjectiveSet | None = None
+_DRAIN_ROWS = 1024  # a worker holding more rows in flight has its results read before more is sent
 
 
 class ScoringError(RuntimeError):
-    """A scoring worker process died (a crash inside RDKit, or the process was killed)."""
+    """A scoring worker process died or failed (a crash inside RDKit, or it was killed)."""
 
 
 def available_cores() -> int:
@@ -58,49 +59,134 @@ def default_workers() -> int:
     return max(0, min(available_cores() - 1, 8))
 
 
+# -- worker processes ------------------------------------------------------------------------
+
+
+def _score_task(objectives: ObjectiveSet, kind: str, payload: list) -> np.ndarray:
+    """[n, K] scores of canonical SMILES ("keys") or RDKit binary molecules ("binaries")."""
+    with quiet_rdkit():
+        if kind == "keys":
+            rows = [objectives.score_mol(to_mol(k)) for k in payload]
+        else:
+            rows = [objectives.score_mol(Chem.Mol(b)) for b in payload]
+    return np.stack(rows) if rows else np.zeros((0, len(objectives)))
+
+
+def _worker_main(conn: Any, objectives: ObjectiveSet) -> None:
+    """A worker's loop: (kind, payload) in, ("ok", scores) or ("error", message) out, until
+    None or the pipe closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):
+            return
+        if task is None:
+            return
+        try:
+            conn.send(("ok", _score_task(objectives, *task)))
+        except Exception as err:  # report, keep serving: the caller decides what to do
+            conn.send(("error", f"{type(err).__name__}: {err}"))
+
+
+class _Workers:
+    """N scoring processes, one pipe each; tasks go round robin and every result comes back on
+    its worker's pipe in order, claimed by a (worker, sequence number) ticket."""
+
+    def __init__(self, n: int, objectives: ObjectiveSet):
+        methods = multiprocessing.get_all_start_methods()
+        # fork: workers start in milliseconds and inherit the objectives; they never touch
+        # torch, so the parent's thread pools do not matter to them.
+        ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+        self.conns, self.procs = [], []
+        for _ in range(n):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child, objectives), daemon=True)
+            proc.start()
+            child.close()  # the worker holds it: its death closes the pipe, which we notice
+            self.conns.append(parent)
+            self.procs.append(proc)
+        self.sent = [0] * n
+        self.received = [0] * n
+        self.rows: list[dict[int, int]] = [{} for _ in range(n)]  # worker -> {seq: rows}
+        self.done: dict[tuple[int, int], np.ndarray] = {}
+        self.turn = 0
+
+    def send(self, kind: str, payload: list) -> tuple[int, int]:
+        """Queue a task on the next worker; returns its ticket."""
+        i = self.turn
+        self.turn = (i + 1) % len(self.conns)
+        if sum(self.rows[i].values()) > _DRAIN_ROWS:  # a big result must not block its pipe
+            while self.received[i] < self.sent[i]:
+                self._receive(i)
+        try:
+            self.conns[i].send((kind, payload))
+        except OSError:
+            raise _worker_died() from None
+        ticket = (i, self.sent[i])
+        self.rows[i][self.sent[i]] = len(payload)
+        self.sent[i] += 1
+        return ticket
+
+    def result(self, ticket: tuple[int, int]) -> np.ndarray:
+        """The [n, K] scores of a task; blocks until its worker has sent them."""
+        while ticket not in self.done:
+            self._receive(ticket[0])
+        return self.done.pop(ticket)
+
+    def _receive(self, i: int) -> None:
+        try:
+            status, value = self.conns[i].recv()
+        except (EOFError, OSError):
+            raise _worker_died() from None
+        seq = self.received[i]
+        self.received[i] += 1
+        self.rows[i].pop(seq, None)
+        if status != "ok":
+            raise ScoringError(f"scoring failed in a worker process: {value}")
+        self.done[(i, seq)] = value
+
+    def close(self) -> None:
+        for conn in self.conns:
+            try:
+                conn.send(None)
+            except OSError:
+                pass
+        for proc in self.procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
+        for conn in self.conns:
+            conn.close()
+
+
 def _worker_died() -> ScoringError:
     return ScoringError("a scoring worker process died; rerun with --workers 0 to score in the "
                         "main process")
 
 
-def _worker_init(objectives: ObjectiveSet) -> None:
-    global _WORKER_OBJECTIVES
-    _WORKER_OBJECTIVES = objectives
-
-
-def _score_keys(keys: list[str]) -> np.ndarray:
-    """[n, K] scores of canonical SMILES, in a worker process."""
-    assert _WORKER_OBJECTIVES is not None
-    with quiet_rdkit():
-        return np.stack([_WORKER_OBJECTIVES.score_mol(to_mol(k)) for k in keys])
-
-
-def _score_binaries(blobs: list[bytes]) -> np.ndarray:
-    """[n, K] scores of molecules in RDKit's binary form, in a worker process."""
-    assert _WORKER_OBJECTIVES is not None
-    with quiet_rdkit():
-        return np.stack([_WORKER_OBJECTIVES.score_mol(Chem.Mol(b)) for b in blobs])
-
-
-def _ready() -> None:
-    """A no-op task: returns once a worker is up."""
+# -- the scorer ------------------------------------------------------------------------------
 
 
 class _Job:
     """Misses sent to the workers by one :meth:`Scorer.submit` call."""
 
-    def __init__(self, scorer: Scorer, keys: list[str], futures: list[Future]):
-        self.scorer, self.keys, self.futures = scorer, keys, futures
+    def __init__(self, scorer: Scorer, keys: list[str], tickets: list[tuple[int, int]]):
+        self.scorer, self.keys, self.tickets = scorer, keys, tickets
         self._values: np.ndarray | None = None
 
     def values(self) -> np.ndarray:
         """[len(keys), K] scores; waits for the workers, then caches them (once)."""
         if self._values is None:
+            workers = self.scorer._workers
+            if workers is None:
+                raise ScoringError("the scorer was closed with this submission still pending")
             try:
-                self._values = np.concatenate([f.result() for f in self.futures])
-            except BrokenProcessPool:
+                self._values = np.concatenate([workers.result(t) for t in self.tickets])
+            except ScoringError:
                 self.scorer.close()
-                raise _worker_died() from None
+                raise
             for key, row in zip(self.keys, self._values):
                 self.scorer._store(key, row)
                 self.scorer._inflight.pop(key, None)
@@ -117,7 +203,7 @@ class PendingScores:
     def result(self) -> np.ndarray:
         """[N, K] float64 scores, in submission order; blocks until the workers are done.
 
-        Raises ScoringError if a worker process died.
+        Raises ScoringError if a worker process died or failed.
         """
         for rows, job, j in self._fills:
             self._out[rows] = job.values()[j]
@@ -131,7 +217,7 @@ class Scorer:
     Only cache misses are computed, each unique key once (``misses`` counts those; ``hits``
     counts every other parseable input, including keys another pending submission is already
     scoring). ``workers`` is the number of scoring processes beside the caller (0: none, all
-    work is done in the calling process); the pool is created on first need and kept until
+    work is done in the calling process); they are started on first need and kept until
     :meth:`close` (or the end of a ``with`` block). Strings (:meth:`score`,
     :meth:`score_canonical`) are scored from their canonical SMILES, so a cached value depends
     only on its key; Mol objects (:meth:`score_mols`, :meth:`submit`) are scored as given.
@@ -145,7 +231,7 @@ class Scorer:
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self._inflight: dict[str, tuple[_Job, int]] = {}  # key -> (job scoring it, index)
-        self._pool: ProcessPoolExecutor | None = None
+        self._workers: _Workers | None = None
         self.hits = 0
         self.misses = 0
 
@@ -158,11 +244,19 @@ class Scorer:
         return self.score_canonical([canonical_smiles(s) if s else None for s in smiles])
 
     def score_canonical(self, keys: Sequence[str | None]) -> np.ndarray:
-        """[N, K] scores of SMILES already in ``dt.chem.canonical_smiles`` form (None -> NaN)."""
-        out, todo = self._lookup(keys, inflight=False)
+        """[N, K] scores of SMILES already in ``dt.chem.canonical_smiles`` form (None -> NaN).
+
+        Raises ScoringError if a worker process died or failed.
+        """
+        out, todo = self._lookup(keys)
         if todo:
             self.misses += len(todo)
-            for key, row in zip(todo, self._compute_keys(list(todo))):
+            missed = list(todo)
+            if self.workers > 0 and len(missed) >= _POOL_MIN_MISSES:
+                rows = self._run_parts("keys", missed)
+            else:
+                rows = _score_task(self.objectives, "keys", missed)
+            for key, row in zip(missed, rows):
                 out[todo[key]] = row
                 self._store(key, row)
         return out
@@ -172,7 +266,7 @@ class Scorer:
 
         Saves re-parsing when the caller already holds the Mol objects; ``keys[i]`` must be
         ``canonical_smiles(mols[i])`` (a None mol or key gives a NaN row). Raises ValueError
-        when the lengths differ, ScoringError if a worker process died.
+        when the lengths differ, ScoringError if a worker process died or failed.
         """
         return self.submit(mols, keys).result()
 
@@ -180,39 +274,39 @@ class Scorer:
         """Start scoring molecules (as :meth:`score_mols`); returns a :class:`PendingScores`.
 
         With ``workers=0`` the misses are scored before this returns. Otherwise they are sent
-        to the workers (split into one part per worker) and this returns at once; a key that
-        an earlier, unfinished submission is scoring is not sent again.
+        to the workers (one part per worker) and this returns at once; a key that an earlier,
+        unfinished submission is scoring is not sent again.
         """
         if len(mols) != len(keys):
             raise ValueError(f"{len(mols)} mols but {len(keys)} keys")
         by_key = {k: m for m, k in zip(mols, keys) if k is not None and m is not None}
-        out, todo = self._lookup([k if k in by_key else None for k in keys], inflight=True)
+        out, todo = self._lookup([k if k in by_key else None for k in keys])
         fills: list[tuple[list[int], _Job, int]] = []
-        new = [k for k in todo if k not in self._inflight]
-        for key in todo:
+        new = []
+        for key, rows in todo.items():
             if key in self._inflight:
                 job, j = self._inflight[key]
-                fills.append((todo[key], job, j))
+                fills.append((rows, job, j))
+            else:
+                new.append(key)
         self.hits += len(todo) - len(new)
         self.misses += len(new)
         if not new:
             return PendingScores(out, fills)
         if self.workers == 0:
-            with quiet_rdkit():
-                for key in new:
-                    row = self.objectives.score_mol(by_key[key])
-                    out[todo[key]] = row
-                    self._store(key, row)
+            for key, row in zip(new, self._score_here([by_key[k] for k in new])):
+                out[todo[key]] = row
+                self._store(key, row)
             return PendingScores(out, fills)
-        pool = self._get_pool()
-        parts = np.array_split(np.arange(len(new)), min(self.workers, len(new)))
+        workers = self._get_workers()
         blobs = [by_key[k].ToBinary() for k in new]
+        parts = np.array_split(np.arange(len(new)), min(self.workers, len(new)))
         try:
-            futures = [pool.submit(_score_binaries, [blobs[i] for i in part]) for part in parts]
-        except BrokenProcessPool:
+            tickets = [workers.send("binaries", [blobs[i] for i in p]) for p in parts]
+        except ScoringError:
             self.close()
-            raise _worker_died() from None
-        job = _Job(self, new, futures)
+            raise
+        job = _Job(self, new, tickets)
         for j, key in enumerate(new):
             self._inflight[key] = (job, j)
             fills.append((todo[key], job, j))
@@ -220,14 +314,32 @@ class Scorer:
 
     def start(self) -> None:
         """Start the worker processes now (otherwise they start on first need) and wait until
-        each is up, so that a timing or a first rollout does not include their start-up."""
+        each answers, so that a timing or a first rollout does not include their start-up."""
         if self.workers > 0:
-            pool = self._get_pool()
-            for f in [pool.submit(_ready) for _ in range(self.workers)]:
-                f.result()
+            workers = self._get_workers()
+            for t in [workers.send("keys", []) for _ in range(self.workers)]:
+                workers.result(t)
 
-    def _lookup(self, keys: Sequence[str | None], inflight: bool
-                ) -> tuple[np.ndarray, dict[str, list[int]]]:
+    def close(self) -> None:
+        """Stop the worker processes (the cache is kept); pending submissions fail."""
+        if self._workers is not None:
+            self._workers.close()
+            self._workers = None
+        self._inflight.clear()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _score_here(self, mols: list[Chem.Mol]) -> list[np.ndarray]:
+        with quiet_rdkit():
+            return [self.objectives.score_mol(m) for m in mols]
+
+    def _lookup(self, keys: Sequence[str | None]) -> tuple[np.ndarray, dict[str, list[int]]]:
         """NaN-initialised [N, K] output with the cache hits filled in, and the missed keys
         with the rows that want each. Counts hits (a repeated miss is a hit)."""
         out = np.full((len(keys), len(self.objectives)), np.nan, dtype=np.float64)
@@ -247,17 +359,17 @@ class Scorer:
                 todo[key] = [i]
         return out, todo
 
-    def _compute_keys(self, keys: list[str]) -> list[np.ndarray]:
-        if self.workers > 0 and len(keys) >= _POOL_MIN_MISSES:
-            parts = np.array_split(np.array(keys, dtype=object), self.workers * 4)
-            futures = [self._get_pool().submit(_score_keys, list(p)) for p in parts if len(p)]
-            try:
-                return list(np.concatenate([f.result() for f in futures]))
-            except BrokenProcessPool:
-                self.close()
-                raise _worker_died() from None
-        with quiet_rdkit():
-            return [self.objectives.score_mol(to_mol(k)) for k in keys]
+    def _run_parts(self, kind: str, payload: list) -> np.ndarray:
+        """Score a large synchronous batch: one part per worker, so that no pipe holds more
+        than one task and a big result can never block one."""
+        workers = self._get_workers()
+        parts = np.array_split(np.arange(len(payload)), self.workers)
+        try:
+            tickets = [workers.send(kind, [payload[i] for i in p]) for p in parts]
+            return np.concatenate([workers.result(t) for t in tickets])
+        except ScoringError:
+            self.close()
+            raise
 
     def _store(self, key: str, row: np.ndarray) -> None:
         if self.cache_size <= 0:
@@ -266,27 +378,7 @@ class Scorer:
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
 
-    def _get_pool(self) -> ProcessPoolExecutor:
-        if self._pool is None:
-            methods = multiprocessing.get_all_start_methods()
-            # fork: workers start in milliseconds and inherit the objectives; they never touch
-            # torch, so the parent's thread pools do not matter to them.
-            ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=ctx,
-                                             initializer=_worker_init,
-                                             initargs=(self.objectives,))
-        return self._pool
-
-    def close(self) -> None:
-        """Shut the worker processes down (the cache is kept); pending work is finished."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
-        self._inflight.clear()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
+    def _get_workers(self) -> _Workers:
+        if self._workers is None:
+            self._workers = _Workers(self.workers, self.objectives)
+        return self._workers

@@ -10,7 +10,7 @@ import pytest
 
 from dt.chem import canonical_smiles, to_mol
 from dt.objectives import ObjectiveSet
-from dt.scoring import Scorer, ScoringError
+from dt.scoring import Scorer, ScoringError, _Workers
 
 ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"
 CAFFEINE = "Cn1c(=O)c2c(ncn2C)n(C)c1=O"
@@ -66,8 +66,8 @@ def test_parallel_matches_serial():
     serial = Scorer(objs).score(smiles)
     with Scorer(objs, workers=2) as par:
         parallel = par.score(smiles)
-        assert par._pool is not None  # enough misses to use the pool
-    assert par._pool is None
+        assert par._workers is not None  # enough misses to use the workers
+    assert par._workers is None
     np.testing.assert_array_equal(serial, parallel)
 
 
@@ -78,7 +78,7 @@ def test_submit_in_workers_matches_in_process(workers):
     here = Scorer(objs).submit(mols, keys).result()
     with Scorer(objs, workers=workers) as scorer:
         pending = scorer.submit(mols, keys)
-        assert scorer._pool is not None  # even a small batch goes to the workers
+        assert scorer._workers is not None  # even a small batch goes to the workers
         np.testing.assert_array_equal(pending.result(), here)  # bit-identical
         assert scorer.misses == len(set(keys))
         np.testing.assert_array_equal(scorer.score_mols(mols, keys), here)  # now cached
@@ -113,14 +113,41 @@ def test_a_dead_worker_is_a_clear_error():
     objs = ObjectiveSet.parse("qed")
     scorer = Scorer(objs, workers=1)
     scorer.start()
-    (pid,) = scorer._pool._processes
-    os.kill(pid, signal.SIGKILL)
+    os.kill(scorer._workers.procs[0].pid, signal.SIGKILL)
     mols, keys = _mols(DRUGS)
     with pytest.raises(ScoringError, match="worker process died"):
         scorer.submit(mols, keys).result()
-    assert scorer._pool is None
+    assert scorer._workers is None
 
 
 def test_negative_workers_are_refused():
     with pytest.raises(ValueError, match="workers must be >= 0"):
         Scorer(ObjectiveSet.parse("qed"), workers=-1)
+
+
+def test_a_failing_task_is_a_clear_error_and_the_worker_lives_on():
+    workers = _Workers(1, ObjectiveSet.parse("mw"))
+    try:
+        bad = workers.send("binaries", [b"not an RDKit molecule"])
+        with pytest.raises(ScoringError, match="scoring failed in a worker process"):
+            workers.result(bad)
+        ok = workers.send("keys", ["C"])
+        assert workers.result(ok)[0, 0] == pytest.approx(16.043, abs=1e-3)  # methane
+    finally:
+        workers.close()
+
+
+def test_big_results_are_collected_before_more_is_sent():
+    # A worker holding more than 1,024 rows in flight has its results read before it is sent
+    # more, so that a result larger than the pipe's buffers can never leave both processes
+    # waiting on each other.
+    workers = _Workers(1, ObjectiveSet.parse("mw"))
+    try:
+        tickets = [workers.send("keys", MANY * 5) for _ in range(3)]  # 1,475 rows each
+        assert workers.received[0] == 2  # the first two were collected by the later sends
+        results = [workers.result(t) for t in reversed(tickets)]
+    finally:
+        workers.close()
+    expected = Scorer(ObjectiveSet.parse("mw")).score_canonical(MANY * 5)
+    for r in results:
+        np.testing.assert_array_equal(r, expected)
