@@ -9,7 +9,11 @@
     model, same batch, same number of steps, random inputs.
 (b) end to end: real closed-loop rollouts (grammar, masks, RDKit scoring, features), against
     the time RDKit scoring alone takes for the same distinct states (the bound: a rollout
-    cannot be faster than scoring what it builds).
+    cannot be faster than scoring what it builds), for each scorer configuration in
+    --workers: 0 scores in this process; N >= 1 scores in N worker processes, where rollouts
+    run as two pipelined lanes, and the bound is the same N workers scoring every state in
+    one batch. Compare across configurations too: the fastest bound is what the machine can
+    score with all its cores.
 """
 
 from __future__ import annotations
