@@ -28,6 +28,7 @@ import json
 import os
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -440,6 +441,27 @@ class RolloutCache:
         self.kv[:, :, :len(index), :, :self.length] = used.index_select(2, index)
         self.batch_size = len(index)
         return self
+
+    def keep(self, mask: np.ndarray) -> np.ndarray:
+        """Keep the rows where ``mask`` [batch_size] (bool) is True, in place, moving only as
+        many rows as were dropped: the last kept rows fill the holes the dropped ones leave
+        among the first ``mask.sum()``. Returns the new order: ``order[j]`` is the old
+        position of the row now at position j (apply it to whatever is indexed like the
+        rows). Cheaper than :meth:`select`, which copies every kept row, when a few of
+        many rows finish."""
+        if len(mask) != self.batch_size:
+            raise ValueError(f"mask has {len(mask)} rows, the cache holds {self.batch_size}")
+        n = int(mask.sum())
+        order = np.arange(n)
+        holes = np.flatnonzero(~mask[:n])  # dropped rows among the first n positions
+        if len(holes):
+            movers = np.flatnonzero(mask[n:]) + n  # kept rows beyond them, as many as holes
+            dst = torch.from_numpy(holes).to(self.kv.device)
+            src = torch.from_numpy(movers).to(self.kv.device)
+            self.kv[:, :, dst, :, :self.length] = self.kv[:, :, src, :, :self.length]
+            order[holes] = movers
+        self.batch_size = n
+        return order
 
 
 def select_cache(past_key_values, index: torch.LongTensor):

@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 from dt.features import chem_features, state_features
 from dt.files import write_text_atomic
 from dt.grammar import STOP, Grammar, GrammarError, GrammarState
-from dt.model import DecisionTransformerModel, load_model, select_cache
+from dt.model import DecisionTransformerModel, load_model
 from dt.objectives import ObjectiveSet
 from dt.scoring import PendingScores, Scorer, available_cores, default_workers
 from dt.sequences import SequenceSpec
@@ -325,16 +325,15 @@ def _lane(policy: Policy, targets: np.ndarray, u: torch.Tensor, cfg: SamplingCon
                 batch.states[i].protected = batch.states[i].num_atoms
         done = acts == STOP
         stopped[active[done]] = True
-        keep = ~done
-        if not keep.all():
-            idx = torch.from_numpy(np.flatnonzero(keep))
-            if cfg.use_cache:
-                past = select_cache(past, idx)
+        if done.any():
+            if cfg.use_cache:  # moves only as many cache rows as stopped; reorders the rest
+                order = past.keep(~done)
             else:
+                order = np.flatnonzero(~done)
                 for key in hist:
-                    hist[key] = [h[idx] for h in hist[key]]
-            active = active[keep]
-            actions = actions[idx]
+                    hist[key] = [h[torch.from_numpy(order)] for h in hist[key]]
+            active = active[order]
+            actions = actions[torch.from_numpy(order)]
         prev = actions
         yield  # the other lane runs while this step's molecules are scored
     if edit is not None:

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -167,6 +168,28 @@ def test_select_cache_drops_rows(layout, static):
         assert dropped[t].shape == (2, A)
         torch.testing.assert_close(dropped[t], reference[t][keep], atol=1e-5, rtol=0)
     assert select_cache(None, keep) is None
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_rollout_cache_keep_moves_only_the_dropped_rows(layout):
+    model = make_model(layout)
+    batch = make_batch()
+    reference, _ = rollout(model, batch)
+    mask = np.array([False, True, True, False])[:B]
+    cache, rows = model.new_cache(B, T), np.arange(B)
+    for t in range(T):
+        prev = None if t == 0 else batch["actions"][rows, t - 1]
+        logits, cache = model.generation_step(batch["returns_to_go"][rows, t],
+                                              batch["states"][rows, t], prev,
+                                              batch["timesteps"][rows, t], cache)
+        torch.testing.assert_close(logits, reference[t][rows], atol=1e-5, rtol=0)
+        if t == 2:
+            order = cache.keep(mask)
+            # row 2 (kept, beyond the first two slots) fills the hole row 0 left; row 1 stays
+            assert order.tolist() == [2, 1] and cache.batch_size == 2
+            rows = rows[order]
+    with pytest.raises(ValueError, match="mask has 3 rows"):
+        cache.keep(np.ones(3, dtype=bool))
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
