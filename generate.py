@@ -26,7 +26,7 @@ from dt.files import write_atomic  # noqa: E402
 from dt.metrics import (calibration, calibration_table, internal_diversity, is_novel,  # noqa: E402
                         novelty, uniqueness)
 from dt.objectives import describe  # noqa: E402
-from dt.scoring import Scorer, default_workers  # noqa: E402
+from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,  # noqa: E402
                          parse_target, rollout)
 from dt.training import load_training_molecules  # noqa: E402
@@ -299,8 +299,11 @@ def main(argv: list[str] | None = None) -> int:
         if msg:
             print(f"warning: {msg}", file=sys.stderr)
         results, drawn = _draw(policy, target, args, cfg, scorer)
-    except SamplingError as err:
+    except (SamplingError, ScoringError) as err:
         return _fail(str(err))
+    except KeyboardInterrupt:
+        print("interrupted (no output file is left half-written)", file=sys.stderr)
+        return 130
     finally:
         scorer.close()
     rows = _rows(policy, results, training)

@@ -23,6 +23,7 @@ import transformers  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
 from dt.sampling import calibrate_checkpoint  # noqa: E402
+from dt.scoring import ScoringError  # noqa: E402
 from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
 from dt.training import (DTTrainingArguments, ModelArguments, TrainingError,  # noqa: E402
                          is_main_process, last_checkpoint, load_trajectories, train)
@@ -80,9 +81,13 @@ def main(argv: list[str] | None = None) -> int:
                                                         len(data.validation)), replace=False)
             calibration = calibrate_checkpoint(result.output_dir, data.validation.returns[pick],
                                                seed=args.seed)
-    except (BuildError, TrainingError, ValueError) as err:
+    except (BuildError, TrainingError, ValueError, ScoringError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: what was saved so far is in {args.output_dir} "
+              "(--resume_from_checkpoint last goes on from the newest checkpoint)", file=sys.stderr)
+        return 130
     if is_main_process():
         ev = result.eval
         print(f"trained {result.parameters:,} parameters for {result.steps} steps "

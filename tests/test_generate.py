@@ -115,3 +115,39 @@ def test_a_bad_input_through_the_real_script_has_no_traceback(tiny_model):
     r = _gen("--model", str(tiny_model), "--target", "logp=2")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("error: --target names unknown")
+
+
+def test_ctrl_c_is_one_line_and_leaves_no_worker(tiny_model, tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "hits.csv"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, str(ROOT / "generate.py"), "--model", str(tiny_model),
+                             "--target", "0.8", "--num", "100000", "--workers", "1", "--out",
+                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            cwd=ROOT, env=env)
+    seen = b""
+    while b"rollouts" not in seen:  # the progress bar: rollouts are under way
+        chunk = proc.stderr.read1(4096)
+        assert chunk, "generate.py ended before its rollouts started"
+        seen += chunk
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    lines = (seen + err).decode().replace("\r", "\n").strip().splitlines()
+    assert proc.returncode == 130
+    assert lines[-1] == "interrupted (no output file is left half-written)"
+    assert "Traceback" not in "\n".join(lines)
+    assert not out.exists()
+    if Path("/proc").is_dir():  # Linux: no process of that command line (the workers) is left
+        left = [p for p in Path("/proc").iterdir() if p.name.isdigit()
+                and str(out).encode() in _read_bytes(p / "cmdline")]
+        assert not left, f"processes left: {left}"
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError:  # the process ended while we looked
+        return b""
