@@ -17,9 +17,11 @@ path (``use_cache=False``, the whole history re-run every step) draws the same a
 With scoring workers (``Scorer(workers=N)``, ``generate.py --workers``) a batch runs as two
 lanes stepped in turn: one lane's new molecules are scored in the worker processes while this
 process runs the model, the grammar and the featurisation of the other, so a rollout costs
-little more than its scoring. The lanes run the same arithmetic row by row (a model step's
-output for a row does not depend on which other rows share its batch, checked bit for bit
-in the tests), so the worker count does not change the compounds.
+little more than its scoring. Each lane does for its rows what one batch would, so the worker
+count does not change the compounds in practice (the tests check it). It is not a bit-level
+guarantee: the matmul kernels may round a lane of very few rows differently in the last bit,
+which could in principle flip a sampled action, and a molecule reached by two atom orderings
+may be scored from either (its scores then differ by about 1e-16).
 """
 
 from __future__ import annotations

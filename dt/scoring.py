@@ -24,6 +24,8 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import sys
+import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -38,7 +40,10 @@ if TYPE_CHECKING:
     from typing import Self
 
 _POOL_MIN_MISSES = 256  # synchronous batches below this are scored here: IPC would cost more
-_DRAIN_ROWS = 1024  # a worker holding more rows in flight has its results read before more is sent
+# A worker holding more rows in flight has its results read before more is sent to it, so
+# that a result never waits on a full pipe while we wait on the worker (1,024 rows of K
+# objectives are 8·K KiB; the pipes here buffer about 180 KiB, enough for K up to about 20).
+_DRAIN_ROWS = 1024
 
 
 class ScoringError(RuntimeError):
@@ -72,10 +77,12 @@ def _score_task(objectives: ObjectiveSet, kind: str, payload: list) -> np.ndarra
     return np.stack(rows) if rows else np.zeros((0, len(objectives)))
 
 
-def _worker_main(conn: Any, objectives: ObjectiveSet) -> None:
+def _worker_main(conn: Any, objectives: ObjectiveSet, inherited: list) -> None:
     """A worker's loop: (kind, payload) in, ("ok", scores) or ("error", message) out, until
-    None or the pipe closes."""
+    None or the pipe closes (the main process closed it, or died)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    for other in inherited:  # forked copies of the main process's ends of the pipes: while
+        other.close()  # we held them, our pipe could never report the main process gone
     while True:
         try:
             task = conn.recv()
@@ -84,9 +91,13 @@ def _worker_main(conn: Any, objectives: ObjectiveSet) -> None:
         if task is None:
             return
         try:
-            conn.send(("ok", _score_task(objectives, *task)))
+            answer = ("ok", _score_task(objectives, *task))
         except Exception as err:  # report, keep serving: the caller decides what to do
-            conn.send(("error", f"{type(err).__name__}: {err}"))
+            answer = ("error", f"{type(err).__name__}: {err}")
+        try:
+            conn.send(answer)
+        except OSError:  # the main process closed the pipe (it no longer wants the answer)
+            return
 
 
 class _Workers:
@@ -94,18 +105,27 @@ class _Workers:
     its worker's pipe in order, claimed by a (worker, sequence number) ticket."""
 
     def __init__(self, n: int, objectives: ObjectiveSet):
-        methods = multiprocessing.get_all_start_methods()
-        # fork: workers start in milliseconds and inherit the objectives; they never touch
-        # torch, so the parent's thread pools do not matter to them.
-        ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-        self.conns, self.procs = [], []
-        for _ in range(n):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(child, objectives), daemon=True)
-            proc.start()
-            child.close()  # the worker holds it: its death closes the pipe, which we notice
-            self.conns.append(parent)
-            self.procs.append(proc)
+        # Linux: fork, so workers start in milliseconds and inherit the objectives (they never
+        # touch torch, so its thread pools do not matter to them). Elsewhere the platform's
+        # default (spawn on macOS and Windows, where fork is unsafe or missing).
+        fork = sys.platform.startswith("linux")
+        ctx = multiprocessing.get_context("fork" if fork else None)
+        self.conns: list[Any] = []
+        self.procs: list[Any] = []
+        try:
+            for _ in range(n):
+                parent, child = ctx.Pipe()
+                inherited = [*self.conns, parent] if fork else []
+                proc = ctx.Process(target=_worker_main, args=(child, objectives, inherited),
+                                   daemon=True)
+                self.conns.append(parent)
+                proc.start()
+                self.procs.append(proc)
+                child.close()  # the worker holds it: its death closes the pipe, which we notice
+        except OSError as err:  # out of processes or memory
+            self.close()
+            raise ScoringError(f"could not start {n} scoring worker processes: {err}; rerun "
+                               "with --workers 0 to score in the main process") from None
         self.sent = [0] * n
         self.received = [0] * n
         self.rows: list[dict[int, int]] = [{} for _ in range(n)]  # worker -> {seq: rows}
@@ -146,19 +166,23 @@ class _Workers:
             raise ScoringError(f"scoring failed in a worker process: {value}")
         self.done[(i, seq)] = value
 
-    def close(self) -> None:
+    def close(self, wait: float = 2.0) -> None:
+        """Stop the workers: ask each to end, close the pipes, give them ``wait`` seconds in
+        all (a worker finishing a task it no longer needs to), then terminate the rest. Their
+        tasks are pure computation, so ending one early loses nothing."""
         for conn in self.conns:
             try:
                 conn.send(None)
-            except OSError:
+            except (OSError, ValueError):  # the worker is gone, or the pipe closed already
                 pass
+            conn.close()
+        deadline = time.monotonic() + wait
         for proc in self.procs:
-            proc.join(timeout=5)
+            proc.join(timeout=max(0.0, deadline - time.monotonic()))
             if proc.is_alive():
                 proc.terminate()
                 proc.join()
-        for conn in self.conns:
-            conn.close()
+        self.conns, self.procs = [], []
 
 
 def _worker_died() -> ScoringError:
@@ -172,18 +196,21 @@ def _worker_died() -> ScoringError:
 class _Job:
     """Misses sent to the workers by one :meth:`Scorer.submit` call."""
 
-    def __init__(self, scorer: Scorer, keys: list[str], tickets: list[tuple[int, int]]):
-        self.scorer, self.keys, self.tickets = scorer, keys, tickets
+    def __init__(self, scorer: Scorer, workers: _Workers, keys: list[str],
+                 tickets: list[tuple[int, int]]):
+        self.scorer, self.workers, self.keys, self.tickets = scorer, workers, keys, tickets
         self._values: np.ndarray | None = None
 
     def values(self) -> np.ndarray:
-        """[len(keys), K] scores; waits for the workers, then caches them (once)."""
+        """[len(keys), K] scores; waits for the workers, then caches them (once).
+
+        Raises ScoringError if the workers failed, or were closed before this was read.
+        """
         if self._values is None:
-            workers = self.scorer._workers
-            if workers is None:
-                raise ScoringError("the scorer was closed with this submission still pending")
+            if self.scorer._workers is not self.workers:  # tickets of closed workers
+                raise ScoringError("the scorer was closed before these scores were read")
             try:
-                self._values = np.concatenate([workers.result(t) for t in self.tickets])
+                self._values = np.concatenate([self.workers.result(t) for t in self.tickets])
             except ScoringError:
                 self.scorer.close()
                 raise
@@ -246,7 +273,8 @@ class Scorer:
     def score_canonical(self, keys: Sequence[str | None]) -> np.ndarray:
         """[N, K] scores of SMILES already in ``dt.chem.canonical_smiles`` form (None -> NaN).
 
-        Raises ScoringError if a worker process died or failed.
+        Synchronous: it does not wait for pending submissions, so a key one of them is scoring
+        is scored again (and counted as a miss). Raises ScoringError if a worker died or failed.
         """
         out, todo = self._lookup(keys)
         if todo:
@@ -306,7 +334,7 @@ class Scorer:
         except ScoringError:
             self.close()
             raise
-        job = _Job(self, new, tickets)
+        job = _Job(self, workers, new, tickets)
         for j, key in enumerate(new):
             self._inflight[key] = (job, j)
             fills.append((todo[key], job, j))
@@ -360,8 +388,8 @@ class Scorer:
         return out, todo
 
     def _run_parts(self, kind: str, payload: list) -> np.ndarray:
-        """Score a large synchronous batch: one part per worker, so that no pipe holds more
-        than one task and a big result can never block one."""
+        """Score a large synchronous batch, one part per worker (each part's result is read
+        before more is sent to its worker when pending submissions hold many rows there)."""
         workers = self._get_workers()
         parts = np.array_split(np.arange(len(payload)), self.workers)
         try:

@@ -26,19 +26,37 @@ def test_cached_rollouts_equal_uncached(policy):
     a = _run(policy, seed=5)
     b = _run(policy, seed=5, use_cache=False)
     assert [r.actions for r in a] == [r.actions for r in b]
-    assert any(not r.stopped for r in a) or any(r.stopped for r in a)
+    assert max(len(r.actions) for r in a) > 3  # compared over more than the first steps
 
 
-def test_scoring_workers_and_lanes_give_the_same_compounds(policy):
-    # With a worker the batch runs as two lanes, scored in another process while the other
-    # lane steps; every rollout must be bit-identical to the single-process run.
-    here = _run(policy, n=21, batch_size=16, seed=6)
-    there = _run(policy, n=21, batch_size=16, seed=6, workers=1)
+@pytest.mark.parametrize("workers,kw", [
+    (1, dict(n=21, batch_size=16)),  # lanes of 8 and 8, then 2 and 3
+    (2, dict(n=21, batch_size=16, greedy=True)),
+    (1, dict(n=3, batch_size=3, max_steps=12)),  # lanes of one and two rows
+    (1, dict(n=12, batch_size=12, start="c1ccccc1")),
+    (1, dict(n=9, batch_size=9, use_cache=False)),
+], ids=["two-lanes", "two-workers-greedy", "tiny-lanes", "start", "uncached"])
+def test_scoring_workers_and_lanes_give_the_same_compounds(policy, monkeypatch, workers, kw):
+    # With workers a batch runs as two lanes, one scored in another process while the other
+    # steps; the rollouts must equal the single-process run (targets differ per row).
+    import dt.sampling as sampling
+
+    n = kw.pop("n")
+    targets = np.linspace(0.5, 0.9, n)[:, None]
+    cfg = SamplingConfig(max_steps=kw.pop("max_steps", 30), seed=6, **kw)
+    here = rollout(policy, targets, cfg, Scorer(policy.objectives))
+    lanes = []
+    real_lane = sampling._lane
+    monkeypatch.setattr(sampling, "_lane", lambda *a, **k: lanes.append(len(a[1])) or real_lane(*a, **k))
+    with Scorer(policy.objectives, workers=workers) as scorer:
+        there = rollout(policy, targets, cfg, scorer)
+    assert len(lanes) == 2 * -(-n // cfg.batch_size) and min(lanes) >= 1  # two lanes per batch
     assert [r.actions for r in here] == [r.actions for r in there]
     for a, b in zip(here, there):
         assert a.smiles == b.smiles and a.stopped == b.stopped
-        np.testing.assert_array_equal(a.achieved, b.achieved)
-        np.testing.assert_array_equal(a.final_rtg, b.final_rtg)
+        # a molecule reached by two orderings may be scored from either: last-bit differences
+        np.testing.assert_allclose(a.achieved, b.achieved, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.final_rtg, b.final_rtg, rtol=0, atol=1e-12)
 
 
 def test_lockstep_twins_equal_lone_rollouts(policy):

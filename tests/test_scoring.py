@@ -151,3 +151,58 @@ def test_big_results_are_collected_before_more_is_sent():
     expected = Scorer(ObjectiveSet.parse("mw")).score_canonical(MANY * 5)
     for r in results:
         np.testing.assert_array_equal(r, expected)
+
+
+def test_a_submission_pending_across_close_fails_and_the_scorer_restarts():
+    objs = ObjectiveSet.parse("mw")
+    (ethanol,), (k1,) = _mols(["CCO"])
+    (benzoic,), (k2,) = _mols(["OC(=O)c1ccccc1"])
+    scorer = Scorer(objs, workers=1)
+    try:
+        early = scorer.submit([ethanol], [k1])
+        scorer.close()
+        late = scorer.submit([benzoic], [k2])  # new workers, whose tickets restart at 0
+        with pytest.raises(ScoringError, match="closed before these scores were read"):
+            early.result()
+        assert late.result()[0, 0] == pytest.approx(122.123, abs=1e-3)  # benzoic acid
+        assert scorer.score_mols([ethanol], [k1])[0, 0] == pytest.approx(46.069, abs=1e-3)
+    finally:
+        scorer.close()
+
+
+def _ended(pid: int, within: float = 10.0) -> bool:
+    """True once process ``pid`` has exited (gone, or a zombie nobody reaped)."""
+    import time
+
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        try:
+            state = open(f"/proc/{pid}/status").read().split("State:")[1].split()[0]
+        except (OSError, IndexError):
+            return True
+        if state == "Z":
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
+def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
+    import gc
+    import subprocess
+    import sys
+
+    scorer = Scorer(ObjectiveSet.parse("mw"), workers=2)
+    scorer.start()
+    pids = [p.pid for p in scorer._workers.procs]
+    del scorer
+    gc.collect()
+    assert all(_ended(pid) for pid in pids)
+    # a main process killed outright (no close, no atexit): its workers see the pipe close
+    code = ("import os; from dt.objectives import ObjectiveSet; from dt.scoring import Scorer\n"
+            "s = Scorer(ObjectiveSet.parse('mw'), workers=2); s.start()\n"
+            "print(*[p.pid for p in s._workers.procs], flush=True); os._exit(0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    pids = [int(x) for x in out.stdout.split()]
+    assert len(pids) == 2 and all(_ended(pid) for pid in pids)
