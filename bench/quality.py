@@ -503,8 +503,8 @@ def drift_warnings(task: str, method: str, m: dict) -> list[str]:
 def run_task(args, task: str, log) -> dict:
     from dt import metrics
     from dt.objectives import ObjectiveSet
-    from dt.scoring import Scorer
     from dt.sampling import Policy
+    from dt.scoring import Scorer, default_workers
     from dt.training import load_training_molecules, load_trajectories
 
     t_task = time.perf_counter()
@@ -517,7 +517,7 @@ def run_task(args, task: str, log) -> dict:
                     "returns": data.meta.build.get("summary", {}).get("returns", {})})
     models = {kind: ensure_model(args, task, data, ds_info, kind, log) for kind in ("dt", "bc")}
     dt_policy, bc_policy = Policy.load(models["dt"]["dir"]), Policy.load(models["bc"]["dir"])
-    scorer = Scorer(dt_policy.objectives)
+    scorer = Scorer(dt_policy.objectives, workers=default_workers())  # same rollouts, faster
     hashes = load_training_molecules(models["dt"]["dir"])
     rng = np.random.default_rng(args.seed)
     train_ret = data.train.returns.astype(np.float64)
@@ -597,6 +597,7 @@ def run_task(args, task: str, log) -> dict:
                 "beyond_dataset_best": float(np.mean(beyond)),
                 "novelty": metrics.novelty(r["smiles"], hashes)}
 
+    scorer.close()
     warns = []
     for method in GENERATIVE:
         warns += drift_warnings(task, method, results[method])
