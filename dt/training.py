@@ -220,8 +220,17 @@ class DTTrainer(Trainer):
         return torch.utils.data.SequentialSampler(eval_dataset)  # order does not matter here
 
 
-class _NoveltyRecordCallback(TrainerCallback):
-    """Copies the training-molecule record into every checkpoint, so each is complete."""
+def _args_as_json(directory: str | Path, args: TrainingArguments) -> None:
+    """Replace the ``training_args.bin`` pickle Trainer writes beside weights with JSON: the
+    same record, and Trainer never reads it back (resuming needs only its JSON state and the
+    optimizer, scheduler and RNG files, which it loads with ``weights_only=True``)."""
+    Path(directory, "training_args.bin").unlink(missing_ok=True)
+    write_text_atomic(Path(directory, "training_args.json"), args.to_json_string())
+
+
+class _CheckpointCallback(TrainerCallback):
+    """Makes every checkpoint complete and pickle-light: the training-molecule record goes in,
+    the pickled training arguments become JSON."""
 
     def __init__(self, smiles: list[str]):
         self.smiles = smiles
@@ -231,6 +240,7 @@ class _NoveltyRecordCallback(TrainerCallback):
             ckpt = Path(args.output_dir) / f"checkpoint-{state.global_step}"
             if ckpt.is_dir():
                 save_training_molecules(ckpt, self.smiles)
+                _args_as_json(ckpt, args)
 
 
 class TimeBudgetCallback(TrainerCallback):
@@ -309,7 +319,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         model=model, args=args, train_dataset=train_ds, eval_dataset=eval_ds,
         data_collator=TrajectoryCollator(), compute_metrics=_compute_metrics,
         preprocess_logits_for_metrics=_preprocess_logits,
-        callbacks=[_NoveltyRecordCallback(data.train.smiles), *(callbacks or [])])
+        callbacks=[_CheckpointCallback(data.train.smiles), *(callbacks or [])])
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     evals = [r for r in trainer.state.log_history if "eval_loss" in r]
     # best_global_step is recent (transformers >= 4.51); older ones name the checkpoint only
@@ -330,11 +340,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         metrics = {}
     trainer.save_model(args.output_dir)
     if trainer.is_world_process_zero():
-        # Trainer pickles its arguments next to the weights; the model files themselves should
-        # hold no pickle, so the same record goes out as JSON instead. (Resumable checkpoints,
-        # checkpoint-*/, keep Trainer's own pickles: optimizer and RNG state.)
-        Path(args.output_dir, "training_args.bin").unlink(missing_ok=True)
-        write_text_atomic(Path(args.output_dir, "training_args.json"), args.to_json_string())
+        _args_as_json(args.output_dir, args)  # the model directory holds no pickle
         save_training_molecules(args.output_dir, data.train.smiles)
         write_log(trainer.state.log_history, args.output_dir)
     steps_per_window = model.config.tokens_per_step

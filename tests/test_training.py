@@ -51,6 +51,8 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
     hashes = load_training_molecules(out)
     assert hashes is not None and len(hashes) > 0
     assert load_training_molecules(out / "checkpoint-2") is not None  # every checkpoint complete
+    assert not (out / "checkpoint-2" / "training_args.bin").exists()  # its arguments as JSON
+    assert json.loads((out / "checkpoint-2" / "training_args.json").read_text())["max_steps"] == 4
 
 
 def test_resume_continues_exactly(tiny_dataset, tmp_path):
