@@ -18,6 +18,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
+from dt.cli import quiet_interrupts, run  # noqa: E402
+
+if __name__ == "__main__":
+    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+
 import numpy as np  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
@@ -301,9 +306,6 @@ def main(argv: list[str] | None = None) -> int:
         results, drawn = _draw(policy, target, args, cfg, scorer)
     except (SamplingError, ScoringError) as err:
         return _fail(str(err))
-    except KeyboardInterrupt:
-        print("interrupted (no output file is left half-written)", file=sys.stderr)
-        return 130
     finally:
         scorer.close()
     rows = _rows(policy, results, training)
@@ -321,5 +323,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main, "interrupted (no output file is left half-written)")
 

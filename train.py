@@ -18,6 +18,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
+from dt.cli import quiet_interrupts, run  # noqa: E402
+
+if __name__ == "__main__":
+    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+
 import numpy as np  # noqa: E402
 import transformers  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
@@ -104,4 +109,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

@@ -518,86 +518,88 @@ def run_task(args, task: str, log) -> dict:
     models = {kind: ensure_model(args, task, data, ds_info, kind, log) for kind in ("dt", "bc")}
     dt_policy, bc_policy = Policy.load(models["dt"]["dir"]), Policy.load(models["bc"]["dir"])
     scorer = Scorer(dt_policy.objectives, workers=default_workers())  # same rollouts, faster
-    hashes = load_training_molecules(models["dt"]["dir"])
-    rng = np.random.default_rng(args.seed)
-    train_ret = data.train.returns.astype(np.float64)
+    try:
+        hashes = load_training_molecules(models["dt"]["dir"])
+        rng = np.random.default_rng(args.seed)
+        train_ret = data.train.returns.astype(np.float64)
 
-    # the target sweep
-    if len(names) == 1:
-        levels = target_sweep(train_ret, args.targets)
-        how = (f"{args.targets} values evenly from p05 to p95 of the training returns "
-               f"({levels[0, 0]:.3g} .. {levels[-1, 0]:.3g})")
-    else:
-        src = data.validation if data.validation is not None and len(data.validation) else data.train
-        levels = sampled_targets(src.returns, args.targets, args.seed)
-        how = (f"{args.targets} target vectors drawn (seed {args.seed}) from the returns of "
-               f"{'held-out validation' if src is data.validation else 'training'} molecules, "
-               "so each combination is one a real molecule has")
-    targets = np.repeat(levels, args.per_target, axis=0)  # [T * per_target, K]
-    progress = not args.no_progress
+        # the target sweep
+        if len(names) == 1:
+            levels = target_sweep(train_ret, args.targets)
+            how = (f"{args.targets} values evenly from p05 to p95 of the training returns "
+                   f"({levels[0, 0]:.3g} .. {levels[-1, 0]:.3g})")
+        else:
+            src = data.validation if data.validation is not None and len(data.validation) else data.train
+            levels = sampled_targets(src.returns, args.targets, args.seed)
+            how = (f"{args.targets} target vectors drawn (seed {args.seed}) from the returns of "
+                   f"{'held-out validation' if src is data.validation else 'training'} molecules, "
+                   "so each combination is one a real molecule has")
+        targets = np.repeat(levels, args.per_target, axis=0)  # [T * per_target, K]
+        progress = not args.no_progress
 
-    # drift reference: <= 2000 training molecules
-    ref_rows = rng.choice(len(data.train), min(DRIFT_REFERENCE, len(data.train)), replace=False)
-    reference = metrics.drift([], [data.train.smiles[i] for i in ref_rows], seed=args.seed)
-    reference = {k.removeprefix("ref_"): v for k, v in reference.items() if k.startswith("ref_")}
+        # drift reference: <= 2000 training molecules
+        ref_rows = rng.choice(len(data.train), min(DRIFT_REFERENCE, len(data.train)), replace=False)
+        reference = metrics.drift([], [data.train.smiles[i] for i in ref_rows], seed=args.seed)
+        reference = {k.removeprefix("ref_"): v for k, v in reference.items() if k.startswith("ref_")}
 
-    runs = {}
-    log(f"  rollouts: {len(targets)} per policy ({how})")
-    runs["DT"] = run_policy(dt_policy, targets, scorer, args.seed, progress)
-    runs["DT constant R̂"] = run_policy(dt_policy, targets, scorer, args.seed, progress,
-                                       closed_loop=False)
-    runs["BC top 10%"] = run_policy(bc_policy, targets, scorer, args.seed, progress)
-    runs["uniform random"] = run_policy(dt_policy, targets, scorer, args.seed, progress,
-                                        uniform=True, max_steps=dt_policy.default_max_steps)
-    pick = rng.choice(len(data.train), len(targets), replace=len(data.train) < len(targets))
-    runs["no conditioning"] = {"smiles": [data.train.smiles[i] for i in pick],
-                               "achieved": train_ret[pick], "stopped": None, "seconds": 0.0}
+        runs = {}
+        log(f"  rollouts: {len(targets)} per policy ({how})")
+        runs["DT"] = run_policy(dt_policy, targets, scorer, args.seed, progress)
+        runs["DT constant R̂"] = run_policy(dt_policy, targets, scorer, args.seed, progress,
+                                           closed_loop=False)
+        runs["BC top 10%"] = run_policy(bc_policy, targets, scorer, args.seed, progress)
+        runs["uniform random"] = run_policy(dt_policy, targets, scorer, args.seed, progress,
+                                            uniform=True, max_steps=dt_policy.default_max_steps)
+        pick = rng.choice(len(data.train), len(targets), replace=len(data.train) < len(targets))
+        runs["no conditioning"] = {"smiles": [data.train.smiles[i] for i in pick],
+                                   "achieved": train_ret[pick], "stopped": None, "seconds": 0.0}
 
-    results = {}
-    for name, r in runs.items():
-        results[name] = evaluate_set(r["smiles"], r["achieved"], targets, names, r["stopped"],
-                                     hashes, reference, args.seed)
-        results[name]["rollout_s"] = r["seconds"]
-    # best of dataset: the top training molecules (set metrics over as many as were sampled)
-    best = {}
-    for j, name in enumerate(names):
-        order = np.argsort(train_ret[:, j] if name in LOWER_IS_BETTER else -train_ret[:, j],
-                           kind="stable")[:len(targets)]
-        best[name] = order
-    first = best[names[0]]
-    results["best of dataset"] = evaluate_set(
-        [data.train.smiles[i] for i in first], train_ret[first], None, names, None, hashes,
-        reference, args.seed)
-    for j, name in enumerate(names):  # each objective's top-k over the whole training set
-        results["best of dataset"]["objectives"][name].update(metrics.top_k(
-            data.train.smiles, train_ret[:, j], TOP_KS, largest=name not in LOWER_IS_BETTER))
-    results["best of dataset"]["rollout_s"] = 0.0
+        results = {}
+        for name, r in runs.items():
+            results[name] = evaluate_set(r["smiles"], r["achieved"], targets, names, r["stopped"],
+                                         hashes, reference, args.seed)
+            results[name]["rollout_s"] = r["seconds"]
+        # best of dataset: the top training molecules (set metrics over as many as were sampled)
+        best = {}
+        for j, name in enumerate(names):
+            order = np.argsort(train_ret[:, j] if name in LOWER_IS_BETTER else -train_ret[:, j],
+                               kind="stable")[:len(targets)]
+            best[name] = order
+        first = best[names[0]]
+        results["best of dataset"] = evaluate_set(
+            [data.train.smiles[i] for i in first], train_ret[first], None, names, None, hashes,
+            reference, args.seed)
+        for j, name in enumerate(names):  # each objective's top-k over the whole training set
+            results["best of dataset"]["objectives"][name].update(metrics.top_k(
+                data.train.smiles, train_ret[:, j], TOP_KS, largest=name not in LOWER_IS_BETTER))
+        results["best of dataset"]["rollout_s"] = 0.0
 
-    # beyond the best (single objectives)
-    extrapolation = None
-    if len(names) == 1 and args.extrapolate > 0:
-        name = names[0]
-        t = extrapolation_target(train_ret[:, 0], name in LOWER_IS_BETTER)
-        ext_targets = np.full((args.extrapolate, 1), t)
-        data_top = metrics.top_k(data.train.smiles, train_ret[:, 0], (1, 10),
-                                 largest=name not in LOWER_IS_BETTER)
-        extrapolation = {"target": t, "rollouts": args.extrapolate, "dataset": data_top,
-                         "methods": {}}
-        for method, kw in (("DT", {}), ("DT constant R̂", {"closed_loop": False})):
-            r = run_policy(dt_policy, ext_targets, scorer, args.seed + 1, progress, **kw)
-            top = metrics.top_k(r["smiles"], r["achieved"][:, 0], (1, 10),
-                                largest=name not in LOWER_IS_BETTER)
-            ach = r["achieved"][:, 0]
-            best_val = float(np.nanmin(train_ret[:, 0]) if name in LOWER_IS_BETTER
-                             else np.nanmax(train_ret[:, 0]))
-            beyond = (ach < best_val) if name in LOWER_IS_BETTER else (ach > best_val)
-            extrapolation["methods"][method] = {
-                **top, "validity": metrics.validity(r["smiles"]),
-                "mean_achieved": float(np.nanmean(ach)) if not np.isnan(ach).all() else math.nan,
-                "beyond_dataset_best": float(np.mean(beyond)),
-                "novelty": metrics.novelty(r["smiles"], hashes)}
+        # beyond the best (single objectives)
+        extrapolation = None
+        if len(names) == 1 and args.extrapolate > 0:
+            name = names[0]
+            t = extrapolation_target(train_ret[:, 0], name in LOWER_IS_BETTER)
+            ext_targets = np.full((args.extrapolate, 1), t)
+            data_top = metrics.top_k(data.train.smiles, train_ret[:, 0], (1, 10),
+                                     largest=name not in LOWER_IS_BETTER)
+            extrapolation = {"target": t, "rollouts": args.extrapolate, "dataset": data_top,
+                             "methods": {}}
+            for method, kw in (("DT", {}), ("DT constant R̂", {"closed_loop": False})):
+                r = run_policy(dt_policy, ext_targets, scorer, args.seed + 1, progress, **kw)
+                top = metrics.top_k(r["smiles"], r["achieved"][:, 0], (1, 10),
+                                    largest=name not in LOWER_IS_BETTER)
+                ach = r["achieved"][:, 0]
+                best_val = float(np.nanmin(train_ret[:, 0]) if name in LOWER_IS_BETTER
+                                 else np.nanmax(train_ret[:, 0]))
+                beyond = (ach < best_val) if name in LOWER_IS_BETTER else (ach > best_val)
+                extrapolation["methods"][method] = {
+                    **top, "validity": metrics.validity(r["smiles"]),
+                    "mean_achieved": float(np.nanmean(ach)) if not np.isnan(ach).all() else math.nan,
+                    "beyond_dataset_best": float(np.mean(beyond)),
+                    "novelty": metrics.novelty(r["smiles"], hashes)}
 
-    scorer.close()
+    finally:
+        scorer.close()
     warns = []
     for method in GENERATIVE:
         warns += drift_warnings(task, method, results[method])

@@ -13,6 +13,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
 
+from dt.cli import quiet_interrupts, run  # noqa: E402
+
+if __name__ == "__main__":
+    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+
 from transformers import HfArgumentParser  # noqa: E402
 
 from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
@@ -41,4 +46,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

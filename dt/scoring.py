@@ -26,6 +26,7 @@ import os
 import signal
 import sys
 import time
+import weakref
 from collections import OrderedDict
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -77,12 +78,10 @@ def _score_task(objectives: ObjectiveSet, kind: str, payload: list) -> np.ndarra
     return np.stack(rows) if rows else np.zeros((0, len(objectives)))
 
 
-def _worker_main(conn: Any, objectives: ObjectiveSet, inherited: list) -> None:
+def _worker_main(conn: Any, objectives: ObjectiveSet) -> None:
     """A worker's loop: (kind, payload) in, ("ok", scores) or ("error", message) out, until
     None or the pipe closes (the main process closed it, or died)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
-    for other in inherited:  # forked copies of the main process's ends of the pipes: while
-        other.close()  # we held them, our pipe could never report the main process gone
     while True:
         try:
             task = conn.recv()
@@ -100,9 +99,32 @@ def _worker_main(conn: Any, objectives: ObjectiveSet, inherited: list) -> None:
             return
 
 
+_LIVE: weakref.WeakSet[_Workers] = weakref.WeakSet()  # worker sets of this process
+
+
+def _close_inherited_ends() -> None:
+    """After any fork, in the child: close its copies of the main process's ends of every
+    scoring pipe. A worker sees its main process gone (or its scorer dropped) only when every
+    copy of that end is closed, and a copy held by another worker, or by any other forked
+    child (a dataset-building pool), would keep it waiting for ever."""
+    for workers in list(_LIVE):
+        for conn in workers.conns:
+            try:
+                conn.close()
+            except OSError:
+                pass
+        workers.conns, workers.procs = [], []  # not this process's to use or stop
+
+
+if hasattr(os, "register_at_fork"):  # POSIX
+    os.register_at_fork(after_in_child=_close_inherited_ends)
+
+
 class _Workers:
     """N scoring processes, one pipe each; tasks go round robin and every result comes back on
-    its worker's pipe in order, claimed by a (worker, sequence number) ticket."""
+    its worker's pipe in order, claimed by a (worker, sequence number) ticket. Any exception
+    while talking to them (a dead worker, or Ctrl-C in the middle of a message) leaves the
+    tickets unreliable: callers then close the set."""
 
     def __init__(self, n: int, objectives: ObjectiveSet):
         # Linux: fork, so workers start in milliseconds and inherit the objectives (they never
@@ -112,16 +134,17 @@ class _Workers:
         ctx = multiprocessing.get_context("fork" if fork else None)
         self.conns: list[Any] = []
         self.procs: list[Any] = []
+        _LIVE.add(self)  # before the first fork: its children must close our ends
         try:
             for _ in range(n):
                 parent, child = ctx.Pipe()
-                inherited = [*self.conns, parent] if fork else []
-                proc = ctx.Process(target=_worker_main, args=(child, objectives, inherited),
-                                   daemon=True)
                 self.conns.append(parent)
-                proc.start()
+                proc = ctx.Process(target=_worker_main, args=(child, objectives), daemon=True)
+                try:
+                    proc.start()
+                finally:
+                    child.close()  # the worker holds it: its death closes the pipe, we notice
                 self.procs.append(proc)
-                child.close()  # the worker holds it: its death closes the pipe, which we notice
         except OSError as err:  # out of processes or memory
             self.close()
             raise ScoringError(f"could not start {n} scoring worker processes: {err}; rerun "
@@ -208,10 +231,11 @@ class _Job:
         """
         if self._values is None:
             if self.scorer._workers is not self.workers:  # tickets of closed workers
-                raise ScoringError("the scorer was closed before these scores were read")
+                raise ScoringError("the scoring workers were stopped (closed, or after a "
+                                   "failure) before these scores were read")
             try:
                 self._values = np.concatenate([self.workers.result(t) for t in self.tickets])
-            except ScoringError:
+            except BaseException:  # a dead worker, or Ctrl-C mid-message: tickets unreliable
                 self.scorer.close()
                 raise
             for key, row in zip(self.keys, self._values):
@@ -331,7 +355,7 @@ class Scorer:
         parts = np.array_split(np.arange(len(new)), min(self.workers, len(new)))
         try:
             tickets = [workers.send("binaries", [blobs[i] for i in p]) for p in parts]
-        except ScoringError:
+        except BaseException:  # see _Workers: after any failure mid-message, start afresh
             self.close()
             raise
         job = _Job(self, workers, new, tickets)
@@ -345,8 +369,12 @@ class Scorer:
         each answers, so that a timing or a first rollout does not include their start-up."""
         if self.workers > 0:
             workers = self._get_workers()
-            for t in [workers.send("keys", []) for _ in range(self.workers)]:
-                workers.result(t)
+            try:
+                for t in [workers.send("keys", []) for _ in range(self.workers)]:
+                    workers.result(t)
+            except BaseException:
+                self.close()
+                raise
 
     def close(self) -> None:
         """Stop the worker processes (the cache is kept); pending submissions fail."""
@@ -395,7 +423,7 @@ class Scorer:
         try:
             tickets = [workers.send(kind, [payload[i] for i in p]) for p in parts]
             return np.concatenate([workers.result(t) for t in tickets])
-        except ScoringError:
+        except BaseException:
             self.close()
             raise
 

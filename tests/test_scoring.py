@@ -162,7 +162,7 @@ def test_a_submission_pending_across_close_fails_and_the_scorer_restarts():
         early = scorer.submit([ethanol], [k1])
         scorer.close()
         late = scorer.submit([benzoic], [k2])  # new workers, whose tickets restart at 0
-        with pytest.raises(ScoringError, match="closed before these scores were read"):
+        with pytest.raises(ScoringError, match="stopped .* before these scores were read"):
             early.result()
         assert late.result()[0, 0] == pytest.approx(122.123, abs=1e-3)  # benzoic acid
         assert scorer.score_mols([ethanol], [k1])[0, 0] == pytest.approx(46.069, abs=1e-3)
@@ -195,9 +195,12 @@ def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
     scorer = Scorer(ObjectiveSet.parse("mw"), workers=2)
     scorer.start()
     pids = [p.pid for p in scorer._workers.procs]
+    other = Scorer(ObjectiveSet.parse("mw"), workers=1)  # forked while the first one is open
+    other.start()
     del scorer
     gc.collect()
     assert all(_ended(pid) for pid in pids)
+    other.close()
     # a main process killed outright (no close, no atexit): its workers see the pipe close
     code = ("import os; from dt.objectives import ObjectiveSet; from dt.scoring import Scorer\n"
             "s = Scorer(ObjectiveSet.parse('mw'), workers=2); s.start()\n"
