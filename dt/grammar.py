@@ -21,7 +21,9 @@ Conventions (see the README for the user-facing version):
   atoms; an index token only where SELFIES reads an index, and only tokens the corpus used
   as indices; a branch only where the current atom has more than one free bond (SELFIES
   skips it otherwise and would read the next token as an atom); a ring only where there is
-  a free bond and an earlier atom; STOP only on a non-empty molecule.
+  a free bond and an earlier atom; STOP only on a non-empty molecule. After a start
+  fragment (``GrammarState.protected`` atoms), a ring bond may neither start nor end on a
+  fragment atom, so edits add to the fragment without changing its bonds or aromaticity.
 """
 
 from __future__ import annotations
@@ -131,9 +133,10 @@ class GrammarState:
         self.bond_count: list[int] = []  # selfies bond counts (chain bonds only)
         self.rings: list[tuple[int, int, int]] = []  # (left atom, right atom, order)
         self.stopped = False
-        # Atoms [0, protected) form a start fragment: ring closures may not start from them,
-        # since a SELFIES ring onto an existing bond raises its order and would edit the
-        # fragment (benzene + [Ring1][=C] becomes a cumulene ring).
+        # Atoms [0, protected) form a start fragment: ring closures may neither start from
+        # them (a SELFIES ring onto an existing bond raises its order: benzene + [Ring1][=C]
+        # becomes a cumulene ring) nor end on them (a ring bond from a new atom into the
+        # fragment can bridge it and change its aromaticity); see Grammar.legal_mask.
         self.protected = 0
         self._rw = Chem.RWMol()
         self._mol: Chem.Mol | None = None
@@ -328,6 +331,14 @@ class Grammar:
             self._masks[role] = m
         self._stop_only = np.zeros(n, dtype=bool)
         self._stop_only[STOP] = True
+        # For start fragments: a ring bond may not end on a protected atom (see legal_mask).
+        # The value each token has as a one-token ring index, and the ring openers that read
+        # more than one index token (their reach is too long to keep off the fragment).
+        self._index_value = np.array([0] + [get_index_from_selfies(t) for t in self.tokens[1:]])
+        self._long_ring = np.array([i is not None and i.kind == "ring" and i.n_index > 1
+                                    for i in self._info])
+        values = self._index_value[self._masks["index"]]
+        self._min_index = int(values.min()) if len(values) else None
 
     @property
     def num_actions(self) -> int:
@@ -434,14 +445,26 @@ class Grammar:
         if state.done:
             return self._stop_only.copy()
         if state.pending is not None:
-            return self._masks["index"].copy()
+            mask = self._masks["index"].copy()
+            kind, _, _, payload = state.pending
+            if kind == "ring" and state.protected:  # keep the ring bond off the fragment:
+                # it would join atom right - (q + 1), so q may be at most right - protected - 1
+                mask &= self._index_value <= payload[0] - state.protected - 1
+            return mask
         top = state.frames[-1]
         mask = self._masks["atom"].copy()  # in an ended branch atoms are harmless fillers
         if top.state is not None:
             if top.state > 1:
                 mask |= self._masks["branch"]
             if top.state >= 1 and top.prev is not None and top.prev >= max(1, state.protected):
-                mask |= self._masks["ring"]
+                if not state.protected:
+                    mask |= self._masks["ring"]
+                elif (self._min_index is not None
+                      and top.prev - state.protected - 1 >= self._min_index):
+                    # With a start fragment a ring may close only onto atoms added after it
+                    # (a ring bond into the fragment can change its bonds or aromaticity):
+                    # one-token indices, limited to those atoms when the index is read.
+                    mask |= self._masks["ring"] & ~self._long_ring
         mask[STOP] = state.num_atoms > 0
         if len(state.actions) >= self.max_length:
             mask[:] = False

@@ -105,6 +105,30 @@ def test_start_fragment_is_a_substructure(policy):
         assert Chem.MolFromSmiles(r.smiles).HasSubstructMatch(pattern), r.smiles
 
 
+@pytest.mark.parametrize("frag", ["c1ccccc1", "c1ccncc1C", "C1CCNC1"])
+def test_no_legal_edit_changes_the_start_fragment(policy, frag):
+    # Uniformly random legal actions try every kind of edit, ring closures included: none may
+    # bond into the fragment in a way that changes it (a ring bond onto a benzene carbon once
+    # bridged the ring, and RDKit no longer saw it as aromatic).
+    pattern = Chem.MolFromSmiles(frag)
+    start = policy.start_actions(frag)
+    res = _run(policy, n=300, seed=7, start=frag, batch_size=100, uniform=True, max_steps=40)
+    assert sum(r.steps > 12 for r in res) > 100  # most rollouts edited well past the fragment
+    closures = 0
+    for r in res:
+        assert Chem.MolFromSmiles(r.smiles).HasSubstructMatch(pattern), r.smiles
+        state = policy.grammar.new_state()
+        for a in start:
+            policy.grammar.apply(state, a)
+        state.protected, own = state.num_atoms, len(state.rings)
+        for a in r.actions[len(start):]:
+            policy.grammar.apply(state, a)
+        later = state.rings[own:]  # ring bonds added after the fragment: none may end in it
+        assert all(left >= state.protected for left, _, _ in later), (r.smiles, later)
+        closures += len(later)
+    assert closures > 20  # ring closures were tried, and kept off the fragment
+
+
 def test_greedy_top_k_top_p_run(policy):
     g = _run(policy, n=3, greedy=True)
     assert len({tuple(r.actions) for r in g}) == 1  # same target, greedy: identical
