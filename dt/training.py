@@ -23,7 +23,7 @@ import datasets
 import numpy as np
 import torch
 from safetensors.numpy import load_file, save_file
-from transformers import Trainer, TrainerCallback, TrainingArguments
+from transformers import Trainer, TrainerCallback, TrainingArguments, set_seed
 from transformers.trainer_pt_utils import LengthGroupedSampler
 
 from dt.chem import molecule_hashes
@@ -301,6 +301,9 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     """
     spec = make_spec(data.train, data.meta.features, model_args.context_steps,
                      condition=model_args.condition_on_returns)
+    # Seed before the weights are drawn: Trainer seeds only when it is built, after them, so
+    # without this two runs with one seed started from different weights.
+    set_seed(args.seed)
     model = build_model(data, model_args, spec)
     episodes = data.train
     if model_args.top_fraction < 1.0:

@@ -55,6 +55,25 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
     assert json.loads((out / "checkpoint-2" / "training_args.json").read_text())["max_steps"] == 4
 
 
+def test_same_seed_same_model_whatever_came_before(tiny_dataset, tmp_path):
+    # Each run starts from a different global RNG state, as two fresh processes would: the
+    # seed alone must decide the weights (they are drawn before Trainer seeds anything).
+    from dt.training import DTTrainingArguments, ModelArguments, load_trajectories, train
+
+    weights = []
+    for k, noise in enumerate((123, 456)):
+        torch.manual_seed(noise)
+        args = DTTrainingArguments(output_dir=str(tmp_path / str(k)), max_steps=2,
+                                   eval_strategy="no", save_strategy="no", seed=5,
+                                   disable_tqdm=True, report_to="none")
+        train(load_trajectories(str(tiny_dataset)), ModelArguments(hidden_size=16, n_layer=1,
+                                                                   n_head=2), args)
+        weights.append(load_file(tmp_path / str(k) / "model.safetensors"))
+    assert weights[0].keys() == weights[1].keys()
+    for name in weights[0]:
+        assert torch.equal(weights[0][name], weights[1][name]), name
+
+
 def test_resume_continues_exactly(tiny_dataset, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     common = ["--dataset", str(tiny_dataset), "--max_steps", "4", "--save_steps", "2",
