@@ -417,9 +417,11 @@ class RolloutCache:
 
     ``kv`` is [layers, 2, batch, heads, capacity, head_dim], allocated whole up front
     (float32, 4 layers of width 128, batch 256, 61 steps: 64 MB, three times that in the
-    triple layout); rows ``:batch_size`` and tokens ``:length`` are in use. :meth:`select`
-    compacts the rows still running to the front by copying only the tokens written so far,
-    so finished rollouts cost nothing further.
+    triple layout); rows ``:batch_size`` and tokens ``:length`` are in use. Finished rows are
+    dropped in place, copying only the tokens written so far, so they cost nothing further:
+    :meth:`keep` (what rollouts use) moves only as many rows as were dropped and reorders the
+    rest; :meth:`select` keeps a given order (``select_cache``'s contract, as for
+    transformers' caches).
     """
 
     def __init__(self, layers: int, batch_size: int, heads: int, head_dim: int, capacity: int,

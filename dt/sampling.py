@@ -332,10 +332,11 @@ def _lane(policy: Policy, targets: np.ndarray, u: torch.Tensor, cfg: SamplingCon
                 order = past.keep(~done)
             else:
                 order = np.flatnonzero(~done)
-                for key in hist:
-                    hist[key] = [h[torch.from_numpy(order)] for h in hist[key]]
+            index = torch.from_numpy(order)
+            for key in hist:  # empty unless uncached
+                hist[key] = [h[index] for h in hist[key]]
             active = active[order]
-            actions = actions[torch.from_numpy(order)]
+            actions = actions[index]
         prev = actions
         yield  # the other lane runs while this step's molecules are scored
     if edit is not None:

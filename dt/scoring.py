@@ -69,12 +69,16 @@ def default_workers() -> int:
 
 
 def _score_task(objectives: ObjectiveSet, kind: str, payload: list) -> np.ndarray:
-    """[n, K] scores of canonical SMILES ("keys") or RDKit binary molecules ("binaries")."""
+    """[n, K] scores of canonical SMILES ("keys"), RDKit binary molecules ("binaries") or Mol
+    objects ("mols")."""
     with quiet_rdkit():
         if kind == "keys":
-            rows = [objectives.score_mol(to_mol(k)) for k in payload]
+            mols = (to_mol(k) for k in payload)
+        elif kind == "binaries":
+            mols = (Chem.Mol(b) for b in payload)
         else:
-            rows = [objectives.score_mol(Chem.Mol(b)) for b in payload]
+            mols = iter(payload)
+        rows = [objectives.score_mol(m) for m in mols]
     return np.stack(rows) if rows else np.zeros((0, len(objectives)))
 
 
@@ -346,18 +350,12 @@ class Scorer:
         if not new:
             return PendingScores(out, fills)
         if self.workers == 0:
-            for key, row in zip(new, self._score_here([by_key[k] for k in new])):
+            rows = _score_task(self.objectives, "mols", [by_key[k] for k in new])
+            for key, row in zip(new, rows):
                 out[todo[key]] = row
                 self._store(key, row)
             return PendingScores(out, fills)
-        workers = self._get_workers()
-        blobs = [by_key[k].ToBinary() for k in new]
-        parts = np.array_split(np.arange(len(new)), min(self.workers, len(new)))
-        try:
-            tickets = [workers.send("binaries", [blobs[i] for i in p]) for p in parts]
-        except BaseException:  # see _Workers: after any failure mid-message, start afresh
-            self.close()
-            raise
+        workers, tickets = self._send_parts("binaries", [by_key[k].ToBinary() for k in new])
         job = _Job(self, workers, new, tickets)
         for j, key in enumerate(new):
             self._inflight[key] = (job, j)
@@ -391,10 +389,6 @@ class Scorer:
 
     # -- internals ---------------------------------------------------------------------------
 
-    def _score_here(self, mols: list[Chem.Mol]) -> list[np.ndarray]:
-        with quiet_rdkit():
-            return [self.objectives.score_mol(m) for m in mols]
-
     def _lookup(self, keys: Sequence[str | None]) -> tuple[np.ndarray, dict[str, list[int]]]:
         """NaN-initialised [N, K] output with the cache hits filled in, and the missed keys
         with the rows that want each. Counts hits (a repeated miss is a hit)."""
@@ -415,13 +409,21 @@ class Scorer:
                 todo[key] = [i]
         return out, todo
 
-    def _run_parts(self, kind: str, payload: list) -> np.ndarray:
-        """Score a large synchronous batch, one part per worker (each part's result is read
-        before more is sent to its worker when pending submissions hold many rows there)."""
+    def _send_parts(self, kind: str, payload: list) -> tuple[_Workers, list[tuple[int, int]]]:
+        """Send ``payload`` (non-empty) to the workers, one part per worker; returns them and
+        the tickets of the parts, in order."""
         workers = self._get_workers()
-        parts = np.array_split(np.arange(len(payload)), self.workers)
+        parts = np.array_split(np.arange(len(payload)), min(self.workers, len(payload)))
         try:
-            tickets = [workers.send(kind, [payload[i] for i in p]) for p in parts]
+            return workers, [workers.send(kind, [payload[i] for i in p]) for p in parts]
+        except BaseException:  # see _Workers: after any failure mid-message, start afresh
+            self.close()
+            raise
+
+    def _run_parts(self, kind: str, payload: list) -> np.ndarray:
+        """Score a large synchronous batch in the workers: [len(payload), K]."""
+        workers, tickets = self._send_parts(kind, payload)
+        try:
             return np.concatenate([workers.result(t) for t in tickets])
         except BaseException:
             self.close()

@@ -12,10 +12,8 @@ from dt.chem import canonical_smiles, to_mol
 from dt.objectives import ObjectiveSet
 from dt.scoring import Scorer, ScoringError, _Workers
 
-ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"
-CAFFEINE = "Cn1c(=O)c2c(ncn2C)n(C)c1=O"
-DRUGS = [ASPIRIN, CAFFEINE, "CC(C)Cc1ccc(cc1)C(C)C(=O)O", "CC(=O)Nc1ccc(O)cc1",
-         "CN1CCC[C@H]1c1cccnc1", "O=C(O)c1ccccc1O", "c1ccc2ccccc2c1"]
+from test_objectives import ASPIRIN, CAFFEINE, DRUGS
+
 # enough distinct molecules (>= 256) for a synchronous batch to use the workers
 MANY = ["C" * n + suffix for n in range(1, 60) for suffix in ("O", "N", "c1ccccc1", "C(=O)O", "")]
 

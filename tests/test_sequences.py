@@ -105,6 +105,6 @@ def test_top_fraction_respects_lower_is_better():
     assert top(one, "sa", 0.1) == [0, 1]  # lower SA is the better molecule
     assert [int(x) for x in one.top_fraction(0.1).smiles] == [18, 19]  # default: all higher
     both = episodes(np.c_[np.arange(20.0), np.arange(20.0)])  # high logp and high sa cancel
-    assert len(top(both, "logp,sa", 0.25)) == 5
+    assert top(both, "logp,sa", 0.25) == [0, 1, 2, 3, 4]  # all tie: the first five, in order
     with_nan = episodes(np.r_[np.arange(19.0), np.nan][:, None])
     assert top(with_nan, "qed", 0.1) == [17, 18]  # a NaN return ranks last
