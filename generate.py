@@ -4,8 +4,10 @@
     python generate.py --model runs/qed --target 0.9 --num 500 --out hits.csv
     python generate.py --model runs/multi --target logp=2.5,tpsa=60 --num 200 --out m.csv
     python generate.py --model runs/qed --sweep 0.5:0.9:5 --out sweep.csv
+    python generate.py --model priors/moses --num 1000 --out prior.csv
 
-Without --target it prints what targets make sense (the training return range).
+Without --target it prints what targets make sense (the training return range); a prior
+(a return-free model) samples unconditionally and takes no target.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ from __future__ import annotations
 import csv
 import sys
 import warnings
-from dataclasses import dataclass, field
+from collections import Counter
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
@@ -28,8 +31,9 @@ from transformers import HfArgumentParser  # noqa: E402
 
 from dt.chem import to_mol  # noqa: E402
 from dt.files import write_atomic  # noqa: E402
-from dt.metrics import (calibration, calibration_table, internal_diversity, is_novel,  # noqa: E402
-                        novelty, uniqueness)
+from dt.calibration import loglik_threshold  # noqa: E402
+from dt.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
+                        internal_diversity, is_novel, novelty, passes_filters, uniqueness)
 from dt.objectives import describe  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,  # noqa: E402
@@ -77,6 +81,20 @@ class GenerateArguments:
                 "workers a batch runs as two lanes, one scored while the other steps, so "
                 "rollouts cost little more than their scoring. Default: one per CPU core "
                 "beside the main process, at most 8."})
+    guidance: float | None = field(default=None, metadata={
+        "help": "Classifier-free guidance weight w: logits = uncond + w (cond - uncond), for "
+                "models trained with --return_dropout (1: the conditional policy, 0: the "
+                "unconditional one). Default: the value calibrated by train.py."})
+    filters: str | None = field(default=None, metadata={
+        "help": "Keep only compounds that pass these RDKit FilterCatalogs (comma-separated: "
+                "pains, brenk, nih, zinc), sampling more until --num pass or --max_draws."})
+    reject_unlikely: bool = field(default=False, metadata={
+        "help": "Reject a compound whose least likely step is less likely (under the model) "
+                "than that of all but --loglik_quantile of the validation molecules, and "
+                "sample more: the analogue of a SMILES model discarding invalid strings."})
+    loglik_quantile: float = field(default=0.05, metadata={
+        "help": "With --reject_unlikely: the share of real (validation) molecules that would "
+                "be rejected; higher rejects more."})
     seed: int = field(default=0, metadata={"help": "Seed: the same seed gives the same compounds."})
 
 
@@ -99,27 +117,64 @@ def _describe_range(policy: Policy) -> str:
     return "\n".join(lines)
 
 
-def _within(r, tol: float) -> bool:
-    return bool(np.all(np.abs(r.achieved - r.target) <= tol))
+class _Acceptance:
+    """Which compounds --tolerance, --filters and --reject_unlikely keep, and why the others
+    were rejected (counted by reason)."""
+
+    def __init__(self, policy, args):
+        self.tolerance = args.tolerance
+        self.filters = [f.strip().upper() for f in args.filters.split(",")] if args.filters else []
+        if self.filters:
+            passes_filters(None, self.filters)  # ValueError (one line) for an unknown name
+        self.threshold = None
+        if args.reject_unlikely:
+            if not 0 < args.loglik_quantile < 1:
+                raise SamplingError("--loglik_quantile must lie in (0, 1)")
+            self.threshold = loglik_threshold(policy, args.loglik_quantile)
+            if self.threshold is None:
+                raise SamplingError(f"model {policy.path} has no validation likelihoods: "
+                                    "train it with --calibrate_rollouts > 0")
+        self.rejected = Counter()
+
+    @property
+    def active(self) -> bool:
+        return self.tolerance is not None or bool(self.filters) or self.threshold is not None
+
+    def __call__(self, r) -> bool:
+        if not r.smiles:
+            self.rejected["empty"] += 1
+        elif self.tolerance is not None and not np.all(np.abs(r.achieved - r.target)
+                                                       <= self.tolerance):
+            self.rejected[f"outside --tolerance {self.tolerance}"] += 1
+        elif self.threshold is not None and r.min_step_loglik < self.threshold:
+            self.rejected["unlikely (--reject_unlikely)"] += 1
+        elif self.filters and not passes_filters(to_mol(r.smiles), self.filters):
+            self.rejected[f"fails {'+'.join(self.filters)}"] += 1
+        else:
+            return True
+        return False
 
 
-def _draw(policy, target, args, cfg, scorer) -> tuple[list, int]:
-    """Rollouts for one target vector; with --tolerance, sample until --num pass."""
-    if args.tolerance is None:
-        return rollout(policy, np.tile(target, (args.num, 1)), cfg, scorer, progress=True), args.num
+def _draw(policy, target, args, cfg, scorer) -> tuple[list, int, Counter]:
+    """Rollouts for one target vector; with --tolerance, --filters or --reject_unlikely,
+    sample until --num are kept (or --max_draws). Returns (kept, drawn, rejections)."""
+    accept = _Acceptance(policy, args)
+    if not accept.active:
+        results = rollout(policy, np.tile(target, (args.num, 1)), cfg, scorer, progress=True)
+        return results, args.num, accept.rejected
     cap = args.max_draws or 20 * args.num
     kept, drawn, rnd = [], 0, 0
     while len(kept) < args.num and drawn < cap:
         n = min(max(args.batch_size, args.num), cap - drawn)
-        cfg_r = SamplingConfig(**{**cfg.__dict__, "seed": cfg.seed + 1_000_003 * rnd})
+        cfg_r = replace(cfg, seed=cfg.seed + 1_000_003 * rnd)
         batch = rollout(policy, np.tile(target, (n, 1)), cfg_r, scorer, progress=True)
         drawn += n
         rnd += 1
-        kept += [r for r in batch if r.smiles and _within(r, args.tolerance)]
+        kept += [r for r in batch if accept(r)]
     if len(kept) < args.num:
-        print(f"warning: only {len(kept)} of {drawn} drawn compounds are within "
-              f"{args.tolerance} of the target (cap --max_draws {cap})", file=sys.stderr)
-    return kept[:args.num], drawn
+        print(f"warning: only {len(kept)} of {drawn} drawn compounds were kept "
+              f"(cap --max_draws {cap})", file=sys.stderr)
+    return kept[:args.num], drawn, accept.rejected
 
 
 def _rows(policy, results, training) -> list[dict]:
@@ -138,6 +193,7 @@ def _rows(policy, results, training) -> list[dict]:
         row["novel"] = "" if novel is None else bool(novel[i])
         row["steps"] = r.steps
         row["stopped"] = r.stopped
+        row["min_step_loglik"] = round(r.min_step_loglik, 3)
         rows.append(row)
     return rows
 
@@ -176,20 +232,40 @@ def _write_grid(path: str, rows: list[dict], names: list[str], n: int = 12) -> N
         return sum(abs(row[k] - row[f"target_{k}"]) for k in names)
     top = sorted([r for r in rows if r["smiles"]], key=err)[:n]
     mols = [to_mol(r["smiles"]) for r in top]
-    legends = [", ".join(f"{k} {r[k]:.2f}" for k in names) for r in top]
+    shown = names or ["qed", "sa"]  # a prior's compounds: their drug-likeness
+    legends = [", ".join(f"{k} {r[k]:.2f}" for k in shown) for r in top]
     img = Draw.MolsToGridImage(mols, molsPerRow=4, subImgSize=(260, 220), legends=legends)
     write_atomic(path, lambda tmp: img.save(tmp, format="PNG"))
 
 
-def _summary(policy, results, training, drawn: int) -> str:
+def _drift_lines(policy, smiles: list[str]) -> list[str]:
+    """Realism of the compounds beside the model's training molecules (saved with it)."""
+    gen = drift_profile(smiles, max_molecules=None)
+    ref = policy.metadata.get("reference", {})
+
+    def pair(key: str, fmt: str) -> str:
+        theirs = f" (training {ref[key]:{fmt}})" if key in ref else ""
+        return f"{gen[key]:{fmt}}{theirs}"
+    return [f"drift: SA {pair('sa_mean', '.2f')}  QED {pair('qed_mean', '.3f')}  "
+            f"PAINS+Brenk pass {pair('pass_all', '.2f')}  ring of 8+ atoms "
+            f"{pair('ring8_fraction', '.1%')}"]
+
+
+def _summary(policy, results, training, drawn: int, rejected: Counter) -> str:
     smiles = [r.smiles for r in results if r.smiles]
     n = len(results)
     stopped = sum(r.stopped for r in results)
     lines = [f"{n} compounds ({drawn} drawn): {stopped} stopped by themselves, "
-             f"{n - stopped} cut at the step limit",
-             f"validity {len(smiles) / max(n, 1):.3f}  uniqueness {uniqueness(smiles):.3f}"
-             + (f"  novelty {novelty(smiles, training):.3f}" if training is not None else "")
-             + f"  internal diversity {internal_diversity(smiles):.3f}"]
+             f"{n - stopped} cut at the step limit"]
+    if rejected:
+        lines.append("rejected: " + ", ".join(f"{k} {v}" for k, v in rejected.most_common()))
+    lines += [f"validity {len(smiles) / max(n, 1):.3f}  uniqueness {uniqueness(smiles):.3f}"
+              + (f"  novelty {novelty(smiles, training):.3f}" if training is not None else "")
+              + f"  internal diversity {internal_diversity(smiles):.3f}"]
+    if smiles:
+        lines += _drift_lines(policy, smiles)
+    if not policy.conditional:
+        return "\n".join(lines)
     ach = np.stack([r.achieved for r in results]) if results else np.zeros((0, len(policy.names)))
     for j, name in enumerate(policy.names):
         tgt = results[0].target[j] if results else float("nan")
@@ -287,29 +363,35 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"{err}{hint}")
     cfg = SamplingConfig(temperature=args.temperature, top_k=args.top_k, top_p=args.top_p,
                          greedy=args.greedy, max_steps=args.max_steps, batch_size=args.batch_size,
-                         seed=args.seed, start=args.start)
+                         seed=args.seed, start=args.start, guidance=args.guidance)
     training = load_training_molecules(args.model)
     workers = default_workers() if args.workers is None else args.workers
     scorer = Scorer(policy.objectives, workers=workers)
     try:
         if args.start:
             policy.start_actions(args.start)  # fail early, before any rollout
-        if args.sweep:
+        if not policy.conditional:  # a prior: unconditional samples
+            if args.target is not None or args.sweep or args.tolerance is not None:
+                raise SamplingError(f"model {args.model} is a prior (no return input): it "
+                                    "samples unconditionally; drop --target/--sweep/--tolerance")
+            target = np.zeros(0)
+        elif args.sweep:
             return _sweep(policy, args, cfg, scorer, training)
-        if args.target is None:
+        elif args.target is None:
             print(_describe_range(policy))
             return 0
-        target = parse_target(args.target, policy.names)
-        msg = extrapolation_warning(policy, target)
-        if msg:
-            print(f"warning: {msg}", file=sys.stderr)
-        results, drawn = _draw(policy, target, args, cfg, scorer)
-    except (SamplingError, ScoringError) as err:
+        else:
+            target = parse_target(args.target, policy.names)
+            msg = extrapolation_warning(policy, target)
+            if msg:
+                print(f"warning: {msg}", file=sys.stderr)
+        results, drawn, rejected = _draw(policy, target, args, cfg, scorer)
+    except (SamplingError, ScoringError, ValueError) as err:
         return _fail(str(err))
     finally:
         scorer.close()
     rows = _rows(policy, results, training)
-    print(_summary(policy, results, training, drawn))
+    print(_summary(policy, results, training, drawn, rejected))
     if args.out:
         _write_csv(args.out, rows)
         print(f"wrote {args.out}")

@@ -27,11 +27,13 @@ import numpy as np  # noqa: E402
 import transformers  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.sampling import calibrate_checkpoint  # noqa: E402
+from dt.calibration import calibrate_checkpoint  # noqa: E402
+from dt.prior import PriorError  # noqa: E402
 from dt.scoring import ScoringError  # noqa: E402
 from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
-from dt.training import (DTTrainingArguments, ModelArguments, TrainingError,  # noqa: E402
-                         is_main_process, last_checkpoint, load_trajectories, train)
+from dt.training import (DTTrainingArguments, ModelArguments, TimeBudgetCallback,  # noqa: E402
+                         TrainingError, is_main_process, last_checkpoint, load_trajectories,
+                         train)
 
 DEFAULT_DATASET = "data/default-traj"
 PRESETS = {
@@ -46,8 +48,16 @@ class ScriptArguments:
         "help": "Trajectory dataset: a directory built by data/build_dataset.py or a Hub "
                 "dataset id of the same layout. The default is built if it is missing."})
     calibrate_rollouts: int = field(default=64, metadata={
-        "help": "After training, choose the default sampling temperature (0.5/0.7/1.0) by "
-                "the calibration error on this many validation molecules' returns (0: skip)."})
+        "help": "After training, choose the default sampling temperature (0.5/0.7/1.0) and, "
+                "with --return_dropout, the guidance weight (1/2/4) by the calibration error "
+                "on this many validation molecules' returns, and record those molecules' "
+                "likelihoods for generate.py --reject_unlikely (0: skip)."})
+    max_minutes: float | None = field(default=None, metadata={
+        "help": "Stop training after this many minutes of wall time (the model is saved as "
+                "after the last step); for equal-time comparisons and fixed budgets."})
+    eval_episodes: int | None = field(default=None, metadata={
+        "help": "Evaluate on this many validation episodes (a seeded random subset), so that "
+                "evaluation on a large dataset stays cheap. Default: all of them."})
     preset: str | None = field(default=None, metadata={
         "help": "Named budget: 'plateau' trains to a plateau of validation loss (its values "
                 "override --max_steps/--eval_steps/--save_steps).", "choices": [None, "plateau"]})
@@ -73,20 +83,24 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 raise BuildError(f"build {DEFAULT_DATASET} before a multi-process launch")
         data = load_trajectories(script.dataset)
+        if script.eval_episodes is not None and data.validation is not None:
+            data.validation = data.validation.sample(script.eval_episodes, seed=args.seed)
         resume = args.resume_from_checkpoint
         if resume == "last":
             resume = last_checkpoint(args.output_dir)
             if resume is None:
                 raise BuildError(f"--resume_from_checkpoint last: no checkpoint in {args.output_dir}")
-        result = train(data, model_args, args, resume_from_checkpoint=resume)
+        callbacks = [TimeBudgetCallback(60 * script.max_minutes)] if script.max_minutes else []
+        result = train(data, model_args, args, resume_from_checkpoint=resume, callbacks=callbacks)
         calibration = None
         if is_main_process() and script.calibrate_rollouts > 0 and data.validation is not None:
             rng = np.random.default_rng(args.seed)
             pick = rng.choice(len(data.validation), min(script.calibrate_rollouts,
                                                         len(data.validation)), replace=False)
-            calibration = calibrate_checkpoint(result.output_dir, data.validation.returns[pick],
-                                               seed=args.seed)
-    except (BuildError, TrainingError, ValueError, ScoringError) as err:
+            calibration = calibrate_checkpoint(
+                result.output_dir, data.validation.returns[pick],  # [N, 0] for a prior
+                [data.validation.smiles[i] for i in pick], seed=args.seed)
+    except (BuildError, TrainingError, PriorError, ValueError, ScoringError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -95,15 +109,21 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     if is_main_process():
         ev = result.eval
+        print(f"weights: {result.init}")
         print(f"trained {result.parameters:,} parameters for {result.steps} steps "
               f"({result.train_runtime_s:.0f} s, {result.tokens_per_s:,.0f} tokens/s)")
         if ev:
             print(f"validation: loss {ev.get('eval_loss', float('nan')):.4f}, accuracy "
                   f"{ev.get('eval_accuracy', float('nan')):.3f}, STOP accuracy "
                   f"{ev.get('eval_stop_accuracy', float('nan')):.3f}")
-        if calibration:
-            mads = ", ".join(f"T={k}: {v:.3f}" for k, v in calibration["mad"].items())
-            print(f"sampling temperature {calibration['best']} (calibration error {mads})")
+        if calibration and calibration["temperature"]:
+            temp = calibration["temperature"]
+            mads = ", ".join(f"T={k}: {v:.3f}" for k, v in temp["mad"].items())
+            print(f"sampling temperature {temp['best']} (calibration error {mads})")
+        if calibration and calibration["guidance"]:
+            guide = calibration["guidance"]
+            mads = ", ".join(f"w={k}: {v:.3f}" for k, v in guide["mad"].items())
+            print(f"guidance weight {guide['best']} (calibration error {mads})")
         print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")
     return 0
 

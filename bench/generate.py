@@ -3,10 +3,11 @@
 
     python bench/generate.py --model runs/default
 
-(a) model time only: the KV-cached step (one new (R̂, s, a) step per call; our preallocated
-    RolloutCache, and transformers' DynamicCache for reference) against re-running the whole
-    history at every step, as the usual Decision Transformer evaluation loops do; same
-    model, same batch, same number of steps, random inputs.
+(a) model time only: the KV-cached step (one new (R̂, s, a) step per call through the
+    preallocated RolloutCache) against re-running the whole history at every step, as the
+    usual Decision Transformer evaluation loops do; same model, same batch, same number of
+    steps, random inputs. bench/ab_step.py times the cached step against another checkout
+    (before/after a change of the model code).
 (b) end to end: real closed-loop rollouts (grammar, masks, RDKit scoring, features), against
     the time RDKit scoring alone takes for the same distinct states (the bound: a rollout
     cannot be faster than scoring what it builds), for each scorer configuration in
@@ -38,22 +39,23 @@ from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
 @torch.no_grad()
 def model_only(model, batch: int, steps: int, mode: str, seed: int = 0) -> float:
     """Seconds to run `steps` steps of `batch` rollouts through the model alone; mode
-    "static" (our preallocated cache, what rollouts use), "dynamic" (transformers'
-    DynamicCache through GPT2Model), "full" (the whole history, unpadded, re-run every step)
+    "static" (our preallocated cache, what rollouts use), "full" (the whole history,
+    unpadded, re-run every step)
     or "padded" (the reference Decision Transformer evaluation loop, also in transformers'
     example: the last `context_steps` steps, padded to that length, re-run every step; they
     pad on the left, we on the right as our mask expects, which costs the same)."""
     cfg = model.config
     g = torch.Generator().manual_seed(seed)
     r = torch.randn(batch, steps, cfg.return_dim, generator=g)
+    rr_in = (lambda t: r[:, t]) if cfg.return_dim else (lambda t: None)
     s = torch.randn(batch, steps, cfg.state_dim, generator=g)
     a = torch.randint(0, cfg.num_actions, (batch, steps), generator=g)
     t0 = time.perf_counter()
     past = model.new_cache(batch, steps) if mode == "static" else None
     for t in range(steps):
         ts = torch.full((batch,), t, dtype=torch.long)
-        if mode in ("static", "dynamic"):
-            _, past = model.generation_step(r[:, t], s[:, t], a[:, t - 1] if t else None, ts, past)
+        if mode == "static":
+            model.generation_step(rr_in(t), s[:, t], a[:, t - 1] if t else None, ts, past)
         elif mode == "full":
             model(returns_to_go=r[:, :t + 1], states=s[:, :t + 1], actions=a[:, :t + 1],
                   timesteps=torch.arange(t + 1).expand(batch, -1)).logits[:, -1]
@@ -146,7 +148,7 @@ def main() -> None:
     for b in [int(x) for x in args.batches.split(",")]:
         run: dict = {"e2e": {}}
         if not args.skip_model:
-            modes = ("static", "dynamic", "full", "padded")
+            modes = ("static", "full", "padded")
             for mode in modes:
                 model_only(model, b, 3, mode)  # warm-up
             # best of `repeats`, the modes interleaved so that machine noise hits all alike
@@ -157,8 +159,7 @@ def main() -> None:
             t = {m: min(v) for m, v in times.items()}
             run.update({**{f"model_{m}_mol_per_s": b / t[m] for m in modes},
                         "speedup_vs_full": t["full"] / t["static"],
-                        "speedup_vs_padded": t["padded"] / t["static"],
-                        "dynamic_speedup_vs_full": t["full"] / t["dynamic"]})
+                        "speedup_vs_padded": t["padded"] / t["static"]})
         for w in workers:
             run["e2e"][w] = end_to_end(policy, b, target, args.seed, args.repeats, w)
         out["runs"][b] = run
@@ -167,14 +168,13 @@ def main() -> None:
     print("(a) model only, molecules/s; speed-up of the static cache over each baseline\n")
     if args.skip_model:
         print("(skipped)")
-    print("| batch | static cache | DynamicCache | whole history, unpadded | history padded to "
-          "context (reference DT loop) | vs unpadded | vs padded | DynamicCache vs unpadded |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| batch | static cache | whole history, unpadded | history padded to "
+          "context (reference DT loop) | vs unpadded | vs padded |")
+    print("|---|---|---|---|---|---|")
     for b, r in (() if args.skip_model else out["runs"].items()):
-        print(f"| {b} | {r['model_static_mol_per_s']:.1f} | {r['model_dynamic_mol_per_s']:.1f} | "
+        print(f"| {b} | {r['model_static_mol_per_s']:.1f} | "
               f"{r['model_full_mol_per_s']:.1f} | {r['model_padded_mol_per_s']:.1f} | "
-              f"{r['speedup_vs_full']:.1f}x | {r['speedup_vs_padded']:.1f}x | "
-              f"{r['dynamic_speedup_vs_full']:.1f}x |")
+              f"{r['speedup_vs_full']:.1f}x | {r['speedup_vs_padded']:.1f}x |")
     print("\n(b) end to end (closed-loop rollouts, RDKit scoring after every edit)\n")
     print("| batch | scoring workers | end-to-end mol/s (best run) "
           "| scoring-only bound mol/s (best run, same scorer) | fraction of bound (median of runs) "

@@ -26,7 +26,8 @@ from transformers import TrainerCallback  # noqa: E402
 
 from dt.metrics import calibration  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
-from dt.sampling import Policy, SamplingConfig, calibrate_checkpoint, rollout  # noqa: E402
+from dt.calibration import calibrate_checkpoint  # noqa: E402
+from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
 from dt.training import (DTTrainingArguments, ModelArguments, TimeBudgetCallback,  # noqa: E402
                          load_trajectories, train)
 

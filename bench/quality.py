@@ -384,7 +384,7 @@ def training_key(args, dataset_info: dict, kind: str) -> dict:
 def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> dict:
     """Train (or reuse) the DT (kind 'dt') or BC (kind 'bc') model; calibrate it."""
     from dt.objectives import ObjectiveSet
-    from dt.sampling import calibrate_checkpoint
+    from dt.calibration import calibrate_checkpoint
     from transformers import EarlyStoppingCallback
 
     from dt.training import DTTrainingArguments, LoadedData, ModelArguments, train
@@ -625,7 +625,7 @@ def training_table(res: dict) -> str:
         rows.append([label, tr["steps"], tr.get("best_step") or tr["steps"],
                      tr.get("train_runtime_s"), tr.get("train_loss"), ev["first_eval_loss"],
                      ev["last_eval_loss"], final.get("eval_loss"), final.get("eval_accuracy"),
-                     final.get("eval_stop_accuracy"), cal.get("best"),
+                     final.get("eval_stop_accuracy"), (cal.get("temperature") or {}).get("best"),
                      "yes" if ev["still_falling"] else "no",
                      "reused" if m["reused"] else "trained"])
     return markdown(["model", "steps run", "weights of step", "train s", "train loss",

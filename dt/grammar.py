@@ -24,6 +24,12 @@ Conventions (see the README for the user-facing version):
   a free bond and an earlier atom; STOP only on a non-empty molecule. After a start
   fragment (``GrammarState.protected`` atoms), a ring bond may neither start nor end on a
   fragment atom, so edits add to the fragment without changing its bonds or aromaticity.
+* Ring sizes (``Grammar.ring_sizes``, learned from the corpus by the dataset builder): a
+  one-token ring index that would close a ring of a size no corpus molecule has (the
+  shortest path between the two atoms, plus one; MOSES has no ring of 8 or more atoms) is
+  illegal. Two-token ring indices ([Ring2], [Ring3]: closures to atoms 17+ positions back)
+  are not limited. A grammar without ``ring_sizes`` (older datasets) limits nothing, and
+  ``legal_mask(..., ring_sizes=False)`` lifts the limit for comparisons.
 """
 
 from __future__ import annotations
@@ -304,12 +310,15 @@ class Grammar:
     """
 
     def __init__(self, tokens: Sequence[str], atom: Iterable[str], branch: Iterable[str],
-                 ring: Iterable[str], index: Iterable[str], max_length: int = 60):
+                 ring: Iterable[str], index: Iterable[str], max_length: int = 60,
+                 ring_sizes: Iterable[int] | None = None):
         if not tokens or tokens[0] != STOP_TOKEN:
             raise GrammarError(f"vocabulary must start with {STOP_TOKEN}")
         self.tokens = list(tokens)
         self.token_to_id = {t: i for i, t in enumerate(self.tokens)}
         self.max_length = int(max_length)
+        # ring sizes (atoms) the corpus has; None = no limit (see the module docstring)
+        self.ring_sizes = None if ring_sizes is None else sorted({int(r) for r in ring_sizes})
         self._info: list[_Token | None] = [None]
         for t in self.tokens[1:]:
             info = _parse_token(t)
@@ -347,20 +356,24 @@ class Grammar:
     # -- learning and saving -----------------------------------------------------------------
 
     @classmethod
-    def from_token_sequences(cls, sequences: Iterable[Sequence[str]], max_length: int = 60
-                             ) -> Grammar:
-        """Learn the vocabulary and token roles from SELFIES token sequences of a corpus."""
+    def from_token_sequences(cls, sequences: Iterable[Sequence[str]], max_length: int = 60,
+                             ring_sizes: Iterable[int] | None = None) -> Grammar:
+        """Learn the vocabulary and token roles from SELFIES token sequences of a corpus
+        (``ring_sizes``: the corpus's ring sizes, from :func:`ring_sizes_of`)."""
         roles: dict[str, set[str]] = {"atom": set(), "branch": set(), "ring": set(),
                                       "index": set()}
         for symbols in sequences:
             for symbol, role in token_roles(symbols):
                 roles[role].add(symbol)
         vocab = sorted(set().union(*roles.values()))
-        return cls([STOP_TOKEN, *vocab], max_length=max_length, **roles)
+        return cls([STOP_TOKEN, *vocab], max_length=max_length, ring_sizes=ring_sizes, **roles)
 
     def to_json(self) -> dict:
-        return {"name": GRAMMAR_NAME, "selfies_version": sf.__version__,
-                "max_length": self.max_length, "tokens": self.tokens, "roles": self.roles}
+        out = {"name": GRAMMAR_NAME, "selfies_version": sf.__version__,
+               "max_length": self.max_length, "tokens": self.tokens, "roles": self.roles}
+        if self.ring_sizes is not None:
+            out["ring_sizes"] = self.ring_sizes
+        return out
 
     @classmethod
     def from_json(cls, d: dict) -> Grammar:
@@ -369,7 +382,7 @@ class Grammar:
                 raise GrammarError(f"not a {GRAMMAR_NAME} grammar: name={d.get('name')!r}")
             r = d["roles"]
             return cls(d["tokens"], r["atom"], r["branch"], r["ring"], r["index"],
-                       max_length=d.get("max_length", 60))
+                       max_length=d.get("max_length", 60), ring_sizes=d.get("ring_sizes"))
         except (KeyError, TypeError, AttributeError) as err:
             raise GrammarError(f"malformed grammar description (missing {err})") from None
 
@@ -440,16 +453,19 @@ class Grammar:
 
     # -- legal actions -----------------------------------------------------------------------
 
-    def legal_mask(self, state: GrammarState) -> np.ndarray:
-        """Boolean mask [num_actions] of the actions legal in ``state`` (see module doc)."""
+    def legal_mask(self, state: GrammarState, ring_sizes: bool = True) -> np.ndarray:
+        """Boolean mask [num_actions] of the actions legal in ``state`` (see module doc);
+        ``ring_sizes=False`` lifts the corpus's ring-size limit."""
         if state.done:
             return self._stop_only.copy()
         if state.pending is not None:
             mask = self._masks["index"].copy()
-            kind, _, _, payload = state.pending
+            kind, n_index, symbols, payload = state.pending
             if kind == "ring" and state.protected:  # keep the ring bond off the fragment:
                 # it would join atom right - (q + 1), so q may be at most right - protected - 1
                 mask &= self._index_value <= payload[0] - state.protected - 1
+            if kind == "ring" and n_index == 1 and ring_sizes and self.ring_sizes is not None:
+                mask &= self._ring_size_ok(state, payload[0])
             return mask
         top = state.frames[-1]
         mask = self._masks["atom"].copy()  # in an ended branch atoms are harmless fillers
@@ -470,6 +486,45 @@ class Grammar:
             mask[:] = False
             mask[STOP] = True
         return mask
+
+
+    def _ring_size_ok(self, state: GrammarState, right: int) -> np.ndarray:
+        """[num_actions] bool: index tokens q whose ring closure from atom ``right`` to atom
+        max(0, right - (q + 1)) makes a ring of a size the corpus has (or no ring: the same
+        atom, or a bond that exists, whose order the closure raises)."""
+        # breadth-first distances from `right` over chain and earlier ring bonds
+        adjacency: dict[int, list[int]] = {}
+        for a, b in list(state.bonds) + [(x, y) for x, y, _ in state.rings if x != y]:
+            adjacency.setdefault(a, []).append(b)
+            adjacency.setdefault(b, []).append(a)
+        dist, frontier = {right: 0}, [right]
+        while frontier:
+            nxt = []
+            for a in frontier:
+                for b in adjacency.get(a, ()):
+                    if b not in dist:
+                        dist[b] = dist[a] + 1
+                        nxt.append(b)
+            frontier = nxt
+        allowed = set(self.ring_sizes)
+        ok = np.ones(self.num_actions, dtype=bool)
+        for i in np.flatnonzero(self._masks["index"]):
+            target = max(0, right - (int(self._index_value[i]) + 1))
+            d = dist.get(target)
+            if d is not None and d >= 2 and d + 1 not in allowed:
+                ok[i] = False
+        return ok
+
+
+def ring_sizes_of(smiles: Iterable[str]) -> list[int]:
+    """The distinct ring sizes (atoms per SSSR ring) of a corpus's molecules."""
+    sizes: set[int] = set()
+    with quiet_rdkit():
+        for smi in smiles:
+            mol = to_mol(smi)
+            if mol is not None:
+                sizes.update(len(r) for r in mol.GetRingInfo().AtomRings())
+    return sorted(sizes)
 
 
 def token_roles(symbols: Sequence[str]) -> list[tuple[str, str]]:

@@ -417,6 +417,34 @@ def _filter_pass_rate(valid: _Valid, catalogs: Sequence[str]) -> dict[str, float
     return out
 
 
+def passes_filters(mol: Chem.Mol | None, catalogs: Sequence[str] = DEFAULT_FILTERS) -> bool:
+    """True when ``mol`` matches no entry of the named RDKit FilterCatalogs (False for None).
+    ValueError for an unknown catalog name."""
+    names = [c.upper() for c in catalogs]
+    unknown = [c for c in names if c not in FILTER_CATALOGS]
+    if unknown:
+        raise ValueError(f"unknown filter catalog(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(c.lower() for c in FILTER_CATALOGS)}")
+    return mol is not None and not any(_catalog(c).HasMatch(mol) for c in names)
+
+
+# ----------------------------------------------------------------------------- rings
+
+LARGE_RING = 8  # MOSES has no ring of 8 or more atoms; a model's such rings are its drift
+
+
+def largest_ring(mol: Chem.Mol) -> int:
+    """Atoms in the largest ring of the smallest set of smallest rings (0 if acyclic)."""
+    return max((len(r) for r in mol.GetRingInfo().AtomRings()), default=0)
+
+
+def large_ring_fraction(smiles: Sequence[str | None], size: int = LARGE_RING) -> float:
+    """Fraction of valid molecules with a ring of at least ``size`` atoms (NaN if none
+    is valid). Duplicates are kept."""
+    mols = _valid(smiles).mols
+    return _mean([largest_ring(m) >= size for m in mols]) if mols else math.nan
+
+
 # ----------------------------------------------------------------------------- summary
 
 
@@ -428,7 +456,7 @@ def summarize(
     """One flat dict of set metrics for a generated batch, ready to log or write as JSON.
 
     Keys: n, n_valid, validity, uniqueness, internal_diversity, pass_<CATALOG> and pass_all
-    (PAINS, BRENK), plus novelty when ``training`` is given and the :func:`drift` keys when
+    (PAINS, BRENK), ring8_fraction (a ring of 8+ atoms), plus novelty when ``training`` is given and the :func:`drift` keys when
     ``reference_smiles`` is given. Invalid entries are tolerated as in each metric.
     """
     valid = _valid(smiles)  # parsed once for every metric below
@@ -442,6 +470,26 @@ def summarize(
         out["novelty"] = _novelty(valid.keys, training)
     out["internal_diversity"] = _internal_diversity(valid.mols, 2, 2048, MAX_DIVERSITY_MOLECULES, 0)
     out.update({f"pass_{k}": v for k, v in _filter_pass_rate(valid, DEFAULT_FILTERS).items()})
+    out[f"ring{LARGE_RING}_fraction"] = (_mean([largest_ring(m) >= LARGE_RING for m in valid.mols])
+                                         if valid.mols else math.nan)
     if reference_smiles is not None:
         out.update(_drift(valid, _valid(reference_smiles), MAX_DRIFT_MOLECULES, 0))
     return out
+
+
+def drift_profile(smiles: Sequence[str | None], max_molecules: int | None = 1000, seed: int = 0
+                  ) -> dict[str, float]:
+    """The realism figures printed beside every generation: {"n", "qed_mean", "sa_mean",
+    "pass_all" (PAINS + Brenk), "ring8_fraction"} over the valid molecules (a seeded subsample
+    of ``max_molecules`` when there are more). Saved with a model for its training molecules,
+    so that generation can show both side by side."""
+    valid = _valid(smiles)
+    if max_molecules is not None and len(valid.mols) > max_molecules:
+        rows = np.sort(np.random.default_rng(seed).choice(len(valid.mols), max_molecules,
+                                                          replace=False))
+        valid = _Valid([valid.mols[i] for i in rows], [valid.keys[i] for i in rows])
+    p = _profile(valid, None, seed)
+    return {"n": len(valid.mols), "qed_mean": _mean(p["qed"]), "sa_mean": _mean(p["sa"]),
+            "pass_all": _filter_pass_rate(valid, DEFAULT_FILTERS)["all"],
+            "ring8_fraction": (_mean([largest_ring(m) >= LARGE_RING for m in valid.mols])
+                               if valid.mols else math.nan)}

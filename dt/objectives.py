@@ -435,13 +435,18 @@ def _drop_comments(x: Any) -> Any:
     return x
 
 
+NO_OBJECTIVE = "none"  # the spec of a return-free dataset (a prior's): K = 0
+
+
 class ObjectiveSet:
-    """An ordered vector of K objectives; one reward entry each."""
+    """An ordered vector of K objectives; one reward entry each.
+
+    K = 0 (``ObjectiveSet([])``, spec ``"none"``) is the return-free set of a prior's
+    dataset: no rewards, no returns, no objective features.
+    """
 
     def __init__(self, objectives: Sequence[Objective]):
         self.objectives: list[Objective] = list(objectives)
-        if not self.objectives:
-            raise ObjectiveError("an objective set needs at least one objective")
         seen: set[str] = set()
         for o in self.objectives:
             if o.name in seen:
@@ -472,6 +477,8 @@ class ObjectiveSet:
         Raises ObjectiveError (one line) for unknown names and malformed or missing files.
         """
         spec = spec.strip()
+        if spec.lower() == NO_OBJECTIVE:
+            return cls([])
         if spec.lower().endswith((".json", ".toml")):
             return cls._from_file(Path(spec))
         objectives = []

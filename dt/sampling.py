@@ -26,7 +26,6 @@ may be scored from either (its scores then differ by about 1e-16).
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Generator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +35,6 @@ import torch
 from tqdm.auto import tqdm
 
 from dt.features import chem_features, state_features
-from dt.files import write_text_atomic
 from dt.grammar import STOP, Grammar, GrammarError, GrammarState
 from dt.model import DecisionTransformerModel, load_model
 from dt.objectives import ObjectiveSet
@@ -63,6 +61,12 @@ class SamplingConfig:
     use_cache: bool = True
     closed_loop: bool = True  # False: R̂ stays at the target (the no-decrement ablation)
     uniform: bool = False  # True: uniform over legal actions (the random-policy baseline)
+    # Classifier-free guidance weight w: logits = uncond + w (cond - uncond). None = the
+    # model's calibrated default when it was trained with --return_dropout, else off (w = 1
+    # computed as the plain conditional policy, without the unconditional rows).
+    guidance: float | None = None
+    # Apply the corpus's ring sizes in the legal-action mask (when the grammar has them).
+    ring_limits: bool = True
 
 
 @dataclass
@@ -74,6 +78,11 @@ class Rollout:
     stopped: bool  # False: cut at the step limit
     actions: list[int] = field(default_factory=list)
     final_rtg: np.ndarray | None = None  # [K] R̂ after the last step (target − achieved)
+    # Log-likelihood of the sampled actions under the model's own (masked, guided,
+    # temperature-1) distribution, over the steps the model chose (a start fragment's are
+    # forced): the sum, and that of the least likely step (-inf impossible; 0 if none).
+    loglik: float = 0.0
+    min_step_loglik: float = 0.0
 
 
 @dataclass
@@ -117,6 +126,18 @@ class Policy:
     @property
     def default_temperature(self) -> float:
         return float(self.metadata.get("sampling", {}).get("temperature", 1.0))
+
+    @property
+    def conditional(self) -> bool:
+        """False for a prior (no return input: it samples unconditionally)."""
+        return len(self.objectives) > 0
+
+    @property
+    def default_guidance(self) -> float | None:
+        """The calibrated guidance weight, or None (no guidance) for a model trained without
+        return dropout or not calibrated for it."""
+        w = self.metadata.get("sampling", {}).get("guidance")
+        return None if w is None else float(w)
 
     @property
     def default_max_steps(self) -> int:
@@ -197,6 +218,8 @@ class _Batch:
             return None
         for i, pos in twins:
             self.states[i].share_molecule(self.states[changed[pos]])
+        if self.values.shape[1] == 0:  # a prior: nothing to score
+            return _Edit(changed, twins, _NoScores(len(changed)))
         return _Edit(changed, twins, scorer.submit(mols, keys))  # cached by canonical SMILES
 
     def finish(self, edit: _Edit, closed_loop: bool = True) -> None:
@@ -218,11 +241,21 @@ class _Batch:
                             else self.chem[changed[source]])
 
 
+class _NoScores:
+    """The scores of K = 0 objectives: [n, 0], ready at once."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def result(self) -> np.ndarray:
+        return np.zeros((self.n, 0))
+
+
 @dataclass
 class _Edit:
     changed: list[int]  # rows whose molecule changed, one per distinct new molecule
     twins: list[tuple[int, int]]  # (row, position in `changed` of the row it copies)
-    scores: PendingScores  # [len(changed), K] once ready
+    scores: PendingScores | _NoScores  # [len(changed), K] once ready
 
 
 @torch.no_grad()
@@ -233,7 +266,9 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     Returns N :class:`Rollout` in input order. Raises SamplingError for a bad start fragment,
     ScoringError if a scoring worker process died.
     """
-    targets = np.asarray(targets, dtype=np.float64).reshape(len(targets), -1)
+    targets = np.asarray(targets, dtype=np.float64)
+    if targets.ndim != 2:
+        targets = targets.reshape(len(targets), -1)
     if targets.shape[1] != len(policy.names):
         raise SamplingError(f"targets have {targets.shape[1]} values, the model has "
                             f"{len(policy.names)} objectives ({', '.join(policy.names)})")
@@ -266,7 +301,7 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
     u = torch.rand(max_steps, b, generator=gen)
     # With scoring workers the batch runs as two lanes, stepped in turn: while the workers
     # score one lane's new molecules, this process runs the model and grammar of the other.
-    n_lanes = 2 if scorer.workers > 0 and b > 1 else 1
+    n_lanes = 2 if scorer.workers > 0 and b > 1 and policy.conditional else 1
     edges = np.linspace(0, b, n_lanes + 1).astype(int)
     lanes = {k: _lane(policy, targets[lo:hi], u[:, lo:hi], cfg, scorer, start, max_steps)
              for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:]))}
@@ -288,12 +323,18 @@ def _lane(policy: Policy, targets: np.ndarray, u: torch.Tensor, cfg: SamplingCon
     Returns the B rollouts."""
     model, grammar, spec = policy.model, policy.grammar, policy.spec
     temperature = policy.default_temperature if cfg.temperature is None else cfg.temperature
+    guidance = policy.default_guidance if cfg.guidance is None else cfg.guidance
+    if guidance is not None and not model.has_null_return:
+        raise SamplingError("guidance needs a conditional model trained with --return_dropout "
+                            "> 0" + ("; this one is a prior" if not policy.conditional else ""))
     b = len(targets)
     batch = _Batch(policy, targets)
     active = np.arange(b)  # rows still running, in cache order
     stopped = np.zeros(b, dtype=bool)
+    loglik = np.zeros(b)
+    min_loglik = np.zeros(b)
     # Preallocated for the longest rollout; finished rows are compacted out of it.
-    past = model.new_cache(b, max_steps) if cfg.use_cache else None
+    past = model.new_cache(b, max_steps, guidance=guidance is not None) if cfg.use_cache else None
     prev = None
     edit: _Edit | None = None  # the last step's edit, being scored
     # Uncached reference path: the whole history [B, t+1, ...] re-run at every step.
@@ -305,21 +346,25 @@ def _lane(policy: Policy, targets: np.ndarray, u: torch.Tensor, cfg: SamplingCon
         if len(active) == 0:
             break
         feats = torch.from_numpy(spec.normalize_states(batch.features(active)))
-        rtg = torch.from_numpy(spec.scale_returns(batch.rtg[active])).float()
+        rtg = (torch.from_numpy(spec.scale_returns(batch.rtg[active])).float()
+               if policy.conditional else None)
         steps = torch.full((len(active),), t, dtype=torch.long)
         if cfg.use_cache:
-            logits, past = model.generation_step(rtg, feats, prev, steps, past)
+            logits = model.generation_step(rtg, feats, prev, steps, past, guidance=guidance)
         else:
-            logits = _full_history_logits(model, hist, rtg, feats, steps, prev)
-        mask = torch.from_numpy(np.stack([grammar.legal_mask(batch.states[i]) for i in active]))
+            logits = _full_history_logits(model, hist, rtg, feats, steps, prev, guidance)
+        mask = torch.from_numpy(np.stack([grammar.legal_mask(batch.states[i], cfg.ring_limits)
+                                          for i in active]))
         if t < len(start):  # forced start fragment: its actions, whatever the model says
             actions = torch.full((len(active),), start[t], dtype=torch.long)
         else:
             if cfg.uniform:
                 logits = torch.zeros_like(logits)
-            logits = _filter_logits(logits.float().masked_fill(~mask, float("-inf")), cfg,
-                                    temperature)
-            actions = _choose(logits, u[t, active], cfg.greedy)
+            masked = logits.float().masked_fill(~mask, float("-inf"))  # [B, A], after guidance
+            actions = _choose(_filter_logits(masked, cfg, temperature), u[t, active], cfg.greedy)
+            step_ll = masked.log_softmax(-1).gather(1, actions[:, None])[:, 0].numpy()
+            loglik[active] += step_ll
+            min_loglik[active] = np.minimum(min_loglik[active], step_ll)
         acts = actions.numpy()
         edit = batch.submit(active, acts, scorer)
         if t == len(start) - 1:
@@ -347,24 +392,30 @@ def _lane(policy: Policy, targets: np.ndarray, u: torch.Tensor, cfg: SamplingCon
         results.append(Rollout(smiles=st.smiles() or "", target=targets[i],
                                achieved=batch.values[i].copy(), steps=len(st.actions),
                                stopped=bool(stopped[i]), actions=list(st.actions),
-                               final_rtg=batch.rtg[i].copy()))
+                               final_rtg=batch.rtg[i].copy(), loglik=float(loglik[i]),
+                               min_step_loglik=float(min_loglik[i])))
     return results
 
 
-def _full_history_logits(model, hist, rtg, feats, steps, prev) -> torch.Tensor:
+def _full_history_logits(model, hist, rtg, feats, steps, prev, guidance=None) -> torch.Tensor:
     """The usual Decision Transformer evaluation loop: append the new step to the history
-    and run the whole sequence again. Returns logits [B, A] of the last step."""
+    and run the whole sequence again. Returns logits [B, A] of the last step (with
+    guidance: uncond + w (cond - uncond), the unconditional pass on null returns)."""
     if prev is not None:
         hist["a"].append(prev)
-    hist["r"].append(rtg)
+    hist["r"].append(rtg if rtg is not None else feats.new_zeros(len(feats), 0))
     hist["s"].append(feats)
     hist["t"].append(steps)
     n = len(hist["r"])
     a = hist["a"] + [torch.zeros_like(steps)]  # a_t is unknown: causal attention hides it
-    out = model(returns_to_go=torch.stack(hist["r"], 1), states=torch.stack(hist["s"], 1),
-                actions=torch.stack(a, 1), timesteps=torch.stack(hist["t"], 1))
-    assert out.logits.shape[1] == n
-    return out.logits[:, -1]
+    inputs = dict(returns_to_go=torch.stack(hist["r"], 1), states=torch.stack(hist["s"], 1),
+                  actions=torch.stack(a, 1), timesteps=torch.stack(hist["t"], 1))
+    cond = model(**inputs).logits
+    assert cond.shape[1] == n
+    if guidance is None:
+        return cond[:, -1]
+    uncond = model(**inputs, drop_returns=torch.ones(len(feats), dtype=torch.bool)).logits
+    return uncond[:, -1] + guidance * (cond[:, -1] - uncond[:, -1])
 
 
 def parse_target(text: str, names: list[str]) -> np.ndarray:
@@ -411,37 +462,3 @@ def extrapolation_warning(policy: Policy, target: np.ndarray) -> str | None:
     if not out:
         return None
     return "; ".join(out) + ": this asks the model to extrapolate"
-
-
-def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=(0.5, 0.7, 1.0),
-                          seed: int = 0, scorer: Scorer | None = None) -> dict:
-    """Mean absolute error between target and achieved (averaged over objectives, each in
-    units of its return scale) for each temperature; returns {"best": T, "mad": {T: err}}."""
-    scorer = scorer or Scorer(policy.objectives)
-    scale = np.asarray(policy.spec.return_scale)
-    mads = {}
-    for temp in temperatures:
-        res = rollout(policy, targets, SamplingConfig(temperature=temp, seed=seed), scorer)
-        ach = np.stack([r.achieved for r in res])
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            mads[temp] = float(np.nanmean(np.abs(ach - targets) / scale))
-    best = min(mads, key=lambda k: (np.nan_to_num(mads[k], nan=np.inf), k))
-    return {"best": best, "mad": mads}
-
-
-def calibrate_checkpoint(path: str | Path, targets: np.ndarray,
-                         temperatures=(0.5, 0.7, 1.0), seed: int = 0) -> dict:
-    """Choose the default sampling temperature of a checkpoint by a calibration sweep and
-    save it in its config (``metadata.sampling``). ``targets`` [N, K] are returns of
-    held-out (validation) molecules. Returns the sweep result."""
-    policy = Policy.load(path)
-    with Scorer(policy.objectives, workers=default_workers()) as scorer:
-        result = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer)
-    config = policy.model.config
-    config.metadata["sampling"] = {**config.metadata.get("sampling", {}),
-                                   "temperature": result["best"], "calibrated": True,
-                                   "calibration_mad": {str(k): v for k, v in result["mad"].items()},
-                                   "calibration_targets": len(targets)}
-    write_text_atomic(Path(path) / "config.json", config.to_json_string())  # never half-written
-    return result

@@ -18,7 +18,7 @@ import pyarrow as pa
 import torch
 from torch.utils.data import Dataset
 
-from dt.model import IGNORE_INDEX
+IGNORE_INDEX = -100  # label of a step the loss skips (padding), as in PyTorch and transformers
 
 
 @dataclass
@@ -89,12 +89,16 @@ class Episodes:
         dim = len(table.column("states")[0][0]) if len(table) else 0
         states = table.column("states").combine_chunks().flatten().flatten().to_numpy()
         states = states.astype(np.float32).reshape(-1, dim)
-        rewards = table.column("rewards").combine_chunks().flatten()
-        if num_objectives > 1:
-            rewards = rewards.flatten()
-        rewards = rewards.to_numpy().astype(np.float32).reshape(-1, num_objectives)
-        returns = table.column("returns").combine_chunks().flatten().to_numpy()
-        returns = returns.astype(np.float32).reshape(-1, num_objectives)
+        if num_objectives == 0:  # a return-free (prior) dataset: no reward columns
+            rewards = np.zeros((len(actions), 0), dtype=np.float32)
+            returns = np.zeros((len(table), 0), dtype=np.float32)
+        else:
+            rewards = table.column("rewards").combine_chunks().flatten()
+            if num_objectives > 1:
+                rewards = rewards.flatten()
+            rewards = rewards.to_numpy().astype(np.float32).reshape(-1, num_objectives)
+            returns = table.column("returns").combine_chunks().flatten().to_numpy()
+            returns = returns.astype(np.float32).reshape(-1, num_objectives)
         return cls(actions, rewards, states, offsets, table.column("smiles").to_pylist(), returns)
 
     def subset(self, rows: np.ndarray) -> Episodes:
@@ -104,6 +108,13 @@ class Episodes:
         steps = np.concatenate([np.arange(self.offsets[i], self.offsets[i + 1]) for i in rows])
         return Episodes(self.actions[steps], self.rewards[steps], self.states[steps], offsets,
                         [self.smiles[i] for i in rows], self.returns[rows])
+
+    def sample(self, n: int, seed: int = 0) -> Episodes:
+        """A seeded random subset of ``n`` episodes (all of them when n >= len), in order."""
+        if n >= len(self):
+            return self
+        rows = np.random.default_rng(seed).choice(len(self), n, replace=False)
+        return self.subset(np.sort(rows))
 
     def top_fraction(self, fraction: float, signs: np.ndarray | None = None) -> Episodes:
         """The best ``fraction`` of episodes by return, for behaviour cloning on the top.
@@ -131,8 +142,9 @@ def make_spec(train: Episodes, features: dict, context_steps: int, condition: bo
     objective (so a target one sd higher is one unit higher: the model sees the spread
     that conditioning must resolve, not the magnitude), and the state statistics recorded
     by the dataset builder."""
-    scale = train.returns.std(axis=0)
+    scale = train.returns.std(axis=0) if len(train) else np.ones(train.returns.shape[1])
     scale = np.where(scale > 1e-6, scale, 1.0)
+    condition = condition and train.returns.shape[1] > 0  # a prior's data has no returns
     norm = features["normalization"]
     return SequenceSpec(return_scale=[float(s) for s in scale], state_mean=norm["mean"],
                         state_std=norm["std"], context_steps=context_steps, condition=condition)

@@ -29,8 +29,11 @@ from transformers.trainer_pt_utils import LengthGroupedSampler
 from dt.chem import molecule_hashes
 from dt.files import write_text_atomic
 from dt.grammar import STOP
+from dt.metrics import drift_profile
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 from dt.objectives import ObjectiveSet
+from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, init_from_prior,
+                      load_prior, merge_normalization, remap_actions)
 from dt.sequences import Episodes, SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 from dt.trajectories import BuildError, DatasetMeta, load_meta
 
@@ -39,7 +42,7 @@ DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is 
 
 
 class TrainingError(RuntimeError):
-    """A user-facing, one-line error that stops training."""
+    """A user-facing, one-line error that stops training (PriorError is another one)."""
 
 
 @dataclass
@@ -62,6 +65,16 @@ class ModelArguments:
         "help": "Steps per training window; episodes longer than this are windowed."})
     condition_on_returns: bool = field(default=True, metadata={
         "help": "Feed returns-to-go to the model (false: behaviour cloning, the baseline)."})
+    init_from: str = field(default="auto", metadata={
+        "help": "Start from a prior (a return-free checkpoint, e.g. priors/moses): its weights "
+                "and grammar, with the return input added at zero so that the model starts out "
+                "as the prior. 'auto' (default): the shipped prior when the dataset's grammar "
+                "fits it and the dataset has objectives, else from scratch; 'none': from "
+                "scratch; a path: that prior (a one-line error if the grammar does not fit)."})
+    return_dropout: float = field(default=0.0, metadata={
+        "help": "Probability of replacing a training sequence's return by a learned null "
+                "return, so that one model is conditional and unconditional (needed for "
+                "generate.py --guidance)."})
     top_fraction: float = field(default=1.0, metadata={
         "help": "Train on this best fraction of training trajectories by return, lower SA "
                 "counting as better (0.1 with --condition_on_returns false is behaviour "
@@ -138,7 +151,8 @@ def load_trajectories(name: str) -> LoadedData:
         raise BuildError(f"cannot load dataset {path}: {str(err).splitlines()[0]}") from None
     if "train" not in ds or len(ds["train"]) == 0:
         raise BuildError(f"dataset {path} has no training rows")
-    missing = {"actions", "rewards", "states", "returns"} - set(ds["train"].column_names)
+    needed = {"actions", "states"} | ({"rewards", "returns"} if k else set())
+    missing = needed - set(ds["train"].column_names)
     if missing:
         raise BuildError(f"dataset {path} lacks columns: {', '.join(sorted(missing))}")
     train = Episodes.from_arrow(ds["train"].data.table, k)
@@ -150,36 +164,104 @@ def load_trajectories(name: str) -> LoadedData:
 # -- model --------------------------------------------------------------------------------------
 
 
-def build_model(data: LoadedData, args: ModelArguments, spec: SequenceSpec
-                ) -> DecisionTransformerModel:
-    """A fresh model sized for the dataset, with everything generation needs in metadata."""
-    meta = data.meta
-    max_length = int(meta.grammar.get("max_length", 60))
+def _metadata(meta: DatasetMeta, grammar: dict, spec: SequenceSpec, prior: dict | None) -> dict:
+    """Everything generation needs, for the model config's ``metadata``."""
     summary = meta.build.get("summary", {})
-    metadata = {
-        "grammar": meta.grammar,
+    out = {
+        "grammar": grammar,
         "objectives": meta.objectives,
         "features": {k: v for k, v in meta.features.items() if k != "normalization"},
         "sequence": spec.to_json(),
         "return_range": summary.get("returns", {}),
         "dataset": {"config": meta.build.get("config", {}),
-                    "trajectories": summary.get("trajectories", {})},
-        "sampling": {"temperature": DEFAULT_TEMPERATURE, "max_steps": max_length + 1,
-                     "calibrated": False},
+                    "trajectories": summary.get("trajectories", {}),
+                    "mean_steps": summary.get("steps", {}).get("mean")},
+        # A prior samples its own distribution (temperature 1); a conditional model's
+        # temperature is replaced by the calibration sweep.
+        "sampling": {"temperature": DEFAULT_TEMPERATURE if meta.objectives.get("objectives")
+                     else 1.0,
+                     "max_steps": int(grammar.get("max_length", 60)) + 1, "calibrated": False},
     }
+    if prior is not None:
+        out["prior"] = prior
+    return out
+
+
+def build_model(data: LoadedData, args: ModelArguments, spec: SequenceSpec
+                ) -> DecisionTransformerModel:
+    """A fresh model sized for the dataset, with everything generation needs in metadata."""
+    meta = data.meta
+    max_length = int(meta.grammar.get("max_length", 60))
+    return_dim = len(meta.objectives["objectives"])
+    if return_dim == 0 and args.token_layout != "single":
+        raise TrainingError("a return-free dataset (a prior's) trains with --token_layout single")
     config = DecisionTransformerConfig(
         state_dim=int(meta.features["dim"]), num_actions=len(meta.grammar["tokens"]),
-        return_dim=len(meta.objectives["objectives"]), hidden_size=args.hidden_size,
+        return_dim=return_dim, hidden_size=args.hidden_size,
         n_layer=args.n_layer, n_head=args.n_head, max_timestep=max_length + 2,
         context_steps=args.context_steps, token_layout=args.token_layout, dropout=args.dropout,
-        attn_dropout=args.attn_dropout,
-        metadata=metadata)
+        attn_dropout=args.attn_dropout, return_dropout=args.return_dropout,
+        metadata=_metadata(meta, meta.grammar, spec, None))
     return DecisionTransformerModel(config)
 
 
-def save_training_molecules(directory: str | Path, smiles: list[str]) -> None:
-    """The compact novelty record: sorted unique 64-bit hashes of canonical SMILES."""
-    hashes = np.unique(molecule_hashes(smiles))
+def choose_prior(init_from: str, meta: DatasetMeta) -> tuple[DecisionTransformerModel | None, str]:
+    """The prior to fine-tune from, and a one-line note saying what was chosen and why.
+
+    ``init_from``: "none", "auto" (the shipped prior if it exists, the dataset has objectives
+    and its grammar fits; else from scratch) or a prior's path. Raises PriorError for an
+    explicit path that cannot be read or does not fit.
+    """
+    k = len(meta.objectives.get("objectives", []))
+    if init_from == "none":
+        return None, "from scratch (--init_from none)"
+    auto = init_from == "auto"
+    path = DEFAULT_PRIOR if auto else Path(init_from)
+    if auto and (k == 0 or not (path / "model.safetensors").is_file()):
+        return None, ("from scratch (a return-free dataset trains a prior)" if k == 0
+                      else f"from scratch (no prior at {path})")
+    if k == 0:
+        raise PriorError("--init_from needs a dataset with objectives: a return-free dataset "
+                         "trains a prior from scratch (--init_from none)")
+    prior = load_prior(path)
+    problems = grammar_misfit(meta.grammar, prior.config.metadata["grammar"])
+    if problems:
+        if auto:
+            return None, (f"from scratch: the dataset's grammar does not fit the prior {path} "
+                          f"(it lacks {'; '.join(problems)})")
+        raise PriorError(f"the dataset's grammar does not fit the prior {path}: the prior "
+                         f"lacks {'; '.join(problems)} (rebuild the dataset from molecules the "
+                         "prior's corpus covers, or train with --init_from none)")
+    return prior, f"fine-tuned from the prior {path}"
+
+
+def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: str,
+                args: ModelArguments, spec: SequenceSpec
+                ) -> tuple[LoadedData, SequenceSpec, DecisionTransformerModel]:
+    """The data in the prior's action ids, the spec with the prior's normalisation, and the
+    model that starts out as the prior (see dt.prior)."""
+    pmeta = prior.config.metadata
+    mapping = action_map(data.meta.grammar, pmeta["grammar"])
+    data = LoadedData(data.meta, remap_actions(data.train, mapping),
+                      remap_actions(data.validation, mapping))
+    spec = merge_normalization(spec, data.meta.features["names"], prior)
+    spec.context_steps = prior.config.context_steps
+    record = {"path": prior_path, "dataset": pmeta.get("dataset", {}),
+              "parameters": prior.num_parameters()}
+    metadata = _metadata(data.meta, pmeta["grammar"], spec, record)
+    model = init_from_prior(prior, data.meta.features, len(data.meta.objectives["objectives"]),
+                            args.dropout, args.return_dropout, metadata)
+    return data, spec, model
+
+
+def save_training_molecules(directory: str | Path, smiles: list[str],
+                            extra: np.ndarray | None = None) -> None:
+    """The compact novelty record: sorted unique 64-bit hashes of canonical SMILES (plus
+    ``extra`` hashes: a prior's molecules, which a fine-tuned model has also seen)."""
+    hashes = molecule_hashes(smiles)
+    if extra is not None:
+        hashes = np.concatenate([hashes, extra])
+    hashes = np.unique(hashes)
     save_file({"hashes": hashes}, str(Path(directory) / TRAINING_MOLECULES))
 
 
@@ -232,14 +314,14 @@ class _CheckpointCallback(TrainerCallback):
     """Makes every checkpoint complete and pickle-light: the training-molecule record goes in,
     the pickled training arguments become JSON."""
 
-    def __init__(self, smiles: list[str]):
-        self.smiles = smiles
+    def __init__(self, smiles: list[str], extra: np.ndarray | None = None):
+        self.smiles, self.extra = smiles, extra
 
     def on_save(self, args, state, control, **kwargs):
         if state.is_world_process_zero:
             ckpt = Path(args.output_dir) / f"checkpoint-{state.global_step}"
             if ckpt.is_dir():
-                save_training_molecules(ckpt, self.smiles)
+                save_training_molecules(ckpt, self.smiles, self.extra)
                 _args_as_json(ckpt, args)
 
 
@@ -290,6 +372,7 @@ class TrainResult:
     tokens_per_s: float
     parameters: int
     best_step: int | None = None  # the step whose weights were kept (best-model selection)
+    init: str = ""  # how the weights started: from scratch or from which prior, and why
 
 
 def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArguments,
@@ -304,7 +387,14 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     # Seed before the weights are drawn: Trainer seeds only when it is built, after them, so
     # without this two runs with one seed started from different weights.
     set_seed(args.seed)
-    model = build_model(data, model_args, spec)
+    prior, note = choose_prior(model_args.init_from, data.meta)
+    prior_molecules = None
+    if prior is None:
+        model = build_model(data, model_args, spec)
+    else:
+        prior_path = str(DEFAULT_PRIOR if model_args.init_from == "auto" else model_args.init_from)
+        data, spec, model = _from_prior(data, prior, prior_path, model_args, spec)
+        prior_molecules = load_training_molecules(prior_path)
     episodes = data.train
     if model_args.top_fraction < 1.0:
         if not 0 < model_args.top_fraction <= 1:
@@ -322,7 +412,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         model=model, args=args, train_dataset=train_ds, eval_dataset=eval_ds,
         data_collator=TrajectoryCollator(), compute_metrics=_compute_metrics,
         preprocess_logits_for_metrics=_preprocess_logits,
-        callbacks=[_CheckpointCallback(data.train.smiles), *(callbacks or [])])
+        callbacks=[_CheckpointCallback(data.train.smiles, prior_molecules), *(callbacks or [])])
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     evals = [r for r in trainer.state.log_history if "eval_loss" in r]
     # best_global_step is recent (transformers >= 4.51); older ones name the checkpoint only
@@ -341,10 +431,14 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         metrics = trainer.evaluate()
     else:
         metrics = {}
+    # The training molecules' realism figures, printed beside every generation's.
+    model.config.metadata["reference"] = {
+        k: (round(v, 4) if isinstance(v, float) else v)
+        for k, v in drift_profile(data.train.smiles, 1000, args.seed).items()}
     trainer.save_model(args.output_dir)
     if trainer.is_world_process_zero():
         _args_as_json(args.output_dir, args)  # the model directory holds no pickle
-        save_training_molecules(args.output_dir, data.train.smiles)
+        save_training_molecules(args.output_dir, data.train.smiles, prior_molecules)
         write_log(trainer.state.log_history, args.output_dir)
     steps_per_window = model.config.tokens_per_step
     tokens = float(np.mean(train_ds.lengths)) * steps_per_window
@@ -353,7 +447,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         output_dir=args.output_dir, train_loss=float(out.training_loss), eval=metrics,
         steps=int(trainer.state.global_step), train_runtime_s=out.metrics.get("train_runtime", 0.0),
         tokens_per_s=samples_per_s * tokens, parameters=model.num_parameters(),
-        best_step=best or None)
+        best_step=best or None, init=note)
 
 
 def write_log(log_history: list[dict], output_dir: str | Path) -> Path | None:

@@ -44,7 +44,8 @@ from tqdm.auto import tqdm
 
 from dt.chem import canonical_smiles, quiet_rdkit
 from dt.features import chem_features, describe_features, state_features
-from dt.grammar import STOP, Grammar, GrammarError, decode_symbols, selfies_orderings
+from dt.grammar import (STOP, Grammar, GrammarError, decode_symbols, ring_sizes_of,
+                        selfies_orderings)
 from dt.objectives import ObjectiveSet
 from dt.scoring import Scorer
 
@@ -162,8 +163,9 @@ class Episode:
 def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) -> Episode:
     """Replay ``actions`` through the grammar, scoring each new state.
 
-    A state is rescored only when the action changed the molecule. Raises GrammarError if a
-    score is NaN or RDKit rejects an intermediate state.
+    A state is rescored only when the action changed the molecule; with no objective
+    (K = 0, a prior's dataset) nothing is scored. Raises GrammarError if a score is NaN or
+    RDKit rejects an intermediate state.
     """
     k = len(scorer.names)
     state = grammar.new_state()
@@ -178,7 +180,8 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) ->
             mol = state.mol()
             if mol is None:
                 raise GrammarError("RDKit rejects an intermediate state")
-            new_values = scorer.score_mols([mol], [state.smiles()])[0]
+            if k:
+                new_values = scorer.score_mols([mol], [state.smiles()])[0]
             if np.isnan(new_values).any():
                 raise GrammarError("objective is NaN")
             chem = chem_features(state, new_values)
@@ -276,6 +279,9 @@ class BuildConfig:
                            "skipped and counted.")
     shard_rows: int = _arg(2_000, "Rows per Parquet shard (bounds the builder's memory).")
     chunk_size: int = _arg(32, "Molecules per work item sent to a worker.")
+    exclude: str | None = _arg(None, "A corpus file (same formats as --input) whose molecules "
+                               "are left out, e.g. a benchmark's or another dataset's molecules "
+                               "(a prior is built with the embedded corpus excluded).")
     overwrite: bool = _arg(False, "Replace an existing output directory.")
     progress: bool = _arg(True, "Show progress bars (--progress false to hide them).")
 
@@ -321,16 +327,17 @@ class _ShardWriter:
         columns = {
             "smiles": pa.array([ep.smiles for ep in eps], pa.string()),
             "actions": _nested(offsets, np.concatenate([ep.actions for ep in eps]).astype(np.int32)),
-            "rewards": (_nested(offsets, rewards[:, 0]) if k == 1
-                        else _nested(offsets, rewards.reshape(-1), inner=k)),
             "states": _nested(offsets, np.concatenate([ep.states for ep in eps]).reshape(-1)
                               .astype(np.float32), inner=d),
-            "returns": _nested(list(range(0, k * len(eps) + 1, k)),
-                               np.concatenate([ep.final for ep in eps]).astype(np.float32)),
             "length": pa.array([len(ep.actions) for ep in eps], pa.int32()),
             "ordering": pa.array([o for _, o in self.rows], pa.int32()),
         }
-        table = pa.Table.from_pydict(columns).cast(self.schema)
+        if k:  # a return-free (prior) dataset has neither column
+            columns["rewards"] = (_nested(offsets, rewards[:, 0]) if k == 1
+                                  else _nested(offsets, rewards.reshape(-1), inner=k))
+            columns["returns"] = _nested(list(range(0, k * len(eps) + 1, k)),
+                                         np.concatenate([ep.final for ep in eps]).astype(np.float32))
+        table = pa.Table.from_pydict({n: columns[n] for n in self.schema.names}).cast(self.schema)
         path = self.directory / f"{self.split}-{len(self.files):05d}.parquet"
         pq.write_table(table, path, compression="zstd")
         self.files.append(path)
@@ -349,16 +356,15 @@ class _ShardWriter:
 
 
 def _schema(k: int) -> pa.Schema:
+    """The shard schema for K objectives; K = 0 (a prior's data) has no reward columns."""
     reward_type = pa.list_(pa.float32()) if k == 1 else pa.list_(pa.list_(pa.float32()))
-    return pa.schema([
-        ("smiles", pa.string()),
-        ("actions", pa.list_(pa.int32())),
-        ("rewards", reward_type),
-        ("states", pa.list_(pa.list_(pa.float32()))),
-        ("returns", pa.list_(pa.float32())),
-        ("length", pa.int32()),
-        ("ordering", pa.int32()),
-    ])
+    fields = [("smiles", pa.string()), ("actions", pa.list_(pa.int32()))]
+    if k:
+        fields.append(("rewards", reward_type))
+    fields.append(("states", pa.list_(pa.list_(pa.float32()))))
+    if k:
+        fields.append(("returns", pa.list_(pa.float32())))
+    return pa.schema([*fields, ("length", pa.int32()), ("ordering", pa.int32())])
 
 
 class _Stats:
@@ -423,13 +429,14 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
         raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
     smiles_iter = read_smiles(cfg.input)
+    excluded = _read_exclusions(cfg.exclude, cfg.progress) if cfg.exclude else None
     if cfg.max_molecules is not None:
         smiles_iter = islice(smiles_iter, cfg.max_molecules)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
-        summary = _build_into(cfg, objectives, smiles_iter, tmp)
+        summary = _build_into(cfg, objectives, smiles_iter, tmp, excluded)
         tmp.chmod(0o755)  # mkdtemp makes it private; a dataset is meant to be shared
         if out.exists():  # --overwrite: swap in the new build, then drop the old one
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
@@ -444,8 +451,18 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterator, tmp: Path
-                ) -> BuildSummary:
+def _read_exclusions(path: str, progress: bool) -> set[str]:
+    """Canonical SMILES of every parseable molecule of ``path`` (BuildError if unreadable)."""
+    out = set()
+    for smi in tqdm(read_smiles(path), desc="exclusions", unit="mol", disable=not progress):
+        canonical = canonical_smiles(smi) if smi else None
+        if canonical is not None:
+            out.add(canonical)
+    return out
+
+
+def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterator, tmp: Path,
+                excluded: set[str] | None = None) -> BuildSummary:
     summary = BuildSummary(out=cfg.out)
     rejected: Counter = Counter()
     examples: dict[str, list[str]] = {}
@@ -468,6 +485,9 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
                 summary.molecules_read += 1
                 if status == "reject":
                     reject(a, b)
+                    continue
+                if excluded is not None and a in excluded:
+                    reject("in the --exclude set", a)
                     continue
                 spool.write(json.dumps([a, b]) + "\n")
                 n_spooled += 1
@@ -524,7 +544,8 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
     summary.molecules_per_split = {s: mol_counts[s] for s in SPLITS}
     summary.rejected = dict(rejected.most_common())
     summary.rejected_examples = examples
-    all_returns = np.array(returns["train"] + returns["validation"]).reshape(-1, len(objectives))
+    all_returns = np.array(returns["train"] + returns["validation"],
+                           dtype=np.float64).reshape(-1, max(len(objectives), 1))
     summary.returns = {n: _quantiles(all_returns[:, j]) for j, n in enumerate(objectives.names)}
     summary.steps = _quantiles(np.array(lengths))
     features = describe_features(objectives.names)
@@ -541,12 +562,19 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
 
 
 def _learn_grammar(spool_path: Path, max_length: int) -> Grammar:
-    """Vocabulary and token roles from every accepted symbol list (one streaming read)."""
+    """Vocabulary, token roles and ring sizes from every accepted molecule (two streaming
+    reads of the spool)."""
     def sequences() -> Iterator[list[str]]:
         with open(spool_path) as f:
             for line in f:
                 yield from json.loads(line)[1]
-    return Grammar.from_token_sequences(sequences(), max_length=max_length)
+
+    def molecules() -> Iterator[str]:
+        with open(spool_path) as f:
+            for line in f:
+                yield json.loads(line)[0]
+    return Grammar.from_token_sequences(sequences(), max_length=max_length,
+                                        ring_sizes=ring_sizes_of(molecules()))
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -570,7 +598,7 @@ def dataset_card(cfg: BuildConfig, objectives: ObjectiveSet, grammar: Grammar,
         "- molDT",
         "---",
         "",
-        f"# molDT trajectory dataset: {', '.join(objectives.names)}",
+        f"# molDT trajectory dataset: {', '.join(objectives.names) or 'return-free (a prior)'}",
         "",
         "Logged molecular-edit trajectories built by `data/build_dataset.py` (molDT). Each row",
         "is one episode that builds a molecule one SELFIES token at a time; the reward of a",
@@ -584,7 +612,10 @@ def dataset_card(cfg: BuildConfig, objectives: ObjectiveSet, grammar: Grammar,
         f"- orderings per molecule (--augment): {cfg.augment}, seed: {cfg.seed}",
         f"- grammar: {grammar.num_actions} actions (STOP = 0), max length {grammar.max_length}"
         " tokens",
-        f"- objectives: {json.dumps(objectives.to_json())}",
+        f"- objectives: {json.dumps(objectives.to_json())}"
+        + (" (none: states and actions only, no `rewards`/`returns` columns)" if not len(objectives)
+           else ""),
+        f"- excluded: molecules of `{Path(cfg.exclude).name}`" if cfg.exclude else "- excluded: none",
         "",
         "## Splits (by molecule: no molecule is in both)",
         "",

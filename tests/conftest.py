@@ -13,40 +13,56 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")  # tests never reach a hub
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
+def _build(tmp_path_factory, name: str, **cfg) -> Path:
+    from dt.trajectories import BuildConfig, build_dataset
+
+    out = tmp_path_factory.mktemp("ds") / name
+    build_dataset(BuildConfig(out=str(out), progress=False, **cfg))
+    return out
+
+
+def _train_tiny(dataset: Path, out: Path, **model_kw) -> Path:
+    from dt.training import DTTrainingArguments, ModelArguments, load_trajectories, train
+
+    args = DTTrainingArguments(output_dir=str(out), max_steps=6, eval_steps=3, save_steps=3,
+                               logging_steps=1, per_device_train_batch_size=16, seed=0,
+                               disable_tqdm=True, report_to="none")
+    train(load_trajectories(str(dataset)),
+          ModelArguments(hidden_size=32, n_layer=2, n_head=2, **model_kw), args)
+    return out
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
     """60 molecules, objective qed, 2 orderings each, 20% validation."""
-    from dt.trajectories import BuildConfig, build_dataset
-
-    out = tmp_path_factory.mktemp("ds") / "qed"
-    build_dataset(BuildConfig(max_molecules=60, augment=2, val_fraction=0.2, out=str(out),
-                              progress=False))
-    return out
+    return _build(tmp_path_factory, "qed", max_molecules=60, augment=2, val_fraction=0.2)
 
 
 @pytest.fixture(scope="session")
 def tiny_dataset_multi(tmp_path_factory) -> Path:
     """40 molecules, objectives logp and tpsa (vector rewards)."""
-    from dt.trajectories import BuildConfig, build_dataset
+    return _build(tmp_path_factory, "multi", max_molecules=40, objective="logp,tpsa",
+                  val_fraction=0.2)
 
-    out = tmp_path_factory.mktemp("ds") / "multi"
-    build_dataset(BuildConfig(max_molecules=40, objective="logp,tpsa", val_fraction=0.2,
-                              out=str(out), progress=False))
-    return out
+
+@pytest.fixture(scope="session")
+def tiny_prior_dataset(tmp_path_factory) -> Path:
+    """60 molecules, no objective (a return-free dataset, as a prior's), 20% validation."""
+    return _build(tmp_path_factory, "prior", max_molecules=60, objective="none",
+                  val_fraction=0.2)
 
 
 @pytest.fixture(scope="session")
 def tiny_model(tiny_dataset, tmp_path_factory) -> Path:
-    """A small model trained for a few steps on ``tiny_dataset`` (chemistry-agnostic checks)."""
-    from dt.training import DTTrainingArguments, ModelArguments, load_trajectories, train
+    """A small model trained for a few steps on ``tiny_dataset`` (chemistry-agnostic checks),
+    from scratch: the tests of the shipped prior are in test_prior.py."""
+    return _train_tiny(tiny_dataset, tmp_path_factory.mktemp("runs") / "tiny", init_from="none")
 
-    out = tmp_path_factory.mktemp("runs") / "tiny"
-    args = DTTrainingArguments(output_dir=str(out), max_steps=6, eval_steps=3, save_steps=3,
-                               logging_steps=1, per_device_train_batch_size=16, seed=0,
-                               disable_tqdm=True, report_to="none")
-    train(load_trajectories(str(tiny_dataset)),
-          ModelArguments(hidden_size=32, n_layer=2, n_head=2), args)
-    return out
+
+@pytest.fixture(scope="session")
+def tiny_prior(tiny_prior_dataset, tmp_path_factory) -> Path:
+    """A small return-free model (a prior) trained for a few steps."""
+    return _train_tiny(tiny_prior_dataset, tmp_path_factory.mktemp("runs") / "prior")
 
 
 def load_script(name: str):

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from rdkit import Chem
 
@@ -82,6 +83,57 @@ def test_tolerance_keeps_only_compounds_within_it(tiny_model, tmp_path):
         assert abs(float(row["qed"]) - 0.5) <= 0.2
 
 
+def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_model, tmp_path):
+    from dt.metrics import passes_filters
+
+    out = tmp_path / "f.csv"
+    r = _gen("--model", str(tiny_model), "--target", "0.8", "--num", "4", "--filters",
+             "pains,brenk", "--max_steps", "20", "--batch_size", "16", "--max_draws", "96",
+             "--out", str(out), "--workers", "0")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = list(csv.DictReader(open(out)))
+    assert rows and all(passes_filters(Chem.MolFromSmiles(x["smiles"])) for x in rows)
+    assert "drawn" in r.stdout and "drift: SA" in r.stdout
+    assert "rejected:" in r.stdout or len(rows) == 4
+
+
+def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path):
+    import shutil
+
+    from dt.calibration import calibrate_checkpoint, loglik_threshold
+    from dt.sampling import Policy
+
+    model = tmp_path / "m"
+    shutil.copytree(tiny_model, model)
+    code = GENERATE.main(["--model", str(model), "--target", "0.8", "--reject_unlikely"])
+    assert code == 2  # not calibrated yet: a one-line error
+    calibrate_checkpoint(model, np.zeros((0, 1)), ["CCO", "c1ccccc1", "CC(=O)Nc1ccccc1", "CCN"])
+    policy = Policy.load(model)
+    lls = policy.metadata["sampling"]["validation_min_step_loglik"]
+    assert len(lls) == 4 and lls == sorted(lls) and all(v <= 0 for v in lls)
+    assert loglik_threshold(policy, 0.5) == pytest.approx(float(np.quantile(lls, 0.5)))
+    out = tmp_path / "u.csv"
+    r = _gen("--model", str(model), "--target", "0.8", "--num", "3", "--reject_unlikely",
+             "--loglik_quantile", "0.5", "--max_steps", "20", "--batch_size", "16",
+             "--max_draws", "64", "--out", str(out), "--workers", "0")
+    assert r.returncode == 0, r.stderr[-2000:]
+    threshold = loglik_threshold(policy, 0.5)
+    for row in csv.DictReader(open(out)):
+        assert float(row["min_step_loglik"]) >= threshold - 1e-3
+
+
+def test_a_prior_samples_without_a_target(tiny_prior, tmp_path, capsys):
+    out = tmp_path / "prior.csv"
+    r = _gen("--model", str(tiny_prior), "--num", "6", "--max_steps", "20", "--out", str(out),
+             "--grid", str(tmp_path / "p.png"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = list(csv.DictReader(open(out)))
+    assert len(rows) == 6 and "target_qed" not in rows[0] and "qed" in rows[0]
+    assert "drift: SA" in r.stdout and "ring of 8+ atoms" in r.stdout
+    code, cap = _main(capsys, "--model", str(tiny_prior), "--target", "0.8")
+    assert code == 2 and "is a prior" in cap.err
+
+
 def test_extrapolation_warns_then_runs(tiny_model):
     r = _gen("--model", str(tiny_model), "--target", "3.0", "--num", "2", "--max_steps", "10")
     assert r.returncode == 0 and "extrapolate" in r.stderr
@@ -93,6 +145,9 @@ def test_extrapolation_warns_then_runs(tiny_model):
     (["--target", "0.8,0.9"], "objectives"),
     (["--target", "high"], "cannot read --target"),
     (["--sweep", "1:0:3"], "--sweep"),
+    (["--target", "0.8", "--filters", "mcf"], "unknown filter"),
+    (["--target", "0.8", "--reject_unlikely", "--loglik_quantile", "2"], "--loglik_quantile"),
+    (["--target", "0.8", "--guidance", "2"], "return_dropout"),
 ])
 def test_bad_input_is_one_line_error(tiny_model, capsys, args, message):
     code, cap = _main(capsys, "--model", str(tiny_model), *args)

@@ -162,3 +162,33 @@ def test_share_molecule_needs_the_same_actions(grammar):
     grammar.apply(c, actions[0])
     with pytest.raises(ValueError, match="same actions"):
         c.share_molecule(a)
+
+
+def test_ring_size_limit_masks_closures_of_unseen_sizes(grammar):
+    """A chain of 8 carbons, then [Ring1]: index q joins atom 7 to atom 7 - (q + 1) (0 at
+    the least), a ring of 7 - (7 - (q + 1)) + 1 = q + 2 atoms. With ring sizes 3..7 known,
+    q <= 5 is legal (q = 0 only raises the order of the existing bond 6-7), q >= 6 is not."""
+    limited = Grammar.from_json({**grammar.to_json(), "ring_sizes": [3, 4, 5, 6, 7]})
+    state = limited.new_state()
+    for token in ["[C]"] * 8 + ["[Ring1]"]:
+        limited.apply(state, limited.token_to_id[token])
+    mask, free = limited.legal_mask(state), limited.legal_mask(state, ring_sizes=False)
+    values = limited._index_value
+    assert mask.any() and (mask <= free).all()
+    for i in np.flatnonzero(free):
+        assert mask[i] == (values[i] <= 5), (limited.tokens[i], values[i])
+    # the 7-ring closure really makes a 7-ring; the unlimited grammar can make an 8-ring
+    for q, size in ((5, 7), (6, 8)):
+        s = limited.new_state()
+        for token in ["[C]"] * 8 + ["[Ring1]"]:
+            limited.apply(s, limited.token_to_id[token])
+        limited.apply(s, int(np.flatnonzero(free & (values == q))[0]))
+        assert max(len(r) for r in s.mol().GetRingInfo().AtomRings()) == size
+    assert Grammar.from_json(limited.to_json()).ring_sizes == [3, 4, 5, 6, 7]
+    assert grammar.ring_sizes is None or 8 not in grammar.ring_sizes
+
+
+def test_ring_sizes_of_known_molecules():
+    from dt.grammar import ring_sizes_of
+
+    assert ring_sizes_of(["C1CCCCCCC1", "c1ccccc1", "C1CC1", "CCO", "xx"]) == [3, 6, 8]

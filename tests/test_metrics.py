@@ -15,7 +15,11 @@ from dt.metrics import (
     calibration,
     calibration_table,
     drift,
+    drift_profile,
     filter_pass_rate,
+    large_ring_fraction,
+    largest_ring,
+    passes_filters,
     internal_diversity,
     is_novel,
     novelty,
@@ -267,3 +271,30 @@ def test_summarize_keys_and_values():
     assert out["ref_qed_mean"] == pytest.approx(drift(smiles, [CAFFEINE, ASPIRIN])["ref_qed_mean"])
     bare = summarize(smiles)
     assert "novelty" not in bare and "qed_mean" not in bare
+
+
+def test_largest_ring_and_large_ring_fraction_known_answers():
+    assert largest_ring(to_mol("CCO")) == 0
+    assert largest_ring(to_mol("c1ccc2ccccc2c1")) == 6  # SSSR rings of naphthalene
+    assert largest_ring(to_mol("C1=CC=CC=CC=C1")) == 8  # cyclooctatetraene
+    assert large_ring_fraction(["C1=CC=CC=CC=C1", "c1ccccc1", "CC", None]) == pytest.approx(1 / 3)
+    assert math.isnan(large_ring_fraction([None, "xx"]))
+
+
+def test_passes_filters_known_answers():
+    assert passes_filters(to_mol("CC(=O)Nc1ccccc1"))  # acetanilide passes PAINS and Brenk
+    assert not passes_filters(to_mol("O=C1C=CC(=O)C=C1"), ["pains"])  # a quinone: PAINS
+    assert not passes_filters(to_mol("C=CC(=O)CC"))  # a Michael acceptor: a Brenk alert
+    assert passes_filters(to_mol("C=CC(=O)CC"), ["pains"])  # ... but no PAINS alert
+    assert not passes_filters(None)
+    with pytest.raises(ValueError, match="unknown filter"):
+        passes_filters(to_mol("CC"), ["mcf"])
+
+
+def test_drift_profile_matches_its_parts():
+    smiles = ["CC(=O)Nc1ccccc1", "C=CC(=O)CC", "C1=CC=CC=CC=C1", None]
+    p = drift_profile(smiles)
+    assert p["n"] == 3
+    assert p["qed_mean"] == pytest.approx(np.mean([score_mol("qed", to_mol(s)) for s in smiles[:3]]))
+    assert p["pass_all"] == pytest.approx(filter_pass_rate(smiles)["all"])
+    assert p["ring8_fraction"] == pytest.approx(1 / 3)

@@ -9,8 +9,8 @@ import torch
 from dt.model import (
     DecisionTransformerConfig,
     DecisionTransformerModel,
+    attend,
     load_model,
-    select_cache,
 )
 
 B, T, H, D, A, R = 3, 7, 24, 5, 11, 2
@@ -52,10 +52,10 @@ def test_logits_shape_and_token_count(layout):
     model = make_model(layout)
     seen = {}
 
-    def hook(module, args, kwargs):
-        seen["shape"] = tuple(kwargs["inputs_embeds"].shape)
+    def hook(module, args):
+        seen["shape"] = tuple(args[0].shape)
 
-    handle = model.backbone.register_forward_pre_hook(hook, with_kwargs=True)
+    handle = model.blocks[0].register_forward_pre_hook(hook)
     out = model(**make_batch())
     handle.remove()
     assert out.logits.shape == (B, T, A)
@@ -64,12 +64,36 @@ def test_logits_shape_and_token_count(layout):
     assert out.loss.ndim == 0
 
 
-def test_position_embedding_is_zero_and_has_no_parameters():
-    model = make_model("triple")
-    assert not any("wpe" in name for name, _ in model.named_parameters())
-    assert not any("wpe" in name for name in model.state_dict())
-    zeros = model.backbone.wpe(torch.arange(5)[None])
-    assert zeros.abs().sum() == 0
+def test_no_position_embedding_only_timesteps():
+    """The same steps give the same logits wherever they sit in the window: shifting a
+    window's content by one token position changes nothing but what it sees."""
+    model = make_model("single")
+    assert not any("wpe" in name or "position" in name for name in model.state_dict())
+    batch = make_batch()
+    full = model(**batch).logits
+    tail = {k: v[:, :1] for k, v in batch.items()}  # step 0 alone, at window position 0
+    torch.testing.assert_close(model(**tail).logits[:, 0], full[:, 0], atol=1e-6, rtol=0)
+
+
+def test_attention_known_answer():
+    """Two tokens, one head of width 1: q = k = [1, 2], v = [10, 20]. Token 0 sees only
+    itself; token 1 weights v by softmax([1*2, 2*2]) = softmax([2, 4])."""
+    q = torch.tensor([1.0, 2.0]).view(1, 1, 2, 1)
+    v = torch.tensor([10.0, 20.0]).view(1, 1, 2, 1)
+    w = torch.softmax(torch.tensor([2.0, 4.0]), 0)
+    expected = torch.tensor([10.0, float(w[0] * 10 + w[1] * 20)]).view(1, 1, 2, 1)
+    torch.testing.assert_close(attend(q, q, v, past=0), expected, atol=1e-6, rtol=0)
+    # the cached path: token 1 as the one new query after token 0 in the cache
+    torch.testing.assert_close(attend(q[:, :, 1:], q, v, past=1), expected[:, :, 1:],
+                               atol=1e-6, rtol=0)
+    # two new queries after one cached token: causal among the new ones
+    k3 = torch.tensor([0.0, 1.0, 2.0]).view(1, 1, 3, 1)
+    v3 = torch.tensor([5.0, 10.0, 20.0]).view(1, 1, 3, 1)
+    out = attend(q, k3, v3, past=1)
+    w0 = torch.softmax(torch.tensor([0.0, 1.0]), 0)  # query 1 over keys 0, 1
+    w1 = torch.softmax(torch.tensor([0.0, 2.0, 4.0]), 0)  # query 2 over keys 0, 1, 2
+    torch.testing.assert_close(out.flatten(), torch.stack([w0 @ v3.flatten()[:2],
+                                                           w1 @ v3.flatten()]), atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
@@ -119,55 +143,94 @@ def test_no_labels_no_loss_and_tuple_output():
     torch.testing.assert_close(logits, out.logits)
 
 
-def rollout(model, batch, drop_after=None, keep=None, static=False):
-    """Closed-loop generation_step over all T steps (a DynamicCache, or with `static` our
-    preallocated RolloutCache); optionally keep only rows `keep` after step `drop_after`."""
-    cache = model.new_cache(B, T) if static else None
+def rollout(model, batch, drop_after=None, keep=None, guidance=None):
+    """Closed-loop generation_step over all T steps through a RolloutCache; optionally keep
+    only rows `keep` after step `drop_after`."""
+    cache = model.new_cache(B, T, guidance=guidance is not None)
     rows, logits = torch.arange(B), []
     for t in range(T):
         prev = None if t == 0 else batch["actions"][rows, t - 1]
-        step_logits, cache = model.generation_step(
-            batch["returns_to_go"][rows, t],
-            batch["states"][rows, t],
-            prev,
-            batch["timesteps"][rows, t],
-            cache,
-        )
-        logits.append(step_logits)
+        rtg = batch["returns_to_go"][rows, t] if model.config.return_dim else None
+        logits.append(model.generation_step(rtg, batch["states"][rows, t], prev,
+                                            batch["timesteps"][rows, t], cache,
+                                            guidance=guidance))
         if drop_after is not None and t == drop_after:
             local = torch.nonzero(torch.isin(rows, keep)).squeeze(1)
-            cache = select_cache(cache, local)
+            cache.select(local)
             rows = rows[local]
     return logits, cache
 
 
-@pytest.mark.parametrize("static", [False, True], ids=["dynamic", "static"])
 @pytest.mark.parametrize("layout", LAYOUTS)
-def test_cached_generation_matches_full_forward(layout, static):
+def test_cached_generation_matches_full_forward(layout):
     model = make_model(layout)
     batch = make_batch()
     full = model(**batch).logits
-    logits, cache = rollout(model, batch, static=static)
+    logits, cache = rollout(model, batch)
     assert all(step.shape == (B, A) for step in logits)
     torch.testing.assert_close(torch.stack(logits, dim=1), full, atol=1e-5, rtol=0)
     tokens_in_cache = 3 * T - 1 if layout == "triple" else T  # a_T is never fed
     assert cache.get_seq_length() == tokens_in_cache
 
 
-@pytest.mark.parametrize("static", [False, True], ids=["dynamic", "static"])
+@pytest.mark.parametrize("guidance", [None, 2.0])
 @pytest.mark.parametrize("layout", LAYOUTS)
-def test_select_cache_drops_rows(layout, static):
-    model = make_model(layout)
+def test_select_drops_rows(layout, guidance):
+    model = make_model(layout, return_dropout=0.1)
     batch = make_batch()
-    reference, _ = rollout(model, batch)
+    reference, _ = rollout(model, batch, guidance=guidance)
     keep = torch.tensor([0, 2])
-    dropped, cache = rollout(model, batch, drop_after=3, keep=keep, static=static)
-    if static:
-        assert cache.batch_size == 2
+    dropped, cache = rollout(model, batch, drop_after=3, keep=keep, guidance=guidance)
+    assert cache.batch_size == 2 and cache.rows == (4 if guidance else 2)
     for t in range(4, T):
         assert dropped[t].shape == (2, A)
         torch.testing.assert_close(dropped[t], reference[t][keep], atol=1e-5, rtol=0)
-    assert select_cache(None, keep) is None
+
+
+def test_return_free_model_cached_matches_full():
+    model = make_model("single", return_dim=0)
+    assert not any("return" in n for n in model.state_dict())
+    batch = make_batch()
+    del batch["returns_to_go"]
+    full = model(None, **batch).logits
+    logits, _ = rollout(model, dict(batch, returns_to_go=None))
+    torch.testing.assert_close(torch.stack(logits, 1), full, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="single"):
+        DecisionTransformerConfig(return_dim=0, token_layout="triple")
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_guidance_zero_is_unconditional_and_one_is_conditional(layout):
+    model = make_model(layout, return_dropout=0.2)
+    with torch.no_grad():  # trained weights are larger than the initial ones
+        for p in model.parameters():
+            p.normal_(0, 0.3)
+    batch = make_batch()
+    cond = model(**batch).logits
+    uncond = model(**batch, drop_returns=torch.ones(B, dtype=torch.bool)).logits
+    assert (cond - uncond).abs().max() > 0.1  # the two policies differ
+    w1, _ = rollout(model, batch, guidance=1.0)
+    w0, _ = rollout(model, batch, guidance=0.0)
+    w3, _ = rollout(model, batch, guidance=3.0)
+    torch.testing.assert_close(torch.stack(w1, 1), cond, atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.stack(w0, 1), uncond, atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.stack(w3, 1), uncond + 3 * (cond - uncond), atol=1e-4, rtol=0)
+    # the unconditional policy does not depend on the return
+    other = dict(batch, returns_to_go=batch["returns_to_go"] + 5)
+    torch.testing.assert_close(
+        model(**other, drop_returns=torch.ones(B, dtype=torch.bool)).logits, uncond)
+
+
+def test_return_dropout_drops_whole_rows_in_training():
+    model = make_model("single", return_dropout=0.5, dropout=0.0).train()
+    batch = make_batch()
+    torch.manual_seed(3)
+    out = model(**batch).logits
+    torch.manual_seed(3)
+    drop = torch.rand(B) < 0.5
+    torch.testing.assert_close(out, model(**batch, drop_returns=drop).logits)
+    with pytest.raises(ValueError, match="return_dropout"):
+        make_model("single").new_cache(B, T, guidance=True)
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
@@ -179,9 +242,9 @@ def test_rollout_cache_keep_moves_only_the_dropped_rows(layout):
     cache, rows = model.new_cache(B, T), np.arange(B)
     for t in range(T):
         prev = None if t == 0 else batch["actions"][rows, t - 1]
-        logits, cache = model.generation_step(batch["returns_to_go"][rows, t],
-                                              batch["states"][rows, t], prev,
-                                              batch["timesteps"][rows, t], cache)
+        logits = model.generation_step(batch["returns_to_go"][rows, t],
+                                       batch["states"][rows, t], prev,
+                                       batch["timesteps"][rows, t], cache)
         torch.testing.assert_close(logits, reference[t][rows], atol=1e-5, rtol=0)
         if t == 2:
             order = cache.keep(mask)
@@ -220,7 +283,6 @@ def test_save_and_load_round_trip(tmp_path, layout):
     assert loaded.config.token_layout == layout
     batch = make_batch()
     torch.testing.assert_close(loaded(**batch).logits, model(**batch).logits, atol=0, rtol=0)
-    assert loaded.backbone.wpe(torch.arange(4)[None]).abs().sum() == 0
 
 
 def test_load_model_errors(tmp_path):
@@ -252,14 +314,15 @@ def test_timesteps_beyond_table_are_clamped(layout):
     out = model(**batch)
     clamped = dict(batch, timesteps=torch.full((B, T), 3))
     torch.testing.assert_close(out.logits, model(**clamped).logits, atol=1e-6, rtol=0)
-    logits, _ = model.generation_step(
-        batch["returns_to_go"][:, 0], batch["states"][:, 0], None, batch["timesteps"][:, 0]
-    )
-    assert logits.shape == (B, A)
+    logits = model.generation_step(
+        batch["returns_to_go"][:, 0], batch["states"][:, 0], None, batch["timesteps"][:, 0],
+        model.new_cache(B, 1))
+    torch.testing.assert_close(logits, out.logits[:, 0], atol=1e-5, rtol=0)
 
 
-def test_training_step_gives_gradients():
-    model = make_model("triple").train()
+@pytest.mark.parametrize("return_dropout", [0.0, 0.3])
+def test_training_step_gives_gradients(return_dropout):
+    model = make_model("triple", return_dropout=return_dropout).train()
     model(**make_batch()).loss.backward()
     # Every parameter gets a gradient (no unused tables), as distributed training requires.
     missing = [n for n, p in model.named_parameters() if p.grad is None]

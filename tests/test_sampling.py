@@ -177,3 +177,52 @@ def test_cached_equals_uncached_in_both_layouts(policy, layout):
     a = _run(other, n=9, seed=11)
     b = _run(other, n=9, seed=11, use_cache=False)
     assert [r.actions for r in a] == [r.actions for r in b]
+
+
+def test_guided_rollouts_cached_equal_uncached_and_w1_is_conditional(policy):
+    import copy
+
+    import torch
+
+    from dt.model import DecisionTransformerModel
+
+    config = copy.deepcopy(policy.model.config)
+    config.return_dropout = 0.1
+    torch.manual_seed(0)
+    guided = copy.copy(policy)
+    guided.model = DecisionTransformerModel(config).eval()
+    with torch.no_grad():  # a trained null return differs from embed(R̂)
+        guided.model.null_return.normal_(0, 1.0)
+    a = _run(guided, n=9, seed=4, guidance=2.0)
+    b = _run(guided, n=9, seed=4, guidance=2.0, use_cache=False)
+    assert [r.actions for r in a] == [r.actions for r in b]
+    plain = _run(guided, n=9, seed=4)
+    w1 = _run(guided, n=9, seed=4, guidance=1.0)
+    assert [r.actions for r in plain] == [r.actions for r in w1]
+    with pytest.raises(SamplingError, match="return_dropout"):
+        _run(policy, n=2, guidance=2.0)  # the tiny model was trained without return dropout
+
+
+def test_rollouts_record_the_log_likelihood_of_their_actions(policy):
+    res = _run(policy, n=6, seed=2)
+    for r in res:
+        assert np.isfinite(r.loglik) and r.loglik <= 0
+        assert r.loglik <= r.min_step_loglik <= 0  # the least likely step is one of the terms
+    uniform = _run(policy, n=4, seed=2, uniform=True)
+    for r in uniform:  # uniform over legal actions: each step costs -log(number legal)
+        g, state, expected = policy.grammar, policy.grammar.new_state(), 0.0
+        for a in r.actions:
+            expected -= np.log(g.legal_mask(state).sum())
+            g.apply(state, a)
+        assert r.loglik == pytest.approx(expected, abs=1e-4)
+
+
+def test_prior_samples_unconditionally(tiny_prior):
+    prior = Policy.load(tiny_prior)
+    assert not prior.conditional and prior.names == []
+    with Scorer(prior.objectives, workers=1) as scorer:
+        res = rollout(prior, np.zeros((7, 0)), SamplingConfig(seed=3, max_steps=30), scorer)
+        again = rollout(prior, np.zeros((7, 0)), SamplingConfig(seed=3, max_steps=30), scorer)
+    assert [r.smiles for r in res] == [r.smiles for r in again]
+    assert all(Chem.MolFromSmiles(r.smiles) is not None for r in res if r.smiles)
+    assert all(r.achieved.shape == (0,) for r in res)

@@ -23,7 +23,7 @@ from conftest import load_script
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--hidden_size", "32", "--n_layer", "1", "--n_head", "2",
         "--per_device_train_batch_size", "16", "--disable_tqdm", "true", "--logging_steps", "1",
-        "--calibrate_rollouts", "0"]
+        "--calibrate_rollouts", "0", "--init_from", "none"]
 
 
 def _train(*args, cmd=None, timeout=300):
@@ -67,7 +67,8 @@ def test_same_seed_same_model_whatever_came_before(tiny_dataset, tmp_path):
                                    eval_strategy="no", save_strategy="no", seed=5,
                                    disable_tqdm=True, report_to="none")
         train(load_trajectories(str(tiny_dataset)), ModelArguments(hidden_size=16, n_layer=1,
-                                                                   n_head=2), args)
+                                                                   n_head=2, init_from="none"),
+              args)
         weights.append(load_file(tmp_path / str(k) / "model.safetensors"))
     assert weights[0].keys() == weights[1].keys()
     for name in weights[0]:

@@ -185,3 +185,38 @@ def test_bad_input_is_one_line_error(tmp_path, args, message):
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "o").exists()
     assert not list(tmp_path.glob(".o.tmp-*"))  # no half-written output left behind
+
+
+def test_return_free_dataset_has_no_reward_columns(tiny_prior_dataset, tiny_dataset):
+    import datasets
+
+    from dt.training import load_trajectories
+
+    ds = datasets.load_dataset(str(tiny_prior_dataset))
+    assert "rewards" not in ds["train"].column_names and "returns" not in ds["train"].column_names
+    meta = load_meta(tiny_prior_dataset)
+    assert meta.objectives == {"objectives": []}
+    assert not any(n.startswith("obj_") for n in meta.features["names"])
+    # the same molecules as an objective dataset, one feature (obj_qed) fewer
+    assert meta.features["dim"] == load_meta(tiny_dataset).features["dim"] - 1
+    data = load_trajectories(str(tiny_prior_dataset))
+    assert data.train.rewards.shape == (len(data.train.actions), 0)
+    assert data.train.returns.shape == (len(data.train), 0)
+    assert "return-free" in (tiny_prior_dataset / "README.md").read_text()
+
+
+def test_exclude_leaves_out_the_listed_molecules(tmp_path):
+    corpus = tmp_path / "c.smi"
+    corpus.write_text("CCO\nc1ccccc1O\nCC(=O)N\nOCC\n")  # OCC is CCO written another way
+    (tmp_path / "x.smi").write_text("C(C)O\n")
+    r = _run("--input", str(corpus), "--objective", "none", "--exclude", str(tmp_path / "x.smi"),
+             "--out", str(tmp_path / "o"), "--val_fraction", "0")
+    assert r.returncode == 0, r.stderr
+    build = json.loads((tmp_path / "o" / "build.json").read_text())
+    assert build["summary"]["rejected"] == {"in the --exclude set": 2}
+    assert build["summary"]["molecules_accepted"] == 2
+
+
+def test_grammar_records_the_corpus_ring_sizes(tiny_dataset):
+    grammar = json.loads((tiny_dataset / "grammar.json").read_text())
+    assert 6 in grammar["ring_sizes"] and max(grammar["ring_sizes"]) <= 7

@@ -1,0 +1,161 @@
+"""Calibration of a checkpoint's sampling defaults on held-out (validation) molecules.
+
+Three things are chosen from measurements after training and saved in the checkpoint's
+``config.json`` (``metadata.sampling``), so that ``generate.py`` uses them by default:
+
+- the temperature, by the calibration error (target vs achieved) of a small sweep;
+- the guidance weight w (models trained with ``--return_dropout``), the same way;
+- the likelihood of real molecules: the least likely step of each validation molecule under
+  the model (teacher-forced, masked, temperature 1). ``generate.py --reject_unlikely``
+  rejects a compound whose least likely step is less likely than that of all but a small
+  quantile of real molecules — the analogue of a SMILES model discarding invalid strings.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dt.features import chem_features, state_features
+from dt.files import write_text_atomic
+from dt.grammar import GrammarError
+from dt.sampling import Policy, SamplingConfig, rollout
+from dt.scoring import Scorer, default_workers
+
+TEMPERATURES = (0.5, 0.7, 1.0)
+GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
+
+
+def calibration_error(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
+                      scorer: Scorer) -> float:
+    """Mean absolute error between target and achieved, averaged over objectives, each in
+    units of its return scale (NaN scores skipped)."""
+    res = rollout(policy, targets, cfg, scorer)
+    ach = np.stack([r.achieved for r in res])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(np.nanmean(np.abs(ach - targets) / np.asarray(policy.spec.return_scale)))
+
+
+def _best(errors: dict) -> float:
+    return min(errors, key=lambda k: (np.nan_to_num(errors[k], nan=np.inf), k))
+
+
+def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
+                          seed: int = 0, scorer: Scorer | None = None,
+                          guidance: float | None = None) -> dict:
+    """The calibration error for each temperature; returns {"best": T, "mad": {T: err}}."""
+    scorer = scorer or Scorer(policy.objectives)
+    mads = {t: calibration_error(policy, targets, SamplingConfig(temperature=t, seed=seed,
+                                                                  guidance=guidance), scorer)
+            for t in temperatures}
+    return {"best": _best(mads), "mad": mads}
+
+
+def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEIGHTS,
+                       temperature: float | None = None, seed: int = 0,
+                       scorer: Scorer | None = None) -> dict:
+    """The calibration error for each guidance weight; {"best": w, "mad": {w: err}}."""
+    scorer = scorer or Scorer(policy.objectives)
+    mads = {w: calibration_error(policy, targets, SamplingConfig(temperature=temperature,
+                                                                  seed=seed, guidance=w), scorer)
+            for w in weights}
+    return {"best": _best(mads), "mad": mads}
+
+
+@torch.no_grad()
+def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
+                     guidance: float | None = None) -> np.ndarray:
+    """[n, 2] (sum, least likely step) of the log-likelihood of each molecule's canonical
+    action sequence under the model, teacher-forced with the returns it actually reaches,
+    masked by the grammar at every step, at temperature 1 (as ``Rollout.loglik`` and
+    ``Rollout.min_step_loglik`` are). Molecules the grammar cannot encode are skipped."""
+    grammar, spec, model = policy.grammar, policy.spec, policy.model
+    out = []
+    for smi in smiles:
+        try:
+            actions = grammar.encode(smi)[0]
+        except GrammarError:
+            continue
+        state = grammar.new_state()
+        values = np.zeros(len(policy.names))
+        chem = chem_features(state, values)
+        feats, masks, rewards = [], [], []
+        for a in actions:
+            feats.append(state_features(state, chem))
+            masks.append(grammar.legal_mask(state))
+            if grammar.apply(state, a) and len(values):
+                new = scorer.score_mols([state.mol()], [state.smiles()])[0]
+                new = np.where(np.isfinite(new), new, values)
+                rewards.append(new - values)
+                values = new
+            else:
+                rewards.append(np.zeros(len(values)))
+            chem = chem_features(state, values)
+        r = np.asarray(rewards).reshape(len(actions), -1)
+        rtg = np.flip(np.cumsum(np.flip(r, 0), 0), 0)  # [T, K] R̂_t
+        inputs = {
+            "returns_to_go": torch.from_numpy(spec.scale_returns(rtg)).float()[None],
+            "states": torch.from_numpy(spec.normalize_states(np.stack(feats)))[None],
+            "actions": torch.tensor(actions)[None],
+            "timesteps": torch.arange(len(actions))[None],
+        }
+        logits = model(**inputs).logits[0]
+        if guidance is not None:
+            uncond = model(**inputs, drop_returns=torch.ones(1, dtype=torch.bool)).logits[0]
+            logits = uncond + guidance * (logits - uncond)
+        masked = logits.float().masked_fill(~torch.from_numpy(np.stack(masks)), float("-inf"))
+        ll = masked.log_softmax(-1).gather(1, torch.tensor(actions)[:, None])[:, 0].numpy()
+        out.append((float(ll.sum()), float(ll.min())))
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+
+def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence[str] = (),
+                         temperatures=TEMPERATURES, weights=GUIDANCE_WEIGHTS,
+                         seed: int = 0) -> dict:
+    """Choose a checkpoint's sampling defaults on validation molecules and save them in its
+    config (``metadata.sampling``; the file is replaced atomically).
+
+    ``targets`` [N, K] are returns of validation molecules (temperature and, for a model
+    trained with return dropout, guidance are chosen by the calibration error on them; a
+    prior, K = 0, skips both); ``smiles`` are validation molecules whose least-likely-step
+    log-likelihoods are recorded for ``--reject_unlikely``. Returns {"temperature": sweep,
+    "guidance": sweep or None, "loglik": n molecules}.
+    """
+    policy = Policy.load(path)
+    sampling = dict(policy.model.config.metadata.get("sampling", {}))
+    result: dict = {"temperature": None, "guidance": None, "loglik": 0}
+    with Scorer(policy.objectives, workers=default_workers()) as scorer:
+        if policy.conditional and len(targets):
+            temp = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer)
+            sampling.update(temperature=temp["best"], calibrated=True,
+                            calibration_mad={str(k): v for k, v in temp["mad"].items()},
+                            calibration_targets=len(targets))
+            result["temperature"] = temp
+            if policy.model.has_null_return:
+                guide = calibrate_guidance(policy, targets, weights, temperature=temp["best"],
+                                           seed=seed, scorer=scorer)
+                sampling.update(guidance=guide["best"],
+                                guidance_mad={str(k): v for k, v in guide["mad"].items()})
+                result["guidance"] = guide
+        if len(smiles):
+            ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"))
+            sampling["validation_min_step_loglik"] = sorted(round(v, 4) for v in ll[:, 1])
+            result["loglik"] = len(ll)
+    config = policy.model.config
+    config.metadata["sampling"] = sampling
+    write_text_atomic(Path(path) / "config.json", config.to_json_string())  # never half-written
+    return result
+
+
+def loglik_threshold(policy: Policy, quantile: float) -> float | None:
+    """The least-likely-step log-likelihood that all but ``quantile`` of the validation
+    molecules reach (None when the checkpoint has no record: calibrate it first)."""
+    values = policy.metadata.get("sampling", {}).get("validation_min_step_loglik")
+    if not values:
+        return None
+    return float(np.quantile(np.asarray(values), quantile))

@@ -1,0 +1,213 @@
+#!/usr/bin/env python
+"""Measure a prior and write its model card (README.md) and metrics.json into its directory.
+
+    python priors/card.py --prior priors/moses --num 10000 \
+        --train_corpus ../shared/data/moses_train.csv.gz --test_corpus ../shared/data/moses_test.csv.gz
+
+Samples ``--num`` molecules unconditionally (the prior's default temperature, seed 0) and
+reports validity, uniqueness, novelty against the whole training corpus file (every MOSES
+train molecule, not only those the prior saw), internal diversity, SA and QED means, the
+PAINS+Brenk pass rate, the share of molecules with a ring of 8+ atoms, and the FCD (the
+``fcd`` package's ChemNet, shipped inside it) against a seeded random sample of
+``--fcd_reference`` test molecules, beside the same figures for as many training-corpus
+molecules (what a perfect sampler would score).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import platform
+import subprocess
+import sys
+import time
+from multiprocessing import Pool
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit  # noqa: E402
+from dt.files import write_text_atomic  # noqa: E402
+from dt.metrics import (drift_profile, internal_diversity, novelty, uniqueness,  # noqa: E402
+                        validity)
+from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
+from dt.scoring import Scorer  # noqa: E402
+from dt.trajectories import read_smiles  # noqa: E402
+
+
+def _canonical_chunk(chunk: list[str]) -> list[str]:
+    with quiet_rdkit():
+        return [c for c in (canonical_smiles(s) for s in chunk if s) if c]
+
+
+def corpus_hashes(path: str, workers: int = 2) -> np.ndarray:
+    """Sorted unique hashes of every canonical molecule of a corpus file."""
+    smiles = list(read_smiles(path))
+    chunks = [smiles[i:i + 20_000] for i in range(0, len(smiles), 20_000)]
+    with Pool(workers) as pool:
+        canon = [c for part in pool.map(_canonical_chunk, chunks) for c in part]
+    return np.unique(molecule_hashes(canon))
+
+
+def sample_corpus(path: str, n: int, seed: int) -> list[str]:
+    smiles = [s for s in read_smiles(path) if s]
+    rows = np.random.default_rng(seed).choice(len(smiles), min(n, len(smiles)), replace=False)
+    return [smiles[i] for i in np.sort(rows)]
+
+
+def fcd_score(a: list[str], b: list[str]) -> float:
+    import fcd
+    return float(fcd.get_fcd(a, b, fcd.load_ref_model()))
+
+
+def set_metrics(smiles: list[str], train_hashes: np.ndarray, fcd_ref: list[str]) -> dict:
+    valid = [s for s in smiles if s]
+    out = {"n": len(smiles), "validity": validity(smiles), "uniqueness": uniqueness(smiles),
+           "novelty": novelty(smiles, train_hashes),
+           "internal_diversity": internal_diversity(valid)}
+    out.update({k: v for k, v in drift_profile(valid, max_molecules=None).items() if k != "n"})
+    t0 = time.perf_counter()
+    out["fcd"] = fcd_score(valid, fcd_ref)
+    out["fcd_s"] = time.perf_counter() - t0
+    return out
+
+
+def training_record(prior: Path) -> dict:
+    log = [json.loads(line) for line in open(prior / "training_log.jsonl")]
+    evals = [r for r in log if "eval_loss" in r]
+    final = next((r for r in reversed(log) if "train_runtime" in r), {})
+    return {"steps": max((r.get("step", 0) for r in log), default=0),
+            "train_runtime_s": final.get("train_runtime"),
+            "train_samples_per_second": final.get("train_samples_per_second"),
+            "first_eval_loss": evals[0]["eval_loss"] if evals else None,
+            "last_eval_loss": evals[-1]["eval_loss"] if evals else None,
+            "eval_curve": [(r["step"], round(r["eval_loss"], 4)) for r in evals]}
+
+
+def fmt(v, digits=3):
+    return "n/a" if v is None else (f"{v:.{digits}f}" if isinstance(v, float) else str(v))
+
+
+def card(prior: Path, policy: Policy, m: dict, ref: dict, rec: dict, args, tokens: float) -> str:
+    cfg = policy.model.config
+    data = cfg.metadata.get("dataset", {})
+    build = data.get("config", {})
+    traj = data.get("trajectories", {})
+    rows = [("validity", "validity", 3), ("uniqueness", "uniqueness", 3),
+            ("novelty vs MOSES train", "novelty", 3), ("IntDiv", "internal_diversity", 3),
+            ("SA mean", "sa_mean", 2), ("QED mean", "qed_mean", 3),
+            ("PAINS+Brenk pass", "pass_all", 3), ("ring of 8+ atoms", "ring8_fraction", 3),
+            (f"FCD vs {args.fcd_reference:,} MOSES test molecules", "fcd", 2)]
+    table = "\n".join(f"| {label} | {fmt(m.get(k), d)} | {fmt(ref.get(k), d)} |"
+                      for label, k, d in rows)
+    runtime = rec["train_runtime_s"] or 0
+    return f"""---
+library_name: moldt
+tags:
+- chemistry
+- decision-transformer
+- molDT
+- prior
+datasets:
+- MOSES
+license: mit
+---
+
+# molDT prior: MOSES
+
+A return-free Decision Transformer (states and actions only) trained on molecules of the
+MOSES train split (Polykovskiy et al. 2020, MIT licence). It knows what a MOSES-like,
+drug-like molecule looks like; `train.py` fine-tunes it on a scored dataset by default
+(`--init_from auto`), adding the return input at zero so that fine-tuning starts from it.
+
+    python generate.py --model priors/moses --num 1000 --out prior.csv   # unconditional samples
+
+## Corpus and grammar
+
+- corpus: `{Path(build.get('input', '?')).name}`, the first {build.get('max_molecules', '?'):,}
+  molecules, with the embedded default corpus (`data/default_corpus.smi.gz`) excluded;
+  {traj.get('train', '?'):,} training and {traj.get('validation', '?'):,} validation molecules
+  (one canonical SELFIES ordering each, `--augment 1`)
+- grammar: {cfg.num_actions} SELFIES actions (STOP included), molecules of at most
+  {policy.grammar.max_length} tokens
+- model: {cfg.n_layer} layers x {cfg.hidden_size} wide, {cfg.n_head} heads, single token
+  layout, {policy.model.num_parameters():,} parameters, float32 safetensors
+
+## Budget
+
+- {rec['steps']:,} optimiser steps of 64 episodes, about {tokens / 1e6:.1f}M tokens (steps),
+  {runtime / 60:.0f} minutes of wall time
+- machine: {args.machine}
+- commit: `{args.commit}`
+- command: `{args.command}`
+
+## Validation loss (action cross-entropy, 2,000 validation episodes)
+
+{fmt(rec['first_eval_loss'], 4)} at the first evaluation, {fmt(rec['last_eval_loss'], 4)} at the
+last; curve: {', '.join(f'{s}: {v}' for s, v in rec['eval_curve'])}
+
+## {m['n']:,} unconditional samples
+
+Sampled at the prior's default temperature ({policy.default_temperature}), seed 0, with
+`python priors/card.py` (this file's figures come from its `metrics.json`). Beside them, the
+same figures for {ref['n']:,} molecules drawn from MOSES train: what a sampler that had
+learned the corpus exactly would score.
+
+| metric | prior samples | MOSES train molecules |
+|---|---|---|
+{table}
+
+Novelty counts a molecule as known when it is anywhere in the MOSES train file (1.58M
+molecules, stereochemistry dropped), not only among the molecules the prior saw. PAINS+Brenk
+are RDKit's FilterCatalogs (MOSES's own filter list is not in RDKit). FCD uses the `fcd`
+package's ChemNet (its weights ship inside the package; nothing is downloaded).
+"""
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--prior", default="priors/moses")
+    ap.add_argument("--num", type=int, default=10_000)
+    ap.add_argument("--train_corpus", default="../shared/data/moses_train.csv.gz")
+    ap.add_argument("--test_corpus", default="../shared/data/moses_test.csv.gz")
+    ap.add_argument("--fcd_reference", type=int, default=10_000)
+    ap.add_argument("--command", default="bash priors/train_moses.sh")
+    ap.add_argument("--commit", default=None)
+    ap.add_argument("--machine", default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    prior = Path(args.prior)
+    args.commit = args.commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"],
+                                                capture_output=True, text=True).stdout.strip()
+    args.machine = args.machine or f"{platform.machine()} CPU, {platform.platform()}"
+    policy = Policy.load(prior)
+    t0 = time.perf_counter()
+    with Scorer(policy.objectives) as scorer:
+        res = rollout(policy, np.zeros((args.num, 0)), SamplingConfig(seed=args.seed), scorer,
+                      progress=True)
+    sample_s = time.perf_counter() - t0
+    smiles = [r.smiles for r in res]
+    print(f"sampled {len(smiles)} in {sample_s:.0f} s; hashing the training corpus ...")
+    train_hashes = corpus_hashes(args.train_corpus)
+    fcd_ref = sample_corpus(args.test_corpus, args.fcd_reference, args.seed)
+    m = set_metrics(smiles, train_hashes, fcd_ref)
+    m["sample_s"] = sample_s
+    ref_smiles = sample_corpus(args.train_corpus, args.num, args.seed + 1)
+    ref = set_metrics(ref_smiles, np.zeros(0, dtype=np.int64), fcd_ref)
+    ref["novelty"] = None  # they are training molecules
+    rec = training_record(prior)
+    mean_len = float(policy.metadata.get("dataset", {}).get("mean_steps") or 36.0)
+    tokens = rec["steps"] * 64 * mean_len
+    write_text_atomic(prior / "metrics.json", json.dumps(
+        {"samples": m, "reference": ref, "training": rec, "tokens_estimate": tokens,
+         "commit": args.commit, "machine": args.machine, "command": args.command}, indent=1))
+    write_text_atomic(prior / "README.md", card(prior, policy, m, ref, rec, args, tokens))
+    print(json.dumps({"samples": m, "reference": ref}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""Priors: a fine-tuned model starts out as its prior; grammar fit; the shipped prior."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from rdkit import Chem
+
+from dt.model import load_model
+from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, load_prior,
+                      merge_normalization)
+from dt.sampling import Policy, SamplingConfig, rollout
+from dt.scoring import Scorer
+from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
+from dt.training import ModelArguments, _from_prior, choose_prior, load_trajectories
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_a_fine_tuned_model_starts_with_the_priors_logits(tiny_prior, tiny_dataset):
+    prior = load_prior(tiny_prior)
+    data = load_trajectories(str(tiny_dataset))
+    spec = make_spec(data.train, data.meta.features, 64)
+    ft_data, ft_spec, model = _from_prior(data, prior, str(tiny_prior),
+                                          ModelArguments(return_dropout=0.2), spec)
+    model.eval()
+    batch = TrajectoryCollator()([TrajectoryWindows(ft_data.train, ft_spec)[i] for i in range(6)])
+    # The prior sees the same steps through its own features: those it was trained on.
+    prior_spec = SequenceSpec.from_json(prior.config.metadata["sequence"])
+    names = data.meta.features["names"]
+    cols = [names.index(n) for n in prior.config.metadata["features"]["names"]]
+    raw = _raw_states(ft_data, 6, batch)  # [6, T, D] unnormalised, padded like the batch
+    with torch.no_grad():
+        expected = prior(None, prior_spec.normalize_states(raw[..., cols]), batch["actions"],
+                         batch["timesteps"], attention_mask=batch["attention_mask"]).logits
+        for returns in (batch["returns_to_go"], batch["returns_to_go"] + 3.0):
+            got = model(returns, batch["states"], batch["actions"], batch["timesteps"],
+                        attention_mask=batch["attention_mask"]).logits
+            real = batch["attention_mask"].bool()
+            torch.testing.assert_close(got[real], expected[real], atol=1e-5, rtol=0)
+        # the unconditional (null-return) policy starts as the prior too
+        got = model(batch["returns_to_go"], batch["states"], batch["actions"],
+                    batch["timesteps"], attention_mask=batch["attention_mask"],
+                    drop_returns=torch.ones(6, dtype=torch.bool)).logits
+        torch.testing.assert_close(got[real], expected[real], atol=1e-5, rtol=0)
+    # the prior's normalisation is kept for the features it knows
+    for j in cols:
+        k = prior.config.metadata["features"]["names"].index(names[j])
+        assert ft_spec.state_mean[j] == prior_spec.state_mean[k]
+    # the model speaks the prior's grammar
+    assert model.config.metadata["grammar"] == prior.config.metadata["grammar"]
+    assert model.config.metadata["prior"]["path"] == str(tiny_prior)
+
+
+def _raw_states(data, n, batch):
+    """Unnormalised states of the first n training windows, padded like ``batch``."""
+    out = torch.zeros_like(batch["states"])
+    for i in range(n):
+        lo, hi = data.train.offsets[i], data.train.offsets[i + 1]
+        m = min(hi - lo, out.shape[1])
+        out[i, :m] = torch.from_numpy(data.train.states[lo:lo + m])
+    return out
+
+
+def test_grammar_misfit_names_the_missing_tokens(tiny_prior, tiny_dataset):
+    prior = load_prior(tiny_prior)
+    pg = prior.config.metadata["grammar"]
+    data = load_trajectories(str(tiny_dataset))
+    meta = copy.deepcopy(data.meta)
+    meta.grammar["tokens"] = meta.grammar["tokens"] + ["[Se]"]
+    meta.grammar["roles"]["atom"] = meta.grammar["roles"]["atom"] + ["[Se]"]
+    assert grammar_misfit(meta.grammar, pg) == ["tokens [Se]"]
+    with pytest.raises(PriorError, match=r"lacks tokens \[Se\]") as err:
+        choose_prior(str(tiny_prior), meta)
+    assert "\n" not in str(err.value)
+    # auto falls back to training from scratch, and says why
+    import dt.training as training
+    prior_path = training.DEFAULT_PRIOR
+    try:
+        training.DEFAULT_PRIOR = Path(tiny_prior)
+        model, note = choose_prior("auto", meta)
+        assert model is None and "does not fit" in note and "[Se]" in note
+        model, note = choose_prior("auto", data.meta)
+        fits = not grammar_misfit(data.meta.grammar, pg)
+        assert (model is not None) == fits
+    finally:
+        training.DEFAULT_PRIOR = prior_path
+    mapping = action_map(data.meta.grammar, data.meta.grammar)
+    assert mapping.tolist() == list(range(len(mapping)))
+
+
+def test_a_prior_is_refused_where_it_does_not_belong(tiny_model, tiny_prior, tiny_prior_dataset):
+    with pytest.raises(PriorError, match="not a prior"):
+        load_prior(tiny_model)
+    with pytest.raises(PriorError, match="needs a dataset with objectives"):
+        choose_prior(str(tiny_prior), load_trajectories(str(tiny_prior_dataset)).meta)
+    assert choose_prior("none", load_trajectories(str(tiny_prior_dataset)).meta)[0] is None
+
+
+def test_merge_normalization_keeps_the_priors_statistics(tiny_prior, tiny_dataset):
+    prior = load_prior(tiny_prior)
+    data = load_trajectories(str(tiny_dataset))
+    spec = make_spec(data.train, data.meta.features, 64)
+    merged = merge_normalization(spec, data.meta.features["names"], prior)
+    names = data.meta.features["names"]
+    j = names.index("obj_qed")
+    assert merged.state_mean[j] == spec.state_mean[j]  # the prior has no objective feature
+    assert merged.return_scale == spec.return_scale
+
+
+@pytest.mark.skipif(not (DEFAULT_PRIOR / "model.safetensors").is_file(),
+                    reason="the shipped prior is not in this checkout")
+def test_the_shipped_prior_samples_valid_molecules_of_the_corpus_elements():
+    prior = Policy.load(DEFAULT_PRIOR)
+    assert not prior.conditional
+    assert (DEFAULT_PRIOR / "README.md").is_file()
+    size = sum(p.stat().st_size for p in DEFAULT_PRIOR.iterdir() if p.is_file())
+    assert size <= 25 * 2**20
+    elements = {prior.grammar._info[prior.grammar.token_to_id[t]].element
+                for t in prior.grammar.roles["atom"]}
+    with Scorer(prior.objectives) as scorer:
+        res = rollout(prior, np.zeros((32, 0)), SamplingConfig(seed=0), scorer)
+    for r in res:
+        mol = Chem.MolFromSmiles(r.smiles)
+        assert mol is not None and r.stopped, r.smiles
+        assert {a.GetSymbol() for a in mol.GetAtoms()} <= elements, r.smiles
+    assert elements <= {"C", "N", "O", "S", "F", "Cl", "Br"}  # MOSES's elements
+
+
+@pytest.mark.skipif(not (DEFAULT_PRIOR / "model.safetensors").is_file(),
+                    reason="the shipped prior is not in this checkout")
+def test_train_script_fine_tunes_the_shipped_prior_by_default(tiny_dataset, tmp_path):
+    out = tmp_path / "ft"
+    r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--dataset", str(tiny_dataset),
+                        "--output_dir", str(out), "--max_steps", "2", "--eval_strategy", "no",
+                        "--save_strategy", "no", "--disable_tqdm", "true",
+                        "--calibrate_rollouts", "2", "--return_dropout", "0.1"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600,
+                       env={"HF_DATASETS_OFFLINE": "1", "HF_HUB_OFFLINE": "1",
+                            "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "fine-tuned from the prior" in r.stdout and "guidance weight" in r.stdout
+    model = load_model(out)
+    prior = load_model(DEFAULT_PRIOR)
+    assert model.config.hidden_size == prior.config.hidden_size
+    assert model.config.metadata["sampling"]["guidance"] in (1.0, 2.0, 4.0)
+    assert model.config.metadata["sampling"]["validation_min_step_loglik"]
