@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import quiet_interrupts, run  # noqa: E402
+from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -30,14 +30,14 @@ import numpy as np  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
 from dt.chem import to_mol  # noqa: E402
-from dt.files import write_atomic  # noqa: E402
+from dt.files import unwritable_reason, write_atomic  # noqa: E402
 from dt.calibration import loglik_threshold  # noqa: E402
 from dt.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
                         internal_diversity, is_novel, novelty, passes_filters, uniqueness)
 from dt.objectives import describe  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
-from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,  # noqa: E402
-                         parse_target, rollout)
+from dt.sampling import (Policy, SamplingConfig, SamplingError, check_config,  # noqa: E402
+                         extrapolation_warning, parse_target, rollout)
 from dt.training import load_training_molecules  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
@@ -226,15 +226,35 @@ def _write_sdf(path: str, rows: list[dict]) -> None:
 
 
 def _write_grid(path: str, rows: list[dict], names: list[str], n: int = 12) -> None:
+    """The ``n`` compounds closest to the target (a prior's: the first ``n``), each labelled
+    with its row in the table, its SMILES, target and achieved values, under a title."""
+    from PIL import Image, ImageDraw, ImageFont
     from rdkit.Chem import Draw
 
     def err(row):
         return sum(abs(row[k] - row[f"target_{k}"]) for k in names)
-    top = sorted([r for r in rows if r["smiles"]], key=err)[:n]
-    mols = [to_mol(r["smiles"]) for r in top]
-    shown = names or ["qed", "sa"]  # a prior's compounds: their drug-likeness
-    legends = [", ".join(f"{k} {r[k]:.2f}" for k in shown) for r in top]
-    img = Draw.MolsToGridImage(mols, molsPerRow=4, subImgSize=(260, 220), legends=legends)
+    indexed = [(i, r) for i, r in enumerate(rows) if r["smiles"]]
+    top = sorted(indexed, key=lambda ir: err(ir[1]))[:n]
+    mols = [to_mol(r["smiles"]) for _, r in top]
+
+    def legend(i: int, r: dict) -> str:
+        smi = r["smiles"] if len(r["smiles"]) <= 38 else r["smiles"][:35] + "..."
+        if names:
+            values = ", ".join(f"{k} {r[k]:.2f} (target {r[f'target_{k}']:g})" for k in names)
+        else:  # a prior's compounds: their drug-likeness
+            values = f"qed {r['qed']:.2f}, sa {r['sa']:.2f}"
+        return f"row {i}: {values}\n{smi}"
+    grid = Draw.MolsToGridImage(mols, molsPerRow=4, subImgSize=(300, 240),
+                                legends=[legend(i, r) for i, r in top])
+    title = (f"molDT: the {len(top)} of {len(rows)} compounds closest to the target"
+             if names else f"molDT: the first {len(top)} of {len(rows)} compounds (a prior)")
+    img = Image.new("RGB", (grid.width, grid.height + 36), "white")
+    img.paste(grid, (0, 36))
+    try:
+        font = ImageFont.load_default(size=20)
+    except TypeError:  # Pillow < 10.1 has one size
+        font = ImageFont.load_default()
+    ImageDraw.Draw(img).text((10, 8), title, fill="black", font=font)
     write_atomic(path, lambda tmp: img.save(tmp, format="PNG"))
 
 
@@ -347,7 +367,8 @@ def _plot_calibration(path, policy, targets, achieved, table) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = HfArgumentParser(GenerateArguments, description=__doc__.split("\n\n")[0])
+    parser = HfArgumentParser(GenerateArguments, description=__doc__.split("\n\n")[0],
+                              formatter_class=HelpFormatter)
     try:
         (args,) = parser.parse_args_into_dataclasses(args=argv)
     except ValueError as err:
@@ -364,6 +385,22 @@ def main(argv: list[str] | None = None) -> int:
     cfg = SamplingConfig(temperature=args.temperature, top_k=args.top_k, top_p=args.top_p,
                          greedy=args.greedy, max_steps=args.max_steps, batch_size=args.batch_size,
                          seed=args.seed, start=args.start, guidance=args.guidance)
+    try:
+        check_config(cfg)
+        if args.max_draws is not None and args.max_draws < 1:
+            raise SamplingError(f"--max_draws must be at least 1, got {args.max_draws}")
+        if args.tolerance is not None and not (np.isfinite(args.tolerance) and args.tolerance >= 0):
+            raise SamplingError(f"--tolerance must be a number >= 0, got {args.tolerance}")
+        outputs = [("--out", args.out), ("--sdf", args.sdf), ("--grid", args.grid)]
+        if args.sweep:  # the sweep writes its table and a PNG beside it
+            table = args.out or "sweep.csv"
+            outputs = [("--out", table), ("--out (its plot)", str(Path(table).with_suffix(".png")))]
+        for flag, path in outputs:  # before any work: a run must not end in a lost result
+            reason = path and unwritable_reason(path)
+            if reason:
+                raise SamplingError(f"cannot write {flag} {path}: {reason}")
+    except SamplingError as err:
+        return _fail(str(err))
     training = load_training_molecules(args.model)
     workers = default_workers() if args.workers is None else args.workers
     scorer = Scorer(policy.objectives, workers=workers)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import quiet_interrupts, run  # noqa: E402
+from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -63,14 +63,56 @@ class ScriptArguments:
                 "override --max_steps/--eval_steps/--save_steps).", "choices": [None, "plateau"]})
 
 
+def _calibration_line(what: str, symbol: str, sweep: dict, calibration: dict) -> str:
+    """One line: the chosen value and each candidate's mean |achieved - target| on the
+    validation targets, in the objective's units (one objective) or in training sd."""
+    names, scale = calibration["names"], calibration["scale"]
+    if len(names) == 1:
+        unit = f"mean |achieved - target| {names[0]}"
+        errs = {k: v * scale[0] for k, v in sweep["mad"].items()}
+    else:
+        unit = "mean |achieved - target| in training sd, averaged over objectives"
+        errs = sweep["mad"]
+    return (f"{what} {sweep['best']} ({unit}: "
+            + ", ".join(f"{symbol}={k}: {v:.3f}" for k, v in errs.items()) + ")")
+
+
+def _check_model_args(m: ModelArguments) -> str | None:
+    """A one-line complaint about a model argument outside its meaning, or None."""
+    for name in ("hidden_size", "n_layer", "n_head", "context_steps"):
+        if getattr(m, name) < 1:
+            return f"--{name} must be at least 1, got {getattr(m, name)}"
+    for name in ("dropout", "attn_dropout", "return_dropout"):
+        if not 0 <= getattr(m, name) < 1:
+            return f"--{name} must lie in [0, 1), got {getattr(m, name)}"
+    if m.hidden_size % m.n_head:
+        return f"--hidden_size ({m.hidden_size}) must be divisible by --n_head ({m.n_head})"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = HfArgumentParser((ScriptArguments, ModelArguments, DTTrainingArguments),
-                              description=__doc__.split("\n\n")[0])
+                              description=__doc__.split("\n\n")[0],
+                              formatter_class=HelpFormatter)
     try:
         script, model_args, args = parser.parse_args_into_dataclasses(args=argv)
     except ValueError as err:  # unknown flags or invalid combinations of TrainingArguments
         print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
         return 2
+    bad = _check_model_args(model_args)
+    if bad:
+        print(f"error: {bad}", file=sys.stderr)
+        return 2
+    if args.max_steps is not None and args.max_steps < 0:
+        print(f"note: --max_steps {args.max_steps}: training for --num_train_epochs "
+              f"{args.num_train_epochs:g} epochs instead", file=sys.stderr)
+    if not sys.stderr.isatty() and not any(a.startswith("--disable_tqdm") for a in argv or sys.argv):
+        args.disable_tqdm = True  # a log file gets Trainer's logged lines, not a bar's redraws
+    if not sys.stderr.isatty():  # nor the bars of loading a dataset and saving a model
+        import datasets
+
+        datasets.disable_progress_bars()
+        transformers.utils.logging.disable_progress_bar()
     transformers.logging.set_verbosity_error()  # keep the console to the progress bar
     if script.preset:
         for k, v in PRESETS[script.preset].items():
@@ -117,13 +159,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"{ev.get('eval_accuracy', float('nan')):.3f}, STOP accuracy "
                   f"{ev.get('eval_stop_accuracy', float('nan')):.3f}")
         if calibration and calibration["temperature"]:
-            temp = calibration["temperature"]
-            mads = ", ".join(f"T={k}: {v:.3f}" for k, v in temp["mad"].items())
-            print(f"sampling temperature {temp['best']} (calibration error {mads})")
+            print(_calibration_line("sampling temperature", "T", calibration["temperature"],
+                                    calibration))
+            if calibration["temperature"]["extended"]:
+                print(f"  (the best temperature lay at the edge of the grid: extended "
+                      f"{calibration['temperature']['extended']} time(s))")
         if calibration and calibration["guidance"]:
-            guide = calibration["guidance"]
-            mads = ", ".join(f"w={k}: {v:.3f}" for k, v in guide["mad"].items())
-            print(f"guidance weight {guide['best']} (calibration error {mads})")
+            print(_calibration_line("guidance weight", "w", calibration["guidance"], calibration))
         print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")
     return 0
 

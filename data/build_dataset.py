@@ -13,7 +13,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
 
-from dt.cli import quiet_interrupts, run  # noqa: E402
+from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -24,7 +24,8 @@ from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = HfArgumentParser(BuildConfig, description=__doc__.split("\n\n")[0])
+    parser = HfArgumentParser(BuildConfig, description=__doc__.split("\n\n")[0],
+                              formatter_class=HelpFormatter)
     (cfg,) = parser.parse_args_into_dataclasses(args=argv)
     try:
         summary = build_dataset(cfg)

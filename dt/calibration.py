@@ -47,13 +47,30 @@ def _best(errors: dict) -> float:
 
 def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
                           seed: int = 0, scorer: Scorer | None = None,
-                          guidance: float | None = None) -> dict:
-    """The calibration error for each temperature; returns {"best": T, "mad": {T: err}}."""
+                          guidance: float | None = None, extend: int = 2) -> dict:
+    """The calibration error for each temperature; returns {"best": T, "mad": {T: err},
+    "extended": n}. When the best lies at an edge of the grid, the grid is extended past it
+    (x0.7 below, x1.3 above; at most ``extend`` times, counted in "extended")."""
     scorer = scorer or Scorer(policy.objectives)
-    mads = {t: calibration_error(policy, targets, SamplingConfig(temperature=t, seed=seed,
-                                                                  guidance=guidance), scorer)
-            for t in temperatures}
-    return {"best": _best(mads), "mad": mads}
+
+    def error(t: float) -> float:
+        return calibration_error(policy, targets, SamplingConfig(temperature=t, seed=seed,
+                                                                 guidance=guidance), scorer)
+    mads = {t: error(t) for t in temperatures}
+    extended = 0
+    while extended < extend:
+        best = _best(mads)
+        if best == min(mads):
+            new = round(best * 0.7, 3)
+        elif best == max(mads):
+            new = round(best * 1.3, 3)
+        else:
+            break
+        if new in mads:
+            break
+        mads[new] = error(new)
+        extended += 1
+    return {"best": _best(mads), "mad": dict(sorted(mads.items())), "extended": extended}
 
 
 def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEIGHTS,
@@ -128,7 +145,10 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
     """
     policy = Policy.load(path)
     sampling = dict(policy.model.config.metadata.get("sampling", {}))
-    result: dict = {"temperature": None, "guidance": None, "loglik": 0}
+    result: dict = {"temperature": None, "guidance": None, "loglik": 0,
+                    # the errors are in units of the training returns' sd; one objective:
+                    # multiply by this to read them in the objective's own units
+                    "scale": policy.spec.return_scale, "names": policy.names}
     with Scorer(policy.objectives, workers=default_workers()) as scorer:
         if policy.conditional and len(targets):
             temp = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer)

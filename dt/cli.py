@@ -1,4 +1,5 @@
-"""What the command-line scripts share: Ctrl-C ends them with one line, never a traceback.
+"""What the command-line scripts share: Ctrl-C ends them with one line, never a traceback;
+progress bars that suit a terminal and a log file alike.
 
 Each script calls :func:`quiet_interrupts` before its heavy imports (Ctrl-C while torch and
 RDKit load just stops the process, there is nothing to clean up yet), and :func:`run` on its
@@ -9,6 +10,7 @@ This module imports only the standard library, so that it loads at once.
 
 from __future__ import annotations
 
+import argparse
 import signal
 import sys
 from collections.abc import Callable
@@ -29,3 +31,26 @@ def run(main: Callable[[], int], interrupted: str = "interrupted") -> NoReturn:
         print(interrupted, file=sys.stderr)
         code = 130
     sys.exit(code)
+
+
+LOG_INTERVAL_S = 30.0  # progress updates written to a file or pipe: one per 30 s
+
+
+def bar_options() -> dict:
+    """tqdm keyword arguments: none on a terminal; off a terminal (a log file, a pipe), a
+    low update rate, so that a log gets a line every 30 s rather than kilobytes of carriage
+    returns (tqdm's own convention for non-interactive output)."""
+    try:
+        interactive = sys.stderr.isatty()
+    except (AttributeError, ValueError):  # closed or replaced stderr
+        interactive = False
+    return {} if interactive else {"mininterval": LOG_INTERVAL_S, "maxinterval": LOG_INTERVAL_S}
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each flag's default, stated once: a help text that already says what
+    its default is (it mentions "default") is left as it is."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        return text if "default" in text.lower() else super()._get_help_string(action)

@@ -37,3 +37,21 @@ def write_atomic(path: str | os.PathLike, write: Callable[[str], object]) -> Non
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`write_atomic`)."""
     write_atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+
+
+def unwritable_reason(path: str | os.PathLike) -> str | None:
+    """Why ``path`` could not be written as a file, checked before any work is done, or None:
+    it is a directory, a parent is a file, or the nearest existing parent is read-only."""
+    p = Path(path)
+    if p.is_dir():
+        return f"{p} is a directory"
+    parent = p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} (a parent of {p}) is not a directory"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{parent} is not writable"
+    if p.exists() and not os.access(p, os.W_OK) and not os.access(p.parent, os.W_OK):
+        return f"{p} is not writable"
+    return None

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors.torch import load_file
 from torch import nn
 from transformers import PretrainedConfig, PreTrainedModel
 from transformers.utils import ModelOutput
@@ -541,8 +542,12 @@ class DecisionTransformerModel(PreTrainedModel):
 def load_model(path: str, device: str | torch.device = "cpu") -> DecisionTransformerModel:
     """Load a molDT checkpoint directory (config.json + model.safetensors) in eval mode.
 
-    Raises ValueError with a one-line message when the directory is missing, lacks either
-    file, or holds a checkpoint of another model type or of the older GPT2Model layout.
+    The checkpoint loads completely or not at all: every weight the config implies must be
+    in ``model.safetensors`` with its shape, nothing else may be, and every value must be
+    finite. Raises ValueError with a one-line message when the directory is missing, lacks
+    either file, holds another model type or the older GPT2Model layout, or when the config
+    or the weights are unreadable (a truncated file, a pickle in its place), incomplete,
+    mis-shaped or not finite. Nothing is unpickled.
     """
     path = os.fspath(path)
     if not os.path.isdir(path):
@@ -564,7 +569,33 @@ def load_model(path: str, device: str | torch.device = "cpu") -> DecisionTransfo
         raise ValueError(f"{path} is a molDT checkpoint of model version "
                          f"{config.get('model_version', 1)} (this molDT reads version "
                          f"{MODEL_VERSION}): retrain it with this molDT")
-    if not os.path.isfile(os.path.join(path, "model.safetensors")):
+    weights = os.path.join(path, "model.safetensors")
+    if not os.path.isfile(weights):
         raise ValueError(f"not a molDT checkpoint: {path} has no model.safetensors")
-    model = DecisionTransformerModel.from_pretrained(path, use_safetensors=True)
+    try:
+        cfg = DecisionTransformerConfig.from_dict(config)
+        model = DecisionTransformerModel(cfg)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"invalid config.json in {path}: {str(err).splitlines()[0]}") from None
+    try:
+        state = load_file(weights)  # safetensors: a header and raw tensors, never a pickle
+    except Exception as err:  # SafetensorError, OSError, ...: a truncated or foreign file
+        raise ValueError(f"{weights} is not a readable safetensors file "
+                         f"({type(err).__name__}: {str(err).splitlines()[0][:120]})") from None
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    if missing or unexpected:
+        parts = ([f"missing {', '.join(missing[:4])}{' ...' if len(missing) > 4 else ''}"]
+                 if missing else [])
+        parts += ([f"unexpected {', '.join(unexpected[:4])}"
+                   f"{' ...' if len(unexpected) > 4 else ''}"] if unexpected else [])
+        raise ValueError(f"{weights} does not match its config: {'; '.join(parts)}")
+    for name, tensor in state.items():
+        if tensor.shape != expected[name].shape:
+            raise ValueError(f"{weights}: {name} has shape {tuple(tensor.shape)}, the config "
+                             f"implies {tuple(expected[name].shape)}")
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise ValueError(f"{weights}: {name} holds NaN or infinite values")
+    model.load_state_dict(state, strict=True)
     return model.to(device).eval()

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from dt.cli import bar_options
 from dt.features import chem_features, state_features
 from dt.grammar import STOP, Grammar, GrammarError, GrammarState
 from dt.model import DecisionTransformerModel, load_model
@@ -266,6 +267,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     Returns N :class:`Rollout` in input order. Raises SamplingError for a bad start fragment,
     ScoringError if a scoring worker process died.
     """
+    check_config(cfg)
     targets = np.asarray(targets, dtype=np.float64)
     if targets.ndim != 2:
         targets = targets.reshape(len(targets), -1)
@@ -275,7 +277,8 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     start = policy.start_actions(cfg.start) if cfg.start else []
     gen = torch.Generator().manual_seed(cfg.seed)
     out: list[Rollout] = []
-    bar = tqdm(total=len(targets), desc="rollouts", unit="mol", disable=not progress)
+    bar = tqdm(total=len(targets), desc="rollouts", unit="mol", disable=not progress,
+               **bar_options())
     threads = torch.get_num_threads()
     if scorer.workers > 0:
         # Leave the workers their cores: torch's OpenMP threads spin-wait, and one spinning on
@@ -428,7 +431,8 @@ def parse_target(text: str, names: list[str]) -> np.ndarray:
         if "=" not in text:
             values = [float(x) for x in text.split(",")]
         else:
-            pairs = dict(p.split("=", 1) for p in text.split(","))
+            items = [p.split("=", 1) for p in text.split(",")]
+            pairs = {k.strip(): v for k, v in items}
     except ValueError:
         raise SamplingError(f"cannot read --target {text!r}: use 0.9 or "
                             f"{names[0]}=0.9{',...' if len(names) > 1 else ''}") from None
@@ -437,7 +441,11 @@ def parse_target(text: str, names: list[str]) -> np.ndarray:
             raise SamplingError(f"--target has {len(values)} value(s); this model has "
                                 f"{len(names)} objectives: give name=value for each of "
                                 f"{', '.join(names)}")
-        return np.array(values)
+        return _finite_target(np.array(values), text)
+    keys = [k.strip() for k, _ in items]
+    twice = sorted({k for k in keys if keys.count(k) > 1})
+    if twice:
+        raise SamplingError(f"--target gives {', '.join(twice)} more than once")
     unknown = set(pairs) - set(names)
     if unknown:
         raise SamplingError(f"--target names unknown objective(s) {', '.join(sorted(unknown))};"
@@ -446,9 +454,35 @@ def parse_target(text: str, names: list[str]) -> np.ndarray:
     if missing:
         raise SamplingError(f"--target lacks a value for {', '.join(missing)}")
     try:
-        return np.array([float(pairs[n]) for n in names])
+        return _finite_target(np.array([float(pairs[n]) for n in names]), text)
     except ValueError:
         raise SamplingError(f"cannot read --target {text!r}: values must be numbers") from None
+
+
+def _finite_target(values: np.ndarray, text: str) -> np.ndarray:
+    if not np.isfinite(values).all():
+        raise SamplingError(f"--target {text!r}: values must be finite numbers")
+    return values
+
+
+def check_config(cfg: SamplingConfig) -> None:
+    """SamplingError (one line) for sampling settings outside their meaning."""
+    checks = [
+        (cfg.temperature is not None and not (np.isfinite(cfg.temperature)
+                                              and cfg.temperature > 0),
+         f"--temperature must be a positive number (got {cfg.temperature}; --greedy takes "
+         "the most likely action)"),
+        (cfg.top_k < 0, f"--top_k must be at least 0 (0: off), got {cfg.top_k}"),
+        (not 0 < cfg.top_p <= 1, f"--top_p must lie in (0, 1] (1: off), got {cfg.top_p}"),
+        (cfg.max_steps is not None and cfg.max_steps < 1,
+         f"--max_steps must be at least 1, got {cfg.max_steps}"),
+        (cfg.batch_size < 1, f"--batch_size must be at least 1, got {cfg.batch_size}"),
+        (cfg.guidance is not None and not np.isfinite(cfg.guidance),
+         f"--guidance must be a finite number, got {cfg.guidance}"),
+    ]
+    for bad, message in checks:
+        if bad:
+            raise SamplingError(message)
 
 
 def extrapolation_warning(policy: Policy, target: np.ndarray) -> str | None:

@@ -35,7 +35,7 @@ from dt.objectives import ObjectiveSet
 from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, init_from_prior,
                       load_prior, merge_normalization, remap_actions)
 from dt.sequences import Episodes, SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
-from dt.trajectories import BuildError, DatasetMeta, load_meta
+from dt.trajectories import BuildError, DatasetMeta, load_meta, verify_shards
 
 TRAINING_MOLECULES = "training_molecules.safetensors"
 DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is calibrated
@@ -78,7 +78,7 @@ class ModelArguments:
     top_fraction: float = field(default=1.0, metadata={
         "help": "Train on this best fraction of training trajectories by return, lower SA "
                 "counting as better (0.1 with --condition_on_returns false is behaviour "
-                "cloning on the top 10%)."})
+                "cloning on the top 10%%)."})
 
 
 @dataclass
@@ -144,6 +144,7 @@ def load_trajectories(name: str) -> LoadedData:
     """
     path = resolve_dataset(name)
     meta = load_meta(path)
+    verify_shards(path)
     k = len(meta.objectives.get("objectives", []))
     try:
         ds = datasets.load_dataset(str(path))

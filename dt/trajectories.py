@@ -28,6 +28,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import sys
 import tempfile
 import zlib
 from collections import Counter
@@ -42,6 +43,7 @@ import pyarrow.parquet as pq
 from rdkit import Chem
 from tqdm.auto import tqdm
 
+from dt.cli import bar_options
 from dt.chem import canonical_smiles, quiet_rdkit
 from dt.features import chem_features, describe_features, state_features
 from dt.grammar import (STOP, Grammar, GrammarError, decode_symbols, ring_sizes_of,
@@ -106,9 +108,9 @@ def read_smiles(path: str | Path) -> Iterator[str | None]:
             with _open_text(path) as f:
                 for i, line in enumerate(f):
                     fields = line.split()
-                    if not fields or (i == 0 and fields[0].lower() == "smiles"):
-                        continue
-                    yield fields[0]
+                    if i == 0 and fields and fields[0].lower() == "smiles":
+                        continue  # a header line is not a molecule
+                    yield fields[0] if fields else ""  # "": a blank line, counted as such
     except (OSError, EOFError, UnicodeError, gzip.BadGzipFile) as err:
         raise BuildError(f"cannot read {path}: {err}") from None
 
@@ -127,14 +129,26 @@ def split_of(canonical: str, val_fraction: float, seed: int) -> str:
     return "validation" if h < val_fraction else "train"
 
 
+def max_chars(max_length: int) -> int:
+    """The longest SMILES text looked at for a ``max_length``-token limit (a SELFIES token
+    is rarely more than 3 SMILES characters; 8 per token leaves a wide margin)."""
+    return 8 * max_length
+
+
 def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: int
                     ) -> tuple[str, list[list[str]]]:
     """Canonicalise one molecule and give up to ``orderings`` SELFIES symbol lists for it.
 
     Raises GrammarError with the rejection reason (a short phrase counted in the card).
     """
+    if smiles == "":
+        raise GrammarError("blank line")
     if not smiles:
         raise GrammarError("unparseable SMILES")
+    # Cheap limits before RDKit sees the text: RDKit can take minutes, or crash, on a
+    # pathological line (30,000 characters of one chain), and no such molecule fits anyway.
+    if len(smiles) > max_chars(max_length):
+        raise GrammarError(f"SMILES longer than {max_chars(max_length)} characters")
     canonical = canonical_smiles(smiles)
     if canonical is None:
         raise GrammarError("unparseable SMILES")
@@ -237,17 +251,72 @@ def _chunks(items: Iterable, size: int) -> Iterator[list]:
         yield chunk
 
 
-def _pool_map(fn, chunks: Iterable[list], workers: int, initializer, initargs) -> Iterator[list]:
-    """Ordered map over chunks: in-process for one worker, a process pool otherwise."""
-    if workers <= 1:
-        initializer(*initargs)
-        yield from map(fn, chunks)
-        return
+class WorkerDied(RuntimeError):
+    """A worker process died on one item (RDKit crashed on a molecule, say)."""
+
+
+def _pool_map(fn, chunks: Iterable[list], workers: int, initializer, initargs,
+              on_death=None) -> Iterator[list]:
+    """Ordered map over chunks in ``workers`` worker processes (also for one worker: a
+    crash in RDKit must not take the build down with it).
+
+    When a worker dies, the chunk it held is run again one item at a time in a fresh pool,
+    and each item that kills a worker again is replaced by ``on_death(item)`` (its result
+    for that item; without ``on_death``, WorkerDied is raised). The build goes on; nothing
+    hangs. Results keep the input order, so the output does not depend on scheduling.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-    with ctx.Pool(workers, initializer=initializer, initargs=initargs) as pool:
-        # imap (not imap_unordered) keeps the output order independent of scheduling.
-        yield from pool.imap(fn, chunks)
+
+    def new_pool() -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer,
+                                   initargs=initargs)
+
+    def one_by_one(chunk: list) -> list:
+        out = []
+        for item in chunk:
+            with new_pool() as single:
+                try:
+                    out += single.submit(fn, [item]).result()
+                except BrokenProcessPool:
+                    if on_death is None:
+                        raise WorkerDied(f"a worker process died on {str(item)[:80]}") from None
+                    out.append(on_death(item))
+        return out
+
+    pool = new_pool()
+    pending: list = []  # (chunk, future), in input order
+    it = iter(chunks)
+    try:
+        while True:
+            while len(pending) < 2 * max(1, workers) + 2:
+                chunk = next(it, None)
+                if chunk is None:
+                    break
+                try:
+                    pending.append((chunk, pool.submit(fn, chunk)))
+                except BrokenProcessPool:
+                    pending.append((chunk, None))
+            if not pending:
+                return
+            chunk, future = pending.pop(0)
+            try:
+                if future is None:
+                    raise BrokenProcessPool("pool broken before submission")
+                yield future.result()
+            except BrokenProcessPool:
+                # the pool is gone: every chunk not yet collected is run again
+                pool.shutdown(wait=False, cancel_futures=True)
+                retry = [chunk] + [c for c, _ in pending]
+                pending = []
+                yield one_by_one(retry[0])
+                pool = new_pool()
+                pending = [(c, pool.submit(fn, c)) for c in retry[1:]]
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 # -- the build ------------------------------------------------------------------------------------
@@ -283,7 +352,8 @@ class BuildConfig:
                                "are left out, e.g. a benchmark's or another dataset's molecules "
                                "(a prior is built with the embedded corpus excluded).")
     overwrite: bool = _arg(False, "Replace an existing output directory.")
-    progress: bool = _arg(True, "Show progress bars (--progress false to hide them).")
+    progress: bool = _arg(True, "Progress bars (on by default; --progress false or "
+                          "--no_progress turns them off).")
 
 
 def _nested(offsets: list[int], values: np.ndarray, inner: int | None = None) -> pa.Array:
@@ -411,6 +481,63 @@ def _quantiles(x: np.ndarray) -> dict:
     return out
 
 
+def is_dataset_dir(path: Path) -> bool:
+    """True for a directory built by build_dataset (its build.json names the format)."""
+    try:
+        return json.loads((path / "build.json").read_text()).get("format") == DATASET_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_output_dir(out: Path, overwrite: bool) -> None:
+    """BuildError (one line), before any work, for an output that cannot or must not be
+    written: an existing path without --overwrite, --overwrite of anything but a molDT
+    dataset (it would be deleted), or a parent that is a file or not writable."""
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise BuildError(f"output exists: {out} (pass --overwrite to replace it)")
+        if not out.is_dir() or not is_dataset_dir(out):
+            raise BuildError(f"refusing to overwrite {out}: it is not a molDT dataset (no "
+                             "build.json of one), and --overwrite would delete it")
+    parent = out.parent
+    while not parent.exists():  # the nearest existing ancestor decides
+        parent = parent.parent
+    if not parent.is_dir():
+        raise BuildError(f"cannot write {out}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise BuildError(f"cannot write {out}: {parent} is not writable")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def remove_leftovers(out: Path) -> list[str]:
+    """Remove what an interrupted or killed build of ``out`` left beside it (``.NAME.tmp-PID-*``
+    and ``.NAME.old-PID`` directories whose process is gone); returns one note per leftover
+    removed, or found and kept (its build still running, or of unknown owner)."""
+    notes = []
+    if not out.parent.is_dir():
+        return notes
+    for path in sorted(out.parent.glob(f".{out.name}.tmp-*")) + sorted(
+            out.parent.glob(f".{out.name}.old-*")):
+        tag = path.name.removeprefix(f".{out.name}.").split("-")
+        pid = int(tag[1]) if len(tag) > 1 and tag[1].isdigit() else None
+        if pid is not None and pid != os.getpid() and not _pid_alive(pid):
+            shutil.rmtree(path, ignore_errors=True)
+            notes.append(f"note: removed {path}, left by an interrupted build (process {pid})")
+        elif pid is None:
+            notes.append(f"note: {path} looks left by an interrupted build of an older molDT; "
+                         "remove it if no build of this output is running")
+    return notes
+
+
 def build_dataset(cfg: BuildConfig) -> BuildSummary:
     """Build a trajectory dataset directory from a corpus (see the module docstring).
 
@@ -424,8 +551,7 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     except ObjectiveError as err:
         raise BuildError(str(err)) from None
     out = Path(cfg.out)
-    if out.exists() and not cfg.overwrite:
-        raise BuildError(f"output exists: {out} (pass --overwrite to replace it)")
+    check_output_dir(out, cfg.overwrite)
     if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
         raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
     smiles_iter = read_smiles(cfg.input)
@@ -434,7 +560,10 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
         smiles_iter = islice(smiles_iter, cfg.max_molecules)
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    for note in remove_leftovers(out):
+        print(note, file=sys.stderr)
+    # The PID in the name tells a later build whether its owner is still running.
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
     try:
         summary = _build_into(cfg, objectives, smiles_iter, tmp, excluded)
         tmp.chmod(0o755)  # mkdtemp makes it private; a dataset is meant to be shared
@@ -454,7 +583,8 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
 def _read_exclusions(path: str, progress: bool) -> set[str]:
     """Canonical SMILES of every parseable molecule of ``path`` (BuildError if unreadable)."""
     out = set()
-    for smi in tqdm(read_smiles(path), desc="exclusions", unit="mol", disable=not progress):
+    for smi in tqdm(read_smiles(path), desc="exclusions", unit="mol", disable=not progress,
+                    **bar_options()):
         canonical = canonical_smiles(smi) if smi else None
         if canonical is not None:
             out.add(canonical)
@@ -471,15 +601,17 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
         rejected[reason] += 1
         ex = examples.setdefault(reason, [])
         if len(ex) < 3:
-            ex.append(str(smi))
+            text = str(smi)
+            ex.append(text if len(text) <= 80 else f"{text[:77]}...")
 
     # Pass 1: canonicalise and encode; learn the vocabulary; spool accepted molecules.
     spool_path = tmp / "encoded.jsonl"
     n_spooled = 0
-    bar = tqdm(desc="encoding", unit="mol", disable=not cfg.progress)
+    bar = tqdm(desc="encoding", unit="mol", disable=not cfg.progress, **bar_options())
     with open(spool_path, "w") as spool:
         results = _pool_map(_encode_chunk, _chunks(smiles_iter, cfg.chunk_size * 4), cfg.workers,
-                            _init_encode_worker, (cfg.augment, cfg.seed, cfg.max_length))
+                            _init_encode_worker, (cfg.augment, cfg.seed, cfg.max_length),
+                            on_death=lambda smi: ("reject", "a worker process died on it", smi))
         for chunk in results:
             for status, a, b in chunk:
                 summary.molecules_read += 1
@@ -515,13 +647,15 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
             for line in f:
                 yield tuple(json.loads(line))
 
-    bar = tqdm(total=n_spooled, desc="trajectories", unit="mol", disable=not cfg.progress)
+    bar = tqdm(total=n_spooled, desc="trajectories", unit="mol", disable=not cfg.progress,
+                **bar_options())
     results = _pool_map(_rollout_chunk, _chunks(spooled(), cfg.chunk_size), cfg.workers,
-                        _init_rollout_worker, (grammar.to_json(), objectives.to_json()))
+                        _init_rollout_worker, (grammar.to_json(), objectives.to_json()),
+                        on_death=lambda item: ("reject", "a worker process died on it", item[0]))
     for chunk in results:
         for status, canonical, eps in chunk:
-            if status == "reject":
-                reject(eps, canonical)
+            if status == "reject":  # ("reject", reason, molecule)
+                reject(canonical, eps)
                 continue
             split = split_of(canonical, cfg.val_fraction, cfg.seed)
             mol_counts[split] += 1
@@ -652,6 +786,24 @@ def dataset_card(cfg: BuildConfig, objectives: ObjectiveSet, grammar: Grammar,
 
 
 # -- reading a built dataset ------------------------------------------------------------------
+
+
+def verify_shards(directory: str | Path) -> None:
+    """Check every Parquet shard under ``directory/data`` against the content digest in its
+    name (``train-00000-of-00002-<blake2b-32>.parquet``): BuildError naming the first shard
+    whose bytes changed since it was written (a corrupted copy would otherwise be read,
+    or served stale from the ``datasets`` cache). Shards without a digest are not checked."""
+    for path in sorted(Path(directory, "data").glob("*.parquet")):
+        digest = path.stem.rsplit("-", 1)[-1]
+        if len(digest) != 8 or path.stem.count("-") < 4:
+            continue
+        h = hashlib.blake2b(digest_size=4)
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        if h.hexdigest() != digest:
+            raise BuildError(f"dataset shard {path} is corrupted: its content digest is "
+                             f"{h.hexdigest()}, its name says {digest} (rebuild the dataset)")
 
 
 @dataclass

@@ -6,9 +6,10 @@
 #
 # PyTorch comes first, because a plain `pip install torch` on Linux pulls a multi-gigabyte
 # CUDA build. With an NVIDIA GPU (nvidia-smi answers) that build is what you want; without
-# one, a CPU build is taken: a CPU wheel that pip already sees locally (find-links) if there
-# is one, else PyTorch's CPU wheel index (override with TORCH_INDEX_URL). An existing torch
-# install is kept as it is.
+# one, a CPU build is taken when one can be had: a CPU wheel that pip already sees locally
+# (find-links), or one from the index in TORCH_INDEX_URL (PyTorch's CPU wheel index, say),
+# added beside pip's configured index, which is used as it is. Otherwise pip installs torch
+# as it is configured to. An existing torch install is kept as it is.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -24,10 +25,12 @@ if ! "$PY" -c "import torch" >/dev/null 2>&1; then
     if "$PY" -m pip download --no-deps --no-index --only-binary :all: -d "$tmp" \
         "torch>=2.2" >/dev/null 2>&1 && ls "$tmp"/torch-*+cpu-*.whl >/dev/null 2>&1; then
       "$PY" -m pip install "$tmp"/torch-*+cpu-*.whl
+    elif [ -n "${TORCH_INDEX_URL:-}" ]; then
+      # An extra index beside pip's own (never replacing it): PyTorch's CPU builds carry
+      # a "+cpu" local version, which pip prefers to the same release from the default index.
+      "$PY" -m pip install "torch>=2.2" --extra-index-url "$TORCH_INDEX_URL"
     else
-      "$PY" -m pip install "torch>=2.2" \
-        --index-url "${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}" \
-        --extra-index-url https://pypi.org/simple
+      "$PY" -m pip install "torch>=2.2"
     fi
     rm -rf "$tmp"
   fi

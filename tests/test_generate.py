@@ -148,12 +148,34 @@ def test_extrapolation_warns_then_runs(tiny_model):
     (["--target", "0.8", "--filters", "mcf"], "unknown filter"),
     (["--target", "0.8", "--reject_unlikely", "--loglik_quantile", "2"], "--loglik_quantile"),
     (["--target", "0.8", "--guidance", "2"], "return_dropout"),
+    (["--target", "nan"], "finite"),
+    (["--target", "inf"], "finite"),
+    (["--target", "qed=0.8,qed=0.9"], "more than once"),
+    (["--target", "0.8", "--temperature", "-1"], "--temperature must be a positive"),
+    (["--target", "0.8", "--temperature", "0"], "--temperature must be a positive"),
+    (["--target", "0.8", "--top_p", "2"], "--top_p must lie in (0, 1]"),
+    (["--target", "0.8", "--top_k", "-1"], "--top_k must be at least 0"),
+    (["--target", "0.8", "--max_steps", "0"], "--max_steps must be at least 1"),
+    (["--target", "0.8", "--tolerance", "0.1", "--max_draws", "0"], "--max_draws"),
 ])
 def test_bad_input_is_one_line_error(tiny_model, capsys, args, message):
     code, cap = _main(capsys, "--model", str(tiny_model), *args)
     assert code == 2
     lines = cap.err.strip().splitlines()
     assert lines[-1].startswith("error:") and message in lines[-1], cap.err
+
+
+def test_an_unwritable_output_fails_before_any_work(tiny_model, tmp_path, capsys):
+    a_file = tmp_path / "f"
+    a_file.write_text("x")
+    for flag, path, message in (("--out", tmp_path, "is a directory"),
+                                ("--out", a_file / "hits.csv", "is not a directory"),
+                                ("--grid", tmp_path, "is a directory"),
+                                ("--sdf", a_file / "x.sdf", "is not a directory")):
+        code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.8", "--num", "2",
+                          flag, str(path))
+        assert code == 2 and message in cap.err and "rollouts" not in cap.err, cap.err
+    assert a_file.read_text() == "x"
 
 
 def test_missing_or_incompatible_model(tmp_path, capsys):

@@ -350,3 +350,53 @@ def test_rollout_cache_refuses_misuse():
     model.train()
     with pytest.raises(ValueError, match="model.eval"):
         model.new_cache(B, 4)
+
+
+def _saved(tmp_path, name="m"):
+    model = make_model("single")
+    d = tmp_path / name
+    model.save_pretrained(d)
+    return model, d
+
+
+def test_a_broken_weights_file_is_a_one_line_error(tmp_path):
+    import pickle
+
+    from safetensors.torch import load_file, save_file
+
+    _, d = _saved(tmp_path)
+    weights = d / "model.safetensors"
+    good = weights.read_bytes()
+    state = load_file(weights)
+    cases = {
+        "truncated": lambda: weights.write_bytes(good[:len(good) // 2]),
+        "pickle": lambda: weights.write_bytes(pickle.dumps({"a": 1})),
+        "wrong shape": lambda: save_file({**state, "embed_state.weight":
+                                          torch.zeros(H, D + 1)}, str(weights)),
+        "missing": lambda: save_file({k: v for k, v in state.items()
+                                      if k != "blocks.1.fc.weight"}, str(weights)),
+        "unexpected": lambda: save_file({**state, "extra": torch.zeros(2)}, str(weights)),
+        "nan": lambda: save_file({**state, "action_head.bias": torch.full((A,), float("nan"))},
+                                 str(weights)),
+    }
+    messages = {"truncated": "not a readable safetensors", "pickle": "not a readable safetensors",
+                "wrong shape": "embed_state.weight has shape", "missing": "missing blocks.1.fc",
+                "unexpected": "unexpected extra", "nan": "NaN or infinite"}
+    for case, damage in cases.items():
+        damage()
+        with pytest.raises(ValueError, match=messages[case]) as err:
+            load_model(str(d))
+        assert "\n" not in str(err.value), case
+        weights.write_bytes(good)
+    load_model(str(d))  # the intact file still loads
+
+
+def test_an_invalid_config_is_a_one_line_error(tmp_path):
+    _, d = _saved(tmp_path)
+    cfg = json.loads((d / "config.json").read_text())
+    (d / "config.json").write_text(json.dumps({**cfg, "n_head": 5}))
+    with pytest.raises(ValueError, match="invalid config.json.*divisible"):
+        load_model(str(d))
+    (d / "config.json").write_text(json.dumps({**cfg, "model_version": 1}))
+    with pytest.raises(ValueError, match="model version 1"):
+        load_model(str(d))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -42,7 +43,9 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
     model = load_model(out)
     meta = model.config.metadata
     assert {"grammar", "objectives", "features", "sequence", "return_range", "sampling"} <= set(meta)
-    assert meta["sampling"]["calibrated"] and meta["sampling"]["temperature"] in (0.5, 0.7, 1.0)
+    assert meta["sampling"]["calibrated"]
+    assert str(meta["sampling"]["temperature"]) in meta["sampling"]["calibration_mad"]
+    assert "mean |achieved - target| qed" in r.stdout
     assert (out / "model.safetensors").is_file() and (out / "loss_curve.png").is_file()
     assert not (out / "training_args.bin").exists()  # no pickle in a model to hand out
     assert json.loads((out / "training_args.json").read_text())["max_steps"] == 4
@@ -103,6 +106,12 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_pat
         t = t.set_column(t.schema.get_field_index("states"), "states",
                          pa.array(states, type=t.schema.field("states").type))
         pq.write_table(t, shard)
+        # a dataset that says what it holds: the shard's name carries its new digest
+        digest = hashlib.blake2b(shard.read_bytes(), digest_size=4).hexdigest()
+        renamed = shard.with_name(shard.name.rsplit("-", 1)[0] + f"-{digest}.parquet")
+        shard.rename(renamed)
+        card = bad / "README.md"
+        card.write_text(card.read_text().replace(shard.name, renamed.name))
     out = tmp_path / "run"
     r = _train("--dataset", str(bad), "--output_dir", str(out), "--max_steps", "3")
     assert r.returncode == 2
@@ -135,6 +144,24 @@ def test_unknown_flag_is_one_line_error(tmp_path):
     r = _train("--no_such_flag", "1", "--output_dir", str(tmp_path / "o"))
     assert r.returncode == 2 and r.stderr.strip().startswith("error:")
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--context_steps", "0"], "--context_steps must be at least 1"),
+    (["--n_head", "3"], "divisible"),
+    (["--return_dropout", "1.5"], "--return_dropout must lie in [0, 1)"),
+])
+def test_out_of_range_model_flags_are_one_line_errors(capsys, tmp_path, flags, message):
+    code = load_script("train.py").main([*flags, "--output_dir", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.strip() == f"error: {err.strip().removeprefix('error: ')}"
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_help_works():
+    r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], capture_output=True,
+                       text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0 and "--init_from" in r.stdout and "10%" in r.stdout
 
 
 def test_two_processes_with_torchrun(tiny_dataset, tmp_path):

@@ -220,3 +220,88 @@ def test_exclude_leaves_out_the_listed_molecules(tmp_path):
 def test_grammar_records_the_corpus_ring_sizes(tiny_dataset):
     grammar = json.loads((tiny_dataset / "grammar.json").read_text())
     assert 6 in grammar["ring_sizes"] and max(grammar["ring_sizes"]) <= 7
+
+
+def _crash_on_x(chunk):
+    import os
+    if "X" in chunk:
+        os._exit(1)  # a worker dying as RDKit would in a segfault
+    return [c.lower() for c in chunk]
+
+
+def _noop_init():
+    pass
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_dying_worker_loses_only_its_item_and_never_hangs(workers):
+    from dt.trajectories import WorkerDied, _pool_map
+
+    chunks = [["A", "B"], ["C", "X", "D"], ["E"], ["F", "G"]]
+    out = list(_pool_map(_crash_on_x, chunks, workers, _noop_init, (),
+                         on_death=lambda item: f"died:{item}"))
+    assert out == [["a", "b"], ["c", "died:X", "d"], ["e"], ["f", "g"]]
+    with pytest.raises(WorkerDied, match="died on X"):
+        list(_pool_map(_crash_on_x, chunks, workers, _noop_init, ()))
+
+
+def test_pathological_lines_are_counted_not_fed_to_rdkit(tmp_path):
+    corpus = tmp_path / "c.smi"
+    corpus.write_text("CCO\n\n" + "C" * 30000 + "\nc1ccccc1\n")
+    r = _run("--input", str(corpus), "--out", str(tmp_path / "o"), "--val_fraction", "0",
+             "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    build = json.loads((tmp_path / "o" / "build.json").read_text())
+    assert build["summary"]["molecules_read"] == 4  # every line of the file
+    assert build["summary"]["rejected"] == {"blank line": 1,
+                                           "SMILES longer than 480 characters": 1}
+    example = build["summary"]["rejected_examples"]["SMILES longer than 480 characters"][0]
+    assert len(example) == 80 and example.endswith("...")
+
+
+def test_overwrite_replaces_only_a_molDT_dataset(tmp_path):
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "thesis.txt").write_text("x")
+    r = _run("--max_molecules", "5", "--out", str(precious), "--overwrite", "true")
+    assert r.returncode == 2 and "not a molDT dataset" in r.stderr
+    assert (precious / "thesis.txt").read_text() == "x"
+    a_file = tmp_path / "file"
+    a_file.write_text("y")
+    r = _run("--max_molecules", "5", "--out", str(a_file), "--overwrite", "true")
+    assert r.returncode == 2 and a_file.read_text() == "y"
+    r = _run("--max_molecules", "5", "--out", str(a_file / "under"))
+    assert r.returncode == 2 and "is not a directory" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_leftovers_of_a_killed_build_are_removed(tmp_path):
+    import subprocess as sp
+
+    dead = sp.Popen(["true"])
+    dead.wait()  # a PID that no longer runs
+    stale = tmp_path / f".o.tmp-{dead.pid}-abcd"
+    stale.mkdir()
+    old = tmp_path / f".o.old-{dead.pid}"
+    old.mkdir()
+    unknown = tmp_path / ".o.tmp-zzzz1234"
+    unknown.mkdir()
+    r = _run("--max_molecules", "5", "--out", str(tmp_path / "o"))
+    assert r.returncode == 0, r.stderr
+    assert not stale.exists() and not old.exists() and unknown.exists()
+    assert f"removed {stale}" in r.stderr and "older molDT" in r.stderr
+
+
+def test_a_corrupted_shard_is_refused_not_served_from_the_cache(tmp_path):
+    from dt.training import load_trajectories
+    from dt.trajectories import BuildError
+
+    out = tmp_path / "ds"
+    assert _run("--max_molecules", "20", "--out", str(out)).returncode == 0
+    load_trajectories(str(out))  # fills the datasets cache
+    shard = sorted((out / "data").glob("train-*.parquet"))[0]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(BuildError, match="corrupted"):
+        load_trajectories(str(out))

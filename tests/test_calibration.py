@@ -1,0 +1,67 @@
+"""Calibration: validation likelihoods, the rejection threshold, temperature and guidance."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from dt.calibration import (calibrate_checkpoint, calibration_error, loglik_threshold,
+                            molecule_logliks)
+from dt.sampling import Policy, SamplingConfig
+from dt.scoring import Scorer
+
+
+def test_molecule_logliks_known_answer_for_a_uniform_model(tiny_model):
+    """A model whose logits are all equal gives each step -log(number of legal actions)."""
+    policy = Policy.load(tiny_model)
+    with torch.no_grad():
+        policy.model.action_head.weight.zero_()
+        policy.model.action_head.bias.zero_()
+    g = policy.grammar
+    smiles = ["CCO", "c1ccccc1"]
+    with Scorer(policy.objectives) as scorer:
+        ll = molecule_logliks(policy, smiles, scorer)
+    for (total, worst), smi in zip(ll, smiles):
+        state, steps = g.new_state(), []
+        for a in g.encode(smi)[0]:
+            steps.append(-np.log(g.legal_mask(state).sum()))
+            g.apply(state, a)
+        assert total == pytest.approx(sum(steps), abs=1e-4)
+        assert worst == pytest.approx(min(steps), abs=1e-4)
+
+
+def test_calibrate_checkpoint_saves_temperature_and_likelihoods(tiny_model, tmp_path):
+    model = tmp_path / "m"
+    shutil.copytree(tiny_model, model)
+    targets = np.array([[0.6], [0.8], [0.7]])
+    result = calibrate_checkpoint(model, targets, ["CCO", "CCN", "c1ccccc1O"],
+                                  temperatures=(0.5, 1.0))
+    policy = Policy.load(model)
+    sampling = policy.metadata["sampling"]
+    assert sampling["calibrated"] and sampling["temperature"] == result["temperature"]["best"]
+    assert {"0.5", "1.0"} <= set(sampling["calibration_mad"])
+    assert len(sampling["calibration_mad"]) == 2 + result["temperature"]["extended"]
+    best = result["temperature"]["best"]
+    if result["temperature"]["extended"] == 0:  # the best is inside the grid, or ...
+        assert best in (0.5, 1.0)
+    else:  # ... the grid was extended past the edge it lay on
+        assert best not in (0.5, 1.0) or best == min(result["temperature"]["mad"]) or \
+            best == max(result["temperature"]["mad"])
+    assert result["guidance"] is None and "guidance" not in sampling  # no null return
+    assert len(sampling["validation_min_step_loglik"]) == 3
+    assert loglik_threshold(policy, 0.0) == min(sampling["validation_min_step_loglik"])
+    with Scorer(policy.objectives) as scorer:
+        err = calibration_error(policy, targets, SamplingConfig(temperature=0.5), scorer)
+    assert err == pytest.approx(result["temperature"]["mad"][0.5])
+
+
+def test_a_priors_calibration_records_only_likelihoods(tiny_prior, tmp_path):
+    model = tmp_path / "p"
+    shutil.copytree(tiny_prior, model)
+    result = calibrate_checkpoint(model, np.zeros((2, 0)), ["CCO", "CCCN"])
+    assert result["temperature"] is None and result["loglik"] == 2
+    sampling = Policy.load(model).metadata["sampling"]
+    assert sampling["temperature"] == 1.0  # a prior samples its own distribution
