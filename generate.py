@@ -34,6 +34,7 @@ from dt.files import unwritable_reason, write_atomic  # noqa: E402
 from dt.calibration import loglik_threshold  # noqa: E402
 from dt.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
                         internal_diversity, is_novel, novelty, passes_filters, uniqueness)
+from dt.grammar import ring_sizes_of  # noqa: E402
 from dt.objectives import describe  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 from dt.sampling import (Policy, SamplingConfig, SamplingError, check_config,  # noqa: E402
@@ -86,8 +87,9 @@ class GenerateArguments:
                 "models trained with --return_dropout (1: the conditional policy, 0: the "
                 "unconditional one). Default: the value calibrated by train.py."})
     filters: str | None = field(default=None, metadata={
-        "help": "Keep only compounds that pass these RDKit FilterCatalogs (comma-separated: "
-                "pains, brenk, nih, zinc), sampling more until --num pass or --max_draws."})
+        "help": "Keep only compounds that pass these filters (comma-separated): the RDKit "
+                "FilterCatalogs pains, brenk, nih, zinc, and rings (every ring of a size the "
+                "training corpus has); sampling more until --num pass or --max_draws."})
     reject_unlikely: bool = field(default=False, metadata={
         "help": "Reject a compound whose least likely step is less likely (under the model) "
                 "than that of all but --loglik_quantile of the validation molecules, and "
@@ -124,8 +126,14 @@ class _Acceptance:
     def __init__(self, policy, args):
         self.tolerance = args.tolerance
         self.filters = [f.strip().upper() for f in args.filters.split(",")] if args.filters else []
+        self.rings = "RINGS" in self.filters  # ring sizes the corpus has, not a catalog
+        self.filters = [f for f in self.filters if f != "RINGS"]
         if self.filters:
             passes_filters(None, self.filters)  # ValueError (one line) for an unknown name
+        self.ring_sizes = set(policy.grammar.ring_sizes or [])
+        if self.rings and not self.ring_sizes:
+            raise SamplingError(f"--filters rings: model {policy.path} does not know its "
+                                "corpus's ring sizes (its dataset predates them)")
         self.threshold = None
         if args.reject_unlikely:
             if not 0 < args.loglik_quantile < 1:
@@ -138,7 +146,8 @@ class _Acceptance:
 
     @property
     def active(self) -> bool:
-        return self.tolerance is not None or bool(self.filters) or self.threshold is not None
+        return (self.tolerance is not None or bool(self.filters) or self.rings
+                or self.threshold is not None)
 
     def __call__(self, r) -> bool:
         if not r.smiles:
@@ -150,6 +159,8 @@ class _Acceptance:
             self.rejected["unlikely (--reject_unlikely)"] += 1
         elif self.filters and not passes_filters(to_mol(r.smiles), self.filters):
             self.rejected[f"fails {'+'.join(self.filters)}"] += 1
+        elif self.rings and not set(ring_sizes_of([r.smiles])) <= self.ring_sizes:
+            self.rejected["a ring size the corpus lacks"] += 1
         else:
             return True
         return False

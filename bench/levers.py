@@ -21,6 +21,7 @@ rollouts each):
   reject unlikely  rollouts whose least likely step is below the 5% quantile of validation
                    molecules are rejected and resampled (up to 4x the rollouts)
   filters          only compounds passing PAINS+Brenk are kept (resampled, up to 4x)
+  filters rings    only compounds whose rings all have sizes the corpus has (resampled)
 
 Every row reports training wall time and validation loss, calibration MAD and Spearman,
 the drift figures (SA and QED means, PAINS+Brenk pass rate, share of molecules with a ring
@@ -48,6 +49,7 @@ from dt import metrics  # noqa: E402
 from dt.calibration import calibrate_checkpoint, loglik_threshold  # noqa: E402
 from dt.chem import to_mol  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
+from dt.grammar import ring_sizes_of  # noqa: E402
 from dt.objectives import LOWER_IS_BETTER  # noqa: E402
 from dt.prior import DEFAULT_PRIOR  # noqa: E402
 from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
@@ -107,18 +109,29 @@ def main(argv=None) -> int:
     ap.add_argument("--settings", default="scratch,prior,prior_rd")
     ap.add_argument("--prior", default=str(DEFAULT_PRIOR))
     ap.add_argument("--steps", type=int, default=1200)
+    ap.add_argument("--train_molecules", type=int, default=None,
+                    help="train on a seeded subset of this many training episodes (a data-"
+                         "scale row from one larger dataset); the label gets its size")
     ap.add_argument("--targets", type=int, default=7)
     ap.add_argument("--per_target", type=int, default=48)
     ap.add_argument("--fcd_reference", type=int, default=2000)
     ap.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"))
     ap.add_argument("--models_dir", default="bench/out/levers")
     ap.add_argument("--reuse", action="store_true", help="reuse trained models of the same name")
+    ap.add_argument("--variants", default="all", help="sampling variants to run, comma-"
+                    "separated (default, w, no ring limits, reject unlikely, filters pains,brenk, "
+                    "filters rings) or all")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from priors.card import sample_corpus  # the same seeded reference sample as the card's
 
-    data = load_trajectories(args.dataset)
+    def load():
+        d = load_trajectories(args.dataset)
+        if args.train_molecules:
+            d.train = d.train.sample(args.train_molecules, seed=args.seed)
+        return d
+    data = load()
     fcd_ref = sample_corpus(args.test_corpus, args.fcd_reference, args.seed)
     train_ret = data.train.returns[:, 0].astype(np.float64)
     levels = np.quantile(train_ret, np.linspace(0.05, 0.95, args.targets))
@@ -134,18 +147,22 @@ def main(argv=None) -> int:
            "lower_is_better": lower}
     json_path = Path(args.json or f"bench/out/levers-{args.task}.json")
     json_path.parent.mkdir(parents=True, exist_ok=True)
+    if json_path.is_file():  # rows of earlier runs into the same file are kept
+        rows.update({k: v for k, v in json.loads(json_path.read_text())["rows"].items()
+                     if k not in rows})
     for setting in args.settings.split(","):
         spec = dict(SETTINGS[setting])
         if spec.get("init_from") == "PRIOR":
             spec["init_from"] = args.prior
-        model_dir = Path(args.models_dir) / f"{args.task}-{setting}"
+        label = setting + (f" {len(data.train) // 1000}k" if args.train_molecules else "")
+        model_dir = Path(args.models_dir) / f"{args.task}-{label.replace(' ', '-')}"
         t0 = time.perf_counter()
         if not (args.reuse and (model_dir / "model.safetensors").is_file()):
             targs = DTTrainingArguments(output_dir=str(model_dir), max_steps=args.steps,
                                         eval_steps=args.steps // 4, save_strategy="no",
                                         disable_tqdm=True, report_to="none", seed=args.seed,
                                         logging_steps=50)
-            result = train(load_trajectories(args.dataset), ModelArguments(**spec), targs)
+            result = train(load(), ModelArguments(**spec), targs)
             pick = rng.choice(len(data.validation), min(64, len(data.validation)), replace=False)
             calibrate_checkpoint(model_dir, data.validation.returns[pick],
                                  [data.validation.smiles[i] for i in pick], seed=args.seed)
@@ -168,6 +185,14 @@ def main(argv=None) -> int:
                                        lambda r: r.min_step_loglik >= threshold)
         variants["filters pains,brenk"] = (SamplingConfig(seed=args.seed),
                                            lambda r: metrics.passes_filters(to_mol(r.smiles)))
+        sizes = set(policy.grammar.ring_sizes or [])
+        if sizes:
+            variants["filters rings"] = (SamplingConfig(seed=args.seed),
+                                         lambda r: set(ring_sizes_of([r.smiles])) <= sizes)
+        if args.variants != "all":
+            wanted = {v.strip() for v in args.variants.split(",")}
+            variants = {k: v for k, v in variants.items()
+                        if k in wanted or (k.startswith("w=") and "w" in wanted)}
         with Scorer(policy.objectives, workers=default_workers()) as scorer:
             for name, (cfg, accept) in variants.items():
                 t1 = time.perf_counter()
@@ -177,8 +202,8 @@ def main(argv=None) -> int:
                 row = evaluate([r.smiles for r in res], achieved, kept_targets, args.task,
                                fcd_ref, {"drawn_per_kept": drawn / max(len(res), 1),
                                          "rollout_s": time.perf_counter() - t1, **train_info})
-                rows[f"{setting} / {name}"] = row
-                print(f"{setting} / {name}: " + ", ".join(
+                rows[f"{label} / {name}"] = row
+                print(f"{label} / {name}: " + ", ".join(
                     f"{k} {v:.3f}" for k, v in row.items() if isinstance(v, float)), flush=True)
                 write_text_atomic(json_path, json.dumps(out, indent=1))
     print(table(out))

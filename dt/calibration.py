@@ -164,8 +164,10 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
                 result["guidance"] = guide
         if len(smiles):
             ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"))
-            sampling["validation_min_step_loglik"] = sorted(round(v, 4) for v in ll[:, 1])
-            result["loglik"] = len(ll)
+            finite = np.isfinite(ll[:, 1])  # -inf: a step the mask forbids (an older grammar)
+            sampling["validation_min_step_loglik"] = sorted(round(v, 4) for v in ll[finite, 1])
+            sampling["validation_illegal_steps"] = int((~finite).sum())
+            result["loglik"] = int(finite.sum())
     config = policy.model.config
     config.metadata["sampling"] = sampling
     write_text_atomic(Path(path) / "config.json", config.to_json_string())  # never half-written

@@ -24,12 +24,17 @@ Conventions (see the README for the user-facing version):
   a free bond and an earlier atom; STOP only on a non-empty molecule. After a start
   fragment (``GrammarState.protected`` atoms), a ring bond may neither start nor end on a
   fragment atom, so edits add to the fragment without changing its bonds or aromaticity.
-* Ring sizes (``Grammar.ring_sizes``, learned from the corpus by the dataset builder): a
-  one-token ring index that would close a ring of a size no corpus molecule has (the
-  shortest path between the two atoms, plus one; MOSES has no ring of 8 or more atoms) is
-  illegal. Two-token ring indices ([Ring2], [Ring3]: closures to atoms 17+ positions back)
-  are not limited. A grammar without ``ring_sizes`` (older datasets) limits nothing, and
-  ``legal_mask(..., ring_sizes=False)`` lifts the limit for comparisons.
+* Ring closures (learned from the corpus by the dataset builder): ``closure_sizes`` are the
+  sizes of the cycle a one-token ring closure makes at the moment it is read (the shortest
+  path between its two atoms, plus one) over every encoding of the corpus, and a closure of
+  another size is illegal, so the mask never rejects a corpus molecule. This is not the
+  corpus's ring sizes (``ring_sizes``: MOSES has rings of 3 to 7 atoms): SELFIES closes a
+  fused system's larger cycle first and the next closure shortcuts it (9- and 10-atom
+  closure cycles are common in MOSES encodings, 8 rare), so the mask stops macrocycles
+  (12+ atoms for MOSES) but not an 8-ring; ``generate.py --filters rings`` rejects compounds
+  with a ring size the corpus lacks. Two-token ring indices (closures to atoms 17+ positions
+  back) are not limited. A grammar without ``closure_sizes`` (older datasets) limits
+  nothing, and ``legal_mask(..., ring_sizes=False)`` lifts the limit for comparisons.
 """
 
 from __future__ import annotations
@@ -311,7 +316,8 @@ class Grammar:
 
     def __init__(self, tokens: Sequence[str], atom: Iterable[str], branch: Iterable[str],
                  ring: Iterable[str], index: Iterable[str], max_length: int = 60,
-                 ring_sizes: Iterable[int] | None = None):
+                 ring_sizes: Iterable[int] | None = None,
+                 closure_sizes: Iterable[int] | None = None):
         if not tokens or tokens[0] != STOP_TOKEN:
             raise GrammarError(f"vocabulary must start with {STOP_TOKEN}")
         self.tokens = list(tokens)
@@ -319,6 +325,9 @@ class Grammar:
         self.max_length = int(max_length)
         # ring sizes (atoms) the corpus has; None = no limit (see the module docstring)
         self.ring_sizes = None if ring_sizes is None else sorted({int(r) for r in ring_sizes})
+        # closure cycle sizes the corpus's encodings make; None = no limit (module docstring)
+        self.closure_sizes = (None if closure_sizes is None
+                              else sorted({int(r) for r in closure_sizes}))
         self._info: list[_Token | None] = [None]
         for t in self.tokens[1:]:
             info = _parse_token(t)
@@ -359,7 +368,8 @@ class Grammar:
     def from_token_sequences(cls, sequences: Iterable[Sequence[str]], max_length: int = 60,
                              ring_sizes: Iterable[int] | None = None) -> Grammar:
         """Learn the vocabulary and token roles from SELFIES token sequences of a corpus
-        (``ring_sizes``: the corpus's ring sizes, from :func:`ring_sizes_of`)."""
+        (``ring_sizes``: the corpus's ring sizes, from :func:`ring_sizes_of`; closure sizes
+        are added by the builder once the encodings are replayed)."""
         roles: dict[str, set[str]] = {"atom": set(), "branch": set(), "ring": set(),
                                       "index": set()}
         for symbols in sequences:
@@ -373,6 +383,8 @@ class Grammar:
                "max_length": self.max_length, "tokens": self.tokens, "roles": self.roles}
         if self.ring_sizes is not None:
             out["ring_sizes"] = self.ring_sizes
+        if self.closure_sizes is not None:
+            out["closure_sizes"] = self.closure_sizes
         return out
 
     @classmethod
@@ -382,7 +394,8 @@ class Grammar:
                 raise GrammarError(f"not a {GRAMMAR_NAME} grammar: name={d.get('name')!r}")
             r = d["roles"]
             return cls(d["tokens"], r["atom"], r["branch"], r["ring"], r["index"],
-                       max_length=d.get("max_length", 60), ring_sizes=d.get("ring_sizes"))
+                       max_length=d.get("max_length", 60), ring_sizes=d.get("ring_sizes"),
+                       closure_sizes=d.get("closure_sizes"))
         except (KeyError, TypeError, AttributeError) as err:
             raise GrammarError(f"malformed grammar description (missing {err})") from None
 
@@ -464,8 +477,8 @@ class Grammar:
             if kind == "ring" and state.protected:  # keep the ring bond off the fragment:
                 # it would join atom right - (q + 1), so q may be at most right - protected - 1
                 mask &= self._index_value <= payload[0] - state.protected - 1
-            if kind == "ring" and n_index == 1 and ring_sizes and self.ring_sizes is not None:
-                mask &= self._ring_size_ok(state, payload[0])
+            if kind == "ring" and n_index == 1 and ring_sizes and self.closure_sizes is not None:
+                mask &= self._closure_ok(state, payload[0])
             return mask
         top = state.frames[-1]
         mask = self._masks["atom"].copy()  # in an ended branch atoms are harmless fillers
@@ -488,32 +501,47 @@ class Grammar:
         return mask
 
 
-    def _ring_size_ok(self, state: GrammarState, right: int) -> np.ndarray:
-        """[num_actions] bool: index tokens q whose ring closure from atom ``right`` to atom
-        max(0, right - (q + 1)) makes a ring of a size the corpus has (or no ring: the same
-        atom, or a bond that exists, whose order the closure raises)."""
-        # breadth-first distances from `right` over chain and earlier ring bonds
-        adjacency: dict[int, list[int]] = {}
-        for a, b in list(state.bonds) + [(x, y) for x, y, _ in state.rings if x != y]:
-            adjacency.setdefault(a, []).append(b)
-            adjacency.setdefault(b, []).append(a)
-        dist, frontier = {right: 0}, [right]
-        while frontier:
-            nxt = []
-            for a in frontier:
-                for b in adjacency.get(a, ()):
-                    if b not in dist:
-                        dist[b] = dist[a] + 1
-                        nxt.append(b)
-            frontier = nxt
-        allowed = set(self.ring_sizes)
+    def closure_size(self, state: GrammarState, action: int) -> int | None:
+        """The cycle size (atoms) that ``action`` closes if it completes a one-token ring
+        index in ``state``: the shortest path between the two atoms, plus one; None when it
+        is not such a token, or makes no cycle (the same atom, or an existing bond whose
+        order it raises)."""
+        if state.pending is None or state.pending[0] != "ring" or state.pending[1] != 1:
+            return None
+        right = state.pending[3][0]
+        dist = _distances(state, right)
+        d = dist.get(max(0, right - (int(self._index_value[action]) + 1)))
+        return d + 1 if d is not None and d >= 2 else None
+
+    def _closure_ok(self, state: GrammarState, right: int) -> np.ndarray:
+        """[num_actions] bool: index tokens whose closure from atom ``right`` makes a cycle
+        of a size the corpus's encodings make (or no cycle)."""
+        dist = _distances(state, right)
+        allowed = set(self.closure_sizes)
         ok = np.ones(self.num_actions, dtype=bool)
         for i in np.flatnonzero(self._masks["index"]):
-            target = max(0, right - (int(self._index_value[i]) + 1))
-            d = dist.get(target)
+            d = dist.get(max(0, right - (int(self._index_value[i]) + 1)))
             if d is not None and d >= 2 and d + 1 not in allowed:
                 ok[i] = False
         return ok
+
+
+def _distances(state: GrammarState, source: int) -> dict[int, int]:
+    """Breadth-first bond distances from atom ``source`` over chain and earlier ring bonds."""
+    adjacency: dict[int, list[int]] = {}
+    for a, b in list(state.bonds) + [(x, y) for x, y, _ in state.rings if x != y]:
+        adjacency.setdefault(a, []).append(b)
+        adjacency.setdefault(b, []).append(a)
+    dist, frontier = {source: 0}, [source]
+    while frontier:
+        nxt = []
+        for a in frontier:
+            for b in adjacency.get(a, ()):
+                if b not in dist:
+                    dist[b] = dist[a] + 1
+                    nxt.append(b)
+        frontier = nxt
+    return dist
 
 
 def ring_sizes_of(smiles: Iterable[str]) -> list[int]:

@@ -249,7 +249,15 @@ def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: s
     spec.context_steps = prior.config.context_steps
     record = {"path": prior_path, "dataset": pmeta.get("dataset", {}),
               "parameters": prior.num_parameters()}
-    metadata = _metadata(data.meta, pmeta["grammar"], spec, record)
+    # The prior's grammar, with the dataset's ring and closure sizes added: its own molecules
+    # must stay legal under the mask (dt.grammar).
+    grammar = dict(pmeta["grammar"])
+    for key in ("ring_sizes", "closure_sizes"):
+        if key in grammar and key in data.meta.grammar:
+            grammar[key] = sorted(set(grammar[key]) | set(data.meta.grammar[key]))
+        elif key in grammar:
+            del grammar[key]  # unknown for the dataset: no limit rather than a wrong one
+    metadata = _metadata(data.meta, grammar, spec, record)
     model = init_from_prior(prior, data.meta.features, len(data.meta.objectives["objectives"]),
                             args.dropout, args.return_dropout, metadata)
     return data, spec, model

@@ -172,6 +172,7 @@ class Episode:
     states: np.ndarray  # [T, D] float32, s_t is the state before a_t
     rewards: np.ndarray  # [T, K] float64
     final: np.ndarray  # [K] objective values of the final molecule
+    closures: tuple[int, ...] = ()  # cycle sizes its ring closures made (Grammar.closure_size)
 
 
 def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) -> Episode:
@@ -185,9 +186,13 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) ->
     state = grammar.new_state()
     values = np.zeros(k)  # f(empty molecule) = 0
     chem = chem_features(state, values)
-    states, rewards = [], []
+    states, rewards, closures = [], [], []
     for a in actions:
         states.append(state_features(state, chem))
+        if state.reading_index:
+            size = grammar.closure_size(state, a)
+            if size is not None:
+                closures.append(size)
         changed = grammar.apply(state, a)
         new_values = values
         if changed:
@@ -203,7 +208,8 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) ->
         values = new_values
     if actions[-1] != STOP:
         raise GrammarError("episode does not end with STOP")
-    return Episode(state.smiles(), list(actions), np.stack(states), np.stack(rewards), values)
+    return Episode(state.smiles(), list(actions), np.stack(states), np.stack(rewards), values,
+                   tuple(closures))
 
 
 _WORKER: dict = {}
@@ -640,6 +646,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
     stats = _Stats()
     returns: dict[str, list] = {s: [] for s in SPLITS}
     lengths: list[int] = []
+    closure_sizes: set[int] = set()
     mol_counts: Counter = Counter()
 
     def spooled() -> Iterator[tuple[str, list[list[str]]]]:
@@ -663,6 +670,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
             for i, ep in enumerate(eps):
                 writers[split].add(ep, i)
                 lengths.append(len(ep.actions))
+                closure_sizes.update(ep.closures)
                 if split == "train":
                     stats.add(ep.states)
         bar.update(len(chunk))
@@ -684,6 +692,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
     summary.steps = _quantiles(np.array(lengths))
     features = describe_features(objectives.names)
     features["normalization"] = stats.result()
+    grammar.closure_sizes = sorted(closure_sizes)  # what the mask allows (dt.grammar)
     _write_json(tmp / "grammar.json", grammar.to_json())
     _write_json(tmp / "objectives.json", objectives.to_json())
     _write_json(tmp / "features.json", features)

@@ -88,11 +88,15 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
 
     out = tmp_path / "f.csv"
     r = _gen("--model", str(tiny_model), "--target", "0.8", "--num", "4", "--filters",
-             "pains,brenk", "--max_steps", "20", "--batch_size", "16", "--max_draws", "96",
+             "pains,brenk,rings", "--max_steps", "20", "--batch_size", "16", "--max_draws", "96",
              "--out", str(out), "--workers", "0")
     assert r.returncode == 0, r.stderr[-2000:]
     rows = list(csv.DictReader(open(out)))
     assert rows and all(passes_filters(Chem.MolFromSmiles(x["smiles"])) for x in rows)
+    from dt.grammar import ring_sizes_of
+    from dt.sampling import Policy
+    known = set(Policy.load(tiny_model).grammar.ring_sizes)
+    assert all(set(ring_sizes_of([x["smiles"]])) <= known for x in rows)
     assert "drawn" in r.stdout and "drift: SA" in r.stdout
     assert "rejected:" in r.stdout or len(rows) == 4
 

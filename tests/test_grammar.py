@@ -164,11 +164,11 @@ def test_share_molecule_needs_the_same_actions(grammar):
         c.share_molecule(a)
 
 
-def test_ring_size_limit_masks_closures_of_unseen_sizes(grammar):
+def test_closure_size_limit_masks_closures_of_unseen_sizes(grammar):
     """A chain of 8 carbons, then [Ring1]: index q joins atom 7 to atom 7 - (q + 1) (0 at
     the least), a ring of 7 - (7 - (q + 1)) + 1 = q + 2 atoms. With ring sizes 3..7 known,
     q <= 5 is legal (q = 0 only raises the order of the existing bond 6-7), q >= 6 is not."""
-    limited = Grammar.from_json({**grammar.to_json(), "ring_sizes": [3, 4, 5, 6, 7]})
+    limited = Grammar.from_json({**grammar.to_json(), "closure_sizes": [3, 4, 5, 6, 7]})
     state = limited.new_state()
     for token in ["[C]"] * 8 + ["[Ring1]"]:
         limited.apply(state, limited.token_to_id[token])
@@ -184,8 +184,12 @@ def test_ring_size_limit_masks_closures_of_unseen_sizes(grammar):
             limited.apply(s, limited.token_to_id[token])
         limited.apply(s, int(np.flatnonzero(free & (values == q))[0]))
         assert max(len(r) for r in s.mol().GetRingInfo().AtomRings()) == size
-    assert Grammar.from_json(limited.to_json()).ring_sizes == [3, 4, 5, 6, 7]
-    assert grammar.ring_sizes is None or 8 not in grammar.ring_sizes
+    assert Grammar.from_json(limited.to_json()).closure_sizes == [3, 4, 5, 6, 7]
+    s = limited.new_state()
+    for token in ["[C]"] * 8 + ["[Ring1]"]:
+        limited.apply(s, limited.token_to_id[token])
+    sizes = [limited.closure_size(s, int(i)) for i in np.flatnonzero(free)]
+    assert sorted({x for x in sizes if x}) == list(range(3, 9))  # q = 1..6+; q = 0: none
 
 
 def test_ring_sizes_of_known_molecules():

@@ -53,8 +53,10 @@ def test_a_fine_tuned_model_starts_with_the_priors_logits(tiny_prior, tiny_datas
     for j in cols:
         k = prior.config.metadata["features"]["names"].index(names[j])
         assert ft_spec.state_mean[j] == prior_spec.state_mean[k]
-    # the model speaks the prior's grammar
-    assert model.config.metadata["grammar"] == prior.config.metadata["grammar"]
+    # the model speaks the prior's grammar, with the dataset's ring and closure sizes added
+    grammar, pg = model.config.metadata["grammar"], prior.config.metadata["grammar"]
+    assert grammar["tokens"] == pg["tokens"] and grammar["roles"] == pg["roles"]
+    assert set(data.meta.grammar["closure_sizes"]) <= set(grammar["closure_sizes"])
     assert model.config.metadata["prior"]["path"] == str(tiny_prior)
 
 

@@ -217,9 +217,20 @@ def test_exclude_leaves_out_the_listed_molecules(tmp_path):
     assert build["summary"]["molecules_accepted"] == 2
 
 
-def test_grammar_records_the_corpus_ring_sizes(tiny_dataset):
-    grammar = json.loads((tiny_dataset / "grammar.json").read_text())
-    assert 6 in grammar["ring_sizes"] and max(grammar["ring_sizes"]) <= 7
+def test_grammar_records_ring_and_closure_sizes_and_its_mask_admits_the_corpus(tiny_dataset):
+    from dt.training import load_trajectories
+
+    spec = json.loads((tiny_dataset / "grammar.json").read_text())
+    assert 6 in spec["ring_sizes"] and max(spec["ring_sizes"]) <= 7
+    assert 6 in spec["closure_sizes"]
+    grammar = Grammar.from_json(spec)
+    data = load_trajectories(str(tiny_dataset))
+    for episodes in (data.train, data.validation):  # every logged action is legal
+        for i in range(len(episodes)):
+            state = grammar.new_state()
+            for a in episodes.actions[episodes.offsets[i]:episodes.offsets[i + 1]]:
+                assert grammar.legal_mask(state)[a], (episodes.smiles[i], grammar.tokens[a])
+                grammar.apply(state, int(a))
 
 
 def _crash_on_x(chunk):

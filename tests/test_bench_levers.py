@@ -1,0 +1,34 @@
+"""bench/levers.py end to end at a tiny budget: every row is measured and tabled."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_levers_smoke(tiny_dataset, tiny_prior, tmp_path):
+    out = tmp_path / "levers.json"
+    test_corpus = tmp_path / "test.smi"
+    test_corpus.write_text("\n".join(["CCO", "c1ccccc1O", "CC(=O)Nc1ccccc1", "CCN(CC)CC",
+                                      "OC(=O)c1ccccc1", "CCOC(=O)C", "c1ccncc1", "CC(C)O"]))
+    env = {**os.environ, "HF_DATASETS_OFFLINE": "1", "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "levers.py"), "--dataset",
+                        str(tiny_dataset), "--prior", str(tiny_prior), "--settings",
+                        "scratch,prior_rd", "--steps", "2", "--targets", "2", "--per_target", "3",
+                        "--fcd_reference", "8", "--test_corpus", str(test_corpus),
+                        "--models_dir", str(tmp_path / "m"), "--json", str(out)],
+                       capture_output=True, text=True, cwd=ROOT, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert "data (training molecules)" in rows
+    assert {"scratch / default", "scratch / reject unlikely", "prior_rd / w=0",
+            "prior_rd / w=4", "prior_rd / filters pains,brenk"} <= set(rows)
+    for name, row in rows.items():
+        for key in ("sa_mean", "qed_mean", "pass_all", "ring8_fraction", "fcd"):
+            assert key in row, (name, key)
+    assert "| setting | train s |" in r.stdout
