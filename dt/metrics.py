@@ -480,14 +480,14 @@ def summarize(
 def drift_profile(smiles: Sequence[str | None], max_molecules: int | None = 1000, seed: int = 0
                   ) -> dict[str, float]:
     """The realism figures printed beside every generation: {"n", "qed_mean", "sa_mean",
-    "pass_all" (PAINS + Brenk), "ring8_fraction"} over the valid molecules (a seeded subsample
-    of ``max_molecules`` when there are more). Saved with a model for its training molecules,
+    "pass_all" (PAINS + Brenk), "ring8_fraction"} over the valid molecules (of a seeded
+    subsample of ``max_molecules`` entries when there are more). Saved with a model for its training molecules,
     so that generation can show both side by side."""
-    valid = _valid(smiles)
-    if max_molecules is not None and len(valid.mols) > max_molecules:
-        rows = np.sort(np.random.default_rng(seed).choice(len(valid.mols), max_molecules,
+    if max_molecules is not None and len(smiles) > max_molecules:  # before parsing: cheap
+        rows = np.sort(np.random.default_rng(seed).choice(len(smiles), max_molecules,
                                                           replace=False))
-        valid = _Valid([valid.mols[i] for i in rows], [valid.keys[i] for i in rows])
+        smiles = [smiles[i] for i in rows]
+    valid = _valid(smiles)
     p = _profile(valid, None, seed)
     return {"n": len(valid.mols), "qed_mean": _mean(p["qed"]), "sa_mean": _mean(p["sa"]),
             "pass_all": _filter_pass_rate(valid, DEFAULT_FILTERS)["all"],
