@@ -85,6 +85,8 @@ def _check_model_args(m: ModelArguments) -> str | None:
     for name in ("dropout", "attn_dropout", "return_dropout"):
         if not 0 <= getattr(m, name) < 1:
             return f"--{name} must lie in [0, 1), got {getattr(m, name)}"
+    if not m.return_lr_scale > 0:
+        return f"--return_lr_scale must be positive, got {m.return_lr_scale}"
     if m.hidden_size % m.n_head:
         return f"--hidden_size ({m.hidden_size}) must be divisible by --n_head ({m.n_head})"
     return None
@@ -162,8 +164,11 @@ def main(argv: list[str] | None = None) -> int:
             print(_calibration_line("sampling temperature", "T", calibration["temperature"],
                                     calibration))
             if calibration["temperature"]["extended"]:
-                print(f"  (the best temperature lay at the edge of the grid: extended "
+                print(f"  (the best temperature was the highest tried: the grid was extended "
                       f"{calibration['temperature']['extended']} time(s))")
+            if calibration["temperature"]["at_lower_edge"]:
+                print("  (the best temperature is the lowest tried; colder sampling is not "
+                      "tried: it trades diversity for calibration)")
         if calibration and calibration["guidance"]:
             print(_calibration_line("guidance weight", "w", calibration["guidance"], calibration))
         print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")

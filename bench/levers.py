@@ -10,6 +10,7 @@ calibrated as train.py does (temperature, guidance, validation likelihoods):
   scratch     from scratch (--init_from none)
   prior       fine-tuned from the shipped prior (priors/moses, or --prior)
   prior_rd    the same with --return_dropout 0.1 (so that guidance can be used)
+  prior_rd_lr10  the same with the return input's learning rate x10 (--return_lr_scale 10)
 
 Each trained model is then sampled under several sampling settings, on the same target
 sweep (``--targets`` values evenly from p05 to p95 of the training returns, ``--per_target``
@@ -61,6 +62,7 @@ SETTINGS = {
     "scratch": {"init_from": "none"},
     "prior": {"init_from": "PRIOR"},
     "prior_rd": {"init_from": "PRIOR", "return_dropout": 0.1},
+    "prior_rd_lr10": {"init_from": "PRIOR", "return_dropout": 0.1, "return_lr_scale": 10.0},
 }
 
 
@@ -118,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"))
     ap.add_argument("--models_dir", default="bench/out/levers")
     ap.add_argument("--reuse", action="store_true", help="reuse trained models of the same name")
+    ap.add_argument("--recalibrate", action="store_true",
+                    help="with --reuse: choose the sampling defaults of reused models again")
     ap.add_argument("--variants", default="all", help="sampling variants to run, comma-"
                     "separated (default, w, no ring limits, reject unlikely, filters pains,brenk, "
                     "filters rings) or all")
@@ -157,7 +161,7 @@ def main(argv=None) -> int:
         label = setting + (f" {len(data.train) // 1000}k" if args.train_molecules else "")
         model_dir = Path(args.models_dir) / f"{args.task}-{label.replace(' ', '-')}"
         t0 = time.perf_counter()
-        if not (args.reuse and (model_dir / "model.safetensors").is_file()):
+        if not (args.reuse and (model_dir / "levers_train.json").is_file()):
             targs = DTTrainingArguments(output_dir=str(model_dir), max_steps=args.steps,
                                         eval_steps=args.steps // 4, save_strategy="no",
                                         disable_tqdm=True, report_to="none", seed=args.seed,
@@ -170,6 +174,10 @@ def main(argv=None) -> int:
                           "eval_loss": result.eval.get("eval_loss"), "init": result.init,
                           "parameters": result.parameters}
             write_text_atomic(model_dir / "levers_train.json", json.dumps(train_info))
+        elif args.recalibrate:
+            pick = rng.choice(len(data.validation), min(64, len(data.validation)), replace=False)
+            calibrate_checkpoint(model_dir, data.validation.returns[pick],
+                                 [data.validation.smiles[i] for i in pick], seed=args.seed)
         train_info = json.loads((model_dir / "levers_train.json").read_text())
         policy = Policy.load(model_dir)
         sampling = policy.metadata.get("sampling", {})

@@ -21,14 +21,31 @@ import numpy as np
 
 
 def curve(run: Path) -> dict:
-    log = [json.loads(line) for line in open(run / "training_log.jsonl")]
-    final = next(r for r in reversed(log) if "train_runtime" in r)
-    steps = max(r.get("step", 0) for r in log)
-    per_step = final["train_runtime"] / steps
+    """A finished run (its training_log.jsonl), or one stopped early: then the newest
+    checkpoint's trainer_state.json gives the evaluations, and the checkpoints' times on
+    disk the seconds per step (a line through them)."""
+    if (run / "training_log.jsonl").is_file():
+        log = [json.loads(line) for line in open(run / "training_log.jsonl")]
+        final = next(r for r in reversed(log) if "train_runtime" in r)
+        steps = max(r.get("step", 0) for r in log)
+        per_step = final["train_runtime"] / steps
+        cfg = json.loads((run / "config.json").read_text())
+        note = ""
+    else:
+        ckpts = sorted(run.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
+        if len(ckpts) < 2:
+            raise SystemExit(f"{run}: no training_log.jsonl and fewer than two checkpoints")
+        log = json.loads((ckpts[-1] / "trainer_state.json").read_text())["log_history"]
+        xs = [int(p.name.split("-")[1]) for p in ckpts]
+        ts = [(p / "trainer_state.json").stat().st_mtime for p in ckpts]
+        per_step = (ts[-1] - ts[0]) / (xs[-1] - xs[0])
+        steps = xs[-1]
+        cfg = json.loads((ckpts[-1] / "config.json").read_text())
+        note = " (stopped early; timing from its checkpoints)"
     evals = [(r["step"] * per_step / 60, r["eval_loss"]) for r in log if "eval_loss" in r]
-    cfg = json.loads((run / "config.json").read_text())
     return {"name": f"{cfg['n_layer']} x {cfg['hidden_size']}", "steps": steps,
-            "minutes": final["train_runtime"] / 60, "s_per_step": per_step, "evals": evals}
+            "minutes": steps * per_step / 60, "s_per_step": per_step, "evals": evals,
+            "note": note}
 
 
 def at(c: dict, minute: float) -> float | None:
@@ -52,7 +69,8 @@ def main(argv=None) -> int:
         print(f"| {m:.0f} | " + " | ".join("" if v is None else f"{v:.4f}" for v in cells) + " |")
     for c in curves:
         print(f"{c['name']}: {c['steps']} steps in {c['minutes']:.1f} min "
-              f"({c['s_per_step']:.2f} s/step), last validation loss {c['evals'][-1][1]:.4f}")
+              f"({c['s_per_step']:.2f} s/step), last validation loss {c['evals'][-1][1]:.4f}"
+              f"{c['note']}")
     if args.png:
         import matplotlib
         matplotlib.use("Agg")

@@ -49,8 +49,11 @@ def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMP
                           seed: int = 0, scorer: Scorer | None = None,
                           guidance: float | None = None, extend: int = 2) -> dict:
     """The calibration error for each temperature; returns {"best": T, "mad": {T: err},
-    "extended": n}. When the best lies at an edge of the grid, the grid is extended past it
-    (x0.7 below, x1.3 above; at most ``extend`` times, counted in "extended")."""
+    "extended": n, "at_lower_edge": bool}. When the best is the highest temperature tried,
+    the grid is extended above it (x1.3, at most ``extend`` times, counted in "extended").
+    It is not extended below its lowest value: colder sampling lowers the error by
+    collapsing onto the most common molecules (measured: T 0.245 gave 0.83 uniqueness and no
+    better calibration), so a best at the lower edge is reported as such instead."""
     scorer = scorer or Scorer(policy.objectives)
 
     def error(t: float) -> float:
@@ -58,19 +61,13 @@ def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMP
                                                                  guidance=guidance), scorer)
     mads = {t: error(t) for t in temperatures}
     extended = 0
-    while extended < extend:
-        best = _best(mads)
-        if best == min(mads):
-            new = round(best * 0.7, 3)
-        elif best == max(mads):
-            new = round(best * 1.3, 3)
-        else:
-            break
-        if new in mads:
-            break
+    while extended < extend and _best(mads) == max(mads):
+        new = round(_best(mads) * 1.3, 3)
         mads[new] = error(new)
         extended += 1
-    return {"best": _best(mads), "mad": dict(sorted(mads.items())), "extended": extended}
+    best = _best(mads)
+    return {"best": best, "mad": dict(sorted(mads.items())), "extended": extended,
+            "at_lower_edge": best == min(mads)}
 
 
 def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEIGHTS,

@@ -75,6 +75,9 @@ class ModelArguments:
         "help": "Probability of replacing a training sequence's return by a learned null "
                 "return, so that one model is conditional and unconditional (needed for "
                 "generate.py --guidance)."})
+    return_lr_scale: float = field(default=1.0, metadata={
+        "help": "Learning-rate multiplier of the return embedding (and null return), e.g. to "
+                "let a fine-tuned prior's new return input learn faster than its trunk."})
     top_fraction: float = field(default=1.0, metadata={
         "help": "Train on this best fraction of training trajectories by return, lower SA "
                 "counting as better (0.1 with --condition_on_returns false is behaviour "
@@ -289,7 +292,28 @@ class NonFiniteLossError(TrainingError):
 
 class DTTrainer(Trainer):
     """``Trainer`` plus: a loss check every step (stop before a NaN reaches a checkpoint),
-    and a length-grouped sampler fed with precomputed lengths."""
+    a length-grouped sampler fed with precomputed lengths, and (``return_lr_scale``) a
+    larger learning rate for the return input than for the rest."""
+
+    return_lr_scale: float = 1.0
+
+    def create_optimizer(self, model=None):
+        optimizer = super().create_optimizer(model)
+        if self.return_lr_scale != 1.0:
+            # the return embedding and null return start at zero over a trained prior: let
+            # them move faster than the weights that already know chemistry
+            ids = {id(p) for n, p in self.model.named_parameters()
+                   if n.startswith(("embed_return.", "null_return"))}
+            groups = []
+            for g in optimizer.param_groups:
+                fast = [p for p in g["params"] if id(p) in ids]
+                slow = [p for p in g["params"] if id(p) not in ids]
+                if fast:
+                    groups.append({**g, "params": fast, "lr": g["lr"] * self.return_lr_scale})
+                if slow:
+                    groups.append({**g, "params": slow})
+            optimizer.param_groups = groups
+        return optimizer
 
     def training_step(self, model, inputs, num_items_in_batch=None):
         loss = super().training_step(model, inputs, num_items_in_batch)
@@ -422,6 +446,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         data_collator=TrajectoryCollator(), compute_metrics=_compute_metrics,
         preprocess_logits_for_metrics=_preprocess_logits,
         callbacks=[_CheckpointCallback(data.train.smiles, prior_molecules), *(callbacks or [])])
+    trainer.return_lr_scale = model_args.return_lr_scale
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     evals = [r for r in trainer.state.log_history if "eval_loss" in r]
     # best_global_step is recent (transformers >= 4.51); older ones name the checkpoint only

@@ -44,12 +44,11 @@ def test_calibrate_checkpoint_saves_temperature_and_likelihoods(tiny_model, tmp_
     assert sampling["calibrated"] and sampling["temperature"] == result["temperature"]["best"]
     assert {"0.5", "1.0"} <= set(sampling["calibration_mad"])
     assert len(sampling["calibration_mad"]) == 2 + result["temperature"]["extended"]
-    best = result["temperature"]["best"]
-    if result["temperature"]["extended"] == 0:  # the best is inside the grid, or ...
-        assert best in (0.5, 1.0)
-    else:  # ... the grid was extended past the edge it lay on
-        assert best not in (0.5, 1.0) or best == min(result["temperature"]["mad"]) or \
-            best == max(result["temperature"]["mad"])
+    temp = result["temperature"]
+    assert min(temp["mad"]) == 0.5  # never extended below the grid
+    if temp["extended"]:  # the best was the highest: values above 1.0 were tried
+        assert max(temp["mad"]) > 1.0
+    assert temp["at_lower_edge"] == (temp["best"] == 0.5)
     assert result["guidance"] is None and "guidance" not in sampling  # no null return
     assert len(sampling["validation_min_step_loglik"]) == 3
     assert loglik_threshold(policy, 0.0) == min(sampling["validation_min_step_loglik"])
