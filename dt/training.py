@@ -71,10 +71,10 @@ class ModelArguments:
                 "as the prior. 'auto' (default): the shipped prior when the dataset's grammar "
                 "fits it and the dataset has objectives, else from scratch; 'none': from "
                 "scratch; a path: that prior (a one-line error if the grammar does not fit)."})
-    return_dropout: float = field(default=0.0, metadata={
+    return_dropout: float = field(default=0.1, metadata={
         "help": "Probability of replacing a training sequence's return by a learned null "
                 "return, so that one model is conditional and unconditional (needed for "
-                "generate.py --guidance)."})
+                "generate.py --guidance; 0 turns it off). Default 0.1."})
     return_lr_scale: float = field(default=1.0, metadata={
         "help": "Learning-rate multiplier of the return embedding (and null return), e.g. to "
                 "let a fine-tuned prior's new return input learn faster than its trunk."})

@@ -141,7 +141,7 @@ drug-like molecule looks like; `train.py` fine-tunes it on a scored dataset by d
 - {rec['steps']:,} optimiser steps of 64 episodes, about {tokens / 1e6:.1f}M tokens (steps),
   {runtime / 60:.0f} minutes of wall time
 - machine: {args.machine}
-- commit: `{args.commit}`
+- commit: trained with the code of `{args.commit}`; this card measured at `{args.measured_at}`
 - command: `{args.command}`
 
 ## Validation loss (action cross-entropy, 2,000 validation episodes)
@@ -175,13 +175,15 @@ def main(argv=None) -> int:
     ap.add_argument("--test_corpus", default="../shared/data/moses_test.csv.gz")
     ap.add_argument("--fcd_reference", type=int, default=10_000)
     ap.add_argument("--command", default="bash priors/train_moses.sh")
-    ap.add_argument("--commit", default=None)
+    ap.add_argument("--commit", default=None, help="the commit whose code trained the prior "
+                    "(default: HEAD)")
     ap.add_argument("--machine", default=None)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     prior = Path(args.prior)
-    args.commit = args.commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"],
-                                                capture_output=True, text=True).stdout.strip()
+    args.measured_at = subprocess.run(["git", "rev-parse", "--short", "HEAD"],
+                                      capture_output=True, text=True).stdout.strip()
+    args.commit = args.commit or args.measured_at
     args.machine = args.machine or f"{platform.machine()} CPU, {platform.platform()}"
     policy = Policy.load(prior)
     t0 = time.perf_counter()
@@ -203,7 +205,8 @@ def main(argv=None) -> int:
     tokens = rec["steps"] * 64 * mean_len
     write_text_atomic(prior / "metrics.json", json.dumps(
         {"samples": m, "reference": ref, "training": rec, "tokens_estimate": tokens,
-         "commit": args.commit, "machine": args.machine, "command": args.command}, indent=1))
+         "commit": args.commit, "measured_at": args.measured_at, "machine": args.machine,
+         "command": args.command}, indent=1))
     write_text_atomic(prior / "README.md", card(prior, policy, m, ref, rec, args, tokens))
     print(json.dumps({"samples": m, "reference": ref}, indent=1))
     return 0

@@ -55,8 +55,10 @@ def tiny_prior_dataset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_model(tiny_dataset, tmp_path_factory) -> Path:
     """A small model trained for a few steps on ``tiny_dataset`` (chemistry-agnostic checks),
-    from scratch: the tests of the shipped prior are in test_prior.py."""
-    return _train_tiny(tiny_dataset, tmp_path_factory.mktemp("runs") / "tiny", init_from="none")
+    from scratch and without return dropout (so without guidance): the tests of the shipped
+    prior are in test_prior.py, those of guidance in test_model.py and test_sampling.py."""
+    return _train_tiny(tiny_dataset, tmp_path_factory.mktemp("runs") / "tiny", init_from="none",
+                       return_dropout=0.0)
 
 
 @pytest.fixture(scope="session")

@@ -116,8 +116,6 @@ def test_merge_normalization_keeps_the_priors_statistics(tiny_prior, tiny_datase
     assert merged.return_scale == spec.return_scale
 
 
-@pytest.mark.skipif(not (DEFAULT_PRIOR / "model.safetensors").is_file(),
-                    reason="the shipped prior is not in this checkout")
 def test_the_shipped_prior_samples_valid_molecules_of_the_corpus_elements():
     prior = Policy.load(DEFAULT_PRIOR)
     assert not prior.conditional
@@ -135,8 +133,6 @@ def test_the_shipped_prior_samples_valid_molecules_of_the_corpus_elements():
     assert elements <= {"C", "N", "O", "S", "F", "Cl", "Br"}  # MOSES's elements
 
 
-@pytest.mark.skipif(not (DEFAULT_PRIOR / "model.safetensors").is_file(),
-                    reason="the shipped prior is not in this checkout")
 def test_train_script_fine_tunes_the_shipped_prior_by_default(tiny_dataset, tmp_path):
     out = tmp_path / "ft"
     r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--dataset", str(tiny_dataset),
