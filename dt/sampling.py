@@ -280,7 +280,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     bar = tqdm(total=len(targets), desc="rollouts", unit="mol", disable=not progress,
                **bar_options())
     threads = torch.get_num_threads()
-    if scorer.workers > 0:
+    if scorer.workers > 0 and policy.conditional:  # a prior scores nothing
         # Leave the workers their cores: torch's OpenMP threads spin-wait, and one spinning on
         # a core a worker needs slows both several-fold (measured: 2 cores, 1 worker).
         torch.set_num_threads(max(1, min(threads, available_cores() - scorer.workers)))
