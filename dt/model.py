@@ -262,20 +262,27 @@ class Block(nn.Module):
         b, n, h = x.shape
         heads, d = self.heads, h // self.heads
         drop = self.dropout if self.training else 0.0
+        x = x.reshape(b * n, h)  # 2-D matmuls (addmm) throughout: fewer kernels per token
         a = F.layer_norm(x, (h,), self.ln_1.weight, self.ln_1.bias, self.ln_1.eps)
-        q, k, v = F.linear(a, self.qkv.weight, self.qkv.bias).split(h, dim=-1)
-        q, k, v = (t.view(b, n, heads, d).transpose(1, 2) for t in (q, k, v))  # [B, heads, n, d]
+        qkv = torch.addmm(self.qkv.bias, a, self.qkv.weight.t())  # [B*n, 3H]
+        q, k, v = qkv.view(b, n, 3, heads, d).permute(2, 0, 3, 1, 4)  # each [B, heads, n, d]
         if kv is not None:
             kv[0, :b, :, past:past + n] = k
             kv[1, :b, :, past:past + n] = v
             k, v = kv[0, :b, :, :past + n], kv[1, :b, :, :past + n]
         y = attend(q, k, v, past, self.attn_dropout if self.training else 0.0)
-        y = F.linear(y.transpose(1, 2).reshape(b, n, h), self.attn_proj.weight, self.attn_proj.bias)
-        x = x + F.dropout(y, drop, self.training)
+        y = y.transpose(1, 2).reshape(b * n, h)
+        x = self._residual(x, y, self.attn_proj, drop)
         a = F.layer_norm(x, (h,), self.ln_2.weight, self.ln_2.bias, self.ln_2.eps)
-        a = F.gelu(F.linear(a, self.fc.weight, self.fc.bias), approximate="tanh")
-        return x + F.dropout(F.linear(a, self.mlp_proj.weight, self.mlp_proj.bias), drop,
-                             self.training)
+        a = F.gelu(torch.addmm(self.fc.bias, a, self.fc.weight.t()), approximate="tanh")
+        return self._residual(x, a, self.mlp_proj, drop).view(b, n, h)
+
+    def _residual(self, x: torch.Tensor, y: torch.Tensor, proj: nn.Linear, drop: float
+                  ) -> torch.Tensor:
+        """x + dropout(proj(y)) on [B*n, ...] rows; without dropout one fused addmm."""
+        if drop > 0:
+            return x + F.dropout(torch.addmm(proj.bias, y, proj.weight.t()), drop, True)
+        return torch.addmm(x, y, proj.weight.t()).add_(proj.bias)
 
 
 # -- the model ---------------------------------------------------------------------------------
@@ -393,8 +400,10 @@ class DecisionTransformerModel(PreTrainedModel):
                 raise ValueError(f"{x.shape[0]} new rows but the cache holds {cache.rows}")
             if past + n > cache.capacity:
                 raise ValueError(f"cache full: {past} + {n} tokens > capacity {cache.capacity}")
+            # .forward, not the module call: at one token per rollout per step, nn.Module's
+            # dispatch (hooks) is a measurable share of a small model's time
             for layer, block in enumerate(self.blocks):
-                x = block(x, cache.kv[layer], past)
+                x = block.forward(x, cache.kv[layer], past)
             cache.length = past + n
         return F.layer_norm(x, x.shape[-1:], self.ln_f.weight, self.ln_f.bias, self.ln_f.eps)
 
