@@ -102,14 +102,14 @@ def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
         for a in actions:
             feats.append(state_features(state, chem))
             masks.append(grammar.legal_mask(state))
-            if grammar.apply(state, a) and len(values):
-                new = scorer.score_mols([state.mol()], [state.smiles()])[0]
-                new = np.where(np.isfinite(new), new, values)
-                rewards.append(new - values)
-                values = new
-            else:
-                rewards.append(np.zeros(len(values)))
-            chem = chem_features(state, values)
+            reward = np.zeros(len(values))
+            if grammar.apply(state, a):  # features (and scores) change only with the molecule
+                if len(values):
+                    new = scorer.score_mols([state.mol()], [state.smiles()])[0]
+                    new = np.where(np.isfinite(new), new, values)
+                    reward, values = new - values, new
+                chem = chem_features(state, values)
+            rewards.append(reward)
         r = np.asarray(rewards).reshape(len(actions), -1)
         rtg = np.flip(np.cumsum(np.flip(r, 0), 0), 0)  # [T, K] R̂_t
         inputs = {
