@@ -66,12 +66,6 @@ SETTINGS = {
 }
 
 
-def fcd(smiles: list[str], reference: list[str]) -> float:
-    import fcd as fcd_pkg
-    valid = [s for s in smiles if s and to_mol(s) is not None]
-    return float(fcd_pkg.get_fcd(valid, reference, fcd_pkg.load_ref_model()))
-
-
 def evaluate(smiles, achieved, targets, name, fcd_ref, extra=None) -> dict:
     prof = metrics.drift_profile(smiles, max_molecules=None)
     cal = metrics.calibration(targets, achieved, 0.05) if targets is not None else {}
@@ -80,7 +74,7 @@ def evaluate(smiles, achieved, targets, name, fcd_ref, extra=None) -> dict:
             "mad": cal.get("mad", math.nan), "spearman": cal.get("spearman", math.nan),
             "mean_achieved": float(np.nanmean(achieved)) if achieved is not None else math.nan,
             **{k: prof[k] for k in ("sa_mean", "qed_mean", "pass_all", "ring8_fraction")},
-            "fcd": fcd(smiles, fcd_ref), **(extra or {})}
+            "fcd": metrics.fcd(smiles, fcd_ref), **(extra or {})}
 
 
 def draw(policy, targets, cfg, scorer, accept=None, cap: int = 4) -> tuple[list, int]:

@@ -89,14 +89,14 @@ PROJECT_TARGETS = {"validity": 1.0, "uniqueness": 0.99, "novelty": 0.9,
 PROFILES = {
     "full": {"molecules": 10_000, "steps": 3000, "eval_steps": 250, "patience": 3, "targets": 7,
              "per_target": 64, "extrapolate": 64, "calibrate": 64, "batch_size": 64,
-             "hidden_size": 128, "n_layer": 4, "n_head": 4},
+             "hidden_size": 128, "n_layer": 4, "n_head": 4, "fcd_reference": 2000},
     "quick": {"molecules": 1500, "steps": 200, "eval_steps": 50, "patience": 0, "targets": 5,
               "per_target": 32, "extrapolate": 32, "calibrate": 16, "batch_size": 32,
-              "hidden_size": 128, "n_layer": 4, "n_head": 4},
+              "hidden_size": 128, "n_layer": 4, "n_head": 4, "fcd_reference": 500},
     "smoke": {"molecules": 150, "steps": 10, "eval_steps": 5, "patience": 1, "targets": 3,
               "per_target": 4,
               "extrapolate": 4, "calibrate": 4, "batch_size": 16, "hidden_size": 32,
-              "n_layer": 2, "n_head": 2},
+              "n_layer": 2, "n_head": 2, "fcd_reference": 0},
 }
 # Rough costs on two CPU cores, for the estimate printed before a run (see --help).
 COST = {
@@ -258,6 +258,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="rollouts at the beyond-the-best target (0: skip)")
     p.add_argument("--calibrate", type=int, default=None,
                    help="validation returns for the temperature calibration (0: skip)")
+    p.add_argument("--fcd_reference", type=int, default=None, help="MOSES test molecules "
+                   "(seeded sample of --test_corpus) for FCD; 0 skips FCD")
+    p.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"),
+                   help="held-out molecules for FCD")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="dataset-build worker processes")
@@ -291,6 +295,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.corpus = str(Path(args.corpus).resolve()) if args.corpus else None
     if args.device not in ("cpu", "cuda"):
         p.error("--device must be cpu or cuda")
+    if args.fcd_reference > 0 and not Path(args.test_corpus).is_file():
+        p.error(f"--test_corpus {args.test_corpus} not found (or pass --fcd_reference 0)")
     return args
 
 
@@ -440,8 +446,9 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
 
 def evaluate_set(smiles: list[str], achieved: np.ndarray, targets: np.ndarray | None,
                  names: list[str], stopped: np.ndarray | None, training_hashes,
-                 reference: dict, seed: int) -> dict:
-    """Every metric of one batch of molecules (invalid entries as "")."""
+                 reference: dict, seed: int, fcd_ref=None) -> dict:
+    """Every metric of one batch of molecules (invalid entries as ""); FCD against ``fcd_ref``
+    (``metrics.fcd_reference`` statistics) when given."""
     from dt import metrics
 
     m = metrics.summarize(smiles, training=training_hashes)
@@ -454,6 +461,9 @@ def evaluate_set(smiles: list[str], achieved: np.ndarray, targets: np.ndarray | 
         out[k] = d[k]
     out.update({f"ref_{k}": reference[k] for k in ("qed_mean", "qed_sd", "sa_mean", "sa_sd",
                                                    "heavy_atoms_mean")})
+    out["ring8_fraction"] = metrics.large_ring_fraction(smiles)
+    out["ref_ring8_fraction"] = reference.get("ring8_fraction", math.nan)
+    out["fcd"] = metrics.fcd(smiles, fcd_ref) if fcd_ref is not None else math.nan
     out["stopped"] = float(np.mean(stopped)) if stopped is not None and len(stopped) else math.nan
     per = {}
     for j, name in enumerate(names):
@@ -541,6 +551,13 @@ def run_task(args, task: str, log) -> dict:
         ref_rows = rng.choice(len(data.train), min(DRIFT_REFERENCE, len(data.train)), replace=False)
         reference = metrics.drift([], [data.train.smiles[i] for i in ref_rows], seed=args.seed)
         reference = {k.removeprefix("ref_"): v for k, v in reference.items() if k.startswith("ref_")}
+        reference["ring8_fraction"] = metrics.large_ring_fraction(
+            [data.train.smiles[i] for i in ref_rows])
+        fcd_ref = None
+        if args.fcd_reference > 0:
+            from priors.card import sample_corpus  # the same seeded sample as the prior's card
+            fcd_ref = metrics.fcd_reference(sample_corpus(args.test_corpus, args.fcd_reference,
+                                                          args.seed))
 
         runs = {}
         log(f"  rollouts: {len(targets)} per policy ({how})")
@@ -557,7 +574,7 @@ def run_task(args, task: str, log) -> dict:
         results = {}
         for name, r in runs.items():
             results[name] = evaluate_set(r["smiles"], r["achieved"], targets, names, r["stopped"],
-                                         hashes, reference, args.seed)
+                                         hashes, reference, args.seed, fcd_ref)
             results[name]["rollout_s"] = r["seconds"]
         # best of dataset: the top training molecules (set metrics over as many as were sampled)
         best = {}
@@ -568,7 +585,7 @@ def run_task(args, task: str, log) -> dict:
         first = best[names[0]]
         results["best of dataset"] = evaluate_set(
             [data.train.smiles[i] for i in first], train_ret[first], None, names, None, hashes,
-            reference, args.seed)
+            reference, args.seed, fcd_ref)
         for j, name in enumerate(names):  # each objective's top-k over the whole training set
             results["best of dataset"]["objectives"][name].update(metrics.top_k(
                 data.train.smiles, train_ret[:, j], TOP_KS, largest=name not in LOWER_IS_BETTER))
@@ -640,14 +657,16 @@ def set_table(res: dict) -> str:
         rows.append([method, m["validity"], m["uniqueness"], m["unique@1000"], m["novelty"],
                      m["internal_diversity"], m["pass_all"], m["stopped"],
                      m["heavy_atoms_mean"], f"{fmt(m['qed_mean'])} ± {fmt(m['qed_sd'])}",
-                     f"{fmt(m['sa_mean'])} ± {fmt(m['sa_sd'])}"])
+                     f"{fmt(m['sa_mean'])} ± {fmt(m['sa_sd'])}", m.get("ring8_fraction"),
+                     m.get("fcd")])
     m = res["methods"]["DT"]
     rows.append(["(training molecules)", None, None, None, None, None, None, None,
                  m["ref_heavy_atoms_mean"], f"{fmt(m['ref_qed_mean'])} ± {fmt(m['ref_qed_sd'])}",
-                 f"{fmt(m['ref_sa_mean'])} ± {fmt(m['ref_sa_sd'])}"])
+                 f"{fmt(m['ref_sa_mean'])} ± {fmt(m['ref_sa_sd'])}",
+                 m.get("ref_ring8_fraction"), None])
     return markdown(["method", "validity", "uniqueness", "unique@1000", "novelty", "IntDiv",
                      "PAINS+Brenk pass", "stopped", "heavy atoms", "QED mean ± sd",
-                     "SA mean ± sd"], rows)
+                     "SA mean ± sd", "ring 8+", "FCD (MOSES test)"], rows)
 
 
 def objective_table(res: dict) -> str:

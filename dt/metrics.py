@@ -493,3 +493,45 @@ def drift_profile(smiles: Sequence[str | None], max_molecules: int | None = 1000
             "pass_all": _filter_pass_rate(valid, DEFAULT_FILTERS)["all"],
             "ring8_fraction": (_mean([largest_ring(m) >= LARGE_RING for m in valid.mols])
                                if valid.mols else math.nan)}
+
+
+
+class FCDReference(NamedTuple):
+    """ChemNet activation statistics of a reference set: mean [512] and covariance [512, 512]."""
+    mu: np.ndarray
+    sigma: np.ndarray
+    n: int
+
+
+def _fcd_package() -> Any:
+    try:
+        import fcd as fcd_pkg
+    except ImportError as e:
+        raise ImportError("FCD needs the fcd package: pip install -e .[bench]") from e
+    return fcd_pkg
+
+
+@functools.lru_cache(maxsize=1)
+def _chemnet() -> Any:
+    return _fcd_package().load_ref_model()
+
+
+def fcd_reference(smiles: Sequence[str | None]) -> FCDReference:
+    """ChemNet statistics of the valid entries of ``smiles``, to compare many sets against one
+    reference without recomputing it. Raises ValueError with fewer than two valid molecules."""
+    valid = [s for s in smiles if s and to_mol(s) is not None]
+    if len(valid) < 2:
+        raise ValueError(f"FCD needs at least two valid molecules (got {len(valid)})")
+    act = _fcd_package().get_predictions(_chemnet(), valid)  # [n, 512]
+    return FCDReference(np.mean(act, axis=0), np.cov(act.T), len(valid))
+
+
+def fcd(smiles: Sequence[str | None], reference: Sequence[str] | FCDReference) -> float:
+    """Fréchet ChemNet Distance between the valid entries of ``smiles`` and ``reference`` (SMILES,
+    or ``fcd_reference`` statistics); lower is closer. Uses the ``fcd`` package, whose ChemNet
+    weights ship inside it, so nothing is downloaded. Raises ImportError with the install hint
+    when it is missing, ValueError with fewer than two valid molecules on either side."""
+    ref = reference if isinstance(reference, FCDReference) else fcd_reference(reference)
+    gen = fcd_reference(smiles)
+    return float(_fcd_package().calculate_frechet_distance(mu1=gen.mu, sigma1=gen.sigma,
+                                                           mu2=ref.mu, sigma2=ref.sigma))

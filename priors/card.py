@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 
 from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
-from dt.metrics import (drift_profile, internal_diversity, novelty, uniqueness,  # noqa: E402
+from dt.metrics import (drift_profile, fcd, internal_diversity, novelty, uniqueness,  # noqa: E402
                         validity)
 from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
@@ -58,11 +58,6 @@ def sample_corpus(path: str, n: int, seed: int) -> list[str]:
     return [smiles[i] for i in np.sort(rows)]
 
 
-def fcd_score(a: list[str], b: list[str]) -> float:
-    import fcd
-    return float(fcd.get_fcd(a, b, fcd.load_ref_model()))
-
-
 def set_metrics(smiles: list[str], train_hashes: np.ndarray, fcd_ref: list[str]) -> dict:
     valid = [s for s in smiles if s]
     out = {"n": len(smiles), "validity": validity(smiles), "uniqueness": uniqueness(smiles),
@@ -70,7 +65,7 @@ def set_metrics(smiles: list[str], train_hashes: np.ndarray, fcd_ref: list[str])
            "internal_diversity": internal_diversity(valid)}
     out.update({k: v for k, v in drift_profile(valid, max_molecules=None).items() if k != "n"})
     t0 = time.perf_counter()
-    out["fcd"] = fcd_score(valid, fcd_ref)
+    out["fcd"] = fcd(valid, fcd_ref)
     out["fcd_s"] = time.perf_counter() - t0
     return out
 
