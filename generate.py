@@ -39,7 +39,7 @@ from dt.objectives import describe  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 from dt.sampling import (Policy, SamplingConfig, SamplingError, check_config,  # noqa: E402
                          extrapolation_warning, parse_target, rollout)
-from dt.training import load_training_molecules  # noqa: E402
+from dt.dataset import load_training_molecules  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
 

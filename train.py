@@ -30,10 +30,11 @@ from transformers import HfArgumentParser  # noqa: E402
 from dt.calibration import calibrate_checkpoint  # noqa: E402
 from dt.prior import PriorError  # noqa: E402
 from dt.scoring import ScoringError  # noqa: E402
-from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
+from dt.corpus import BuildError  # noqa: E402
+from dt.dataset import load_trajectories  # noqa: E402
+from dt.trajectories import BuildConfig, build_dataset  # noqa: E402
 from dt.training import (DTTrainingArguments, ModelArguments, TimeBudgetCallback,  # noqa: E402
-                         TrainingError, is_main_process, last_checkpoint, load_trajectories,
-                         train)
+                         TrainingError, is_main_process, last_checkpoint, train)
 
 DEFAULT_DATASET = "data/default-traj"
 PRESETS = {

@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from dt.grammar import Grammar  # noqa: E402
 from dt.objectives import ObjectiveSet  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
-from dt.trajectories import (DEFAULT_CORPUS, BuildConfig, build_dataset,  # noqa: E402
-                             encode_molecule, read_smiles)
+from dt.corpus import DEFAULT_CORPUS, read_smiles  # noqa: E402
+from dt.trajectories import BuildConfig, build_dataset, encode_molecule  # noqa: E402
 
 
 def timed_build(n: int, workers: int, objective: str, out: Path) -> float:

@@ -28,8 +28,8 @@ from dt.metrics import calibration  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
 from dt.calibration import calibrate_checkpoint  # noqa: E402
 from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
-from dt.training import (DTTrainingArguments, ModelArguments, TimeBudgetCallback,  # noqa: E402
-                         load_trajectories, train)
+from dt.dataset import load_trajectories  # noqa: E402
+from dt.training import DTTrainingArguments, ModelArguments, TimeBudgetCallback, train  # noqa: E402
 
 
 class _StepClock(TrainerCallback):

@@ -49,13 +49,15 @@ import numpy as np  # noqa: E402
 from dt import metrics  # noqa: E402
 from dt.calibration import calibrate_checkpoint, loglik_threshold  # noqa: E402
 from dt.chem import to_mol  # noqa: E402
+from dt.corpus import sample_smiles  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
 from dt.grammar import ring_sizes_of  # noqa: E402
 from dt.objectives import LOWER_IS_BETTER  # noqa: E402
 from dt.prior import DEFAULT_PRIOR  # noqa: E402
 from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
 from dt.scoring import Scorer, default_workers  # noqa: E402
-from dt.training import DTTrainingArguments, ModelArguments, load_trajectories, train  # noqa: E402
+from dt.dataset import load_trajectories  # noqa: E402
+from dt.training import DTTrainingArguments, ModelArguments, train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SETTINGS = {
@@ -122,7 +124,6 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    from priors.card import sample_corpus  # the same seeded reference sample as the card's
 
     def load():
         d = load_trajectories(args.dataset)
@@ -130,7 +131,7 @@ def main(argv=None) -> int:
             d.train = d.train.sample(args.train_molecules, seed=args.seed)
         return d
     data = load()
-    fcd_ref = sample_corpus(args.test_corpus, args.fcd_reference, args.seed)
+    fcd_ref = sample_smiles(args.test_corpus, args.fcd_reference, args.seed)
     train_ret = data.train.returns[:, 0].astype(np.float64)
     levels = np.quantile(train_ret, np.linspace(0.05, 0.95, args.targets))
     targets = np.repeat(levels, args.per_target)[:, None]

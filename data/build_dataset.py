@@ -20,7 +20,8 @@ if __name__ == "__main__":
 
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.trajectories import BuildConfig, BuildError, build_dataset  # noqa: E402
+from dt.corpus import BuildError  # noqa: E402
+from dt.trajectories import BuildConfig, build_dataset  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel, load_model
-from dt.sequences import Episodes, SequenceSpec
+from dt.dataset import Episodes
+from dt.sequences import SequenceSpec
 
 DEFAULT_PRIOR = Path(__file__).resolve().parent.parent / "priors" / "moses"
 

@@ -14,9 +14,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-import pyarrow as pa
 import torch
 from torch.utils.data import Dataset
+
+from dt.dataset import Episodes
 
 IGNORE_INDEX = -100  # label of a step the loss skips (padding), as in PyTorch and transformers
 
@@ -57,83 +58,6 @@ class SequenceSpec:
     @classmethod
     def from_json(cls, d: dict) -> SequenceSpec:
         return cls(**d)
-
-
-class Episodes:
-    """A ragged, in-memory store of episodes read column-wise from Arrow (fast, no Python
-    row objects): N episodes, S steps in all, D features, K objectives."""
-
-    def __init__(self, actions: np.ndarray, rewards: np.ndarray, states: np.ndarray,
-                 offsets: np.ndarray, smiles: list[str], returns: np.ndarray):
-        self.actions = actions  # [S] int64
-        self.rewards = rewards  # [S, K] float32
-        self.states = states  # [S, D] float32
-        self.offsets = offsets  # [N + 1] episode i is steps offsets[i]:offsets[i+1]
-        self.smiles = smiles  # [N]
-        self.returns = returns  # [N, K] final-molecule scores
-
-    def __len__(self) -> int:
-        return len(self.offsets) - 1
-
-    @property
-    def lengths(self) -> np.ndarray:
-        return np.diff(self.offsets)
-
-    @classmethod
-    def from_arrow(cls, table: pa.Table, num_objectives: int) -> Episodes:
-        """Read a trajectory table (a `datasets` split's ``.data.table`` or a Parquet table)."""
-        acts = table.column("actions").combine_chunks()
-        offsets = acts.offsets.to_numpy().astype(np.int64)
-        offsets = offsets - offsets[0]
-        actions = acts.flatten().to_numpy().astype(np.int64)
-        dim = len(table.column("states")[0][0]) if len(table) else 0
-        states = table.column("states").combine_chunks().flatten().flatten().to_numpy()
-        states = states.astype(np.float32).reshape(-1, dim)
-        if num_objectives == 0:  # a return-free (prior) dataset: no reward columns
-            rewards = np.zeros((len(actions), 0), dtype=np.float32)
-            returns = np.zeros((len(table), 0), dtype=np.float32)
-        else:
-            rewards = table.column("rewards").combine_chunks().flatten()
-            if num_objectives > 1:
-                rewards = rewards.flatten()
-            rewards = rewards.to_numpy().astype(np.float32).reshape(-1, num_objectives)
-            returns = table.column("returns").combine_chunks().flatten().to_numpy()
-            returns = returns.astype(np.float32).reshape(-1, num_objectives)
-        return cls(actions, rewards, states, offsets, table.column("smiles").to_pylist(), returns)
-
-    def subset(self, rows: np.ndarray) -> Episodes:
-        """The episodes ``rows`` (sorted indices) as a new store."""
-        lengths = self.lengths[rows]
-        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-        steps = np.concatenate([np.arange(self.offsets[i], self.offsets[i + 1]) for i in rows])
-        return Episodes(self.actions[steps], self.rewards[steps], self.states[steps], offsets,
-                        [self.smiles[i] for i in rows], self.returns[rows])
-
-    def sample(self, n: int, seed: int = 0) -> Episodes:
-        """A seeded random subset of ``n`` episodes (all of them when n >= len), in order."""
-        if n >= len(self):
-            return self
-        rows = np.random.default_rng(seed).choice(len(self), n, replace=False)
-        return self.subset(np.sort(rows))
-
-    def top_fraction(self, fraction: float, signs: np.ndarray | None = None) -> Episodes:
-        """The best ``fraction`` of episodes by return, for behaviour cloning on the top.
-
-        An episode's score is the mean over objectives of its return divided by that
-        objective's p95 magnitude, times ``signs`` [K] (+1 higher is better, -1 lower is, as
-        from ``ObjectiveSet.signs()``; default all +1). A NaN return ranks last.
-        """
-        scale = np.nanquantile(np.abs(self.returns), 0.95, axis=0)
-        signs = np.ones(self.returns.shape[1]) if signs is None else np.asarray(signs)
-        score = (self.returns * signs / np.where(scale > 1e-6, scale, 1.0)).mean(1)
-        score = np.nan_to_num(score, nan=-np.inf)
-        n = max(1, int(round(fraction * len(self))))
-        return self.subset(np.sort(np.argsort(-score, kind="stable")[:n]))
-
-    def returns_to_go(self, i: int) -> np.ndarray:
-        """[T, K] R̂_t of episode i (reverse cumulative sum of its rewards)."""
-        r = self.rewards[self.offsets[i]:self.offsets[i + 1]].astype(np.float64)
-        return np.flip(np.cumsum(np.flip(r, 0), 0), 0).astype(np.float32)
 
 
 def make_spec(train: Episodes, features: dict, context_steps: int, condition: bool = True

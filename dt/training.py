@@ -19,14 +19,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import datasets
 import numpy as np
 import torch
-from safetensors.numpy import load_file, save_file
 from transformers import Trainer, TrainerCallback, TrainingArguments, set_seed
 from transformers.trainer_pt_utils import LengthGroupedSampler
 
-from dt.chem import molecule_hashes
+from dt.dataset import DatasetMeta, LoadedData, load_training_molecules, save_training_molecules
 from dt.files import write_text_atomic
 from dt.grammar import STOP
 from dt.metrics import drift_profile
@@ -34,10 +32,8 @@ from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 from dt.objectives import ObjectiveSet
 from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, init_from_prior,
                       load_prior, merge_normalization, remap_actions)
-from dt.sequences import Episodes, SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
-from dt.trajectories import BuildError, DatasetMeta, load_meta, verify_shards
+from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 
-TRAINING_MOLECULES = "training_molecules.safetensors"
 DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is calibrated
 
 
@@ -110,59 +106,6 @@ class DTTrainingArguments(TrainingArguments):
     max_grad_norm: float = field(default=1.0, metadata={"help": "Gradient clipping."})
     dataloader_pin_memory: bool = field(default=False, metadata={
         "help": "Pin host memory (only useful with a GPU)."})
-
-
-# -- data ---------------------------------------------------------------------------------------
-
-
-def resolve_dataset(name: str) -> Path:
-    """A local dataset directory, or a Hub dataset id downloaded into the local cache.
-
-    Raises BuildError (one line) when it does not exist.
-    """
-    path = Path(name)
-    if path.exists():
-        return path
-    if name.count("/") == 1 and not name.startswith((".", "/")):
-        try:
-            from huggingface_hub import snapshot_download
-            return Path(snapshot_download(name, repo_type="dataset"))
-        except Exception as err:  # offline, unknown repo, auth: one line either way
-            raise BuildError(f"dataset {name!r} is neither a directory nor a reachable Hub "
-                             f"dataset ({type(err).__name__})") from None
-    raise BuildError(f"dataset not found: {name}")
-
-
-@dataclass
-class LoadedData:
-    meta: DatasetMeta
-    train: Episodes
-    validation: Episodes | None
-
-
-def load_trajectories(name: str) -> LoadedData:
-    """Read a trajectory dataset's metadata and both splits into memory.
-
-    Raises BuildError naming what is missing (directory, metadata file, training rows).
-    """
-    path = resolve_dataset(name)
-    meta = load_meta(path)
-    verify_shards(path)
-    k = len(meta.objectives.get("objectives", []))
-    try:
-        ds = datasets.load_dataset(str(path))
-    except Exception as err:  # datasets raises many types for a broken layout
-        raise BuildError(f"cannot load dataset {path}: {str(err).splitlines()[0]}") from None
-    if "train" not in ds or len(ds["train"]) == 0:
-        raise BuildError(f"dataset {path} has no training rows")
-    needed = {"actions", "states"} | ({"rewards", "returns"} if k else set())
-    missing = needed - set(ds["train"].column_names)
-    if missing:
-        raise BuildError(f"dataset {path} lacks columns: {', '.join(sorted(missing))}")
-    train = Episodes.from_arrow(ds["train"].data.table, k)
-    val = ds.get("validation")
-    val = Episodes.from_arrow(val.data.table, k) if val is not None and len(val) else None
-    return LoadedData(meta, train, val)
 
 
 # -- model --------------------------------------------------------------------------------------
@@ -264,23 +207,6 @@ def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: s
     model = init_from_prior(prior, data.meta.features, len(data.meta.objectives["objectives"]),
                             args.dropout, args.return_dropout, metadata)
     return data, spec, model
-
-
-def save_training_molecules(directory: str | Path, smiles: list[str],
-                            extra: np.ndarray | None = None) -> None:
-    """The compact novelty record: sorted unique 64-bit hashes of canonical SMILES (plus
-    ``extra`` hashes: a prior's molecules, which a fine-tuned model has also seen)."""
-    hashes = molecule_hashes(smiles)
-    if extra is not None:
-        hashes = np.concatenate([hashes, extra])
-    hashes = np.unique(hashes)
-    save_file({"hashes": hashes}, str(Path(directory) / TRAINING_MOLECULES))
-
-
-def load_training_molecules(directory: str | Path) -> np.ndarray | None:
-    """Sorted int64 hashes of the training molecules, or None if the record is absent."""
-    p = Path(directory) / TRAINING_MOLECULES
-    return load_file(str(p))["hashes"] if p.is_file() else None
 
 
 # -- the trainer --------------------------------------------------------------------------------

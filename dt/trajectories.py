@@ -1,4 +1,4 @@
-"""Trajectories: corpus molecules -> logged edit episodes -> a Hugging Face dataset directory.
+"""Building trajectories: corpus molecules -> logged edit episodes -> a dataset directory.
 
 Each accepted molecule becomes one episode per atom ordering (canonical first, then seeded
 random orders). Step t has the state s_t (the partial molecule before action a_t, as a
@@ -11,108 +11,38 @@ The build streams: the input is read lazily, molecules go through a process pool
 chunks, and rows are written to Parquet shards as they come, into a temporary directory
 that is renamed into place only when everything is written.
 
-Output layout (the Hugging Face Hub layout; ``datasets.load_dataset(DIR)`` reads it)::
-
-    DIR/README.md                    dataset card (YAML header names the splits)
-    DIR/data/train-00000-of-0000N-<digest>.parquet, DIR/data/validation-....parquet
-    DIR/grammar.json  objectives.json  features.json  build.json
+The output is a dataset directory in the layout of ``dt.dataset``.
 """
 
 from __future__ import annotations
 
-import csv
-import gzip
-import hashlib
-import io
 import json
-import multiprocessing
 import os
 import shutil
 import sys
 import tempfile
 import zlib
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from itertools import islice
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
-from rdkit import Chem
 from tqdm.auto import tqdm
 
 from dt.cli import bar_options
-from dt.chem import canonical_smiles, quiet_rdkit
+from dt.chem import canonical_smiles
+from dt.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_smiles
+from dt.dataset import (DATASET_FORMAT, DATASET_VERSION, SPLITS, Episode, ShardWriter,
+                        is_dataset_dir, shard_schema)
 from dt.features import chem_features, describe_features, state_features
 from dt.grammar import (STOP, Grammar, GrammarError, decode_symbols, ring_sizes_of,
                         selfies_orderings)
 from dt.objectives import ObjectiveSet
 from dt.scoring import Scorer
+from dt.workers import chunked, pool_map
 
-DATASET_FORMAT = "moldt-trajectories"
-DATASET_VERSION = 1
-SPLITS = ("train", "validation")
-DEFAULT_CORPUS = Path(__file__).resolve().parent.parent / "data" / "default_corpus.smi.gz"
-META_FILES = ("grammar.json", "objectives.json", "features.json", "build.json")
-
-
-class BuildError(ValueError):
-    """A user-facing, one-line error that stops a dataset build."""
-
-
-# -- reading corpora ---------------------------------------------------------------------------
-
-
-def _open_text(path: Path) -> io.TextIOBase:
-    if path.suffix == ".gz":
-        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8", errors="replace")
-    return open(path, encoding="utf-8", errors="replace")
-
-
-def read_smiles(path: str | Path) -> Iterator[str | None]:
-    """Stream SMILES strings from a corpus file, one per molecule, without loading it.
-
-    Formats, optionally gzipped: ``.smi``/``.txt`` (first whitespace-separated field of each
-    line; a header line "smiles" is skipped), ``.csv`` (the column named smiles, any case)
-    and ``.sdf`` (records RDKit cannot read yield None, counted as unparseable).
-    Raises BuildError for a missing or unreadable file or an unknown format.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise BuildError(f"input not found: {path}")
-    suffixes = [s.lower() for s in path.suffixes if s.lower() != ".gz"]
-    kind = suffixes[-1] if suffixes else ""
-    if kind not in (".smi", ".txt", ".csv", ".sdf"):
-        raise BuildError(f"unknown input format {path.name}: use .smi, .csv or .sdf (optionally .gz)")
-    try:
-        if kind == ".sdf":
-            handle = gzip.open(path, "rb") if path.suffix == ".gz" else open(path, "rb")
-            with handle, quiet_rdkit():
-                for mol in Chem.ForwardSDMolSupplier(handle):
-                    yield None if mol is None else Chem.MolToSmiles(mol)
-        elif kind == ".csv":
-            with _open_text(path) as f:
-                reader = csv.reader(f)
-                header = next(reader, None)
-                if header is None:
-                    return
-                cols = [h.strip().lower() for h in header]
-                if "smiles" not in cols:
-                    raise BuildError(f"{path.name}: no 'smiles' column (columns: {', '.join(header)})")
-                col = cols.index("smiles")
-                for row in reader:
-                    yield row[col].strip() if len(row) > col else None
-        else:
-            with _open_text(path) as f:
-                for i, line in enumerate(f):
-                    fields = line.split()
-                    if i == 0 and fields and fields[0].lower() == "smiles":
-                        continue  # a header line is not a molecule
-                    yield fields[0] if fields else ""  # "": a blank line, counted as such
-    except (OSError, EOFError, UnicodeError, gzip.BadGzipFile) as err:
-        raise BuildError(f"cannot read {path}: {err}") from None
 
 
 # -- per-molecule work (runs in worker processes) ------------------------------------------------
@@ -161,18 +91,6 @@ def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: i
         if decode_symbols(symbols) != canonical:
             raise GrammarError("no exact round trip")
     return canonical, symbol_lists
-
-
-@dataclass
-class Episode:
-    """One logged trajectory: T steps, D features, K objectives."""
-
-    smiles: str
-    actions: list[int]  # [T], ends with STOP
-    states: np.ndarray  # [T, D] float32, s_t is the state before a_t
-    rewards: np.ndarray  # [T, K] float64
-    final: np.ndarray  # [K] objective values of the final molecule
-    closures: tuple[int, ...] = ()  # cycle sizes its ring closures made (Grammar.closure_size)
 
 
 def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) -> Episode:
@@ -251,80 +169,6 @@ def _rollout_chunk(chunk: list[tuple[str, list[list[str]]]]) -> list[tuple]:
     return out
 
 
-def _chunks(items: Iterable, size: int) -> Iterator[list]:
-    it = iter(items)
-    while chunk := list(islice(it, size)):
-        yield chunk
-
-
-class WorkerDied(RuntimeError):
-    """A worker process died on one item (RDKit crashed on a molecule, say)."""
-
-
-def _pool_map(fn, chunks: Iterable[list], workers: int, initializer, initargs,
-              on_death=None) -> Iterator[list]:
-    """Ordered map over chunks in ``workers`` worker processes (also for one worker: a
-    crash in RDKit must not take the build down with it).
-
-    When a worker dies, the chunk it held is run again one item at a time in a fresh pool,
-    and each item that kills a worker again is replaced by ``on_death(item)`` (its result
-    for that item; without ``on_death``, WorkerDied is raised). The build goes on; nothing
-    hangs. Results keep the input order, so the output does not depend on scheduling.
-    """
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
-
-    methods = multiprocessing.get_all_start_methods()
-    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
-
-    def new_pool() -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer,
-                                   initargs=initargs)
-
-    def one_by_one(chunk: list) -> list:
-        out = []
-        for item in chunk:
-            with new_pool() as single:
-                try:
-                    out += single.submit(fn, [item]).result()
-                except BrokenProcessPool:
-                    if on_death is None:
-                        raise WorkerDied(f"a worker process died on {str(item)[:80]}") from None
-                    out.append(on_death(item))
-        return out
-
-    pool = new_pool()
-    pending: list = []  # (chunk, future), in input order
-    it = iter(chunks)
-    try:
-        while True:
-            while len(pending) < 2 * max(1, workers) + 2:
-                chunk = next(it, None)
-                if chunk is None:
-                    break
-                try:
-                    pending.append((chunk, pool.submit(fn, chunk)))
-                except BrokenProcessPool:
-                    pending.append((chunk, None))
-            if not pending:
-                return
-            chunk, future = pending.pop(0)
-            try:
-                if future is None:
-                    raise BrokenProcessPool("pool broken before submission")
-                yield future.result()
-            except BrokenProcessPool:
-                # the pool is gone: every chunk not yet collected is run again
-                pool.shutdown(wait=False, cancel_futures=True)
-                retry = [chunk] + [c for c, _ in pending]
-                pending = []
-                yield one_by_one(retry[0])
-                pool = new_pool()
-                pending = [(c, pool.submit(fn, c)) for c in retry[1:]]
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
 # -- the build ------------------------------------------------------------------------------------
 
 
@@ -360,87 +204,6 @@ class BuildConfig:
     overwrite: bool = _arg(False, "Replace an existing output directory.")
     progress: bool = _arg(True, "Progress bars (on by default; --progress false or "
                           "--no_progress turns them off).")
-
-
-def _nested(offsets: list[int], values: np.ndarray, inner: int | None = None) -> pa.Array:
-    """A list<...> Arrow array from flat numpy values and row offsets (no Python floats):
-    list<float> when ``inner`` is None, else list<list<float>> with ``inner`` per step."""
-    if inner is not None:
-        values = pa.ListArray.from_arrays(
-            pa.array(np.arange(0, len(values) + 1, inner, dtype=np.int32)), pa.array(values))
-    else:
-        values = pa.array(values)
-    return pa.ListArray.from_arrays(pa.array(np.asarray(offsets, dtype=np.int32)), values)
-
-
-class _ShardWriter:
-    """Writes episodes of one split to numbered Parquet shards, rolling every ``shard_rows``.
-
-    Episodes are buffered as numpy arrays and turned into Arrow columns in one go, so the
-    buffer costs about 4 bytes per float and the main process does little per row.
-    """
-
-    def __init__(self, directory: Path, split: str, schema: pa.Schema, shard_rows: int):
-        self.directory, self.split, self.schema, self.shard_rows = directory, split, schema, shard_rows
-        self.rows: list[tuple[Episode, int]] = []
-        self.files: list[Path] = []
-        self.count = 0
-
-    def add(self, ep: Episode, ordering: int) -> None:
-        self.rows.append((ep, ordering))
-        self.count += 1
-        if len(self.rows) >= self.shard_rows:
-            self.flush()
-
-    def flush(self) -> None:
-        if not self.rows:
-            return
-        eps = [ep for ep, _ in self.rows]
-        offsets = np.concatenate([[0], np.cumsum([len(ep.actions) for ep in eps])]).tolist()
-        k = eps[0].rewards.shape[1]
-        d = eps[0].states.shape[1]
-        rewards = np.concatenate([ep.rewards for ep in eps]).astype(np.float32)
-        columns = {
-            "smiles": pa.array([ep.smiles for ep in eps], pa.string()),
-            "actions": _nested(offsets, np.concatenate([ep.actions for ep in eps]).astype(np.int32)),
-            "states": _nested(offsets, np.concatenate([ep.states for ep in eps]).reshape(-1)
-                              .astype(np.float32), inner=d),
-            "length": pa.array([len(ep.actions) for ep in eps], pa.int32()),
-            "ordering": pa.array([o for _, o in self.rows], pa.int32()),
-        }
-        if k:  # a return-free (prior) dataset has neither column
-            columns["rewards"] = (_nested(offsets, rewards[:, 0]) if k == 1
-                                  else _nested(offsets, rewards.reshape(-1), inner=k))
-            columns["returns"] = _nested(list(range(0, k * len(eps) + 1, k)),
-                                         np.concatenate([ep.final for ep in eps]).astype(np.float32))
-        table = pa.Table.from_pydict({n: columns[n] for n in self.schema.names}).cast(self.schema)
-        path = self.directory / f"{self.split}-{len(self.files):05d}.parquet"
-        pq.write_table(table, path, compression="zstd")
-        self.files.append(path)
-        self.rows = []
-
-    def finish(self) -> None:
-        self.flush()
-        n = len(self.files)
-        for i, path in enumerate(self.files):
-            # Hub shard names (train-00000-of-00003) plus a digest of the content: `datasets`
-            # caches a local dataset by its file names, so a rebuild in place must rename.
-            digest = hashlib.blake2b(path.read_bytes(), digest_size=4).hexdigest()
-            final = path.with_name(f"{self.split}-{i:05d}-of-{n:05d}-{digest}.parquet")
-            path.rename(final)
-            self.files[i] = final
-
-
-def _schema(k: int) -> pa.Schema:
-    """The shard schema for K objectives; K = 0 (a prior's data) has no reward columns."""
-    reward_type = pa.list_(pa.float32()) if k == 1 else pa.list_(pa.list_(pa.float32()))
-    fields = [("smiles", pa.string()), ("actions", pa.list_(pa.int32()))]
-    if k:
-        fields.append(("rewards", reward_type))
-    fields.append(("states", pa.list_(pa.list_(pa.float32()))))
-    if k:
-        fields.append(("returns", pa.list_(pa.float32())))
-    return pa.schema([*fields, ("length", pa.int32()), ("ordering", pa.int32())])
 
 
 class _Stats:
@@ -485,14 +248,6 @@ def _quantiles(x: np.ndarray) -> dict:
     out = {n: round(float(v), 4) for n, v in zip(names, vals)}
     out["mean"] = round(float(np.mean(x)), 4) if len(x) else float("nan")
     return out
-
-
-def is_dataset_dir(path: Path) -> bool:
-    """True for a directory built by build_dataset (its build.json names the format)."""
-    try:
-        return json.loads((path / "build.json").read_text()).get("format") == DATASET_FORMAT
-    except (OSError, ValueError, AttributeError):
-        return False
 
 
 def check_output_dir(out: Path, overwrite: bool) -> None:
@@ -561,7 +316,7 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
         raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
     smiles_iter = read_smiles(cfg.input)
-    excluded = _read_exclusions(cfg.exclude, cfg.progress) if cfg.exclude else None
+    excluded = canonical_set(cfg.exclude, cfg.progress) if cfg.exclude else None
     if cfg.max_molecules is not None:
         smiles_iter = islice(smiles_iter, cfg.max_molecules)
 
@@ -586,17 +341,6 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _read_exclusions(path: str, progress: bool) -> set[str]:
-    """Canonical SMILES of every parseable molecule of ``path`` (BuildError if unreadable)."""
-    out = set()
-    for smi in tqdm(read_smiles(path), desc="exclusions", unit="mol", disable=not progress,
-                    **bar_options()):
-        canonical = canonical_smiles(smi) if smi else None
-        if canonical is not None:
-            out.add(canonical)
-    return out
-
-
 def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterator, tmp: Path,
                 excluded: set[str] | None = None) -> BuildSummary:
     summary = BuildSummary(out=cfg.out)
@@ -615,7 +359,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
     n_spooled = 0
     bar = tqdm(desc="encoding", unit="mol", disable=not cfg.progress, **bar_options())
     with open(spool_path, "w") as spool:
-        results = _pool_map(_encode_chunk, _chunks(smiles_iter, cfg.chunk_size * 4), cfg.workers,
+        results = pool_map(_encode_chunk, chunked(smiles_iter, cfg.chunk_size * 4), cfg.workers,
                             _init_encode_worker, (cfg.augment, cfg.seed, cfg.max_length),
                             on_death=lambda smi: ("reject", "a worker process died on it", smi))
         for chunk in results:
@@ -641,8 +385,8 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
     # Pass 2: replay, score and featurise every trajectory; write shards.
     data_dir = tmp / "data"
     data_dir.mkdir()
-    schema = _schema(len(objectives))
-    writers = {s: _ShardWriter(data_dir, s, schema, cfg.shard_rows) for s in SPLITS}
+    schema = shard_schema(len(objectives))
+    writers = {s: ShardWriter(data_dir, s, schema, cfg.shard_rows) for s in SPLITS}
     stats = _Stats()
     returns: dict[str, list] = {s: [] for s in SPLITS}
     lengths: list[int] = []
@@ -656,7 +400,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
 
     bar = tqdm(total=n_spooled, desc="trajectories", unit="mol", disable=not cfg.progress,
                 **bar_options())
-    results = _pool_map(_rollout_chunk, _chunks(spooled(), cfg.chunk_size), cfg.workers,
+    results = pool_map(_rollout_chunk, chunked(spooled(), cfg.chunk_size), cfg.workers,
                         _init_rollout_worker, (grammar.to_json(), objectives.to_json()),
                         on_death=lambda item: ("reject", "a worker process died on it", item[0]))
     for chunk in results:
@@ -792,54 +536,3 @@ def dataset_card(cfg: BuildConfig, objectives: ObjectiveSet, grammar: Grammar,
               "- `returns`: objective values of the final molecule",
               "- `length`, `ordering`: steps, and which atom ordering (0 = canonical)", ""]
     return "\n".join(lines)
-
-
-# -- reading a built dataset ------------------------------------------------------------------
-
-
-def verify_shards(directory: str | Path) -> None:
-    """Check every Parquet shard under ``directory/data`` against the content digest in its
-    name (``train-00000-of-00002-<blake2b-32>.parquet``): BuildError naming the first shard
-    whose bytes changed since it was written (a corrupted copy would otherwise be read,
-    or served stale from the ``datasets`` cache). Shards without a digest are not checked."""
-    for path in sorted(Path(directory, "data").glob("*.parquet")):
-        digest = path.stem.rsplit("-", 1)[-1]
-        if len(digest) != 8 or path.stem.count("-") < 4:
-            continue
-        h = hashlib.blake2b(digest_size=4)
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        if h.hexdigest() != digest:
-            raise BuildError(f"dataset shard {path} is corrupted: its content digest is "
-                             f"{h.hexdigest()}, its name says {digest} (rebuild the dataset)")
-
-
-@dataclass
-class DatasetMeta:
-    """The JSON metadata that makes a dataset directory self-describing."""
-
-    grammar: dict
-    objectives: dict
-    features: dict
-    build: dict
-
-
-def load_meta(directory: str | Path) -> DatasetMeta:
-    """Read grammar/objectives/features/build JSON of a dataset directory.
-
-    Raises BuildError naming the first missing or unreadable file.
-    """
-    d = Path(directory)
-    if not d.is_dir():
-        raise BuildError(f"dataset not found: {d}")
-    parts = {}
-    for name in META_FILES:
-        p = d / name
-        if not p.is_file():
-            raise BuildError(f"dataset {d} lacks {name} (was it built by data/build_dataset.py?)")
-        try:
-            parts[name.removesuffix(".json")] = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise BuildError(f"cannot read {p}: {err}") from None
-    return DatasetMeta(**parts)

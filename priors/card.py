@@ -16,7 +16,6 @@ molecules (what a perfect sampler would score).
 from __future__ import annotations
 
 import argparse
-import gzip
 import json
 import platform
 import subprocess
@@ -35,7 +34,7 @@ from dt.metrics import (drift_profile, fcd, internal_diversity, novelty, uniquen
                         validity)
 from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
-from dt.trajectories import read_smiles  # noqa: E402
+from dt.corpus import read_smiles, sample_smiles  # noqa: E402
 
 
 def _canonical_chunk(chunk: list[str]) -> list[str]:
@@ -50,12 +49,6 @@ def corpus_hashes(path: str, workers: int = 2) -> np.ndarray:
     with Pool(workers) as pool:
         canon = [c for part in pool.map(_canonical_chunk, chunks) for c in part]
     return np.unique(molecule_hashes(canon))
-
-
-def sample_corpus(path: str, n: int, seed: int) -> list[str]:
-    smiles = [s for s in read_smiles(path) if s]
-    rows = np.random.default_rng(seed).choice(len(smiles), min(n, len(smiles)), replace=False)
-    return [smiles[i] for i in np.sort(rows)]
 
 
 def set_metrics(smiles: list[str], train_hashes: np.ndarray, fcd_ref: list[str]) -> dict:
@@ -189,10 +182,10 @@ def main(argv=None) -> int:
     smiles = [r.smiles for r in res]
     print(f"sampled {len(smiles)} in {sample_s:.0f} s; hashing the training corpus ...")
     train_hashes = corpus_hashes(args.train_corpus)
-    fcd_ref = sample_corpus(args.test_corpus, args.fcd_reference, args.seed)
+    fcd_ref = sample_smiles(args.test_corpus, args.fcd_reference, args.seed)
     m = set_metrics(smiles, train_hashes, fcd_ref)
     m["sample_s"] = sample_s
-    ref_smiles = sample_corpus(args.train_corpus, args.num, args.seed + 1)
+    ref_smiles = sample_smiles(args.train_corpus, args.num, args.seed + 1)
     ref = set_metrics(ref_smiles, np.zeros(0, dtype=np.int64), fcd_ref)
     ref["novelty"] = None  # they are training molecules
     rec = training_record(prior)

@@ -22,7 +22,8 @@ def _build(tmp_path_factory, name: str, **cfg) -> Path:
 
 
 def _train_tiny(dataset: Path, out: Path, **model_kw) -> Path:
-    from dt.training import DTTrainingArguments, ModelArguments, load_trajectories, train
+    from dt.dataset import load_trajectories
+    from dt.training import DTTrainingArguments, ModelArguments, train
 
     args = DTTrainingArguments(output_dir=str(out), max_steps=6, eval_steps=3, save_steps=3,
                                logging_steps=1, per_device_train_batch_size=16, seed=0,

@@ -18,7 +18,8 @@ from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, loa
 from dt.sampling import Policy, SamplingConfig, rollout
 from dt.scoring import Scorer
 from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
-from dt.training import ModelArguments, _from_prior, choose_prior, load_trajectories
+from dt.dataset import load_trajectories
+from dt.training import ModelArguments, _from_prior, choose_prior
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from dt.sequences import (IGNORE_INDEX, Episodes, SequenceSpec, TrajectoryCollator,
-                          TrajectoryWindows, make_spec)
-from dt.trajectories import load_meta
+from dt.dataset import Episodes, load_meta
+from dt.sequences import IGNORE_INDEX, SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 
 
 @pytest.fixture(scope="module")

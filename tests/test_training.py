@@ -17,7 +17,7 @@ import torch
 from safetensors.torch import load_file
 
 from dt.model import load_model
-from dt.training import load_training_molecules
+from dt.dataset import load_training_molecules
 
 from conftest import load_script
 
@@ -61,7 +61,8 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
 def test_same_seed_same_model_whatever_came_before(tiny_dataset, tmp_path):
     # Each run starts from a different global RNG state, as two fresh processes would: the
     # seed alone must decide the weights (they are drawn before Trainer seeds anything).
-    from dt.training import DTTrainingArguments, ModelArguments, load_trajectories, train
+    from dt.dataset import load_trajectories
+    from dt.training import DTTrainingArguments, ModelArguments, train
 
     weights = []
     for k, noise in enumerate((123, 456)):

@@ -16,8 +16,9 @@ from rdkit import Chem
 from dt.chem import canonical_smiles
 from dt.grammar import STOP, Grammar
 from dt.objectives import ObjectiveSet
-from dt.trajectories import (BuildConfig, build_dataset, load_meta, read_smiles,
-                             split_of)
+from dt.corpus import read_smiles
+from dt.dataset import load_meta
+from dt.trajectories import BuildConfig, build_dataset, split_of
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -190,7 +191,7 @@ def test_bad_input_is_one_line_error(tmp_path, args, message):
 def test_return_free_dataset_has_no_reward_columns(tiny_prior_dataset, tiny_dataset):
     import datasets
 
-    from dt.training import load_trajectories
+    from dt.dataset import load_trajectories
 
     ds = datasets.load_dataset(str(tiny_prior_dataset))
     assert "rewards" not in ds["train"].column_names and "returns" not in ds["train"].column_names
@@ -218,7 +219,7 @@ def test_exclude_leaves_out_the_listed_molecules(tmp_path):
 
 
 def test_grammar_records_ring_and_closure_sizes_and_its_mask_admits_the_corpus(tiny_dataset):
-    from dt.training import load_trajectories
+    from dt.dataset import load_trajectories
 
     spec = json.loads((tiny_dataset / "grammar.json").read_text())
     assert 6 in spec["ring_sizes"] and max(spec["ring_sizes"]) <= 7
@@ -246,7 +247,7 @@ def _noop_init():
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_dying_worker_loses_only_its_item_and_never_hangs(workers):
-    from dt.trajectories import WorkerDied, _pool_map
+    from dt.workers import WorkerDied, pool_map as _pool_map
 
     chunks = [["A", "B"], ["C", "X", "D"], ["E"], ["F", "G"]]
     out = list(_pool_map(_crash_on_x, chunks, workers, _noop_init, (),
@@ -304,8 +305,8 @@ def test_leftovers_of_a_killed_build_are_removed(tmp_path):
 
 
 def test_a_corrupted_shard_is_refused_not_served_from_the_cache(tmp_path):
-    from dt.training import load_trajectories
-    from dt.trajectories import BuildError
+    from dt.dataset import load_trajectories
+    from dt.corpus import BuildError
 
     out = tmp_path / "ds"
     assert _run("--max_molecules", "20", "--out", str(out)).returncode == 0
