@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from rdkit.Chem import rdFingerprintGenerator, rdMolDescriptors
 
-from dt.grammar import GrammarState
+from dt.tokens import GrammarState
 
 FEATURES_VERSION = 1
 FP_BITS = 32

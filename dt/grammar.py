@@ -1,22 +1,14 @@
-"""The edit grammar: build a molecule one SELFIES token at a time.
+"""The edit grammar: SELFIES tokens of a corpus vocabulary as actions, and the mask of the
+actions legal in a partial molecule.
 
 An action is the id of a SELFIES token from a vocabulary learned on the corpus, or STOP
 (id 0). Every prefix of actions is a valid molecule, so every intermediate state can be
-scored. :class:`GrammarState` is an incremental SELFIES decoder: it mirrors the control
-flow of ``selfies.decoder`` (bond-capacity "state", branch budgets, index tokens, rings
-formed at the end) token by token, so applying one action costs O(1) work instead of
-re-decoding the whole prefix. Tests check it against ``selfies.decoder`` on every prefix of
-the default corpus.
+scored. Decoding is :class:`dt.tokens.GrammarState`'s (an incremental SELFIES decoder, so
+applying one action costs O(1) work); encoding a molecule is :func:`dt.tokens.encode_smiles`,
+in molDT's canonical form (see ``dt.tokens``).
 
 Conventions (see the README for the user-facing version):
 
-* Molecules are handled in molDT's canonical form (:func:`dt.chem.canonical_smiles`):
-  stereochemistry and isotopes are dropped before encoding, formal charges are kept
-  (``[N+1]``, ``[O-1]`` are ordinary atom tokens). Only single-fragment molecules are
-  encoded.
-* A branch or ring opener and its index tokens leave the molecule unchanged until the
-  index is complete: the molecule of a prefix is the decoding of that prefix with any
-  trailing, incomplete opener removed.
 * The legal-action mask follows the decoder: atoms only from tokens the corpus used as
   atoms; an index token only where SELFIES reads an index, and only tokens the corpus used
   as indices; a branch only where the current atom has more than one free bond (SELFIES
@@ -40,271 +32,26 @@ Conventions (see the README for the user-facing version):
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import selfies as sf
-from rdkit import Chem
-from selfies.grammar_rules import (
-    get_index_from_selfies,
-    next_atom_state,
-    next_branch_state,
-    next_ring_state,
-    process_atom_symbol,
-    process_branch_symbol,
-    process_ring_symbol,
-)
+from selfies.grammar_rules import get_index_from_selfies
 
-from dt.chem import canonical_smiles, quiet_rdkit, to_mol
+from dt.chem import quiet_rdkit, to_mol
+# Names callers import from dt.grammar stay importable here (GrammarState, GrammarError,
+# decode_symbols, selfies_orderings, token_roles): they live in dt.tokens.
+from dt.tokens import (GrammarError, GrammarState, Token, decode_symbols, encode_smiles,
+                       parse_token, selfies_orderings, token_roles)
+
+__all__ = ["GRAMMAR_NAME", "STOP", "STOP_TOKEN", "Grammar", "GrammarError", "GrammarState",
+           "decode_symbols", "encode_smiles", "ring_sizes_of", "selfies_orderings",
+           "token_roles"]
 
 STOP = 0
 STOP_TOKEN = "[STOP]"
 GRAMMAR_NAME = "selfies-token"
-
-_BOND_TYPES = {1: Chem.BondType.SINGLE, 2: Chem.BondType.DOUBLE, 3: Chem.BondType.TRIPLE}
-
-
-class GrammarError(ValueError):
-    """A molecule the grammar cannot encode, or a vocabulary file that is malformed."""
-
-
-@dataclass(frozen=True)
-class _Token:
-    """What the decoder needs to know about one SELFIES symbol."""
-
-    kind: str  # "atom" | "branch" | "ring"
-    order: int = 0  # bond order asked for (atom), branch type, or ring bond order
-    n_index: int = 0  # index tokens read after a branch / ring opener
-    element: str = ""
-    capacity: int = 0  # SELFIES bonding capacity of the atom (charge and explicit H applied)
-    charge: int = 0
-    h_count: int | None = None  # None: organic-subset atom, RDKit adds implicit H
-    isotope: int | None = None
-
-
-def _parse_token(symbol: str) -> _Token | None:
-    """Classify a SELFIES symbol; None for symbols the grammar does not support."""
-    if symbol[-4:-2] == "ch":
-        out = process_branch_symbol(symbol)
-        return None if out is None else _Token("branch", order=out[0], n_index=out[1])
-    if symbol[-4:-2] == "ng":
-        out = process_ring_symbol(symbol)
-        if out is None or out[2] != (None, None):  # ring-bond stereo is dropped with stereo
-            return None
-        return _Token("ring", order=out[0], n_index=out[1])
-    out = process_atom_symbol(symbol)
-    if out is None:
-        return None
-    (order, stereo), atom = out
-    if atom.chirality is not None or stereo is not None or atom.bonding_capacity <= 0:
-        return None
-    return _Token(
-        "atom",
-        order=order,
-        element=atom.element,
-        capacity=atom.bonding_capacity,
-        charge=atom.charge,
-        h_count=atom.h_count,
-        isotope=atom.isotope,
-    )
-
-
-class _Frame:
-    """One derivation level of the SELFIES decoder: the main chain or one branch."""
-
-    __slots__ = ("state", "remaining", "prev")
-
-    def __init__(self, state: int | None, remaining: float, prev: int | None):
-        self.state = state  # free bonds of `prev` (0 before the first atom, None = ended)
-        self.remaining = remaining  # tokens this level may still consume (inf for main)
-        self.prev = prev  # atom new atoms bond to
-
-
-class GrammarState:
-    """A partial molecule under construction, plus the decoder's parse state.
-
-    Create one with :meth:`Grammar.new_state`; :meth:`Grammar.apply` advances it in place.
-    """
-
-    __slots__ = (
-        "grammar", "actions", "frames", "pending", "atoms", "bonds", "bond_count", "rings",
-        "stopped", "protected", "_rw", "_mol", "_smiles",
-    )
-
-    def __init__(self, grammar: Grammar | None):
-        self.grammar = grammar
-        self.actions: list[int] = []  # every action applied, STOP included
-        self.frames = [_Frame(0, math.inf, None)]
-        self.pending: list | None = None  # [kind, n_index, symbols, payload] while reading an index
-        self.atoms: list[_Token] = []
-        self.bonds: dict[tuple[int, int], int] = {}  # (i<j) -> order, chain bonds only
-        self.bond_count: list[int] = []  # selfies bond counts (chain bonds only)
-        self.rings: list[tuple[int, int, int]] = []  # (left atom, right atom, order)
-        self.stopped = False
-        # Atoms [0, protected) form a start fragment: ring closures may neither start from
-        # them (a SELFIES ring onto an existing bond raises its order: benzene + [Ring1][=C]
-        # becomes a cumulene ring) nor end on them (a ring bond from a new atom into the
-        # fragment can bridge it and change its aromaticity); see Grammar.legal_mask.
-        self.protected = 0
-        self._rw = Chem.RWMol()
-        self._mol: Chem.Mol | None = None
-        self._smiles: str | None = ""  # cached canonical SMILES of the current molecule
-
-    # -- what the sampler and the featuriser read -------------------------------------------
-
-    @property
-    def num_atoms(self) -> int:
-        return len(self.atoms)
-
-    @property
-    def done(self) -> bool:
-        """True once STOP was taken or the main chain is saturated (later tokens are no-ops)."""
-        return self.stopped or (self.frames[0].state is None and self.pending is None)
-
-    @property
-    def reading_index(self) -> bool:
-        return self.pending is not None
-
-    @property
-    def depth(self) -> int:
-        """Number of open branches."""
-        return len(self.frames) - 1
-
-    @property
-    def free_bonds(self) -> int:
-        """Free bonds of the atom the next token attaches to (0 if none or the level ended)."""
-        return self.frames[-1].state or 0
-
-    def mol(self) -> Chem.Mol | None:
-        """The sanitised RDKit molecule of this prefix (None for the empty molecule, or if
-        RDKit rejects it, which SELFIES' valence rules should prevent)."""
-        if self._mol is None and self.atoms:
-            self._mol = self._build_mol()
-        return self._mol
-
-    def smiles(self) -> str | None:
-        """Canonical SMILES of this prefix ('' when empty, None if RDKit rejects it)."""
-        if self._smiles is None:
-            mol = self.mol()
-            self._smiles = None if mol is None else canonical_smiles(mol)
-        return self._smiles
-
-    def share_molecule(self, twin: GrammarState) -> None:
-        """Take ``twin``'s built molecule and SMILES: a state with the same actions has the
-        same molecule (RDKit Mol objects are not modified once built), so lockstep rollouts
-        that reach one prefix build and canonicalise it once."""
-        if twin.actions != self.actions:
-            raise ValueError("share_molecule needs a state with the same actions")
-        self._mol, self._smiles = twin.mol(), twin.smiles()
-
-    def _build_mol(self) -> Chem.Mol | None:
-        if not self.rings:
-            mol = Chem.Mol(self._rw)
-        else:
-            mol = Chem.RWMol(self._rw)
-            # Mirrors selfies' _form_rings_bilocally: ring bonds are formed after the chain,
-            # in order, each limited by the free bonds both ends still have.
-            count = list(self.bond_count)
-            bonds = self.bonds
-            raised: dict[tuple[int, int], int] = {}  # ring-raised orders of existing bonds
-            for left, right, order in self.rings:
-                if left == right:
-                    continue
-                lfree = self.atoms[left].capacity - count[left]
-                rfree = self.atoms[right].capacity - count[right]
-                if lfree <= 0 or rfree <= 0:
-                    continue
-                order = min(order, lfree, rfree)
-                key = (left, right) if left < right else (right, left)
-                current = raised.get(key, bonds.get(key))
-                if current is not None:
-                    new_order = min(order + current, 3)
-                    order = new_order - current
-                    raised[key] = new_order
-                    mol.GetBondBetweenAtoms(*key).SetBondType(_BOND_TYPES[new_order])
-                else:
-                    raised[key] = order
-                    mol.AddBond(key[0], key[1], _BOND_TYPES[order])
-                count[left] += order
-                count[right] += order
-        with quiet_rdkit():
-            try:
-                Chem.SanitizeMol(mol)
-            except Exception:  # RDKit raises a family of sanitisation errors
-                return None
-        return mol
-
-    # -- the decoder, one token at a time ---------------------------------------------------
-
-    def _consume(self, tok: _Token, symbol: str) -> bool:
-        """Advance the parse by one token; returns True if the molecule may have changed."""
-        frames = self.frames
-        if frames[0].state is None and self.pending is None:
-            return False  # main chain saturated: selfies ignores the rest
-        for f in frames:  # the token counts against every enclosing branch's budget
-            f.remaining -= 1
-        changed = False
-        if self.pending is not None:
-            kind, n_index, symbols, payload = self.pending
-            symbols.append(symbol)
-            if len(symbols) == n_index:
-                self.pending = None
-                q = get_index_from_selfies(*symbols)
-                if kind == "branch":
-                    frames.append(_Frame(payload, q + 1, frames[-1].prev))
-                else:
-                    right = payload[0]
-                    self.rings.append((max(0, right - (q + 1)), right, payload[1]))
-                    changed = True
-        else:
-            top = frames[-1]
-            if top.state is None:  # an ended branch consumes the rest of its budget
-                pass
-            elif tok.kind == "branch":
-                if top.state > 1:
-                    binit, top.state = next_branch_state(tok.order, top.state)
-                    self.pending = ["branch", tok.n_index, [], binit]
-            elif tok.kind == "ring":
-                if top.state != 0:
-                    order, top.state = next_ring_state(tok.order, top.state)
-                    self.pending = ["ring", tok.n_index, [], (top.prev, order)]
-            else:
-                state = top.state
-                order, top.state = next_atom_state(tok.order, tok.capacity, state)
-                if order > 0 or state == 0:
-                    idx = self._add_atom(tok)
-                    if order > 0:
-                        self._add_bond(top.prev, idx, order)
-                    top.prev = idx
-                    changed = True
-        if self.pending is None:
-            while len(frames) > 1 and frames[-1].remaining <= 0:
-                frames.pop()
-        if changed:
-            self._mol = None
-            self._smiles = None
-        return changed
-
-    def _add_atom(self, tok: _Token) -> int:
-        atom = Chem.Atom(tok.element)
-        if tok.h_count is not None:  # bracket atom: explicit H count, no implicit H
-            atom.SetFormalCharge(tok.charge)
-            atom.SetNumExplicitHs(tok.h_count)
-            atom.SetNoImplicit(True)
-            if tok.isotope is not None:
-                atom.SetIsotope(tok.isotope)
-        self.atoms.append(tok)
-        self.bond_count.append(0)
-        return self._rw.AddAtom(atom)
-
-    def _add_bond(self, a: int, b: int, order: int) -> None:
-        self._rw.AddBond(a, b, _BOND_TYPES[order])
-        self.bonds[(a, b) if a < b else (b, a)] = order
-        self.bond_count[a] += order
-        self.bond_count[b] += order
 
 
 class Grammar:
@@ -328,9 +75,9 @@ class Grammar:
         # closure cycle sizes the corpus's encodings make; None = no limit (module docstring)
         self.closure_sizes = (None if closure_sizes is None
                               else sorted({int(r) for r in closure_sizes}))
-        self._info: list[_Token | None] = [None]
+        self._info: list[Token | None] = [None]
         for t in self.tokens[1:]:
-            info = _parse_token(t)
+            info = parse_token(t)
             if info is None:
                 raise GrammarError(f"unsupported SELFIES token in vocabulary: {t}")
             self._info.append(info)
@@ -412,6 +159,7 @@ class Grammar:
     # -- encoding and decoding ---------------------------------------------------------------
 
     def new_state(self) -> GrammarState:
+        """An empty molecule to build with :meth:`apply`."""
         return GrammarState(self)
 
     def apply(self, state: GrammarState, action: int) -> bool:
@@ -425,7 +173,7 @@ class Grammar:
         if action == STOP:
             state.stopped = True
             return False
-        return state._consume(self._info[action], self.tokens[action])
+        return state.consume(self._info[action], self.tokens[action])
 
     def decode(self, actions: Sequence[int]) -> str | None:
         """Canonical SMILES of an action prefix ('' for the empty molecule); stops at STOP."""
@@ -448,21 +196,13 @@ class Grammar:
         """Encode a molecule as up to ``orderings`` distinct action sequences, each ending in
         STOP: the canonical atom order first, then seeded random atom orders.
 
-        Raises GrammarError when the molecule cannot be encoded (parse failure, several
-        fragments, an out-of-vocabulary token, too long, or no exact round trip).
+        Raises GrammarError with the reason (see :func:`dt.tokens.encode_smiles`) when the
+        molecule cannot be encoded: parse failure, several fragments, longer than
+        ``max_length`` tokens, an out-of-vocabulary token, or no exact round trip.
         """
-        canonical = canonical_smiles(smiles)
-        if canonical is None:
-            raise GrammarError("unparseable SMILES")
-        out = []
-        for symbols in selfies_orderings(canonical, orderings, seed):
-            if len(symbols) > self.max_length:
-                raise GrammarError("too long")
-            ids = self.encode_symbols(symbols)
-            if self.decode(ids) != canonical:
-                raise GrammarError("no exact round trip")
-            out.append(ids)
-        return out
+        _, symbol_lists = encode_smiles(smiles, orderings, seed, self.max_length,
+                                        vocabulary=self.token_to_id)
+        return [self.encode_symbols(symbols) for symbols in symbol_lists]
 
     # -- legal actions -----------------------------------------------------------------------
 
@@ -553,67 +293,3 @@ def ring_sizes_of(smiles: Iterable[str]) -> list[int]:
             if mol is not None:
                 sizes.update(len(r) for r in mol.GetRingInfo().AtomRings())
     return sorted(sizes)
-
-
-def token_roles(symbols: Sequence[str]) -> list[tuple[str, str]]:
-    """(symbol, role) for each token of a SELFIES sequence as the decoder reads it.
-
-    Roles: "atom", "branch", "ring", "index"; a token the decoder skips gets the role its
-    kind would have had. Raises GrammarError for unsupported symbols.
-    """
-    state = GrammarState(None)  # the parse needs no vocabulary
-    out = []
-    for s in symbols:
-        tok = _parse_token(s)
-        if tok is None:
-            raise GrammarError(f"unsupported token {s}")
-        role = "index" if state.pending is not None else tok.kind
-        state._consume(tok, s)
-        out.append((s, role))
-    return out
-
-
-def decode_symbols(symbols: Sequence[str]) -> str | None:
-    """Canonical SMILES of a SELFIES symbol sequence, decoded by the incremental decoder
-    without a vocabulary (None if RDKit rejects it). GrammarError for unsupported symbols."""
-    state = GrammarState(None)
-    for s in symbols:
-        tok = _parse_token(s)
-        if tok is None:
-            raise GrammarError(f"unsupported token {s}")
-        state._consume(tok, s)
-    return state.smiles()
-
-
-def selfies_orderings(canonical: str, orderings: int, seed: int) -> list[list[str]]:
-    """Up to ``orderings`` distinct SELFIES symbol lists of one molecule (canonical first).
-
-    Raises GrammarError for several fragments or when SELFIES cannot encode it.
-    """
-    if "." in canonical:
-        raise GrammarError("several fragments")
-    mol = to_mol(canonical)
-    smiles_list = [canonical]
-    if orderings > 1:
-        # Seeded random atom orders; a few extra draws because small molecules repeat.
-        smiles_list += list(Chem.MolToRandomSmilesVect(mol, 3 * orderings, randomSeed=seed))
-    out: list[list[str]] = []
-    seen = set()
-    for smi in smiles_list:
-        kek = to_mol(smi)
-        if kek is None:
-            continue
-        Chem.Kekulize(kek, clearAromaticFlags=True)
-        # canonical=False keeps the random atom order of `smi`.
-        kek_smiles = Chem.MolToSmiles(kek, kekuleSmiles=True, canonical=False)
-        try:
-            symbols = list(sf.split_selfies(sf.encoder(kek_smiles)))
-        except Exception:  # selfies.EncoderError and parse errors inside selfies
-            raise GrammarError("SELFIES cannot encode it") from None
-        key = tuple(symbols)
-        if key not in seen:
-            seen.add(key)
-            out.append(symbols)
-        if len(out) == orderings:
-            break
-    return out

@@ -32,13 +32,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dt.cli import bar_options
-from dt.chem import canonical_smiles
 from dt.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_smiles
 from dt.dataset import (DATASET_FORMAT, DATASET_VERSION, SPLITS, Episode, ShardWriter,
                         is_dataset_dir, shard_schema)
 from dt.features import chem_features, describe_features, state_features
-from dt.grammar import (STOP, Grammar, GrammarError, decode_symbols, ring_sizes_of,
-                        selfies_orderings)
+from dt.grammar import STOP, Grammar, GrammarError, ring_sizes_of
+from dt.tokens import encode_smiles
 from dt.objectives import ObjectiveSet
 from dt.scoring import Scorer
 from dt.workers import chunked, pool_map
@@ -67,7 +66,8 @@ def max_chars(max_length: int) -> int:
 
 def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: int
                     ) -> tuple[str, list[list[str]]]:
-    """Canonicalise one molecule and give up to ``orderings`` SELFIES symbol lists for it.
+    """Canonicalise one corpus line's molecule and give up to ``orderings`` SELFIES symbol
+    lists for it (:func:`dt.tokens.encode_smiles`, seeded per molecule).
 
     Raises GrammarError with the rejection reason (a short phrase counted in the card).
     """
@@ -79,18 +79,8 @@ def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: i
     # pathological line (30,000 characters of one chain), and no such molecule fits anyway.
     if len(smiles) > max_chars(max_length):
         raise GrammarError(f"SMILES longer than {max_chars(max_length)} characters")
-    canonical = canonical_smiles(smiles)
-    if canonical is None:
-        raise GrammarError("unparseable SMILES")
-    symbol_lists = selfies_orderings(canonical, orderings, _molecule_seed(seed, canonical))
-    if not symbol_lists:
-        raise GrammarError("SELFIES cannot encode it")
-    for symbols in symbol_lists:
-        if len(symbols) > max_length:
-            raise GrammarError(f"longer than {max_length} tokens")
-        if decode_symbols(symbols) != canonical:
-            raise GrammarError("no exact round trip")
-    return canonical, symbol_lists
+    return encode_smiles(smiles, orderings, lambda canonical: _molecule_seed(seed, canonical),
+                         max_length)
 
 
 def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) -> Episode:

@@ -10,6 +10,7 @@ import selfies as sf
 
 from dt.chem import canonical_smiles
 from dt.grammar import STOP, STOP_TOKEN, Grammar, GrammarError, selfies_orderings
+from dt.tokens import encode_smiles
 from dt.trajectories import DEFAULT_CORPUS, read_smiles
 
 
@@ -142,7 +143,7 @@ def test_encode_rejections(grammar):
         grammar.encode("CCO.Cl")
     with pytest.raises(GrammarError, match="vocabulary"):
         grammar.encode("C[Se]C")
-    with pytest.raises(GrammarError, match="too long"):
+    with pytest.raises(GrammarError, match="longer than 60 tokens"):
         grammar.encode("C" * 80)
     with pytest.raises(GrammarError, match="after STOP"):
         state = grammar.new_state()
@@ -150,6 +151,38 @@ def test_encode_rejections(grammar):
         grammar.apply(state, STOP)
         grammar.apply(state, grammar.token_to_id["[C]"])
 
+
+
+def test_encode_smiles_known_answers():
+    assert encode_smiles("OCC", 1, 0, 60) == ("CCO", [["[C]", "[C]", "[O]"]])
+    # seed 1, not 0: RDKit's randomSeed=0 means "not seeded"
+    assert encode_smiles("OCC", 3, 1, 60) == ("CCO", [["[C]", "[C]", "[O]"],
+                                                      ["[C]", "[Branch1]", "[C]", "[C]", "[O]"],
+                                                      ["[O]", "[C]", "[C]"]])
+    ring = ["[C]", "[=C]", "[C]", "[=C]", "[C]", "[=C]", "[Ring1]", "[=Branch1]"]
+    assert encode_smiles("C1=CC=CC=C1", 1, 0, 60) == ("c1ccccc1", [ring])
+    # a callable seed gets the canonical SMILES: the same seed gives the same orderings
+    seen = []
+    by_molecule = encode_smiles("OC(=O)c1ccccc1", 3, lambda c: seen.append(c) or 5, 60)
+    assert seen == ["O=C(O)c1ccccc1"] and by_molecule == encode_smiles("OC(=O)c1ccccc1", 3, 5, 60)
+
+
+def test_encode_smiles_rejection_reasons():
+    for smiles, reason in [("C1CC(", "unparseable SMILES"), ("", "unparseable SMILES"),
+                           ("CCO.Cl", "several fragments"), ("CCCCCC", "longer than 5 tokens")]:
+        with pytest.raises(GrammarError) as err:
+            encode_smiles(smiles, 1, 0, 5)
+        assert str(err.value) == reason
+    with pytest.raises(GrammarError, match=r"^token not in vocabulary: \[Se\]$"):
+        encode_smiles("C[Se]C", 1, 0, 60, vocabulary={"[C]"})
+
+
+def test_encode_is_encode_smiles_in_action_ids(corpus, grammar):
+    for smi in corpus[:50]:
+        canonical, symbol_lists = encode_smiles(smi, 3, 1, grammar.max_length)
+        assert canonical == smi
+        assert grammar.encode(smi, orderings=3, seed=1) == [grammar.encode_symbols(s)
+                                                            for s in symbol_lists]
 
 def test_share_molecule_needs_the_same_actions(grammar):
     actions = grammar.encode("CCO")[0][:-1]  # without STOP
