@@ -12,39 +12,31 @@ trajectories reach it, and it can hand the work to worker processes:
   of the batch, see ``dt.sampling``) while the molecules are scored.
 
 RDKit holds Python's GIL while it computes, so threads cannot overlap scoring with anything;
-processes can. Molecules travel to workers as RDKit's binary form (``Mol.ToBinary``, about
-15 µs each, far cheaper than re-parsing SMILES), so a submitted molecule gets bit-identical
-scores whether it is scored here or in a worker. Each worker is fed through its own pipe,
-without the feeder and result threads of ``multiprocessing`` pools: a rollout sends a few
-dozen molecules per step, and there a pool's millisecond of round trip would show.
+processes can. Molecules travel to workers as RDKit's binary form (``Mol.ToBinary``, far
+cheaper than re-parsing SMILES), so a submitted molecule gets bit-identical scores whether it
+is scored here or in a worker. How a batch travels is ``dt.workers.WorkerPool``'s business;
+this module chooses what to score and keeps the cache.
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-import signal
-import sys
-import time
-import weakref
 from collections import OrderedDict
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from rdkit import Chem
 
 from dt.chem import canonical_smiles, quiet_rdkit, to_mol
 from dt.objectives import ObjectiveSet
+from dt.workers import Pending, WorkerPool
 
 if TYPE_CHECKING:
     from typing import Self
 
 _POOL_MIN_MISSES = 256  # synchronous batches below this are scored here: IPC would cost more
-# A worker holding more rows in flight has its results read before more is sent to it, so
-# that a result never waits on a full pipe while we wait on the worker (1,024 rows of K
-# objectives are 8·K KiB; the pipes here buffer about 180 KiB, enough for K up to about 20).
-_DRAIN_ROWS = 1024
+_HINT = "; rerun with --workers 0 to score in the main process"
 
 
 class ScoringError(RuntimeError):
@@ -65,7 +57,7 @@ def default_workers() -> int:
     return max(0, min(available_cores() - 1, 8))
 
 
-# -- worker processes ------------------------------------------------------------------------
+# -- the task a worker runs ---------------------------------------------------------------------
 
 
 def _score_task(objectives: ObjectiveSet, kind: str, payload: list) -> np.ndarray:
@@ -82,150 +74,15 @@ def _score_task(objectives: ObjectiveSet, kind: str, payload: list) -> np.ndarra
     return np.stack(rows) if rows else np.zeros((0, len(objectives)))
 
 
-def _worker_main(conn: Any, objectives: ObjectiveSet) -> None:
-    """A worker's loop: (kind, payload) in, ("ok", scores) or ("error", message) out, until
-    None or the pipe closes (the main process closed it, or died)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
-    while True:
-        try:
-            task = conn.recv()
-        except (EOFError, OSError):
-            return
-        if task is None:
-            return
-        try:
-            answer = ("ok", _score_task(objectives, *task))
-        except Exception as err:  # report, keep serving: the caller decides what to do
-            answer = ("error", f"{type(err).__name__}: {err}")
-        try:
-            conn.send(answer)
-        except OSError:  # the main process closed the pipe (it no longer wants the answer)
-            return
-
-
-_LIVE: weakref.WeakSet[_Workers] = weakref.WeakSet()  # worker sets of this process
-
-
-def _close_inherited_ends() -> None:
-    """After any fork, in the child: close its copies of the main process's ends of every
-    scoring pipe. A worker sees its main process gone (or its scorer dropped) only when every
-    copy of that end is closed, and a copy held by another worker, or by any other forked
-    child (a dataset-building pool), would keep it waiting for ever."""
-    for workers in list(_LIVE):
-        for conn in workers.conns:
-            try:
-                conn.close()
-            except OSError:
-                pass
-        workers.conns, workers.procs = [], []  # not this process's to use or stop
-
-
-if hasattr(os, "register_at_fork"):  # POSIX
-    os.register_at_fork(after_in_child=_close_inherited_ends)
-
-
-class _Workers:
-    """N scoring processes, one pipe each; tasks go round robin and every result comes back on
-    its worker's pipe in order, claimed by a (worker, sequence number) ticket. Any exception
-    while talking to them (a dead worker, or Ctrl-C in the middle of a message) leaves the
-    tickets unreliable: callers then close the set."""
-
-    def __init__(self, n: int, objectives: ObjectiveSet):
-        # Linux: fork, so workers start in milliseconds and inherit the objectives (they never
-        # touch torch, so its thread pools do not matter to them). Elsewhere the platform's
-        # default (spawn on macOS and Windows, where fork is unsafe or missing).
-        fork = sys.platform.startswith("linux")
-        ctx = multiprocessing.get_context("fork" if fork else None)
-        self.conns: list[Any] = []
-        self.procs: list[Any] = []
-        _LIVE.add(self)  # before the first fork: its children must close our ends
-        try:
-            for _ in range(n):
-                parent, child = ctx.Pipe()
-                self.conns.append(parent)
-                proc = ctx.Process(target=_worker_main, args=(child, objectives), daemon=True)
-                try:
-                    proc.start()
-                finally:
-                    child.close()  # the worker holds it: its death closes the pipe, we notice
-                self.procs.append(proc)
-        except OSError as err:  # out of processes or memory
-            self.close()
-            raise ScoringError(f"could not start {n} scoring worker processes: {err}; rerun "
-                               "with --workers 0 to score in the main process") from None
-        self.sent = [0] * n
-        self.received = [0] * n
-        self.rows: list[dict[int, int]] = [{} for _ in range(n)]  # worker -> {seq: rows}
-        self.done: dict[tuple[int, int], np.ndarray] = {}
-        self.turn = 0
-
-    def send(self, kind: str, payload: list) -> tuple[int, int]:
-        """Queue a task on the next worker; returns its ticket."""
-        i = self.turn
-        self.turn = (i + 1) % len(self.conns)
-        if sum(self.rows[i].values()) > _DRAIN_ROWS:  # a big result must not block its pipe
-            while self.received[i] < self.sent[i]:
-                self._receive(i)
-        try:
-            self.conns[i].send((kind, payload))
-        except OSError:
-            raise _worker_died() from None
-        ticket = (i, self.sent[i])
-        self.rows[i][self.sent[i]] = len(payload)
-        self.sent[i] += 1
-        return ticket
-
-    def result(self, ticket: tuple[int, int]) -> np.ndarray:
-        """The [n, K] scores of a task; blocks until its worker has sent them."""
-        while ticket not in self.done:
-            self._receive(ticket[0])
-        return self.done.pop(ticket)
-
-    def _receive(self, i: int) -> None:
-        try:
-            status, value = self.conns[i].recv()
-        except (EOFError, OSError):
-            raise _worker_died() from None
-        seq = self.received[i]
-        self.received[i] += 1
-        self.rows[i].pop(seq, None)
-        if status != "ok":
-            raise ScoringError(f"scoring failed in a worker process: {value}")
-        self.done[(i, seq)] = value
-
-    def close(self, wait: float = 2.0) -> None:
-        """Stop the workers: ask each to end, close the pipes, give them ``wait`` seconds in
-        all (a worker finishing a task it no longer needs to), then terminate the rest. Their
-        tasks are pure computation, so ending one early loses nothing."""
-        for conn in self.conns:
-            try:
-                conn.send(None)
-            except (OSError, ValueError):  # the worker is gone, or the pipe closed already
-                pass
-            conn.close()
-        deadline = time.monotonic() + wait
-        for proc in self.procs:
-            proc.join(timeout=max(0.0, deadline - time.monotonic()))
-            if proc.is_alive():
-                proc.terminate()
-                proc.join()
-        self.conns, self.procs = [], []
-
-
-def _worker_died() -> ScoringError:
-    return ScoringError("a scoring worker process died; rerun with --workers 0 to score in the "
-                        "main process")
-
-
 # -- the scorer ------------------------------------------------------------------------------
 
 
 class _Job:
-    """Misses sent to the workers by one :meth:`Scorer.submit` call."""
+    """Misses sent to the workers by one :meth:`Scorer.submit` call: its keys, and the pending
+    result of each part (one part per worker)."""
 
-    def __init__(self, scorer: Scorer, workers: _Workers, keys: list[str],
-                 tickets: list[tuple[int, int]]):
-        self.scorer, self.workers, self.keys, self.tickets = scorer, workers, keys, tickets
+    def __init__(self, scorer: Scorer, keys: list[str], parts: list[Pending]):
+        self.scorer, self.keys, self.parts = scorer, keys, parts
         self._values: np.ndarray | None = None
 
     def values(self) -> np.ndarray:
@@ -234,13 +91,11 @@ class _Job:
         Raises ScoringError if the workers failed, or were closed before this was read.
         """
         if self._values is None:
-            if self.scorer._workers is not self.workers:  # tickets of closed workers
-                raise ScoringError("the scoring workers were stopped (closed, or after a "
-                                   "failure) before these scores were read")
             try:
-                self._values = np.concatenate([self.workers.result(t) for t in self.tickets])
-            except BaseException:  # a dead worker, or Ctrl-C mid-message: tickets unreliable
-                self.scorer.close()
+                self._values = np.concatenate([p.result() for p in self.parts])
+            except BaseException:  # a dead worker, or Ctrl-C mid-message: the pool is unusable
+                if self.scorer._pool is self.parts[0].pool:  # not a newer pool of the scorer
+                    self.scorer.close()
                 raise
             for key, row in zip(self.keys, self._values):
                 self.scorer._store(key, row)
@@ -286,7 +141,7 @@ class Scorer:
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self._inflight: dict[str, tuple[_Job, int]] = {}  # key -> (job scoring it, index)
-        self._workers: _Workers | None = None
+        self._pool: WorkerPool | None = None
         self.hits = 0
         self.misses = 0
 
@@ -355,8 +210,7 @@ class Scorer:
                 out[todo[key]] = row
                 self._store(key, row)
             return PendingScores(out, fills)
-        workers, tickets = self._send_parts("binaries", [by_key[k].ToBinary() for k in new])
-        job = _Job(self, workers, new, tickets)
+        job = _Job(self, new, self._send_parts("binaries", [by_key[k].ToBinary() for k in new]))
         for j, key in enumerate(new):
             self._inflight[key] = (job, j)
             fills.append((todo[key], job, j))
@@ -366,19 +220,19 @@ class Scorer:
         """Start the worker processes now (otherwise they start on first need) and wait until
         each answers, so that a timing or a first rollout does not include their start-up."""
         if self.workers > 0:
-            workers = self._get_workers()
+            pool = self._get_pool()
             try:
-                for t in [workers.send("keys", []) for _ in range(self.workers)]:
-                    workers.result(t)
+                for pending in [pool.submit("keys", [], rows=0) for _ in range(self.workers)]:
+                    pending.result()
             except BaseException:
                 self.close()
                 raise
 
     def close(self) -> None:
         """Stop the worker processes (the cache is kept); pending submissions fail."""
-        if self._workers is not None:
-            self._workers.close()
-            self._workers = None
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
         self._inflight.clear()
 
     def __enter__(self) -> Self:
@@ -409,22 +263,22 @@ class Scorer:
                 todo[key] = [i]
         return out, todo
 
-    def _send_parts(self, kind: str, payload: list) -> tuple[_Workers, list[tuple[int, int]]]:
-        """Send ``payload`` (non-empty) to the workers, one part per worker; returns them and
-        the tickets of the parts, in order."""
-        workers = self._get_workers()
+    def _send_parts(self, kind: str, payload: list) -> list[Pending]:
+        """Send ``payload`` (non-empty) to the workers, one part per worker; returns the
+        pending result of each part, in order."""
+        pool = self._get_pool()
         parts = np.array_split(np.arange(len(payload)), min(self.workers, len(payload)))
         try:
-            return workers, [workers.send(kind, [payload[i] for i in p]) for p in parts]
-        except BaseException:  # see _Workers: after any failure mid-message, start afresh
+            return [pool.submit(kind, [payload[i] for i in p], rows=len(p)) for p in parts]
+        except BaseException:  # after any failure mid-message the pool is unusable: start afresh
             self.close()
             raise
 
     def _run_parts(self, kind: str, payload: list) -> np.ndarray:
         """Score a large synchronous batch in the workers: [len(payload), K]."""
-        workers, tickets = self._send_parts(kind, payload)
+        parts = self._send_parts(kind, payload)
         try:
-            return np.concatenate([workers.result(t) for t in tickets])
+            return np.concatenate([p.result() for p in parts])
         except BaseException:
             self.close()
             raise
@@ -436,7 +290,8 @@ class Scorer:
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
 
-    def _get_workers(self) -> _Workers:
-        if self._workers is None:
-            self._workers = _Workers(self.workers, self.objectives)
-        return self._workers
+    def _get_pool(self) -> WorkerPool:
+        if self._pool is None:
+            self._pool = WorkerPool(self.workers, _score_task, self.objectives, error=ScoringError,
+                                    what="scoring worker", hint=_HINT)
+        return self._pool

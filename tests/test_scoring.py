@@ -10,7 +10,8 @@ import pytest
 
 from dt.chem import canonical_smiles, to_mol
 from dt.objectives import ObjectiveSet
-from dt.scoring import Scorer, ScoringError, _Workers
+from dt.scoring import Scorer, ScoringError, _score_task
+from dt.workers import WorkerPool
 
 from test_objectives import ASPIRIN, CAFFEINE, DRUGS
 
@@ -64,8 +65,8 @@ def test_parallel_matches_serial():
     serial = Scorer(objs).score(smiles)
     with Scorer(objs, workers=2) as par:
         parallel = par.score(smiles)
-        assert par._workers is not None  # enough misses to use the workers
-    assert par._workers is None
+        assert par._pool is not None  # enough misses to use the workers
+    assert par._pool is None
     np.testing.assert_array_equal(serial, parallel)
 
 
@@ -76,7 +77,7 @@ def test_submit_in_workers_matches_in_process(workers):
     here = Scorer(objs).submit(mols, keys).result()
     with Scorer(objs, workers=workers) as scorer:
         pending = scorer.submit(mols, keys)
-        assert scorer._workers is not None  # even a small batch goes to the workers
+        assert scorer._pool is not None  # even a small batch goes to the workers
         np.testing.assert_array_equal(pending.result(), here)  # bit-identical
         assert scorer.misses == len(set(keys))
         np.testing.assert_array_equal(scorer.score_mols(mols, keys), here)  # now cached
@@ -111,11 +112,11 @@ def test_a_dead_worker_is_a_clear_error():
     objs = ObjectiveSet.parse("qed")
     scorer = Scorer(objs, workers=1)
     scorer.start()
-    os.kill(scorer._workers.procs[0].pid, signal.SIGKILL)
+    os.kill(scorer._pool.procs[0].pid, signal.SIGKILL)
     mols, keys = _mols(DRUGS)
     with pytest.raises(ScoringError, match="worker process died"):
         scorer.submit(mols, keys).result()
-    assert scorer._workers is None
+    assert scorer._pool is None
 
 
 def test_negative_workers_are_refused():
@@ -124,13 +125,14 @@ def test_negative_workers_are_refused():
 
 
 def test_a_failing_task_is_a_clear_error_and_the_worker_lives_on():
-    workers = _Workers(1, ObjectiveSet.parse("mw"))
+    workers = WorkerPool(1, _score_task, ObjectiveSet.parse("mw"), error=ScoringError,
+                         what="scoring worker")
     try:
-        bad = workers.send("binaries", [b"not an RDKit molecule"])
-        with pytest.raises(ScoringError, match="scoring failed in a worker process"):
-            workers.result(bad)
-        ok = workers.send("keys", ["C"])
-        assert workers.result(ok)[0, 0] == pytest.approx(16.043, abs=1e-3)  # methane
+        bad = workers.submit("binaries", [b"not an RDKit molecule"])
+        with pytest.raises(ScoringError, match="a task failed in a scoring worker process"):
+            bad.result()
+        ok = workers.submit("keys", ["C"])
+        assert ok.result()[0, 0] == pytest.approx(16.043, abs=1e-3)  # methane
     finally:
         workers.close()
 
@@ -139,11 +141,12 @@ def test_big_results_are_collected_before_more_is_sent():
     # A worker holding more than 1,024 rows in flight has its results read before it is sent
     # more, so that a result larger than the pipe's buffers can never leave both processes
     # waiting on each other.
-    workers = _Workers(1, ObjectiveSet.parse("mw"))
+    workers = WorkerPool(1, _score_task, ObjectiveSet.parse("mw"))
     try:
-        tickets = [workers.send("keys", MANY * 5) for _ in range(3)]  # 1,475 rows each
+        pending = [workers.submit("keys", MANY * 5, rows=len(MANY) * 5) for _ in range(3)]
         assert workers.received[0] == 2  # the first two were collected by the later sends
-        results = [workers.result(t) for t in reversed(tickets)]
+        assert pending[0].done() and not pending[2].done()
+        results = [p.result() for p in reversed(pending)]
     finally:
         workers.close()
     expected = Scorer(ObjectiveSet.parse("mw")).score_canonical(MANY * 5)
@@ -160,7 +163,7 @@ def test_a_submission_pending_across_close_fails_and_the_scorer_restarts():
         early = scorer.submit([ethanol], [k1])
         scorer.close()
         late = scorer.submit([benzoic], [k2])  # new workers, whose tickets restart at 0
-        with pytest.raises(ScoringError, match="stopped .* before these scores were read"):
+        with pytest.raises(ScoringError, match="stopped .* before these results were read"):
             early.result()
         assert late.result()[0, 0] == pytest.approx(122.123, abs=1e-3)  # benzoic acid
         assert scorer.score_mols([ethanol], [k1])[0, 0] == pytest.approx(46.069, abs=1e-3)
@@ -192,7 +195,7 @@ def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
 
     scorer = Scorer(ObjectiveSet.parse("mw"), workers=2)
     scorer.start()
-    pids = [p.pid for p in scorer._workers.procs]
+    pids = [p.pid for p in scorer._pool.procs]
     other = Scorer(ObjectiveSet.parse("mw"), workers=1)  # forked while the first one is open
     other.start()
     del scorer
@@ -202,7 +205,7 @@ def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
     # a main process killed outright (no close, no atexit): its workers see the pipe close
     code = ("import os; from dt.objectives import ObjectiveSet; from dt.scoring import Scorer\n"
             "s = Scorer(ObjectiveSet.parse('mw'), workers=2); s.start()\n"
-            "print(*[p.pid for p in s._workers.procs], flush=True); os._exit(0)")
+            "print(*[p.pid for p in s._pool.procs], flush=True); os._exit(0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     pids = [int(x) for x in out.stdout.split()]
