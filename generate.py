@@ -34,12 +34,12 @@ from dt.files import unwritable_reason, write_atomic  # noqa: E402
 from dt.calibration import loglik_threshold  # noqa: E402
 from dt.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
                         internal_diversity, is_novel, novelty, passes_filters, uniqueness)
+from dt.dataset import load_training_molecules  # noqa: E402
 from dt.grammar import ring_sizes_of  # noqa: E402
 from dt.objectives import describe  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
-from dt.sampling import (Policy, SamplingConfig, SamplingError, check_config,  # noqa: E402
-                         extrapolation_warning, parse_target, rollout)
-from dt.dataset import load_training_molecules  # noqa: E402
+from dt.policy import Policy, SamplingError, extrapolation_warning, parse_target  # noqa: E402
+from dt.sampling import SamplingConfig, check_config, rollout  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
 

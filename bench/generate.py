@@ -33,7 +33,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from dt.scoring import Scorer  # noqa: E402
-from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
+from dt.policy import Policy  # noqa: E402
+from dt.sampling import SamplingConfig, rollout  # noqa: E402
 
 
 @torch.no_grad()

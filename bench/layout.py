@@ -27,7 +27,8 @@ from transformers import TrainerCallback  # noqa: E402
 from dt.metrics import calibration  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
 from dt.calibration import calibrate_checkpoint  # noqa: E402
-from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
+from dt.policy import Policy  # noqa: E402
+from dt.sampling import SamplingConfig, rollout  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
 from dt.training import DTTrainingArguments, ModelArguments, TimeBudgetCallback, train  # noqa: E402
 

@@ -54,7 +54,8 @@ from dt.files import write_text_atomic  # noqa: E402
 from dt.grammar import ring_sizes_of  # noqa: E402
 from dt.objectives import LOWER_IS_BETTER  # noqa: E402
 from dt.prior import DEFAULT_PRIOR  # noqa: E402
-from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
+from dt.policy import Policy  # noqa: E402
+from dt.sampling import SamplingConfig, rollout  # noqa: E402
 from dt.scoring import Scorer, default_workers  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
 from dt.training import DTTrainingArguments, ModelArguments, train  # noqa: E402

@@ -23,7 +23,8 @@ import torch
 from dt.features import chem_features, state_features
 from dt.files import write_text_atomic
 from dt.grammar import GrammarError
-from dt.sampling import Policy, SamplingConfig, rollout
+from dt.policy import Policy
+from dt.sampling import SamplingConfig, rollout
 from dt.scoring import Scorer, default_workers
 
 TEMPERATURES = (0.5, 0.7, 1.0)

@@ -12,7 +12,7 @@ Only the new step goes through the model (its preallocated key/value cache,
 batch and from the cache, so they cost nothing further. Randomness
 comes from one seeded generator that draws a [steps, batch] block of uniforms per batch, so a
 rollout's actions do not depend on when its neighbours finish, and the uncached reference
-path (``use_cache=False``, the whole history re-run every step) draws the same actions.
+loop of the tests (the whole history re-run every step) draws the same actions.
 
 With scoring workers (``Scorer(workers=N)``, ``generate.py --workers``) a batch runs as two
 lanes stepped in turn: one lane's new molecules are scored in the worker processes while this
@@ -26,9 +26,7 @@ may be scored from either (its scores then differ by about 1e-16).
 
 from __future__ import annotations
 
-from collections.abc import Generator
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -36,15 +34,10 @@ from tqdm.auto import tqdm
 
 from dt.cli import bar_options
 from dt.features import chem_features, state_features
-from dt.grammar import STOP, Grammar, GrammarError, GrammarState
-from dt.model import DecisionTransformerModel, load_model
-from dt.objectives import ObjectiveSet
-from dt.scoring import PendingScores, Scorer, available_cores, default_workers
-from dt.sequences import SequenceSpec
-
-
-class SamplingError(ValueError):
-    """A user-facing, one-line error about generation input (model, target, start)."""
+from dt.grammar import STOP, GrammarState
+from dt.model import DecisionTransformerModel
+from dt.policy import Policy, SamplingError
+from dt.scoring import PendingScores, Scorer, available_cores
 
 
 @dataclass
@@ -59,7 +52,6 @@ class SamplingConfig:
     batch_size: int = 256
     seed: int = 0
     start: str | None = None  # SMILES of a start fragment (scaffold decoration)
-    use_cache: bool = True
     closed_loop: bool = True  # False: R̂ stays at the target (the no-decrement ablation)
     uniform: bool = False  # True: uniform over legal actions (the random-policy baseline)
     # Classifier-free guidance weight w: logits = uncond + w (cond - uncond). None = the
@@ -84,76 +76,6 @@ class Rollout:
     # forced): the sum, and that of the least likely step (-inf impossible; 0 if none).
     loglik: float = 0.0
     min_step_loglik: float = 0.0
-
-
-@dataclass
-class Policy:
-    """A trained model with everything needed to run it: grammar, objectives, scaling."""
-
-    model: DecisionTransformerModel
-    grammar: Grammar
-    objectives: ObjectiveSet
-    spec: SequenceSpec
-    metadata: dict
-    path: str
-
-    @classmethod
-    def load(cls, path: str | Path) -> Policy:
-        """Read a checkpoint directory; SamplingError (one line) if it is missing or not a
-        molDT checkpoint with the metadata generation needs."""
-        try:
-            model = load_model(str(path))
-        except (ValueError, OSError) as err:
-            raise SamplingError(str(err)) from None
-        meta = model.config.metadata
-        missing = [k for k in ("grammar", "objectives", "sequence", "features") if k not in meta]
-        if missing:
-            raise SamplingError(f"model {path} lacks metadata: {', '.join(missing)}")
-        try:
-            grammar = Grammar.from_json(meta["grammar"])
-            objectives = ObjectiveSet.from_json(meta["objectives"])
-            spec = SequenceSpec.from_json(meta["sequence"])
-        except (GrammarError, ValueError, TypeError) as err:
-            raise SamplingError(f"model {path} has incompatible metadata: {err}") from None
-        if model.config.num_actions != grammar.num_actions:
-            raise SamplingError(f"model {path}: {model.config.num_actions} actions but the "
-                                f"grammar has {grammar.num_actions}")
-        return cls(model, grammar, objectives, spec, meta, str(path))
-
-    @property
-    def names(self) -> list[str]:
-        return self.objectives.names
-
-    @property
-    def default_temperature(self) -> float:
-        return float(self.metadata.get("sampling", {}).get("temperature", 1.0))
-
-    @property
-    def conditional(self) -> bool:
-        """False for a prior (no return input: it samples unconditionally)."""
-        return len(self.objectives) > 0
-
-    @property
-    def default_guidance(self) -> float | None:
-        """The calibrated guidance weight, or None (no guidance) for a model trained without
-        return dropout or not calibrated for it."""
-        w = self.metadata.get("sampling", {}).get("guidance")
-        return None if w is None else float(w)
-
-    @property
-    def default_max_steps(self) -> int:
-        return int(self.metadata.get("sampling", {}).get("max_steps", self.grammar.max_length + 1))
-
-    def return_range(self) -> dict[str, dict]:
-        """Training return distribution per objective (min, p05 ... max)."""
-        return self.metadata.get("return_range", {})
-
-    def start_actions(self, smiles: str) -> list[int]:
-        """Grammar actions of a start fragment (no STOP); SamplingError if it cannot be."""
-        try:
-            return self.grammar.encode(smiles)[0][:-1]
-        except GrammarError as err:
-            raise SamplingError(f"invalid --start {smiles!r}: {err}") from None
 
 
 def _filter_logits(logits: torch.Tensor, cfg: SamplingConfig, temperature: float) -> torch.Tensor:
@@ -261,8 +183,10 @@ class _Edit:
 
 @torch.no_grad()
 def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
-            progress: bool = False) -> list[Rollout]:
-    """Run one rollout per row of ``targets`` [N, K] (raw objective units).
+            progress: bool = False, steps: type | None = None) -> list[Rollout]:
+    """Run one rollout per row of ``targets`` [N, K] (raw objective units). ``steps`` runs
+    the model on each new step (default :class:`CachedSteps`; the tests pass an uncached
+    reference with the same interface).
 
     Returns N :class:`Rollout` in input order. Raises SamplingError for a bad start fragment,
     ScoringError if a scoring worker process died.
@@ -287,7 +211,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     try:
         for lo in range(0, len(targets), cfg.batch_size):
             out += _rollout_batch(policy, targets[lo:lo + cfg.batch_size], cfg, scorer, gen,
-                                  start)
+                                  start, steps or CachedSteps)
             bar.update(min(cfg.batch_size, len(targets) - lo))
     finally:
         torch.set_num_threads(threads)
@@ -296,7 +220,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
 
 
 def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
-                   gen: torch.Generator, start: list[int]) -> list[Rollout]:
+                   gen: torch.Generator, start: list[int], steps: type) -> list[Rollout]:
     max_steps = cfg.max_steps or policy.default_max_steps
     b = len(targets)
     # [T, B]: row i's uniform at step t is u[t, i], whoever else has finished or in which lane
@@ -306,163 +230,118 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
     # score one lane's new molecules, this process runs the model and grammar of the other.
     n_lanes = 2 if scorer.workers > 0 and b > 1 and policy.conditional else 1
     edges = np.linspace(0, b, n_lanes + 1).astype(int)
-    lanes = {k: _lane(policy, targets[lo:hi], u[:, lo:hi], cfg, scorer, start, max_steps)
-             for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:]))}
-    results: dict[int, list[Rollout]] = {}
-    while lanes:
-        for k, lane in list(lanes.items()):
-            try:
-                next(lane)
-            except StopIteration as done:
-                results[k] = done.value
-                del lanes[k]
-    return [r for k in sorted(results) for r in results[k]]
+    lanes = [_Lane(policy, targets[lo:hi], u[:, lo:hi], cfg, scorer, start, max_steps, steps)
+             for lo, hi in zip(edges[:-1], edges[1:])]
+    running = lanes
+    while running:
+        running = [lane for lane in running if lane.step()]
+    return [r for lane in lanes for r in lane.results()]
 
 
-def _lane(policy: Policy, targets: np.ndarray, u: torch.Tensor, cfg: SamplingConfig,
-          scorer: Scorer, start: list[int], max_steps: int) -> Generator[None, None, list[Rollout]]:
-    """Rollouts of ``targets`` [B, K] in lockstep, as a generator: it yields after each step
-    has sent its new molecules to the scorer, and collects their scores when resumed.
-    Returns the B rollouts."""
-    model, grammar, spec = policy.model, policy.grammar, policy.spec
-    temperature = policy.default_temperature if cfg.temperature is None else cfg.temperature
-    guidance = policy.default_guidance if cfg.guidance is None else cfg.guidance
-    if guidance is not None and not model.has_null_return:
-        raise SamplingError("guidance needs a conditional model trained with --return_dropout "
-                            "> 0" + ("; this one is a prior" if not policy.conditional else ""))
-    b = len(targets)
-    batch = _Batch(policy, targets)
-    active = np.arange(b)  # rows still running, in cache order
-    stopped = np.zeros(b, dtype=bool)
-    loglik = np.zeros(b)
-    min_loglik = np.zeros(b)
-    # Preallocated for the longest rollout; finished rows are compacted out of it.
-    past = model.new_cache(b, max_steps, guidance=guidance is not None) if cfg.use_cache else None
-    prev = None
-    edit: _Edit | None = None  # the last step's edit, being scored
-    # Uncached reference path: the whole history [B, t+1, ...] re-run at every step.
-    hist: dict[str, list[torch.Tensor]] = {"r": [], "s": [], "a": [], "t": []}
-    for t in range(max_steps):
-        if edit is not None:
-            batch.finish(edit, cfg.closed_loop)
-            edit = None
-        if len(active) == 0:
-            break
-        feats = torch.from_numpy(spec.normalize_states(batch.features(active)))
-        rtg = (torch.from_numpy(spec.scale_returns(batch.rtg[active])).float()
+class CachedSteps:
+    """The model run on the new step only, the history in its key/value cache
+    (:class:`dt.model.RolloutCache`, preallocated for the longest rollout)."""
+
+    def __init__(self, model: DecisionTransformerModel, batch: int, max_steps: int,
+                 guidance: float | None):
+        self.model, self.guidance = model, guidance
+        self.cache = model.new_cache(batch, max_steps, guidance=guidance is not None)
+
+    def logits(self, rtg: torch.Tensor | None, states: torch.Tensor, prev: torch.Tensor | None,
+               t: torch.Tensor) -> torch.Tensor:
+        """[B, A] logits of step t from R̂ [B, K] (None for a prior), states [B, D] and the
+        previous actions [B] (None at t = 0); with guidance, already mixed."""
+        return self.model.generation_step(rtg, states, prev, t, self.cache, guidance=self.guidance)
+
+    def keep(self, alive: np.ndarray) -> np.ndarray:
+        """Drop the rows not ``alive`` [B] (bool); returns the old indices of the rows kept,
+        in their new order (only as many cache rows move as stopped)."""
+        return self.cache.keep(alive)
+
+
+class _Lane:
+    """B rollouts in lockstep. :meth:`step` collects the scores of the last step's molecules,
+    then takes one step and sends its new molecules to the scorer; two lanes stepped in turn
+    overlap one's scoring with the other's model and grammar work."""
+
+    def __init__(self, policy: Policy, targets: np.ndarray, u: torch.Tensor,
+                 cfg: SamplingConfig, scorer: Scorer, start: list[int], max_steps: int,
+                 steps: type):
+        self.policy, self.targets, self.u, self.cfg, self.scorer = policy, targets, u, cfg, scorer
+        self.start, self.max_steps = start, max_steps
+        self.temperature = (policy.default_temperature if cfg.temperature is None
+                            else cfg.temperature)
+        guidance = policy.default_guidance if cfg.guidance is None else cfg.guidance
+        if guidance is not None and not policy.model.has_null_return:
+            raise SamplingError("guidance needs a conditional model trained with "
+                                "--return_dropout > 0"
+                                + ("; this one is a prior" if not policy.conditional else ""))
+        b = len(targets)
+        self.batch = _Batch(policy, targets)
+        self.active = np.arange(b)  # rows still running, in the stepper's row order
+        self.stopped = np.zeros(b, dtype=bool)
+        self.loglik = np.zeros(b)
+        self.min_loglik = np.zeros(b)
+        self.model_steps = steps(policy.model, b, max_steps, guidance)
+        self.prev: torch.Tensor | None = None  # [len(active)] the last actions
+        self.edit: _Edit | None = None  # the last step's edit, being scored
+        self.t = 0
+
+    def step(self) -> bool:
+        """One step of every running rollout; False once all have stopped or been cut."""
+        batch, cfg, active = self.batch, self.cfg, self.active
+        if self.edit is not None:
+            batch.finish(self.edit, cfg.closed_loop)
+            self.edit = None
+        if len(active) == 0 or self.t >= self.max_steps:
+            return False
+        t, policy = self.t, self.policy
+        feats = torch.from_numpy(policy.spec.normalize_states(batch.features(active)))
+        rtg = (torch.from_numpy(policy.spec.scale_returns(batch.rtg[active])).float()
                if policy.conditional else None)
-        steps = torch.full((len(active),), t, dtype=torch.long)
-        if cfg.use_cache:
-            logits = model.generation_step(rtg, feats, prev, steps, past, guidance=guidance)
-        else:
-            logits = _full_history_logits(model, hist, rtg, feats, steps, prev, guidance)
-        mask = torch.from_numpy(np.stack([grammar.legal_mask(batch.states[i], cfg.ring_limits)
+        logits = self.model_steps.logits(rtg, feats, self.prev,
+                                         torch.full((len(active),), t, dtype=torch.long))
+        mask = torch.from_numpy(np.stack([policy.grammar.legal_mask(batch.states[i],
+                                                                     cfg.ring_limits)
                                           for i in active]))
-        if t < len(start):  # forced start fragment: its actions, whatever the model says
-            actions = torch.full((len(active),), start[t], dtype=torch.long)
+        if t < len(self.start):  # forced start fragment: its actions, whatever the model says
+            actions = torch.full((len(active),), self.start[t], dtype=torch.long)
         else:
             if cfg.uniform:
                 logits = torch.zeros_like(logits)
             masked = logits.float().masked_fill(~mask, float("-inf"))  # [B, A], after guidance
-            actions = _choose(_filter_logits(masked, cfg, temperature), u[t, active], cfg.greedy)
+            actions = _choose(_filter_logits(masked, cfg, self.temperature), self.u[t, active],
+                              cfg.greedy)
             step_ll = masked.log_softmax(-1).gather(1, actions[:, None])[:, 0].numpy()
-            loglik[active] += step_ll
-            min_loglik[active] = np.minimum(min_loglik[active], step_ll)
+            self.loglik[active] += step_ll
+            self.min_loglik[active] = np.minimum(self.min_loglik[active], step_ll)
         acts = actions.numpy()
-        edit = batch.submit(active, acts, scorer)
-        if t == len(start) - 1:
+        self.edit = batch.submit(active, acts, self.scorer)
+        if t == len(self.start) - 1:
             for i in active:  # later edits may add to the fragment, never change it
                 batch.states[i].protected = batch.states[i].num_atoms
         done = acts == STOP
-        stopped[active[done]] = True
+        self.stopped[active[done]] = True
         if done.any():
-            if cfg.use_cache:  # moves only as many cache rows as stopped; reorders the rest
-                order = past.keep(~done)
-            else:
-                order = np.flatnonzero(~done)
-            index = torch.from_numpy(order)
-            for key in hist:  # empty unless uncached
-                hist[key] = [h[index] for h in hist[key]]
-            active = active[order]
-            actions = actions[index]
-        prev = actions
-        yield  # the other lane runs while this step's molecules are scored
-    if edit is not None:
-        batch.finish(edit, cfg.closed_loop)
-    results = []
-    for i in range(b):
-        st = batch.states[i]
-        results.append(Rollout(smiles=st.smiles() or "", target=targets[i],
+            order = self.model_steps.keep(~done)
+            self.active = active[order]
+            actions = actions[torch.from_numpy(order)]
+        self.prev = actions
+        self.t += 1
+        return True
+
+    def results(self) -> list[Rollout]:
+        """The B rollouts, in target order (after :meth:`step` has returned False)."""
+        batch = self.batch
+        out = []
+        for i in range(len(self.targets)):
+            st = batch.states[i]
+            out.append(Rollout(smiles=st.smiles() or "", target=self.targets[i],
                                achieved=batch.values[i].copy(), steps=len(st.actions),
-                               stopped=bool(stopped[i]), actions=list(st.actions),
-                               final_rtg=batch.rtg[i].copy(), loglik=float(loglik[i]),
-                               min_step_loglik=float(min_loglik[i])))
-    return results
-
-
-def _full_history_logits(model, hist, rtg, feats, steps, prev, guidance=None) -> torch.Tensor:
-    """The usual Decision Transformer evaluation loop: append the new step to the history
-    and run the whole sequence again. Returns logits [B, A] of the last step (with
-    guidance: uncond + w (cond - uncond), the unconditional pass on null returns)."""
-    if prev is not None:
-        hist["a"].append(prev)
-    hist["r"].append(rtg if rtg is not None else feats.new_zeros(len(feats), 0))
-    hist["s"].append(feats)
-    hist["t"].append(steps)
-    n = len(hist["r"])
-    a = hist["a"] + [torch.zeros_like(steps)]  # a_t is unknown: causal attention hides it
-    inputs = dict(returns_to_go=torch.stack(hist["r"], 1), states=torch.stack(hist["s"], 1),
-                  actions=torch.stack(a, 1), timesteps=torch.stack(hist["t"], 1))
-    cond = model(**inputs).logits
-    assert cond.shape[1] == n
-    if guidance is None:
-        return cond[:, -1]
-    uncond = model(**inputs, drop_returns=torch.ones(len(feats), dtype=torch.bool)).logits
-    return uncond[:, -1] + guidance * (cond[:, -1] - uncond[:, -1])
-
-
-def parse_target(text: str, names: list[str]) -> np.ndarray:
-    """'0.9' (one objective) or 'qed=0.9,logp=2.5' -> [K] in the model's objective order.
-
-    Raises SamplingError for an unknown name, a missing objective or a non-number.
-    """
-    text = text.strip()
-    try:
-        if "=" not in text:
-            values = [float(x) for x in text.split(",")]
-        else:
-            items = [p.split("=", 1) for p in text.split(",")]
-            pairs = {k.strip(): v for k, v in items}
-    except ValueError:
-        raise SamplingError(f"cannot read --target {text!r}: use 0.9 or "
-                            f"{names[0]}=0.9{',...' if len(names) > 1 else ''}") from None
-    if "=" not in text:
-        if len(values) != len(names):
-            raise SamplingError(f"--target has {len(values)} value(s); this model has "
-                                f"{len(names)} objectives: give name=value for each of "
-                                f"{', '.join(names)}")
-        return _finite_target(np.array(values), text)
-    keys = [k.strip() for k, _ in items]
-    twice = sorted({k for k in keys if keys.count(k) > 1})
-    if twice:
-        raise SamplingError(f"--target gives {', '.join(twice)} more than once")
-    unknown = set(pairs) - set(names)
-    if unknown:
-        raise SamplingError(f"--target names unknown objective(s) {', '.join(sorted(unknown))};"
-                            f" this model knows {', '.join(names)}")
-    missing = [n for n in names if n not in pairs]
-    if missing:
-        raise SamplingError(f"--target lacks a value for {', '.join(missing)}")
-    try:
-        return _finite_target(np.array([float(pairs[n]) for n in names]), text)
-    except ValueError:
-        raise SamplingError(f"cannot read --target {text!r}: values must be numbers") from None
-
-
-def _finite_target(values: np.ndarray, text: str) -> np.ndarray:
-    if not np.isfinite(values).all():
-        raise SamplingError(f"--target {text!r}: values must be finite numbers")
-    return values
+                               stopped=bool(self.stopped[i]), actions=list(st.actions),
+                               final_rtg=batch.rtg[i].copy(), loglik=float(self.loglik[i]),
+                               min_step_loglik=float(self.min_loglik[i])))
+        return out
 
 
 def check_config(cfg: SamplingConfig) -> None:
@@ -485,14 +364,3 @@ def check_config(cfg: SamplingConfig) -> None:
             raise SamplingError(message)
 
 
-def extrapolation_warning(policy: Policy, target: np.ndarray) -> str | None:
-    """A warning text when a target lies outside the training return range, else None."""
-    out = []
-    for name, value in zip(policy.names, target):
-        q = policy.return_range().get(name)
-        if q and not q["min"] <= value <= q["max"]:
-            out.append(f"{name}={value:g} is outside the training range "
-                       f"[{q['min']:g}, {q['max']:g}]")
-    if not out:
-        return None
-    return "; ".join(out) + ": this asks the model to extrapolate"

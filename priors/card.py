@@ -32,7 +32,8 @@ from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
 from dt.metrics import (drift_profile, fcd, internal_diversity, novelty, uniqueness,  # noqa: E402
                         validity)
-from dt.sampling import Policy, SamplingConfig, rollout  # noqa: E402
+from dt.policy import Policy  # noqa: E402
+from dt.sampling import SamplingConfig, rollout  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
 from dt.corpus import read_smiles, sample_smiles  # noqa: E402
 

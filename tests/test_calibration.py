@@ -10,7 +10,8 @@ import torch
 
 from dt.calibration import (calibrate_checkpoint, calibration_error, loglik_threshold,
                             molecule_logliks)
-from dt.sampling import Policy, SamplingConfig
+from dt.policy import Policy
+from dt.sampling import SamplingConfig
 from dt.scoring import Scorer
 
 

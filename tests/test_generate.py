@@ -94,7 +94,7 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
     rows = list(csv.DictReader(open(out)))
     assert rows and all(passes_filters(Chem.MolFromSmiles(x["smiles"])) for x in rows)
     from dt.grammar import ring_sizes_of
-    from dt.sampling import Policy
+    from dt.policy import Policy
     known = set(Policy.load(tiny_model).grammar.ring_sizes)
     assert all(set(ring_sizes_of([x["smiles"]])) <= known for x in rows)
     assert "drawn" in r.stdout and "drift: SA" in r.stdout
@@ -105,7 +105,7 @@ def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path):
     import shutil
 
     from dt.calibration import calibrate_checkpoint, loglik_threshold
-    from dt.sampling import Policy
+    from dt.policy import Policy
 
     model = tmp_path / "m"
     shutil.copytree(tiny_model, model)

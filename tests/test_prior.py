@@ -15,7 +15,8 @@ from rdkit import Chem
 from dt.model import load_model
 from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, load_prior,
                       merge_normalization)
-from dt.sampling import Policy, SamplingConfig, rollout
+from dt.policy import Policy
+from dt.sampling import SamplingConfig, rollout
 from dt.scoring import Scorer
 from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 from dt.dataset import load_trajectories
@@ -117,6 +118,7 @@ def test_merge_normalization_keeps_the_priors_statistics(tiny_prior, tiny_datase
     assert merged.return_scale == spec.return_scale
 
 
+@pytest.mark.slow
 def test_the_shipped_prior_samples_valid_molecules_of_the_corpus_elements():
     prior = Policy.load(DEFAULT_PRIOR)
     assert not prior.conditional
@@ -136,6 +138,7 @@ def test_the_shipped_prior_samples_valid_molecules_of_the_corpus_elements():
     assert elements <= {"C", "N", "O", "S", "F", "Cl", "Br"}  # MOSES's elements
 
 
+@pytest.mark.slow
 def test_train_script_fine_tunes_the_shipped_prior_by_default(tiny_dataset, tmp_path):
     out = tmp_path / "ft"
     r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--dataset", str(tiny_dataset),

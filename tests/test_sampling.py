@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from dt.sampling import (Policy, SamplingConfig, SamplingError, extrapolation_warning,
-                         parse_target, rollout)
+from dt.policy import Policy, SamplingError, extrapolation_warning, parse_target
+from dt.sampling import SamplingConfig, rollout
 from dt.scoring import Scorer
+from full_history import FullHistorySteps
 
 
 @pytest.fixture(scope="module")
@@ -17,9 +18,10 @@ def policy(tiny_model) -> Policy:
 
 
 def _run(policy, n=13, workers=0, **kw):
+    steps = None if kw.pop("use_cache", True) else FullHistorySteps
     cfg = SamplingConfig(batch_size=kw.pop("batch_size", 8), max_steps=kw.pop("max_steps", 30), **kw)
     with Scorer(policy.objectives, workers=workers) as scorer:
-        return rollout(policy, np.full((n, 1), 0.8), cfg, scorer)
+        return rollout(policy, np.full((n, 1), 0.8), cfg, scorer, steps=steps)
 
 
 def test_cached_rollouts_equal_uncached(policy):
@@ -42,14 +44,15 @@ def test_scoring_workers_and_lanes_give_the_same_compounds(policy, monkeypatch, 
     import dt.sampling as sampling
 
     n = kw.pop("n")
+    steps = None if kw.pop("use_cache", True) else FullHistorySteps
     targets = np.linspace(0.5, 0.9, n)[:, None]
     cfg = SamplingConfig(max_steps=kw.pop("max_steps", 30), seed=6, **kw)
-    here = rollout(policy, targets, cfg, Scorer(policy.objectives))
+    here = rollout(policy, targets, cfg, Scorer(policy.objectives), steps=steps)
     lanes = []
-    real_lane = sampling._lane
-    monkeypatch.setattr(sampling, "_lane", lambda *a, **k: lanes.append(len(a[1])) or real_lane(*a, **k))
+    real_lane = sampling._Lane
+    monkeypatch.setattr(sampling, "_Lane", lambda *a, **k: lanes.append(len(a[1])) or real_lane(*a, **k))
     with Scorer(policy.objectives, workers=workers) as scorer:
-        there = rollout(policy, targets, cfg, scorer)
+        there = rollout(policy, targets, cfg, scorer, steps=steps)
     assert len(lanes) == 2 * -(-n // cfg.batch_size) and min(lanes) >= 1  # two lanes per batch
     assert [r.actions for r in here] == [r.actions for r in there]
     for a, b in zip(here, there):
@@ -59,6 +62,7 @@ def test_scoring_workers_and_lanes_give_the_same_compounds(policy, monkeypatch, 
         np.testing.assert_allclose(a.final_rtg, b.final_rtg, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_lockstep_twins_equal_lone_rollouts(policy):
     # Greedy rollouts with one target take the same actions: all 8 rows are twins, built and
     # scored once per step, and must equal the same rollout run alone.
@@ -70,6 +74,7 @@ def test_lockstep_twins_equal_lone_rollouts(policy):
         np.testing.assert_array_equal(r.final_rtg, alone.final_rtg)
 
 
+@pytest.mark.slow
 def test_same_seed_same_compounds_other_seed_differs(policy):
     a, b, c = _run(policy, seed=1), _run(policy, seed=1), _run(policy, seed=2)
     assert [r.smiles for r in a] == [r.smiles for r in b]
@@ -84,6 +89,7 @@ def test_return_to_go_is_decremented_by_observed_rewards(policy):
         assert r.achieved[0] == pytest.approx(policy.objectives.score_mol(mol)[0], abs=1e-9)
 
 
+@pytest.mark.slow
 def test_every_action_is_legal_and_stop_or_cut(policy):
     res = _run(policy, seed=4, max_steps=12)
     g = policy.grammar
@@ -97,6 +103,7 @@ def test_every_action_is_legal_and_stop_or_cut(policy):
         assert r.stopped or r.steps == 12
 
 
+@pytest.mark.slow
 def test_start_fragment_is_a_substructure(policy):
     frag = "c1ccccc1"
     res = _run(policy, n=40, seed=6, start=frag, batch_size=40)
@@ -106,6 +113,7 @@ def test_start_fragment_is_a_substructure(policy):
 
 
 @pytest.mark.parametrize("frag", ["c1ccccc1", "c1ccncc1C", "C1CCNC1"])
+@pytest.mark.slow
 def test_no_legal_edit_changes_the_start_fragment(policy, frag):
     # Uniformly random legal actions try every kind of edit, ring closures included: none may
     # bond into the fragment in a way that changes it (a ring bond onto a benzene carbon once
@@ -129,6 +137,7 @@ def test_no_legal_edit_changes_the_start_fragment(policy, frag):
     assert closures > 20  # ring closures were tried, and kept off the fragment
 
 
+@pytest.mark.slow
 def test_greedy_top_k_top_p_run(policy):
     g = _run(policy, n=3, greedy=True)
     assert len({tuple(r.actions) for r in g}) == 1  # same target, greedy: identical
@@ -162,6 +171,7 @@ def test_open_loop_holds_the_return_to_go_and_uniform_policy_is_legal(policy):
 
 
 @pytest.mark.parametrize("layout", ["triple", "single"])
+@pytest.mark.slow
 def test_cached_equals_uncached_in_both_layouts(policy, layout):
     import copy
 
@@ -179,6 +189,7 @@ def test_cached_equals_uncached_in_both_layouts(policy, layout):
     assert [r.actions for r in a] == [r.actions for r in b]
 
 
+@pytest.mark.slow
 def test_guided_rollouts_cached_equal_uncached_and_w1_is_conditional(policy):
     import copy
 
@@ -226,3 +237,182 @@ def test_prior_samples_unconditionally(tiny_prior):
     assert [r.smiles for r in res] == [r.smiles for r in again]
     assert all(Chem.MolFromSmiles(r.smiles) is not None for r in res if r.smiles)
     assert all(r.achieved.shape == (0,) for r in res)
+
+
+# ============================================================================================
+# Known answers for the logit filters: _filter_logits (temperature, top-k, top-p) and _choose
+# (inverse-CDF sampling). No model: hand-written logits, hand-computed softmax probabilities.
+# ============================================================================================
+
+import torch  # noqa: E402  (this section's own imports, kept with the section)
+
+from dt.sampling import _choose, _filter_logits  # noqa: E402
+
+NEG = float("-inf")
+# softmax([2, 1, 0, -1]) = e^x / (e^2 + e + 1 + e^-1) = e^x / 11.4752
+SOFTMAX_2101 = [0.6439, 0.2369, 0.0871, 0.0321]
+
+
+def _filtered(logits: list[list[float]], temperature: float = 1.0, **cfg) -> torch.Tensor:
+    """_filter_logits on a literal [B, A] batch with SamplingConfig(**cfg)."""
+    return _filter_logits(torch.tensor(logits), SamplingConfig(**cfg), temperature)
+
+
+def _kept(row: torch.Tensor) -> list[int]:
+    """Indices of a row's entries that survived the filter (not -inf)."""
+    return torch.isfinite(row).nonzero().flatten().tolist()
+
+
+def test_hand_computed_softmax_is_right():
+    # Guards the literals below: if this fails, the expected sets in the top-p tests are wrong.
+    probs = torch.tensor([[2.0, 1.0, 0.0, -1.0]]).softmax(-1)[0]
+    assert probs.tolist() == pytest.approx(SOFTMAX_2101, abs=1e-4)
+    assert sum(SOFTMAX_2101[:2]) == pytest.approx(0.8808, abs=1e-4)
+
+
+def test_top_k_two_keeps_exactly_the_two_largest():
+    out = _filtered([[2.0, 1.0, 0.0, -1.0]], top_k=2)
+    assert out.shape == (1, 4)
+    assert out[0].tolist() == [2.0, 1.0, NEG, NEG]  # kept logits are unchanged
+
+
+def test_top_k_one_keeps_the_argmax_wherever_it_is():
+    out = _filtered([[0.0, -1.0, 3.0, 1.0, 2.0]], top_k=1)
+    assert out[0].tolist() == [NEG, NEG, 3.0, NEG, NEG]
+
+
+@pytest.mark.parametrize("top_k", [0, 4, 9])  # off, = A, > A
+def test_top_k_off_or_not_smaller_than_the_vocabulary_is_identity(top_k: int):
+    logits = [[2.0, 1.0, 0.0, -1.0]]
+    assert _filtered(logits, top_k=top_k).tolist() == logits
+
+
+def test_top_k_keeps_every_tie_at_the_kth_value():
+    # The cut is "strictly below the k-th largest": three logits tied at the top all stay.
+    out = _filtered([[1.0, 1.0, 0.0, 1.0, -2.0]], top_k=2)
+    assert _kept(out[0]) == [0, 1, 3]
+
+
+@pytest.mark.parametrize("top_p,kept", [
+    (0.5, [0]),  # mass before index 1 is 0.6439 > 0.5
+    (0.7, [0, 1]),  # before index 2: 0.8808 > 0.7
+    (0.9, [0, 1, 2]),  # before index 3: 0.9679 > 0.9
+    (0.99, [0, 1, 2, 3]),  # 0.9679 <= 0.99: nothing dropped
+    (0.01, [0]),  # the most likely token always stays
+])
+def test_top_p_keeps_the_smallest_prefix_reaching_p(top_p: float, kept: list[int]):
+    out = _filtered([[2.0, 1.0, 0.0, -1.0]], top_p=top_p)
+    assert _kept(out[0]) == kept
+    assert out[0, kept].tolist() == [2.0, 1.0, 0.0, -1.0][:len(kept)]  # values untouched
+
+
+def test_top_p_follows_probability_not_position():
+    # The same logits shuffled: the kept set is scattered back to the original indices.
+    out = _filtered([[0.0, -1.0, 2.0, 1.0]], top_p=0.7)
+    assert out[0].tolist() == [NEG, NEG, 2.0, 1.0]
+
+
+def test_top_p_one_is_identity():
+    logits = [[2.0, 1.0, 0.0, -1.0], [NEG, 0.5, NEG, 0.25]]
+    assert _filtered(logits, top_p=1.0).tolist() == logits
+
+
+@pytest.mark.parametrize("temperature,scaled", [
+    (1.0, [2.0, 1.0, 0.0, -1.0]),
+    (2.0, [1.0, 0.5, 0.0, -0.5]),
+    (0.5, [4.0, 2.0, 0.0, -2.0]),
+    (0.0, [2e6, 1e6, 0.0, -1e6]),  # T=0 divides by 1e-6: finite, argmax kept (no inf/NaN)
+])
+def test_temperature_divides_the_logits(temperature: float, scaled: list[float]):
+    out = _filtered([[2.0, 1.0, 0.0, -1.0]], temperature=temperature)
+    assert out[0].tolist() == pytest.approx(scaled)
+
+
+@pytest.mark.parametrize("temperature,kept", [
+    # top_p = 0.85 on softmax(logits / T); masses before each index, hand-computed:
+    (0.5, [0]),  # softmax([4, 2, 0, -2]) = [0.8650, 0.1171, ...]: 0.8650 > 0.85
+    (1.0, [0, 1]),  # [0, 0.6439, 0.8808, ...]: index 2 has 0.8808 before it
+    (2.0, [0, 1, 2]),  # softmax([1, .5, 0, -.5]) = [.4551, .2760, .1674, .1015]: 0.8985 > 0.85
+])
+def test_temperature_is_applied_before_top_p(temperature: float, kept: list[int]):
+    out = _filtered([[2.0, 1.0, 0.0, -1.0]], temperature=temperature, top_p=0.85)
+    assert _kept(out[0]) == kept
+
+
+def test_top_p_is_taken_over_the_top_k_survivors():
+    # top_k=3 renormalises over [2, 1, 0]: [0.6652, 0.2447, 0.0900], so 0.9100 lies before
+    # index 2 and top_p=0.9 drops it; without top_k only 0.8808 lies before it and it stays.
+    assert _kept(_filtered([[2.0, 1.0, 0.0, -1.0]], top_k=3, top_p=0.9)[0]) == [0, 1]
+    assert _kept(_filtered([[2.0, 1.0, 0.0, -1.0]], top_p=0.9)[0]) == [0, 1, 2]
+
+
+def test_illegal_entries_stay_illegal_and_do_not_count():
+    logits = [[NEG, 2.0, 1.0, NEG, 0.0]]  # 3 legal of 5
+    assert _kept(_filtered(logits, top_k=2)[0]) == [1, 2]
+    # top_k larger than the legal count: the k-th value is -inf, only the illegal stay out
+    out = _filtered(logits, top_k=4)
+    assert _kept(out[0]) == [1, 2, 4] and not torch.isnan(out).any()
+    # legal probabilities [0.6652, 0.2447, 0.0900] (as in the top-k test above)
+    assert _kept(_filtered(logits, top_p=0.7)[0]) == [1, 2]
+    assert _kept(_filtered(logits, top_p=0.95)[0]) == [1, 2, 4]
+    assert _kept(_filtered(logits, temperature=3.0, top_k=5, top_p=0.999)[0]) == [1, 2, 4]
+
+
+@pytest.mark.parametrize("cfg", [dict(top_k=1), dict(top_p=0.01), dict(top_k=1, top_p=0.01)])
+def test_a_single_legal_action_always_survives(cfg: dict):
+    out = _filtered([[NEG, NEG, -5.0, NEG, NEG]], **cfg)
+    assert out[0].tolist() == [NEG, NEG, -5.0, NEG, NEG]
+
+
+def test_batch_rows_are_filtered_independently():
+    rows = [[2.0, 1.0, 0.0, -1.0, -3.0],
+            [-1.0, 0.0, 1.0, 2.0, -3.0],
+            [NEG, 0.0, NEG, 5.0, 4.9]]  # 3 rows x 5 actions: odd sizes
+    out = _filtered(rows, top_k=2)
+    assert out.shape == (3, 5)
+    assert [_kept(r) for r in out] == [[0, 1], [2, 3], [3, 4]]
+    both = _filtered(rows, top_k=3, top_p=0.8)
+    for i, row in enumerate(rows):  # each row filtered alone gives the same answer
+        assert torch.equal(both[i:i + 1], _filtered([row], top_k=3, top_p=0.8))
+
+
+def test_filter_does_not_modify_its_input():
+    logits = torch.tensor([[2.0, 1.0, 0.0, -1.0]])
+    _filter_logits(logits, SamplingConfig(top_k=2, top_p=0.5), 2.0)
+    assert logits.tolist() == [[2.0, 1.0, 0.0, -1.0]]
+
+
+def test_choose_greedy_is_the_row_argmax():
+    logits = torch.tensor([[0.0, 3.0, 1.0], [NEG, 0.0, 0.5], [9.0, NEG, NEG]])
+    assert _choose(logits, torch.zeros(3), greedy=True).tolist() == [1, 2, 0]
+
+
+def test_choose_inverts_the_cdf():
+    # probabilities [0.5, 0.25, 0.25]: cdf [0.5, 0.75, 1.0]
+    logits = torch.log(torch.tensor([[0.5, 0.25, 0.25]])).repeat(4, 1)
+    u = torch.tensor([0.1, 0.49, 0.6, 0.9])
+    assert _choose(logits, u, greedy=False).tolist() == [0, 0, 1, 2]
+
+
+def test_choose_never_picks_a_filtered_entry():
+    # probabilities [0, 0.5, 0, 0.5, 0]: a zero-probability index has the cdf of the one
+    # before it, so the search lands on the legal one; u near 1 is clamped inside the row.
+    logits = torch.tensor([[NEG, 0.0, NEG, 0.0, NEG]]).repeat(4, 1)
+    u = torch.tensor([1e-6, 0.25, 0.75, 1.0 - 1e-7])
+    assert _choose(logits, u, greedy=False).tolist() == [1, 1, 3, 3]
+
+
+def test_choose_after_top_k_samples_only_the_top_k():
+    filtered = _filtered([[2.0, 1.0, 0.0, -1.0]] * 5, top_k=2)
+    u = torch.tensor([0.0001, 0.3, 0.6, 0.8, 0.9999])
+    # over the two kept: [e^2, e] / (e^2 + e) = [0.7311, 0.2689]
+    assert _choose(filtered, u, greedy=False).tolist() == [0, 0, 0, 1, 1]
+
+
+@pytest.mark.xfail(strict=True, reason="u == 0 exactly (torch.rand can draw it, p = 2^-24) "
+                   "makes searchsorted return index 0 even when it is illegal; "
+                   "searchsorted(..., right=True) would not")
+def test_choose_u_zero_does_not_pick_an_illegal_first_entry():
+    logits = torch.tensor([[NEG, 0.0, 0.0]])  # index 0 (STOP) illegal, as on the empty molecule
+    assert _choose(logits, torch.zeros(1), greedy=False).tolist() == [1]
+

@@ -1,0 +1,145 @@
+"""A trained model ready to generate: its checkpoint loaded with grammar, objectives and
+scaling (:class:`Policy`), and targets read and checked against it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dt.grammar import Grammar, GrammarError
+from dt.model import DecisionTransformerModel, load_model
+from dt.objectives import ObjectiveSet
+from dt.sequences import SequenceSpec
+
+
+class SamplingError(ValueError):
+    """A user-facing, one-line error about generation input (model, target, start)."""
+
+
+@dataclass
+class Policy:
+    """A trained model with everything needed to run it: grammar, objectives, scaling."""
+
+    model: DecisionTransformerModel
+    grammar: Grammar
+    objectives: ObjectiveSet
+    spec: SequenceSpec
+    metadata: dict
+    path: str
+
+    @classmethod
+    def load(cls, path: str | Path) -> Policy:
+        """Read a checkpoint directory; SamplingError (one line) if it is missing or not a
+        molDT checkpoint with the metadata generation needs."""
+        try:
+            model = load_model(str(path))
+        except (ValueError, OSError) as err:
+            raise SamplingError(str(err)) from None
+        meta = model.config.metadata
+        missing = [k for k in ("grammar", "objectives", "sequence", "features") if k not in meta]
+        if missing:
+            raise SamplingError(f"model {path} lacks metadata: {', '.join(missing)}")
+        try:
+            grammar = Grammar.from_json(meta["grammar"])
+            objectives = ObjectiveSet.from_json(meta["objectives"])
+            spec = SequenceSpec.from_json(meta["sequence"])
+        except (GrammarError, ValueError, TypeError) as err:
+            raise SamplingError(f"model {path} has incompatible metadata: {err}") from None
+        if model.config.num_actions != grammar.num_actions:
+            raise SamplingError(f"model {path}: {model.config.num_actions} actions but the "
+                                f"grammar has {grammar.num_actions}")
+        return cls(model, grammar, objectives, spec, meta, str(path))
+
+    @property
+    def names(self) -> list[str]:
+        return self.objectives.names
+
+    @property
+    def default_temperature(self) -> float:
+        return float(self.metadata.get("sampling", {}).get("temperature", 1.0))
+
+    @property
+    def conditional(self) -> bool:
+        """False for a prior (no return input: it samples unconditionally)."""
+        return len(self.objectives) > 0
+
+    @property
+    def default_guidance(self) -> float | None:
+        """The calibrated guidance weight, or None (no guidance) for a model trained without
+        return dropout or not calibrated for it."""
+        w = self.metadata.get("sampling", {}).get("guidance")
+        return None if w is None else float(w)
+
+    @property
+    def default_max_steps(self) -> int:
+        return int(self.metadata.get("sampling", {}).get("max_steps", self.grammar.max_length + 1))
+
+    def return_range(self) -> dict[str, dict]:
+        """Training return distribution per objective (min, p05 ... max)."""
+        return self.metadata.get("return_range", {})
+
+    def start_actions(self, smiles: str) -> list[int]:
+        """Grammar actions of a start fragment (no STOP); SamplingError if it cannot be."""
+        try:
+            return self.grammar.encode(smiles)[0][:-1]
+        except GrammarError as err:
+            raise SamplingError(f"invalid --start {smiles!r}: {err}") from None
+
+
+def parse_target(text: str, names: list[str]) -> np.ndarray:
+    """'0.9' (one objective) or 'qed=0.9,logp=2.5' -> [K] in the model's objective order.
+
+    Raises SamplingError for an unknown name, a missing objective or a non-number.
+    """
+    text = text.strip()
+    try:
+        if "=" not in text:
+            values = [float(x) for x in text.split(",")]
+        else:
+            items = [p.split("=", 1) for p in text.split(",")]
+            pairs = {k.strip(): v for k, v in items}
+    except ValueError:
+        raise SamplingError(f"cannot read --target {text!r}: use 0.9 or "
+                            f"{names[0]}=0.9{',...' if len(names) > 1 else ''}") from None
+    if "=" not in text:
+        if len(values) != len(names):
+            raise SamplingError(f"--target has {len(values)} value(s); this model has "
+                                f"{len(names)} objectives: give name=value for each of "
+                                f"{', '.join(names)}")
+        return _finite_target(np.array(values), text)
+    keys = [k.strip() for k, _ in items]
+    twice = sorted({k for k in keys if keys.count(k) > 1})
+    if twice:
+        raise SamplingError(f"--target gives {', '.join(twice)} more than once")
+    unknown = set(pairs) - set(names)
+    if unknown:
+        raise SamplingError(f"--target names unknown objective(s) {', '.join(sorted(unknown))};"
+                            f" this model knows {', '.join(names)}")
+    missing = [n for n in names if n not in pairs]
+    if missing:
+        raise SamplingError(f"--target lacks a value for {', '.join(missing)}")
+    try:
+        return _finite_target(np.array([float(pairs[n]) for n in names]), text)
+    except ValueError:
+        raise SamplingError(f"cannot read --target {text!r}: values must be numbers") from None
+
+
+def _finite_target(values: np.ndarray, text: str) -> np.ndarray:
+    if not np.isfinite(values).all():
+        raise SamplingError(f"--target {text!r}: values must be finite numbers")
+    return values
+
+
+def extrapolation_warning(policy: Policy, target: np.ndarray) -> str | None:
+    """A warning text when a target lies outside the training return range, else None."""
+    out = []
+    for name, value in zip(policy.names, target):
+        q = policy.return_range().get(name)
+        if q and not q["min"] <= value <= q["max"]:
+            out.append(f"{name}={value:g} is outside the training range "
+                       f"[{q['min']:g}, {q['max']:g}]")
+    if not out:
+        return None
+    return "; ".join(out) + ": this asks the model to extrapolate"
