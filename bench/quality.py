@@ -14,28 +14,13 @@ same budget: the Decision Transformer (DT) and behaviour cloning on the top 10% 
 same network without returns-to-go). Each is calibrated after training (the default
 sampling temperature chosen by a sweep on validation returns, as train.py does).
 
-Targets sweep the training return range: for one objective, evenly spaced values from the
-5th to the 95th percentile of the training returns; for several objectives, target vectors
-drawn (seeded) from held-out validation molecules' returns, so that every combination is
-one a real molecule has. Each target gets --per_target unfiltered rollouts.
-
-Rows of the tables (all on the same data):
-  DT                 closed loop: R̂ is decremented by the reward observed after each edit.
-  DT constant R̂      the same trained DT with R̂ held at the target (closed_loop=False).
-  BC top 10%         ignores the target; its MAD/Spearman are of its outputs against the same
-                     target sweep (what a target-blind generator scores). "Top" is by the
-                     mean of returns / p95, with SA negated (lower is better); selected here
-                     rather than by ModelArguments.top_fraction, which would keep the
-                     highest-SA 10% for sa.
-  uniform random     uniform over the grammar's legal actions, same step limit.
-  no conditioning    for each target, a training molecule drawn at random (seeded): the MAD
-                     floor any conditioning must beat.
-  best of dataset    the top training molecules: top-1/10/100 over the whole training set;
-                     its set metrics are of the top N by the (first) objective, N = the
-                     rollouts per method; no calibration.
-
-Also an extrapolation probe (single objectives): a target beyond the dataset's best (max +
-10% of the range; for sa, min - 10%), top-1/10 of what comes back against the dataset's.
+This script chooses the tasks and budgets, builds the datasets and trains the models; the
+evaluation is dt.evaluation's (its docstring defines the target sweeps, the rows of the
+tables: DT, DT constant R̂, BC top 10%, uniform random, no conditioning, best of dataset, and
+the extrapolation probe beyond the dataset's best) and the tables are dt.report's. Each
+target gets --per_target unfiltered rollouts. BC trains on the top 10% as
+ModelArguments.top_fraction selects them (train.py --top_fraction 0.1): by the mean of
+returns / p95, with SA negated (lower is better).
 
 Before starting it prints an estimate from rough two-core costs (COST) and revises it after
 each task from what that task measured (also in the JSON). The full run is designed for under
@@ -65,25 +50,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
-from dt.files import write_text_atomic
-from dt.objectives import LOWER_IS_BETTER
+from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, json_safe, targets_markdown, targets_table,
+                       task_report, write_json)
 
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ("qed", "logp", "sa", "tpsa", "logp,tpsa,sa")
-TOLERANCE = {"qed": 0.05, "logp": 0.25, "sa": 0.25, "tpsa": 5.0}
-TOP_KS = (1, 10, 100)
-EXTRAPOLATE_FRACTION = 0.10  # target = best + 10% of the training range
 BC_FRACTION = 0.10  # behaviour cloning on the best 10% of training trajectories
-STILL_FALLING = 0.01  # last eval loss more than 1% below the previous one
-DRIFT_REFERENCE = 2000  # training molecules sampled for the drift reference
-# MolGPT (Bagal et al. 2021), GuacaMol, as published.
-MOLGPT = {
-    "validity": 0.97, "uniqueness": 0.997, "novelty": 0.97,
-    "mad": {"qed": 0.056, "logp": 0.230, "sa": 0.133, "tpsa": 3.56},
-    "mad_multi": {"tpsa": 3.80, "logp": 0.268, "sa": 0.180},
-}
-PROJECT_TARGETS = {"validity": 1.0, "uniqueness": 0.99, "novelty": 0.9,
-                   "mad": "below MolGPT's", "spearman": 0.9}
 
 # Budgets per mode; every entry is also a flag (an explicit flag wins).
 PROFILES = {
@@ -94,9 +66,8 @@ PROFILES = {
               "per_target": 32, "extrapolate": 32, "calibrate": 16, "batch_size": 32,
               "hidden_size": 128, "n_layer": 4, "n_head": 4, "fcd_reference": 500},
     "smoke": {"molecules": 150, "steps": 10, "eval_steps": 5, "patience": 1, "targets": 3,
-              "per_target": 4,
-              "extrapolate": 4, "calibrate": 4, "batch_size": 16, "hidden_size": 32,
-              "n_layer": 2, "n_head": 2, "fcd_reference": 0},
+              "per_target": 4, "extrapolate": 4, "calibrate": 4, "batch_size": 16,
+              "hidden_size": 32, "n_layer": 2, "n_head": 2, "fcd_reference": 0},
 }
 # Rough costs on two CPU cores, for the estimate printed before a run (see --help).
 COST = {
@@ -106,13 +77,6 @@ COST = {
     "metrics_s_per_molecule": 0.004,
 }
 
-METHODS = ("DT", "DT constant R̂", "BC top 10%", "uniform random", "no conditioning",
-           "best of dataset")
-GENERATIVE = ("DT", "DT constant R̂", "BC top 10%", "uniform random")
-
-
-# ----------------------------------------------------------------------------- pure helpers
-
 
 def slug(task: str) -> str:
     return task.replace(",", "+")
@@ -120,108 +84,6 @@ def slug(task: str) -> str:
 
 def config_hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
-
-
-def target_sweep(returns: np.ndarray, n: int, lo: float = 5.0, hi: float = 95.0) -> np.ndarray:
-    """[n, K] targets evenly spaced from the lo-th to the hi-th percentile of ``returns``
-    [N, K], each objective on its own (use for one objective; several would pair the p05 of
-    one with the p05 of another, which no molecule may have)."""
-    returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
-    if n < 1:
-        raise ValueError(f"need at least one target, got {n}")
-    ok = returns[~np.isnan(returns).any(1)]
-    low, high = np.percentile(ok, lo, axis=0), np.percentile(ok, hi, axis=0)
-    if n == 1:
-        return ((low + high) / 2)[None, :]
-    return np.linspace(low, high, n)
-
-
-def sampled_targets(returns: np.ndarray, n: int, seed: int) -> np.ndarray:
-    """[n, K] target vectors: returns of n held-out molecules drawn without replacement
-    (with replacement if fewer), sorted by their first objective for readability."""
-    returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
-    ok = returns[~np.isnan(returns).any(1)]
-    rng = np.random.default_rng(seed)
-    rows = rng.choice(len(ok), n, replace=len(ok) < n)
-    picked = ok[rows]
-    return picked[np.argsort(picked[:, 0], kind="stable")]
-
-
-def extrapolation_target(returns: np.ndarray, lower_is_better: bool,
-                         fraction: float = EXTRAPOLATE_FRACTION) -> float:
-    """A target beyond the dataset's best: max + fraction of the range (min - for SA)."""
-    x = np.asarray(returns, dtype=np.float64)
-    x = x[~np.isnan(x)]
-    lo, hi = float(x.min()), float(x.max())
-    span = hi - lo
-    return lo - fraction * span if lower_is_better else hi + fraction * span
-
-
-def eval_trajectory(log_path: Path) -> dict:
-    """First/last validation losses of a run's training_log.jsonl and whether it was
-    still falling (last more than 1% below the previous one)."""
-    evals = []
-    if log_path.is_file():
-        for line in log_path.read_text().splitlines():
-            row = json.loads(line) if line.strip() else {}
-            if "eval_loss" in row:
-                evals.append((int(row.get("step", 0)), float(row["eval_loss"])))
-    # trainer.evaluate() after training logs a second row at the last step: keep the last
-    by_step: dict[int, float] = {}
-    for step, loss in evals:
-        by_step[step] = loss
-    steps = sorted(by_step)
-    losses = [by_step[s] for s in steps]
-    falling = len(losses) >= 2 and losses[-1] < losses[-2] * (1 - STILL_FALLING)
-    return {"eval_steps": steps, "eval_losses": losses,
-            "first_eval_loss": losses[0] if losses else math.nan,
-            "last_eval_loss": losses[-1] if losses else math.nan,
-            "still_falling": bool(falling)}
-
-
-def clean(obj):
-    """JSON-safe copy: NaN/inf -> None, numpy scalars -> Python."""
-    if isinstance(obj, dict):
-        return {str(k): clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return clean(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    write_text_atomic(path, json.dumps(clean(obj), indent=1, allow_nan=False) + "\n")
-
-
-def fmt(v, digits: int = 3) -> str:
-    if v is None or isinstance(v, str):
-        return "—" if v is None else v
-    if isinstance(v, (bool, np.bool_)):
-        return "yes" if v else "no"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    v = float(v)
-    if not math.isfinite(v):
-        return "—"
-    if abs(v) >= 100:
-        return f"{v:.1f}"
-    if abs(v) >= 10:
-        return f"{v:.2f}"
-    return f"{v:.{digits}f}"
-
-
-def markdown(header: list[str], rows: list[list]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(fmt(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- set-up
@@ -322,6 +184,7 @@ def estimate_task_s(args, task: str, dataset_built: bool) -> float:
 
 def measured_rates(res: dict) -> dict:
     """What one task actually cost: build s per molecule, training s per step, rollout s each."""
+    from dt.evaluation import GENERATIVE
     ds = res["dataset"]
     train = [m["train"] for m in res["models"].values() if not m["reused"]]
     roll = [m["rollout_s"] for k, m in res["methods"].items() if k in GENERATIVE]
@@ -389,11 +252,11 @@ def training_key(args, dataset_info: dict, kind: str) -> dict:
 
 def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> dict:
     """Train (or reuse) the DT (kind 'dt') or BC (kind 'bc') model; calibrate it."""
-    from dt.objectives import ObjectiveSet
-    from dt.calibration import calibrate_checkpoint
     from transformers import EarlyStoppingCallback
 
-    from dt.training import DTTrainingArguments, LoadedData, ModelArguments, train
+    from dt.calibration import calibrate_checkpoint
+    from dt.evaluation import eval_trajectory
+    from dt.training import DTTrainingArguments, ModelArguments, train
 
     key = training_key(args, dataset_info, kind)
     out = args.models_dir / f"{slug(task)}-{kind}-{config_hash(key)}"
@@ -403,15 +266,13 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
             record = json.loads(record_path.read_text())
         except (OSError, json.JSONDecodeError):
             record = {}
-        if record.get("key") == clean(key):
+        if record.get("key") == json_safe(key):
             log(f"  {kind}: reusing {out} (trained {record['train']['steps']} steps)")
             return {**record, "dir": str(out), "reused": True}
-    if kind == "bc":  # the top 10% by return, low SA counting as better
-        signs = ObjectiveSet.from_json(data.meta.objectives).signs()
-        data = LoadedData(data.meta, data.train.top_fraction(BC_FRACTION, signs), data.validation)
+    # BC: the top 10% by return, low SA counting as better (train()'s one selection)
     model_args = ModelArguments(hidden_size=args.hidden_size, n_layer=args.n_layer,
                                 n_head=args.n_head, condition_on_returns=kind == "dt",
-                                top_fraction=1.0)
+                                top_fraction=BC_FRACTION if kind == "bc" else 1.0)
     # Early stopping keeps each model's best validation loss: a fixed step budget would stop
     # the DT before its plateau or let the BC model (10% of the data) overfit for most of it.
     stopping = args.patience > 0
@@ -440,331 +301,41 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
     record = {"key": key, "train": {**asdict(result), "wall_s": wall},
               "eval_trajectory": eval_trajectory(out / "training_log.jsonl"),
               "calibration": calibration}
-    write_json_atomic(record_path, record)
-    return {**clean(record), "dir": str(out), "reused": False}
+    write_json(record_path, record)
+    return {**json_safe(record), "dir": str(out), "reused": False}
 
 
-def evaluate_set(smiles: list[str], achieved: np.ndarray, targets: np.ndarray | None,
-                 names: list[str], stopped: np.ndarray | None, training_hashes,
-                 reference: dict, seed: int, fcd_ref=None) -> dict:
-    """Every metric of one batch of molecules (invalid entries as ""); FCD against ``fcd_ref``
-    (``metrics.fcd_reference`` statistics) when given."""
-    from dt import metrics
-
-    m = metrics.summarize(smiles, training=training_hashes)
-    out = {k: m[k] for k in ("n", "n_valid", "validity", "uniqueness", "novelty",
-                             "internal_diversity", "pass_all")}
-    out["unique@1000"] = (metrics.uniqueness(smiles, 1000) if m["n_valid"] >= 1000
-                          else math.nan)
-    d = metrics.drift(smiles, [], seed=seed)
-    for k in ("qed_mean", "qed_sd", "sa_mean", "sa_sd", "heavy_atoms_mean"):
-        out[k] = d[k]
-    out.update({f"ref_{k}": reference[k] for k in ("qed_mean", "qed_sd", "sa_mean", "sa_sd",
-                                                   "heavy_atoms_mean")})
-    out["ring8_fraction"] = metrics.large_ring_fraction(smiles)
-    out["ref_ring8_fraction"] = reference.get("ring8_fraction", math.nan)
-    out["fcd"] = metrics.fcd(smiles, fcd_ref) if fcd_ref is not None else math.nan
-    out["stopped"] = float(np.mean(stopped)) if stopped is not None and len(stopped) else math.nan
-    per = {}
-    for j, name in enumerate(names):
-        entry = metrics.top_k(smiles, achieved[:, j], TOP_KS, largest=name not in LOWER_IS_BETTER)
-        if targets is not None:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                entry.update(metrics.calibration(targets[:, j], achieved[:, j], TOLERANCE[name]))
-        else:
-            entry.update({"mad": math.nan, "spearman": math.nan, "within_tol": math.nan})
-        entry["mean_achieved"] = float(np.nanmean(achieved[:, j])) if len(achieved) and \
-            not np.isnan(achieved[:, j]).all() else math.nan
-        per[name] = entry
-    out["objectives"] = per
-    return out
-
-
-def run_policy(policy, targets, scorer, seed: int, progress: bool, **cfg_kw):
-    from dt.sampling import SamplingConfig, rollout
-    t0 = time.perf_counter()
-    res = rollout(policy, targets, SamplingConfig(seed=seed, **cfg_kw), scorer, progress=progress)
-    return {"smiles": [r.smiles for r in res],
-            "achieved": np.stack([r.achieved for r in res]).astype(np.float64),
-            "stopped": np.array([r.stopped for r in res]),
-            "seconds": time.perf_counter() - t0}
-
-
-def drift_warnings(task: str, method: str, m: dict) -> list[str]:
-    names = task.split(",")
-    out = []
-    if "sa" not in names and m["sa_mean"] - m["ref_sa_mean"] > 0.5:
-        out.append(f"mean SA {m['sa_mean']:.2f} vs {m['ref_sa_mean']:.2f} in the training set")
-    if "qed" not in names and m["qed_mean"] < m["ref_qed_mean"] - 0.1:
-        out.append(f"mean QED {m['qed_mean']:.2f} vs {m['ref_qed_mean']:.2f} in the training set")
-    ref_ha = m["ref_heavy_atoms_mean"]
-    if ref_ha and math.isfinite(m["heavy_atoms_mean"]) and \
-            abs(m["heavy_atoms_mean"] - ref_ha) > 0.3 * ref_ha:
-        out.append(f"mean heavy atoms {m['heavy_atoms_mean']:.1f} vs {ref_ha:.1f} in the "
-                   "training set")
-    if not out:
-        return []
-    line = (f"warning: {task} / {method}: {'; '.join(out)}; a high score reached by long, "
-            "odd molecules is not a success")
-    return [line]
+# ----------------------------------------------------------------------------- one task
 
 
 def run_task(args, task: str, log) -> dict:
-    from dt import metrics
+    """Build (or reuse) the task's dataset, train (or reuse) DT and BC, evaluate both."""
+    from dt.dataset import load_trajectories
+    from dt.evaluation import dataset_info, evaluate_policies
     from dt.objectives import ObjectiveSet
-    from dt.sampling import Policy
-    from dt.scoring import Scorer, default_workers
-    from dt.training import load_training_molecules, load_trajectories
+    from dt.policy import Policy
 
     t_task = time.perf_counter()
     names = task.split(",")
     ds_dir, ds_info = ensure_dataset(args, task, log)
     data = load_trajectories(str(ds_dir))
     assert data.meta.objectives and ObjectiveSet.from_json(data.meta.objectives).names == names
-    ds_info.update({"train_molecules": len(data.train),
-                    "validation_molecules": len(data.validation) if data.validation else 0,
-                    "returns": data.meta.build.get("summary", {}).get("returns", {})})
+    ds_info.update(dataset_info(data))
     models = {kind: ensure_model(args, task, data, ds_info, kind, log) for kind in ("dt", "bc")}
-    dt_policy, bc_policy = Policy.load(models["dt"]["dir"]), Policy.load(models["bc"]["dir"])
-    scorer = Scorer(dt_policy.objectives, workers=default_workers())  # same rollouts, faster
-    try:
-        hashes = load_training_molecules(models["dt"]["dir"])
-        rng = np.random.default_rng(args.seed)
-        train_ret = data.train.returns.astype(np.float64)
-
-        # the target sweep
-        if len(names) == 1:
-            levels = target_sweep(train_ret, args.targets)
-            how = (f"{args.targets} values evenly from p05 to p95 of the training returns "
-                   f"({levels[0, 0]:.3g} .. {levels[-1, 0]:.3g})")
-        else:
-            src = data.validation if data.validation is not None and len(data.validation) else data.train
-            levels = sampled_targets(src.returns, args.targets, args.seed)
-            how = (f"{args.targets} target vectors drawn (seed {args.seed}) from the returns of "
-                   f"{'held-out validation' if src is data.validation else 'training'} molecules, "
-                   "so each combination is one a real molecule has")
-        targets = np.repeat(levels, args.per_target, axis=0)  # [T * per_target, K]
-        progress = not args.no_progress
-
-        # drift reference: <= 2000 training molecules
-        ref_rows = rng.choice(len(data.train), min(DRIFT_REFERENCE, len(data.train)), replace=False)
-        reference = metrics.drift([], [data.train.smiles[i] for i in ref_rows], seed=args.seed)
-        reference = {k.removeprefix("ref_"): v for k, v in reference.items() if k.startswith("ref_")}
-        reference["ring8_fraction"] = metrics.large_ring_fraction(
-            [data.train.smiles[i] for i in ref_rows])
-        fcd_ref = None
-        if args.fcd_reference > 0:
-            from priors.card import sample_corpus  # the same seeded sample as the prior's card
-            fcd_ref = metrics.fcd_reference(sample_corpus(args.test_corpus, args.fcd_reference,
-                                                          args.seed))
-
-        runs = {}
-        log(f"  rollouts: {len(targets)} per policy ({how})")
-        runs["DT"] = run_policy(dt_policy, targets, scorer, args.seed, progress)
-        runs["DT constant R̂"] = run_policy(dt_policy, targets, scorer, args.seed, progress,
-                                           closed_loop=False)
-        runs["BC top 10%"] = run_policy(bc_policy, targets, scorer, args.seed, progress)
-        runs["uniform random"] = run_policy(dt_policy, targets, scorer, args.seed, progress,
-                                            uniform=True, max_steps=dt_policy.default_max_steps)
-        pick = rng.choice(len(data.train), len(targets), replace=len(data.train) < len(targets))
-        runs["no conditioning"] = {"smiles": [data.train.smiles[i] for i in pick],
-                                   "achieved": train_ret[pick], "stopped": None, "seconds": 0.0}
-
-        results = {}
-        for name, r in runs.items():
-            results[name] = evaluate_set(r["smiles"], r["achieved"], targets, names, r["stopped"],
-                                         hashes, reference, args.seed, fcd_ref)
-            results[name]["rollout_s"] = r["seconds"]
-        # best of dataset: the top training molecules (set metrics over as many as were sampled)
-        best = {}
-        for j, name in enumerate(names):
-            order = np.argsort(train_ret[:, j] if name in LOWER_IS_BETTER else -train_ret[:, j],
-                               kind="stable")[:len(targets)]
-            best[name] = order
-        first = best[names[0]]
-        results["best of dataset"] = evaluate_set(
-            [data.train.smiles[i] for i in first], train_ret[first], None, names, None, hashes,
-            reference, args.seed, fcd_ref)
-        for j, name in enumerate(names):  # each objective's top-k over the whole training set
-            results["best of dataset"]["objectives"][name].update(metrics.top_k(
-                data.train.smiles, train_ret[:, j], TOP_KS, largest=name not in LOWER_IS_BETTER))
-        results["best of dataset"]["rollout_s"] = 0.0
-
-        # beyond the best (single objectives)
-        extrapolation = None
-        if len(names) == 1 and args.extrapolate > 0:
-            name = names[0]
-            t = extrapolation_target(train_ret[:, 0], name in LOWER_IS_BETTER)
-            ext_targets = np.full((args.extrapolate, 1), t)
-            data_top = metrics.top_k(data.train.smiles, train_ret[:, 0], (1, 10),
-                                     largest=name not in LOWER_IS_BETTER)
-            extrapolation = {"target": t, "rollouts": args.extrapolate, "dataset": data_top,
-                             "methods": {}}
-            for method, kw in (("DT", {}), ("DT constant R̂", {"closed_loop": False})):
-                r = run_policy(dt_policy, ext_targets, scorer, args.seed + 1, progress, **kw)
-                top = metrics.top_k(r["smiles"], r["achieved"][:, 0], (1, 10),
-                                    largest=name not in LOWER_IS_BETTER)
-                ach = r["achieved"][:, 0]
-                best_val = float(np.nanmin(train_ret[:, 0]) if name in LOWER_IS_BETTER
-                                 else np.nanmax(train_ret[:, 0]))
-                beyond = (ach < best_val) if name in LOWER_IS_BETTER else (ach > best_val)
-                extrapolation["methods"][method] = {
-                    **top, "validity": metrics.validity(r["smiles"]),
-                    "mean_achieved": float(np.nanmean(ach)) if not np.isnan(ach).all() else math.nan,
-                    "beyond_dataset_best": float(np.mean(beyond)),
-                    "novelty": metrics.novelty(r["smiles"], hashes)}
-
-    finally:
-        scorer.close()
-    warns = []
-    for method in GENERATIVE:
-        warns += drift_warnings(task, method, results[method])
+    fcd_ref = None
+    if args.fcd_reference > 0:
+        from priors.card import sample_corpus  # the same seeded sample as the prior's card
+        fcd_ref = sample_corpus(args.test_corpus, args.fcd_reference, args.seed)
+    res = evaluate_policies(
+        data, Policy.load(models["dt"]["dir"]), Policy.load(models["bc"]["dir"]),
+        n_targets=args.targets, per_target=args.per_target, extrapolate=args.extrapolate,
+        seed=args.seed, fcd_reference=fcd_ref,
+        progress=not args.no_progress, log=log)
     return {"task": task, "objectives": names, "dataset": ds_info,
             "models": {k: {kk: v.get(kk) for kk in ("dir", "reused", "train", "eval_trajectory",
                                                     "calibration")} for k, v in models.items()},
-            "targets": {"how": how, "levels": levels, "per_target": args.per_target,
-                        "n": len(targets)},
-            "tolerance": {n: TOLERANCE[n] for n in names},
-            "methods": results, "extrapolation": extrapolation, "warnings": warns,
+            **{k: v for k, v in res.items() if k != "objectives"},
             "seconds": time.perf_counter() - t_task}
-
-
-# ----------------------------------------------------------------------------- reporting
-
-
-def training_table(res: dict) -> str:
-    rows = []
-    for kind, label in (("dt", "DT"), ("bc", "BC top 10%")):
-        m = res["models"][kind]
-        tr, ev, cal = m["train"], m["eval_trajectory"], m.get("calibration") or {}
-        final = (tr.get("eval") or {})
-        rows.append([label, tr["steps"], tr.get("best_step") or tr["steps"],
-                     tr.get("train_runtime_s"), tr.get("train_loss"), ev["first_eval_loss"],
-                     ev["last_eval_loss"], final.get("eval_loss"), final.get("eval_accuracy"),
-                     final.get("eval_stop_accuracy"), (cal.get("temperature") or {}).get("best"),
-                     "yes" if ev["still_falling"] else "no",
-                     "reused" if m["reused"] else "trained"])
-    return markdown(["model", "steps run", "weights of step", "train s", "train loss",
-                     "first val loss", "last val loss", "kept val loss", "val acc",
-                     "val STOP acc", "temperature", "still falling", "checkpoint"], rows)
-
-
-def set_table(res: dict) -> str:
-    rows = []
-    for method in METHODS:
-        m = res["methods"][method]
-        rows.append([method, m["validity"], m["uniqueness"], m["unique@1000"], m["novelty"],
-                     m["internal_diversity"], m["pass_all"], m["stopped"],
-                     m["heavy_atoms_mean"], f"{fmt(m['qed_mean'])} ± {fmt(m['qed_sd'])}",
-                     f"{fmt(m['sa_mean'])} ± {fmt(m['sa_sd'])}", m.get("ring8_fraction"),
-                     m.get("fcd")])
-    m = res["methods"]["DT"]
-    rows.append(["(training molecules)", None, None, None, None, None, None, None,
-                 m["ref_heavy_atoms_mean"], f"{fmt(m['ref_qed_mean'])} ± {fmt(m['ref_qed_sd'])}",
-                 f"{fmt(m['ref_sa_mean'])} ± {fmt(m['ref_sa_sd'])}",
-                 m.get("ref_ring8_fraction"), None])
-    return markdown(["method", "validity", "uniqueness", "unique@1000", "novelty", "IntDiv",
-                     "PAINS+Brenk pass", "stopped", "heavy atoms", "QED mean ± sd",
-                     "SA mean ± sd", "ring 8+", "FCD (MOSES test)"], rows)
-
-
-def objective_table(res: dict) -> str:
-    names = res["objectives"]
-    header = ["method"]
-    for n in names:
-        tol = fmt(TOLERANCE[n])
-        header += [f"{n} top1", f"{n} top10", f"{n} top100", f"{n} MAD", f"{n} Spearman",
-                   f"{n} within ±{tol}"]
-    rows = []
-    for method in METHODS:
-        row = [method]
-        for n in names:
-            o = res["methods"][method]["objectives"][n]
-            row += [o["top1"], o["top10"], o["top100"], o["mad"], o["spearman"], o["within_tol"]]
-        rows.append(row)
-    return markdown(header, rows)
-
-
-def extrapolation_table(res: dict) -> str | None:
-    ex = res["extrapolation"]
-    if not ex:
-        return None
-    rows = [["best of dataset", ex["dataset"]["top1"], ex["dataset"]["top10"], None, None, None,
-             None]]
-    for method, m in ex["methods"].items():
-        rows.append([method, m["top1"], m["top10"], m["mean_achieved"], m["beyond_dataset_best"],
-                     m["validity"], m["novelty"]])
-    return markdown(["method", "top1", "top10", "mean achieved", "beyond dataset best",
-                     "validity", "novelty"], rows)
-
-
-def targets_table(tasks: dict) -> list[dict]:
-    """The project's targets, checked on the DT rows."""
-    rows = []
-    dts = {t: r["methods"]["DT"] for t, r in tasks.items()}
-    if dts:
-        for metric, key in (("validity", "validity"), ("uniqueness", "uniqueness"),
-                            ("novelty", "novelty")):
-            vals = [m[key] for m in dts.values() if m[key] is not None and not math.isnan(m[key])]
-            ours = min(vals) if vals else math.nan
-            goal = PROJECT_TARGETS[metric]
-            rows.append({"metric": f"{metric} (worst task)", "ours": ours,
-                         "molgpt": MOLGPT[metric], "target": f">= {goal}",
-                         "met": bool(ours >= goal - 1e-12) if math.isfinite(ours) else False})
-    for task, m in dts.items():
-        names = task.split(",")
-        ref = MOLGPT["mad"] if len(names) == 1 else MOLGPT["mad_multi"]
-        for n in names:
-            o = m["objectives"][n]
-            label = f"MAD {n}" if len(names) == 1 else f"MAD {n} ({task} jointly)"
-            mad = o["mad"]
-            rows.append({"metric": label, "ours": mad, "molgpt": ref.get(n),
-                         "target": f"< {ref.get(n)}",
-                         "met": bool(math.isfinite(mad) and mad < ref[n]) if n in ref else False})
-            floor = tasks[task]["methods"]["no conditioning"]["objectives"][n]["mad"]
-            rows.append({"metric": f"{label} below the no-conditioning floor", "ours": mad,
-                         "molgpt": None, "target": f"< {fmt(floor)}",
-                         "met": bool(math.isfinite(mad) and math.isfinite(floor) and mad < floor)})
-            rho = o["spearman"]
-            rows.append({"metric": label.replace("MAD", "Spearman"), "ours": rho, "molgpt": None,
-                         "target": f">= {PROJECT_TARGETS['spearman']}",
-                         "met": bool(math.isfinite(rho) and rho >= PROJECT_TARGETS["spearman"])})
-    return rows
-
-
-def report_task(res: dict, log) -> None:
-    task = res["task"]
-    log(f"\n## {task}\n")
-    ds = res["dataset"]
-    built = "reused" if ds["reused"] else f"built in {ds['build_s']:.0f} s"
-    log(f"Dataset: {ds['train_molecules']} training / {ds['validation_molecules']} validation "
-        f"molecules ({built}).")
-    log(f"Targets: {res['targets']['how']}; {res['targets']['per_target']} unfiltered rollouts "
-        f"each ({res['targets']['n']} per method). Tolerance: "
-        + ", ".join(f"{k} ±{v:g}" for k, v in res["tolerance"].items()) + ".\n")
-    log("Training (same budget for both; validation = held-out molecules' trajectories):\n")
-    log(training_table(res))
-    for kind, label in (("dt", "DT"), ("bc", "BC")):
-        ev = res["models"][kind]["eval_trajectory"]
-        if ev["still_falling"]:
-            log(f"\nnote: {label}'s validation loss was still falling at the end "
-                f"({' -> '.join(fmt(x) for x in ev['eval_losses'][-3:])}): it has not "
-                "plateaued, so its numbers say little about the method")
-    log("\nMolecules (all rollouts, unfiltered):\n")
-    log(set_table(res))
-    log("\nObjective (top-k over distinct molecules; MAD/Spearman/within against the requested "
-        "target; sa: lower is better):\n")
-    log(objective_table(res))
-    ext = extrapolation_table(res)
-    if ext:
-        ex = res["extrapolation"]
-        log(f"\nBeyond the best: target {ex['target']:.3g} ({ex['rollouts']} rollouts):\n")
-        log(ext)
-    elif len(res["objectives"]) > 1:
-        log("\nBeyond the best: not run for a vector objective (no single 'best').")
-    for w in res["warnings"]:
-        log(w)
 
 
 def main(argv=None) -> int:
@@ -808,12 +379,10 @@ def main(argv=None) -> int:
             f"{fmt(r['train_s_per_step'])} s/step, rollouts {fmt(r['rollout_s'] * 1e3)} ms each"
             + (f"; ~{left / 60:.1f} min left" if i + 1 < len(args.task_list) else ""))
     for res in tasks.values():
-        report_task(res, log)
+        log(task_report(res))
     rows = targets_table(tasks)
     log("\n## Targets (DT rows; MolGPT on GuacaMol as published, not the same data)\n")
-    log(markdown(["metric", "ours", "MolGPT", "target", "met"],
-                 [[r["metric"], r["ours"], r["molgpt"], r["target"], "yes" if r["met"] else "no"]
-                  for r in rows]))
+    log(targets_markdown(rows))
     elapsed = time.perf_counter() - t0
     log(f"\n{sum(r['met'] for r in rows)}/{len(rows)} targets met; "
         f"{elapsed / 60:.1f} min (estimate was {sum(est.values()) / 60:.1f} min)")
@@ -829,7 +398,7 @@ def main(argv=None) -> int:
         "targets_total": len(rows), "estimate_s": est, "cost_model": COST,
         "elapsed_s": elapsed,
     }
-    write_json_atomic(args.json, out)
+    write_json(args.json, out)
     log(f"wrote {args.json}")
     return 0
 

@@ -75,9 +75,10 @@ class ModelArguments:
         "help": "Learning-rate multiplier of the return embedding (and null return), e.g. to "
                 "let a fine-tuned prior's new return input learn faster than its trunk."})
     top_fraction: float = field(default=1.0, metadata={
-        "help": "Train on this best fraction of training trajectories by return, lower SA "
-                "counting as better (0.1 with --condition_on_returns false is behaviour "
-                "cloning on the top 10%%)."})
+        "help": "Train on this best fraction (0 < f <= 1) of training trajectories: ranked by "
+                "the mean over objectives of return / p95, each in its own direction (lower "
+                "SA counts as better). 0.1 with --condition_on_returns false is behaviour "
+                "cloning on the top 10%% (the quality bench's BC)."})
 
 
 @dataclass
@@ -355,9 +356,9 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         data, spec, model = _from_prior(data, prior, prior_path, model_args, spec)
         prior_molecules = load_training_molecules(prior_path)
     episodes = data.train
-    if model_args.top_fraction < 1.0:
-        if not 0 < model_args.top_fraction <= 1:
-            raise TrainingError("--top_fraction must lie in (0, 1]")
+    if not 0 < model_args.top_fraction <= 1:  # also 1.5 or NaN, not only <= 0
+        raise TrainingError("--top_fraction must lie in (0, 1]")
+    if model_args.top_fraction < 1.0:  # the one top-fraction selection (the bench's BC too)
         signs = ObjectiveSet.from_json(data.meta.objectives).signs()  # top = low SA, etc.
         episodes = episodes.top_fraction(model_args.top_fraction, signs)
     train_ds = TrajectoryWindows(episodes, spec)

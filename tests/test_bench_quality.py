@@ -1,4 +1,5 @@
-"""bench/quality.py: its pure helpers, and one end-to-end smoke run as a subprocess."""
+"""bench/quality.py: the helpers it uses (now in dt.evaluation and dt.report), its flags, and
+one end-to-end smoke run as a subprocess."""
 
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dt import evaluation
+from dt.report import write_json
+
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "bench" / "quality.py"
 
@@ -25,57 +29,69 @@ def quality():
     return mod
 
 
-def test_target_sweep_spans_p05_to_p95(quality):
+def test_target_sweep_spans_p05_to_p95():
     returns = np.arange(101, dtype=float)[:, None]  # percentiles are the values themselves
-    t = quality.target_sweep(returns, 5)
+    t = evaluation.target_sweep(returns, 5)
     assert t.shape == (5, 1)
     np.testing.assert_allclose(t[:, 0], [5, 27.5, 50, 72.5, 95])
     two = np.c_[np.arange(101.0), -np.arange(101.0)]
-    t2 = quality.target_sweep(two, 3)
+    t2 = evaluation.target_sweep(two, 3)
     np.testing.assert_allclose(t2, [[5, -95], [50, -50], [95, -5]])
-    np.testing.assert_allclose(quality.target_sweep(returns, 1), [[50.0]])
+    np.testing.assert_allclose(evaluation.target_sweep(returns, 1), [[50.0]])
     with_nan = np.r_[returns, [[np.nan]]]
-    np.testing.assert_allclose(quality.target_sweep(with_nan, 2)[:, 0], [5, 95])
+    np.testing.assert_allclose(evaluation.target_sweep(with_nan, 2)[:, 0], [5, 95])
     with pytest.raises(ValueError):
-        quality.target_sweep(returns, 0)
+        evaluation.target_sweep(returns, 0)
 
 
-def test_sampled_targets_are_real_rows(quality):
+def test_sampled_targets_are_real_rows():
     rng = np.random.default_rng(1)
     returns = rng.normal(size=(50, 3))
-    t = quality.sampled_targets(returns, 7, seed=0)
+    t = evaluation.sampled_targets(returns, 7, seed=0)
     assert t.shape == (7, 3)
     rows = {tuple(r) for r in returns}
     assert all(tuple(r) in rows for r in t)  # each target is one molecule's return vector
     assert len({tuple(r) for r in t}) == 7  # without replacement when there are enough
     assert (np.diff(t[:, 0]) >= 0).all()
-    np.testing.assert_array_equal(t, quality.sampled_targets(returns, 7, seed=0))  # seeded
-    assert quality.sampled_targets(returns[:3], 5, seed=0).shape == (5, 3)
+    np.testing.assert_array_equal(t, evaluation.sampled_targets(returns, 7, seed=0))  # seeded
+    assert evaluation.sampled_targets(returns[:3], 5, seed=0).shape == (5, 3)
 
 
-def test_extrapolation_target_and_eval_trajectory(quality, tmp_path):
+def test_extrapolation_target_and_eval_trajectory(tmp_path):
     x = np.array([1.0, 2.0, 3.0, np.nan])
-    assert quality.extrapolation_target(x, lower_is_better=False) == pytest.approx(3.2)
-    assert quality.extrapolation_target(x, lower_is_better=True) == pytest.approx(0.8)
+    assert evaluation.extrapolation_target(x, lower_is_better=False) == pytest.approx(3.2)
+    assert evaluation.extrapolation_target(x, lower_is_better=True) == pytest.approx(0.8)
     log = tmp_path / "training_log.jsonl"
     rows = [{"loss": 3.0, "step": 5}, {"eval_loss": 2.0, "step": 5},
             {"eval_loss": 1.5, "step": 10}, {"eval_loss": 1.5, "step": 10}]
     log.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
-    ev = quality.eval_trajectory(log)
+    ev = evaluation.eval_trajectory(log)
     assert ev["eval_steps"] == [5, 10] and ev["first_eval_loss"] == 2.0
     assert ev["last_eval_loss"] == 1.5 and ev["still_falling"]
     log.write_text(json.dumps({"eval_loss": 2.0, "step": 5}) + "\n"
                    + json.dumps({"eval_loss": 1.995, "step": 10}) + "\n")
-    assert not quality.eval_trajectory(log)["still_falling"]  # within 1%: a plateau
-    assert math.isnan(quality.eval_trajectory(tmp_path / "missing")["last_eval_loss"])
+    assert not evaluation.eval_trajectory(log)["still_falling"]  # within 1%: a plateau
+    assert math.isnan(evaluation.eval_trajectory(tmp_path / "missing")["last_eval_loss"])
 
 
-def test_json_is_strict_and_atomic(quality, tmp_path):
+def test_json_is_strict_and_atomic(tmp_path):
     out = tmp_path / "sub" / "q.json"
-    quality.write_json_atomic(out, {"a": math.nan, "b": np.float32(1.5), "c": np.arange(2),
-                                    "d": np.bool_(True)})
+    write_json(out, {"a": math.nan, "b": np.float32(1.5), "c": np.arange(2), "d": np.bool_(True)})
     assert json.loads(out.read_text()) == {"a": None, "b": 1.5, "c": [0, 1], "d": True}
     assert [p.name for p in out.parent.iterdir()] == ["q.json"]  # no temporary left
+
+
+def test_flags_fill_the_profile_and_name_the_tasks(quality, tmp_path):
+    args = quality.parse_args(["--quick", "--tasks", "qed,multi,qed", "--steps", "7",
+                               "--fcd_reference", "0", "--work_dir", str(tmp_path)])
+    assert args.mode == "quick" and args.steps == 7  # an explicit flag wins over the profile
+    assert args.per_target == quality.PROFILES["quick"]["per_target"]
+    assert args.task_list == ["qed", "logp,tpsa,sa"]  # "multi" is the joint task, deduplicated
+    assert args.models_dir == tmp_path / "models" and args.json.name == "quality-quick.json"
+    one = quality.parse_args(["--smoke", "--tasks", "qed"])
+    assert quality.rollouts_per_task(one, "qed") == 4 * 3 * 4 + 2 * 4 + 2 * 3 * 4
+    with pytest.raises(SystemExit):
+        quality.parse_args(["--tasks", "qed,nope"])
 
 
 def test_smoke_run(tmp_path):
