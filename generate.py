@@ -12,11 +12,10 @@ Without --target it prints what targets make sense (the training return range); 
 
 from __future__ import annotations
 
-import csv
 import sys
 import warnings
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
@@ -29,23 +28,23 @@ if __name__ == "__main__":
 import numpy as np  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.chem import to_mol  # noqa: E402
-from dt.files import unwritable_reason, write_atomic  # noqa: E402
-from dt.calibration import loglik_threshold  # noqa: E402
+from dt.files import unwritable_reason  # noqa: E402
 from dt.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
-                        internal_diversity, is_novel, novelty, passes_filters, uniqueness)
+                        internal_diversity, novelty, uniqueness)
+from dt.outputs import compound_rows, plot_calibration, write_csv, write_grid, write_sdf  # noqa: E402
 from dt.dataset import load_training_molecules  # noqa: E402
-from dt.grammar import ring_sizes_of  # noqa: E402
-from dt.objectives import describe  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 from dt.policy import Policy, SamplingError, extrapolation_warning, parse_target  # noqa: E402
 from dt.sampling import SamplingConfig, check_config, rollout  # noqa: E402
+from dt.selection import Acceptance, draw  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
 
 
 @dataclass
 class GenerateArguments:
+    """What to generate and where to write it (the sampling controls are SamplingConfig's)."""
+
     model: str = field(default=DEFAULT_MODEL, metadata={
         "help": "Checkpoint directory written by train.py (default: the main job's model)."})
     target: str | None = field(default=None, metadata={
@@ -61,31 +60,16 @@ class GenerateArguments:
         "help": "LOW:HIGH:N: N targets across a range (one-objective models, or the first "
                 "objective with the others at their training median); writes a calibration "
                 "table (--out) and plot (PNG beside it)."})
-    temperature: float | None = field(default=None, metadata={
-        "help": "Sampling temperature. Default: the value saved with the model, chosen by "
-                "train.py from a calibration sweep on the validation molecules."})
-    top_k: int = field(default=0, metadata={"help": "Sample from the k most likely actions (0: off)."})
-    top_p: float = field(default=1.0, metadata={"help": "Nucleus sampling mass (1: off)."})
-    greedy: bool = field(default=False, metadata={"help": "Take the most likely action."})
-    max_steps: int | None = field(default=None, metadata={
-        "help": "Step limit per rollout (default: the grammar's max length + 1)."})
-    start: str | None = field(default=None, metadata={
-        "help": "SMILES of a start fragment: every compound begins with its actions."})
     tolerance: float | None = field(default=None, metadata={
         "help": "Keep only compounds whose achieved value lies within this of the target "
                 "(every objective), sampling more until --num are found or --max_draws."})
     max_draws: int | None = field(default=None, metadata={
         "help": "Cap on rollouts drawn with --tolerance (default 20 x --num)."})
-    batch_size: int = field(default=256, metadata={"help": "Rollouts run together."})
     workers: int | None = field(default=None, metadata={
         "help": "Scoring processes beside the main one (0: score in the main process). With "
                 "workers a batch runs as two lanes, one scored while the other steps, so "
                 "rollouts cost little more than their scoring. Default: one per CPU core "
                 "beside the main process, at most 8."})
-    guidance: float | None = field(default=None, metadata={
-        "help": "Classifier-free guidance weight w: logits = uncond + w (cond - uncond), for "
-                "models trained with --return_dropout (1: the conditional policy, 0: the "
-                "unconditional one). Default: the value calibrated by train.py."})
     filters: str | None = field(default=None, metadata={
         "help": "Keep only compounds that pass these filters (comma-separated): the RDKit "
                 "FilterCatalogs pains, brenk, nih, zinc, and rings (every ring of a size the "
@@ -97,7 +81,6 @@ class GenerateArguments:
     loglik_quantile: float = field(default=0.05, metadata={
         "help": "With --reject_unlikely: the share of real (validation) molecules that would "
                 "be rejected; higher rejects more."})
-    seed: int = field(default=0, metadata={"help": "Seed: the same seed gives the same compounds."})
 
 
 def _fail(msg: str) -> int:
@@ -117,156 +100,6 @@ def _describe_range(policy: Policy) -> str:
     example = str(p95[0]) if len(p95) == 1 else ",".join(f"{n}={v}" for n, v in zip(policy.names, p95))
     lines.append(f"targets between p05 and p95 are well supported; e.g. --target {example}")
     return "\n".join(lines)
-
-
-class _Acceptance:
-    """Which compounds --tolerance, --filters and --reject_unlikely keep, and why the others
-    were rejected (counted by reason)."""
-
-    def __init__(self, policy, args):
-        self.tolerance = args.tolerance
-        self.filters = [f.strip().upper() for f in args.filters.split(",")] if args.filters else []
-        self.rings = "RINGS" in self.filters  # ring sizes the corpus has, not a catalog
-        self.filters = [f for f in self.filters if f != "RINGS"]
-        if self.filters:
-            passes_filters(None, self.filters)  # ValueError (one line) for an unknown name
-        self.ring_sizes = set(policy.grammar.ring_sizes or [])
-        if self.rings and not self.ring_sizes:
-            raise SamplingError(f"--filters rings: model {policy.path} does not know its "
-                                "corpus's ring sizes (its dataset predates them)")
-        self.threshold = None
-        if args.reject_unlikely:
-            if not 0 < args.loglik_quantile < 1:
-                raise SamplingError("--loglik_quantile must lie in (0, 1)")
-            self.threshold = loglik_threshold(policy, args.loglik_quantile)
-            if self.threshold is None:
-                raise SamplingError(f"model {policy.path} has no validation likelihoods: "
-                                    "train it with --calibrate_rollouts > 0")
-        self.rejected = Counter()
-
-    @property
-    def active(self) -> bool:
-        return (self.tolerance is not None or bool(self.filters) or self.rings
-                or self.threshold is not None)
-
-    def __call__(self, r) -> bool:
-        if not r.smiles:
-            self.rejected["empty"] += 1
-        elif self.tolerance is not None and not np.all(np.abs(r.achieved - r.target)
-                                                       <= self.tolerance):
-            self.rejected[f"outside --tolerance {self.tolerance}"] += 1
-        elif self.threshold is not None and r.min_step_loglik < self.threshold:
-            self.rejected["unlikely (--reject_unlikely)"] += 1
-        elif self.filters and not passes_filters(to_mol(r.smiles), self.filters):
-            self.rejected[f"fails {'+'.join(self.filters)}"] += 1
-        elif self.rings and not set(ring_sizes_of([r.smiles])) <= self.ring_sizes:
-            self.rejected["a ring size the corpus lacks"] += 1
-        else:
-            return True
-        return False
-
-
-def _draw(policy, target, args, cfg, scorer) -> tuple[list, int, Counter]:
-    """Rollouts for one target vector; with --tolerance, --filters or --reject_unlikely,
-    sample until --num are kept (or --max_draws). Returns (kept, drawn, rejections)."""
-    accept = _Acceptance(policy, args)
-    if not accept.active:
-        results = rollout(policy, np.tile(target, (args.num, 1)), cfg, scorer, progress=True)
-        return results, args.num, accept.rejected
-    cap = args.max_draws or 20 * args.num
-    kept, drawn, rnd = [], 0, 0
-    while len(kept) < args.num and drawn < cap:
-        n = min(max(args.batch_size, args.num), cap - drawn)
-        cfg_r = replace(cfg, seed=cfg.seed + 1_000_003 * rnd)
-        batch = rollout(policy, np.tile(target, (n, 1)), cfg_r, scorer, progress=True)
-        drawn += n
-        rnd += 1
-        kept += [r for r in batch if accept(r)]
-    if len(kept) < args.num:
-        print(f"warning: only {len(kept)} of {drawn} drawn compounds were kept "
-              f"(cap --max_draws {cap})", file=sys.stderr)
-    return kept[:args.num], drawn, accept.rejected
-
-
-def _rows(policy, results, training) -> list[dict]:
-    names = policy.names
-    novel = is_novel([r.smiles for r in results], training) if training is not None else None
-    rows = []
-    for i, r in enumerate(results):
-        row = {"smiles": r.smiles}
-        for j, n in enumerate(names):
-            row[f"target_{n}"] = round(float(r.target[j]), 4)
-        for j, n in enumerate(names):
-            row[n] = round(float(r.achieved[j]), 4)
-        for key, v in describe(r.smiles).items():
-            if key not in names:  # an objective column already holds the same value
-                row[key] = round(float(v), 4)
-        row["novel"] = "" if novel is None else bool(novel[i])
-        row["steps"] = r.steps
-        row["stopped"] = r.stopped
-        row["min_step_loglik"] = round(r.min_step_loglik, 3)
-        rows.append(row)
-    return rows
-
-
-def _write_csv(path: str, rows: list[dict]) -> None:
-    def write(tmp):
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-    if rows:
-        write_atomic(path, write)
-
-
-def _write_sdf(path: str, rows: list[dict]) -> None:
-    from rdkit import Chem
-
-    def write(tmp):
-        w = Chem.SDWriter(tmp)
-        for row in rows:
-            mol = to_mol(row["smiles"])
-            if mol is None:
-                continue
-            for k, v in row.items():
-                if k != "smiles":
-                    mol.SetProp(k, str(v))
-            w.write(mol)
-        w.close()
-    write_atomic(path, write)
-
-
-def _write_grid(path: str, rows: list[dict], names: list[str], n: int = 12) -> None:
-    """The ``n`` compounds closest to the target (a prior's: the first ``n``), each labelled
-    with its row in the table, its SMILES, target and achieved values, under a title."""
-    from PIL import Image, ImageDraw, ImageFont
-    from rdkit.Chem import Draw
-
-    def err(row):
-        return sum(abs(row[k] - row[f"target_{k}"]) for k in names)
-    indexed = [(i, r) for i, r in enumerate(rows) if r["smiles"]]
-    top = sorted(indexed, key=lambda ir: err(ir[1]))[:n]
-    mols = [to_mol(r["smiles"]) for _, r in top]
-
-    def legend(i: int, r: dict) -> str:
-        smi = r["smiles"] if len(r["smiles"]) <= 38 else r["smiles"][:35] + "..."
-        if names:
-            values = ", ".join(f"{k} {r[k]:.2f} (target {r[f'target_{k}']:g})" for k in names)
-        else:  # a prior's compounds: their drug-likeness
-            values = f"qed {r['qed']:.2f}, sa {r['sa']:.2f}"
-        return f"row {i}: {values}\n{smi}"
-    grid = Draw.MolsToGridImage(mols, molsPerRow=4, subImgSize=(300, 240),
-                                legends=[legend(i, r) for i, r in top])
-    title = (f"molDT: the {len(top)} of {len(rows)} compounds closest to the target"
-             if names else f"molDT: the first {len(top)} of {len(rows)} compounds (a prior)")
-    img = Image.new("RGB", (grid.width, grid.height + 36), "white")
-    img.paste(grid, (0, 36))
-    try:
-        font = ImageFont.load_default(size=20)
-    except TypeError:  # Pillow < 10.1 has one size
-        font = ImageFont.load_default()
-    ImageDraw.Draw(img).text((10, 8), title, fill="black", font=font)
-    write_atomic(path, lambda tmp: img.save(tmp, format="PNG"))
 
 
 def _drift_lines(policy, smiles: list[str]) -> list[str]:
@@ -343,49 +176,22 @@ def _sweep(policy, args, cfg, scorer, training) -> int:
     print(f"{names[0]}: MAD {cal['mad']:.4f}, Spearman {cal['spearman']:.3f}, within "
           f"{args.tolerance or 0.1}: {cal['within_tol']:.3f}")
     out = args.out or "sweep.csv"
-    _write_csv(out, table)
+    write_csv(out, table)
     png = str(Path(out).with_suffix(".png"))
-    _plot_calibration(png, policy, np.array(all_t), np.array(all_a), table)
+    plot_calibration(png, policy, np.array(all_t), np.array(all_a), table)
     print(f"wrote {out} and {png}")
     return 0
 
 
-def _plot_calibration(path, policy, targets, achieved, table) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    name = policy.names[0]
-    fig, ax = plt.subplots(figsize=(5.5, 5), dpi=120)
-    ax.scatter(targets + np.random.default_rng(0).normal(0, 0.004 * np.ptp(targets), len(targets)),
-               achieved, s=4, alpha=0.25, label="compounds")
-    ax.errorbar([r["target"] for r in table], [r["mean"] for r in table],
-                yerr=[r["sd"] for r in table], fmt="o-", color="C1", label="mean ± sd")
-    lo = min(np.nanmin(achieved), targets.min())
-    hi = max(np.nanmax(achieved), targets.max())
-    ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="achieved = target")
-    q = policy.return_range().get(name, {})
-    if q:
-        ax.axhspan(q["p05"], q["p95"], color="grey", alpha=0.12, label="training p05-p95")
-        ax.axhline(q["p50"], color="grey", lw=0.8)
-    ax.set_xlabel(f"target {name}")
-    ax.set_ylabel(f"achieved {name}")
-    ax.set_title("molDT calibration")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    write_atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
-    plt.close(fig)
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = HfArgumentParser(GenerateArguments, description=__doc__.split("\n\n")[0],
-                              formatter_class=HelpFormatter)
+    parser = HfArgumentParser((GenerateArguments, SamplingConfig),
+                              description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter)
     try:
-        (args,) = parser.parse_args_into_dataclasses(args=argv)
+        args, cfg = parser.parse_args_into_dataclasses(args=argv)
     except ValueError as err:
         return _fail(str(err).splitlines()[0])
-    if args.num < 1 or args.batch_size < 1:
-        return _fail("--num and --batch_size must be at least 1")
+    if args.num < 1:
+        return _fail("--num must be at least 1")
     if args.workers is not None and args.workers < 0:
         return _fail("--workers must be at least 0")
     try:
@@ -393,9 +199,6 @@ def main(argv: list[str] | None = None) -> int:
     except SamplingError as err:
         hint = " (run train.py first)" if args.model == DEFAULT_MODEL else ""
         return _fail(f"{err}{hint}")
-    cfg = SamplingConfig(temperature=args.temperature, top_k=args.top_k, top_p=args.top_p,
-                         greedy=args.greedy, max_steps=args.max_steps, batch_size=args.batch_size,
-                         seed=args.seed, start=args.start, guidance=args.guidance)
     try:
         check_config(cfg)
         if args.max_draws is not None and args.max_draws < 1:
@@ -416,8 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     workers = default_workers() if args.workers is None else args.workers
     scorer = Scorer(policy.objectives, workers=workers)
     try:
-        if args.start:
-            policy.start_actions(args.start)  # fail early, before any rollout
+        if cfg.start:
+            policy.start_actions(cfg.start)  # fail early, before any rollout
         if not policy.conditional:  # a prior: unconditional samples
             if args.target is not None or args.sweep or args.tolerance is not None:
                 raise SamplingError(f"model {args.model} is a prior (no return input): it "
@@ -433,21 +236,24 @@ def main(argv: list[str] | None = None) -> int:
             msg = extrapolation_warning(policy, target)
             if msg:
                 print(f"warning: {msg}", file=sys.stderr)
-        results, drawn, rejected = _draw(policy, target, args, cfg, scorer)
+        accept = Acceptance(policy, args.tolerance, args.filters, args.reject_unlikely,
+                            args.loglik_quantile)
+        results, drawn, rejected = draw(policy, target, args.num, cfg, scorer, accept,
+                                        args.max_draws)
     except (SamplingError, ScoringError, ValueError) as err:
         return _fail(str(err))
     finally:
         scorer.close()
-    rows = _rows(policy, results, training)
+    rows = compound_rows(policy, results, training)
     print(_summary(policy, results, training, drawn, rejected))
     if args.out:
-        _write_csv(args.out, rows)
+        write_csv(args.out, rows)
         print(f"wrote {args.out}")
     if args.sdf:
-        _write_sdf(args.sdf, rows)
+        write_sdf(args.sdf, rows)
         print(f"wrote {args.sdf}")
     if args.grid and rows:
-        _write_grid(args.grid, rows, policy.names)
+        write_grid(args.grid, rows, policy.names)
         print(f"wrote {args.grid}")
     return 0
 

@@ -40,26 +40,38 @@ from dt.policy import Policy, SamplingError
 from dt.scoring import PendingScores, Scorer, available_cores
 
 
+def _arg(default, help: str):
+    """A dataclass field with --help text (generate.py parses this class with HfArgumentParser)."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass
 class SamplingConfig:
-    """Sampling controls (temperature None = the model's calibrated default)."""
+    """How rollouts sample: one field per control, each also a ``generate.py`` flag."""
 
-    temperature: float | None = None
-    top_k: int = 0  # 0 = off
-    top_p: float = 1.0  # 1 = off
-    greedy: bool = False
-    max_steps: int | None = None  # None = the model's (grammar max length + 1)
-    batch_size: int = 256
-    seed: int = 0
-    start: str | None = None  # SMILES of a start fragment (scaffold decoration)
-    closed_loop: bool = True  # False: R̂ stays at the target (the no-decrement ablation)
-    uniform: bool = False  # True: uniform over legal actions (the random-policy baseline)
-    # Classifier-free guidance weight w: logits = uncond + w (cond - uncond). None = the
-    # model's calibrated default when it was trained with --return_dropout, else off (w = 1
-    # computed as the plain conditional policy, without the unconditional rows).
-    guidance: float | None = None
-    # Apply the corpus's ring sizes in the legal-action mask (when the grammar has them).
-    ring_limits: bool = True
+    temperature: float | None = _arg(None, "Sampling temperature. Default: the value saved "
+                                     "with the model, chosen by train.py from a calibration "
+                                     "sweep on the validation molecules.")
+    top_k: int = _arg(0, "Sample from the k most likely actions (0: off).")
+    top_p: float = _arg(1.0, "Nucleus sampling mass (1: off).")
+    greedy: bool = _arg(False, "Take the most likely action.")
+    max_steps: int | None = _arg(None, "Step limit per rollout (default: the grammar's max "
+                                 "length + 1).")
+    batch_size: int = _arg(256, "Rollouts run together.")
+    seed: int = _arg(0, "Seed: the same seed gives the same compounds.")
+    start: str | None = _arg(None, "SMILES of a start fragment: every compound begins with "
+                             "its actions (scaffold decoration).")
+    closed_loop: bool = _arg(True, "Decrement the return-to-go by the observed reward after "
+                             "each edit (false: hold it at the target, an ablation).")
+    uniform: bool = _arg(False, "Sample uniformly over the legal actions (the random-policy "
+                         "baseline).")
+    guidance: float | None = _arg(None, "Classifier-free guidance weight w: logits = uncond + "
+                                  "w (cond - uncond), for models trained with "
+                                  "--return_dropout (1: the conditional policy, 0: the "
+                                  "unconditional one). Default: the value calibrated by "
+                                  "train.py, else off.")
+    ring_limits: bool = _arg(True, "Allow only ring closures of cycle sizes the training "
+                             "corpus has (when the grammar records them).")
 
 
 @dataclass
@@ -100,7 +112,9 @@ def _choose(logits: torch.Tensor, u: torch.Tensor, greedy: bool) -> torch.Tensor
         return logits.argmax(-1)
     probs = logits.float().softmax(-1)
     cdf = probs.cumsum(-1)
-    idx = torch.searchsorted(cdf, (u * cdf[:, -1]).unsqueeze(-1)).squeeze(-1)
+    # right=True: the first entry whose CDF exceeds u * total, so u == 0 (torch.rand can draw
+    # it) never picks a leading zero-probability (illegal) entry
+    idx = torch.searchsorted(cdf, (u * cdf[:, -1]).unsqueeze(-1), right=True).squeeze(-1)
     return idx.clamp_max(logits.shape[-1] - 1)
 
 

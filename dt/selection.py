@@ -1,0 +1,99 @@
+"""Which generated compounds to keep: a tolerance around the target, structural filters and
+a likelihood threshold, with resampling until enough compounds pass (``generate.py
+--tolerance``, ``--filters``, ``--reject_unlikely``)."""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+from dataclasses import replace
+
+import numpy as np
+
+from dt.calibration import loglik_threshold
+from dt.chem import to_mol
+from dt.grammar import ring_sizes_of
+from dt.metrics import passes_filters
+from dt.policy import Policy, SamplingError
+from dt.sampling import Rollout, SamplingConfig, rollout
+from dt.scoring import Scorer
+
+
+class Acceptance:
+    """Which compounds a tolerance, structural filters and a likelihood threshold keep, and
+    why the others were rejected (``rejected``, counted by reason). Called on a Rollout.
+
+    ``filters``: comma-separated RDKit FilterCatalog names (pains, brenk, nih, zinc) and
+    ``rings`` (every ring of a size the training corpus has). ``reject_unlikely``: reject a
+    compound whose least likely step is below the ``loglik_quantile`` of the validation
+    molecules' (saved by calibration). Raises SamplingError, or ValueError for an unknown
+    filter name, when a setting cannot be applied to ``policy``.
+    """
+
+    def __init__(self, policy: Policy, tolerance: float | None = None,
+                 filters: str | None = None, reject_unlikely: bool = False,
+                 loglik_quantile: float = 0.05):
+        self.tolerance = tolerance
+        self.filters = [f.strip().upper() for f in filters.split(",")] if filters else []
+        self.rings = "RINGS" in self.filters  # ring sizes the corpus has, not a catalog
+        self.filters = [f for f in self.filters if f != "RINGS"]
+        if self.filters:
+            passes_filters(None, self.filters)  # ValueError (one line) for an unknown name
+        self.ring_sizes = set(policy.grammar.ring_sizes or [])
+        if self.rings and not self.ring_sizes:
+            raise SamplingError(f"--filters rings: model {policy.path} does not know its "
+                                "corpus's ring sizes (its dataset predates them)")
+        self.threshold = None
+        if reject_unlikely:
+            if not 0 < loglik_quantile < 1:
+                raise SamplingError("--loglik_quantile must lie in (0, 1)")
+            self.threshold = loglik_threshold(policy, loglik_quantile)
+            if self.threshold is None:
+                raise SamplingError(f"model {policy.path} has no validation likelihoods: "
+                                    "train it with --calibrate_rollouts > 0")
+        self.rejected = Counter()
+
+    @property
+    def active(self) -> bool:
+        return (self.tolerance is not None or bool(self.filters) or self.rings
+                or self.threshold is not None)
+
+    def __call__(self, r: Rollout) -> bool:
+        if not r.smiles:
+            self.rejected["empty"] += 1
+        elif self.tolerance is not None and not np.all(np.abs(r.achieved - r.target)
+                                                       <= self.tolerance):
+            self.rejected[f"outside --tolerance {self.tolerance}"] += 1
+        elif self.threshold is not None and r.min_step_loglik < self.threshold:
+            self.rejected["unlikely (--reject_unlikely)"] += 1
+        elif self.filters and not passes_filters(to_mol(r.smiles), self.filters):
+            self.rejected[f"fails {'+'.join(self.filters)}"] += 1
+        elif self.rings and not set(ring_sizes_of([r.smiles])) <= self.ring_sizes:
+            self.rejected["a ring size the corpus lacks"] += 1
+        else:
+            return True
+        return False
+
+
+def draw(policy: Policy, target: np.ndarray, num: int, cfg: SamplingConfig, scorer: Scorer,
+         accept: Acceptance, max_draws: int | None = None, progress: bool = True
+         ) -> tuple[list[Rollout], int, Counter]:
+    """``num`` rollouts for one target vector [K]; when ``accept`` is active, sample more
+    (new seeds each round) until ``num`` are kept or ``max_draws`` (default 20 x num) are
+    drawn, with a warning on stderr if fewer were kept. Returns (kept, drawn, rejections)."""
+    if not accept.active:
+        results = rollout(policy, np.tile(target, (num, 1)), cfg, scorer, progress=progress)
+        return results, num, accept.rejected
+    cap = max_draws or 20 * num
+    kept, drawn, rnd = [], 0, 0
+    while len(kept) < num and drawn < cap:
+        n = min(max(cfg.batch_size, num), cap - drawn)
+        cfg_r = replace(cfg, seed=cfg.seed + 1_000_003 * rnd)
+        batch = rollout(policy, np.tile(target, (n, 1)), cfg_r, scorer, progress=progress)
+        drawn += n
+        rnd += 1
+        kept += [r for r in batch if accept(r)]
+    if len(kept) < num:
+        print(f"warning: only {len(kept)} of {drawn} drawn compounds were kept "
+              f"(cap --max_draws {cap})", file=sys.stderr)
+    return kept[:num], drawn, accept.rejected
