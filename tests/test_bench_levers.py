@@ -8,6 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # a full bench run (trains and samples): ~30 s
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

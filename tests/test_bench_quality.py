@@ -94,6 +94,7 @@ def test_flags_fill_the_profile_and_name_the_tasks(quality, tmp_path):
         quality.parse_args(["--tasks", "qed,nope"])
 
 
+@pytest.mark.slow
 def test_smoke_run(tmp_path):
     out = tmp_path / "q.json"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}

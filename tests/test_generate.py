@@ -32,6 +32,7 @@ def _gen(*args):
                           text=True, cwd=ROOT, env=env, timeout=300)
 
 
+@pytest.mark.slow
 def test_table_scores_match_fresh_rdkit(tiny_model, tmp_path):
     out, sdf, grid = tmp_path / "hits.csv", tmp_path / "hits.sdf", tmp_path / "grid.png"
     r = _gen("--model", str(tiny_model), "--target", "0.8", "--num", "12", "--max_steps", "25",
@@ -57,11 +58,13 @@ def test_table_scores_match_fresh_rdkit(tiny_model, tmp_path):
     assert again.read_text() == out.read_text()  # seeded
 
 
+@pytest.mark.slow
 def test_without_target_explains_the_range(tiny_model):
     r = _gen("--model", str(tiny_model))
     assert r.returncode == 0 and "training return range" in r.stdout and "qed:" in r.stdout
 
 
+@pytest.mark.slow
 def test_sweep_writes_table_and_plot(tiny_model, tmp_path):
     out = tmp_path / "sweep.csv"
     r = _gen("--model", str(tiny_model), "--sweep", "0.5:0.9:3", "--num", "4", "--max_steps", "20",
@@ -73,6 +76,7 @@ def test_sweep_writes_table_and_plot(tiny_model, tmp_path):
     assert "Spearman" in r.stdout
 
 
+@pytest.mark.slow
 def test_tolerance_keeps_only_compounds_within_it(tiny_model, tmp_path):
     out = tmp_path / "tol.csv"
     r = _gen("--model", str(tiny_model), "--target", "0.5", "--num", "3", "--tolerance", "0.2",
@@ -83,6 +87,7 @@ def test_tolerance_keeps_only_compounds_within_it(tiny_model, tmp_path):
         assert abs(float(row["qed"]) - 0.5) <= 0.2
 
 
+@pytest.mark.slow
 def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_model, tmp_path):
     from dt.metrics import passes_filters
 
@@ -101,6 +106,7 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
     assert "rejected:" in r.stdout or len(rows) == 4
 
 
+@pytest.mark.slow
 def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path):
     import shutil
 
@@ -126,6 +132,7 @@ def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path):
         assert float(row["min_step_loglik"]) >= threshold - 1e-3
 
 
+@pytest.mark.slow
 def test_a_prior_samples_without_a_target(tiny_prior, tmp_path, capsys):
     out = tmp_path / "prior.csv"
     r = _gen("--model", str(tiny_prior), "--num", "6", "--max_steps", "20", "--out", str(out),
@@ -138,6 +145,7 @@ def test_a_prior_samples_without_a_target(tiny_prior, tmp_path, capsys):
     assert code == 2 and "is a prior" in cap.err
 
 
+@pytest.mark.slow
 def test_extrapolation_warns_then_runs(tiny_model):
     r = _gen("--model", str(tiny_model), "--target", "3.0", "--num", "2", "--max_steps", "10")
     assert r.returncode == 0 and "extrapolate" in r.stderr
@@ -192,12 +200,14 @@ def test_missing_or_incompatible_model(tmp_path, capsys):
     assert code == 2 and "not a molDT checkpoint" in cap.err
 
 
+@pytest.mark.slow
 def test_a_bad_input_through_the_real_script_has_no_traceback(tiny_model):
     r = _gen("--model", str(tiny_model), "--target", "logp=2")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("error: --target names unknown")
 
 
+@pytest.mark.slow
 def test_ctrl_c_is_one_line_and_leaves_no_worker(tiny_model, tmp_path):
     import signal
     import time

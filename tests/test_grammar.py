@@ -40,6 +40,7 @@ def test_vocabulary_starts_with_stop_and_roles_are_corpus_roles(grammar):
     assert "[P]" in grammar.roles["index"] and "[P]" not in grammar.roles["atom"]
 
 
+@pytest.mark.slow
 def test_every_prefix_matches_the_selfies_decoder(corpus, grammar):
     for smi in corpus[:150]:
         for symbols in selfies_orderings(smi, 2, 7):

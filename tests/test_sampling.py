@@ -409,9 +409,6 @@ def test_choose_after_top_k_samples_only_the_top_k():
     assert _choose(filtered, u, greedy=False).tolist() == [0, 0, 0, 1, 1]
 
 
-@pytest.mark.xfail(strict=True, reason="u == 0 exactly (torch.rand can draw it, p = 2^-24) "
-                   "makes searchsorted return index 0 even when it is illegal; "
-                   "searchsorted(..., right=True) would not")
 def test_choose_u_zero_does_not_pick_an_illegal_first_entry():
     logits = torch.tensor([[NEG, 0.0, 0.0]])  # index 0 (STOP) illegal, as on the empty molecule
     assert _choose(logits, torch.zeros(1), greedy=False).tolist() == [1]

@@ -34,6 +34,7 @@ def _train(*args, cmd=None, timeout=300):
                           env=env, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_train_script_smoke(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     r = _train("--dataset", str(tiny_dataset), "--output_dir", str(out), "--max_steps", "4",
@@ -79,6 +80,7 @@ def test_same_seed_same_model_whatever_came_before(tiny_dataset, tmp_path):
         assert torch.equal(weights[0][name], weights[1][name]), name
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tiny_dataset, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     common = ["--dataset", str(tiny_dataset), "--max_steps", "4", "--save_steps", "2",
@@ -98,6 +100,7 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
     assert state["global_step"] == 4
 
 
+@pytest.mark.slow
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_path):
     bad = tmp_path / "bad-ds"
     shutil.copytree(tiny_dataset, bad)
@@ -141,6 +144,7 @@ def test_bad_dataset_is_one_line_error(tiny_dataset, tmp_path, capsys, case, mes
     assert lines[-1].startswith("error:") and message in lines[-1], err[-2000:]
 
 
+@pytest.mark.slow
 def test_unknown_flag_is_one_line_error(tmp_path):
     r = _train("--no_such_flag", "1", "--output_dir", str(tmp_path / "o"))
     assert r.returncode == 2 and r.stderr.strip().startswith("error:")
@@ -159,12 +163,14 @@ def test_out_of_range_model_flags_are_one_line_errors(capsys, tmp_path, flags, m
     assert message in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_help_works():
     r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], capture_output=True,
                        text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0 and "--init_from" in r.stdout and "10%" in r.stdout
 
 
+@pytest.mark.slow
 def test_two_processes_with_torchrun(tiny_dataset, tmp_path):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",

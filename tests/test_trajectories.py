@@ -151,6 +151,7 @@ def _run(*args):
                            "--progress", "false"], capture_output=True, text=True, cwd=ROOT)
 
 
+@pytest.mark.slow
 def test_script_smoke(tmp_path):
     out = tmp_path / "smoke"
     r = _run("--max_molecules", "8", "--objective", "qed,logp", "--out", str(out))
@@ -206,6 +207,7 @@ def test_return_free_dataset_has_no_reward_columns(tiny_prior_dataset, tiny_data
     assert "return-free" in (tiny_prior_dataset / "README.md").read_text()
 
 
+@pytest.mark.slow
 def test_exclude_leaves_out_the_listed_molecules(tmp_path):
     corpus = tmp_path / "c.smi"
     corpus.write_text("CCO\nc1ccccc1O\nCC(=O)N\nOCC\n")  # OCC is CCO written another way
@@ -257,6 +259,7 @@ def test_a_dying_worker_loses_only_its_item_and_never_hangs(workers):
         list(_pool_map(_crash_on_x, chunks, workers, _noop_init, ()))
 
 
+@pytest.mark.slow
 def test_pathological_lines_are_counted_not_fed_to_rdkit(tmp_path):
     corpus = tmp_path / "c.smi"
     corpus.write_text("CCO\n\n" + "C" * 30000 + "\nc1ccccc1\n")
@@ -271,6 +274,7 @@ def test_pathological_lines_are_counted_not_fed_to_rdkit(tmp_path):
     assert len(example) == 80 and example.endswith("...")
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_only_a_molDT_dataset(tmp_path):
     precious = tmp_path / "precious"
     precious.mkdir()
@@ -287,6 +291,7 @@ def test_overwrite_replaces_only_a_molDT_dataset(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_leftovers_of_a_killed_build_are_removed(tmp_path):
     import subprocess as sp
 
@@ -304,6 +309,7 @@ def test_leftovers_of_a_killed_build_are_removed(tmp_path):
     assert f"removed {stale}" in r.stderr and "older molDT" in r.stderr
 
 
+@pytest.mark.slow
 def test_a_corrupted_shard_is_refused_not_served_from_the_cache(tmp_path):
     from dt.dataset import load_trajectories
     from dt.corpus import BuildError
