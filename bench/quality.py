@@ -107,9 +107,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--molecules", type=int, default=None, help="molecules read from the corpus")
     p.add_argument("--steps", type=int, default=None, help="training steps per model")
     p.add_argument("--eval_steps", type=int, default=None, help="validate every N steps")
-    p.add_argument("--patience", type=int, default=None, help="early stopping: stop after N "
-                   "validations without a lower validation loss and keep the best weights "
-                   "(0: train all --steps and keep the last)")
+    p.add_argument("--patience", type=int, default=None, help="early stopping of the BC "
+                   "model: stop after N validations without a lower validation loss and keep "
+                   "the best weights (0: train all --steps and keep the last). The DT always "
+                   "trains all --steps")
     p.add_argument("--batch_size", type=int, default=None, help="training batch")
     p.add_argument("--hidden_size", type=int, default=None)
     p.add_argument("--n_layer", type=int, default=None)
@@ -243,7 +244,7 @@ def ensure_dataset(args, task: str, log) -> tuple[Path, dict]:
 
 def training_key(args, dataset_info: dict, kind: str) -> dict:
     return {"dataset": dataset_info["config"], "kind": kind, "steps": args.steps,
-            "eval_steps": args.eval_steps, "patience": args.patience,
+            "eval_steps": args.eval_steps, "patience": args.patience if kind == "bc" else 0,
             "batch_size": args.batch_size,
             "hidden_size": args.hidden_size, "n_layer": args.n_layer, "n_head": args.n_head,
             "seed": args.seed, "calibrate": args.calibrate,
@@ -273,9 +274,11 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
     model_args = ModelArguments(hidden_size=args.hidden_size, n_layer=args.n_layer,
                                 n_head=args.n_head, condition_on_returns=kind == "dt",
                                 top_fraction=BC_FRACTION if kind == "bc" else 1.0)
-    # Early stopping keeps each model's best validation loss: a fixed step budget would stop
-    # the DT before its plateau or let the BC model (10% of the data) overfit for most of it.
-    stopping = args.patience > 0
+    # Early stopping keeps the BC model (10% of the data) from overfitting for most of its
+    # budget. The DT trains every step: fine-tuned from the prior, its validation loss (next
+    # action) is flat from the first validation on while the conditioning is still being
+    # learned, so early stopping would keep a model that has hardly learned the return.
+    stopping = args.patience > 0 and kind == "bc"
     targs = DTTrainingArguments(
         output_dir=str(out), max_steps=args.steps, eval_steps=args.eval_steps,
         save_strategy="steps" if stopping else "no", save_steps=args.eval_steps,
