@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from dt.grammar import Grammar, GrammarError
-from dt.model import DecisionTransformerModel, load_model
+from dt.checkpoint import load_model
+from dt.model import DecisionTransformerModel
 from dt.objectives import ObjectiveSet
 from dt.sequences import SequenceSpec
 

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dt.model import DecisionTransformerConfig, DecisionTransformerModel, load_model
+from dt.checkpoint import load_model
+from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 from dt.dataset import Episodes
 from dt.sequences import SequenceSpec
 

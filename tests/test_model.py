@@ -1,6 +1,5 @@
 """Tests for dt/model.py, at tiny odd sizes so that shape bugs cannot hide."""
 
-import json
 
 import numpy as np
 import pytest
@@ -10,7 +9,6 @@ from dt.model import (
     DecisionTransformerConfig,
     DecisionTransformerModel,
     attend,
-    load_model,
 )
 
 B, T, H, D, A, R = 3, 7, 24, 5, 11, 2
@@ -270,43 +268,6 @@ def test_static_cache_rejects_overflow_and_wrong_batch(layout):
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
-def test_save_and_load_round_trip(tmp_path, layout):
-    metadata = {"grammar": {"vocab": ["[C]", "[O]", "STOP"]}, "return_scale": 0.5}
-    model = make_model(layout, metadata=metadata)
-    model.save_pretrained(tmp_path)
-    assert (tmp_path / "config.json").is_file()
-    assert (tmp_path / "model.safetensors").is_file()
-
-    loaded = load_model(str(tmp_path))
-    assert not loaded.training
-    assert loaded.config.metadata == metadata
-    assert loaded.config.token_layout == layout
-    batch = make_batch()
-    torch.testing.assert_close(loaded(**batch).logits, model(**batch).logits, atol=0, rtol=0)
-
-
-def test_load_model_errors(tmp_path):
-    with pytest.raises(ValueError, match="not found") as missing:
-        load_model(str(tmp_path / "nope"))
-    with pytest.raises(ValueError, match="config.json") as empty:
-        load_model(str(tmp_path))
-
-    other = tmp_path / "other"
-    other.mkdir()
-    (other / "config.json").write_text(json.dumps({"model_type": "gpt2"}))
-    with pytest.raises(ValueError, match="model_type 'gpt2'") as wrong:
-        load_model(str(other))
-
-    no_weights = tmp_path / "no_weights"
-    make_model("single").config.save_pretrained(no_weights)
-    with pytest.raises(ValueError, match="model.safetensors") as weightless:
-        load_model(str(no_weights))
-
-    for err in (missing, empty, wrong, weightless):
-        assert "\n" not in str(err.value)
-
-
-@pytest.mark.parametrize("layout", LAYOUTS)
 def test_timesteps_beyond_table_are_clamped(layout):
     model = make_model(layout, max_timestep=4)
     batch = make_batch()
@@ -350,53 +311,3 @@ def test_rollout_cache_refuses_misuse():
     model.train()
     with pytest.raises(ValueError, match="model.eval"):
         model.new_cache(B, 4)
-
-
-def _saved(tmp_path, name="m"):
-    model = make_model("single")
-    d = tmp_path / name
-    model.save_pretrained(d)
-    return model, d
-
-
-def test_a_broken_weights_file_is_a_one_line_error(tmp_path):
-    import pickle
-
-    from safetensors.torch import load_file, save_file
-
-    _, d = _saved(tmp_path)
-    weights = d / "model.safetensors"
-    good = weights.read_bytes()
-    state = load_file(weights)
-    cases = {
-        "truncated": lambda: weights.write_bytes(good[:len(good) // 2]),
-        "pickle": lambda: weights.write_bytes(pickle.dumps({"a": 1})),
-        "wrong shape": lambda: save_file({**state, "embed_state.weight":
-                                          torch.zeros(H, D + 1)}, str(weights)),
-        "missing": lambda: save_file({k: v for k, v in state.items()
-                                      if k != "blocks.1.fc.weight"}, str(weights)),
-        "unexpected": lambda: save_file({**state, "extra": torch.zeros(2)}, str(weights)),
-        "nan": lambda: save_file({**state, "action_head.bias": torch.full((A,), float("nan"))},
-                                 str(weights)),
-    }
-    messages = {"truncated": "not a readable safetensors", "pickle": "not a readable safetensors",
-                "wrong shape": "embed_state.weight has shape", "missing": "missing blocks.1.fc",
-                "unexpected": "unexpected extra", "nan": "NaN or infinite"}
-    for case, damage in cases.items():
-        damage()
-        with pytest.raises(ValueError, match=messages[case]) as err:
-            load_model(str(d))
-        assert "\n" not in str(err.value), case
-        weights.write_bytes(good)
-    load_model(str(d))  # the intact file still loads
-
-
-def test_an_invalid_config_is_a_one_line_error(tmp_path):
-    _, d = _saved(tmp_path)
-    cfg = json.loads((d / "config.json").read_text())
-    (d / "config.json").write_text(json.dumps({**cfg, "n_head": 5}))
-    with pytest.raises(ValueError, match="invalid config.json.*divisible"):
-        load_model(str(d))
-    (d / "config.json").write_text(json.dumps({**cfg, "model_version": 1}))
-    with pytest.raises(ValueError, match="model version 1"):
-        load_model(str(d))

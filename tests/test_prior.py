@@ -12,7 +12,7 @@ import pytest
 import torch
 from rdkit import Chem
 
-from dt.model import load_model
+from dt.checkpoint import load_model
 from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, load_prior,
                       merge_normalization)
 from dt.policy import Policy

@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from dt.model import load_model
+from dt.checkpoint import load_model
 from dt.dataset import load_training_molecules
 
 from conftest import load_script
