@@ -23,11 +23,10 @@ from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
 
-import numpy as np  # noqa: E402
 import transformers  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.calibration import calibrate_checkpoint  # noqa: E402
+from dt.calibration import calibrate_on_data  # noqa: E402
 from dt.prior import PriorError  # noqa: E402
 from dt.scoring import ScoringError  # noqa: E402
 from dt.corpus import BuildError  # noqa: E402
@@ -138,13 +137,9 @@ def main(argv: list[str] | None = None) -> int:
         callbacks = [TimeBudgetCallback(60 * script.max_minutes)] if script.max_minutes else []
         result = train(data, model_args, args, resume_from_checkpoint=resume, callbacks=callbacks)
         calibration = None
-        if is_main_process() and script.calibrate_rollouts > 0 and data.validation is not None:
-            rng = np.random.default_rng(args.seed)
-            pick = rng.choice(len(data.validation), min(script.calibrate_rollouts,
-                                                        len(data.validation)), replace=False)
-            calibration = calibrate_checkpoint(
-                result.output_dir, data.validation.returns[pick],  # [N, 0] for a prior
-                [data.validation.smiles[i] for i in pick], seed=args.seed)
+        if is_main_process() and script.calibrate_rollouts > 0:
+            calibration = calibrate_on_data(result.output_dir, data, script.calibrate_rollouts,
+                                            seed=args.seed)
     except (BuildError, TrainingError, PriorError, ValueError, ScoringError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

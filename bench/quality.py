@@ -48,8 +48,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np
-
 from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, json_safe, targets_markdown, targets_table,
                        task_report, write_json)
 
@@ -255,7 +253,7 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
     """Train (or reuse) the DT (kind 'dt') or BC (kind 'bc') model; calibrate it."""
     from transformers import EarlyStoppingCallback
 
-    from dt.calibration import calibrate_checkpoint
+    from dt.calibration import calibrate_on_data
     from dt.evaluation import eval_trajectory
     from dt.training import DTTrainingArguments, ModelArguments, train
 
@@ -296,11 +294,8 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
         shutil.rmtree(ckpt, ignore_errors=True)
     calibration = None
     if args.calibrate > 0:
-        source = data.validation if data.validation is not None else data.train
-        rng = np.random.default_rng(args.seed)
-        pick = rng.choice(len(source), min(args.calibrate, len(source)), replace=False)
-        calibration = calibrate_checkpoint(out, source.returns[pick], seed=args.seed)
-        calibration["source"] = "validation" if data.validation is not None else "train"
+        calibration = calibrate_on_data(out, data, args.calibrate, seed=args.seed,
+                                        likelihoods=False)
     record = {"key": key, "train": {**asdict(result), "wall_s": wall},
               "eval_trajectory": eval_trajectory(out / "training_log.jsonl"),
               "calibration": calibration}

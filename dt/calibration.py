@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dt.dataset import LoadedData
 from dt.features import chem_features, state_features
 from dt.files import write_text_atomic
 from dt.grammar import GrammarError
@@ -169,6 +170,22 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
     config = policy.model.config
     config.metadata["sampling"] = sampling
     write_text_atomic(Path(path) / "config.json", config.to_json_string())  # never half-written
+    return result
+
+
+def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
+                      likelihoods: bool = True) -> dict:
+    """:func:`calibrate_checkpoint` on a seeded sample of ``n`` molecules of the validation
+    split of ``data`` (of the training split when it has none): their returns as targets and,
+    with ``likelihoods``, their least-likely-step log-likelihoods. The result also says which
+    split was used ("source")."""
+    source = data.validation if data.validation is not None and len(data.validation) else None
+    name = "validation" if source is not None else "train"
+    source = source if source is not None else data.train
+    pick = np.random.default_rng(seed).choice(len(source), min(n, len(source)), replace=False)
+    smiles = [source.smiles[i] for i in pick] if likelihoods else ()
+    result = calibrate_checkpoint(path, source.returns[pick], smiles, seed=seed)  # [n, 0]: a prior
+    result["source"] = name
     return result
 
 

@@ -1,6 +1,5 @@
 """Tests for dt/model.py, at tiny odd sizes so that shape bugs cannot hide."""
 
-
 import numpy as np
 import pytest
 import torch
