@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -32,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from dt.cli import machine_line  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.sampling import SamplingConfig, rollout  # noqa: E402
@@ -141,8 +140,7 @@ def main() -> None:
     model = policy.model
     target = (np.array(args.target) if args.target else
               np.array([policy.return_range()[n]["p50"] for n in policy.names]))
-    out = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
-                      f"torch {torch.__version__}, {args.threads} threads",
+    out = {"machine": machine_line(),
            "model": args.model, "layout": model.config.token_layout,
            "hidden": model.config.hidden_size, "layers": model.config.n_layer, "runs": {}}
     workers = [int(x) for x in args.workers.split(",")]

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import sys
 import time
 from dataclasses import replace
@@ -49,6 +48,7 @@ import numpy as np  # noqa: E402
 from dt import metrics  # noqa: E402
 from dt.calibration import calibrate_checkpoint, loglik_threshold  # noqa: E402
 from dt.chem import to_mol  # noqa: E402
+from dt.cli import machine_line  # noqa: E402
 from dt.corpus import sample_smiles  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
 from dt.grammar import ring_sizes_of  # noqa: E402
@@ -143,7 +143,7 @@ def main(argv=None) -> int:
         [data.train.smiles[i] for i in ref_rows], None, None, args.task, fcd_ref)}
     out = {"task": args.task, "dataset": args.dataset, "steps": args.steps,
            "targets": levels.tolist(), "per_target": args.per_target,
-           "machine": f"{platform.machine()}, {platform.platform()}", "rows": rows,
+           "machine": machine_line(), "rows": rows,
            "lower_is_better": lower}
     json_path = Path(args.json or f"bench/out/levers-{args.task}.json")
     json_path.parent.mkdir(parents=True, exist_ok=True)

@@ -38,7 +38,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import shutil
 import sys
 import time
@@ -48,6 +47,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from dt.cli import machine_info
 from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, json_safe, targets_markdown, targets_table,
                        task_report, write_json)
 
@@ -201,7 +201,8 @@ def measured_rates(res: dict) -> dict:
 
 
 def build_cfg_for(args, task: str, out: Path):
-    from dt.trajectories import DEFAULT_CORPUS, BuildConfig
+    from dt.corpus import DEFAULT_CORPUS
+    from dt.trajectories import BuildConfig
     return BuildConfig(input=args.corpus or str(DEFAULT_CORPUS), objective=task, out=str(out),
                        max_molecules=args.molecules, workers=args.workers, seed=args.seed,
                        val_fraction=0.05, progress=not args.no_progress, overwrite=True)
@@ -387,9 +388,7 @@ def main(argv=None) -> int:
     out = {
         "mode": args.mode, "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                    "torch": torch.__version__, "cpus": os.cpu_count(),
-                    "torch_threads": torch.get_num_threads()},
+        "machine": machine_info(),
         "tasks": tasks, "reference": {"molgpt_guacamol": MOLGPT,
                                       "project_targets": PROJECT_TARGETS},
         "targets_table": rows, "targets_met": sum(r["met"] for r in rows),

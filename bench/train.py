@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import shlex
 import statistics
@@ -51,6 +50,7 @@ import torch
 import torch.nn.functional as F
 import transformers
 
+from dt.cli import machine_info
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 
 STEPS = 50  # steps per trajectory
@@ -246,20 +246,8 @@ def memory(args, name: str) -> dict:
 
 
 def machine(args) -> dict:
-    info = {
-        "processor": platform.processor() or platform.machine(),
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "transformers": transformers.__version__,
-        "threads": torch.get_num_threads(),
-        "device": args.device,
-        "dtype": "bf16 autocast" if args.bf16 else "fp32",
-    }
-    if torch.device(args.device).type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name()
-    return info
+    return {**machine_info(), "transformers": transformers.__version__, "device": args.device,
+            "dtype": "bf16 autocast" if args.bf16 else "fp32"}
 
 
 def main(args) -> dict:
@@ -377,9 +365,9 @@ def print_table(report: dict, args) -> None:
                       for n, r in report["results"].items() if n != "hf")
           + "; a large spread between rounds means the machine was contended.")
     print(f"\ncommand: `{report['command']}`")
-    print(f"machine: {m['processor']}, {m['cpu_count']} CPUs, {m['platform']}, "
+    print(f"machine: {m['processor']}, {m['cpus']} CPUs, {m['platform']}, "
           f"python {m['python']}, torch {m['torch']}, transformers {m['transformers']}, "
-          f"{m['threads']} threads, device {m['device']}" + (f" ({m['gpu']})" if "gpu" in m else ""))
+          f"{m['torch_threads']} threads, device {m['device']}" + (f" ({m['gpu']})" if "gpu" in m else ""))
     lb, la = report["load_avg_before"], report["load_avg_after"]
     print(f"load average before: {lb[0]:.2f} {lb[1]:.2f} {lb[2]:.2f}; "
           f"after: {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}")

@@ -54,3 +54,27 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         return text if "default" in text.lower() else super()._get_help_string(action)
+
+
+def machine_info() -> dict:
+    """What a benchmark or a model card records about the machine it ran on: processor,
+    platform, CPU cores, Python, torch and its thread count, and the GPU if there is one."""
+    import os
+    import platform
+
+    import torch
+
+    info = {"processor": platform.processor() or platform.machine(),
+            "platform": platform.platform(), "cpus": os.cpu_count(),
+            "python": platform.python_version(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads()}
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name()
+    return info
+
+
+def machine_line(info: dict | None = None) -> str:
+    """:func:`machine_info` as one line for a table caption."""
+    m = info or machine_info()
+    return (f"{m['processor']}, {m['cpus']} cpus, {m['platform']}, torch {m['torch']}, "
+            f"{m['torch_threads']} threads" + (f", {m['gpu']}" if m.get("gpu") else ""))

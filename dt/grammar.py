@@ -40,14 +40,9 @@ import selfies as sf
 from selfies.grammar_rules import get_index_from_selfies
 
 from dt.chem import quiet_rdkit, to_mol
-# Names callers import from dt.grammar stay importable here (GrammarState, GrammarError,
-# decode_symbols, selfies_orderings, token_roles): they live in dt.tokens.
-from dt.tokens import (GrammarError, GrammarState, Token, decode_symbols, encode_smiles,
-                       parse_token, selfies_orderings, token_roles)
+from dt.tokens import GrammarError, GrammarState, Token, encode_smiles, parse_token, token_roles
 
-__all__ = ["GRAMMAR_NAME", "STOP", "STOP_TOKEN", "Grammar", "GrammarError", "GrammarState",
-           "decode_symbols", "encode_smiles", "ring_sizes_of", "selfies_orderings",
-           "token_roles"]
+__all__ = ["GRAMMAR_NAME", "STOP", "STOP_TOKEN", "Grammar", "GrammarError", "ring_sizes_of"]
 
 STOP = 0
 STOP_TOKEN = "[STOP]"

@@ -34,7 +34,8 @@ from tqdm.auto import tqdm
 
 from dt.cli import bar_options
 from dt.features import chem_features, state_features
-from dt.grammar import STOP, GrammarState
+from dt.grammar import STOP
+from dt.tokens import GrammarState
 from dt.model import DecisionTransformerModel
 from dt.policy import Policy, SamplingError
 from dt.scoring import PendingScores, Scorer, available_cores

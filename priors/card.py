@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import time
@@ -28,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
+from dt.cli import machine_line  # noqa: E402
 from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
 from dt.metrics import (drift_profile, fcd, internal_diversity, novelty, uniqueness,  # noqa: E402
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     args.measured_at = subprocess.run(["git", "rev-parse", "--short", "HEAD"],
                                       capture_output=True, text=True).stdout.strip()
     args.commit = args.commit or args.measured_at
-    args.machine = args.machine or f"{platform.machine()} CPU, {platform.platform()}"
+    args.machine = args.machine or machine_line()
     policy = Policy.load(prior)
     t0 = time.perf_counter()
     with Scorer(policy.objectives) as scorer:

@@ -21,7 +21,8 @@ from dt.features import (
     feature_names,
     state_features,
 )
-from dt.grammar import STOP, Grammar, GrammarState
+from dt.grammar import STOP, Grammar
+from dt.tokens import GrammarState
 
 # Hand-written SELFIES (kekulé) of the test molecules: the grammar is learned from these
 # alone, so the test needs no corpus and the action sequences are exactly these tokens.

@@ -9,9 +9,10 @@ import pytest
 import selfies as sf
 
 from dt.chem import canonical_smiles
-from dt.grammar import STOP, STOP_TOKEN, Grammar, GrammarError, selfies_orderings
+from dt.grammar import STOP, STOP_TOKEN, Grammar, GrammarError
+from dt.tokens import selfies_orderings
 from dt.tokens import encode_smiles
-from dt.trajectories import DEFAULT_CORPUS, read_smiles
+from dt.corpus import DEFAULT_CORPUS, read_smiles
 
 
 @pytest.fixture(scope="module")
