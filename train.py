@@ -4,7 +4,7 @@
     python train.py --dataset data/qed-traj --output_dir runs/qed
 
 With no flags: trains a small model on the embedded default dataset (building it first if
-it is missing) for a few minutes on two CPU cores. Every Hugging Face TrainingArguments
+it is missing) for a few minutes (BENCHMARKS.md, "Main job"). Every Hugging Face TrainingArguments
 flag works (--max_steps, --num_train_epochs, --learning_rate, --per_device_train_batch_size,
 --seed, --report_to, --resume_from_checkpoint, ...). Several processes: launch this same
 script with `torchrun --nproc_per_node N train.py ...` or `accelerate launch train.py ...`.

@@ -4,7 +4,7 @@
     python bench/train.py                      # CPU, 2 threads, batch 64, 20 timed iterations
     python bench/train.py --iters 10 --rounds 2 --json /tmp/train_bench.json
     python bench/train.py --device cuda --bf16 --batch 256
-    python bench/train.py --compile            # also ours (triple) under torch.compile (~1 min)
+    python bench/train.py --compile            # also ours (triple) under torch.compile (compiling adds to the run)
 
 Measured side by side in one run, on the same seeded synthetic batch, at the same size
 (4 layers, hidden 128, 4 heads, 50 steps per trajectory, 32-float states, 64 actions, 1 return,

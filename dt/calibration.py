@@ -54,8 +54,9 @@ def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMP
     "extended": n, "at_lower_edge": bool}. When the best is the highest temperature tried,
     the grid is extended above it (x1.3, at most ``extend`` times, counted in "extended").
     It is not extended below its lowest value: colder sampling lowers the error by
-    collapsing onto the most common molecules (measured: T 0.245 gave 0.83 uniqueness and no
-    better calibration), so a best at the lower edge is reported as such instead."""
+    collapsing onto the most common molecules, losing uniqueness without calibrating better
+    (BENCHMARKS.md, "The levers on the default QED task"), so a best at the lower edge is
+    reported as such instead."""
     scorer = scorer or Scorer(policy.objectives)
 
     def error(t: float) -> float:

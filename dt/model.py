@@ -64,7 +64,8 @@ class DecisionTransformerConfig(PretrainedConfig):
         token_layout: ``"triple"`` (3 tokens per step) or ``"single"`` (1 token per step).
         dropout: dropout of embeddings and residual paths.
         attn_dropout: dropout of attention weights. 0 by default: any other value pushes
-            PyTorch's CPU attention off its fused kernel (about 1.35x slower training here).
+            PyTorch's CPU attention off its fused kernel, which makes training markedly
+            slower (BENCHMARKS.md, "Training throughput").
         return_dropout: probability that training replaces a sequence's return embedding by
             the learned null return (classifier-free guidance); 0 = never.
         metadata: free-form JSON-serialisable dict stored in ``config.json``.

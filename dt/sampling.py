@@ -221,7 +221,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     threads = torch.get_num_threads()
     if scorer.workers > 0 and policy.conditional:  # a prior scores nothing
         # Leave the workers their cores: torch's OpenMP threads spin-wait, and one spinning on
-        # a core a worker needs slows both several-fold (measured: 2 cores, 1 worker).
+        # a core a worker needs slows both (BENCHMARKS.md, "Generation throughput").
         torch.set_num_threads(max(1, min(threads, available_cores() - scorer.workers)))
     try:
         for lo in range(0, len(targets), cfg.batch_size):

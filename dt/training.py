@@ -94,8 +94,8 @@ class DTTrainingArguments(TrainingArguments):
     per_device_train_batch_size: int = field(default=64, metadata={"help": "Batch per device."})
     per_device_eval_batch_size: int = field(default=128, metadata={"help": "Eval batch."})
     max_steps: int = field(default=1200, metadata={
-        "help": "Optimiser steps (overrides epochs); the default takes about 4 minutes on two "
-                "CPU cores with the default model."})
+        "help": "Optimiser steps (overrides epochs); BENCHMARKS.md (\"Main job\") gives the "
+                "default's time."})
     eval_strategy: str = field(default="steps", metadata={"help": "When to evaluate."})
     eval_steps: float = field(default=300, metadata={"help": "Evaluate every N steps."})
     save_steps: float = field(default=300, metadata={"help": "Checkpoint every N steps."})

@@ -100,8 +100,8 @@ def pool_map(fn: Callable[[list], list], chunks: Iterable[list], workers: int,
 #
 # For work that comes in many small batches (a rollout scores a few dozen molecules per step),
 # the feeder and result threads of ``multiprocessing`` and ``concurrent.futures`` pools cost a
-# round trip per batch that shows (BENCHMARKS.md, "Scoring workers"). Here each worker has its
-# own pipe, tasks go round robin, and results come back in order on each pipe.
+# round trip per batch that shows (BENCHMARKS.md, "Generation throughput"). Here each worker
+# has its own pipe, tasks go round robin, and results come back in order on each pipe.
 
 _DRAIN_ROWS = 1024  # rows in flight on one worker above which its results are read first
 
