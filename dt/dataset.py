@@ -20,7 +20,6 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import datasets
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -298,6 +297,8 @@ def load_trajectories(name: str) -> LoadedData:
 
     Raises BuildError naming what is missing (directory, metadata file, training rows).
     """
+    import datasets  # here, not at import: the builder, which writes the format, does not need it
+
     path = resolve_dataset(name)
     meta = load_meta(path)
     verify_shards(path)
