@@ -39,19 +39,35 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     write_atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
 
 
-def unwritable_reason(path: str | os.PathLike) -> str | None:
-    """Why ``path`` could not be written as a file, checked before any work is done, or None:
-    it is a directory, a parent is a file, or the nearest existing parent is read-only."""
-    p = Path(path)
-    if p.is_dir():
-        return f"{p} is a directory"
-    parent = p.parent
+def _parent_problem(p: Path, parent: Path) -> str | None:
+    """Why nothing can be created under ``parent`` (or its nearest existing ancestor)."""
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir():
         return f"{parent} (a parent of {p}) is not a directory"
     if not os.access(parent, os.W_OK | os.X_OK):
         return f"{parent} is not writable"
+    return None
+
+
+def unwritable_dir_reason(path: str | os.PathLike) -> str | None:
+    """Why directory ``path`` could not be created or written into, checked before any work,
+    or None: it exists and is not a directory, a parent is a file, or it is read-only."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        return f"{p} exists and is not a directory"
+    return _parent_problem(p, p)
+
+
+def unwritable_reason(path: str | os.PathLike) -> str | None:
+    """Why ``path`` could not be written as a file, checked before any work is done, or None:
+    it is a directory, a parent is a file, or the nearest existing parent is read-only."""
+    p = Path(path)
+    if p.is_dir():
+        return f"{p} is a directory"
+    problem = _parent_problem(p, p.parent)
+    if problem:
+        return problem
     if p.exists() and not os.access(p, os.W_OK) and not os.access(p.parent, os.W_OK):
         return f"{p} is not writable"
     return None
