@@ -203,8 +203,8 @@ def run_task(args, task: str, log) -> dict:
     models = {kind: ensure_model(args, task, data, ds_info, kind, log) for kind in ("dt", "bc")}
     fcd_ref = None
     if args.fcd_reference > 0:
-        from priors.card import sample_corpus  # the same seeded sample as the prior's card
-        fcd_ref = sample_corpus(args.test_corpus, args.fcd_reference, args.seed)
+        from dt.corpus import sample_smiles  # the same seeded sample as the prior's card
+        fcd_ref = sample_smiles(args.test_corpus, args.fcd_reference, args.seed)
     res = evaluate_policies(
         data, Policy.load(models["dt"]["dir"]), Policy.load(models["bc"]["dir"]),
         n_targets=args.targets, per_target=args.per_target, extrapolate=args.extrapolate,

@@ -97,9 +97,13 @@ def test_flags_fill_the_profile_and_name_the_tasks(quality, tmp_path):
 @pytest.mark.slow
 def test_smoke_run(tmp_path):
     out = tmp_path / "q.json"
+    held_out = tmp_path / "held_out.smi"  # FCD's reference: a few molecules of the corpus
+    held_out.write_text("\n".join(["CCO", "c1ccccc1O", "CC(=O)Nc1ccc(O)cc1", "CCN(CC)CC",
+                                    "O=C(O)c1ccccc1", "CC(C)Cc1ccc(C(C)C(=O)O)cc1"]) + "\n")
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
     r = subprocess.run([sys.executable, str(SCRIPT), "--smoke", "--tasks", "qed", "--json",
-                        str(out), "--work_dir", str(tmp_path / "work"), "--no_progress"],
+                        str(out), "--work_dir", str(tmp_path / "work"), "--no_progress",
+                        "--fcd_reference", "6", "--test_corpus", str(held_out)],
                        check=False, capture_output=True, text=True, cwd=ROOT, env=env,
                        timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -112,6 +116,7 @@ def test_smoke_run(tmp_path):
         m = methods[name]
         assert isinstance(m["validity"], float) and 0 <= m["validity"] <= 1, name
         assert isinstance(m["objectives"]["qed"]["mad"], float), name
+        assert isinstance(m["fcd"], float) and m["fcd"] >= 0, name  # FCD against held_out
     best = methods["best of dataset"]
     assert isinstance(best["validity"], float) and best["objectives"]["qed"]["mad"] is None
     assert isinstance(best["objectives"]["qed"]["top1"], float)
