@@ -94,8 +94,10 @@ def _describe_range(policy: Policy) -> str:
              "training return range (final-molecule scores):"]
     for name in policy.names:
         q = rng.get(name, {})
+        note = ("  (measured: generation cannot observe it, its value stays unmeasured)"
+                if name in policy.measured_names else "")
         lines.append(f"  {name}: min {q.get('min')}  p05 {q.get('p05')}  median {q.get('p50')}"
-                     f"  p95 {q.get('p95')}  max {q.get('max')}")
+                     f"  p95 {q.get('p95')}  max {q.get('max')}{note}")
     p95 = [rng.get(n, {}).get("p95", 1) for n in policy.names]
     example = str(p95[0]) if len(p95) == 1 else ",".join(f"{n}={v}" for n, v in zip(policy.names, p95))
     lines.append(f"targets between p05 and p95 are well supported; e.g. --target {example}")
@@ -131,18 +133,29 @@ def _summary(policy, results, training, drawn: int, rejected: Counter) -> str:
     if not policy.conditional:
         return "\n".join(lines)
     ach = np.stack([r.achieved for r in results]) if results else np.zeros((0, len(policy.names)))
+    unmeasured = policy.measured_names
     for j, name in enumerate(policy.names):
         tgt = results[0].target[j] if results else float("nan")
+        if name in unmeasured:  # nothing was observed: no achieved value to report
+            lines.append(f"{name}: unmeasured (target {tgt:g}; a measured objective, not "
+                         "observable during generation: its return-to-go was held)")
+            continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             lines.append(f"{name}: achieved {np.nanmean(ach[:, j]):.3f} ± {np.nanstd(ach[:, j]):.3f}"
                          f"  (target {tgt:g}, mean |error| {np.nanmean(np.abs(ach[:, j] - tgt)):.3f})")
-    order = np.argsort(np.abs(ach - np.stack([r.target for r in results])).sum(1)) if results else []
-    lines.append("closest to the target:")
+    known = [j for j, n in enumerate(policy.names) if n not in unmeasured]
+    if not known:
+        return "\n".join(lines)  # no achieved value: nothing is closer to the target
+    err = np.abs(ach - np.stack([r.target for r in results]))[:, known] if results else None
+    order = np.argsort(err.sum(1)) if results else []
+    lines.append("closest to the target" + (f" (on {', '.join(policy.names[j] for j in known)}; "
+                                            f"{', '.join(unmeasured)} unmeasured)"
+                                            if unmeasured else "") + ":")
     for i in list(order)[:5]:
         r = results[i]
-        lines.append("  " + r.smiles + "  " + " ".join(f"{k}={v:.3f}" for k, v in
-                                                       zip(policy.names, r.achieved)))
+        lines.append("  " + r.smiles + "  " + " ".join(f"{policy.names[j]}={r.achieved[j]:.3f}"
+                                                       for j in known))
     return "\n".join(lines)
 
 
@@ -155,6 +168,9 @@ def _sweep(policy, args, cfg, scorer, training) -> int:
     except ValueError:
         return _fail(f"cannot read --sweep {args.sweep!r}: use LOW:HIGH:N with LOW < HIGH, N >= 2")
     names = policy.names
+    if names[0] in policy.measured_names:
+        return _fail(f"--sweep calibrates the first objective, {names[0]}, which is measured: "
+                     "generation cannot observe it, so no achieved value exists to compare")
     base = np.array([policy.return_range().get(k, {}).get("p50", 0.0) for k in names])
     all_t, all_a, stopped = [], [], []
     for value in np.linspace(lo, hi, n):
@@ -205,6 +221,9 @@ def main(argv: list[str] | None = None) -> int:
             raise SamplingError(f"--max_draws must be at least 1, got {args.max_draws}")
         if args.tolerance is not None and not (np.isfinite(args.tolerance) and args.tolerance >= 0):
             raise SamplingError(f"--tolerance must be a number >= 0, got {args.tolerance}")
+        if args.tolerance is not None and policy.measured_names:
+            raise SamplingError(f"--tolerance cannot check {', '.join(policy.measured_names)}: "
+                                "a measured objective is not observable during generation")
         outputs = [("--out", args.out), ("--sdf", args.sdf), ("--grid", args.grid)]
         if args.sweep:  # the sweep writes its table and a PNG beside it
             table = args.out or "sweep.csv"

@@ -52,7 +52,7 @@ from dt.cli import machine_line  # noqa: E402
 from dt.corpus import sample_smiles  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
 from dt.grammar import ring_sizes_of  # noqa: E402
-from dt.objectives import LOWER_IS_BETTER  # noqa: E402
+from dt.scores import LOWER_IS_BETTER  # noqa: E402
 from dt.prior import DEFAULT_PRIOR  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.sampling import SamplingConfig, rollout  # noqa: E402

@@ -2,6 +2,7 @@
 """Build a logged molecular-edit trajectory dataset from a molecule corpus.
 
     python data/build_dataset.py --input molecules.smi --objective qed --out data/qed-traj
+    python data/build_dataset.py --input assay.csv --objective qed,column=pIC50 --out data/pic50
 
 With no flags: the embedded default corpus, objective qed, output data/default-traj.
 """
@@ -41,6 +42,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{t['train']} train + {t['validation']} validation trajectories")
     for name, q in summary.returns.items():
         print(f"  return {name}: min {q['min']}  median {q['p50']}  max {q['max']}")
+    d = summary.duplicates
+    if d.get("rows"):
+        print(f"  duplicates: {d['rows']} rows merged into {d['molecules']} molecules "
+              f"({d['differing']} with differing values, averaged)")
     if summary.rejected:
         print("  rejected: " + ", ".join(f"{r} {n} (e.g. {summary.rejected_examples[r][0]})"
                                          for r, n in summary.rejected.items()))

@@ -34,13 +34,17 @@ GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
 
 def calibration_error(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
                       scorer: Scorer) -> float:
-    """Mean absolute error between target and achieved, averaged over objectives, each in
-    units of its return scale (NaN scores skipped)."""
+    """Mean absolute error between target and achieved, averaged over the computed objectives
+    (a measured one is not observed at generation), each in units of its return scale (NaN
+    scores skipped)."""
     res = rollout(policy, targets, cfg, scorer)
     ach = np.stack([r.achieved for r in res])
+    computed = ~policy.objectives.measured()  # [K]
+    scale = np.asarray(policy.spec.return_scale, dtype=np.float64).reshape(-1)
+    scale = np.broadcast_to(scale, (ach.shape[1],))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return float(np.nanmean(np.abs(ach - targets) / np.asarray(policy.spec.return_scale)))
+        return float(np.nanmean(np.abs(ach - targets)[:, computed] / scale[computed]))
 
 
 def _best(errors: dict) -> float:
@@ -86,14 +90,18 @@ def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEI
 
 @torch.no_grad()
 def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
-                     guidance: float | None = None) -> np.ndarray:
+                     guidance: float | None = None, returns: np.ndarray | None = None
+                     ) -> np.ndarray:
     """[n, 2] (sum, least likely step) of the log-likelihood of each molecule's canonical
     action sequence under the model, teacher-forced with the returns it actually reaches,
     masked by the grammar at every step, at temperature 1 (as ``Rollout.loglik`` and
-    ``Rollout.min_step_loglik`` are). Molecules the grammar cannot encode are skipped."""
+    ``Rollout.min_step_loglik`` are). ``returns`` [n, K], the molecules' logged returns, give
+    a measured objective its value (a terminal reward, as in the datasets); without them its
+    return-to-go is 0. Molecules the grammar cannot encode are skipped."""
+    measured = policy.objectives.measured()  # [K]
     grammar, spec, model = policy.grammar, policy.spec, policy.model
     out = []
-    for smi in smiles:
+    for i, smi in enumerate(smiles):
         try:
             actions = grammar.encode(smi)[0]
         except GrammarError:
@@ -114,6 +122,9 @@ def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
                 chem = chem_features(state, values)
             rewards.append(reward)
         r = np.asarray(rewards).reshape(len(actions), -1)
+        if returns is not None and measured.any():  # its value arrives on the last step only
+            r[:, measured] = 0.0
+            r[-1, measured] = np.asarray(returns[i], dtype=np.float64)[measured]
         rtg = np.flip(np.cumsum(np.flip(r, 0), 0), 0)  # [T, K] R̂_t
         inputs = {
             "returns_to_go": torch.from_numpy(spec.scale_returns(rtg)).float()[None],
@@ -150,7 +161,9 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
                     # multiply by this to read them in the objective's own units
                     "scale": policy.spec.return_scale, "names": policy.names}
     with Scorer(policy.objectives, workers=default_workers()) as scorer:
-        if policy.conditional and len(targets):
+        # a model of measured objectives only has nothing to calibrate against: its
+        # defaults (temperature, no guidance) stay
+        if policy.conditional and len(targets) and not policy.objectives.measured().all():
             temp = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer)
             sampling.update(temperature=temp["best"], calibrated=True,
                             calibration_mad={str(k): v for k, v in temp["mad"].items()},
@@ -163,7 +176,8 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
                                 guidance_mad={str(k): v for k, v in guide["mad"].items()})
                 result["guidance"] = guide
         if len(smiles):
-            ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"))
+            aligned = targets if len(targets) == len(smiles) else None  # the same molecules
+            ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"), aligned)
             finite = np.isfinite(ll[:, 1])  # -inf: a step the mask forbids (an older grammar)
             sampling["validation_min_step_loglik"] = sorted(round(v, 4) for v in ll[finite, 1])
             sampling["validation_illegal_steps"] = int((~finite).sum())

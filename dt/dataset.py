@@ -45,8 +45,8 @@ class Episode:
     smiles: str
     actions: list[int]  # [T], ends with STOP
     states: np.ndarray  # [T, D] float32, s_t is the state before a_t
-    rewards: np.ndarray  # [T, K] float64
-    final: np.ndarray  # [K] objective values of the final molecule
+    rewards: np.ndarray  # [T, K] float64 (a measured objective's: 0 but on the STOP step)
+    final: np.ndarray  # [K] objective values of the final molecule (measured: the input's)
     closures: tuple[int, ...] = ()  # cycle sizes its ring closures made (Grammar.closure_size)
 
 

@@ -143,6 +143,9 @@ class Oracle:
                  scorer: Scorer | None = None):
         if len(objectives) == 0:
             raise EnvError("the environment needs at least one objective (not 'none')")
+        if objectives.measured().any():  # NaN rewards otherwise: RDKit cannot compute it
+            raise EnvError("a measured objective (column=...) cannot be scored online: the "
+                           "environment needs an objective RDKit computes")
         self.objectives = objectives
         w = objectives.signs() if weights is None else np.asarray(weights, dtype=np.float64)
         if w.shape != (len(objectives),) or not np.isfinite(w).all():

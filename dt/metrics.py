@@ -23,7 +23,7 @@ from rdkit.Chem import rdFingerprintGenerator
 from rdkit.Chem.FilterCatalog import FilterCatalog, FilterCatalogParams
 
 from dt.chem import canonical_smiles, molecule_hashes, to_mol
-from dt.objectives import score_mol
+from dt.scores import score_mol
 
 FILTER_CATALOGS: tuple[str, ...] = ("PAINS", "BRENK", "NIH", "ZINC")
 DEFAULT_FILTERS: tuple[str, ...] = ("PAINS", "BRENK")

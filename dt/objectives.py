@@ -1,4 +1,5 @@
-"""Objectives: named RDKit scores, desirability transforms and composites.
+"""Objectives: specs of what a reward measures (named scores, desirability transforms,
+composites, measured columns), parsed into an ObjectiveSet.
 
 A molDT reward is a vector with one entry per objective. Each objective is one scalar: a
 single raw score ("qed") or a weighted aggregate of scored components, each optionally
@@ -10,6 +11,7 @@ Spec formats accepted by ``ObjectiveSet.parse`` (see ``examples/objective_spec.j
     "qed"                   one raw score
     "qed,logp"              several raw scores, in this order
     "similarity=<SMILES>"   Tanimoto similarity to a reference (combinable: "qed,similarity=CCO")
+    "column=NAME[:DIR[:UNITS]]"  a measured value read from the input, not computed (below)
     "path/to/spec.json"     {"objectives": [<entry>, ...]}; ".toml" files hold the same tables;
                             keys starting with "_" are comments
 
@@ -20,187 +22,46 @@ An entry is either a single score, ``{"name": "qed"}`` (optionally with "weight"
      "components": [{"name": "qed", "weight": 2},
                     {"name": "sa", "transform": {"type": "reverse_sigmoid", "low": 2, "high": 5}}]}
 
+Any entry may carry "direction": "higher" or "lower" (which value is the better molecule;
+default: lower for "sa", higher for everything else), read by ``ObjectiveSet.signs()``.
+
+A *measured* objective is a value logged with the input molecules (an assay result: a CSV
+column or an SDF property), not a function RDKit can compute. On the command line it is
+``column=NAME``, optionally ``column=NAME:lower`` (DIR: ``higher``, the default, or
+``lower``) and ``column=NAME:higher:UNITS`` (units, echoed in the dataset card); a column
+name holding ":" or "," needs a spec file. In a spec file it is an entry with a "column"
+key::
+
+    {"column": "clearance", "direction": "lower", "units": "mL/min/kg"}
+    {"name": "potency", "column": "pIC50 (nM)", "units": "log units"}
+
+("name", the objective's name, defaults to the column's). Scoring a measured objective gives
+NaN for every molecule (nothing is observed before a measurement): a dataset takes its
+value from the input row, and generation holds its return-to-go. It cannot be a component
+of a composite, and its name may not be one of SCORE_NAMES (the compound table has a column
+of each).
+
 A failed score is NaN, never 0, and a composite with a NaN component is NaN.
 """
 
 from __future__ import annotations
 
 import copy
-import functools
 import json
 import math
-import os
-import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rdkit import Chem, DataStructs
-from rdkit.Chem import QED, Crippen, Descriptors, rdFingerprintGenerator, rdMolDescriptors
+from rdkit import Chem
 
-from dt.chem import to_mol
-
-
-class ObjectiveError(ValueError):
-    """A user-facing, one-line error about an objective name or spec."""
+from dt.scores import (LOWER_IS_BETTER, SCORE_NAMES, UNIT_SCORES, ObjectiveError, check_name,
+                       raw_score, reference_fingerprint)
 
 
-SCORE_NAMES: tuple[str, ...] = (
-    "qed",
-    "logp",
-    "sa",
-    "plogp",
-    "tpsa",
-    "mw",
-    "hbd",
-    "hba",
-    "rotb",
-    "rings",
-    "similarity",
-)
-# Scores that already lie in [0, 1] and may enter a geometric mean without a transform.
-_UNIT_SCORES = frozenset({"qed", "similarity"})
 AGGREGATES: tuple[str, ...] = ("arithmetic", "geometric")
-DESCRIBE_NAMES: tuple[str, ...] = ("qed", "logp", "sa", "mw", "tpsa", "hbd", "hba")
-# Scores for which a lower value is the better molecule (SA: 1 easy .. 10 hard to make). Every
-# other score, and every composite, counts higher as better when "the best" is asked for.
-LOWER_IS_BETTER = frozenset({"sa"})
-
-# Penalised logP standardisation (ZINC250k statistics used by JT-VAE and GCPN).
-_PLOGP_LOGP_MEAN, _PLOGP_LOGP_STD = 2.4570953396190123, 1.434324401111988
-_PLOGP_SA_MEAN, _PLOGP_SA_STD = -3.0525811293166134, 0.8335207024513095  # of -SA
-_PLOGP_CYCLE_MEAN, _PLOGP_CYCLE_STD = -0.0485696876403053, 0.2860212110245455  # of -cycle
-
-
-# ----------------------------------------------------------------------------- raw scores
-
-
-@functools.lru_cache(maxsize=1)
-def _sascorer() -> Any:
-    """The Ertl-Schuffenhauer SA scorer shipped in RDKit's Contrib folder, imported once."""
-    try:
-        from rdkit.Contrib.SA_Score import sascorer  # newer RDKit installs Contrib as a package
-
-        return sascorer
-    except ImportError:
-        pass
-    from rdkit.Chem import RDConfig
-
-    folder = os.path.join(RDConfig.RDContribDir, "SA_Score")
-    if not os.path.isfile(os.path.join(folder, "sascorer.py")):
-        raise ObjectiveError(
-            f"'sa'/'plogp' need RDKit's Contrib SA_Score, not found at {folder}; "
-            "install an RDKit build that ships Contrib (e.g. the rdkit wheel from PyPI)"
-        )
-    if folder not in sys.path:
-        sys.path.append(folder)
-    import sascorer  # type: ignore[import-not-found]
-
-    return sascorer
-
-
-@functools.lru_cache(maxsize=1)
-def _morgan() -> Any:
-    return rdFingerprintGenerator.GetMorganGenerator(radius=2, fpSize=2048)
-
-
-def _fingerprint(mol: Chem.Mol) -> Any:
-    return _morgan().GetFingerprint(mol)
-
-
-@functools.lru_cache(maxsize=64)
-def _reference_fp(smiles: str) -> Any:
-    """Fingerprint of a reference SMILES, computed once per process."""
-    mol = to_mol(smiles)
-    if mol is None:
-        raise ObjectiveError(f"similarity reference {smiles!r} is not a valid SMILES")
-    return _fingerprint(mol)
-
-
-def _sa(mol: Chem.Mol) -> float:
-    return float(_sascorer().calculateScore(mol))
-
-
-def _plogp(mol: Chem.Mol) -> float:
-    logp = Crippen.MolLogP(mol)
-    sa = _sa(mol)
-    largest_ring = max((len(r) for r in mol.GetRingInfo().AtomRings()), default=0)
-    cycle = max(0, largest_ring - 6)
-    return (
-        (logp - _PLOGP_LOGP_MEAN) / _PLOGP_LOGP_STD
-        + (-sa - _PLOGP_SA_MEAN) / _PLOGP_SA_STD
-        + (-cycle - _PLOGP_CYCLE_MEAN) / _PLOGP_CYCLE_STD
-    )
-
-
-_SCORERS: dict[str, Callable[[Chem.Mol], float]] = {
-    "qed": QED.qed,
-    "logp": Crippen.MolLogP,
-    "sa": _sa,
-    "plogp": _plogp,
-    "tpsa": rdMolDescriptors.CalcTPSA,
-    "mw": Descriptors.MolWt,
-    "hbd": rdMolDescriptors.CalcNumHBD,
-    "hba": rdMolDescriptors.CalcNumHBA,
-    "rotb": rdMolDescriptors.CalcNumRotatableBonds,
-    "rings": rdMolDescriptors.CalcNumRings,
-}
-
-
-def _check_name(name: Any) -> None:
-    if name not in SCORE_NAMES:
-        raise ObjectiveError(f"unknown score {name!r}; known scores: {', '.join(SCORE_NAMES)}")
-    if name in ("sa", "plogp"):
-        _sascorer()  # fail now, loudly, rather than as a column of NaN
-
-
-def _raw(name: str, mol: Chem.Mol | None, ref_fp: Any = None) -> float:
-    """Score ``mol``; NaN when it is None or RDKit raises (a failed score is never 0)."""
-    if mol is None:
-        return math.nan
-    try:
-        if name == "similarity":
-            return float(DataStructs.TanimotoSimilarity(_fingerprint(mol), ref_fp))
-        return float(_SCORERS[name](mol))
-    except Exception:  # noqa: BLE001 -- any RDKit failure is a missing score, by design
-        return math.nan
-
-
-def score_mol(name: str, mol: Chem.Mol, reference: Chem.Mol | None = None) -> float:
-    """One named score of ``mol``; NaN (never 0) when it cannot be computed.
-
-    - qed: ``rdkit.Chem.QED.qed`` (default weights), in [0, 1].
-    - logp: Wildman-Crippen logP, ``Crippen.MolLogP``.
-    - sa: Ertl-Schuffenhauer synthetic accessibility, RDKit Contrib ``sascorer``; 1 (easy)
-      to 10 (hard).
-    - plogp: penalised logP (JT-VAE; You et al. GCPN): standardised logP minus SA minus
-      cycle penalty, cycle = max(0, largest ring size - 6), each term standardised with the
-      ZINC250k statistics used there: (logP - 2.4570953396190123) / 1.434324401111988
-      + (-SA - -3.0525811293166134) / 0.8335207024513095
-      + (-cycle - -0.0485696876403053) / 0.2860212110245455.
-      Ring sizes come from RDKit's SSSR (``GetRingInfo().AtomRings()``); the original code's
-      networkx cycle basis agrees with it except on some fused macrocycles.
-    - tpsa: topological polar surface area, ``rdMolDescriptors.CalcTPSA``.
-    - mw: average molecular weight, ``Descriptors.MolWt``.
-    - hbd / hba: Lipinski H-bond donors / acceptors, ``rdMolDescriptors.CalcNumHBD/HBA``
-      (what ``Lipinski.NumHDonors/NumHAcceptors`` call).
-    - rotb: ``rdMolDescriptors.CalcNumRotatableBonds``.
-    - rings: SSSR ring count, ``rdMolDescriptors.CalcNumRings``.
-    - similarity: Tanimoto on Morgan fingerprints (radius 2, 2048 bits,
-      ``rdFingerprintGenerator.GetMorganGenerator``) to ``reference``, in [0, 1].
-
-    Raises ObjectiveError for an unknown name, for 'similarity' without a reference, and
-    for 'sa'/'plogp' when RDKit's Contrib SA_Score is missing.
-    """
-    _check_name(name)
-    ref_fp = None
-    if name == "similarity":
-        if reference is None:
-            raise ObjectiveError("score 'similarity' needs a reference molecule")
-        ref_fp = _fingerprint(reference)
-    return _raw(name, mol, ref_fp)
 
 
 # ----------------------------------------------------------------------------- transforms
@@ -294,7 +155,7 @@ class Component:
     """Reference SMILES; required by, and only allowed for, 'similarity'."""
 
     def __post_init__(self) -> None:
-        _check_name(self.name)
+        check_name(self.name)
         if not _is_number(self.weight) or not 0 < self.weight < math.inf:
             raise ObjectiveError(
                 f"component {self.name!r}: weight must be > 0, got {self.weight!r}"
@@ -304,14 +165,14 @@ class Component:
         if self.name == "similarity":
             if not isinstance(self.reference, str):
                 raise ObjectiveError("component 'similarity' needs a 'reference' SMILES")
-            _reference_fp(self.reference)  # raises on an unparseable reference
+            reference_fingerprint(self.reference)  # raises on an unparseable reference
         elif self.reference is not None:
             raise ObjectiveError(f"component {self.name!r}: 'reference' is only for similarity")
 
     def __call__(self, mol: Chem.Mol) -> float:
         """Raw score, then transform; NaN on failure."""
-        ref_fp = _reference_fp(self.reference) if self.name == "similarity" else None
-        x = _raw(self.name, mol, ref_fp)
+        ref_fp = reference_fingerprint(self.reference) if self.name == "similarity" else None
+        x = raw_score(self.name, mol, ref_fp)
         return x if self.transform is None else apply_transform(self.transform, x)
 
     def to_dict(self) -> dict:
@@ -341,6 +202,14 @@ class Component:
         )
 
 
+DIRECTIONS: tuple[str, ...] = ("higher", "lower")
+
+
+def _check_direction(direction: Any, what: str) -> None:
+    if direction not in DIRECTIONS:
+        raise ObjectiveError(f"{what}: direction must be 'higher' or 'lower', got {direction!r}")
+
+
 @dataclass
 class Objective:
     """One scalar objective: a single (transformed) score or a weighted aggregate.
@@ -355,10 +224,17 @@ class Objective:
     """Column name in datasets and reports, e.g. "qed" or "drug_likeness"."""
     components: list[Component]
     aggregate: str = "arithmetic"
+    direction: str | None = None
+    """Which value is the better molecule, "higher" or "lower"; None: the default (lower
+    for LOWER_IS_BETTER names, else higher)."""
+
+    measured = False  # computed from the structure (see Measured)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
             raise ObjectiveError(f"objective name must be a non-empty string, got {self.name!r}")
+        if self.direction is not None:
+            _check_direction(self.direction, f"objective {self.name!r}")
         if not self.components:
             raise ObjectiveError(f"objective {self.name!r} has no components")
         if self.aggregate not in AGGREGATES:
@@ -368,7 +244,7 @@ class Objective:
             )
         if self.aggregate == "geometric":
             for c in self.components:
-                if c.transform is None and c.name not in _UNIT_SCORES:
+                if c.transform is None and c.name not in UNIT_SCORES:
                     raise ObjectiveError(
                         f"objective {self.name!r}: geometric aggregate needs values in [0, 1]; "
                         f"give component {c.name!r} a transform"
@@ -389,27 +265,42 @@ class Objective:
             return 0.0
         return float(math.exp(w @ np.log(values) / w.sum()))
 
+    @property
+    def sign(self) -> float:
+        """+1.0 where a higher value is the better molecule, -1.0 where a lower one is."""
+        lower = self.direction == "lower" or (self.direction is None
+                                              and self.name in LOWER_IS_BETTER)
+        return -1.0 if lower else 1.0
+
     def _is_single(self) -> bool:
         c = self.components[0]
         return len(self.components) == 1 and c.name == self.name and self.aggregate == "arithmetic"
 
     def to_dict(self) -> dict:
-        """The compact entry ``{"name": "qed", ...}`` for a single score, else full form."""
+        """The compact entry ``{"name": "qed", ...}`` for a single score, else full form;
+        "direction" only when one was given (older specs have none)."""
         if self._is_single():
-            return self.components[0].to_dict()
-        return {
-            "name": self.name,
-            "aggregate": self.aggregate,
-            "components": [c.to_dict() for c in self.components],
-        }
+            d = self.components[0].to_dict()
+        else:
+            d = {
+                "name": self.name,
+                "aggregate": self.aggregate,
+                "components": [c.to_dict() for c in self.components],
+            }
+        if self.direction is not None:
+            d["direction"] = self.direction
+        return d
 
     @classmethod
     def from_dict(cls, d: Any) -> Objective:
         if not isinstance(d, dict):
             raise ObjectiveError(f"an objective must be a table/object, got {d!r}")
+        direction = d.get("direction")
         if "components" not in d:  # compact single-score entry
-            return cls(name=d.get("name"), components=[Component.from_dict(d)])
-        unknown = set(d) - {"name", "aggregate", "components"}
+            single = {k: v for k, v in d.items() if k != "direction"}
+            return cls(name=d.get("name"), components=[Component.from_dict(single)],
+                       direction=direction)
+        unknown = set(d) - {"name", "aggregate", "components", "direction"}
         if unknown:
             raise ObjectiveError(f"objective {d.get('name')!r}: unknown key(s) {sorted(unknown)}")
         comps = d["components"]
@@ -417,13 +308,88 @@ class Objective:
             raise ObjectiveError(f"objective {d.get('name')!r}: 'components' must be a list")
         parsed = []
         for i, c in enumerate(comps):
+            if isinstance(c, dict) and "column" in c:
+                raise ObjectiveError(f"components[{i}]: a measured column cannot be a component "
+                                     "of a composite (it has no value for a partial molecule)")
             try:
                 parsed.append(Component.from_dict(c))
             except ObjectiveError as e:
                 raise ObjectiveError(f"components[{i}]: {e}") from None
         return cls(
-            name=d.get("name"), components=parsed, aggregate=d.get("aggregate", "arithmetic")
+            name=d.get("name"), components=parsed, aggregate=d.get("aggregate", "arithmetic"),
+            direction=direction,
         )
+
+
+@dataclass
+class Measured:
+    """A measured objective: a value logged with each input molecule (a CSV column or an SDF
+    property), e.g. an assay's pIC50, that RDKit cannot compute from a structure.
+
+    Calling it gives NaN for any molecule: nothing is observed before a measurement, so a
+    dataset build takes the value from the input row (``dt.trajectories``) and generation
+    holds its return-to-go (``dt.sampling``). Raises ObjectiveError for an empty name or
+    column, a name that is one of SCORE_NAMES, or a direction other than higher/lower.
+    """
+
+    name: str
+    """The objective's name in datasets and reports (default: the column's)."""
+    column: str
+    """The CSV column or SDF property holding the value."""
+    direction: str = "higher"
+    units: str | None = None
+    """Free text echoed in the dataset card, e.g. "log units"."""
+
+    measured = True
+
+    def __post_init__(self) -> None:
+        for key in ("name", "column"):
+            value = getattr(self, key)
+            if not isinstance(value, str) or not value.strip():
+                raise ObjectiveError(f"a measured objective needs a non-empty {key}, got "
+                                     f"{value!r}")
+        if self.name in SCORE_NAMES:
+            # the compound table has a column per RDKit score; one name must mean one thing
+            raise ObjectiveError(f"measured column {self.column!r}: the name {self.name!r} is "
+                                 "an RDKit score's; give it another name in a spec file "
+                                 '({"name": ..., "column": ...})')
+        _check_direction(self.direction, f"measured column {self.column!r}")
+        if self.units is not None and not isinstance(self.units, str):
+            raise ObjectiveError(f"measured column {self.column!r}: units must be text, got "
+                                 f"{self.units!r}")
+
+    def __call__(self, mol: Chem.Mol | None) -> float:
+        return math.nan  # not computable from a structure, by definition
+
+    @property
+    def sign(self) -> float:
+        return -1.0 if self.direction == "lower" else 1.0
+
+    def to_dict(self) -> dict:
+        d = {"name": self.name, "column": self.column, "direction": self.direction}
+        if self.units is not None:
+            d["units"] = self.units
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Measured:
+        unknown = set(d) - {"name", "column", "direction", "units"}
+        if unknown:
+            raise ObjectiveError(f"measured column {d.get('column')!r}: unknown key(s) "
+                                 f"{sorted(unknown)}")
+        return cls(name=d.get("name", d.get("column")), column=d.get("column"),
+                   direction=d.get("direction", "higher"), units=d.get("units"))
+
+    @classmethod
+    def parse(cls, text: str) -> Measured:
+        """``NAME[:DIRECTION[:UNITS]]``, the part after ``column=`` on the command line."""
+        column, _, rest = text.partition(":")
+        direction, _, units = rest.partition(":")
+        column, direction, units = column.strip(), direction.strip(), units.strip()
+        if not column:
+            raise ObjectiveError(f"column={text}: give the column's name, e.g. column=pIC50")
+        return cls(name=column, column=column, direction=direction or "higher",
+                   units=units or None)
 
 
 def _drop_comments(x: Any) -> Any:
@@ -445,8 +411,8 @@ class ObjectiveSet:
     dataset: no rewards, no returns, no objective features.
     """
 
-    def __init__(self, objectives: Sequence[Objective]):
-        self.objectives: list[Objective] = list(objectives)
+    def __init__(self, objectives: Sequence[Objective | Measured]):
+        self.objectives: list[Objective | Measured] = list(objectives)
         seen: set[str] = set()
         for o in self.objectives:
             if o.name in seen:
@@ -461,8 +427,18 @@ class ObjectiveSet:
         return len(self.objectives)
 
     def signs(self) -> np.ndarray:
-        """[K] float: +1 where a higher value is better, -1 where lower is (LOWER_IS_BETTER)."""
-        return np.array([-1.0 if n in LOWER_IS_BETTER else 1.0 for n in self.names])
+        """[K] float: +1 where a higher value is better, -1 where lower is: an objective's
+        "direction" where the spec gives one, else -1 for LOWER_IS_BETTER names."""
+        return np.array([o.sign for o in self.objectives], dtype=np.float64)
+
+    def measured(self) -> np.ndarray:
+        """[K] bool: True for a measured objective (read from the input, never computed)."""
+        return np.array([o.measured for o in self.objectives], dtype=bool)
+
+    @property
+    def measured_objectives(self) -> list[Measured]:
+        """The measured objectives, in order."""
+        return [o for o in self.objectives if isinstance(o, Measured)]
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, ObjectiveSet) and self.objectives == other.objectives
@@ -472,7 +448,8 @@ class ObjectiveSet:
 
     @classmethod
     def parse(cls, spec: str) -> ObjectiveSet:
-        """Objectives from a command-line spec: names, "similarity=<SMILES>", or a file path.
+        """Objectives from a command-line spec: names, "similarity=<SMILES>",
+        "column=NAME[:DIRECTION[:UNITS]]", or a file path.
 
         Raises ObjectiveError (one line) for unknown names and malformed or missing files.
         """
@@ -488,8 +465,12 @@ class ObjectiveSet:
                 raise ObjectiveError(f"empty objective name in spec {spec!r}")
             name, sep, value = token.partition("=")  # split on the first '=' (SMILES may hold '=')
             name = name.strip()
+            if sep and name == "column":
+                objectives.append(Measured.parse(value))
+                continue
             if sep and name != "similarity":
-                raise ObjectiveError(f"only 'similarity' takes '=<SMILES>', got {token!r}")
+                raise ObjectiveError(f"only 'similarity' (=<SMILES>) and 'column' (=NAME) take "
+                                     f"'=', got {token!r}")
             reference = value.strip() if sep else None
             objectives.append(Objective(name, [Component(name, reference=reference)]))
         return cls(objectives)
@@ -531,21 +512,14 @@ class ObjectiveSet:
         objectives = []
         for i, entry in enumerate(d["objectives"]):
             try:
-                objectives.append(Objective.from_dict(entry))
+                measured = isinstance(entry, dict) and "column" in entry
+                objectives.append(Measured.from_dict(entry) if measured
+                                  else Objective.from_dict(entry))
             except ObjectiveError as e:
                 raise ObjectiveError(f"objectives[{i}]: {e}") from None
         return cls(objectives)
 
     def score_mol(self, mol: Chem.Mol | None) -> np.ndarray:
-        """[K] float64 scores of one molecule; NaN where a score fails (all NaN for None)."""
+        """[K] float64 scores of one molecule; NaN where a score fails (all NaN for None)
+        and, always, for a measured objective (it is not computable)."""
         return np.array([o(mol) for o in self.objectives], dtype=np.float64)
-
-
-def describe(smiles_or_mol: str | Chem.Mol | None) -> dict[str, float]:
-    """The standard descriptors reported with every generated compound.
-
-    Returns {"qed", "logp", "sa", "mw", "tpsa", "hbd", "hba"} as floats; NaN where a score
-    fails, and all NaN when a SMILES does not parse.
-    """
-    mol = to_mol(smiles_or_mol) if isinstance(smiles_or_mol, str) else smiles_or_mol
-    return {name: score_mol(name, mol) for name in DESCRIBE_NAMES}

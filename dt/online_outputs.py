@@ -22,7 +22,7 @@ import numpy as np
 
 from dt.env import OracleCall
 from dt.files import write_atomic, write_text_atomic
-from dt.objectives import describe
+from dt.scores import describe
 
 TOP_K = 10
 

@@ -10,7 +10,7 @@ import numpy as np
 from dt.chem import to_mol
 from dt.files import write_atomic
 from dt.metrics import is_novel
-from dt.objectives import describe
+from dt.scores import describe
 from dt.policy import Policy
 from dt.sampling import Rollout
 
@@ -19,8 +19,13 @@ def compound_rows(policy: Policy, results: list[Rollout], training: np.ndarray |
                   ) -> list[dict]:
     """One table row per compound: SMILES, target and achieved values per objective, RDKit
     descriptors, novelty against ``training`` hashes (blank when None), steps, stopped and
-    the least likely step's log-likelihood."""
+    the least likely step's log-likelihood.
+
+    A measured objective's achieved value is blank (generation cannot observe it), and a
+    column ``unmeasured`` names those objectives (";"-separated); it is there only for a
+    model with a measured objective, so other tables keep their columns."""
     names = policy.names
+    unmeasured = policy.measured_names
     novel = is_novel([r.smiles for r in results], training) if training is not None else None
     rows = []
     for i, r in enumerate(results):
@@ -28,7 +33,9 @@ def compound_rows(policy: Policy, results: list[Rollout], training: np.ndarray |
         for j, n in enumerate(names):
             row[f"target_{n}"] = round(float(r.target[j]), 4)
         for j, n in enumerate(names):
-            row[n] = round(float(r.achieved[j]), 4)
+            row[n] = "" if n in unmeasured else round(float(r.achieved[j]), 4)
+        if unmeasured:
+            row["unmeasured"] = ";".join(unmeasured)
         for key, v in describe(r.smiles).items():
             if key not in names:  # an objective column already holds the same value
                 row[key] = round(float(v), 4)
@@ -71,12 +78,19 @@ def write_sdf(path: str, rows: list[dict]) -> None:
 
 def write_grid(path: str, rows: list[dict], names: list[str], n: int = 12) -> None:
     """The ``n`` compounds closest to the target (a prior's: the first ``n``), each labelled
-    with its row in the table, its SMILES, target and achieved values, under a title."""
+    with its row in the table, its SMILES, target and achieved values, under a title.
+    Closeness counts only achieved values the table has (a measured objective's is blank:
+    its label says "unmeasured"; with no achieved value at all the order is the table's)."""
     from PIL import Image, ImageDraw, ImageFont
     from rdkit.Chem import Draw
 
+    known = [k for k in names if not rows or rows[0][k] != ""]  # blank: a measured objective
+
     def err(row):
-        return sum(abs(row[k] - row[f"target_{k}"]) for k in names)
+        return sum(abs(row[k] - row[f"target_{k}"]) for k in known)
+
+    def value(r: dict, k: str) -> str:
+        return "unmeasured" if r[k] == "" else f"{r[k]:.2f}"
     indexed = [(i, r) for i, r in enumerate(rows) if r["smiles"]]
     top = sorted(indexed, key=lambda ir: err(ir[1]))[:n]
     mols = [to_mol(r["smiles"]) for _, r in top]
@@ -84,14 +98,18 @@ def write_grid(path: str, rows: list[dict], names: list[str], n: int = 12) -> No
     def legend(i: int, r: dict) -> str:
         smi = r["smiles"] if len(r["smiles"]) <= 38 else r["smiles"][:35] + "..."
         if names:
-            values = ", ".join(f"{k} {r[k]:.2f} (target {r[f'target_{k}']:g})" for k in names)
+            values = ", ".join(f"{k} {value(r, k)} (target {r[f'target_{k}']:g})" for k in names)
         else:  # a prior's compounds: their drug-likeness
             values = f"qed {r['qed']:.2f}, sa {r['sa']:.2f}"
         return f"row {i}: {values}\n{smi}"
     grid = Draw.MolsToGridImage(mols, molsPerRow=4, subImgSize=(300, 240),
                                 legends=[legend(i, r) for i, r in top])
-    title = (f"molDT: the {len(top)} of {len(rows)} compounds closest to the target"
-             if names else f"molDT: the first {len(top)} of {len(rows)} compounds (a prior)")
+    if known:
+        title = f"molDT: the {len(top)} of {len(rows)} compounds closest to the target"
+    elif names:
+        title = f"molDT: the first {len(top)} of {len(rows)} compounds (objectives unmeasured)"
+    else:
+        title = f"molDT: the first {len(top)} of {len(rows)} compounds (a prior)"
     img = Image.new("RGB", (grid.width, grid.height + 36), "white")
     img.paste(grid, (0, 36))
     try:

@@ -62,6 +62,13 @@ class Policy:
         return float(self.metadata.get("sampling", {}).get("temperature", 1.0))
 
     @property
+    def measured_names(self) -> list[str]:
+        """Objectives read from the dataset's input (``dt.objectives.Measured``): generation
+        cannot observe them, so their return-to-go is held and their value is unmeasured.
+        [] for a model trained before measured objectives existed."""
+        return [n for n, m in zip(self.names, self.objectives.measured()) if m]
+
+    @property
     def conditional(self) -> bool:
         """False for a prior (no return input: it samples unconditionally)."""
         return len(self.objectives) > 0

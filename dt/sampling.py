@@ -7,6 +7,12 @@ was trained on, and the return-to-go is decremented by the reward actually obser
 R̂_{t+1} = R̂_t − (f(s_{t+1}) − f(s_t)). STOP ends a rollout; a rollout still running at the
 step limit is cut there (and reported as cut, not as stopped).
 
+A measured objective (``dt.objectives.Measured``, read from a dataset's input) cannot be
+observed here: with no proxy its value is unknown until someone measures the compound. Its
+return-to-go is held at the target, as in training, where its only reward comes at STOP, so
+its return-to-go is its value on every step; its state feature stays 0 and its achieved
+value is NaN. The computed objectives of the same model are decremented as above.
+
 Only the new step goes through the model (its preallocated key/value cache,
 :class:`dt.model.RolloutCache`, holds the history); finished rollouts are dropped from the
 batch and from the cache, so they cost nothing further. Randomness
@@ -79,11 +85,12 @@ class SamplingConfig:
 class Rollout:
     smiles: str
     target: np.ndarray  # [K]
-    achieved: np.ndarray  # [K], the objective values of the final molecule
+    achieved: np.ndarray  # [K], the objective values of the final molecule (NaN: measured)
     steps: int  # actions taken, STOP included
     stopped: bool  # False: cut at the step limit
     actions: list[int] = field(default_factory=list)
-    final_rtg: np.ndarray | None = None  # [K] R̂ after the last step (target − achieved)
+    final_rtg: np.ndarray | None = None  # [K] R̂ after the last step (target − achieved;
+    # the target itself for a measured objective, whose R̂ is held)
     # Log-likelihood of the sampled actions under the model's own (masked, guided,
     # temperature-1) distribution, over the steps the model chose (a start fragment's are
     # forced): the sum, and that of the least likely step (-inf impossible; 0 if none).
@@ -126,7 +133,9 @@ class _Batch:
         self.policy = policy
         self.states: list[GrammarState] = [policy.grammar.new_state() for _ in targets]
         k = targets.shape[1]
+        self.measured = policy.objectives.measured()  # [K] never observed: R̂ held
         self.values = np.zeros((len(targets), k))  # f(empty molecule) = 0
+        self.values[:, self.measured] = np.nan  # unknown (its state feature reads 0)
         self.chem = [chem_features(self.states[0], self.values[0])] * len(targets)
         self.rtg = targets.astype(np.float64).copy()  # [B, K] raw returns-to-go
 
@@ -156,19 +165,21 @@ class _Batch:
             return None
         for i, pos in twins:
             self.states[i].share_molecule(self.states[changed[pos]])
-        if self.values.shape[1] == 0:  # a prior: nothing to score
-            return _Edit(changed, twins, _NoScores(len(changed)))
+        if self.measured.all():  # a prior, or measured objectives only: nothing to score
+            return _Edit(changed, twins, _NoScores(len(changed), len(self.measured)))
         return _Edit(changed, twins, scorer.submit(mols, keys))  # cached by canonical SMILES
 
     def finish(self, edit: _Edit, closed_loop: bool = True) -> None:
         """Take the scores of a submitted edit: record the new objective values, (closed loop)
-        decrement the returns-to-go by the observed reward, refresh the chemistry features."""
+        decrement the returns-to-go by the observed reward (never a measured objective's:
+        nothing of it is observed), refresh the chemistry features."""
         new = edit.scores.result()  # [C, K]
         chem_from = list(range(len(edit.changed))) + [pos for _, pos in edit.twins]
         changed = edit.changed + [i for i, _ in edit.twins]
         new = new[chem_from]  # [C + twins, K]
         rewards = new - self.values[changed]  # [C, K]
         rewards[~np.isfinite(rewards)] = 0.0  # a failed score leaves R̂ as it is
+        rewards[:, self.measured] = 0.0  # held, whatever a scorer returned for it
         if closed_loop:
             self.rtg[changed] -= rewards
         self.values[changed] = new
@@ -180,13 +191,14 @@ class _Batch:
 
 
 class _NoScores:
-    """The scores of K = 0 objectives: [n, 0], ready at once."""
+    """The scores when nothing is computable (K = 0, or measured objectives only): [n, K]
+    NaN, ready at once."""
 
-    def __init__(self, n: int):
-        self.n = n
+    def __init__(self, n: int, k: int = 0):
+        self.n, self.k = n, k
 
     def result(self) -> np.ndarray:
-        return np.zeros((self.n, 0))
+        return np.full((self.n, self.k), np.nan)
 
 
 @dataclass

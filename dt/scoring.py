@@ -16,6 +16,10 @@ processes can. Molecules travel to workers as RDKit's binary form (``Mol.ToBinar
 cheaper than re-parsing SMILES), so a submitted molecule gets bit-identical scores whether it
 is scored here or in a worker. How a batch travels is ``dt.workers.WorkerPool``'s business;
 this module chooses what to score and keeps the cache.
+
+A measured objective (``dt.objectives.Measured``: a value read from a dataset's input) is not
+computable: its entry is NaN for every molecule, never an error, and callers that know its
+value (the dataset builder) take it from the input instead.
 """
 
 from __future__ import annotations

@@ -7,6 +7,14 @@ and the reward r_t = f(s_{t+1}) - f(s_t). f of the empty molecule is defined as 
 objective, and STOP leaves the molecule unchanged (r = 0), so the rewards of an episode sum
 to the score of its final molecule. With K objectives f and r are vectors of K entries.
 
+A measured objective (``dt.objectives.Measured``: a value logged in the input, such as an
+assay's pIC50) is known only for the whole molecule, so it gives a terminal reward: 0 on every
+step but the last (STOP), whose reward is the molecule's value. Its rewards still sum to the
+final value, and its return-to-go is that value on every step. Its state feature stays 0
+(unobserved), as it does during generation. Rows whose value is missing or not a number are
+skipped (counted by reason); duplicate molecules, the same canonical SMILES on several input
+rows, become one molecule whose value is the mean of theirs (counted in the card).
+
 The build streams: the input is read lazily, molecules go through a process pool in
 chunks, and rows are written to Parquet shards as they come, into a temporary directory
 that is renamed into place only when everything is written.
@@ -32,11 +40,14 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dt.cli import bar_options
-from dt.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_smiles
+from dt.chem import molecule_hashes
+from dt.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_records
+from dt.dataset_card import dataset_card
 from dt.dataset import (DATASET_FORMAT, DATASET_VERSION, SPLITS, Episode, ShardWriter,
                         is_dataset_dir, shard_schema)
 from dt.features import chem_features, describe_features, state_features
 from dt.grammar import STOP, Grammar, GrammarError, ring_sizes_of
+from dt.measured import MeasuredValues, average_duplicates
 from dt.tokens import encode_smiles
 from dt.objectives import ObjectiveSet
 from dt.scoring import Scorer
@@ -83,14 +94,24 @@ def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: i
                          max_length)
 
 
-def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) -> Episode:
+def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
+                    measured: np.ndarray | None = None) -> Episode:
     """Replay ``actions`` through the grammar, scoring each new state.
 
     A state is rescored only when the action changed the molecule; with no objective
-    (K = 0, a prior's dataset) nothing is scored. Raises GrammarError if a score is NaN or
-    RDKit rejects an intermediate state.
+    (K = 0, a prior's dataset) nothing is scored. ``measured`` [K] holds the input's value of
+    each measured objective of ``scorer.objectives`` (other entries are ignored): those are
+    never scored, their f stays 0 until STOP, whose reward is the value (a terminal reward).
+    Raises GrammarError if a score is NaN or RDKit rejects an intermediate state, ValueError
+    if a measured objective has no finite value in ``measured``.
     """
     k = len(scorer.names)
+    is_measured = scorer.objectives.measured()
+    if is_measured.any():
+        if measured is None or not np.isfinite(np.asarray(measured)[is_measured]).all():
+            raise ValueError("rollout_episode needs a finite value of every measured objective")
+        measured = np.where(is_measured, measured, 0.0)
+    computed = k and not is_measured.all()
     state = grammar.new_state()
     values = np.zeros(k)  # f(empty molecule) = 0
     chem = chem_features(state, values)
@@ -107,8 +128,10 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) ->
             mol = state.mol()
             if mol is None:
                 raise GrammarError("RDKit rejects an intermediate state")
-            if k:
-                new_values = scorer.score_mols([mol], [state.smiles()])[0]
+            if computed:
+                # a measured value is not observed before the end (the scorer gives NaN)
+                new_values = np.where(is_measured, 0.0,
+                                      scorer.score_mols([mol], [state.smiles()])[0])
             if np.isnan(new_values).any():
                 raise GrammarError("objective is NaN")
             chem = chem_features(state, new_values)
@@ -116,6 +139,9 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer) ->
         values = new_values
     if actions[-1] != STOP:
         raise GrammarError("episode does not end with STOP")
+    if is_measured.any():  # the terminal reward: the value, on the STOP step
+        rewards[-1] = rewards[-1] + measured
+        values = values + measured
     return Episode(state.smiles(), list(actions), np.stack(states), np.stack(rewards), values,
                    tuple(closures))
 
@@ -127,15 +153,17 @@ def _init_encode_worker(orderings: int, seed: int, max_length: int) -> None:
     _WORKER.update(orderings=orderings, seed=seed, max_length=max_length)
 
 
-def _encode_chunk(chunk: list[str | None]) -> list[tuple]:
+def _encode_chunk(chunk: list[tuple[str | None, tuple[float, ...]]]) -> list[tuple]:
+    """(SMILES, measured values) -> ("ok", canonical, symbol lists, values) or ("reject",
+    reason, SMILES, None), in order."""
     out = []
-    for smi in chunk:
+    for smi, values in chunk:
         try:
             canonical, symbol_lists = encode_molecule(smi, _WORKER["orderings"], _WORKER["seed"],
                                                       _WORKER["max_length"])
-            out.append(("ok", canonical, symbol_lists))
+            out.append(("ok", canonical, symbol_lists, values))
         except GrammarError as err:
-            out.append(("reject", str(err), smi))
+            out.append(("reject", str(err), smi, None))
     return out
 
 
@@ -143,16 +171,20 @@ def _init_rollout_worker(grammar_json: dict, objectives_json: dict) -> None:
     _WORKER["grammar"] = Grammar.from_json(grammar_json)
     # A small LRU suffices: the states that repeat across molecules are short common
     # prefixes, which stay hot; a bounded cache keeps the builder's memory flat.
-    _WORKER["scorer"] = Scorer(ObjectiveSet.from_json(objectives_json), workers=0,
-                               cache_size=20_000)
+    objectives = ObjectiveSet.from_json(objectives_json)
+    _WORKER["scorer"] = Scorer(objectives, workers=0, cache_size=20_000)
+    _WORKER["measured"] = objectives.measured()
 
 
-def _rollout_chunk(chunk: list[tuple[str, list[list[str]]]]) -> list[tuple]:
-    grammar, scorer = _WORKER["grammar"], _WORKER["scorer"]
+def _rollout_chunk(chunk: list[tuple[str, list[list[str]], list[float]]]) -> list[tuple]:
+    grammar, scorer, is_measured = _WORKER["grammar"], _WORKER["scorer"], _WORKER["measured"]
     out = []
-    for canonical, symbol_lists in chunk:
+    for canonical, symbol_lists, values in chunk:
+        measured = np.zeros(len(is_measured))
+        measured[is_measured] = values  # the measured objectives' values, in their order
         try:
-            eps = [rollout_episode(grammar, grammar.encode_symbols(s), scorer) for s in symbol_lists]
+            eps = [rollout_episode(grammar, grammar.encode_symbols(s), scorer, measured)
+                   for s in symbol_lists]
             out.append(("ok", canonical, eps))
         except GrammarError as err:
             out.append(("reject", str(err), canonical))
@@ -174,8 +206,11 @@ class BuildConfig:
     input: str = _arg(str(DEFAULT_CORPUS), "Corpus: .smi, .csv (a 'smiles' column) or .sdf, "
                       "optionally .gz. Default: the embedded corpus (20,000 MOSES molecules).")
     objective: str = _arg("qed", "One score name (qed), several separated by commas "
-                          "(qed,logp: vector rewards), similarity=SMILES, or a .json/.toml spec "
-                          "file. Names: qed logp sa plogp tpsa mw hbd hba rotb rings similarity.")
+                          "(qed,logp: vector rewards), similarity=SMILES, column=NAME (a value "
+                          "measured in the input: a CSV column or SDF property; "
+                          "column=NAME:lower when lower is better, column=NAME:higher:UNITS), "
+                          "or a .json/.toml spec file. Names: qed logp sa plogp tpsa mw hbd hba "
+                          "rotb rings similarity.")
     out: str = _arg("data/default-traj", "Output dataset directory (Hugging Face Hub layout).")
     max_molecules: int | None = _arg(None, "Read at most this many molecules of the corpus.")
     augment: int = _arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
@@ -229,6 +264,10 @@ class BuildSummary:
     rejected_examples: dict = field(default_factory=dict)
     returns: dict = field(default_factory=dict)
     steps: dict = field(default_factory=dict)
+    duplicates: dict = field(default_factory=dict)
+    """Measured builds only: {"rows": input rows merged into another row of the same molecule,
+    "molecules": molecules on more than one row, "differing": those whose values differed
+    (each value is the mean of its rows)}."""
 
 
 def _quantiles(x: np.ndarray) -> dict:
@@ -305,10 +344,10 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     check_output_dir(out, cfg.overwrite)
     if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
         raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
-    smiles_iter = read_smiles(cfg.input)
+    records = read_records(cfg.input, [o.column for o in objectives.measured_objectives])
     excluded = canonical_set(cfg.exclude, cfg.progress) if cfg.exclude else None
     if cfg.max_molecules is not None:
-        smiles_iter = islice(smiles_iter, cfg.max_molecules)
+        records = islice(records, cfg.max_molecules)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     for note in remove_leftovers(out):
@@ -316,7 +355,7 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     # The PID in the name tells a later build whether its owner is still running.
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
     try:
-        summary = _build_into(cfg, objectives, smiles_iter, tmp, excluded)
+        summary = _build_into(cfg, objectives, records, tmp, excluded)
         tmp.chmod(0o755)  # mkdtemp makes it private; a dataset is meant to be shared
         if out.exists():  # --overwrite: swap in the new build, then drop the old one
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
@@ -331,7 +370,7 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterator, tmp: Path,
+def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, tmp: Path,
                 excluded: set[str] | None = None) -> BuildSummary:
     summary = BuildSummary(out=cfg.out)
     rejected: Counter = Counter()
@@ -344,16 +383,35 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
             text = str(smi)
             ex.append(text if len(text) <= 80 else f"{text[:77]}...")
 
+    def skip(reason: str, example: str) -> None:  # a row skipped before encoding
+        summary.molecules_read += 1
+        reject(reason, example)
+
+    measured = objectives.measured_objectives
+    checked = MeasuredValues(measured, skip)
+    # Measured builds merge the rows of one molecule (their values are averaged), which needs
+    # every row's values per molecule. Rather than a dict of canonical SMILES, two compact
+    # arrays are kept: a 64-bit hash of each accepted row's canonical SMILES and its values,
+    # 8 * (1 + M) bytes per row (16 MB for a million rows of one measured column; merging
+    # needs about three times that for a moment); the rows themselves stay in the spool.
+    # Two molecules merge wrongly only if their hashes collide, a chance of about
+    # N^2 / 2^65 (3e-8 for a million molecules).
+    keys: list[np.ndarray] = []
+    kept_values: list[np.ndarray] = []
+
     # Pass 1: canonicalise and encode; learn the vocabulary; spool accepted molecules.
     spool_path = tmp / "encoded.jsonl"
     n_spooled = 0
     bar = tqdm(desc="encoding", unit="mol", disable=not cfg.progress, **bar_options())
     with open(spool_path, "w") as spool:
-        results = pool_map(_encode_chunk, chunked(smiles_iter, cfg.chunk_size * 4), cfg.workers,
-                            _init_encode_worker, (cfg.augment, cfg.seed, cfg.max_length),
-                            on_death=lambda smi: ("reject", "a worker process died on it", smi))
+        results = pool_map(_encode_chunk, chunked(checked(records), cfg.chunk_size * 4),
+                           cfg.workers, _init_encode_worker,
+                           (cfg.augment, cfg.seed, cfg.max_length),
+                           on_death=lambda item: ("reject", "a worker process died on it",
+                                                  item[0], None))
         for chunk in results:
-            for status, a, b in chunk:
+            accepted, accepted_values = [], []
+            for status, a, b, values in chunk:
                 summary.molecules_read += 1
                 if status == "reject":
                     reject(a, b)
@@ -361,15 +419,26 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
                 if excluded is not None and a in excluded:
                     reject("in the --exclude set", a)
                     continue
-                spool.write(json.dumps([a, b]) + "\n")
+                spool.write(json.dumps([a, b, values]) + "\n")
                 n_spooled += 1
+                accepted.append(a)
+                accepted_values.append(values)
+            if measured and accepted:
+                keys.append(molecule_hashes(accepted))
+                kept_values.append(np.array(accepted_values, dtype=np.float64))
             bar.update(len(chunk))
     bar.close()
     if summary.molecules_read == 0:
         raise BuildError(f"empty corpus: no molecules in {cfg.input}")
+    checked.check(cfg.input, summary.molecules_read)
     if n_spooled == 0:
         raise BuildError(f"no molecule of {cfg.input} could be encoded "
                          f"(reasons: {dict(rejected)})")
+    keep = mean = None
+    if measured:
+        keep, mean, summary.duplicates = average_duplicates(np.concatenate(keys),
+                                                            np.concatenate(kept_values))
+        del keys, kept_values
     grammar = _learn_grammar(spool_path, cfg.max_length)
 
     # Pass 2: replay, score and featurise every trajectory; write shards.
@@ -383,12 +452,19 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, smiles_iter: Iterato
     closure_sizes: set[int] = set()
     mol_counts: Counter = Counter()
 
-    def spooled() -> Iterator[tuple[str, list[list[str]]]]:
+    def spooled() -> Iterator[tuple[str, list[list[str]], list[float]]]:
+        """The spooled molecules; in a measured build each molecule once (its first row),
+        with the mean of its rows' values."""
         with open(spool_path) as f:
-            for line in f:
-                yield tuple(json.loads(line))
+            for i, line in enumerate(f):
+                canonical, symbol_lists, values = json.loads(line)
+                if keep is None:
+                    yield canonical, symbol_lists, values
+                elif keep[i]:
+                    yield canonical, symbol_lists, mean[i].tolist()
 
-    bar = tqdm(total=n_spooled, desc="trajectories", unit="mol", disable=not cfg.progress,
+    n_molecules = n_spooled if keep is None else int(keep.sum())
+    bar = tqdm(total=n_molecules, desc="trajectories", unit="mol", disable=not cfg.progress,
                 **bar_options())
     results = pool_map(_rollout_chunk, chunked(spooled(), cfg.chunk_size), cfg.workers,
                         _init_rollout_worker, (grammar.to_json(), objectives.to_json()),
@@ -456,73 +532,3 @@ def _learn_grammar(spool_path: Path, max_length: int) -> Grammar:
 
 def _write_json(path: Path, obj: dict) -> None:
     path.write_text(json.dumps(obj, indent=1))
-
-
-def dataset_card(cfg: BuildConfig, objectives: ObjectiveSet, grammar: Grammar,
-                 summary: BuildSummary, shards: dict[str, list[str]]) -> str:
-    """The dataset card (README.md): YAML header for `datasets`, then what was built."""
-    lines = ["---", "configs:", "- config_name: default", "  data_files:"]
-    for s in SPLITS:  # `datasets` cannot read a zero-row shard: an empty split is left out
-        if summary.trajectories.get(s, 0):
-            # Exact file names, not a glob: `datasets` keys its cache on this configuration,
-            # so a dataset rebuilt in place (new content digests) is never read stale.
-            lines += [f"  - split: {s}", "    path:"]
-            lines += [f"    - data/{name}" for name in shards.get(s, [])]
-    lines += [
-        "tags:",
-        "- chemistry",
-        "- decision-transformer",
-        "- molDT",
-        "---",
-        "",
-        f"# molDT trajectory dataset: {', '.join(objectives.names) or 'return-free (a prior)'}",
-        "",
-        "Logged molecular-edit trajectories built by `data/build_dataset.py` (molDT). Each row",
-        "is one episode that builds a molecule one SELFIES token at a time; the reward of a",
-        "step is the change of the objective, so the rewards of a row sum to the score of its",
-        "final molecule (f of the empty molecule is 0).",
-        "",
-        "## Source",
-        "",
-        f"- corpus: `{Path(cfg.input).name}`",
-        f"- molecules read: {summary.molecules_read}, accepted: {summary.molecules_accepted}",
-        f"- orderings per molecule (--augment): {cfg.augment}, seed: {cfg.seed}",
-        f"- grammar: {grammar.num_actions} actions (STOP = 0), max length {grammar.max_length}"
-        " tokens",
-        f"- objectives: {json.dumps(objectives.to_json())}"
-        + (" (none: states and actions only, no `rewards`/`returns` columns)" if not len(objectives)
-           else ""),
-        f"- excluded: molecules of `{Path(cfg.exclude).name}`" if cfg.exclude else "- excluded: none",
-        "",
-        "## Splits (by molecule: no molecule is in both)",
-        "",
-        "| split | molecules | trajectories |",
-        "|---|---|---|",
-    ]
-    for s in SPLITS:
-        lines.append(f"| {s} | {summary.molecules_per_split.get(s, 0)} | "
-                     f"{summary.trajectories.get(s, 0)} |")
-    lines += ["", "## Return distribution (final-molecule score, per objective)", "",
-              "| objective | min | p05 | p25 | p50 | p75 | p95 | max | mean |",
-              "|---|---|---|---|---|---|---|---|---|"]
-    for name, q in summary.returns.items():
-        lines.append(f"| {name} | " + " | ".join(str(q[k]) for k in
-                     ("min", "p05", "p25", "p50", "p75", "p95", "max", "mean")) + " |")
-    s = summary.steps
-    lines += ["", f"Episode length (steps incl. STOP): min {s.get('min')}, median {s.get('p50')},"
-              f" max {s.get('max')}.", "", "## Rejected molecules", ""]
-    if summary.rejected:
-        lines += ["| reason | count | examples |", "|---|---|---|"]
-        for reason, n in summary.rejected.items():
-            ex = ", ".join(f"`{e}`" for e in summary.rejected_examples.get(reason, []))
-            lines.append(f"| {reason} | {n} | {ex} |")
-    else:
-        lines.append("None.")
-    lines += ["", "## Columns", "",
-              "- `smiles`: canonical SMILES of the final molecule (RDKit, no stereochemistry)",
-              "- `actions`: grammar action ids, ending with STOP (0); see `grammar.json`",
-              "- `rewards`: per-step reward (a list of K values per step when K > 1)",
-              "- `states`: per-step state feature vectors; see `features.json`",
-              "- `returns`: objective values of the final molecule",
-              "- `length`, `ordering`: steps, and which atom ordering (0 = canonical)", ""]
-    return "\n".join(lines)

@@ -198,3 +198,10 @@ def test_the_default_grammar_source_is_the_shipped_prior():
     from dt.prior import DEFAULT_PRIOR
 
     assert DEFAULT_GRAMMAR_SOURCE == DEFAULT_PRIOR
+
+
+def test_a_measured_objective_is_refused():
+    from dt.env import EnvError, MolEditEnv
+
+    with pytest.raises(EnvError, match="measured objective"):
+        MolEditEnv(objective="qed,column=pIC50")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from dt.objectives import describe
+from dt.scores import describe
 
 from conftest import load_script
 
@@ -235,6 +235,65 @@ def test_ctrl_c_is_one_line_and_leaves_no_worker(tiny_model, tmp_path):
         left = [p for p in Path("/proc").iterdir() if p.name.isdigit()
                 and str(out).encode() in _read_bytes(p / "cmdline")]
         assert not left, f"processes left: {left}"
+
+
+@pytest.fixture(scope="module")
+def measured_model(tmp_path_factory) -> Path:
+    """A tiny model trained on 30 molecules of the embedded corpus with objectives
+    column=pIC50 (a made-up measured value, read from a CSV) and qed."""
+    from itertools import islice
+
+    from conftest import _train_tiny
+    from dt.corpus import DEFAULT_CORPUS, read_smiles
+    from dt.trajectories import BuildConfig, build_dataset
+
+    tmp = tmp_path_factory.mktemp("measured")
+    smis = list(islice(read_smiles(DEFAULT_CORPUS), 30))
+    (tmp / "m.csv").write_text("smiles,pIC50\n" + "".join(f"{s},{5 + 0.1 * i}\n"
+                                                         for i, s in enumerate(smis)))
+    build_dataset(BuildConfig(input=str(tmp / "m.csv"), out=str(tmp / "ds"), progress=False,
+                              objective="column=pIC50:higher:log units,qed", val_fraction=0.2,
+                              workers=1))
+    return _train_tiny(tmp / "ds", tmp / "model", init_from="none", return_dropout=0.0)
+
+
+@pytest.mark.slow
+def test_a_measured_objective_is_held_and_reported_unmeasured(measured_model, tmp_path, capsys):
+    from dt.policy import Policy
+    from dt.sampling import SamplingConfig, rollout
+    from dt.scoring import Scorer
+
+    policy = Policy.load(measured_model)  # the measured objective travelled with the model
+    assert policy.names == ["pIC50", "qed"] and policy.measured_names == ["pIC50"]
+    target = np.array([7.0, 0.8])
+    with Scorer(policy.objectives) as scorer:
+        res = rollout(policy, np.tile(target, (6, 1)), SamplingConfig(seed=2, max_steps=20),
+                      scorer)
+    for r in res:
+        assert r.final_rtg[0] == 7.0 and np.isnan(r.achieved[0])  # held, unmeasured
+        assert r.final_rtg[1] == pytest.approx(0.8 - r.achieved[1], abs=1e-9)  # decremented
+
+    out = tmp_path / "hits.csv"
+    code, cap = _main(capsys, "--model", str(measured_model), "--target", "pIC50=7,qed=0.8",
+                      "--num", "4", "--max_steps", "20", "--out", str(out), "--workers", "0",
+                      "--grid", str(tmp_path / "g.png"))
+    assert code == 0, cap.err
+    rows = list(csv.DictReader(open(out)))
+    assert list(rows[0])[:6] == ["smiles", "target_pIC50", "target_qed", "pIC50", "qed",
+                                 "unmeasured"]
+    for row in rows:
+        assert row["pIC50"] == "" and row["unmeasured"] == "pIC50" and row["qed"] != ""
+    assert "pIC50: unmeasured (target 7;" in cap.out and "pIC50: achieved" not in cap.out
+    assert "qed: achieved" in cap.out and "(on qed; pIC50 unmeasured)" in cap.out
+    assert (tmp_path / "g.png").read_bytes()[:4] == b"\x89PNG"
+    code, cap = _main(capsys, "--model", str(measured_model))
+    assert code == 0 and "pIC50: min" in cap.out and "measured: generation cannot" in cap.out
+    for args, message in ((["--target", "pIC50=7,qed=0.8", "--tolerance", "0.1"],
+                           "--tolerance cannot check pIC50"),
+                          (["--sweep", "5:8:3"], "--sweep calibrates the first objective, pIC50")):
+        code, cap = _main(capsys, "--model", str(measured_model), *args)
+        lines = cap.err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and message in lines[0], cap.err
 
 
 def _read_bytes(path: Path) -> bytes:

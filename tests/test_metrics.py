@@ -30,7 +30,7 @@ from dt.metrics import (
     uniqueness,
     validity,
 )
-from dt.objectives import score_mol
+from dt.scores import score_mol
 
 RHODANINE = "O=C1NC(=S)SC1=Cc1ccccc1"  # PAINS ene_rhod
 ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"

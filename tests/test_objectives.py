@@ -10,19 +10,10 @@ import numpy as np
 import pytest
 from rdkit.Chem import QED, Crippen
 
-from dt import objectives
+from dt import scores
 from dt.chem import to_mol
-from dt.objectives import (
-    SCORE_NAMES,
-    Component,
-    Objective,
-    ObjectiveError,
-    ObjectiveSet,
-    _sascorer,
-    apply_transform,
-    describe,
-    score_mol,
-)
+from dt.objectives import Component, Objective, ObjectiveError, ObjectiveSet, apply_transform
+from dt.scores import SCORE_NAMES, _sascorer, describe, score_mol
 
 ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"
 CAFFEINE = "Cn1c(=O)c2c(ncn2C)n(C)c1=O"
@@ -180,7 +171,7 @@ def test_nan_component_makes_aggregate_nan(monkeypatch):
     def broken(m):
         raise RuntimeError("RDKit failed")
 
-    monkeypatch.setitem(objectives._SCORERS, "logp", broken)  # a score that raises -> NaN
+    monkeypatch.setitem(scores._SCORERS, "logp", broken)  # a score that raises -> NaN
     assert math.isnan(score_mol("logp", mol(ASPIRIN)))
     assert math.isnan(o(mol(ASPIRIN)))
     assert math.isnan(Objective("g", [Component("qed")] * 2, aggregate="geometric")(None))
@@ -310,3 +301,65 @@ def test_json_round_trip():
 
 def test_signs_mark_lower_is_better():
     np.testing.assert_array_equal(ObjectiveSet.parse("qed,sa,logp").signs(), [1.0, -1.0, 1.0])
+
+
+# ----------------------------------------------------------------------------- measured
+
+
+def test_measured_column_on_the_command_line():
+    s = ObjectiveSet.parse("qed,column=pIC50,column=clearance:lower:mL/min/kg")
+    assert s.names == ["qed", "pIC50", "clearance"]
+    np.testing.assert_array_equal(s.measured(), [False, True, True])
+    np.testing.assert_array_equal(s.signs(), [1.0, 1.0, -1.0])
+    assert [o.units for o in s.measured_objectives] == [None, "mL/min/kg"]
+    assert ObjectiveSet.parse("column=pIC50:higher:log units").objectives[0].units == "log units"
+    v = s.score_mol(mol(ASPIRIN))  # not computable: NaN, never an error
+    assert v[0] == pytest.approx(QED.qed(mol(ASPIRIN))) and np.isnan(v[1:]).all()
+    assert np.isnan(ObjectiveSet.parse("column=pIC50").score_mol(None)).all()
+
+
+def test_measured_spec_file_direction_and_round_trip(tmp_path):
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps({"objectives": [
+        {"name": "sa", "direction": "higher"},  # a direction overrides the default
+        {"name": "potency", "column": "pIC50 (nM)", "units": "log units"},
+        {"column": "clearance", "direction": "lower"},
+    ]}))
+    s = ObjectiveSet.parse(str(path))
+    assert s.names == ["sa", "potency", "clearance"]
+    np.testing.assert_array_equal(s.signs(), [1.0, 1.0, -1.0])
+    np.testing.assert_array_equal(s.measured(), [False, True, True])
+    assert s.measured_objectives[0].column == "pIC50 (nM)"
+    d = s.to_json()
+    assert d["objectives"][1] == {"name": "potency", "column": "pIC50 (nM)",
+                                  "direction": "higher", "units": "log units"}
+    assert ObjectiveSet.from_json(json.loads(json.dumps(d))) == s
+    # a spec without measured objectives or directions keeps its old JSON (old models load)
+    assert ObjectiveSet.parse("qed,sa").to_json() == {"objectives": [{"name": "qed"},
+                                                                      {"name": "sa"}]}
+    assert not ObjectiveSet.parse("qed,sa").measured().any()
+
+
+@pytest.mark.parametrize("spec, match", [
+    ("column=", "give the column's name"),
+    ("column=pIC50:up", "direction must be 'higher' or 'lower'"),
+    ("column=logp", "an RDKit score's"),
+    ("column=pIC50,column=pIC50", "twice"),
+    ("pIC50=3", "'column' \\(=NAME\\)"),
+])
+def test_measured_parse_errors(spec, match):
+    with pytest.raises(ObjectiveError, match=match) as e:
+        ObjectiveSet.parse(spec)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("entry, match", [
+    ({"name": "x", "components": [{"name": "qed"}, {"column": "pIC50"}]}, "composite"),
+    ({"column": "pIC50", "unit": "nM"}, "unknown key"),
+    ({"name": "qed", "direction": "down"}, "direction"),
+])
+def test_measured_spec_errors(tmp_path, entry, match):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"objectives": [entry]}))
+    with pytest.raises(ObjectiveError, match=match):
+        ObjectiveSet.parse(str(path))

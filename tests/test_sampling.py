@@ -239,6 +239,48 @@ def test_prior_samples_unconditionally(tiny_prior):
     assert all(r.achieved.shape == (0,) for r in res)
 
 
+def test_a_measured_objective_holds_its_return_to_go_while_a_computed_one_decrements(policy):
+    # The bookkeeping of a model with objectives qed,column=pIC50: two lockstep rollouts (twins,
+    # built and scored once) build phenol; qed is observed, pIC50 never is.
+    from types import SimpleNamespace
+
+    from dt.features import CHEM_FEATURES
+    from dt.objectives import ObjectiveSet
+    from dt.sampling import _Batch
+
+    objectives = ObjectiveSet.parse("qed,column=pIC50")
+    batch = _Batch(SimpleNamespace(grammar=policy.grammar, objectives=objectives),
+                   np.array([[0.8, 7.0], [0.6, 5.0]]))
+    with Scorer(objectives) as scorer:
+        for a in policy.grammar.encode("c1ccccc1O")[0]:
+            edit = batch.submit(np.arange(2), np.array([a, a]), scorer)
+            if edit is not None:
+                batch.finish(edit)
+    qed = objectives.score_mol(Chem.MolFromSmiles("Oc1ccccc1"))[0]
+    assert batch.rtg[:, 0] == pytest.approx([0.8 - qed, 0.6 - qed], abs=1e-9)  # decremented
+    assert batch.rtg[:, 1].tolist() == [7.0, 5.0]  # held at the target
+    assert np.isnan(batch.values[:, 1]).all()  # achieved: unmeasured
+    slot = len(CHEM_FEATURES) + 1  # the state feature of pIC50: never observed, 0
+    assert all(c[slot] == 0 and c[slot - 1] == pytest.approx(qed) for c in batch.chem)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_rollouts_of_a_measured_only_model_hold_the_target_and_measure_nothing(policy, workers):
+    import copy
+
+    from dt.objectives import ObjectiveSet
+
+    measured = copy.copy(policy)  # the tiny model's one return input, read as a measured value
+    measured.objectives = ObjectiveSet.parse("column=pIC50")
+    assert measured.measured_names == ["pIC50"] and policy.measured_names == []
+    res = _run(measured, n=5, seed=3, workers=workers)
+    assert any(r.steps > 3 for r in res)
+    for r in res:
+        assert r.final_rtg.tolist() == [0.8] and np.isnan(r.achieved).all()
+    again = _run(measured, n=5, seed=3, workers=workers)
+    assert [r.actions for r in again] == [r.actions for r in res]  # seeded
+
+
 # ============================================================================================
 # Known answers for the logit filters: _filter_logits (temperature, top-k, top-p) and _choose
 # (inverse-CDF sampling). No model: hand-written logits, hand-computed softmax probabilities.

@@ -170,10 +170,18 @@ def test_script_smoke(tmp_path):
     (["--objective", "BADSPEC"], "malformed JSON"),
     (["--input", "NOSMILES"], "no 'smiles' column"),
     (["--input", "ALLBAD"], "could be encoded"),
+    (["--input", "NOCOL", "--objective", "qed,column=pIC50"],
+     "no column 'pIC50' for column=pIC50 (columns: smiles, IC50)"),
+    (["--input", "NONNUM", "--objective", "column=pIC50"],
+     "column 'pIC50' is never numeric (e.g. 'active', '>10'"),
+    (["--input", "SMI", "--objective", "column=pIC50"], "SMILES file, which has no columns"),
 ])
 def test_bad_input_is_one_line_error(tmp_path, args, message):
     files = {"EMPTY": ("e.smi", ""), "BADSPEC": ("s.json", "{oops"),
-             "NOSMILES": ("n.csv", "a,b\n1,2\n"), "ALLBAD": ("bad.smi", "xx\nyy\n")}
+             "NOSMILES": ("n.csv", "a,b\n1,2\n"), "ALLBAD": ("bad.smi", "xx\nyy\n"),
+             "NOCOL": ("c.csv", "smiles,IC50\nCCO,1\n"),
+             "NONNUM": ("v.csv", "smiles,pIC50\nCCO,active\nCCN,>10\n"),
+             "SMI": ("m.smi", "CCO\n")}
     args = list(args)
     for i, a in enumerate(args):
         if a in files:
@@ -323,3 +331,109 @@ def test_a_corrupted_shard_is_refused_not_served_from_the_cache(tmp_path):
     shard.write_bytes(bytes(data))
     with pytest.raises(BuildError, match="corrupted"):
         load_trajectories(str(out))
+
+
+# -- measured objectives ------------------------------------------------------------------------
+
+
+def _corpus_smiles(n: int) -> list[str]:
+    from itertools import islice
+
+    from dt.corpus import DEFAULT_CORPUS
+    return list(islice(read_smiles(DEFAULT_CORPUS), n))
+
+
+@pytest.fixture(scope="module")
+def measured_build(tmp_path_factory):
+    """A CSV with a measured column pIC50: 8 molecules with values 5.0, 5.5, ..., plus a row
+    that repeats molecule 0 (another atom order) with another value, one that repeats
+    molecule 1 with its value, one with no value and one whose value is not a number; built
+    with objective qed,column=pIC50 and two orderings per molecule."""
+    tmp = tmp_path_factory.mktemp("measured")
+    smis = _corpus_smiles(8)
+    rows = ["id,SMILES,pIC50"] + [f"{i},{s},{5 + 0.5 * i}" for i, s in enumerate(smis)]
+    other_order = Chem.MolToSmiles(Chem.MolFromSmiles(smis[0]), doRandom=True)
+    assert other_order != smis[0] and canonical_smiles(other_order) == canonical_smiles(smis[0])
+    rows += [f"d0,{other_order},8.0", f"d1,{smis[1]},5.5", "m,CCO,", "x,CCN,>10"]
+    (tmp / "m.csv").write_text("\n".join(rows) + "\n")
+    out = tmp / "ds"
+    summary = build_dataset(BuildConfig(input=str(tmp / "m.csv"), out=str(out), progress=False,
+                                        objective="qed,column=pIC50:higher:log units",
+                                        augment=2, val_fraction=0.0, workers=1))
+    expected = {canonical_smiles(s): 5 + 0.5 * i for i, s in enumerate(smis)}
+    expected[canonical_smiles(smis[0])] = (5.0 + 8.0) / 2  # the duplicate rows, averaged
+    return out, summary, expected
+
+
+def test_measured_column_gives_terminal_rewards_and_counts_skips_and_duplicates(measured_build):
+    from dt.dataset import load_trajectories
+
+    out, summary, expected = measured_build
+    data = load_trajectories(str(out)).train
+    assert sorted(set(data.smiles)) == sorted(expected)  # each molecule once (x2 orderings)
+    assert len(data) == 2 * len(expected)
+    for i in range(len(data)):
+        value = expected[data.smiles[i]]
+        r = data.rewards[data.offsets[i]:data.offsets[i + 1], 1]
+        assert (r[:-1] == 0).all() and r[-1] == pytest.approx(value)  # terminal: on STOP only
+        assert data.returns_to_go(i)[:, 1] == pytest.approx(np.full(len(r), value))
+        assert data.returns[i, 1] == pytest.approx(value)
+    # the measured objective's state feature is never observed: 0 on every step
+    meta = load_meta(out)
+    col = meta.features["names"].index("obj_pIC50")
+    assert (data.states[:, col] == 0).all()
+    assert meta.objectives["objectives"][1] == {"name": "pIC50", "column": "pIC50",
+                                                "direction": "higher", "units": "log units"}
+    assert summary.molecules_read == 12 and summary.molecules_accepted == 8
+    assert summary.rejected == {"missing pIC50": 1, "pIC50 not a number": 1}
+    assert summary.duplicates == {"rows": 2, "molecules": 2, "differing": 1}
+    card = (out / "README.md").read_text()
+    assert "| missing pIC50 | 1 | `CCO` |" in card
+    assert "| pIC50 not a number | 1 | `CCN (pIC50='>10')` |" in card
+    assert "2 rows merged into 2 molecules, 1 of them with differing values (averaged)" in card
+    q = summary.returns["pIC50"]
+    assert f"| pIC50 | CSV column `pIC50` | higher | log units | {q['min']} | {q['p50']} | " \
+           f"{q['max']} |" in card
+    assert q["min"] == 5.5 and q["max"] == 8.5
+
+
+def test_combined_objective_has_dense_qed_and_terminal_measured_rewards(measured_build):
+    from dt.dataset import load_trajectories
+
+    out, _, expected = measured_build
+    data = load_trajectories(str(out)).train
+    for i in range(len(data)):
+        r = data.rewards[data.offsets[i]:data.offsets[i + 1]]
+        qed = ObjectiveSet.parse("qed").score_mol(Chem.MolFromSmiles(data.smiles[i]))[0]
+        assert r[:, 0].sum() == pytest.approx(qed, abs=1e-5)
+        assert (r[:-1, 0] != 0).sum() > 3 and r[-1, 0] == 0  # dense QED, 0 on STOP
+        assert (r[:-1, 1] == 0).all() and r[-1, 1] == pytest.approx(expected[data.smiles[i]])
+
+
+def test_sdf_property_is_a_measured_objective(tmp_path):
+    smis = _corpus_smiles(4)
+    sdf = tmp_path / "m.sdf"
+    w = Chem.SDWriter(str(sdf))
+    for i, s in enumerate(smis):
+        m = Chem.MolFromSmiles(s)
+        m.SetProp("clearance", str(10.0 + i))
+        w.write(m)
+    w.close()
+    out = tmp_path / "ds"
+    summary = build_dataset(BuildConfig(input=str(sdf), out=str(out), progress=False,
+                                        objective="column=clearance:lower", val_fraction=0.0,
+                                        workers=1))
+    assert summary.molecules_accepted == 4 and summary.rejected == {}
+    ds = _load(out)["train"]
+    values = {canonical_smiles(s): 10.0 + i for i, s in enumerate(smis)}
+    for row in ds:
+        assert row["returns"] == [pytest.approx(values[row["smiles"]])]
+        assert row["rewards"][-1] == pytest.approx(values[row["smiles"]])
+    assert ObjectiveSet.from_json(load_meta(out).objectives).signs().tolist() == [-1.0]
+    assert "SDF property `clearance` | lower" in (out / "README.md").read_text()
+    from dt.corpus import BuildError
+    with pytest.raises(BuildError, match=r"no record has property 'pIC50'.*properties: "
+                                         r"clearance"):
+        build_dataset(BuildConfig(input=str(sdf), out=str(tmp_path / "o2"), progress=False,
+                                  objective="column=pIC50", workers=1))
+    assert not (tmp_path / "o2").exists()
