@@ -1,8 +1,10 @@
 #!/usr/bin/env python
-"""Online RL baselines on molDT's edit MDP: REINFORCE, A2C or PPO against an oracle budget.
+"""Online RL on molDT's edit MDP against an oracle budget: REINFORCE, A2C, PPO, or the online
+fine-tuning of a trained Decision Transformer (dt-online, the Online Decision Transformer recipe).
 
     python online.py --method reinforce --objective qed --budget 5000 --out runs/online-qed --seed 0
     python online.py --method ppo --objective qed,logp --budget 10000 --out runs/ppo-multi
+    python online.py --method dt-online --model runs/default --objective qed --budget 1000 --out runs/odt
     python online.py --method a2c --help        # the flags of one method
 
 The budget counts oracle calls: distinct molecules scored (each new partial molecule an
@@ -43,7 +45,8 @@ class OnlineArguments:
 
     method: str = field(default=DEFAULT_METHOD, metadata={
         "help": "reinforce (with a learned baseline), a2c (advantage actor-critic with an "
-                "entropy bonus) or ppo (sb3-contrib MaskablePPO).", "choices": list(METHODS)})
+                "entropy bonus), ppo (sb3-contrib MaskablePPO) or dt-online (online "
+                "fine-tuning of a trained DT, --model).", "choices": list(METHODS)})
     objective: str = field(default="qed", metadata={
         "help": "As for build_dataset.py: a score name (qed), several (qed,logp: the reward is "
                 "their sum, sa counted negatively), similarity=SMILES, or a .json/.toml spec."})
@@ -55,7 +58,7 @@ class OnlineArguments:
         "help": "Start fragment SMILES: every molecule begins with it (as generate.py --start)."})
     grammar: str | None = field(default=None, metadata={
         "help": "A dataset directory or model checkpoint whose grammar to use (default: the "
-                "shipped prior's, priors/moses)."})
+                "shipped prior's, priors/moses; dt-online: its --model's)."})
     max_steps: int | None = field(default=None, metadata={
         "help": "Actions per episode, start fragment included (default: the grammar's max "
                 "length + 1)."})
@@ -112,7 +115,8 @@ def parse(argv: list[str] | None) -> tuple[OnlineArguments, object]:
                      allow_abbrev=False, epilog="Each method has its own flags: "
                      + ", ".join(f"--method {m} --help" for m in METHODS) + ".")
     _add_fields(parser, OnlineArguments, "run")
-    _add_fields(parser, method_args, f"{known.method} (dt/{known.method}.py)")
+    _add_fields(parser, method_args,
+                f"{known.method} ({METHODS[known.method].replace('.', '/')}.py)")
     ns = vars(parser.parse_args(argv))
     names = {f.name for f in dataclasses.fields(OnlineArguments)}
     return (OnlineArguments(**{k: v for k, v in ns.items() if k in names}),
@@ -146,21 +150,26 @@ def main(argv: list[str] | None = None) -> int:
     from dt import online_outputs as report
     from dt.agents import Budget
 
+    module = method_module(args.method)
     try:
         oracle = Oracle(ObjectiveSet.parse(args.objective))
-        grammar = load_grammar(args.grammar)
+        source = args.grammar
+        if source is None and hasattr(module, "grammar_source"):
+            source = module.grammar_source(method_args)  # dt-online: its model's grammar
+        grammar = load_grammar(source)
 
         def make_env() -> MolEditEnv:
             return MolEditEnv(oracle=oracle, grammar=grammar, start=args.start,
                               max_steps=args.max_steps, illegal_action="raise")
-        make_env()  # a bad start fragment or max_steps fails here, before any work
+        env = make_env()  # a bad start fragment or max_steps fails here, before any work
+        if hasattr(module, "check_env"):
+            module.check_env(method_args, env)  # dt-online: the model fits the objective
     except (ObjectiveError, EnvError) as err:
         return _fail(str(err))
 
     budget = Budget(args.budget, args.max_env_steps or ENV_STEPS_PER_CALL * args.budget)
     began = time.perf_counter()  # training runs on one torch thread (dt.agents)
-    result = method_module(args.method).train(make_env, method_args, args.seed, budget,
-                                              progress=args.progress)
+    result = module.train(make_env, method_args, args.seed, budget, progress=args.progress)
     elapsed = time.perf_counter() - began
 
     log = oracle.log[:args.budget]  # a method may overshoot by a few calls (dt/ppo.py)

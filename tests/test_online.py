@@ -1,4 +1,4 @@
-"""Online agents (dt/agents.py, reinforce.py, a2c.py, ppo.py) and online.py: the top-10
+"""Online agents (dt/agents.py, reinforce.py, a2c.py, ppo.py, odt.py) and online.py: the top-10
 curve, learning a trivial objective, seeded runs, the command's outputs, one-line errors."""
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def test_running_mean_std_matches_numpy():
 
 
 def test_the_methods_offered():
-    assert set(METHODS) == {"reinforce", "a2c", "ppo"}
+    assert set(METHODS) == {"reinforce", "a2c", "ppo", "dt-online"}
 
 
 @pytest.mark.slow  # about 2 s each
@@ -113,7 +113,8 @@ def test_online_py_runs_ppo_end_to_end_in_a_subprocess(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--method", "dt-online"], "invalid choice: 'dt-online'"),
+    (["--method", "nonsense"], "invalid choice: 'nonsense'"),
+    (["--method", "dt-online"], "--method dt-online fine-tunes a trained model: pass --model"),
     (["--budget", "0"], "--budget must be at least 1"),
     (["--budget", "many"], "invalid int value"),
     (["--objective", "nonsense"], "unknown score 'nonsense'"),
@@ -135,3 +136,120 @@ def test_an_unwritable_out_is_refused_before_any_work(tmp_path, capsys):
         assert _main(["--out", str(out), "--budget", "10"]) == 2
         err = capsys.readouterr().err
         assert err.startswith(f"error: cannot write --out {out}") and err.count("\n") == 1
+
+
+# -- dt-online (dt/odt.py): online fine-tuning of a trained DT ----------------------------------
+
+ODT_SMALL = ["--rollouts_per_round", "2", "--updates_per_round", "2", "--batch_size", "4"]
+
+
+def test_dt_online_relabels_its_rollouts_exactly_and_bounds_its_buffer(tiny_model):
+    from dt.agents import Meter
+    from dt.grammar import STOP
+    from dt.odt import OracleScorer, ReplayBuffer, relabel
+    from dt.policy import Policy
+    from dt.sampling import SamplingConfig, rollout
+
+    policy = Policy.load(tiny_model)
+    oracle = Oracle(policy.objectives)
+    scorer = OracleScorer(oracle, Meter(oracle, Budget(10**6), False, "test"))
+    outs = rollout(policy, np.full((4, 1), 0.9), SamplingConfig(batch_size=4, seed=0), scorer)
+    # one oracle call per distinct molecule the rollouts passed through, intermediates included
+    seen = set()
+    for r in outs:
+        state = policy.grammar.new_state()
+        for a in r.actions:
+            if policy.grammar.apply(state, a) and state.smiles():
+                seen.add(state.smiles())
+    assert oracle.calls == len(seen) and {c.smiles for c in oracle.log} == seen
+    calls = oracle.calls
+    eps = [relabel(policy.grammar, r, oracle.scorer) for r in outs]
+    assert oracle.calls == calls  # relabelling replays scored states: no new call
+    eps = [(r, ep) for r, ep in zip(outs, eps) if ep is not None]
+    assert len(eps) >= 3
+    score = {c.smiles: c.score for c in oracle.log}
+    for r, ep in eps:  # hindsight: the rewards sum to the score the rollout reached
+        assert ep.actions == r.actions and ep.actions[-1] == STOP and ep.smiles == r.smiles
+        np.testing.assert_allclose(ep.rewards.sum(0), r.achieved, atol=1e-9)
+        np.testing.assert_allclose(ep.final, r.achieved)
+        assert ep.states.shape == (len(r.actions), len(policy.spec.state_mean))
+        if r.smiles:
+            assert score[r.smiles] == pytest.approx(float(r.achieved[0]))
+    buffer = ReplayBuffer(2)
+    buffer.add(ep for _, ep in eps)
+    assert len(buffer) == 2  # the most recent two
+    assert [e.smiles for e in buffer.episodes] == [ep.smiles for _, ep in eps[-2:]]
+    batch = buffer.sample(5, policy.spec, np.random.default_rng(0))
+    assert batch["states"].shape[:2] == batch["actions"].shape == batch["labels"].shape
+    assert batch["returns_to_go"].shape[0] == 5 and batch["attention_mask"].sum() > 0
+
+
+def test_dt_online_targets_lie_above_the_best_seen(tiny_model):
+    from dt.odt import Args, target_returns
+    from dt.policy import Policy
+
+    policy = Policy.load(tiny_model)
+    scale = policy.spec.return_scale[0]
+    returns = np.array([[0.2], [0.5], [0.4]])
+    up, down = np.array([1.0]), np.array([-1.0])
+    args = Args(model=str(tiny_model), target_boost=0.5)
+    assert target_returns(returns, policy, up, args)[0] == pytest.approx(0.5 + 0.5 * scale)
+    assert target_returns(returns, policy, down, args)[0] == pytest.approx(0.2 - 0.5 * scale)
+    empty = target_returns(np.zeros((0, 1)), policy, up, Args(model=str(tiny_model),
+                                                                target_boost=0.0))
+    assert empty[0] == pytest.approx(policy.return_range()["qed"]["max"])
+
+
+@pytest.mark.slow  # three runs
+def test_dt_online_a_seed_repeats_its_run_and_the_budget_is_exact(tiny_model, tmp_path):
+    for name, seed in (("a", "1"), ("b", "1"), ("c", "2")):
+        argv = ["--method", "dt-online", "--model", str(tiny_model), "--budget", "90",
+                "--out", str(tmp_path / name), "--seed", seed, "--progress", "false", *ODT_SMALL,
+                "--rollouts_per_round", "1"]
+        assert _main(argv) == 0
+    logs = [(tmp_path / n / "oracle_calls.csv").read_text() for n in "abc"]
+    assert logs[0] == logs[1] != logs[2]
+    assert (tmp_path / "a" / "best.csv").read_text() == (tmp_path / "b" / "best.csv").read_text()
+    assert len(list(csv.DictReader((tmp_path / "a" / "oracle_calls.csv").open()))) == 90
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["method"] == "dt-online" and summary["stopped_by"] == "oracle budget"
+    assert summary["history"] and all(np.isfinite(h["loss"]) for h in summary["history"])
+
+
+@pytest.mark.slow  # a new interpreter (torch, RDKit imports)
+def test_online_py_runs_dt_online_end_to_end_in_a_subprocess(tiny_model, tmp_path):
+    out = tmp_path / "odt"
+    proc = subprocess.run([sys.executable, str(ROOT / "online.py"), "--method", "dt-online",
+                           "--model", str(tiny_model), "--objective", "qed", "--budget", "80",
+                           "--out", str(out), "--seed", "0", "--start", "c1ccccc1", *ODT_SMALL],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    assert all((out / name).stat().st_size > 0 for name in OUTPUTS)
+    rows = list(csv.DictReader((out / "oracle_calls.csv").open()))
+    # the fragment is the first call, as in MolEditEnv: its partial rings are not counted
+    assert len(rows) == 80 and rows[0]["smiles"] == "c1ccccc1"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["oracle_calls"] == 80 and summary["method_args"]["model"] == str(tiny_model)
+    assert "Traceback" not in proc.stderr
+
+
+def test_dt_online_bad_input_is_one_line_and_exit_2(tiny_model, tiny_dataset, tmp_path, capsys):
+    model, dataset, empty = str(tiny_model), str(tiny_dataset), tmp_path / "empty"
+    empty.mkdir()
+    cases = [
+        (["--model", str(tmp_path / "missing")], "no such directory"),
+        (["--model", str(empty)], "is not a molDT checkpoint (no config.json)"),
+        (["--model", dataset], "is not a molDT checkpoint (no config.json)"),
+        (["--model", model, "--objective", "logp"], "--objective must be the model's"),
+        (["--model", model, "--grammar", str(ROOT / "priors" / "moses")],
+         "grammar is not the model's"),
+        (["--model", model, "--dataset", str(tmp_path / "missing")], "--dataset: dataset not "
+         "found"),
+        (["--model", model, "--updates_per_round", "-1"], "--updates_per_round must be"),
+    ]
+    for argv, message in cases:
+        out = tmp_path / "out"
+        assert _main(["--method", "dt-online", *argv, "--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+        assert not out.exists()

@@ -1,0 +1,483 @@
+"""Online fine-tuning of a trained Decision Transformer: the Online Decision Transformer
+recipe (Zheng, Zhang & Grover 2022, "Online Decision Transformer"), in the style of cleanrl:
+one dataclass of arguments, one training loop.
+
+It starts from an offline checkpoint (``--model``) and repeats rounds of:
+
+1. **Rollouts.** ``rollouts_per_round`` closed-loop rollouts of the model (``dt.sampling``:
+   its masks, temperature and guidance), all conditioned on one exploration target above the
+   best return in the replay buffer (:func:`target_returns`; ODT's g_online). Every molecule
+   scored for the first time in the run, intermediate states included, is one oracle call,
+   counted and logged by the run's :class:`dt.env.Oracle` exactly as for the other methods
+   (:class:`OracleScorer`): the budget stops a run at the very call that spends it, mid-round
+   (that round's rollouts are not used, as REINFORCE drops its unfinished batch).
+2. **Hindsight relabelling.** Each finished rollout's actions, replayed through the grammar by
+   ``dt.trajectories.rollout_episode`` (every state already scored: no oracle call), give the
+   states and rewards a logged dataset would hold, so the episode is an ordinary
+   :class:`dt.dataset.Episode` whose return-to-go is the return it actually reached
+   (:func:`relabel`). A rollout cut at the step limit (only with a ``--max_steps`` below the
+   grammar's) or with a molecule RDKit rejects is left out.
+3. **Replay buffer.** The episodes join a buffer of the ``buffer_size`` most recent
+   trajectories (first in, first out, as ODT). With ``--dataset`` (the model's training data)
+   it starts with that dataset's ``buffer_size`` best training episodes by score, ordered
+   worst first, so that the online episodes replace the weakest logged ones first (ODT seeds
+   its buffer with the top offline trajectories); without it the buffer holds online episodes
+   only. Unlike ODT's, it holds each action sequence once by default (``distinct``): the
+   rollouts are deterministic edits, and a policy that starts remaking its best molecules
+   would otherwise fill the buffer with copies of them, train on nothing else (the loss goes
+   to 0) and stop finding new molecules.
+4. **Training.** ``updates_per_round`` AdamW steps on batches of ``batch_size`` windows drawn
+   uniformly from the buffer's windows (``dt.sequences.TrajectoryWindows`` with the model's
+   own ``SequenceSpec``, padded by ``TrajectoryCollator``): the offline training's
+   cross-entropy on the next action, the model's dropout and return dropout on. The
+   optimiser's state starts fresh (a checkpoint keeps only weights).
+
+ODT's entropy constraint is not taken over: the training windows carry no legal-action masks,
+and an entropy over all actions would reward illegal ones; exploration comes from sampling at
+the model's temperature. Training runs on one torch thread (``dt.agents.one_thread``). The
+rollouts draw from a generator seeded per round from the run's seed, the windows from a
+seeded NumPy generator, dropout from torch's global RNG reseeded inside ``fork_rng`` (restored
+after): the same seed gives the same run on a machine, and no global RNG state changes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Sequence
+from contextlib import closing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from dt.agents import Budget, Meter, TrainResult, arg, mean_or_nan, one_thread
+from dt.env import EnvError, MolEditEnv, Oracle
+from dt.grammar import Grammar, GrammarError
+
+# The model's modules are imported where they are used: dt.policy loads transformers, which
+# online.py's parsing (it reads Args), --help and its one-line errors should not wait for.
+if TYPE_CHECKING:
+    from dt.dataset import Episode, Episodes
+    from dt.policy import Policy
+    from dt.sampling import Rollout
+    from dt.scoring import Scorer
+    from dt.sequences import SequenceSpec
+
+NAME = "dt-online"
+
+
+@dataclass
+class Args:
+    """The online fine-tuning's settings (each is also an ``online.py --method dt-online``
+    flag)."""
+
+    model: str | None = arg(None, "A trained molDT checkpoint directory to start from "
+                            "(required), e.g. runs/default; --objective must be its objective.")
+    dataset: str | None = arg(None, "The model's training dataset: seeds the replay buffer "
+                              "with its buffer_size best training episodes (default: none, the "
+                              "buffer holds the online episodes only).")
+    buffer_size: int = arg(1000, "Trajectories the replay buffer keeps: the most recent ones "
+                           "(first in, first out, as ODT).")
+    distinct: bool = arg(True, "Keep each trajectory once in the buffer: a rollout that "
+                         "repeats one moves it to the newest end instead of adding a copy, so "
+                         "that the molecules the policy keeps remaking do not crowd the buffer "
+                         "and feed its collapse (false: every rollout is added, as ODT).")
+    rollouts_per_round: int = arg(8, "Rollouts per round, run together with one target.")
+    updates_per_round: int = arg(4, "Gradient steps after each round's rollouts (0: no "
+                                 "fine-tuning, the offline model sampled at the ODT targets).")
+    batch_size: int = arg(32, "Windows per gradient step, drawn uniformly from the buffer.")
+    learning_rate: float = arg(3e-5, "AdamW learning rate of the fine-tuning (default 3e-5, a "
+                               "twentieth of the offline peak: at ODT's 1e-4, runs/default "
+                               "without --dataset kept remaking its few best molecules after "
+                               "about 2,000 QED oracle calls).")
+    weight_decay: float = arg(5e-4, "AdamW weight decay (ODT's).")
+    max_grad_norm: float = arg(0.25, "Gradient-norm clip (ODT's).")
+    target_quantile: float = arg(1.0, "The rollouts' target starts from this quantile of the "
+                                 "buffer's returns per objective, in the objective's direction "
+                                 "(1: the best; with an empty buffer, the model's training "
+                                 "return range gives it).")
+    target_boost: float = arg(0.5, "Return scales (the sd of the model's training returns, "
+                              "its SequenceSpec.return_scale) added to that quantile in the "
+                              "better direction: the target lies above the best seen.")
+    temperature: float | None = arg(None, "Sampling temperature (default: the model's "
+                                    "calibrated one).")
+    guidance: float | None = arg(None, "Classifier-free guidance weight (default: the model's "
+                                 "calibrated one, else off).")
+
+    def check(self) -> None:
+        """ValueError (one line) for a setting outside its meaning or a missing --model (the
+        checkpoint itself is read and checked by :func:`check_env`)."""
+        if not self.model:
+            raise ValueError("--method dt-online fine-tunes a trained model: pass --model DIR "
+                             "(a molDT checkpoint, e.g. runs/default)")
+        path = Path(self.model)
+        if not path.is_dir():
+            raise ValueError(f"--model {path}: no such directory")
+        if not (path / "config.json").is_file():
+            raise ValueError(f"--model {path} is not a molDT checkpoint (no config.json)")
+        if min(self.buffer_size, self.rollouts_per_round, self.batch_size) < 1:
+            raise ValueError("--buffer_size, --rollouts_per_round and --batch_size must be at "
+                             "least 1")
+        if self.updates_per_round < 0:
+            raise ValueError(f"--updates_per_round must be at least 0, got "
+                             f"{self.updates_per_round}")
+        if not (self.learning_rate > 0 and math.isfinite(self.learning_rate)):
+            raise ValueError(f"--learning_rate must be a positive number, got "
+                             f"{self.learning_rate}")
+        if not self.weight_decay >= 0 or not self.max_grad_norm > 0:
+            raise ValueError("--weight_decay must be >= 0 and --max_grad_norm > 0")
+        if not 0 <= self.target_quantile <= 1 or not math.isfinite(self.target_boost):
+            raise ValueError("--target_quantile must lie in [0, 1] and --target_boost be a "
+                             "finite number")
+        if self.temperature is not None and not (self.temperature > 0
+                                                 and math.isfinite(self.temperature)):
+            raise ValueError(f"--temperature must be a positive number, got {self.temperature}")
+        if self.guidance is not None and not math.isfinite(self.guidance):
+            raise ValueError(f"--guidance must be a finite number, got {self.guidance}")
+
+
+def grammar_source(args: Args) -> str | None:
+    """Where ``online.py`` reads the environment's grammar when --grammar is not given: the
+    model's (the rollouts act in its action ids)."""
+    return args.model
+
+
+def check_env(args: Args, env: MolEditEnv) -> Policy:
+    """The model of ``args.model``, loaded and checked against the environment; returns it.
+
+    Raises EnvError (one line) when the checkpoint cannot be read, is a prior (no return
+    input), was trained on other objectives or state features, when the environment's grammar
+    is not the model's, or when ``args.dataset`` is not a dataset the model can train on.
+    """
+    from dt.policy import Policy, SamplingError
+
+    try:
+        policy = Policy.load(args.model)
+    except SamplingError as err:
+        raise EnvError(str(err)) from None
+    if not policy.conditional:
+        raise EnvError(f"--model {args.model} is a prior (no return input): dt-online "
+                       "fine-tunes a return-conditioned model")
+    if policy.objectives != env.objectives:
+        model_says, env_says = ", ".join(policy.names), ", ".join(env.objectives.names)
+        if model_says == env_says:  # same names, other settings (a similarity reference)
+            model_says, env_says = policy.objectives.to_json(), env.objectives.to_json()
+        raise EnvError(f"--objective must be the model's: {args.model} was trained on "
+                       f"{model_says}, --objective gives {env_says}")
+    if policy.metadata["features"].get("names") != env.feature_names:
+        raise EnvError(f"the model {args.model} reads other state features than this molDT "
+                       "computes (retrain it with this molDT)")
+    if env.grammar.to_json() != policy.grammar.to_json():
+        raise EnvError("the environment's grammar is not the model's: leave --grammar out "
+                       "with --method dt-online (it acts in its model's grammar)")
+    if args.dataset:
+        _check_dataset(args.dataset, policy)
+    return policy
+
+
+def _check_dataset(path: str, policy: Policy) -> None:
+    """EnvError (one line) unless the dataset at ``path`` has the model's objectives, state
+    features and a grammar that maps onto the model's."""
+    from dt.corpus import BuildError
+    from dt.dataset import load_meta, resolve_dataset
+    from dt.objectives import ObjectiveError, ObjectiveSet
+    from dt.prior import grammar_misfit
+
+    try:
+        meta = load_meta(resolve_dataset(path))
+        objectives = ObjectiveSet.from_json(meta.objectives)
+    except (BuildError, ObjectiveError) as err:
+        raise EnvError(f"--dataset: {err}") from None
+    if objectives != policy.objectives:
+        raise EnvError(f"--dataset {path} has objectives {', '.join(objectives.names) or 'none'}"
+                       f", the model {', '.join(policy.names)}")
+    if meta.features.get("names") != policy.metadata["features"].get("names"):
+        raise EnvError(f"--dataset {path} has other state features than the model")
+    misfit = grammar_misfit(meta.grammar, policy.metadata["grammar"])
+    if misfit:
+        raise EnvError(f"--dataset {path} does not fit the model's grammar (it lacks "
+                       f"{'; '.join(misfit)})")
+
+
+# -- oracle accounting ----------------------------------------------------------------------
+
+
+class BudgetSpent(Exception):
+    """Raised by :class:`OracleScorer` right after the oracle call that spends the budget."""
+
+
+class _Scored:
+    """A molecule in the shape :meth:`dt.env.Oracle.score` reads (``mol()``, ``smiles()``)."""
+
+    def __init__(self, mol, key: str):
+        self._mol, self._key = mol, key
+
+    def mol(self):
+        return self._mol
+
+    def smiles(self) -> str:
+        return self._key
+
+
+class _Ready:
+    """Scores computed at submission (the ``PendingScores`` interface)."""
+
+    def __init__(self, values: np.ndarray):
+        self.values = values
+
+    def result(self) -> np.ndarray:
+        return self.values
+
+
+class OracleScorer:
+    """What ``dt.sampling.rollout`` needs of a :class:`~dt.scoring.Scorer` (``submit``,
+    ``names``, ``workers``), scoring through the run's :class:`~dt.env.Oracle`: a molecule
+    scored for the first time is one logged oracle call, as in ``MolEditEnv``. After each new
+    call the ``meter`` checks the budget; :class:`BudgetSpent` stops the rollout once it is
+    spent. Molecules in ``free`` (the proper prefixes of a start fragment, which the
+    environment builds without scoring) are scored, uncounted, by the oracle's own scorer."""
+
+    workers = 0  # everything is scored here, in the caller's process
+
+    def __init__(self, oracle: Oracle, meter: Meter, free: Iterable[str] = ()):
+        self.oracle, self.meter, self.free = oracle, meter, frozenset(free)
+
+    @property
+    def names(self) -> list[str]:
+        return self.oracle.names
+
+    def submit(self, mols: Sequence, keys: Sequence[str | None]) -> _Ready:
+        """[N, K] objective values of ``mols`` (canonical SMILES ``keys``), NaN where RDKit
+        rejects one; raises BudgetSpent right after the call that spends the budget."""
+        out = np.full((len(mols), len(self.oracle.objectives)), np.nan)
+        for i, (mol, key) in enumerate(zip(mols, keys)):
+            if mol is None or not key:
+                continue  # as Oracle.score: no value, no call
+            if key in self.free:
+                out[i] = self.oracle.scorer.score_mols([mol], [key])[0]
+                continue
+            before = self.oracle.calls
+            out[i] = self.oracle.score(_Scored(mol, key))
+            if self.oracle.calls > before and self.meter.step(0):
+                raise BudgetSpent
+        return _Ready(out)
+
+
+def fragment_prefixes(grammar: Grammar, start_actions: Sequence[int]) -> set[str]:
+    """Canonical SMILES of the molecules a start fragment passes through before it is
+    complete (the complete fragment is scored, and counted, as the environment does)."""
+    state, seen = grammar.new_state(), set()
+    for a in list(start_actions)[:-1]:
+        if grammar.apply(state, a) and state.smiles():
+            seen.add(state.smiles())
+    return seen
+
+
+# -- hindsight relabelling and the replay buffer ----------------------------------------------
+
+
+def relabel(grammar: Grammar, r: Rollout, scorer: Scorer) -> Episode | None:
+    """The rollout ``r`` as a logged episode: its actions replayed through ``grammar``
+    (``rollout_episode``) give the states [T, D] and rewards [T, K] a dataset would hold, so
+    its return-to-go is what it reached (hindsight), f(final) = ``r.achieved``. ``scorer``
+    holds every state already (the oracle's cache): no oracle call. None for a rollout cut at
+    the step limit or with a molecule RDKit rejects or cannot score."""
+    from dt.trajectories import rollout_episode
+
+    if not r.stopped:
+        return None
+    try:
+        return rollout_episode(grammar, r.actions, scorer)
+    except GrammarError:
+        return None
+
+
+def to_episodes(episodes: Sequence[Episode]) -> Episodes:
+    """A ragged :class:`Episodes` store of a list of episodes (in order)."""
+    from dt.dataset import Episodes
+
+    lengths = [len(e.actions) for e in episodes]
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    return Episodes(np.concatenate([np.asarray(e.actions, dtype=np.int64) for e in episodes]),
+                    np.concatenate([e.rewards for e in episodes]).astype(np.float32),
+                    np.concatenate([e.states for e in episodes]).astype(np.float32), offsets,
+                    [e.smiles for e in episodes],
+                    np.stack([e.final for e in episodes]).astype(np.float32))
+
+
+def _windows_of(length: int, context: int) -> int:
+    """How many windows ``TrajectoryWindows`` makes of an episode of ``length`` steps."""
+    if length <= context:
+        return 1
+    return len(range(0, length - context, max(context // 2, 1))) + 1
+
+
+class ReplayBuffer:
+    """The ``capacity`` most recent trajectories (first in, first out), and batches of
+    training windows drawn from them. With ``distinct`` it holds each action sequence once:
+    a trajectory already there is moved to the newest end rather than added again."""
+
+    def __init__(self, capacity: int, distinct: bool = False):
+        self.capacity, self.distinct = capacity, distinct
+        # key -> episode, oldest first; the key is the action sequence (distinct) or a count
+        self._items: OrderedDict[tuple[int, ...] | int, Episode] = OrderedDict()
+        self._added = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    @property
+    def episodes(self) -> list[Episode]:
+        """The trajectories, oldest first."""
+        return list(self._items.values())
+
+    def add(self, episodes: Iterable[Episode]) -> None:
+        """Append ``episodes`` (oldest first); the oldest in the buffer leave to make room."""
+        for ep in episodes:
+            key = tuple(ep.actions) if self.distinct else self._added
+            self._added += 1
+            self._items.pop(key, None)
+            self._items[key] = ep
+            if len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+
+    def returns(self) -> np.ndarray:
+        """[N, K] the final-molecule values of the buffer's trajectories."""
+        return (np.stack([e.final for e in self._items.values()]) if self._items
+                else np.zeros((0, 0)))
+
+    def sample(self, n: int, spec: SequenceSpec, rng: np.random.Generator
+               ) -> dict[str, torch.Tensor]:
+        """A collated batch of ``n`` windows, each drawn uniformly from all the windows of the
+        buffer (as an offline epoch sees them: an episode longer than the context gives
+        several): returns_to_go [n, T, K], states [n, T, D], actions, timesteps, labels and
+        attention_mask [n, T], scaled and normalised by ``spec``."""
+        from dt.sequences import TrajectoryCollator, TrajectoryWindows
+
+        eps = self.episodes
+        counts = np.array([_windows_of(len(e.actions), spec.context_steps) for e in eps])
+        rows = rng.choice(len(eps), size=n, p=counts / counts.sum())
+        ds = TrajectoryWindows(to_episodes([eps[i] for i in rows]), spec)
+        items = []
+        for j, i in enumerate(rows):  # episode j of `ds` is buffer episode i: one of its windows
+            first = int(np.searchsorted(ds.index[:, 0], j))
+            items.append(ds[first + int(rng.integers(counts[i]))])
+        return TrajectoryCollator()(items)
+
+
+def offline_episodes(path: str, policy: Policy, weights: np.ndarray, n: int) -> list[Episode]:
+    """The ``n`` best training episodes of the dataset at ``path`` by score (``weights`` @
+    returns, NaN last), worst first, their actions in the model's ids (a model fine-tuned
+    from a prior acts in the prior's grammar)."""
+    from dt.dataset import Episode, load_trajectories
+    from dt.prior import action_map
+
+    data = load_trajectories(path)
+    ep = data.train
+    mapping = action_map(data.meta.grammar, policy.metadata["grammar"])
+    score = np.nan_to_num(ep.returns.astype(np.float64) @ weights, nan=-np.inf)
+    out = []
+    for i in np.argsort(score, kind="stable")[-n:]:  # ascending: the worst of them first
+        lo, hi = ep.offsets[i], ep.offsets[i + 1]
+        out.append(Episode(ep.smiles[i], mapping[ep.actions[lo:hi]].tolist(), ep.states[lo:hi],
+                           ep.rewards[lo:hi], ep.returns[i].astype(np.float64)))
+    return out
+
+
+def target_returns(returns: np.ndarray, policy: Policy, direction: np.ndarray, args: Args
+                   ) -> np.ndarray:
+    """[K] the rollouts' return-to-go target: the ``target_quantile`` of the buffer's returns
+    [N, K] per objective in its ``direction`` [K] (+1 higher is better, -1 lower is), plus
+    ``target_boost`` return scales in that direction. An empty buffer starts from the model's
+    training return range (its max, or min where lower is better)."""
+    if len(returns):
+        best = direction * np.nanquantile(direction * returns, args.target_quantile, axis=0)
+    else:
+        ranges = policy.return_range()
+        best = np.array([float(ranges.get(name, {}).get("max" if d > 0 else "min", 0.0))
+                         for name, d in zip(policy.names, direction)])
+    return best + direction * args.target_boost * np.asarray(policy.spec.return_scale)
+
+
+def _round_seed(seed: int, iteration: int) -> int:
+    """The rollouts' seed of one round: independent streams per (run seed, round)."""
+    return int(np.random.SeedSequence([seed, iteration]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+# -- the loop ---------------------------------------------------------------------------------
+
+
+def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Budget,
+          progress: bool = False) -> TrainResult:
+    """Fine-tune ``args.model`` online until the budget is spent; ``make_env`` builds an
+    environment whose oracle counts and logs the run's calls (its start fragment, step limit
+    and ring limits are the rollouts'). The model is trained in memory, not saved. Returns the
+    run's :class:`~dt.agents.TrainResult` (``episode_returns``: each rollout's final score).
+
+    Raises ValueError for bad ``args``, EnvError for a model or dataset that does not fit.
+    """
+    from dt.sampling import SamplingConfig, rollout
+
+    args.check()
+    env = make_env()
+    policy = check_env(args, env)
+    oracle, model, spec = env.oracle, policy.model, policy.spec
+    direction = np.where(oracle.weights < 0, -1.0, 1.0)  # [K] the better way per objective
+    buffer = ReplayBuffer(args.buffer_size, args.distinct)
+    if args.dataset:
+        buffer.add(offline_episodes(args.dataset, policy, oracle.weights, args.buffer_size))
+    meter = Meter(oracle, budget, progress, NAME)
+    scorer = OracleScorer(oracle, meter, fragment_prefixes(policy.grammar, env.start_actions))
+    result = TrainResult(NAME)
+    n, fragment = args.rollouts_per_round, len(env.start_actions)
+    rng = np.random.default_rng(seed)  # training windows
+    iteration = 0
+    with torch.random.fork_rng(devices=[]), one_thread(), closing(meter):
+        torch.manual_seed(seed)  # dropout and return dropout, inside the fork
+        opt = torch.optim.AdamW(model.parameters(), lr=args.learning_rate,
+                                weight_decay=args.weight_decay)
+        while True:
+            # -- rollouts at a target above the best seen ------------------------------------
+            target = target_returns(buffer.returns(), policy, direction, args)  # [K]
+            cfg = SamplingConfig(temperature=args.temperature, guidance=args.guidance,
+                                 max_steps=env.max_steps, batch_size=n,
+                                 seed=_round_seed(seed, iteration), start=env.start,
+                                 ring_limits=env.ring_limits)
+            model.eval()  # no dropout while acting
+            try:
+                outs = rollout(policy, np.tile(target, (n, 1)), cfg, scorer)
+            except BudgetSpent:
+                break  # mid-round: these rollouts are not used
+            # environment steps as MolEditEnv counts them: the start fragment is built in reset
+            spent = meter.step(sum(r.steps - fragment for r in outs))
+            # -- hindsight relabelling into the buffer ---------------------------------------
+            new = [ep for ep in (relabel(policy.grammar, r, oracle.scorer) for r in outs)
+                   if ep is not None]
+            buffer.add(new)
+            scores = [oracle.scalar(r.achieved) for r in outs]
+            result.episode_returns += scores
+            if spent:
+                break
+            # -- a few gradient steps on windows of the buffer -------------------------------
+            model.train()
+            losses = []
+            for _ in range(args.updates_per_round if len(buffer) else 0):
+                batch = buffer.sample(args.batch_size, spec, rng)
+                loss = model(**batch).loss  # mean cross-entropy over the real steps
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
+                opt.step()
+                losses.append(loss.item())
+            result.history.append({
+                "iteration": iteration, "env_steps": meter.env_steps,
+                "oracle_calls": oracle.calls, "episodes": n, "relabelled": len(new),
+                "mean_return": mean_or_nan(scores), "target": target.tolist(),
+                "buffer": len(buffer), "loss": mean_or_nan(losses)})
+            iteration += 1
+    model.eval()
+    result.env_steps, result.stopped_by = meter.env_steps, meter.stopped_by
+    return result
