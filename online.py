@@ -148,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     from dt.env import EnvError, MolEditEnv, Oracle, load_grammar
     from dt.objectives import ObjectiveError, ObjectiveSet
     from dt import online_outputs as report
+    from dt.outputs import write_csv
+    from dt.report import write_json
     from dt.agents import Budget
 
     module = method_module(args.method)
@@ -178,9 +180,9 @@ def main(argv: list[str] | None = None) -> int:
     best = report.best_rows(log, names, args.top)
     out.mkdir(parents=True, exist_ok=True)
     best_columns = list(best[0]) if best else ["rank", "smiles", "score", *names, "oracle_call"]
-    report.write_rows(str(out / "best.csv"), best, best_columns)
+    write_csv(str(out / "best.csv"), best, best_columns)
     log_columns = ["call", "smiles", "score", *(names if len(names) > 1 else [])]
-    report.write_rows(str(out / "oracle_calls.csv"), report.log_rows(log, names), log_columns)
+    write_csv(str(out / "oracle_calls.csv"), report.log_rows(log, names), log_columns)
     title = f"{args.method} on {args.objective} (seed {args.seed}, budget {args.budget})"
     if len(log) < args.budget:
         title += f"\nstopped at {len(log)} calls by the {result.stopped_by}"
@@ -198,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         "args": dataclasses.asdict(args), "method_args": dataclasses.asdict(method_args),
         "history": result.history,
     }
-    report.write_json(str(out / "summary.json"), summary)
+    write_json(str(out / "summary.json"), summary)
     print(f"{args.method}: {len(log)} oracle calls, {result.env_steps} environment steps, "
           f"{len(result.episode_returns)} episodes in {elapsed:.1f} s (stopped by the "
           f"{result.stopped_by})")

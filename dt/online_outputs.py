@@ -12,16 +12,14 @@ run stopped early, as in the PMO benchmark (Gao et al. 2022).
 
 from __future__ import annotations
 
-import csv
 import heapq
-import json
 import math
 from collections.abc import Sequence
 
 import numpy as np
 
 from dt.env import OracleCall
-from dt.files import write_atomic, write_text_atomic
+from dt.files import write_atomic
 from dt.scores import describe
 
 TOP_K = 10
@@ -85,16 +83,6 @@ def log_rows(log: Sequence[OracleCall], names: list[str]) -> list[dict]:
     return rows
 
 
-def write_rows(path: str, rows: list[dict], columns: list[str]) -> None:
-    """``rows`` as CSV with a header of ``columns`` (written even with no rows)."""
-    def write(tmp: str) -> None:
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=columns)
-            w.writeheader()
-            w.writerows(rows)
-    write_atomic(path, write)
-
-
 def plot_top_curve(path: str, curve: np.ndarray, budget: int, title: str, k: int = TOP_K) -> None:
     """PNG of the top-``k`` mean score against oracle calls."""
     import matplotlib
@@ -113,26 +101,5 @@ def plot_top_curve(path: str, curve: np.ndarray, budget: int, title: str, k: int
     plt.close(fig)
 
 
-def write_json(path: str, data: dict) -> None:
-    """``data`` as JSON, NaN and infinities written as null (JSON has no NaN)."""
-    write_text_atomic(path, json.dumps(_finite(data), indent=1, default=_jsonable) + "\n")
-
-
-def _finite(x):
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, (float, np.floating)) and not math.isfinite(float(x)):
-        return None
-    return x
-
-
 def _round(x: float, digits: int = 4) -> float:
     return float("nan") if not math.isfinite(float(x)) else round(float(x), digits)
-
-
-def _jsonable(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")

@@ -47,14 +47,15 @@ def compound_rows(policy: Policy, results: list[Rollout], training: np.ndarray |
     return rows
 
 
-def write_csv(path: str, rows: list[dict]) -> None:
-    """The rows as CSV, written atomically (nothing for no rows)."""
+def write_csv(path: str, rows: list[dict], columns: list[str] | None = None) -> None:
+    """The rows as CSV, written atomically. The header is ``columns`` (then written even with
+    no rows), else the first row's keys (then nothing is written for no rows)."""
     def write(tmp):
         with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w = csv.DictWriter(f, fieldnames=columns if columns is not None else list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-    if rows:
+    if rows or columns is not None:
         write_atomic(path, write)
 
 
