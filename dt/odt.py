@@ -308,13 +308,6 @@ def to_episodes(episodes: Sequence[Episode]) -> Episodes:
                     np.stack([e.final for e in episodes]).astype(np.float32))
 
 
-def _windows_of(length: int, context: int) -> int:
-    """How many windows ``TrajectoryWindows`` makes of an episode of ``length`` steps."""
-    if length <= context:
-        return 1
-    return len(range(0, length - context, max(context // 2, 1))) + 1
-
-
 class ReplayBuffer:
     """The ``capacity`` most recent trajectories (first in, first out), and batches of
     training windows drawn from them. With ``distinct`` it holds each action sequence once:
@@ -357,14 +350,8 @@ class ReplayBuffer:
         attention_mask [n, T], scaled and normalised by ``spec``."""
         from dt.sequences import TrajectoryCollator, TrajectoryWindows
 
-        eps = self.episodes
-        counts = np.array([_windows_of(len(e.actions), spec.context_steps) for e in eps])
-        rows = rng.choice(len(eps), size=n, p=counts / counts.sum())
-        ds = TrajectoryWindows(to_episodes([eps[i] for i in rows]), spec)
-        items = []
-        for j, i in enumerate(rows):  # episode j of `ds` is buffer episode i: one of its windows
-            first = int(np.searchsorted(ds.index[:, 0], j))
-            items.append(ds[first + int(rng.integers(counts[i]))])
+        ds = TrajectoryWindows(to_episodes(self.episodes), spec)  # every window of the buffer
+        items = [ds[int(j)] for j in rng.integers(len(ds), size=n)]
         return TrajectoryCollator()(items)
 
 
