@@ -31,7 +31,8 @@ import sys
 import tempfile
 import zlib
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from itertools import islice
 from pathlib import Path
@@ -226,6 +227,11 @@ class BuildConfig:
     exclude: str | None = _arg(None, "A corpus file (same formats as --input) whose molecules "
                                "are left out, e.g. a benchmark's or another dataset's molecules "
                                "(a prior is built with the embedded corpus excluded).")
+    engine: str = _arg("local", "Where the encoding and scoring run: local (worker "
+                       "processes on this machine) or ray (Ray Data tasks: a local Ray, or a "
+                       "cluster with --address). Same input and seed: the same rows.")
+    address: str | None = _arg(None, "--engine ray only: the Ray cluster to join ('auto', or "
+                               "HOST:PORT); default: start a local Ray on this machine.")
     overwrite: bool = _arg(False, "Replace an existing output directory.")
     progress: bool = _arg(True, "Progress bars (on by default; --progress false or "
                           "--no_progress turns them off).")
@@ -344,6 +350,10 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     check_output_dir(out, cfg.overwrite)
     if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
         raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
+    if cfg.engine not in ("local", "ray"):
+        raise BuildError(f"unknown --engine {cfg.engine!r}: choose local or ray")
+    if cfg.address is not None and cfg.engine != "ray":
+        raise BuildError("--address needs --engine ray")
     records = read_records(cfg.input, [o.column for o in objectives.measured_objectives])
     excluded = canonical_set(cfg.exclude, cfg.progress) if cfg.exclude else None
     if cfg.max_molecules is not None:
@@ -355,7 +365,8 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     # The PID in the name tells a later build whether its owner is still running.
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
     try:
-        summary = _build_into(cfg, objectives, records, tmp, excluded)
+        with _engine(cfg) as mapper:
+            summary = _build_into(cfg, objectives, records, tmp, excluded, mapper)
         tmp.chmod(0o755)  # mkdtemp makes it private; a dataset is meant to be shared
         if out.exists():  # --overwrite: swap in the new build, then drop the old one
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
@@ -370,8 +381,21 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+@contextmanager
+def _engine(cfg: BuildConfig) -> Iterator[Callable]:
+    """The ordered chunk map the build runs its work through, with ``pool_map``'s signature:
+    worker processes here, or Ray (``dt.ray_engine``, started and stopped around the build)."""
+    if cfg.engine == "local":
+        yield pool_map
+        return
+    from dt.ray_engine import ray_mapper  # Ray is an optional dependency
+
+    with ray_mapper(cfg.address, cfg.workers, cfg.progress) as mapper:
+        yield mapper
+
+
 def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, tmp: Path,
-                excluded: set[str] | None = None) -> BuildSummary:
+                excluded: set[str] | None = None, mapper: Callable = pool_map) -> BuildSummary:
     summary = BuildSummary(out=cfg.out)
     rejected: Counter = Counter()
     examples: dict[str, list[str]] = {}
@@ -404,7 +428,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
     n_spooled = 0
     bar = tqdm(desc="encoding", unit="mol", disable=not cfg.progress, **bar_options())
     with open(spool_path, "w") as spool:
-        results = pool_map(_encode_chunk, chunked(checked(records), cfg.chunk_size * 4),
+        results = mapper(_encode_chunk, chunked(checked(records), cfg.chunk_size * 4),
                            cfg.workers, _init_encode_worker,
                            (cfg.augment, cfg.seed, cfg.max_length),
                            on_death=lambda item: ("reject", "a worker process died on it",
@@ -466,7 +490,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
     n_molecules = n_spooled if keep is None else int(keep.sum())
     bar = tqdm(total=n_molecules, desc="trajectories", unit="mol", disable=not cfg.progress,
                 **bar_options())
-    results = pool_map(_rollout_chunk, chunked(spooled(), cfg.chunk_size), cfg.workers,
+    results = mapper(_rollout_chunk, chunked(spooled(), cfg.chunk_size), cfg.workers,
                         _init_rollout_worker, (grammar.to_json(), objectives.to_json()),
                         on_death=lambda item: ("reject", "a worker process died on it", item[0]))
     for chunk in results:
@@ -506,7 +530,8 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
     _write_json(tmp / "grammar.json", grammar.to_json())
     _write_json(tmp / "objectives.json", objectives.to_json())
     _write_json(tmp / "features.json", features)
-    build_cfg = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "overwrite")}
+    build_cfg = {k: v for k, v in asdict(cfg).items()
+                 if k not in ("progress", "overwrite", "engine", "address")}  # same rows either way
     _write_json(tmp / "build.json", {"format": DATASET_FORMAT, "version": DATASET_VERSION,
                                      "config": build_cfg, "summary": asdict(summary)})
     shards = {s: [p.name for p in w.files] for s, w in writers.items()}
