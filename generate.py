@@ -94,8 +94,10 @@ def _describe_range(policy: Policy) -> str:
              "training return range (final-molecule scores):"]
     for name in policy.names:
         q = rng.get(name, {})
-        note = ("  (measured: generation cannot observe it, its value stays unmeasured)"
-                if name in policy.measured_names else "")
+        note = ("" if name not in policy.measured_names else
+                "  (measured: the model's proxy predicts it, its value stays unmeasured)"
+                if policy.proxy is not None else
+                "  (measured: generation cannot observe it, its value stays unmeasured)")
         lines.append(f"  {name}: min {q.get('min')}  p05 {q.get('p05')}  median {q.get('p50')}"
                      f"  p95 {q.get('p95')}  max {q.get('max')}{note}")
     p95 = [rng.get(n, {}).get("p95", 1) for n in policy.names]
@@ -134,8 +136,21 @@ def _summary(policy, results, training, drawn: int, rejected: Counter) -> str:
         return "\n".join(lines)
     ach = np.stack([r.achieved for r in results]) if results else np.zeros((0, len(policy.names)))
     unmeasured = policy.measured_names
+    proxy = policy.proxy if unmeasured and results else None
+    if proxy is not None:
+        predicted, spread = proxy.predict([r.smiles for r in results])
+        in_domain = proxy.in_domain([r.smiles for r in results])
     for j, name in enumerate(policy.names):
         tgt = results[0].target[j] if results else float("nan")
+        if name in unmeasured and proxy is not None:  # predicted, still unmeasured
+            m = proxy.names.index(name)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                lines.append(f"{name}: unmeasured, predicted {np.nanmean(predicted[:, m]):.3f} ± "
+                             f"{np.nanstd(predicted[:, m]):.3f} by the proxy (mean ensemble "
+                             f"spread {np.nanmean(spread[:, m]):.3f}; target {tgt:g}); "
+                             f"{in_domain.mean():.0%} in the proxy's domain")
+            continue
         if name in unmeasured:  # nothing was observed: no achieved value to report
             lines.append(f"{name}: unmeasured (target {tgt:g}; a measured objective, not "
                          "observable during generation: its return-to-go was held)")

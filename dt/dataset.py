@@ -290,6 +290,7 @@ class LoadedData:
     meta: DatasetMeta
     train: Episodes
     validation: Episodes | None
+    path: Path | None = None  # the dataset directory (its proxy/, if any, goes with the model)
 
 
 def load_trajectories(name: str) -> LoadedData:
@@ -316,7 +317,7 @@ def load_trajectories(name: str) -> LoadedData:
     train = Episodes.from_arrow(ds["train"].data.table, k)
     val = ds.get("validation")
     val = Episodes.from_arrow(val.data.table, k) if val is not None and len(val) else None
-    return LoadedData(meta, train, val)
+    return LoadedData(meta, train, val, path)
 
 
 # -- the training molecules of a model -----------------------------------------------------

@@ -37,8 +37,10 @@ def dataset_card(cfg: Any, objectives: ObjectiveSet, grammar: Grammar, summary: 
         "is one episode that builds a molecule one SELFIES token at a time; the reward of a",
         "step is the change of the objective, so the rewards of a row sum to the score of its",
         "final molecule (f of the empty molecule is 0)"
-        + ("; a measured objective's reward is terminal (below)." if objectives.measured().any()
-           else "."),
+        + (("; a measured objective's rewards come from a learned proxy (below)."
+            if getattr(summary, "proxy", None) else
+            "; a measured objective's reward is terminal (below).")
+           if objectives.measured().any() else "."),
         "",
         "## Source",
         "",
@@ -81,7 +83,9 @@ def dataset_card(cfg: Any, objectives: ObjectiveSet, grammar: Grammar, summary: 
               "- `smiles`: canonical SMILES of the final molecule (RDKit, no stereochemistry)",
               "- `actions`: grammar action ids, ending with STOP (0); see `grammar.json`",
               "- `rewards`: per-step reward (a list of K values per step when K > 1; a measured"
-              " objective's is 0 but on the STOP step)",
+              + (" objective's is the proxy's change, and value - p(s_T) on STOP)"
+                 if getattr(summary, "proxy", None) else
+                 " objective's is 0 but on the STOP step)"),
               "- `states`: per-step state feature vectors; see `features.json`",
               "- `returns`: objective values of the final molecule",
               "- `length`, `ordering`: steps, and which atom ordering (0 = canonical)", ""]

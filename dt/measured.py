@@ -102,11 +102,19 @@ def measured_card(cfg: Any, objectives: ObjectiveSet, summary: Any) -> list[str]
     if not measured:
         return []
     source = "SDF property" if input_format(cfg.input) == ".sdf" else "CSV column"
-    lines = ["", "## Measured objectives (read from the input, not computed)", "",
-             "A measured value is known only for a whole molecule: its reward is 0 on every "
-             "step but", "the last (STOP), which gets the value, so its return-to-go is the "
-             "value on every step.", "Generation without a proxy cannot observe it: it holds "
-             "its return-to-go at the target.", "",
+    proxy = getattr(summary, "proxy", None) or {}
+    if proxy:
+        about = ["A measured value is known only for a whole molecule; a learned proxy p "
+                 "(below) predicts it", "for every state: step t's reward is p(s_{t+1}) - "
+                 "p(s_t) with p(empty) = 0, and the STOP step's is", "the value - p(s_T), so "
+                 "the rewards still sum to the value. Generation decrements the", "return-to-go"
+                 " by the proxy's predicted change."]
+    else:
+        about = ["A measured value is known only for a whole molecule: its reward is 0 on "
+                 "every step but", "the last (STOP), which gets the value, so its return-to-go "
+                 "is the value on every step.", "Generation without a proxy cannot observe it: "
+                 "it holds its return-to-go at the target."]
+    lines = ["", "## Measured objectives (read from the input, not computed)", "", *about, "",
              "| objective | source | better | units | min | p50 | max |",
              "|---|---|---|---|---|---|---|"]
     for o in measured:
@@ -119,4 +127,26 @@ def measured_card(cfg: Any, objectives: ObjectiveSet, summary: Any) -> list[str]
               f"Duplicate molecules (one canonical SMILES on several rows): {d.get('rows', 0)} "
               f"rows merged into {d.get('molecules', 0)} molecules, {d.get('differing', 0)} of "
               "them with differing values (averaged)."]
+    return lines + proxy_card(proxy)
+
+
+def proxy_card(proxy: dict) -> list[str]:
+    """The card's lines on a learned proxy: model, training molecules, validation R² and MAE
+    per objective, domain threshold ([] for none). ``proxy`` is what proxy.json records."""
+    if not proxy:
+        return []
+    val, fit, domain = proxy.get("validation", {}), proxy.get("fit", {}), proxy.get("domain", {})
+    lines = ["", "## Learned proxy (`proxy/`)", "",
+             f"A bootstrap ensemble of {fit.get('members', '?')} ridge regressions (penalty "
+             f"{fit.get('ridge', '?')}, seed {fit.get('seed', '?')}) over Morgan fingerprints "
+             "(radius 2, 2048 bits),", f"fitted on "
+             f"{proxy.get('training_molecules', '?')} training molecules and scored on "
+             f"{val.get('molecules', '?')} molecules ({val.get('source', 'validation split')}):",
+             "", "| objective | validation R² | validation MAE |", "|---|---|---|"]
+    for name in proxy.get("objectives", []):
+        lines.append(f"| {name} | {val.get('r2', {}).get(name)} | {val.get('mae', {}).get(name)} |")
+    lines += ["", f"A generated compound whose largest Tanimoto similarity to these training "
+              f"molecules is under {domain.get('threshold', '?')} is flagged as outside the "
+              "proxy's domain.", "Files: `proxy/proxy.safetensors` (weights, training "
+              "fingerprints) and `proxy/proxy.json`; loading them runs no code."]
     return lines

@@ -12,6 +12,7 @@ from dt.files import write_atomic
 from dt.metrics import is_novel
 from dt.scores import describe
 from dt.policy import Policy
+from dt.proxy import DOMAIN_THRESHOLD
 from dt.sampling import Rollout
 
 
@@ -23,10 +24,19 @@ def compound_rows(policy: Policy, results: list[Rollout], training: np.ndarray |
 
     A measured objective's achieved value is blank (generation cannot observe it), and a
     column ``unmeasured`` names those objectives (";"-separated); it is there only for a
-    model with a measured objective, so other tables keep their columns."""
+    model with a measured objective, so other tables keep their columns. A model with a
+    learned proxy (``policy.proxy``) adds, per measured objective, ``<name>_predicted`` and
+    ``<name>_spread`` (the ensemble's standard deviation), then ``proxy_similarity`` (the
+    largest Tanimoto to the proxy's training molecules) and ``proxy_in_domain`` (it is at
+    least ``dt.proxy.DOMAIN_THRESHOLD``); blank for an empty SMILES."""
     names = policy.names
     unmeasured = policy.measured_names
     novel = is_novel([r.smiles for r in results], training) if training is not None else None
+    proxy = policy.proxy if unmeasured else None
+    if proxy is not None:  # [N, M] predictions and spreads, [N] similarities, NaN: no molecule
+        smiles = [r.smiles for r in results]
+        predicted, spread = proxy.predict(smiles)
+        similarity = proxy.similarity(smiles)
     rows = []
     for i, r in enumerate(results):
         row = {"smiles": r.smiles}
@@ -36,6 +46,13 @@ def compound_rows(policy: Policy, results: list[Rollout], training: np.ndarray |
             row[n] = "" if n in unmeasured else round(float(r.achieved[j]), 4)
         if unmeasured:
             row["unmeasured"] = ";".join(unmeasured)
+        if proxy is not None:
+            for j, n in enumerate(proxy.names):
+                for key, v in ((f"{n}_predicted", predicted[i, j]), (f"{n}_spread", spread[i, j])):
+                    row[key] = round(float(v), 4) if v == v else ""
+            sim = similarity[i]
+            row["proxy_similarity"] = round(float(sim), 4) if sim == sim else ""
+            row["proxy_in_domain"] = bool(sim >= DOMAIN_THRESHOLD) if sim == sim else ""
         for key, v in describe(r.smiles).items():
             if key not in names:  # an objective column already holds the same value
                 row[key] = round(float(v), 4)

@@ -12,6 +12,7 @@ from dt.grammar import Grammar, GrammarError
 from dt.checkpoint import load_model
 from dt.model import DecisionTransformerModel
 from dt.objectives import ObjectiveSet
+from dt.proxy import Proxy, ProxyError, load_proxy
 from dt.sequences import SequenceSpec
 
 
@@ -29,11 +30,15 @@ class Policy:
     spec: SequenceSpec
     metadata: dict
     path: str
+    proxy: Proxy | None = None
+    """The learned proxy of the measured objectives (``proxy/`` in the model directory, copied
+    from a ``--proxy`` dataset), or None: their return-to-go is then held."""
 
     @classmethod
     def load(cls, path: str | Path) -> Policy:
-        """Read a checkpoint directory; SamplingError (one line) if it is missing or not a
-        molDT checkpoint with the metadata generation needs."""
+        """Read a checkpoint directory (and its ``proxy/``, if any); SamplingError (one line)
+        if it is missing or not a molDT checkpoint with the metadata generation needs, or its
+        proxy is corrupt or predicts other objectives than the model's measured ones."""
         try:
             model = load_model(str(path))
         except (ValueError, OSError) as err:
@@ -51,7 +56,15 @@ class Policy:
         if model.config.num_actions != grammar.num_actions:
             raise SamplingError(f"model {path}: {model.config.num_actions} actions but the "
                                 f"grammar has {grammar.num_actions}")
-        return cls(model, grammar, objectives, spec, meta, str(path))
+        try:
+            proxy = load_proxy(path)
+        except ProxyError as err:
+            raise SamplingError(str(err)) from None
+        measured = [n for n, m in zip(objectives.names, objectives.measured()) if m]
+        if proxy is not None and proxy.names != measured:
+            raise SamplingError(f"model {path}: its proxy predicts {', '.join(proxy.names)}, "
+                                f"the model's measured objectives are {', '.join(measured)}")
+        return cls(model, grammar, objectives, spec, meta, str(path), proxy)
 
     @property
     def names(self) -> list[str]:
@@ -64,7 +77,8 @@ class Policy:
     @property
     def measured_names(self) -> list[str]:
         """Objectives read from the dataset's input (``dt.objectives.Measured``): generation
-        cannot observe them, so their return-to-go is held and their value is unmeasured.
+        cannot observe them, so their value is unmeasured, and their return-to-go is held
+        (or, with a :attr:`proxy`, decremented by its predicted change).
         [] for a model trained before measured objectives existed."""
         return [n for n, m in zip(self.names, self.objectives.measured()) if m]
 

@@ -11,7 +11,12 @@ A measured objective (``dt.objectives.Measured``, read from a dataset's input) c
 observed here: with no proxy its value is unknown until someone measures the compound. Its
 return-to-go is held at the target, as in training, where its only reward comes at STOP, so
 its return-to-go is its value on every step; its state feature stays 0 and its achieved
-value is NaN. The computed objectives of the same model are decremented as above.
+value is NaN. The computed objectives of the same model are decremented as above. With a
+learned proxy (``Policy.proxy``, ``dt.proxy``) the measured objectives are treated as in its
+``--proxy`` training data: f(s) is the proxy's prediction (0 for the empty molecule), which
+is the state feature, and R̂ is decremented by its change, predicted in this process for the
+new molecules of each step in one batch. The achieved value stays NaN (unmeasured); the
+table reports the prediction beside it (``dt.outputs``).
 
 Only the new step goes through the model (its preallocated key/value cache,
 :class:`dt.model.RolloutCache`, holds the history); finished rollouts are dropped from the
@@ -90,7 +95,8 @@ class Rollout:
     stopped: bool  # False: cut at the step limit
     actions: list[int] = field(default_factory=list)
     final_rtg: np.ndarray | None = None  # [K] R̂ after the last step (target − achieved;
-    # the target itself for a measured objective, whose R̂ is held)
+    # the target itself for a measured objective, whose R̂ is held; with a proxy, the target
+    # minus the final molecule's prediction)
     # Log-likelihood of the sampled actions under the model's own (masked, guided,
     # temperature-1) distribution, over the steps the model chose (a start fragment's are
     # forced): the sum, and that of the least likely step (-inf impossible; 0 if none).
@@ -133,9 +139,12 @@ class _Batch:
         self.policy = policy
         self.states: list[GrammarState] = [policy.grammar.new_state() for _ in targets]
         k = targets.shape[1]
-        self.measured = policy.objectives.measured()  # [K] never observed: R̂ held
-        self.values = np.zeros((len(targets), k))  # f(empty molecule) = 0
-        self.values[:, self.measured] = np.nan  # unknown (its state feature reads 0)
+        self.measured = policy.objectives.measured()  # [K] never observed
+        # predicts them, in order (getattr: a stand-in policy of the tests may lack it)
+        self.proxy = getattr(policy, "proxy", None) if self.measured.any() else None
+        self.values = np.zeros((len(targets), k))  # f(empty molecule) = 0 (p(empty) = 0 too)
+        if self.proxy is None:  # R̂ held
+            self.values[:, self.measured] = np.nan  # unknown (its state feature reads 0)
         self.chem = [chem_features(self.states[0], self.values[0])] * len(targets)
         self.rtg = targets.astype(np.float64).copy()  # [B, K] raw returns-to-go
 
@@ -165,21 +174,25 @@ class _Batch:
             return None
         for i, pos in twins:
             self.states[i].share_molecule(self.states[changed[pos]])
+        predicted = self.proxy.predict_mols(mols)[0] if self.proxy is not None else None
         if self.measured.all():  # a prior, or measured objectives only: nothing to score
-            return _Edit(changed, twins, _NoScores(len(changed), len(self.measured)))
-        return _Edit(changed, twins, scorer.submit(mols, keys))  # cached by canonical SMILES
+            return _Edit(changed, twins, _NoScores(len(changed), len(self.measured)), predicted)
+        return _Edit(changed, twins, scorer.submit(mols, keys), predicted)  # cached by SMILES
 
     def finish(self, edit: _Edit, closed_loop: bool = True) -> None:
         """Take the scores of a submitted edit: record the new objective values, (closed loop)
         decrement the returns-to-go by the observed reward (never a measured objective's:
         nothing of it is observed), refresh the chemistry features."""
         new = edit.scores.result()  # [C, K]
+        if edit.predicted is not None:  # [C, M] the proxy's predictions of the measured ones
+            new[:, self.measured] = edit.predicted
         chem_from = list(range(len(edit.changed))) + [pos for _, pos in edit.twins]
         changed = edit.changed + [i for i, _ in edit.twins]
         new = new[chem_from]  # [C + twins, K]
         rewards = new - self.values[changed]  # [C, K]
         rewards[~np.isfinite(rewards)] = 0.0  # a failed score leaves R̂ as it is
-        rewards[:, self.measured] = 0.0  # held, whatever a scorer returned for it
+        if self.proxy is None:
+            rewards[:, self.measured] = 0.0  # held, whatever a scorer returned for it
         if closed_loop:
             self.rtg[changed] -= rewards
         self.values[changed] = new
@@ -206,6 +219,7 @@ class _Edit:
     changed: list[int]  # rows whose molecule changed, one per distinct new molecule
     twins: list[tuple[int, int]]  # (row, position in `changed` of the row it copies)
     scores: PendingScores | _NoScores  # [len(changed), K] once ready
+    predicted: np.ndarray | None = None  # [len(changed), M] proxy predictions, or None
 
 
 @torch.no_grad()
@@ -363,8 +377,10 @@ class _Lane:
         out = []
         for i in range(len(self.targets)):
             st = batch.states[i]
+            achieved = batch.values[i].copy()
+            achieved[batch.measured] = np.nan  # measured: unmeasured, even when predicted
             out.append(Rollout(smiles=st.smiles() or "", target=self.targets[i],
-                               achieved=batch.values[i].copy(), steps=len(st.actions),
+                               achieved=achieved, steps=len(st.actions),
                                stopped=bool(self.stopped[i]), actions=list(st.actions),
                                final_rtg=batch.rtg[i].copy(), loglik=float(self.loglik[i]),
                                min_step_loglik=float(self.min_loglik[i])))

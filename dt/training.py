@@ -30,6 +30,7 @@ from dt.grammar import STOP
 from dt.metrics import drift_profile
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 from dt.objectives import ObjectiveSet
+from dt.proxy import PROXY_DIR, ProxyError, load_proxy
 from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, init_from_prior,
                       load_prior, merge_normalization, remap_actions)
 from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
@@ -191,7 +192,7 @@ def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: s
     pmeta = prior.config.metadata
     mapping = action_map(data.meta.grammar, pmeta["grammar"])
     data = LoadedData(data.meta, remap_actions(data.train, mapping),
-                      remap_actions(data.validation, mapping))
+                      remap_actions(data.validation, mapping), data.path)
     spec = merge_normalization(spec, data.meta.features["names"], prior)
     spec.context_steps = prior.config.context_steps
     record = {"path": prior_path, "dataset": pmeta.get("dataset", {}),
@@ -340,8 +341,16 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
           callbacks: list[TrainerCallback] | None = None) -> TrainResult:
     """Train a Decision Transformer on ``data``; writes the final model to ``args.output_dir``.
 
-    Raises NonFiniteLossError (nothing more is saved) when the loss stops being finite.
+    A ``--proxy`` dataset's ``proxy/`` is copied into the model directory. Raises
+    NonFiniteLossError (nothing more is saved) when the loss stops being finite, TrainingError
+    (before any training) when the dataset's proxy is corrupt.
     """
+    # A --proxy dataset's proxy goes with the model (generate.py loads it from there); it is
+    # read, and so checked, before any training: a corrupt one stops here.
+    try:
+        proxy = load_proxy(data.path) if data.path is not None else None
+    except ProxyError as err:
+        raise TrainingError(str(err)) from None
     spec = make_spec(data.train, data.meta.features, model_args.context_steps,
                      condition=model_args.condition_on_returns)
     # Seed before the weights are drawn: Trainer seeds only when it is built, after them, so
@@ -392,6 +401,10 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         metrics = trainer.evaluate()
     else:
         metrics = {}
+    if proxy is not None:  # recorded in the config; the files go beside the model, below
+        model.config.metadata["proxy"] = {k: proxy.info.get(k) for k in
+                                          ("objectives", "model", "training_molecules",
+                                           "validation")}
     # The training molecules' realism figures, printed beside every generation's.
     model.config.metadata["reference"] = {
         k: (round(v, 4) if isinstance(v, float) else v)
@@ -400,6 +413,8 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     if trainer.is_world_process_zero():
         _args_as_json(args.output_dir, args)  # the model directory holds no pickle
         save_training_molecules(args.output_dir, data.train.smiles, prior_molecules)
+        if proxy is not None:
+            proxy.save(Path(args.output_dir) / PROXY_DIR)
         write_log(trainer.state.log_history, args.output_dir)
     steps_per_window = model.config.tokens_per_step
     tokens = float(np.mean(train_ds.lengths)) * steps_per_window

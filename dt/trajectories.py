@@ -15,6 +15,14 @@ final value, and its return-to-go is that value on every step. Its state feature
 skipped (counted by reason); duplicate molecules, the same canonical SMILES on several input
 rows, become one molecule whose value is the mean of theirs (counted in the card).
 
+With ``--proxy`` a learned proxy p (``dt.proxy``: an ensemble over Morgan fingerprints) is
+fitted after pass 1 on the training split's measured molecules, scored on the validation
+split (or, when that has too few molecules, a seeded tenth of the training split held out
+of the fit), and saved under ``proxy/``. Pass 2 then gives a measured objective dense,
+telescoping rewards: with p(empty molecule) = 0, step t's reward is p(s_{t+1}) - p(s_t), and
+the STOP step's is value - p(s_T), so the rewards still sum to the measured value, and the
+return-to-go at t is value - p(s_t). Its state feature is p(s_t), as during generation.
+
 The build streams: the input is read lazily, molecules go through a process pool in
 chunks, and rows are written to Parquet shards as they come, into a temporary directory
 that is renamed into place only when everything is written.
@@ -46,11 +54,13 @@ from dt.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_records
 from dt.dataset_card import dataset_card
 from dt.dataset import (DATASET_FORMAT, DATASET_VERSION, SPLITS, Episode, ShardWriter,
                         is_dataset_dir, shard_schema)
-from dt.features import chem_features, describe_features, state_features
+from dt.features import CHEM_FEATURES, GRAMMAR_FEATURES, chem_features, describe_features, \
+    state_features
 from dt.grammar import STOP, Grammar, GrammarError, ring_sizes_of
 from dt.measured import MeasuredValues, average_duplicates
 from dt.tokens import encode_smiles
 from dt.objectives import ObjectiveSet
+from dt.proxy import MIN_VALIDATION, PROXY_DIR, Proxy, ProxyError, fit_proxy, fingerprints
 from dt.scoring import Scorer
 from dt.workers import chunked, pool_map
 
@@ -96,13 +106,16 @@ def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: i
 
 
 def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
-                    measured: np.ndarray | None = None) -> Episode:
+                    measured: np.ndarray | None = None, proxy: Proxy | None = None) -> Episode:
     """Replay ``actions`` through the grammar, scoring each new state.
 
     A state is rescored only when the action changed the molecule; with no objective
     (K = 0, a prior's dataset) nothing is scored. ``measured`` [K] holds the input's value of
     each measured objective of ``scorer.objectives`` (other entries are ignored): those are
     never scored, their f stays 0 until STOP, whose reward is the value (a terminal reward).
+    With a ``proxy`` (predicting the measured objectives, in order) their f is the proxy's
+    prediction instead, batched over the episode's states, and STOP's reward is the value
+    minus the last prediction (dense rewards that still sum to the value).
     Raises GrammarError if a score is NaN or RDKit rejects an intermediate state, ValueError
     if a measured objective has no finite value in ``measured``.
     """
@@ -117,6 +130,8 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
     values = np.zeros(k)  # f(empty molecule) = 0
     chem = chem_features(state, values)
     states, rewards, closures = [], [], []
+    proxied: list = []  # the molecules the proxy predicts, one per change of the molecule
+    at = [-1]  # [T + 1] which of them state s_t holds (-1: the empty molecule, p = 0)
     for a in actions:
         states.append(state_features(state, chem))
         if state.reading_index:
@@ -136,15 +151,30 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
             if np.isnan(new_values).any():
                 raise GrammarError("objective is NaN")
             chem = chem_features(state, new_values)
+            if proxy is not None and is_measured.any():
+                proxied.append(mol)
+        at.append(len(proxied) - 1)
         rewards.append(new_values - values)
         values = new_values
     if actions[-1] != STOP:
         raise GrammarError("episode does not end with STOP")
-    if is_measured.any():  # the terminal reward: the value, on the STOP step
-        rewards[-1] = rewards[-1] + measured
-        values = values + measured
-    return Episode(state.smiles(), list(actions), np.stack(states), np.stack(rewards), values,
-                   tuple(closures))
+    states, rewards = np.stack(states), np.stack(rewards)  # [T, D], [T, K]
+    if proxied:  # dense measured rewards: p(s_{t+1}) - p(s_t), one batched prediction
+        pred = proxy.predict_mols(proxied)[0]  # [C, M]
+        if not np.isfinite(pred).all():
+            raise GrammarError("proxy prediction is NaN")
+        p = np.vstack([pred, np.zeros((1, pred.shape[1]))])[at]  # [T + 1, M]; at = -1: p = 0
+        rewards[:, is_measured] = np.diff(p, axis=0)
+        values = np.where(is_measured, 0.0, values)
+        values[is_measured] = p[-1]
+        states[:, _OBJ_BASE + np.flatnonzero(is_measured)] = p[:-1]  # feature: p(s_t)
+    if is_measured.any():  # the terminal reward: value - f(s_T), on the STOP step
+        rewards[-1] = rewards[-1] + measured - np.where(is_measured, values, 0.0)
+        values = np.where(is_measured, measured, values)
+    return Episode(state.smiles(), list(actions), states, rewards, values, tuple(closures))
+
+
+_OBJ_BASE = len(GRAMMAR_FEATURES) + len(CHEM_FEATURES)  # the first objective's feature
 
 
 _WORKER: dict = {}
@@ -168,8 +198,14 @@ def _encode_chunk(chunk: list[tuple[str | None, tuple[float, ...]]]) -> list[tup
     return out
 
 
-def _init_rollout_worker(grammar_json: dict, objectives_json: dict) -> None:
+def _init_rollout_worker(grammar_json: dict, objectives_json: dict,
+                         proxy_payload: tuple | None = None) -> None:
     _WORKER["grammar"] = Grammar.from_json(grammar_json)
+    _WORKER["proxy"] = None
+    if proxy_payload is not None:  # (config, tensors) of Proxy.payload, without training fps
+        import torch
+        torch.set_num_threads(1)  # one core per worker: the pool already uses them all
+        _WORKER["proxy"] = Proxy.from_payload(*proxy_payload)
     # A small LRU suffices: the states that repeat across molecules are short common
     # prefixes, which stay hot; a bounded cache keeps the builder's memory flat.
     objectives = ObjectiveSet.from_json(objectives_json)
@@ -184,8 +220,8 @@ def _rollout_chunk(chunk: list[tuple[str, list[list[str]], list[float]]]) -> lis
         measured = np.zeros(len(is_measured))
         measured[is_measured] = values  # the measured objectives' values, in their order
         try:
-            eps = [rollout_episode(grammar, grammar.encode_symbols(s), scorer, measured)
-                   for s in symbol_lists]
+            eps = [rollout_episode(grammar, grammar.encode_symbols(s), scorer, measured,
+                                   _WORKER["proxy"]) for s in symbol_lists]
             out.append(("ok", canonical, eps))
         except GrammarError as err:
             out.append(("reject", str(err), canonical))
@@ -232,6 +268,10 @@ class BuildConfig:
                        "cluster with --address). Same input and seed: the same rows.")
     address: str | None = _arg(None, "--engine ray only: the Ray cluster to join ('auto', or "
                                "HOST:PORT); default: start a local Ray on this machine.")
+    proxy: bool = _arg(False, "Fit a learned proxy of the measured objectives (column=NAME) "
+                       "on the training split (a ridge ensemble over Morgan fingerprints, "
+                       "scored on the validation split) and give their intermediate states "
+                       "dense proxy rewards; saved under proxy/ and used by generation.")
     overwrite: bool = _arg(False, "Replace an existing output directory.")
     progress: bool = _arg(True, "Progress bars (on by default; --progress false or "
                           "--no_progress turns them off).")
@@ -270,6 +310,9 @@ class BuildSummary:
     rejected_examples: dict = field(default_factory=dict)
     returns: dict = field(default_factory=dict)
     steps: dict = field(default_factory=dict)
+    proxy: dict = field(default_factory=dict)
+    """--proxy builds only: what proxy.json records of the fit (objectives, model, training
+    molecules, validation R² and MAE)."""
     duplicates: dict = field(default_factory=dict)
     """Measured builds only: {"rows": input rows merged into another row of the same molecule,
     "molecules": molecules on more than one row, "differing": those whose values differed
@@ -346,6 +389,9 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
         objectives = ObjectiveSet.parse(cfg.objective)
     except ObjectiveError as err:
         raise BuildError(str(err)) from None
+    if cfg.proxy and not objectives.measured().any():
+        raise BuildError(f"--proxy learns measured objectives (column=NAME), and --objective "
+                         f"{cfg.objective} has none")
     out = Path(cfg.out)
     check_output_dir(out, cfg.overwrite)
     if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
@@ -464,6 +510,13 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
                                                             np.concatenate(kept_values))
         del keys, kept_values
     grammar = _learn_grammar(spool_path, cfg.max_length)
+    proxy = None
+    if cfg.proxy:
+        proxy = _fit_build_proxy(cfg, [o.name for o in measured], spool_path, keep, mean)
+        proxy.save(tmp / PROXY_DIR)
+        summary.proxy = {k: proxy.payload()[0][k] for k in
+                         ("objectives", "model", "fit", "training_molecules", "validation",
+                          "domain")}
 
     # Pass 2: replay, score and featurise every trajectory; write shards.
     data_dir = tmp / "data"
@@ -491,7 +544,9 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
     bar = tqdm(total=n_molecules, desc="trajectories", unit="mol", disable=not cfg.progress,
                 **bar_options())
     results = mapper(_rollout_chunk, chunked(spooled(), cfg.chunk_size), cfg.workers,
-                        _init_rollout_worker, (grammar.to_json(), objectives.to_json()),
+                        _init_rollout_worker,
+                        (grammar.to_json(), objectives.to_json(),
+                         proxy.payload(with_training=False) if proxy is not None else None),
                         on_death=lambda item: ("reject", "a worker process died on it", item[0]))
     for chunk in results:
         for status, canonical, eps in chunk:
@@ -537,6 +592,41 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
     shards = {s: [p.name for p in w.files] for s, w in writers.items()}
     (tmp / "README.md").write_text(dataset_card(cfg, objectives, grammar, summary, shards))
     return summary
+
+
+def _fit_build_proxy(cfg: BuildConfig, names: list[str], spool_path: Path, keep: np.ndarray,
+                     mean: np.ndarray) -> Proxy:
+    """The proxy of a --proxy build: fitted on the training split's molecules (each once,
+    with its averaged value ``mean`` [N, M]), scored on the validation split; when that has
+    fewer than MIN_VALIDATION molecules, on a seeded tenth of the training molecules held out
+    of the fit. BuildError (one line) when there are too few molecules."""
+    from dt.chem import to_mol, quiet_rdkit
+
+    smiles, split = [], []
+    with open(spool_path) as f:
+        for i, line in enumerate(f):
+            if keep[i]:
+                canonical = json.loads(line)[0]
+                smiles.append(canonical)
+                split.append(split_of(canonical, cfg.val_fraction, cfg.seed))
+    y = mean[keep]  # [N, M]
+    with quiet_rdkit():
+        fps = fingerprints([to_mol(s) for s in smiles])  # [N, 2048] uint8
+    is_val = np.array(split) == "validation"
+    source = "validation split"
+    if is_val.sum() < MIN_VALIDATION:
+        train_idx = np.flatnonzero(~is_val)
+        held = np.random.default_rng(cfg.seed).permutation(len(train_idx))
+        n_held = max(MIN_VALIDATION, len(train_idx) // 10)
+        is_val = np.zeros(len(smiles), dtype=bool)
+        is_val[train_idx[held[:n_held]]] = True
+        source = f"{n_held} training molecules held out of the fit (the validation split " \
+                 f"had too few)"
+    try:
+        return fit_proxy(fps[~is_val], y[~is_val], names, fps[is_val], y[is_val],
+                         progress=cfg.progress, validation_source=source)
+    except ProxyError as err:
+        raise BuildError(str(err)) from None
 
 
 def _learn_grammar(spool_path: Path, max_length: int) -> Grammar:
