@@ -477,7 +477,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
         results = mapper(_encode_chunk, chunked(checked(records), cfg.chunk_size * 4),
                            cfg.workers, _init_encode_worker,
                            (cfg.augment, cfg.seed, cfg.max_length),
-                           on_death=lambda item: ("reject", "a worker process died on it",
+                           on_death=lambda item: ("reject", "a worker died or failed on it",
                                                   item[0], None))
         for chunk in results:
             accepted, accepted_values = [], []
@@ -547,7 +547,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
                         _init_rollout_worker,
                         (grammar.to_json(), objectives.to_json(),
                          proxy.payload(with_training=False) if proxy is not None else None),
-                        on_death=lambda item: ("reject", "a worker process died on it", item[0]))
+                        on_death=lambda item: ("reject", "a worker died or failed on it", item[0]))
     for chunk in results:
         for status, canonical, eps in chunk:
             if status == "reject":  # ("reject", reason, molecule)

@@ -1,0 +1,64 @@
+#!/usr/bin/env python
+"""Sweep training hyper-parameters with Ray Tune (ASHA on the validation loss), then rank
+the best trials by calibration error.
+
+    python tune.py --dataset data/qed-traj --output_dir runs/qed-tune --num_samples 16
+    python tune.py --address auto ...   # on a running Ray cluster (see docs/cluster.md)
+
+Writes best_config.json, best_model/ (a checkpoint for generate.py), results.csv and
+curves.png under --output_dir; run it again with the same --output_dir to resume an
+interrupted sweep.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
+
+from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
+
+if __name__ == "__main__":
+    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+
+from transformers import HfArgumentParser  # noqa: E402
+
+from dt.corpus import BuildError  # noqa: E402
+from dt.prior import PriorError  # noqa: E402
+from dt.training import TrainingError  # noqa: E402
+from dt.tuning import SweepConfig, TuneError, best_config_line, run_sweep  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = HfArgumentParser(SweepConfig, description=__doc__.split("\n\n")[0],
+                              formatter_class=HelpFormatter)
+    try:
+        (cfg,) = parser.parse_args_into_dataclasses(args=argv)
+    except ValueError as err:
+        print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
+        return 2
+    if importlib.util.find_spec("ray") is None:
+        print('error: tune.py needs Ray Tune: pip install -e ".[ray]"', file=sys.stderr)
+        return 2
+    try:
+        result = run_sweep(cfg)
+    except (TuneError, BuildError, TrainingError, PriorError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: run the same command again to resume the sweep in "
+              f"{cfg.output_dir}", file=sys.stderr)
+        return 130
+    done = sum(r.status == "completed" for r in result.rows)
+    print(f"{len(result.rows)} trials ({done} completed); best configuration:")
+    print(best_config_line(result))
+    print(f"best model: {result.output_dir}/best_model (for generate.py --model); "
+          f"configuration {result.output_dir}/best_config.json, table results.csv, "
+          f"curves curves.png")
+    return 0
+
+
+if __name__ == "__main__":
+    run(main)
