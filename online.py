@@ -26,7 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
+from dt.cli import (HelpFormatter, OneLineParser, UsageError, parse_bool,  # noqa: E402
+                    quiet_interrupts, run)
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -70,22 +71,6 @@ class OnlineArguments:
     progress: bool = field(default=True, metadata={"help": "A progress bar (true/false)."})
 
 
-class UsageError(Exception):
-    """A bad command line: reported as one line, exit code 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> typing.NoReturn:  # argparse's own errors, as one line
-        raise UsageError(message)
-
-
-def _bool(text: str) -> bool:
-    low = text.strip().lower()
-    if low in ("true", "1", "yes"):
-        return True
-    if low in ("false", "0", "no"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
 def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str) -> None:
@@ -96,7 +81,7 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str) -> None:
         kind = hints[f.name]
         if typing.get_origin(kind) in (typing.Union, types.UnionType):  # X | None
             kind = next(a for a in typing.get_args(kind) if a is not type(None))
-        convert = _bool if kind is bool else kind
+        convert = parse_bool if kind is bool else kind
         group.add_argument(f"--{f.name}", type=convert, default=f.default,
                            choices=f.metadata.get("choices"), help=f.metadata.get("help"),
                            metavar=None if f.metadata.get("choices") else kind.__name__.upper())
@@ -104,14 +89,14 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str) -> None:
 
 def parse(argv: list[str] | None) -> tuple[OnlineArguments, object]:
     """(OnlineArguments, the method's Args) from the command line; UsageError if bad."""
-    pre = _Parser(add_help=False, allow_abbrev=False)
+    pre = OneLineParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS))
     known, _ = pre.parse_known_args(argv)
     method_args = method_module(known.method).Args
     clash = {f.name for f in dataclasses.fields(OnlineArguments)} & {
         f.name for f in dataclasses.fields(method_args)}
     assert not clash, f"flags defined twice: {clash}"
-    parser = _Parser(description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter,
+    parser = OneLineParser(description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter,
                      allow_abbrev=False, epilog="Each method has its own flags: "
                      + ", ".join(f"--method {m} --help" for m in METHODS) + ".")
     _add_fields(parser, OnlineArguments, "run")

@@ -3,7 +3,7 @@
 the best trials by calibration error.
 
     python tune.py --dataset data/qed-traj --output_dir runs/qed-tune --num_samples 16
-    python tune.py --address auto ...   # on a running Ray cluster (see docs/cluster.md)
+    python tune.py --address auto ...   # on a Ray cluster (README.md, "Running on a cluster")
 
 Writes best_config.json, best_model/ (a checkpoint for generate.py), results.csv and
 curves.png under --output_dir; run it again with the same --output_dir to resume an

@@ -47,6 +47,28 @@ def bar_options() -> dict:
     return {} if interactive else {"mininterval": LOG_INTERVAL_S, "maxinterval": LOG_INTERVAL_S}
 
 
+class UsageError(Exception):
+    """A bad command line: reported as one line, exit code 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose own errors raise :class:`UsageError` (the script prints one
+    line and exits 2) instead of printing usage and exiting itself."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(message)
+
+
+def parse_bool(text: str) -> bool:
+    """A true/false flag value (true/1/yes, false/0/no, any case); ArgumentTypeError else."""
+    low = text.strip().lower()
+    if low in ("true", "1", "yes"):
+        return True
+    if low in ("false", "0", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """``--help`` with each flag's default, stated once: a help text that already says what
     its default is (it mentions "default") is left as it is."""

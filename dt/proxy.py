@@ -12,7 +12,7 @@ and ``dt.sampling``).
   The prediction is the members' mean, the *spread* their standard deviation. ``python -m
   dt.proxy`` compares it with an MLP ensemble and Tanimoto kNN on noisy RDKit properties:
   ridge had the best held-out R² and MAE at a hundredth of the MLP's fit time
-  (docs/proxy.md has the numbers).
+  (README.md, "Learned proxies", has the numbers).
 * Domain: a molecule whose largest Tanimoto similarity to the proxy's training molecules is
   under :data:`DOMAIN_THRESHOLD` (0.3) is outside the proxy's domain (flagged in outputs).
 
@@ -417,7 +417,7 @@ def _fit_mlp_ensemble(fps: np.ndarray, z: np.ndarray, members: int = 5, hidden: 
             b2.detach().numpy().copy())
 
 
-# -- the comparison that chose the ensemble (python -m dt.proxy; docs/proxy.md) ---------------
+# -- the comparison that chose the ensemble (python -m dt.proxy; README.md, "Learned proxies") --
 
 
 def _ridge(x: np.ndarray, z: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray]:
@@ -495,7 +495,7 @@ if __name__ == "__main__":
     import argparse
 
     parser = argparse.ArgumentParser(description="Compare proxy models on noisy RDKit "
-                                     "properties of a SMILES CSV (docs/proxy.md).")
+                                     "properties of a SMILES CSV (README.md, section Learned proxies).")
     parser.add_argument("--input", required=True, help="SMILES CSV (first column), e.g. "
                         "MOSES's test split")
     parser.add_argument("--n_train", type=int, nargs="+", default=[1000, 5000])
