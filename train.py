@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
+from dt.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -143,10 +143,10 @@ def main(argv: list[str] | None = None) -> int:
     except (BuildError, TrainingError, PriorError, ValueError, ScoringError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         print(f"interrupted: what was saved so far is in {args.output_dir} "
               "(--resume_from_checkpoint last goes on from the newest checkpoint)", file=sys.stderr)
-        return 130
+        return interrupt_code(err)
     if is_main_process():
         ev = result.eval
         print(f"weights: {result.init}")

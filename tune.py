@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
+from dt.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -47,10 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     except (TuneError, BuildError, TrainingError, PriorError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         print(f"interrupted: run the same command again to resume the sweep in "
               f"{cfg.output_dir}", file=sys.stderr)
-        return 130
+        return interrupt_code(err)
     done = sum(r.status == "completed" for r in result.rows)
     print(f"{len(result.rows)} trials ({done} completed); best configuration:")
     print(best_config_line(result))

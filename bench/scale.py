@@ -31,7 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from dt.cli import machine_line  # noqa: E402
+from dt.cli import HelpFormatter, machine_line  # noqa: E402
 from dt.corpus import DEFAULT_CORPUS  # noqa: E402
 from dt.report import write_json  # noqa: E402
 
@@ -110,7 +110,7 @@ def sweep(dataset: Path, out: Path, search: str, num_samples: int, max_steps: in
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                 formatter_class=HelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny sizes, to check it runs")
     ap.add_argument("--input", default=None, help="corpus (default: MOSES train if it is at "
                     f"{MOSES}, else the embedded corpus, 20,000 molecules)")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
 
-from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
+from dt.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -34,9 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     except BuildError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         print("interrupted: nothing was written to the output directory", file=sys.stderr)
-        return 130
+        return interrupt_code(err)
     t = summary.trajectories
     print(f"wrote {cfg.out}: {summary.molecules_accepted}/{summary.molecules_read} molecules, "
           f"{t['train']} train + {t['validation']} validation trajectories")

@@ -11,6 +11,7 @@ This module imports only the standard library, so that it loads at once.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -22,14 +23,36 @@ def quiet_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill PID``), raised like Ctrl-C so that the same cleanup runs."""
+
+
+def _terminate(owner: int) -> Callable:
+    def handler(signum, frame) -> None:
+        if os.getpid() != owner:  # a forked worker: die as SIGTERM says, its parent cleans up
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        raise Terminated()
+    return handler
+
+
+def interrupt_code(err: KeyboardInterrupt) -> int:
+    """The exit code of an interrupted script: 143 for SIGTERM, 130 for Ctrl-C."""
+    return 143 if isinstance(err, Terminated) else 130
+
+
 def run(main: Callable[[], int], interrupted: str = "interrupted") -> NoReturn:
-    """``sys.exit(main())``; Ctrl-C prints ``interrupted`` on stderr and exits with 130."""
+    """``sys.exit(main())``; Ctrl-C prints ``interrupted`` on stderr and exits with 130, and
+    SIGTERM the same with 143: ``finally`` blocks run either way (temporary outputs are
+    removed, worker processes stopped)."""
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _terminate(os.getpid()))
     try:
         code = main()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         print(interrupted, file=sys.stderr)
-        code = 130
+        code = interrupt_code(err)
     sys.exit(code)
 
 

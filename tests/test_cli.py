@@ -1,17 +1,27 @@
-"""The scripts' shared entry point: exit codes, and Ctrl-C as one line."""
+"""The scripts' shared entry point: exit codes, and Ctrl-C or SIGTERM as one line."""
 
 from __future__ import annotations
 
+import os
 import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
+from conftest import ROOT
 from dt.cli import run
 
 
 def test_run_exits_with_main_s_code():
-    with pytest.raises(SystemExit) as stop:
-        run(lambda: 2)
+    previous = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(SystemExit) as stop:
+            run(lambda: 2)
+    finally:
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])
     assert stop.value.code == 2
 
 
@@ -19,12 +29,46 @@ def test_ctrl_c_is_one_line_and_exit_130(capsys):
     def main() -> int:
         raise KeyboardInterrupt
 
-    previous = signal.getsignal(signal.SIGINT)
+    previous = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
         with pytest.raises(SystemExit) as stop:
             run(main, "interrupted: nothing written")
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])
     assert stop.value.code == 130
     assert capsys.readouterr().err == "interrupted: nothing written\n"
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = open(f"/proc/{pid}/task/{pid}/children").read()
+    except OSError:
+        return []
+    return [int(c) for c in text.split()]
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="needs Linux's /proc")
+def test_sigterm_during_a_build_cleans_up_like_ctrl_c(tmp_path):
+    """kill PID while build_dataset.py works: one line, exit 143, no temporary directory and
+    no worker process left behind."""
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "data/build_dataset.py"), "--out",
+                             str(out), "--max_molecules", "4000", "--workers", "2",
+                             "--no_progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=tmp_path)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (list(tmp_path.glob(".o.tmp-*"))
+                                          and len(_children(proc.pid)) >= 2):
+        time.sleep(0.2)  # until the build has its temporary directory and its workers
+    workers = _children(proc.pid)
+    assert workers and proc.poll() is None, "the build ended before it could be signalled"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143
+    assert err.strip().count("\n") == 0 and "Traceback" not in err and "interrupted" in err
+    assert not out.exists() and not list(tmp_path.glob(".o.*"))
+    time.sleep(1.0)
+    assert not [w for w in workers if os.path.exists(f"/proc/{w}") and
+                open(f"/proc/{w}/stat").read().split()[2] != "Z"]
