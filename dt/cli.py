@@ -27,14 +27,17 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM (``kill PID``), raised like Ctrl-C so that the same cleanup runs."""
 
 
-def _terminate(owner: int) -> Callable:
-    def handler(signum, frame) -> None:
-        if os.getpid() != owner:  # a forked worker: die as SIGTERM says, its parent cleans up
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            os.kill(os.getpid(), signal.SIGTERM)
-            return
-        raise Terminated()
-    return handler
+def _terminate(signum, frame) -> None:
+    raise Terminated()
+
+
+def _default_sigterm() -> None:
+    # A forked worker dies at once on SIGTERM, as before: a Python handler would wait for a
+    # long RDKit call to return, and its parent does the cleanup.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+_fork_hook = False
 
 
 def interrupt_code(err: KeyboardInterrupt) -> int:
@@ -47,7 +50,11 @@ def run(main: Callable[[], int], interrupted: str = "interrupted") -> NoReturn:
     SIGTERM the same with 143: ``finally`` blocks run either way (temporary outputs are
     removed, worker processes stopped)."""
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, _terminate(os.getpid()))
+    global _fork_hook
+    signal.signal(signal.SIGTERM, _terminate)
+    if not _fork_hook:
+        os.register_at_fork(after_in_child=_default_sigterm)
+        _fork_hook = True
     try:
         code = main()
     except KeyboardInterrupt as err:

@@ -56,10 +56,13 @@ class Policy:
         if model.config.num_actions != grammar.num_actions:
             raise SamplingError(f"model {path}: {model.config.num_actions} actions but the "
                                 f"grammar has {grammar.num_actions}")
-        try:
-            proxy = load_proxy(path)
+        try:  # only a model trained with a proxy has one (metadata["proxy"] says so)
+            proxy = load_proxy(path) if "proxy" in meta else None
         except ProxyError as err:
             raise SamplingError(str(err)) from None
+        if "proxy" in meta and proxy is None:
+            raise SamplingError(f"model {path} was trained with a learned proxy, but its "
+                                "proxy/ directory is missing")
         measured = [n for n, m in zip(objectives.names, objectives.measured()) if m]
         if proxy is not None and proxy.names != measured:
             raise SamplingError(f"model {path}: its proxy predicts {', '.join(proxy.names)}, "

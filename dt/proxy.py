@@ -88,6 +88,9 @@ def max_tanimoto(fps: np.ndarray, reference_bits: np.ndarray, chunk: int = 8192)
     reference fingerprints ``reference_bits`` [R, FP_BITS / 8] (packed, ``np.packbits``);
     0 for an empty fingerprint or no reference. The reference is unpacked ``chunk`` rows at a
     time, so memory stays at [chunk, FP_BITS] floats whatever R is."""
+    if len(fps) > chunk:  # queries a chunk at a time too: memory [chunk, chunk], not [N, C]
+        return np.concatenate([max_tanimoto(fps[lo:lo + chunk], reference_bits, chunk)
+                               for lo in range(0, len(fps), chunk)])
     x = torch.from_numpy(fps.astype(np.float32))  # [N, D]
     n_x = x.sum(1, keepdim=True)  # [N, 1] bits on
     best = torch.zeros(len(fps))
@@ -316,8 +319,8 @@ def fit_proxy(fps: np.ndarray, y: np.ndarray, names: list[str], val_fps: np.ndar
     than MIN_TRAIN training or MIN_VALIDATION validation molecules, or non-finite values.
     """
     cfg = cfg or FitConfig()
-    y = np.asarray(y, dtype=np.float64).reshape(len(fps), -1)
-    val_y = np.asarray(val_y, dtype=np.float64).reshape(len(val_fps), -1)
+    y = np.asarray(y, dtype=np.float64).reshape(len(fps), len(names))
+    val_y = np.asarray(val_y, dtype=np.float64).reshape(len(val_fps), len(names))
     if len(fps) < MIN_TRAIN:
         raise ProxyError(f"--proxy needs at least {MIN_TRAIN} training molecules with a "
                          f"measured value, got {len(fps)}")
@@ -354,7 +357,10 @@ def _fit_ridge_ensemble(fps: np.ndarray, z: np.ndarray, cfg: FitConfig, progress
         c = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)  # [N]
         rows = np.flatnonzero(c)
         sw = np.sqrt(c[rows])[:, None]  # [R, 1]
-        xm, zm = (c @ fps) / c.sum(), (c @ z) / c.sum()  # [D], [M]
+        # the resample's means; fps stays uint8 (a float64 copy would be 8x its size)
+        xm = sum(c[lo:lo + chunk] @ fps[lo:lo + chunk].astype(np.float32)
+                 for lo in range(0, n, chunk)) / c.sum()  # [D]
+        zm = (c @ z) / c.sum()  # [M]
 
         def a_rows(lo: int, hi: int) -> np.ndarray:  # rows lo:hi of A, [<=chunk, D]
             return (fps[rows[lo:hi]] - xm) * sw[lo:hi]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -272,11 +273,11 @@ def _args_as_json(directory: str | Path, args: TrainingArguments) -> None:
 
 
 class _CheckpointCallback(TrainerCallback):
-    """Makes every checkpoint complete and pickle-light: the training-molecule record goes in,
-    the pickled training arguments become JSON."""
+    """Makes every checkpoint complete and pickle-light: the training-molecule record (and a
+    --proxy dataset's proxy) goes in, the pickled training arguments become JSON."""
 
-    def __init__(self, smiles: list[str], extra: np.ndarray | None = None):
-        self.smiles, self.extra = smiles, extra
+    def __init__(self, smiles: list[str], extra: np.ndarray | None = None, proxy=None):
+        self.smiles, self.extra, self.proxy = smiles, extra, proxy
 
     def on_save(self, args, state, control, **kwargs):
         if state.is_world_process_zero:
@@ -284,6 +285,8 @@ class _CheckpointCallback(TrainerCallback):
             if ckpt.is_dir():
                 save_training_molecules(ckpt, self.smiles, self.extra)
                 _args_as_json(ckpt, args)
+                if self.proxy is not None:
+                    self.proxy.save(ckpt / PROXY_DIR)
 
 
 class TimeBudgetCallback(TrainerCallback):
@@ -370,6 +373,10 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     if model_args.top_fraction < 1.0:  # the one top-fraction selection (the bench's BC too)
         signs = ObjectiveSet.from_json(data.meta.objectives).signs()  # top = low SA, etc.
         episodes = episodes.top_fraction(model_args.top_fraction, signs)
+    if proxy is not None:  # in the config before any checkpoint is written (they need it too)
+        model.config.metadata["proxy"] = {k: proxy.info.get(k) for k in
+                                          ("objectives", "model", "training_molecules",
+                                           "validation")}
     train_ds = TrajectoryWindows(episodes, spec)
     eval_ds = TrajectoryWindows(data.validation, spec) if data.validation is not None else None
     if eval_ds is None and args.eval_strategy != "no":
@@ -381,7 +388,8 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         model=model, args=args, train_dataset=train_ds, eval_dataset=eval_ds,
         data_collator=TrajectoryCollator(), compute_metrics=_compute_metrics,
         preprocess_logits_for_metrics=_preprocess_logits,
-        callbacks=[_CheckpointCallback(data.train.smiles, prior_molecules), *(callbacks or [])])
+        callbacks=[_CheckpointCallback(data.train.smiles, prior_molecules, proxy),
+                   *(callbacks or [])])
     trainer.return_lr_scale = model_args.return_lr_scale
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     evals = [r for r in trainer.state.log_history if "eval_loss" in r]
@@ -401,10 +409,6 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         metrics = trainer.evaluate()
     else:
         metrics = {}
-    if proxy is not None:  # recorded in the config; the files go beside the model, below
-        model.config.metadata["proxy"] = {k: proxy.info.get(k) for k in
-                                          ("objectives", "model", "training_molecules",
-                                           "validation")}
     # The training molecules' realism figures, printed beside every generation's.
     model.config.metadata["reference"] = {
         k: (round(v, 4) if isinstance(v, float) else v)
@@ -415,6 +419,8 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         save_training_molecules(args.output_dir, data.train.smiles, prior_molecules)
         if proxy is not None:
             proxy.save(Path(args.output_dir) / PROXY_DIR)
+        else:  # an earlier model's proxy in a reused directory is not this model's
+            shutil.rmtree(Path(args.output_dir) / PROXY_DIR, ignore_errors=True)
         write_log(trainer.state.log_history, args.output_dir)
     steps_per_window = model.config.tokens_per_step
     tokens = float(np.mean(train_ds.lengths)) * steps_per_window

@@ -60,7 +60,8 @@ from dt.grammar import STOP, Grammar, GrammarError, ring_sizes_of
 from dt.measured import MeasuredValues, average_duplicates
 from dt.tokens import encode_smiles
 from dt.objectives import ObjectiveSet
-from dt.proxy import MIN_VALIDATION, PROXY_DIR, Proxy, ProxyError, fit_proxy, fingerprints
+from dt.proxy import (MIN_VALIDATION, PROXY_DIR, FitConfig, Proxy, ProxyError, fingerprints,
+                      fit_proxy)
 from dt.scoring import Scorer
 from dt.workers import chunked, pool_map
 
@@ -613,18 +614,21 @@ def _fit_build_proxy(cfg: BuildConfig, names: list[str], spool_path: Path, keep:
     with quiet_rdkit():
         fps = fingerprints([to_mol(s) for s in smiles])  # [N, 2048] uint8
     is_val = np.array(split) == "validation"
+    fit, score = ~is_val, is_val  # the validation split is never fitted on
     source = "validation split"
     if is_val.sum() < MIN_VALIDATION:
         train_idx = np.flatnonzero(~is_val)
         held = np.random.default_rng(cfg.seed).permutation(len(train_idx))
-        n_held = max(MIN_VALIDATION, len(train_idx) // 10)
-        is_val = np.zeros(len(smiles), dtype=bool)
-        is_val[train_idx[held[:n_held]]] = True
+        n_held = min(max(MIN_VALIDATION, len(train_idx) // 10), len(train_idx))
+        score = np.zeros(len(smiles), dtype=bool)
+        score[train_idx[held[:n_held]]] = True
+        fit = ~is_val & ~score
         source = f"{n_held} training molecules held out of the fit (the validation split " \
                  f"had too few)"
     try:
-        return fit_proxy(fps[~is_val], y[~is_val], names, fps[is_val], y[is_val],
-                         progress=cfg.progress, validation_source=source)
+        return fit_proxy(fps[fit], y[fit], names, fps[score], y[score],
+                         FitConfig(seed=cfg.seed), progress=cfg.progress,
+                         validation_source=source)
     except ProxyError as err:
         raise BuildError(str(err)) from None
 

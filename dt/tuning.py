@@ -107,6 +107,8 @@ def check_config(cfg: SweepConfig) -> None:
         raise TuneError("--cpus_per_trial must be positive and --gpus_per_trial not negative")
     if cfg.search not in ("asha", "random"):
         raise TuneError(f"unknown --search {cfg.search!r}: choose asha or random")
+    if cfg.eval_episodes is not None and cfg.eval_episodes < 1:
+        raise TuneError("--eval_episodes must be at least 1")
     if cfg.rank_top < 1 or cfg.calibration_targets < 1 or cfg.calibrate_rollouts < 0:
         raise TuneError("--rank_top and --calibration_targets must be at least 1, "
                         "--calibrate_rollouts not negative")
@@ -329,10 +331,32 @@ def run_sweep(cfg: SweepConfig) -> SweepResult:
     dataset = cfg.dataset
     if Path(dataset).exists():
         dataset = str(Path(dataset).resolve())  # trials run in other working directories
-    base = {**asdict(cfg), "dataset": dataset, "output_dir": str(out)}
+    init_from = cfg.init_from
+    if init_from not in ("none", "auto"):
+        if Path(init_from).exists():
+            init_from = str(Path(init_from).resolve())  # trials run in their own directories
+        from dt.prior import PriorError
+        from dt.training import choose_prior
+
+        try:  # a prior that does not fit fails here as one line, not in every trial
+            choose_prior(init_from, data.meta)
+        except PriorError as err:
+            raise TuneError(str(err)) from None
+    base = {**asdict(cfg), "dataset": dataset, "output_dir": str(out), "init_from": init_from}
     out.mkdir(parents=True, exist_ok=True)
     with ray_connection(cfg.address, os.cpu_count() or 1):
+        import ray
+
+        have = ray.cluster_resources()  # a trial larger than the cluster would wait forever
+        if (cfg.cpus_per_trial > have.get("CPU", 0)
+                or cfg.gpus_per_trial > have.get("GPU", 0)):
+            raise TuneError(f"a trial asks for {cfg.cpus_per_trial:g} CPUs and "
+                            f"{cfg.gpus_per_trial:g} GPUs, the Ray cluster has "
+                            f"{have.get('CPU', 0):g} and {have.get('GPU', 0):g}")
         grid = _tuner(cfg, out, base).fit()
+    if grid.num_terminated + grid.num_errors < len(grid):
+        # Tune stops on Ctrl-C by itself and returns; the sweep is not finished
+        raise KeyboardInterrupt
     rows = _rows(grid, out, cfg.max_steps)
     done = sorted((r for r in rows if r.status == "completed"), key=lambda r: r.eval_loss)
     if not done:

@@ -72,6 +72,7 @@ import os
 import shutil
 import sys
 import tempfile
+import time
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -294,13 +295,14 @@ class Workbench:
 
     def _recover(self) -> None:
         """Under the lock: put back a model caught between the two renames of a swap, then
-        remove every leftover of a killed command (W's dot-entries but the lock)."""
+        remove every leftover of a killed command (only names the workbench makes: a user's
+        .git or .ipynb_checkpoints in W is left alone)."""
         olds = sorted(self.dir.glob(f".{MODEL_DIR}.old-*"), key=lambda p: p.stat().st_mtime)
         if not self.model_dir.exists() and olds:
             olds[-1].rename(self.model_dir)
             _note(f"note: restored {self.model_dir} (an update was killed while swapping models)")
         for path in sorted(self.dir.iterdir()):
-            if path.name.startswith(".") and path.name != LOCK_FILE:
+            if _own_leftover(path):
                 if path.is_dir() and not path.is_symlink():
                     shutil.rmtree(path, ignore_errors=True)
                 else:
@@ -328,7 +330,7 @@ class Workbench:
             raise WorkbenchError(f"{wb.dir} is already a workbench (use another --dir)")
         if wb.dir.exists() and not wb.dir.is_dir():
             raise WorkbenchError(f"{wb.dir} exists and is not a directory")
-        if wb.dir.is_dir() and any(not _init_leftover(p.name) for p in wb.dir.iterdir()):
+        if wb.dir.is_dir() and any(not _init_leftover(p) for p in wb.dir.iterdir()):
             raise WorkbenchError(f"{wb.dir} exists and is not empty: a workbench needs a "
                                  "directory of its own")
         if sum(x is not None for x in (model, dataset)) > 1 or (model is None and dataset is None
@@ -349,7 +351,7 @@ class Workbench:
             if wb.exists():
                 raise WorkbenchError(f"{wb.dir} is already a workbench")
             for p in wb.dir.iterdir():  # an init killed before it finished: start again
-                if p.name != LOCK_FILE:
+                if p.name != LOCK_FILE and _init_leftover(p):
                     shutil.rmtree(p) if p.is_dir() else p.unlink()
                     _note(f"note: removed {p}, left by an interrupted init")
             write_text_atomic(wb.dir / OBJECTIVE_FILE,
@@ -921,10 +923,31 @@ def _prior_misfits(smiles: list[str], init_from: str) -> tuple[list[str], set[st
     return out, tokens
 
 
-def _init_leftover(name: str) -> bool:
-    """Whether a file in a directory without workbench.json can be what an interrupted init
+_TEMP_PREFIXES = (".update-", f".{MODEL_DIR}.new-", f".{MODEL_DIR}.old-",
+                  *(f".{f}." for f in (STATE_FILE, OBJECTIVE_FILE, OBSERVATIONS, SUGGESTIONS)))
+_STALE_PNG_S = 600.0  # status writes its PNG without the lock: only an old temp one is stale
+
+
+def _own_leftover(path: Path) -> bool:
+    """Whether ``path`` (an entry of W) is a temporary entry of a workbench command: the
+    update's work directory, a model being swapped, an atomic write's temporary file (a
+    status PNG's only once it is old: status runs beside locked commands)."""
+    name = path.name
+    if name.startswith(_TEMP_PREFIXES):
+        return True
+    if name.startswith(f".{PROGRESS_PNG}."):
+        try:
+            return time.time() - path.stat().st_mtime > _STALE_PNG_S
+        except OSError:
+            return False
+    return False
+
+
+def _init_leftover(path: Path) -> bool:
+    """Whether an entry of a directory without workbench.json can be what an interrupted init
     left (then a new init may clear it)."""
-    return name.startswith(".") or name in (OBJECTIVE_FILE, OBSERVATIONS, SUGGESTIONS, MODEL_DIR)
+    return (path.name == LOCK_FILE or _own_leftover(path)
+            or path.name in (OBJECTIVE_FILE, OBSERVATIONS, SUGGESTIONS, MODEL_DIR))
 
 
 def _plain(x):

@@ -23,6 +23,7 @@ def test_a_two_trial_sweep_writes_its_best_configuration_and_model(tiny_dataset,
     r = subprocess.run([sys.executable, str(ROOT / "tune.py"), "--dataset", str(tiny_dataset),
                         "--output_dir", str(out), "--num_samples", "2", "--max_steps", "4",
                         "--evals_per_trial", "2", "--per_device_train_batch_size", "8",
+                        "--search", "random",  # ASHA may stop one of two trials: timing
                         "--calibration_targets", "3", "--calibrate_rollouts", "0",
                         "--progress", "false"],
                        capture_output=True, text=True, cwd=ROOT, timeout=300)
