@@ -134,7 +134,9 @@ class UpdateSettings:
     n_layer: int = _arg(4, "Blocks when training from scratch.")
     n_head: int = _arg(4, "Attention heads when training from scratch.")
     return_dropout: float = _arg(0.1, "As train.py --return_dropout.")
-    augment: int = _arg(2, "Atom orderings per observed molecule in the rebuilt dataset.")
+    augment: int = _arg(1, "Atom orderings per observed molecule in the rebuilt dataset. "
+                        "Above 1, random orderings bring SELFIES tokens the shipped prior "
+                        "lacks ([=Ring1], ...), and the model is then trained from scratch.")
     val_fraction: float = _arg(0.1, "Share of molecules held out (validation loss only).")
     workers: int = _arg(min(2, os.cpu_count() or 1), "Dataset-building processes.")
 
@@ -750,6 +752,9 @@ class Workbench:
                  "validation_loss": result.eval.get("eval_loss"),
                  "proxy": bool(state.get("proxy") and _build_has_proxy()),
                  "left_out": {"molecules": left_out[0], "tokens": left_out[1]}}
+        if result.init.startswith("from scratch") and settings.init_from == "auto":
+            _note(f"note: this update trained from scratch, not from the prior ({result.init}); "
+                  "its compounds will be far less drug-like")
         if left_out[0]:
             _note(f"note: {left_out[0]} observed molecule(s) left out of training: their "
                   f"SELFIES use {', '.join(left_out[1])}, which the prior lacks (kept as "
