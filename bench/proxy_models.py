@@ -1,0 +1,162 @@
+#!/usr/bin/env python
+"""The comparison that chose the learned proxy's model (README.md, "Learned proxies").
+
+    python bench/proxy_models.py --input ../shared/data/moses_test.csv.gz \
+        --n_train 1000 5000 --n_val 2000
+
+Ridge regressions (three penalties), Tanimoto kNN, the chosen bootstrap ridge ensemble
+(``dt.proxy.fit_proxy``) and an MLP ensemble, on Morgan fingerprints of a seeded sample of
+the corpus, with noisy RDKit properties (Crippen logP, 10 x QED, Gaussian noise of sd 0.3)
+as stand-in assay values; prints one JSON row per model: held-out R², MAE, fit seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from dt.chem import quiet_rdkit, to_mol  # noqa: E402
+from dt.proxy import FP_BITS, FitConfig, fingerprints, fit_proxy, metrics  # noqa: E402
+
+
+def _fit_mlp_ensemble(fps: np.ndarray, z: np.ndarray, members: int = 5, hidden: int = 256,
+                      epochs: int = 40, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """The comparison's MLP ensemble (2048 -> H -> ReLU -> M per member), E members trained
+    together (their parameters are disjoint, so this is E
+    independent fits). A fingerprint has ~40 of its 2048 bits on, so the first layer is an
+    ``embedding_bag`` sum over the on bits' rows of w1 (all members at once), not a dense
+    matmul. Each member weights every sample of a minibatch by its own Poisson(1) draw (the
+    online bootstrap), so the members see different resamples of the data. ``z`` [N, M] are
+    standardised targets. Returns w1 [E, D, H], b1 [E, H], w2 [E, H, M], b2 [E, M]."""
+    import torch.nn.functional as F
+
+    n, m = z.shape
+    e, h, d = members, hidden, FP_BITS
+    on = [np.flatnonzero(row) for row in fps]  # the on bits of each molecule
+    t = torch.from_numpy(z.astype(np.float32))  # [N, M]
+    gen = torch.Generator().manual_seed(seed)
+    # PyTorch's Linear initialisation (uniform in ±1/sqrt(fan_in)), drawn from the seeded
+    # generator so that the global RNG is neither used nor disturbed
+    w1 = ((torch.rand(d, e * h, generator=gen) * 2 - 1) / math.sqrt(d)).requires_grad_()
+    b1 = ((torch.rand(e * h, generator=gen) * 2 - 1) / math.sqrt(d)).requires_grad_()
+    w2 = ((torch.rand(e, h, m, generator=gen) * 2 - 1) / math.sqrt(h)).requires_grad_()
+    b2 = ((torch.rand(e, m, generator=gen) * 2 - 1) / math.sqrt(h)).requires_grad_()
+    params = [w1, b1, w2, b2]
+    opt = torch.optim.AdamW(params, lr=1e-3, weight_decay=1e-5)
+    bs = min(64, n)
+    for _ in range(epochs * math.ceil(n / bs)):
+        idx = torch.randint(n, (bs,), generator=gen).numpy()  # [B]
+        bits = [on[i] for i in idx]
+        flat = torch.from_numpy(np.concatenate(bits).astype(np.int64))
+        offsets = torch.from_numpy(np.cumsum([0] + [len(b) for b in bits[:-1]]))
+        pre = F.embedding_bag(flat, w1, offsets, mode="sum") + b1  # [B, E * H]
+        hid = torch.relu(pre.view(bs, e, h)).transpose(0, 1)  # [E, B, H]
+        out = torch.baddbmm(b2[:, None, :], hid, w2)  # [E, B, M]
+        weight = torch.poisson(torch.ones(e, bs, 1), generator=gen)  # [E, B, 1] bootstrap
+        loss = (weight * (out - t[idx][None]) ** 2).mean(dim=(1, 2)).sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    w1 = w1.detach().view(d, e, h).permute(1, 0, 2).contiguous()  # [E, D, H]
+    return (w1.numpy(), b1.detach().view(e, h).numpy().copy(), w2.detach().numpy().copy(),
+            b2.detach().numpy().copy())
+
+
+def _ridge(x: np.ndarray, z: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ridge regression weights [D, M] and intercept [M] of standardised targets."""
+    xm = x.mean(0)
+    xc = x - xm
+    w = np.linalg.solve(xc.T @ xc + lam * np.eye(x.shape[1]), xc.T @ z)
+    return w, -xm @ w
+
+
+def _knn(train_fps: np.ndarray, y: np.ndarray, fps: np.ndarray, k: int = 5) -> np.ndarray:
+    """Tanimoto-weighted mean of the k nearest training molecules' values: [N, M]."""
+    a = torch.from_numpy(fps.astype(np.float32))
+    b = torch.from_numpy(train_fps.astype(np.float32))
+    common = a @ b.T
+    sim = common / (a.sum(1, keepdim=True) + b.sum(1)[None] - common).clamp_min(1)
+    top, idx = sim.topk(k, dim=1)
+    wts = (top + 1e-6) / (top + 1e-6).sum(1, keepdim=True)
+    return (wts[..., None].numpy() * y[idx.numpy()]).sum(1)
+
+
+def compare(path: str, n_train: int, n_val: int, seed: int = 0, mlp: bool = True
+            ) -> list[dict]:
+    """R², MAE and fit seconds of ridge, kNN and (``mlp``) an MLP ensemble on molecules
+    (``path``: a SMILES CSV) with noisy RDKit properties as stand-in assay values."""
+    import gzip
+
+    from rdkit.Chem import Crippen, QED
+
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        lines = [ln.split(",")[0].strip() for ln in f][1:]
+    rng = np.random.default_rng(seed)
+    smiles = [lines[i] for i in rng.choice(len(lines), n_train + n_val, replace=False)]
+    with quiet_rdkit():
+        mols = [to_mol(s) for s in smiles]
+    fps = fingerprints(mols)
+    # stand-in assays: logP and QED (x10) with measurement noise
+    y = np.array([[Crippen.MolLogP(m), 10 * QED.qed(m)] for m in mols])
+    y = y + rng.normal(0, [0.3, 0.3], y.shape)
+    names = ["logp_noisy", "qed10_noisy"]
+    tr, va = slice(0, n_train), slice(n_train, None)
+    mean, std = y[tr].mean(0), y[tr].std(0)
+    rows = []
+
+    def add(model: str, pred: np.ndarray, seconds: float) -> None:
+        m = metrics(y[va], pred, names)
+        rows.append({"model": model, "n_train": n_train, "seconds": round(seconds, 1),
+                     **{f"r2_{n}": m["r2"][n] for n in names},
+                     **{f"mae_{n}": m["mae"][n] for n in names}})
+
+    for lam in (3.0, 10.0, 30.0):
+        t0 = time.perf_counter()
+        w, b = _ridge(fps[tr].astype(np.float64), (y[tr] - mean) / std, lam)
+        add(f"ridge lambda={lam:g}", (fps[va] @ w + b) * std + mean, time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    add("kNN-Tanimoto k=5", _knn(fps[tr], y[tr], fps[va]), time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    proxy = fit_proxy(fps[tr], y[tr], names, fps[va], y[va], FitConfig(seed=seed))
+    add("ridge bootstrap ensemble x5 lambda=10 (chosen)", proxy.predict_fps(fps[va])[0],
+        time.perf_counter() - t0)
+    if mlp:
+        t0 = time.perf_counter()
+        w1, b1, w2, b2 = (torch.from_numpy(a) for a in
+                          _fit_mlp_ensemble(fps[tr], (y[tr] - mean) / std, seed=seed))
+        x = torch.from_numpy(fps[va].astype(np.float32))
+        with torch.no_grad():
+            z = torch.relu(x @ w1 + b1[:, None]) @ w2 + b2[:, None]  # [E, N, M]
+        add("MLP ensemble 5x256, 40 epochs", z.mean(0).double().numpy() * std + mean,
+            time.perf_counter() - t0)
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description="Compare proxy models on noisy RDKit "
+                                     "properties of a SMILES CSV (README.md, section Learned proxies).")
+    parser.add_argument("--input", required=True, help="SMILES CSV (first column), e.g. "
+                        "MOSES's test split")
+    parser.add_argument("--n_train", type=int, nargs="+", default=[1000, 5000])
+    parser.add_argument("--n_val", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no_mlp", action="store_true", help="Skip the (slow) MLP ensemble.")
+    a = parser.parse_args()
+    for n in a.n_train:
+        for row in compare(a.input, n, a.n_val, a.seed, mlp=not a.no_mlp):
+            print(json.dumps(row))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
