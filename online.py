@@ -10,7 +10,8 @@ fine-tuning of a trained Decision Transformer (dt-online, the Online Decision Tr
 The budget counts oracle calls: distinct molecules scored (each new partial molecule an
 episode passes through is one; see dt/env.py). --out receives best.csv (the best compounds,
 with descriptors), oracle_calls.csv (every call: index, SMILES, score), top10.png (the mean of
-the 10 best against oracle calls) and summary.json. The same seed gives the same output.
+the 10 best against oracle calls) and summary.json; dt-online also writes model/, the fine-tuned
+checkpoint (generate.py --model OUT/model samples it). The same seed gives the same output.
 """
 
 from __future__ import annotations
@@ -185,6 +186,11 @@ def main(argv: list[str] | None = None) -> int:
         "args": dataclasses.asdict(args), "method_args": dataclasses.asdict(method_args),
         "history": result.history,
     }
+    written = "best.csv, oracle_calls.csv, top10.png, summary.json"
+    if result.save is not None:  # dt-online: the fine-tuned checkpoint, for generate.py
+        result.save(out / "model")
+        summary["model"] = str(out / "model")
+        written += ", model/"
     write_json(str(out / "summary.json"), summary)
     print(f"{args.method}: {len(log)} oracle calls, {result.env_steps} environment steps, "
           f"{len(result.episode_returns)} episodes in {elapsed:.1f} s (stopped by the "
@@ -192,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     if top10 is not None:
         print(f"best {best[0]['score']:.4f} {best[0]['smiles']}; top-10 mean {top10:.4f}, "
               f"AUC top-10 {summary['auc_top10']:.4f}")
-    print(f"wrote {out}/best.csv, oracle_calls.csv, top10.png, summary.json")
+    print(f"wrote {out}/{written}")
     return 0
 
 

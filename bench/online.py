@@ -109,6 +109,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--json", default=None, help="output JSON (default bench/out/online.json, "
                    "online-quick.json, online-smoke.json)")
     p.add_argument("--plot_dir", default=None, help="PNGs, one per task (default bench/out)")
+    p.add_argument("--entropy_target", default="auto",
+                   help="dt-online's entropy constraint (online.py --entropy_target): auto, "
+                        "off or nats")
     p.add_argument("--no_progress", action="store_true", help="hide the progress bar")
     args = p.parse_args(argv)
     args.mode = "smoke" if args.smoke else "quick" if args.quick else "full"
@@ -290,7 +293,6 @@ def run_random(objective: str, budget: int, seed: int, corpus: str) -> list:
     from dt.chem import canonical_smiles, quiet_rdkit, to_mol
     from dt.env import Oracle
     from dt.objectives import ObjectiveSet
-    from dt.odt import _Scored
 
     oracle = Oracle(ObjectiveSet.parse(objective))
     pool = random_pool(corpus)
@@ -302,7 +304,7 @@ def run_random(objective: str, budget: int, seed: int, corpus: str) -> list:
             mol = to_mol(pool[i])
             key = canonical_smiles(mol) if mol is not None else None
             if key:
-                oracle.score(_Scored(mol, key))
+                oracle.score_mol(mol, key)
     return oracle.log
 
 
@@ -400,7 +402,8 @@ def run_cell(args, task: str, objective: str, budget: int, seed: int, method: st
         if method == "dt-online":
             from dt.odt import Args as OdtArgs
             odt_args = OdtArgs(model=str(dt["model"]), dataset=str(dt["dataset"]),
-                               temperature=DT_TEMPERATURE)
+                               temperature=DT_TEMPERATURE,
+                               entropy_target=args.entropy_target)
         log, result = run_agent(method, objective, budget, seed, odt_args)
         info = {"env_steps": result.env_steps, "stopped_by": result.stopped_by,
                 "episodes": len(result.episode_returns)}

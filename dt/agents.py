@@ -31,6 +31,7 @@ import math
 from collections.abc import Callable, Iterator
 from types import ModuleType
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -217,6 +218,9 @@ class TrainResult:
     episode_returns: list[float] = field(default_factory=list)
     env_steps: int = 0
     stopped_by: str = ""
+    save: Callable[[Path], None] | None = None
+    """Writes the trained policy as a directory that outlives the run (dt-online: a molDT
+    checkpoint ``generate.py`` reads); None for a method whose policy is not kept."""
 
 
 def check_common(a: Any) -> None:

@@ -57,6 +57,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 from gymnasium import spaces
+from rdkit import Chem
 
 from dt.features import CHEM_FEATURES, FP_BITS, GRAMMAR_FEATURES, chem_features, feature_names, \
     state_features
@@ -172,7 +173,12 @@ class Oracle:
     def score(self, state: GrammarState) -> np.ndarray:
         """[K] float64 objective values of ``state``'s molecule; a first-time molecule is logged
         as an oracle call. NaN (and no call) when RDKit rejects the molecule."""
-        mol, key = state.mol(), state.smiles()
+        return self.score_mol(state.mol(), state.smiles())
+
+    def score_mol(self, mol: Chem.Mol | None, key: str | None) -> np.ndarray:
+        """[K] float64 objective values of an RDKit molecule whose canonical SMILES is ``key``
+        (the oracle's cache key: the same molecule must always get the same key); a
+        first-time key is logged as an oracle call. NaN (and no call) for None or no key."""
         if mol is None or not key:
             return np.full(len(self.objectives), np.nan)
         values = self.scorer.score_mols([mol], [key])[0]

@@ -25,9 +25,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[str], object]) -> Non
     os.close(fd)
     try:
         write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, p)
     finally:
         if os.path.exists(tmp):
@@ -71,3 +69,30 @@ def unwritable_reason(path: str | os.PathLike) -> str | None:
     if p.exists() and not os.access(p, os.W_OK) and not os.access(p.parent, os.W_OK):
         return f"{p} is not writable"
     return None
+
+
+def write_dir_atomic(path: str | os.PathLike, fill: Callable[[Path], object]) -> None:
+    """Call ``fill(tmp_dir)`` to write a directory, then put it in place of ``path`` as a
+    whole: a temporary sibling renamed onto it, the old one (if any) moved aside first and
+    removed after. If ``fill`` raises, ``path`` is untouched and the temporary is removed."""
+    import shutil
+
+    dst = Path(path)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.tmp-", dir=dst.parent))
+    try:
+        fill(tmp)
+        os.chmod(tmp, 0o777 & ~_umask())
+        old = dst.with_name(f".{dst.name}.old-{os.getpid()}")
+        if dst.exists():
+            dst.rename(old)
+        tmp.rename(dst)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask

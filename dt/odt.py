@@ -32,9 +32,17 @@ It starts from an offline checkpoint (``--model``) and repeats rounds of:
    cross-entropy on the next action, the model's dropout and return dropout on. The
    optimiser's state starts fresh (a checkpoint keeps only weights).
 
-ODT's entropy constraint is not taken over: the training windows carry no legal-action masks,
-and an entropy over all actions would reward illegal ones; exploration comes from sampling at
-the model's temperature. Training runs on one torch thread (``dt.agents.one_thread``). The
+5. **Entropy constraint** (ODT's, for discrete actions). The policy's mean entropy H at each
+   training step, over the grammar's legal actions of every window step (the masks the
+   rollouts use, replayed once per buffered episode; a start fragment's forced steps are left
+   out) at temperature 1, is kept at or above a target β by a learned weight α on an entropy
+   bonus: the loss is CE − α·H, and log α descends α·(H − β), so α grows while H < β and
+   shrinks towards 0 once the constraint holds (ODT's dual temperature). ``entropy_target``
+   "auto" takes β from the offline model's own H on the first batch, so online training may
+   sharpen the policy only where the cross-entropy gains more than the constraint costs;
+   "off" trains on the cross-entropy alone.
+
+Training runs on one torch thread (``dt.agents.one_thread``). The
 rollouts draw from a generator seeded per round from the run's seed, the windows from a
 seeded NumPy generator, dropout from torch's global RNG reseeded inside ``fork_rng`` (restored
 after): the same seed gives the same run on a machine, and no global RNG state changes.
@@ -95,6 +103,15 @@ class Args:
                                "about 2,000 QED oracle calls).")
     weight_decay: float = arg(5e-4, "AdamW weight decay (ODT's).")
     max_grad_norm: float = arg(0.25, "Gradient-norm clip (ODT's).")
+    entropy_target: str = arg("auto", "ODT's entropy constraint: keep the policy's mean "
+                              "entropy per step (nats, over the legal actions, at temperature "
+                              "1) at least this, by a learned weight on an entropy bonus. "
+                              "'auto': the offline model's own entropy on the first training "
+                              "batch; 'off': no constraint (cross-entropy only); or a number.")
+    entropy_weight: float = arg(0.1, "The entropy bonus's starting weight α (ODT's initial "
+                                "temperature, 0.1); learned after, with the constraint.")
+    entropy_weight_lr: float = arg(0.01, "Adam learning rate of log α (higher than ODT's 1e-4: "
+                                   "a run here makes hundreds of updates, not 100,000s).")
     target_quantile: float = arg(1.0, "The rollouts' target starts from this quantile of the "
                                  "buffer's returns per objective, in the objective's direction "
                                  "(1: the best; with an empty buffer, the model's training "
@@ -132,11 +149,35 @@ class Args:
         if not 0 <= self.target_quantile <= 1 or not math.isfinite(self.target_boost):
             raise ValueError("--target_quantile must lie in [0, 1] and --target_boost be a "
                              "finite number")
+        self.entropy_beta()  # raises for a malformed --entropy_target
+        if not (self.entropy_weight > 0 and math.isfinite(self.entropy_weight)):
+            raise ValueError(f"--entropy_weight must be a positive number, got "
+                             f"{self.entropy_weight}")
+        if not (self.entropy_weight_lr >= 0 and math.isfinite(self.entropy_weight_lr)):
+            raise ValueError(f"--entropy_weight_lr must be >= 0, got {self.entropy_weight_lr}")
         if self.temperature is not None and not (self.temperature > 0
                                                  and math.isfinite(self.temperature)):
             raise ValueError(f"--temperature must be a positive number, got {self.temperature}")
         if self.guidance is not None and not math.isfinite(self.guidance):
             raise ValueError(f"--guidance must be a finite number, got {self.guidance}")
+
+
+    def entropy_beta(self) -> float | str | None:
+        """The entropy target: None ("off"), "auto", or a number of nats (>= 0); ValueError
+        (one line) for anything else."""
+        text = str(self.entropy_target).strip().lower()
+        if text in ("off", "none"):
+            return None
+        if text == "auto":
+            return "auto"
+        try:
+            beta = float(text)
+        except ValueError:
+            beta = float("nan")
+        if not (beta >= 0 and math.isfinite(beta)):
+            raise ValueError(f"--entropy_target must be 'auto', 'off' or a number of nats >= 0, "
+                             f"got {self.entropy_target!r}")
+        return beta
 
 
 def grammar_source(args: Args) -> str | None:
@@ -209,19 +250,6 @@ class BudgetSpent(Exception):
     """Raised by :class:`OracleScorer` right after the oracle call that spends the budget."""
 
 
-class _Scored:
-    """A molecule in the shape :meth:`dt.env.Oracle.score` reads (``mol()``, ``smiles()``)."""
-
-    def __init__(self, mol, key: str):
-        self._mol, self._key = mol, key
-
-    def mol(self):
-        return self._mol
-
-    def smiles(self) -> str:
-        return self._key
-
-
 class _Ready:
     """Scores computed at submission (the ``PendingScores`` interface)."""
 
@@ -260,7 +288,7 @@ class OracleScorer:
                 out[i] = self.oracle.scorer.score_mols([mol], [key])[0]
                 continue
             before = self.oracle.calls
-            out[i] = self.oracle.score(_Scored(mol, key))
+            out[i] = self.oracle.score_mol(mol, key)
             if self.oracle.calls > before and self.meter.step(0):
                 raise BudgetSpent
         return _Ready(out)
@@ -308,15 +336,47 @@ def to_episodes(episodes: Sequence[Episode]) -> Episodes:
                     np.stack([e.final for e in episodes]).astype(np.float32))
 
 
+def legal_masks(grammar: Grammar, actions: Sequence[int], fragment: int = 0,
+                ring_limits: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The rollouts' legal-action masks along an episode: [T, A] bool, row t the actions
+    legal before a_t (``Grammar.legal_mask``, the fragment protected after its ``fragment``
+    actions, as ``dt.sampling`` does), and [T] bool, True at the steps the policy chose
+    (t >= ``fragment``: a start fragment's actions are forced, not sampled)."""
+    state = grammar.new_state()
+    masks = []
+    for t, a in enumerate(actions):
+        if fragment and t == fragment:
+            state.protected = state.num_atoms  # later edits add to the fragment
+        masks.append(grammar.legal_mask(state, ring_limits))
+        grammar.apply(state, int(a))
+    return np.stack(masks), np.arange(len(actions)) >= fragment
+
+
+def mean_entropy(logits: torch.Tensor, legal: torch.Tensor, steps: torch.Tensor
+                 ) -> torch.Tensor:
+    """The policy's mean entropy (nats) over the weighted steps: logits [B, T, A], legal
+    [B, T, A] bool (every row with at least one True), steps [B, T] float weights (0: a
+    padded or forced step). A scalar, differentiable in ``logits``."""
+    logp = torch.log_softmax(logits.float().masked_fill(~legal, float("-inf")), dim=-1)
+    # p log p with log p set to 0 where illegal: 0 * -inf would be NaN, in the forward and
+    # (through a mask applied after the product) in the gradient
+    h = -(logp.exp() * logp.masked_fill(~legal, 0.0)).sum(-1)  # [B, T]
+    return (h * steps).sum() / steps.sum().clamp_min(1.0)
+
+
 class ReplayBuffer:
     """The ``capacity`` most recent trajectories (first in, first out), and batches of
     training windows drawn from them. With ``distinct`` it holds each action sequence once:
-    a trajectory already there is moved to the newest end rather than added again."""
+    a trajectory already there is moved to the newest end rather than added again. With
+    ``masks`` (a function of an episode and its forced-step count, :func:`legal_masks`) each
+    added episode's legal-action masks are computed once and every batch carries them."""
 
-    def __init__(self, capacity: int, distinct: bool = False):
-        self.capacity, self.distinct = capacity, distinct
-        # key -> episode, oldest first; the key is the action sequence (distinct) or a count
-        self._items: OrderedDict[tuple[int, ...] | int, Episode] = OrderedDict()
+    def __init__(self, capacity: int, distinct: bool = False,
+                 masks: Callable[[Episode, int], tuple[np.ndarray, np.ndarray]] | None = None):
+        self.capacity, self.distinct, self.masks = capacity, distinct, masks
+        # key -> (episode, its masks or None), oldest first; the key is the action sequence
+        # (distinct) or a count
+        self._items: OrderedDict[tuple[int, ...] | int, tuple] = OrderedDict()
         self._added = 0
 
     def __len__(self) -> int:
@@ -325,21 +385,24 @@ class ReplayBuffer:
     @property
     def episodes(self) -> list[Episode]:
         """The trajectories, oldest first."""
-        return list(self._items.values())
+        return [ep for ep, _ in self._items.values()]
 
-    def add(self, episodes: Iterable[Episode]) -> None:
-        """Append ``episodes`` (oldest first); the oldest in the buffer leave to make room."""
+    def add(self, episodes: Iterable[Episode], fragment: int = 0) -> None:
+        """Append ``episodes`` (oldest first), whose first ``fragment`` actions were forced (a
+        start fragment); the oldest in the buffer leave to make room."""
         for ep in episodes:
             key = tuple(ep.actions) if self.distinct else self._added
             self._added += 1
-            self._items.pop(key, None)
-            self._items[key] = ep
+            old = self._items.pop(key, None)
+            masks = (old[1] if old is not None else self.masks(ep, fragment)) \
+                if self.masks is not None else None
+            self._items[key] = (ep, masks)
             if len(self._items) > self.capacity:
                 self._items.popitem(last=False)
 
     def returns(self) -> np.ndarray:
         """[N, K] the final-molecule values of the buffer's trajectories."""
-        return (np.stack([e.final for e in self._items.values()]) if self._items
+        return (np.stack([ep.final for ep in self.episodes]) if self._items
                 else np.zeros((0, 0)))
 
     def sample(self, n: int, spec: SequenceSpec, rng: np.random.Generator
@@ -347,12 +410,26 @@ class ReplayBuffer:
         """A collated batch of ``n`` windows, each drawn uniformly from all the windows of the
         buffer (as an offline epoch sees them: an episode longer than the context gives
         several): returns_to_go [n, T, K], states [n, T, D], actions, timesteps, labels and
-        attention_mask [n, T], scaled and normalised by ``spec``."""
+        attention_mask [n, T], scaled and normalised by ``spec``; with masks also
+        legal_actions [n, T, A] bool and entropy_steps [n, T] float (1 at a chosen step)."""
         from dt.sequences import TrajectoryCollator, TrajectoryWindows
 
         ds = TrajectoryWindows(to_episodes(self.episodes), spec)  # every window of the buffer
-        items = [ds[int(j)] for j in rng.integers(len(ds), size=n)]
-        return TrajectoryCollator()(items)
+        picks = rng.integers(len(ds), size=n)
+        batch = TrajectoryCollator()([ds[int(j)] for j in picks])
+        if self.masks is not None:
+            stored = [m for _, m in self._items.values()]
+            t, a = batch["actions"].shape[1], stored[0][0].shape[1]
+            legal = torch.ones(n, t, a, dtype=torch.bool)  # padding: any row, weight 0
+            steps = torch.zeros(n, t)
+            for row, j in enumerate(picks):
+                i, start = ds.index[j]
+                length = ds.lengths[j]
+                mask, free = stored[i]
+                legal[row, :length] = torch.from_numpy(mask[start:start + length])
+                steps[row, :length] = torch.from_numpy(free[start:start + length]).float()
+            batch["legal_actions"], batch["entropy_steps"] = legal, steps
+        return batch
 
 
 def offline_episodes(path: str, policy: Policy, weights: np.ndarray, n: int) -> list[Episode]:
@@ -401,8 +478,9 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
           progress: bool = False) -> TrainResult:
     """Fine-tune ``args.model`` online until the budget is spent; ``make_env`` builds an
     environment whose oracle counts and logs the run's calls (its start fragment, step limit
-    and ring limits are the rollouts'). The model is trained in memory, not saved. Returns the
-    run's :class:`~dt.agents.TrainResult` (``episode_returns``: each rollout's final score).
+    and ring limits are the rollouts'). The model is trained in memory; the returned
+    :class:`~dt.agents.TrainResult`'s ``save`` writes it as a checkpoint (:func:`save_model`;
+    ``episode_returns``: each rollout's final score).
 
     Raises ValueError for bad ``args``, EnvError for a model or dataset that does not fit.
     """
@@ -413,7 +491,10 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
     policy = check_env(args, env)
     oracle, model, spec = env.oracle, policy.model, policy.spec
     direction = np.where(oracle.weights < 0, -1.0, 1.0)  # [K] the better way per objective
-    buffer = ReplayBuffer(args.buffer_size, args.distinct)
+    beta = args.entropy_beta()  # None: no constraint; "auto": set from the first batch
+    def masks(ep: Episode, forced: int) -> tuple[np.ndarray, np.ndarray]:
+        return legal_masks(policy.grammar, ep.actions, forced, env.ring_limits)
+    buffer = ReplayBuffer(args.buffer_size, args.distinct, masks if beta is not None else None)
     if args.dataset:
         buffer.add(offline_episodes(args.dataset, policy, oracle.weights, args.buffer_size))
     meter = Meter(oracle, budget, progress, NAME)
@@ -426,6 +507,8 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
         torch.manual_seed(seed)  # dropout and return dropout, inside the fork
         opt = torch.optim.AdamW(model.parameters(), lr=args.learning_rate,
                                 weight_decay=args.weight_decay)
+        log_alpha = torch.tensor(math.log(args.entropy_weight), requires_grad=True)
+        alpha_opt = torch.optim.Adam([log_alpha], lr=args.entropy_weight_lr)
         while True:
             # -- rollouts at a target above the best seen ------------------------------------
             target = target_returns(buffer.returns(), policy, direction, args)  # [K]
@@ -443,19 +526,31 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
             # -- hindsight relabelling into the buffer ---------------------------------------
             new = [ep for ep in (relabel(policy.grammar, r, oracle.scorer) for r in outs)
                    if ep is not None]
-            buffer.add(new)
+            buffer.add(new, fragment)
             scores = [oracle.scalar(r.achieved) for r in outs]
             result.episode_returns += scores
             if spent:
                 break
             # -- a few gradient steps on windows of the buffer -------------------------------
             model.train()
-            losses = []
+            losses, entropies = [], []
             for _ in range(args.updates_per_round if len(buffer) else 0):
                 batch = buffer.sample(args.batch_size, spec, rng)
-                loss = model(**batch).loss  # mean cross-entropy over the real steps
+                legal, steps = batch.pop("legal_actions", None), batch.pop("entropy_steps", None)
+                out = model(**batch)
+                loss = out.loss  # mean cross-entropy over the real steps
+                total = loss
+                if beta is not None:  # ODT: CE - alpha H, alpha the dual of H >= beta
+                    h = mean_entropy(out.logits, legal, steps)
+                    if beta == "auto":
+                        beta = float(h.item())  # the offline model's own entropy
+                    total = loss - log_alpha.exp().detach() * h
+                    alpha_opt.zero_grad()
+                    (log_alpha.exp() * (h.detach() - beta)).backward()
+                    alpha_opt.step()
+                    entropies.append(h.item())
                 opt.zero_grad()
-                loss.backward()
+                total.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
                 opt.step()
                 losses.append(loss.item())
@@ -463,8 +558,41 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
                 "iteration": iteration, "env_steps": meter.env_steps,
                 "oracle_calls": oracle.calls, "episodes": n, "relabelled": len(new),
                 "mean_return": mean_or_nan(scores), "target": target.tolist(),
-                "buffer": len(buffer), "loss": mean_or_nan(losses)})
+                "buffer": len(buffer), "loss": mean_or_nan(losses),
+                "entropy": mean_or_nan(entropies),
+                "entropy_target": beta if isinstance(beta, float) else None,
+                "entropy_weight": float(log_alpha.detach().exp())})
             iteration += 1
     model.eval()
     result.env_steps, result.stopped_by = meter.env_steps, meter.stopped_by
+    info = {"source": str(args.model), "objective": oracle.objectives.to_json(),
+            "oracle_calls": oracle.calls, "rounds": iteration, "seed": seed,
+            "dataset": args.dataset}
+    result.save = lambda directory: save_model(model, Path(args.model), Path(directory), info)
     return result
+
+
+def save_model(model, source: Path, directory: Path, info: dict) -> None:
+    """Write the online fine-tuned ``model`` as a checkpoint at ``directory``, replaced as a
+    whole: the files of the offline checkpoint ``source`` (its grammar, proxy, training
+    molecules and card; not its checkpoint-N directories), the new weights and config, with
+    ``info`` (the run) as ``metadata["online_fine_tuning"]`` and a line atop the card."""
+    import shutil
+
+    from dt.files import write_dir_atomic
+
+    def fill(tmp: Path) -> None:
+        shutil.copytree(source, tmp, ignore=shutil.ignore_patterns("checkpoint-*"),
+                        dirs_exist_ok=True)
+        model.config.metadata = {**model.config.metadata, "online_fine_tuning": info}
+        model.save_pretrained(tmp)
+        card = tmp / "README.md"
+        head = (f"# Fine-tuned online (molDT dt-online)\n\nThe offline model {info['source']}, "
+                f"fine-tuned online with {info['oracle_calls']} oracle calls over "
+                f"{info['rounds']} rounds (seed {info['seed']}); `config.json` has the run "
+                "under `metadata.online_fine_tuning`. The card below is the offline "
+                "model's.\n\n")
+        card.write_text(head + (card.read_text(encoding="utf-8") if card.is_file() else ""),
+                        encoding="utf-8")
+
+    write_dir_atomic(directory, fill)

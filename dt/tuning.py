@@ -251,15 +251,11 @@ def calibration_mad(model_dir: str | Path, targets: np.ndarray, seed: int) -> fl
 
 def _copy_model(src: Path, dst: Path) -> None:
     """The model files of ``src`` (not its checkpoint-N directories) into ``dst``, replaced
-    as a whole (a temporary directory beside it, then renamed)."""
-    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("checkpoint-*"))
-    old = dst.with_name(f".{dst.name}.old-{os.getpid()}")
-    if dst.exists():
-        dst.rename(old)
-    tmp.rename(dst)
-    shutil.rmtree(old, ignore_errors=True)
+    as a whole (:func:`dt.files.write_dir_atomic`)."""
+    from dt.files import write_dir_atomic
+
+    write_dir_atomic(dst, lambda tmp: shutil.copytree(
+        src, tmp, ignore=shutil.ignore_patterns("checkpoint-*"), dirs_exist_ok=True))
 
 
 def plot_curves(rows: list[TrialRow], path: Path, best: str | None = None) -> None:

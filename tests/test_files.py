@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -33,3 +34,30 @@ def test_failed_write_keeps_the_old_file(tmp_path):
         write_atomic(path, broken)
     assert path.read_text() == "complete"
     assert [p.name for p in tmp_path.iterdir()] == ["out.csv"]
+
+
+def test_write_dir_atomic_replaces_a_directory_whole_or_not_at_all(tmp_path):
+    from dt.files import write_dir_atomic
+
+    target = tmp_path / "model"
+
+    def fill(version: str):
+        def write(d: Path) -> None:
+            (d / "a.txt").write_text(version)
+            (d / "sub").mkdir()
+            (d / "sub" / "b.txt").write_text(version)
+        return write
+
+    write_dir_atomic(target, fill("one"))
+    assert (target / "sub" / "b.txt").read_text() == "one"
+    write_dir_atomic(target, fill("two"))
+    assert (target / "a.txt").read_text() == "two" and (target / "sub" / "b.txt").read_text() == "two"
+
+    def broken(d: Path) -> None:
+        (d / "a.txt").write_text("half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        write_dir_atomic(target, broken)
+    assert (target / "a.txt").read_text() == "two"  # the old directory is untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]  # no temporary left

@@ -184,6 +184,68 @@ def test_dt_online_relabels_its_rollouts_exactly_and_bounds_its_buffer(tiny_mode
     assert batch["returns_to_go"].shape[0] == 5 and batch["attention_mask"].sum() > 0
 
 
+def test_dt_online_masks_are_the_rollouts_masks_and_the_entropy_a_known_answer(tiny_model):
+    import torch
+    from dt.odt import legal_masks, mean_entropy
+    from dt.policy import Policy
+
+    policy = Policy.load(tiny_model)
+    grammar = policy.grammar
+    env = MolEditEnv(oracle=Oracle(policy.objectives), grammar=grammar, start="c1ccccc1",
+                     illegal_action="raise")
+    rng = np.random.default_rng(3)
+    _, info = env.reset(seed=0)
+    fragment = len(env.start_actions)
+    actions, expected = list(env.start_actions), [None] * fragment
+    done = False
+    while not done:  # a random legal episode after the fragment, the env's masks recorded
+        legal = np.flatnonzero(info["action_mask"])
+        expected.append(info["action_mask"].copy())
+        a = int(rng.choice(legal))
+        actions.append(a)
+        _, _, terminated, truncated, info = env.step(a)
+        done = terminated or truncated
+    masks, free = legal_masks(grammar, actions, fragment, env.ring_limits)
+    assert masks.shape == (len(actions), grammar.num_actions)
+    assert free.tolist() == [False] * fragment + [True] * (len(actions) - fragment)
+    for t in range(fragment, len(actions)):
+        np.testing.assert_array_equal(masks[t], expected[t])
+    # uniform over 4 legal actions of 6 -> log 4; one legal action -> 0; weight-0 rows ignored
+    logits = torch.zeros(1, 3, 6)
+    legal = torch.zeros(1, 3, 6, dtype=torch.bool)
+    legal[0, 0, :4] = True
+    legal[0, 1, 2] = True
+    legal[0, 2] = True
+    logits[0, 1, 2] = -50.0
+    h = mean_entropy(logits, legal, torch.tensor([[1.0, 1.0, 0.0]]))
+    assert h.item() == pytest.approx(np.log(4) / 2)
+
+
+def test_dt_online_entropy_constraint_raises_its_weight_below_the_target(tiny_model, tmp_path):
+    """An unreachable entropy target (100 nats) makes the learned weight grow every update;
+    'off' trains on the cross-entropy alone (no entropy in the history)."""
+    from dt.odt import Args, train
+
+    def run(target: str):
+        oracle = Oracle(ObjectiveSet.parse("qed"))
+        args = Args(model=str(tiny_model), rollouts_per_round=2, updates_per_round=2,
+                    batch_size=4, entropy_target=target)
+        env = lambda: MolEditEnv(oracle=oracle, grammar=Policy.load(tiny_model).grammar,  # noqa: E731
+                                 illegal_action="raise")
+        return train(env, args, 0, Budget(300, 1500))
+
+    from dt.policy import Policy
+    high = run("100").history
+    weights = [h["entropy_weight"] for h in high]
+    assert len(weights) >= 3 and all(b > a for a, b in zip(weights, weights[1:]))
+    assert all(0 < h["entropy"] < 100 and h["entropy_target"] == 100 for h in high)
+    off = run("off").history
+    assert off and all(np.isnan(h["entropy"]) and h["entropy_weight"] == pytest.approx(0.1)
+                       for h in off)
+    auto = run("auto").history  # the target is the offline model's entropy, a positive number
+    assert auto[0]["entropy_target"] > 0
+
+
 def test_dt_online_targets_lie_above_the_best_seen(tiny_model):
     from dt.odt import Args, target_returns
     from dt.policy import Policy
@@ -231,6 +293,18 @@ def test_online_py_runs_dt_online_end_to_end_in_a_subprocess(tiny_model, tmp_pat
     summary = json.loads((out / "summary.json").read_text())
     assert summary["oracle_calls"] == 80 and summary["method_args"]["model"] == str(tiny_model)
     assert "Traceback" not in proc.stderr
+    # the fine-tuned checkpoint: its weights moved, its run recorded, and generate.py reads it
+    from dt.checkpoint import load_model
+    tuned, offline = load_model(str(out / "model")), load_model(str(tiny_model))
+    assert tuned.config.metadata["online_fine_tuning"]["oracle_calls"] == 80
+    assert any(not np.allclose(a.detach().numpy(), b.detach().numpy())
+               for a, b in zip(tuned.parameters(), offline.parameters()))
+    assert (out / "model" / "README.md").read_text().startswith("# Fine-tuned online")
+    gen = subprocess.run([sys.executable, str(ROOT / "generate.py"), "--model", str(out / "model"),
+                          "--target", "0.8", "--num", "4", "--out", str(tmp_path / "g.csv"),
+                          "--workers", "0"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert gen.returncode == 0, gen.stderr
+    assert len(list(csv.DictReader((tmp_path / "g.csv").open()))) == 4
 
 
 def test_dt_online_bad_input_is_one_line_and_exit_2(tiny_model, tiny_dataset, tmp_path, capsys):
@@ -246,6 +320,8 @@ def test_dt_online_bad_input_is_one_line_and_exit_2(tiny_model, tiny_dataset, tm
         (["--model", model, "--dataset", str(tmp_path / "missing")], "--dataset: dataset not "
          "found"),
         (["--model", model, "--updates_per_round", "-1"], "--updates_per_round must be"),
+        (["--model", model, "--entropy_target", "high"], "--entropy_target must be"),
+        (["--model", model, "--entropy_weight", "0"], "--entropy_weight must be"),
     ]
     for argv, message in cases:
         out = tmp_path / "out"
