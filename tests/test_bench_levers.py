@@ -36,3 +36,18 @@ def test_levers_smoke(tiny_dataset, tiny_prior, tmp_path):
         for key in ("sa_mean", "qed_mean", "pass_all", "ring8_fraction", "fcd"):
             assert key in row, (name, key)
     assert "| setting | train s |" in r.stdout
+    # bench/levers_table.py: the same rows as one table, the data row first
+    t = subprocess.run([sys.executable, str(ROOT / "bench" / "levers_table.py"), str(out),
+                        "--variants", "default"], capture_output=True, text=True, cwd=ROOT,
+                       timeout=120)
+    assert t.returncode == 0, t.stderr
+    lines = t.stdout.strip().splitlines()
+    assert lines[0].startswith("| task | dataset | steps | setting |")
+    assert "data (training molecules)" in lines[2]
+    assert sorted(line.split(" | ")[3] for line in lines[3:]) == ["prior_rd / default",
+                                                                   "scratch / default"]
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "levers_table.py"),
+                          str(tmp_path / "missing.json")], capture_output=True, text=True,
+                         cwd=ROOT, timeout=120)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: cannot read")
+    assert bad.stderr.count("\n") == 1
