@@ -134,9 +134,10 @@ class UpdateSettings:
     n_layer: int = _arg(4, "Blocks when training from scratch.")
     n_head: int = _arg(4, "Attention heads when training from scratch.")
     return_dropout: float = _arg(0.1, "As train.py --return_dropout.")
-    augment: int = _arg(1, "Atom orderings per observed molecule in the rebuilt dataset. "
-                        "Above 1, random orderings bring SELFIES tokens the shipped prior "
-                        "lacks ([=Ring1], ...), and the model is then trained from scratch.")
+    augment: int = _arg(1, "Atom orderings per observed molecule in the rebuilt dataset "
+                        "(the canonical one plus seeded random ones). A molecule any of whose "
+                        "orderings needs a SELFIES token the prior lacks is left out of "
+                        "training (and said so), so the model keeps its prior.")
     val_fraction: float = _arg(0.1, "Share of molecules held out (validation loss only).")
     workers: int = _arg(min(2, os.cpu_count() or 1), "Dataset-building processes.")
 
@@ -706,6 +707,7 @@ class Workbench:
                                  "(observe some results first)")
         tmp = Path(tempfile.mkdtemp(prefix=f".update-{os.getpid()}-", dir=self.dir))
         left_out = (0, [])
+        without_proxy = ""  # why this update's build fitted no proxy though the bench has one
         try:
             if dataset is None:
                 csv_path = tmp / "observations.csv"
@@ -713,16 +715,30 @@ class Workbench:
                     csv_path, index=False)
                 kw = {"proxy": True} if state.get("proxy") and _build_has_proxy() else {}
                 misfits, tokens = _prior_misfits(list(usable["canonical"].unique()),
-                                                 settings.init_from)
+                                                 settings.init_from, settings.augment,
+                                                 state["seed"])
                 if misfits:  # one odd molecule must not cost the whole model its prior
                     (tmp / "exclude.smi").write_text("\n".join(misfits) + "\n")
                     kw["exclude"] = str(tmp / "exclude.smi")
                     left_out = (len(misfits), sorted(tokens))
                 dataset = str(tmp / "data")
-                build_dataset(BuildConfig(
-                    input=str(csv_path), objective=str(self.dir / OBJECTIVE_FILE), out=dataset,
-                    augment=settings.augment, workers=settings.workers, seed=state["seed"],
-                    val_fraction=settings.val_fraction, progress=progress, **kw))
+
+                def build(**kw) -> None:
+                    build_dataset(BuildConfig(
+                        input=str(csv_path), objective=str(self.dir / OBJECTIVE_FILE),
+                        out=dataset, augment=settings.augment, workers=settings.workers,
+                        seed=state["seed"], val_fraction=settings.val_fraction,
+                        progress=progress, **kw))
+                try:
+                    build(**kw)
+                except BuildError as err:
+                    # An early round may have too few molecules to fit a proxy: train this
+                    # update as a workbench without one (R̂ held) rather than not at all.
+                    if not (kw.get("proxy") and str(err).startswith("--proxy needs")):
+                        raise
+                    kw.pop("proxy")
+                    without_proxy = str(err)
+                    build(**kw)
             data = load_trajectories(dataset)
             args = DTTrainingArguments(
                 output_dir=str(tmp / MODEL_DIR), max_steps=settings.steps,
@@ -750,8 +766,13 @@ class Workbench:
                  "steps": result.steps, "train_seconds": round(result.train_runtime_s, 1),
                  "init": result.init, "warm_start": warm.note,
                  "validation_loss": result.eval.get("eval_loss"),
-                 "proxy": bool(state.get("proxy") and _build_has_proxy()),
+                 "proxy": bool(state.get("proxy") and _build_has_proxy()
+                               and not without_proxy),
                  "left_out": {"molecules": left_out[0], "tokens": left_out[1]}}
+        if without_proxy:
+            _note(f"note: this update fitted no proxy ({without_proxy}); its model holds the "
+                  "measured objectives' returns-to-go, and a later update with more "
+                  "observations fits one")
         if result.init.startswith("from scratch") and settings.init_from == "auto":
             _note(f"note: this update trained from scratch, not from the prior ({result.init}); "
                   "its compounds will be far less drug-like")
@@ -899,13 +920,17 @@ def plot_progress(path: str, obs: pd.DataFrame, measured: list) -> None:
     plt.close(fig)
 
 
-def _prior_misfits(smiles: list[str], init_from: str) -> tuple[list[str], set[str]]:
-    """The molecules whose SELFIES use a token the prior of ``init_from`` ("auto": the
-    shipped one; "none": no prior) lacks, and those tokens. A build that kept one of them
-    would not fit the prior and would train from scratch (dt.training.choose_prior)."""
+def _prior_misfits(smiles: list[str], init_from: str, augment: int = 1, seed: int = 0
+                   ) -> tuple[list[str], set[str]]:
+    """The molecules whose SELFIES, in any of the ``augment`` atom orderings the build will
+    write (``dt.trajectories.encode_molecule``, the same seed), use a token the prior of
+    ``init_from`` ("auto": the shipped one; "none": no prior) lacks or uses it in a role the
+    prior never saw it in, and those tokens. A build that kept one of them would not fit the
+    prior and would train from scratch (dt.training.choose_prior)."""
     from dt.grammar import GrammarError
     from dt.prior import DEFAULT_PRIOR
-    from dt.tokens import encode_smiles
+    from dt.tokens import token_roles
+    from dt.trajectories import encode_molecule
 
     if init_from == "none":
         return [], set()
@@ -914,14 +939,16 @@ def _prior_misfits(smiles: list[str], init_from: str) -> tuple[list[str], set[st
         grammar = json.loads(config.read_text())["metadata"]["grammar"]
     except (OSError, ValueError, KeyError):
         return [], set()  # no readable prior: the build and training decide
-    known, max_length = set(grammar["tokens"]), int(grammar.get("max_length", 60))
+    roles = {role: set(tokens) for role, tokens in grammar["roles"].items()}
+    max_length = int(grammar.get("max_length", 60))
     out, tokens = [], set()
     for smi in smiles:
         try:
-            _, symbols = encode_smiles(smi, 1, 0, max_length)
+            _, symbol_lists = encode_molecule(smi, augment, seed, max_length)
         except GrammarError:
             continue  # the build rejects it anyway, and counts why
-        lacking = set(symbols[0]) - known
+        lacking = {t for symbols in symbol_lists for t, role in token_roles(symbols)
+                   if t not in roles.get(role, ())}
         if lacking:
             out.append(smi)
             tokens |= lacking

@@ -247,3 +247,45 @@ def test_a_workbench_with_a_proxy_refits_it_and_suggests_with_predictions(tmp_pa
     Workbench(w).update(progress=False)
     refit = json.loads((w / "model" / "proxy" / "proxy.json").read_text())
     assert (refit["domain"]["training_molecules"] > meta["domain"]["training_molecules"])
+
+
+def test_prior_misfits_checks_every_ordering_the_build_writes(tmp_path):
+    """A molecule that fits a prior in its canonical ordering but not in a random one is left
+    out only when the build writes random orderings (--augment > 1): before, such a build
+    trained from scratch."""
+    import json
+
+    from dt.tokens import token_roles
+    from dt.trajectories import encode_molecule
+    from dt.workbench import _prior_misfits
+
+    smi = "CC(=O)Nc1ccc(O)cc1"
+    _, (canonical,) = encode_molecule(smi, 1, 0, 60)
+    roles: dict[str, list[str]] = {"atom": [], "branch": [], "ring": [], "index": []}
+    for token, role in token_roles(canonical):
+        if token not in roles[role]:
+            roles[role].append(token)
+    tokens = ["[STOP]", *sorted({t for ts in roles.values() for t in ts})]
+    (tmp_path / "config.json").write_text(json.dumps(
+        {"metadata": {"grammar": {"tokens": tokens, "roles": roles, "max_length": 60}}}))
+    assert _prior_misfits([smi], str(tmp_path), augment=1) == ([], set())
+    out, lacking = _prior_misfits([smi], str(tmp_path), augment=4, seed=0)
+    assert out == [smi] and lacking  # tokens in roles the canonical ordering never has
+    assert _prior_misfits([smi], "none", augment=4) == ([], set())
+
+
+@pytest.mark.slow
+def test_an_update_with_too_few_molecules_for_a_proxy_trains_without_one(tmp_path, capsys):
+    """init --proxy true on 12 logged molecules: too few to fit a proxy, so the first model
+    is trained without one (and says so) instead of failing."""
+    import json
+
+    wb = load_script("workbench.py")
+    logs = _write_logs(tmp_path / "logs.csv", 12)
+    w = tmp_path / "W"
+    assert wb.main(["init", "--dir", str(w), "--logs", str(logs), "--objective",
+                    "column=score", "--proxy", "true", "--val_fraction", "0.2", *TINY]) == 0
+    assert "fitted no proxy (--proxy needs at least" in capsys.readouterr().err
+    assert not (w / "model" / "proxy").exists()
+    from dt.workbench import MODEL_STAMP
+    assert json.loads((w / "model" / MODEL_STAMP).read_text())["proxy"] is False
