@@ -40,6 +40,8 @@ def determining(config: dict) -> dict:
     """The build-config entries the data depends on (not where it went or how many workers)."""
     out = {k: v for k, v in config.items() if k not in ("out", "workers", "progress",
                                                         "overwrite", "chunk_size", "shard_rows")}
+    if out.get("rewards") == "dense":  # the default, and what builds before the option had
+        del out["rewards"]
     path = Path(out.get("input", ""))
     if path.is_absolute() and path.is_relative_to(ROOT):  # the same key on another checkout
         out["input"] = str(path.relative_to(ROOT))

@@ -99,6 +99,7 @@ def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
     a measured objective its value (a terminal reward, as in the datasets); without them its
     return-to-go is 0. Molecules the grammar cannot encode are skipped."""
     measured = policy.objectives.measured()  # [K]
+    terminal = policy.objectives.held() & ~measured  # [K] computed, with terminal rewards
     grammar, spec, model = policy.grammar, policy.spec, policy.model
     out = []
     for i, smi in enumerate(smiles):
@@ -119,9 +120,12 @@ def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
                     new = scorer.score_mols([state.mol()], [state.smiles()])[0]
                     new = np.where(np.isfinite(new), new, values)
                     reward, values = new - values, new
-                chem = chem_features(state, values)
+                chem = chem_features(state, np.where(terminal, np.nan, values))  # 0 if held
             rewards.append(reward)
         r = np.asarray(rewards).reshape(len(actions), -1)
+        if terminal.any():  # the final score, on the last step only
+            r[:, terminal] = 0.0
+            r[-1, terminal] = values[terminal]
         if returns is not None and measured.any():  # its value arrives on the last step only
             r[:, measured] = 0.0
             r[-1, measured] = np.asarray(returns[i], dtype=np.float64)[measured]

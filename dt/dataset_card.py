@@ -40,7 +40,11 @@ def dataset_card(cfg: Any, objectives: ObjectiveSet, grammar: Grammar, summary: 
         + (("; a measured objective's rewards come from a learned proxy (below)."
             if getattr(summary, "proxy", None) else
             "; a measured objective's reward is terminal (below).")
-           if objectives.measured().any() else "."),
+           if objectives.measured().any() else ".")
+        + (" Built with `--rewards terminal`: every computed objective's reward is terminal "
+           "too (its final score, on the STOP step), so its return-to-go is the final value "
+           "on every step and its state feature is 0." if objectives.rewards == "terminal"
+           else ""),
         "",
         "## Source",
         "",

@@ -402,6 +402,7 @@ def _drop_comments(x: Any) -> Any:
 
 
 NO_OBJECTIVE = "none"  # the spec of a return-free dataset (a prior's): K = 0
+REWARDS = ("dense", "terminal")  # how a computed objective's reward is spread (ObjectiveSet)
 
 
 class ObjectiveSet:
@@ -409,9 +410,20 @@ class ObjectiveSet:
 
     K = 0 (``ObjectiveSet([])``, spec ``"none"``) is the return-free set of a prior's
     dataset: no rewards, no returns, no objective features.
+
+    ``rewards`` says how a computed objective's reward is spread over an episode: "dense"
+    (the default), r_t = f(s_{t+1}) − f(s_t), so the return-to-go is what is still to be
+    gained and generation decrements it; or "terminal", as for a measured objective: 0 on
+    every step but STOP, whose reward is f(final molecule), so the return-to-go is the final
+    value on every step (the condition MolGPT prepends), generation holds it at the target,
+    and the objective's state feature stays 0. A measured objective is always terminal
+    (without a learned proxy). :meth:`held` gives the objectives whose return-to-go is held.
     """
 
-    def __init__(self, objectives: Sequence[Objective | Measured]):
+    def __init__(self, objectives: Sequence[Objective | Measured], rewards: str = "dense"):
+        if rewards not in REWARDS:
+            raise ObjectiveError(f"rewards must be one of {', '.join(REWARDS)}, got {rewards!r}")
+        self.rewards = rewards
         self.objectives: list[Objective | Measured] = list(objectives)
         seen: set[str] = set()
         for o in self.objectives:
@@ -435,13 +447,24 @@ class ObjectiveSet:
         """[K] bool: True for a measured objective (read from the input, never computed)."""
         return np.array([o.measured for o in self.objectives], dtype=bool)
 
+    def held(self) -> np.ndarray:
+        """[K] bool: True where the reward is terminal (a measured objective, or every one
+        with ``rewards="terminal"``): its return-to-go is the final value on every step and
+        its state feature 0, in the datasets and in generation (without a learned proxy)."""
+        return self.measured() | (self.rewards == "terminal")
+
+    def with_rewards(self, rewards: str) -> ObjectiveSet:
+        """The same objectives with another ``rewards`` setting (ObjectiveError if unknown)."""
+        return ObjectiveSet(self.objectives, rewards)
+
     @property
     def measured_objectives(self) -> list[Measured]:
         """The measured objectives, in order."""
         return [o for o in self.objectives if isinstance(o, Measured)]
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, ObjectiveSet) and self.objectives == other.objectives
+        return (isinstance(other, ObjectiveSet) and self.objectives == other.objectives
+                and self.rewards == other.rewards)
 
     def __repr__(self) -> str:
         return f"ObjectiveSet({self.names})"
@@ -497,8 +520,12 @@ class ObjectiveSet:
             raise ObjectiveError(f"{path}: {e}") from None
 
     def to_json(self) -> dict:
-        """A JSON-able dict, ``{"objectives": [entry, ...]}``; ``from_json`` inverts it."""
-        return {"objectives": [o.to_dict() for o in self.objectives]}
+        """A JSON-able dict, ``{"objectives": [entry, ...]}`` (plus ``"rewards": "terminal"``
+        when not dense); ``from_json`` inverts it."""
+        out: dict = {"objectives": [o.to_dict() for o in self.objectives]}
+        if self.rewards != "dense":
+            out["rewards"] = self.rewards
+        return out
 
     @classmethod
     def from_json(cls, d: Any) -> ObjectiveSet:
@@ -506,9 +533,10 @@ class ObjectiveSet:
         d = _drop_comments(d)
         if not isinstance(d, dict) or not isinstance(d.get("objectives"), list):
             raise ObjectiveError("spec must be an object with an 'objectives' list")
-        unknown = set(d) - {"objectives"}
+        unknown = set(d) - {"objectives", "rewards"}
         if unknown:
             raise ObjectiveError(f"spec: unknown key(s) {sorted(unknown)}")
+        rewards = d.get("rewards", "dense")
         objectives = []
         for i, entry in enumerate(d["objectives"]):
             try:
@@ -517,7 +545,7 @@ class ObjectiveSet:
                                   else Objective.from_dict(entry))
             except ObjectiveError as e:
                 raise ObjectiveError(f"objectives[{i}]: {e}") from None
-        return cls(objectives)
+        return cls(objectives, rewards)
 
     def score_mol(self, mol: Chem.Mol | None) -> np.ndarray:
         """[K] float64 scores of one molecule; NaN where a score fails (all NaN for None)

@@ -202,6 +202,10 @@ def check_env(args: Args, env: MolEditEnv) -> Policy:
     if not policy.conditional:
         raise EnvError(f"--model {args.model} is a prior (no return input): dt-online "
                        "fine-tunes a return-conditioned model")
+    if policy.objectives.rewards == "terminal":
+        raise EnvError(f"--model {args.model} was trained with terminal rewards (build_dataset.py "
+                       "--rewards terminal): dt-online relabels rollouts with the environment's "
+                       "dense rewards, so it fine-tunes dense-reward models only")
     if policy.objectives != env.objectives:
         model_says, env_says = ", ".join(policy.names), ", ".join(env.objectives.names)
         if model_says == env_says:  # same names, other settings (a similarity reference)

@@ -7,6 +7,11 @@ was trained on, and the return-to-go is decremented by the reward actually obser
 R̂_{t+1} = R̂_t − (f(s_{t+1}) − f(s_t)). STOP ends a rollout; a rollout still running at the
 step limit is cut there (and reported as cut, not as stopped).
 
+A computed objective of a model trained with terminal rewards (``build_dataset.py --rewards
+terminal``) is conditioned as in its data: its return-to-go is held at the target (its only
+reward came at STOP) and its state feature reads 0; it is still scored along the way, for
+its achieved value.
+
 A measured objective (``dt.objectives.Measured``, read from a dataset's input) cannot be
 observed here: with no proxy its value is unknown until someone measures the compound. Its
 return-to-go is held at the target, as in training, where its only reward comes at STOP, so
@@ -142,6 +147,11 @@ class _Batch:
         self.measured = policy.objectives.measured()  # [K] never observed
         # predicts them, in order (getattr: a stand-in policy of the tests may lack it)
         self.proxy = getattr(policy, "proxy", None) if self.measured.any() else None
+        # [K] terminal rewards of computed objectives (rewards="terminal"): scored, for the
+        # achieved value, but their R̂ is held and their state feature reads 0, as in training
+        self.terminal = policy.objectives.held() & ~self.measured
+        # [K] whose R̂ is held: those, and the measured ones unless a proxy predicts them
+        self.hold = self.terminal | (self.measured if self.proxy is None else False)
         self.values = np.zeros((len(targets), k))  # f(empty molecule) = 0 (p(empty) = 0 too)
         if self.proxy is None:  # R̂ held
             self.values[:, self.measured] = np.nan  # unknown (its state feature reads 0)
@@ -191,16 +201,16 @@ class _Batch:
         new = new[chem_from]  # [C + twins, K]
         rewards = new - self.values[changed]  # [C, K]
         rewards[~np.isfinite(rewards)] = 0.0  # a failed score leaves R̂ as it is
-        if self.proxy is None:
-            rewards[:, self.measured] = 0.0  # held, whatever a scorer returned for it
+        rewards[:, self.hold] = 0.0  # held, whatever a scorer returned for it
         if closed_loop:
             self.rtg[changed] -= rewards
         self.values[changed] = new
         for j, i in enumerate(changed):
             source = chem_from[j]
             # a twin gets the very array of the row it copies (never modified in place)
-            self.chem[i] = (chem_features(self.states[i], new[j]) if source == j
-                            else self.chem[changed[source]])
+            self.chem[i] = (chem_features(self.states[i], np.where(self.terminal, np.nan,
+                                                                   new[j]))
+                            if source == j else self.chem[changed[source]])
 
 
 class _NoScores:

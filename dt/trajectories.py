@@ -7,6 +7,11 @@ and the reward r_t = f(s_{t+1}) - f(s_t). f of the empty molecule is defined as 
 objective, and STOP leaves the molecule unchanged (r = 0), so the rewards of an episode sum
 to the score of its final molecule. With K objectives f and r are vectors of K entries.
 
+With ``--rewards terminal`` every computed objective is treated that way too (see the
+next paragraph, and ``dt.objectives.ObjectiveSet``): 0 on every step but STOP, whose reward
+is the final molecule's score, so its return-to-go is that score on every step and its state
+feature stays 0; only the final molecule is scored for it.
+
 A measured objective (``dt.objectives.Measured``: a value logged in the input, such as an
 assay's pIC50) is known only for the whole molecule, so it gives a terminal reward: 0 on every
 step but the last (STOP), whose reward is the molecule's value. Its rewards still sum to the
@@ -116,17 +121,20 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
     never scored, their f stays 0 until STOP, whose reward is the value (a terminal reward).
     With a ``proxy`` (predicting the measured objectives, in order) their f is the proxy's
     prediction instead, batched over the episode's states, and STOP's reward is the value
-    minus the last prediction (dense rewards that still sum to the value).
+    minus the last prediction (dense rewards that still sum to the value). A computed
+    objective of an ObjectiveSet with ``rewards="terminal"`` is treated as a measured one whose
+    value is the final molecule's score: only that molecule is scored for it.
     Raises GrammarError if a score is NaN or RDKit rejects an intermediate state, ValueError
     if a measured objective has no finite value in ``measured``.
     """
     k = len(scorer.names)
     is_measured = scorer.objectives.measured()
+    held = scorer.objectives.held()  # terminal rewards: measured, or rewards="terminal"
     if is_measured.any():
         if measured is None or not np.isfinite(np.asarray(measured)[is_measured]).all():
             raise ValueError("rollout_episode needs a finite value of every measured objective")
         measured = np.where(is_measured, measured, 0.0)
-    computed = k and not is_measured.all()
+    computed = k and not held.all()  # some objective is scored on every state
     state = grammar.new_state()
     values = np.zeros(k)  # f(empty molecule) = 0
     chem = chem_features(state, values)
@@ -146,9 +154,9 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
             if mol is None:
                 raise GrammarError("RDKit rejects an intermediate state")
             if computed:
-                # a measured value is not observed before the end (the scorer gives NaN)
-                new_values = np.where(is_measured, 0.0,
-                                      scorer.score_mols([mol], [state.smiles()])[0])
+                # a measured value is not observed before the end (the scorer gives NaN),
+                # a terminal one not used before it
+                new_values = np.where(held, 0.0, scorer.score_mols([mol], [state.smiles()])[0])
             if np.isnan(new_values).any():
                 raise GrammarError("objective is NaN")
             chem = chem_features(state, new_values)
@@ -169,9 +177,15 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
         values = np.where(is_measured, 0.0, values)
         values[is_measured] = p[-1]
         states[:, _OBJ_BASE + np.flatnonzero(is_measured)] = p[:-1]  # feature: p(s_t)
-    if is_measured.any():  # the terminal reward: value - f(s_T), on the STOP step
-        rewards[-1] = rewards[-1] + measured - np.where(is_measured, values, 0.0)
-        values = np.where(is_measured, measured, values)
+    terminal = held & ~is_measured  # computed, but scored on the final molecule only
+    if terminal.any():
+        final = scorer.score_mols([state.mol()], [state.smiles()])[0]
+        if np.isnan(final[terminal]).any():
+            raise GrammarError("objective is NaN")
+        measured = np.where(terminal, final, 0.0 if measured is None else measured)
+    if held.any():  # the terminal reward: value - f(s_T), on the STOP step
+        rewards[-1] = rewards[-1] + measured - np.where(held, values, 0.0)
+        values = np.where(held, measured, values)
     return Episode(state.smiles(), list(actions), states, rewards, values, tuple(closures))
 
 
@@ -269,6 +283,12 @@ class BuildConfig:
                        "cluster with --address). Same input and seed: the same rows.")
     address: str | None = _arg(None, "--engine ray only: the Ray cluster to join ('auto', or "
                                "HOST:PORT); default: start a local Ray on this machine.")
+    rewards: str = _arg("dense", "How a computed objective's reward is spread: dense (the "
+                        "change of its score at each step; the return-to-go is what is still "
+                        "to gain) or terminal (its final score at STOP only, as a measured "
+                        "objective; the return-to-go is the final value on every step, held "
+                        "at the target during generation, and only final molecules are "
+                        "scored).")
     proxy: bool = _arg(False, "Fit a learned proxy of the measured objectives (column=NAME) "
                        "on the training split (a ridge ensemble over Morgan fingerprints, "
                        "scored on the validation split) and give their intermediate states "
@@ -387,9 +407,10 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     from dt.objectives import ObjectiveError
 
     try:
-        objectives = ObjectiveSet.parse(cfg.objective)
+        objectives = ObjectiveSet.parse(cfg.objective).with_rewards(cfg.rewards)
     except ObjectiveError as err:
-        raise BuildError(str(err)) from None
+        raise BuildError(f"--rewards: {err}" if "rewards must be" in str(err) else str(err)) \
+            from None
     if cfg.proxy and not objectives.measured().any():
         raise BuildError(f"--proxy learns measured objectives (column=NAME), and --objective "
                          f"{cfg.objective} has none")

@@ -301,3 +301,34 @@ def _read_bytes(path: Path) -> bytes:
         return path.read_bytes()
     except OSError:  # the process ended while we looked
         return b""
+
+
+@pytest.mark.slow
+def test_a_terminal_reward_model_holds_its_target_end_to_end(tmp_path, capsys):
+    """build_dataset --rewards terminal -> train -> generate: the flag travels with the data
+    and the model, R̂ is held at the target, and the table's qed is the compound's."""
+    from conftest import _train_tiny
+    from dt.policy import Policy
+    from dt.sampling import SamplingConfig, rollout
+    from dt.scoring import Scorer
+    from dt.trajectories import BuildConfig, build_dataset
+
+    build_dataset(BuildConfig(out=str(tmp_path / "ds"), progress=False, max_molecules=30,
+                              objective="qed", rewards="terminal", val_fraction=0.2,
+                              workers=1))
+    model = _train_tiny(tmp_path / "ds", tmp_path / "model", init_from="none",
+                        return_dropout=0.0)
+    policy = Policy.load(model)
+    assert policy.objectives.rewards == "terminal"
+    with Scorer(policy.objectives) as scorer:
+        res = rollout(policy, np.full((4, 1), 0.8), SamplingConfig(seed=1, max_steps=20), scorer)
+    assert all(r.final_rtg[0] == 0.8 for r in res)
+    out = tmp_path / "hits.csv"
+    code, cap = _main(capsys, "--model", str(model), "--target", "0.8", "--num", "4",
+                      "--max_steps", "20", "--out", str(out), "--workers", "0")
+    assert code == 0, cap.err
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 4
+    for row in rows:
+        expect = describe(Chem.MolFromSmiles(row["smiles"]))["qed"]
+        assert float(row["qed"]) == pytest.approx(expect, abs=1e-3)

@@ -363,3 +363,15 @@ def test_measured_spec_errors(tmp_path, entry, match):
     path.write_text(json.dumps({"objectives": [entry]}))
     with pytest.raises(ObjectiveError, match=match):
         ObjectiveSet.parse(str(path))
+
+
+def test_terminal_rewards_round_trip_and_hold_every_objective():
+    dense = ObjectiveSet.parse("qed,column=pIC50")
+    assert dense.rewards == "dense" and dense.held().tolist() == [False, True]
+    assert "rewards" not in dense.to_json()  # older files read the same
+    terminal = dense.with_rewards("terminal")
+    assert terminal.held().tolist() == [True, True] and terminal != dense
+    back = ObjectiveSet.from_json(terminal.to_json())
+    assert back == terminal and back.rewards == "terminal"
+    with pytest.raises(ObjectiveError, match="rewards must be one of dense, terminal"):
+        ObjectiveSet.from_json({"objectives": [{"name": "qed"}], "rewards": "sparse"})

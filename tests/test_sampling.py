@@ -239,6 +239,16 @@ def test_prior_samples_unconditionally(tiny_prior):
     assert all(r.achieved.shape == (0,) for r in res)
 
 
+def _build_in_lockstep(batch, objectives, grammar, smiles: str) -> None:
+    """Every rollout of ``batch`` takes the actions of ``smiles``, scored as rollouts are."""
+    rows = np.arange(len(batch.states))
+    with Scorer(objectives) as scorer:
+        for a in grammar.encode(smiles)[0]:
+            edit = batch.submit(rows, np.full(len(rows), a), scorer)
+            if edit is not None:
+                batch.finish(edit)
+
+
 def test_a_measured_objective_holds_its_return_to_go_while_a_computed_one_decrements(policy):
     # The bookkeeping of a model with objectives qed,column=pIC50: two lockstep rollouts (twins,
     # built and scored once) build phenol; qed is observed, pIC50 never is.
@@ -251,11 +261,7 @@ def test_a_measured_objective_holds_its_return_to_go_while_a_computed_one_decrem
     objectives = ObjectiveSet.parse("qed,column=pIC50")
     batch = _Batch(SimpleNamespace(grammar=policy.grammar, objectives=objectives),
                    np.array([[0.8, 7.0], [0.6, 5.0]]))
-    with Scorer(objectives) as scorer:
-        for a in policy.grammar.encode("c1ccccc1O")[0]:
-            edit = batch.submit(np.arange(2), np.array([a, a]), scorer)
-            if edit is not None:
-                batch.finish(edit)
+    _build_in_lockstep(batch, objectives, policy.grammar, "c1ccccc1O")
     qed = objectives.score_mol(Chem.MolFromSmiles("Oc1ccccc1"))[0]
     assert batch.rtg[:, 0] == pytest.approx([0.8 - qed, 0.6 - qed], abs=1e-9)  # decremented
     assert batch.rtg[:, 1].tolist() == [7.0, 5.0]  # held at the target
@@ -279,6 +285,42 @@ def test_rollouts_of_a_measured_only_model_hold_the_target_and_measure_nothing(p
         assert r.final_rtg.tolist() == [0.8] and np.isnan(r.achieved).all()
     again = _run(measured, n=5, seed=3, workers=workers)
     assert [r.actions for r in again] == [r.actions for r in res]  # seeded
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_rollouts_of_a_terminal_reward_model_hold_the_target_and_score_the_result(policy,
+                                                                                  workers):
+    """A model trained with --rewards terminal: its R̂ is held at the target, as in its data,
+    its objective's state feature reads 0, and the achieved value is the RDKit score."""
+    import copy
+
+    from rdkit.Chem import QED
+
+    from dt.chem import to_mol
+    from dt.features import CHEM_FEATURES
+    from dt.objectives import ObjectiveSet
+    from dt.sampling import _Batch
+
+    terminal = copy.copy(policy)
+    terminal.objectives = ObjectiveSet.parse("qed").with_rewards("terminal")
+    res = _run(terminal, n=5, seed=3, workers=workers)
+    assert any(r.steps > 3 for r in res)
+    for r in res:
+        assert r.final_rtg.tolist() == [0.8]  # held
+        if r.smiles:
+            assert r.achieved[0] == pytest.approx(QED.qed(to_mol(r.smiles)), abs=1e-9)
+    # the bookkeeping, as for a measured objective above: two rollouts build phenol
+    from types import SimpleNamespace
+
+    objectives = ObjectiveSet.parse("qed,logp").with_rewards("terminal")
+    batch = _Batch(SimpleNamespace(grammar=policy.grammar, objectives=objectives),
+                   np.array([[0.8, 2.0], [0.6, 1.0]]))
+    _build_in_lockstep(batch, objectives, policy.grammar, "c1ccccc1O")
+    assert batch.rtg.tolist() == [[0.8, 2.0], [0.6, 1.0]]  # held at the targets
+    expect = objectives.score_mol(Chem.MolFromSmiles("Oc1ccccc1"))
+    np.testing.assert_allclose(batch.values, np.tile(expect, (2, 1)))  # scored: achieved
+    slot = len(CHEM_FEATURES)
+    assert all(c[slot] == 0 and c[slot + 1] == 0 for c in batch.chem)  # features read 0
 
 
 # ============================================================================================

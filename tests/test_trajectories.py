@@ -59,6 +59,35 @@ def test_rewards_telescope_to_the_final_score_for_every_row(tiny_dataset):
             assert len(row["states"]) == len(row["actions"]) == row["length"]
 
 
+def test_terminal_rewards_hold_the_return_and_zero_the_objective_feature(tmp_path):
+    """--rewards terminal: the same molecules and final returns as dense rewards, but the
+    reward comes at STOP only (the return-to-go is the final value on every step, the
+    condition MolGPT prepends) and the objective's state feature stays 0."""
+    from dt.dataset import load_trajectories
+
+    data = {}
+    for rewards in ("dense", "terminal"):
+        out = tmp_path / rewards
+        build_dataset(BuildConfig(max_molecules=24, out=str(out), progress=False,
+                                  objective="qed,logp", rewards=rewards))
+        data[rewards] = load_trajectories(out)
+    dense, term = data["dense"].train, data["terminal"].train
+    assert dense.smiles == term.smiles
+    np.testing.assert_allclose(term.returns, dense.returns, atol=1e-6)
+    names = data["terminal"].meta.features["names"]
+    obj = [names.index("obj_qed"), names.index("obj_logp")]
+    assert np.abs(term.states[:, obj]).max() == 0 and np.abs(dense.states[:, obj]).max() > 0
+    for i in range(len(term.smiles)):
+        lo, hi = term.offsets[i], term.offsets[i + 1]
+        assert np.all(term.rewards[lo:hi - 1] == 0)
+        np.testing.assert_allclose(term.rewards[hi - 1], term.returns[i], atol=1e-6)
+        np.testing.assert_allclose(term.returns_to_go(i), np.tile(term.returns[i], (hi - lo, 1)),
+                                   atol=1e-5)
+    objectives = ObjectiveSet.from_json(data["terminal"].meta.objectives)
+    assert objectives.rewards == "terminal" and objectives.held().all()
+    assert "--rewards terminal" in (tmp_path / "terminal" / "README.md").read_text()
+
+
 def test_vector_rewards_for_several_objectives(tiny_dataset_multi):
     ds = _load(tiny_dataset_multi)
     meta = load_meta(tiny_dataset_multi)
@@ -175,6 +204,7 @@ def test_script_smoke(tmp_path):
     (["--input", "NONNUM", "--objective", "column=pIC50"],
      "column 'pIC50' is never numeric (e.g. 'active', '>10'"),
     (["--input", "SMI", "--objective", "column=pIC50"], "SMILES file, which has no columns"),
+    (["--rewards", "sparse"], "--rewards: rewards must be one of dense, terminal"),
 ])
 def test_bad_input_is_one_line_error(tmp_path, args, message):
     files = {"EMPTY": ("e.smi", ""), "BADSPEC": ("s.json", "{oops"),
