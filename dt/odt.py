@@ -496,8 +496,10 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
     oracle, model, spec = env.oracle, policy.model, policy.spec
     direction = np.where(oracle.weights < 0, -1.0, 1.0)  # [K] the better way per objective
     beta = args.entropy_beta()  # None: no constraint; "auto": set from the first batch
+
     def masks(ep: Episode, forced: int) -> tuple[np.ndarray, np.ndarray]:
         return legal_masks(policy.grammar, ep.actions, forced, env.ring_limits)
+
     buffer = ReplayBuffer(args.buffer_size, args.distinct, masks if beta is not None else None)
     if args.dataset:
         buffer.add(offline_episodes(args.dataset, policy, oracle.weights, args.buffer_size))
