@@ -32,12 +32,17 @@ PMO, Gao et al. 2022, whose published sums over its 23 tasks are REINVENT 14.2 a
 diversity of the best 100 (``dt.metrics.internal_diversity``), their QED and SA means and
 PAINS + Brenk pass rate (``dt.metrics.drift_profile``), and wall time. Each cell is
 mean +- sd over the seeds. Datasets and models are cached under --work_dir by a hash of what
-determines them (``bench/quality_cache.py``), so a rerun reuses them.
+determines them (``bench/quality_cache.py``), so a rerun reuses them. Each finished run's
+record is cached too (``--work_dir``/runs), keyed by everything that determines it and by a
+hash of the code that ran it (``dt/`` and this bench): an interrupted or partial profile
+resumes where it stopped, and a run is never reused across a change of that code
+(``--rerun`` ignores the cache).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -112,6 +117,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--entropy_target", default="auto",
                    help="dt-online's entropy constraint (online.py --entropy_target): auto, "
                         "off or nats")
+    p.add_argument("--rerun", action="store_true",
+                   help="run every cell again instead of reusing cached run records")
     p.add_argument("--no_progress", action="store_true", help="hide the progress bar")
     args = p.parse_args(argv)
     args.mode = "smoke" if args.smoke else "quick" if args.quick else "full"
@@ -219,14 +226,21 @@ def molecules_for_budgets(budgets: list[int]) -> dict[int, int]:
     return {b: out.get(b, lines) for b in budgets}
 
 
+def dataset_config(args, objective: str, molecules: int):
+    """The BuildConfig of a task's DT dataset (``out`` still to be set)."""
+    from dt.corpus import DEFAULT_CORPUS
+    from dt.trajectories import BuildConfig
+
+    return BuildConfig(input=str(DEFAULT_CORPUS), objective=objective, out=".",
+                       max_molecules=molecules, workers=args.workers, seed=0, val_fraction=0.05,
+                       progress=False, overwrite=True)
+
+
 def ensure_dataset(args, task: str, objective: str, molecules: int, log) -> tuple[Path, dict]:
     """Build (or reuse) the task's dataset of the corpus's first ``molecules`` molecules."""
-    from dt.corpus import DEFAULT_CORPUS
-    from dt.trajectories import BuildConfig, build_dataset
+    from dt.trajectories import build_dataset
 
-    cfg = BuildConfig(input=str(DEFAULT_CORPUS), objective=objective, out=".",
-                      max_molecules=molecules, workers=args.workers, seed=0, val_fraction=0.05,
-                      progress=False, overwrite=True)
+    cfg = dataset_config(args, objective, molecules)
     key = determining(asdict(cfg))
     out = args.work_dir / "datasets" / f"{task}-{molecules}-{config_hash(key)}"
     record = out.with_name(out.name + ".bench.json")
@@ -450,6 +464,69 @@ def prepare_dt(args, task: str, objective: str, budget: int, molecules: int, see
                      "model": model["dir"], "train_steps": model["train"]["steps"]}}
 
 
+# ----------------------------------------------------------------------------- run cache
+
+CODE_DIRS = (ROOT / "dt", ROOT / "bench")
+CODE_FILES = ("online.py", "quality_cache.py")  # of bench/; all of dt/
+
+
+@lru_cache(maxsize=1)
+def code_hash() -> str:
+    """A hash of the code a run depends on: every ``dt/*.py`` and this bench's own files."""
+    h = hashlib.sha256()
+    files = sorted(CODE_DIRS[0].glob("*.py")) + [CODE_DIRS[1] / f for f in CODE_FILES]
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def _portable(path: str) -> str:
+    """A path as a key: relative to the checkout when inside it, so another checkout
+    shares the key."""
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
+def run_key(args, task: str, objective: str, budget: int, seed: int, method: str,
+            molecules: int) -> dict:
+    """Everything that determines one run's record (the cache key of ``--work_dir``/runs)."""
+    obj_path = Path(objective)
+    key = {"code": code_hash(), "task": task, "budget": budget, "seed": seed, "method": method,
+           "objective": (json.loads(obj_path.read_text()) if obj_path.suffix == ".json"
+                         and obj_path.is_file() else objective),
+           "env_steps_per_call": ENV_STEPS_PER_CALL}
+    if method == "random":
+        key["corpus"] = _portable(args.random_corpus)
+    if method.startswith("dt"):
+        build = determining(asdict(dataset_config(args, objective, molecules)))
+        build["objective"] = key["objective"]  # its content, not the spec file's path
+        key |= {"dataset": build, "steps": args.steps, "batch_size": args.batch_size,
+                "rollouts": DT_ROLLOUTS, "temperature": DT_TEMPERATURE}
+    if method == "dt-online":
+        key["entropy_target"] = args.entropy_target
+    return key
+
+
+def run_path(args, key: dict) -> Path:
+    return (args.work_dir / "runs"
+            / f"{key['task']}-{key['budget']}-s{key['seed']}-{key['method']}-{config_hash(key)}.json")
+
+
+def load_run(args, key: dict) -> dict | None:
+    """The cached ``{"records", "dataset"}`` of a finished run with this key, or None."""
+    path = run_path(args, key)
+    try:
+        cached = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return cached if cached.get("key") == json.loads(json.dumps(key)) else None
+
+
+def save_run(args, key: dict, records: dict, dataset: dict | None) -> None:
+    """Cache a finished run's records (atomically: a killed run leaves no partial file)."""
+    write_json(run_path(args, key), {"key": key, "records": records, "dataset": dataset})
+
+
 # ----------------------------------------------------------------------------- reporting
 
 ROW_KEYS = ("calls", "auc_top10", "top1", "top10", "top100", "intdiv", "qed_mean", "sa_mean",
@@ -584,19 +661,29 @@ def main(argv=None) -> int:
     runs: dict = {t: {str(b): {} for b in args.budget_list} for t in args.task_list}
     datasets: dict = {t: {} for t in args.task_list}
     bar = tqdm(cells, desc="runs", unit="run", disable=args.no_progress, **bar_options())
-    dt, dt_key = None, None
+    dt, dt_key, reused = None, None, 0
     for task, budget, seed, method in bar:
         bar.set_postfix_str(f"{task} {budget} s{seed} {method}", refresh=False)
-        if method.startswith("dt") and dt_key != (task, budget, seed):
-            dt = prepare_dt(args, task, objectives[task], budget, molecules[budget], seed, log)
-            dt_key = (task, budget, seed)
-            datasets[task][str(budget)] = dt["info"]
-        for name, rec in run_cell(args, task, objectives[task], budget, seed, method,
-                                  dt).items():
+        key = run_key(args, task, objectives[task], budget, seed, method, molecules[budget])
+        cached = None if args.rerun else load_run(args, key)
+        if cached is not None:
+            records, reused = cached["records"], reused + 1
+            if cached.get("dataset"):
+                datasets[task][str(budget)] = cached["dataset"]
+        else:
+            if method.startswith("dt") and dt_key != (task, budget, seed):
+                dt = prepare_dt(args, task, objectives[task], budget, molecules[budget], seed,
+                                log)
+                dt_key = (task, budget, seed)
+                datasets[task][str(budget)] = dt["info"]
+            records = run_cell(args, task, objectives[task], budget, seed, method, dt)
+            save_run(args, key, records, dt["info"] if method.startswith("dt") else None)
+        for name, rec in records.items():
             runs[task][str(budget)].setdefault(name, []).append({"seed": seed, **rec})
         best = runs[task][str(budget)][method][-1]
         log(f"  {task} budget {budget} seed {seed} {method}: {best['calls']} calls, top-10 "
-            f"{fmt(best['top10'])}, AUC {fmt(best['auc_top10'])}, {best['wall_s']} s")
+            f"{fmt(best['top10'])}, AUC {fmt(best['auc_top10'])}, {best['wall_s']} s"
+            + (" (cached run)" if cached is not None else ""))
     bar.close()
     summary = {t: {b: {m: aggregate(r) for m, r in by.items()} for b, by in runs[t].items()}
                for t in args.task_list}
@@ -607,7 +694,8 @@ def main(argv=None) -> int:
         plot_task(Path(plots[t]), t, runs[t], args.budget_list)
     elapsed = time.perf_counter() - t0
     log("\n" + "\n\n".join(tables))
-    log(f"\n{len(cells)} runs in {elapsed / 60:.1f} min (estimate was {est / 60:.0f} min)")
+    log(f"\n{len(cells)} runs ({reused} reused from the cache) in {elapsed / 60:.1f} min "
+        f"(estimate was {est / 60:.0f} min)")
     out = {
         "mode": args.mode, "command": " ".join(["bench/online.py", *(argv or sys.argv[1:])]),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
@@ -621,6 +709,7 @@ def main(argv=None) -> int:
                           "at 10,000 calls; other tasks, for orientation only",
                           "REINVENT": 14.2, "Graph GA": 13.75},
         "estimate_s": est, "cost_model": COST, "elapsed_s": round(elapsed, 1),
+        "reused_runs": reused, "code_hash": code_hash(),
     }
     write_json(args.json, out)
     log(f"wrote {args.json} and {', '.join(plots.values())}")

@@ -1,5 +1,5 @@
 """bench/online.py: one end-to-end smoke run as a subprocess (every method, a tiny budget) and
-the JSON it writes; its bad-flag errors."""
+the JSON it writes; its cache of finished runs; its bad-flag errors."""
 
 from __future__ import annotations
 
@@ -15,13 +15,18 @@ FIELDS = ("calls", "auc_top10", "top1", "top10", "top100", "intdiv", "qed_mean",
           "pass_all", "wall_s", "curve")
 
 
-def test_smoke_run_writes_every_method(tmp_path):
-    out = tmp_path / "online.json"
+def _smoke(tmp_path, out, *flags):
     cmd = [sys.executable, str(SCRIPT), "--smoke", "--work_dir", str(tmp_path / "work"),
            "--json", str(out), "--plot_dir", str(tmp_path / "plots"), "--no_progress",
-           "--random_corpus", str(ROOT / "data" / "default_corpus.smi.gz")]
+           "--random_corpus", str(ROOT / "data" / "default_corpus.smi.gz"), *flags]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc
+
+
+def test_smoke_run_writes_every_method(tmp_path):
+    out = tmp_path / "online.json"
+    proc = _smoke(tmp_path, out)
     assert "| budget | method |" in proc.stdout
     res = json.loads(out.read_text())
     assert res["mode"] == "smoke" and res["objectives"] == {"qed": "qed"}
@@ -41,6 +46,20 @@ def test_smoke_run_writes_every_method(tmp_path):
     assert data["scored_states"] == runs["dt-offline+data"][0]["dataset_calls"] > 0
     assert set(res["summary"]["qed"]["40"]["ppo"]["top10"]) == {"mean", "sd", "n"}
     assert (tmp_path / "plots" / "online-smoke-qed.png").stat().st_size > 0
+    assert res["reused_runs"] == 0
+
+    # the same profile again: every finished run comes from the cache, record for record
+    again = tmp_path / "again.json"
+    proc = _smoke(tmp_path, again)
+    res2 = json.loads(again.read_text())
+    assert res2["reused_runs"] == 6 and "(6 reused from the cache)" in proc.stdout
+    assert res2["runs"] == res["runs"] and res2["datasets"] == res["datasets"]
+    # a flag that determines dt-online's run: only that run is made again
+    _smoke(tmp_path, tmp_path / "off.json", "--entropy_target", "off",
+           "--methods", "random,dt-online")
+    res3 = json.loads((tmp_path / "off.json").read_text())
+    assert res3["reused_runs"] == 1
+    assert res3["runs"]["qed"]["40"]["random"] == res["runs"]["qed"]["40"]["random"]
 
 
 def test_bad_flags_are_one_line_errors():
