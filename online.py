@@ -1,17 +1,21 @@
 #!/usr/bin/env python
-"""Online RL on molDT's edit MDP against an oracle budget: REINFORCE, A2C, PPO, or the online
-fine-tuning of a trained Decision Transformer (dt-online, the Online Decision Transformer recipe).
+"""Online RL on molDT's edit MDP against an oracle budget: REINFORCE, A2C, PPO, REINVENT from the
+shipped prior, or the online fine-tuning of a trained Decision Transformer (dt-online, the Online
+Decision Transformer recipe).
 
     python online.py --method reinforce --objective qed --budget 5000 --out runs/online-qed --seed 0
     python online.py --method ppo --objective qed,logp --budget 10000 --out runs/ppo-multi
     python online.py --method dt-online --model runs/default --objective qed --budget 1000 --out runs/odt
+    python online.py --method reinvent --objective qed --budget 5000 --out runs/reinvent-qed
     python online.py --method a2c --help        # the flags of one method
 
 The budget counts oracle calls: distinct molecules scored (each new partial molecule an
-episode passes through is one; see dt/env.py). --out receives best.csv (the best compounds,
+episode passes through is one; see dt/env.py; reinvent's prior reads no objective, so only
+its finished molecules are scored). --out receives best.csv (the best compounds,
 with descriptors), oracle_calls.csv (every call: index, SMILES, score), top10.png (the mean of
 the 10 best against oracle calls) and summary.json; dt-online also writes model/, the fine-tuned
-checkpoint (generate.py --model OUT/model samples it). The same seed gives the same output.
+checkpoint (generate.py --model OUT/model samples it), and so does reinvent (its agent, a
+return-free model). The same seed gives the same output.
 """
 
 from __future__ import annotations
@@ -47,8 +51,10 @@ class OnlineArguments:
 
     method: str = field(default=DEFAULT_METHOD, metadata={
         "help": "reinforce (with a learned baseline), a2c (advantage actor-critic with an "
-                "entropy bonus), ppo (sb3-contrib MaskablePPO) or dt-online (online "
-                "fine-tuning of a trained DT, --model).", "choices": list(METHODS)})
+                "entropy bonus), ppo (sb3-contrib MaskablePPO), reinvent (the shipped prior "
+                "fine-tuned by REINVENT's augmented likelihood, one oracle call per finished "
+                "molecule) or dt-online (online fine-tuning of a trained DT, --model).",
+        "choices": list(METHODS)})
     objective: str = field(default="qed", metadata={
         "help": "As for build_dataset.py: a score name (qed), several (qed,logp: the reward is "
                 "their sum, sa counted negatively), similarity=SMILES, or a .json/.toml spec."})

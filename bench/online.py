@@ -15,6 +15,9 @@ time in a run, intermediate states included (``dt.env.Oracle``). The methods:
   default settings, on the shipped prior's grammar, stopped at the budget or after
   ENV_STEPS_PER_CALL x budget environment steps (a policy that only remakes molecules it has
   scored spends no calls; ``online.py``'s default cap is 100 x, too slow for 20,000 calls).
+* ``reinvent``: ``dt.reinvent`` (REINVENT from the shipped prior, PMO's settings), one call per
+  new finished molecule; its step cap is REINVENT_STEPS_PER_CALL x budget (a molecule takes
+  about 40 steps, so 20 x would stop it at half its budget with every molecule new).
 * ``dt-offline``: a DT fine-tuned from the prior (``train.py``'s default init) on a dataset
   of the embedded corpus's first molecules, as many as make about ``budget`` distinct scored
   states (train and validation splits), then sampled in batches of DT_ROLLOUTS closed-loop
@@ -64,10 +67,11 @@ from dt.report import fmt, markdown, write_json  # noqa: E402
 from quality_cache import ROOT, config_hash, determining, ensure_model  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"
-METHODS = ("random", "reinforce", "a2c", "ppo", "dt-offline", "dt-online")
+METHODS = ("random", "reinforce", "a2c", "ppo", "reinvent", "dt-offline", "dt-online")
 TASKS = ("qed", "plogp", "desirability", "similarity")
 SIMILARITY_THRESHOLD = 0.4
 ENV_STEPS_PER_CALL = 20  # the step cap of the RL agents and the DT's sampling: this x budget
+REINVENT_STEPS_PER_CALL = 100  # REINVENT's: about 2.5 sampled molecules per budgeted call
 DT_ROLLOUTS = 64  # dt-offline: rollouts per sampling batch
 DT_TEMPERATURE = 0.7  # both DT methods (DESIGN.md: 0.7 halved 1.0's calibration error)
 
@@ -82,7 +86,8 @@ PROFILES = {
 # Rough seconds on two quiet CPU cores, for the estimate printed before a run (a machine
 # busy with other jobs took about 4 times as long).
 COST = {"random_s_per_call": 0.002, "rl_s_per_step": 0.0004, "dt_s_per_call": 0.004,
-        "build_s_per_molecule": 0.06, "train_s_per_step": 0.3, "odt_s_per_call": 0.02}
+        "build_s_per_molecule": 0.06, "train_s_per_step": 0.3, "odt_s_per_call": 0.02,
+        "reinvent_s_per_call": 0.02}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -338,8 +343,13 @@ def run_agent(method: str, objective: str, budget: int, seed: int, odt_args=None
         return MolEditEnv(oracle=oracle, grammar=grammar, illegal_action="raise")
 
     result = module.train(make_env, method_args, seed,
-                          Budget(budget, ENV_STEPS_PER_CALL * budget), progress=False)
+                          Budget(budget, step_cap(method, budget)), progress=False)
     return oracle.log[:budget], result  # PPO may overshoot by a few calls
+
+
+def step_cap(method: str, budget: int) -> int:
+    """The environment-step cap of a run at ``budget`` oracle calls."""
+    return (REINVENT_STEPS_PER_CALL if method == "reinvent" else ENV_STEPS_PER_CALL) * budget
 
 
 def run_dt_offline(model_dir: Path, budget: int, seed: int) -> tuple[list, dict]:
@@ -494,7 +504,7 @@ def run_key(args, task: str, objective: str, budget: int, seed: int, method: str
     key = {"code": code_hash(), "task": task, "budget": budget, "seed": seed, "method": method,
            "objective": (json.loads(obj_path.read_text()) if obj_path.suffix == ".json"
                          and obj_path.is_file() else objective),
-           "env_steps_per_call": ENV_STEPS_PER_CALL}
+           "env_steps_per_call": step_cap(method, 1)}
     if method == "random":
         key["corpus"] = _portable(args.random_corpus)
     if method.startswith("dt"):
@@ -533,7 +543,8 @@ ROW_KEYS = ("calls", "auc_top10", "top1", "top10", "top100", "intdiv", "qed_mean
             "pass_all", "wall_s")
 HEADER = ("budget", "method", "calls", "AUC top-10", "top-1", "top-10", "top-100", "IntDiv",
           "QED (top 100)", "SA (top 100)", "PAINS+Brenk", "wall s")
-ROW_ORDER = ("random", "reinforce", "a2c", "ppo", "dt-offline", "dt-offline+data", "dt-online")
+ROW_ORDER = ("random", "reinforce", "a2c", "ppo", "reinvent", "dt-offline", "dt-offline+data",
+             "dt-online")
 
 
 def aggregate(runs: list[dict]) -> dict:
@@ -618,6 +629,7 @@ def estimate_s(args, molecules: dict[int, int]) -> float:
         per_seed += COST["random_s_per_call"] * b if "random" in m else 0
         per_seed += sum(COST["rl_s_per_step"] * ENV_STEPS_PER_CALL * b * 0.5
                         for x in ("reinforce", "a2c", "ppo") if x in m)
+        per_seed += COST["reinvent_s_per_call"] * b if "reinvent" in m else 0
         if m & {"dt-offline", "dt-online"}:
             per_seed += COST["train_s_per_step"] * args.steps * args.batch_size / 32
             per_seed += COST["dt_s_per_call"] * b if "dt-offline" in m else 0
@@ -702,7 +714,8 @@ def main(argv=None) -> int:
         "machine": machine_info(), "objectives": objectives,
         "similarity_start": (start_molecule(args.test_corpus)
                              if "similarity" in args.task_list else None),
-        "env_steps_per_call": ENV_STEPS_PER_CALL, "dt_temperature": DT_TEMPERATURE,
+        "env_steps_per_call": ENV_STEPS_PER_CALL,
+        "reinvent_steps_per_call": REINVENT_STEPS_PER_CALL, "dt_temperature": DT_TEMPERATURE,
         "datasets": datasets if needs_dt else {}, "summary": summary, "runs": runs,
         "plots": plots, "markdown": "\n\n".join(tables),
         "pmo_reference": {"note": "PMO (Gao et al. 2022) sums of top-10 AUC over its 23 tasks "

@@ -1,11 +1,12 @@
 """Online agents on the edit MDP (``dt.env``) and what they share.
 
-Four methods, one module each, all with the grammar's legal-action masks and counted against
+Five methods, one module each, all with the grammar's legal-action masks and counted against
 an oracle budget (``online.py`` is the command): ``dt.reinforce`` (REINFORCE with a learned
 baseline) and ``dt.a2c`` (advantage actor-critic with an entropy bonus), short torch modules in
-the style of cleanrl, ``dt.ppo`` (sb3-contrib's MaskablePPO) and ``dt.odt`` (dt-online: online
-fine-tuning of a trained Decision Transformer, which brings its own model and shares only the
-budget, meter and result record below). Each has an ``Args`` dataclass and a
+the style of cleanrl, ``dt.ppo`` (sb3-contrib's MaskablePPO), ``dt.reinvent`` (REINVENT: a
+chemistry prior fine-tuned by its augmented likelihood) and ``dt.odt`` (dt-online: online
+fine-tuning of a trained Decision Transformer). The last two bring their own transformer and
+share only the budget, meter and result record below. Each has an ``Args`` dataclass and a
 ``train(make_env, args, seed, budget, progress)`` function returning a :class:`TrainResult`;
 :data:`METHODS` names them.
 
@@ -46,7 +47,7 @@ from dt.env import EnvError, MolEditEnv, Oracle
 MASKED_LOGIT = -1e9  # an illegal action's logit: exp() underflows to exactly 0 in float32
 # method name -> module (imported on use: dt.ppo needs stable-baselines3 and sb3-contrib)
 METHODS: dict[str, str] = {"reinforce": "dt.reinforce", "a2c": "dt.a2c", "ppo": "dt.ppo",
-                           "dt-online": "dt.odt"}
+                           "reinvent": "dt.reinvent", "dt-online": "dt.odt"}
 
 
 def method_module(name: str) -> ModuleType:

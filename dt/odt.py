@@ -593,10 +593,10 @@ def save_model(model, source: Path, directory: Path, info: dict) -> None:
         model.config.metadata = {**model.config.metadata, "online_fine_tuning": info}
         model.save_pretrained(tmp)
         card = tmp / "README.md"
-        head = (f"# Fine-tuned online (molDT dt-online)\n\nThe offline model {info['source']}, "
-                f"fine-tuned online with {info['oracle_calls']} oracle calls over "
-                f"{info['rounds']} rounds (seed {info['seed']}); `config.json` has the run "
-                "under `metadata.online_fine_tuning`. The card below is the offline "
+        head = (f"# Fine-tuned online (molDT {info.get('method', NAME)})\n\nThe model "
+                f"{info['source']}, fine-tuned online with {info['oracle_calls']} oracle calls "
+                f"over {info['rounds']} rounds (seed {info['seed']}); `config.json` has the run "
+                "under `metadata.online_fine_tuning`. The card below is the starting "
                 "model's.\n\n")
         card.write_text(head + (card.read_text(encoding="utf-8") if card.is_file() else ""),
                         encoding="utf-8")

@@ -10,7 +10,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "bench" / "online.py"
-METHODS = ("random", "reinforce", "a2c", "ppo", "dt-offline", "dt-offline+data", "dt-online")
+METHODS = ("random", "reinforce", "a2c", "ppo", "reinvent", "dt-offline", "dt-offline+data",
+           "dt-online")
 FIELDS = ("calls", "auc_top10", "top1", "top10", "top100", "intdiv", "qed_mean", "sa_mean",
           "pass_all", "wall_s", "curve")
 
@@ -52,7 +53,7 @@ def test_smoke_run_writes_every_method(tmp_path):
     again = tmp_path / "again.json"
     proc = _smoke(tmp_path, again)
     res2 = json.loads(again.read_text())
-    assert res2["reused_runs"] == 6 and "(6 reused from the cache)" in proc.stdout
+    assert res2["reused_runs"] == 7 and "(7 reused from the cache)" in proc.stdout
     assert res2["runs"] == res["runs"] and res2["datasets"] == res["datasets"]
     # a flag that determines dt-online's run: only that run is made again
     _smoke(tmp_path, tmp_path / "off.json", "--entropy_target", "off",

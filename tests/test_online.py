@@ -53,7 +53,7 @@ def test_running_mean_std_matches_numpy():
 
 
 def test_the_methods_offered():
-    assert set(METHODS) == {"reinforce", "a2c", "ppo", "dt-online"}
+    assert set(METHODS) == {"reinforce", "a2c", "ppo", "reinvent", "dt-online"}
 
 
 @pytest.mark.slow  # about 2 s each

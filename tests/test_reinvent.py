@@ -1,0 +1,132 @@
+"""REINVENT (dt/reinvent.py): likelihoods against the sampler's own, the agent starts as its
+prior, one oracle call per new finished molecule, learning a trivial objective, online.py end
+to end and its one-line errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import load_script
+from dt.agents import Budget
+from dt.env import MolEditEnv, Oracle
+from dt.objectives import ObjectiveSet
+from dt import reinvent
+
+SMALL = dict(batch_size=8, replay=4, memory_size=10)
+
+
+def _run(objective: str, budget: Budget, seed: int = 0, start: str | None = None, **kw):
+    oracle = Oracle(ObjectiveSet.parse(objective))
+    result = reinvent.train(lambda: MolEditEnv(oracle=oracle, start=start,
+                                               illegal_action="raise"),
+                            reinvent.Args(**{**SMALL, **kw}), 0 if seed is None else seed, budget)
+    return result, oracle
+
+
+def test_sequence_logliks_are_the_samplers_own():
+    """The batched teacher-forced likelihood equals what the rollout itself recorded (masked,
+    temperature 1), fragment steps left out; padding changes nothing."""
+    from dt.policy import Policy
+    from dt.sampling import SamplingConfig, rollout
+    from dt.scoring import Scorer
+
+    policy = Policy.load(reinvent.DEFAULT_PRIOR)
+    for start in (None, "c1ccccc1"):
+        cfg = SamplingConfig(temperature=1.0, batch_size=6, seed=1, start=start)
+        outs = rollout(policy, np.zeros((6, 0)), cfg, Scorer(policy.objectives))
+        fragment = len(policy.start_actions(start)) if start else 0
+        seqs = []
+        for r in outs:
+            states, legal, chosen = reinvent.replay_actions(policy, r.actions, fragment, True)
+            assert chosen.sum() == len(r.actions) - fragment
+            seqs.append(reinvent.Sample(np.asarray(r.actions), states, legal, chosen, 0.0))
+        with torch.no_grad():
+            together = reinvent.sequence_logliks(policy.model, seqs).numpy()
+            alone = [reinvent.sequence_logliks(policy.model, [s]).item() for s in seqs]
+        np.testing.assert_allclose(together, [r.loglik for r in outs], atol=1e-4)
+        np.testing.assert_allclose(together, alone, atol=1e-4)
+        assert len({len(r.actions) for r in outs}) > 1  # the batch really was padded
+
+
+def test_the_agent_starts_as_the_prior_and_pays_one_call_per_new_molecule():
+    result, oracle = _run("qed", Budget(40), sigma=10.0)
+    first = result.history[0]
+    # before its first step the agent is the prior: equal likelihoods, and the loss is the
+    # mean of (sigma S)^2 over the first batch (the memory is still empty: no replay)
+    assert first["agent_loglik"] == pytest.approx(first["prior_loglik"], abs=1e-4)
+    scores = np.array(result.episode_returns[:8])
+    assert first["loss"] == pytest.approx(float(np.mean((10.0 * scores) ** 2)), rel=1e-4)
+    # finished molecules only: every logged call is a rollout's final molecule
+    assert oracle.calls == 40 and result.stopped_by == "oracle budget"
+    assert len(result.episode_returns) >= 40
+    from dt.scores import score_mol
+    from dt.chem import to_mol
+    for c in oracle.log[:5]:
+        assert c.score == pytest.approx(score_mol("qed", to_mol(c.smiles)))
+
+
+def test_a_seed_repeats_the_run_and_a_fragment_is_kept():
+    logs = [[(c.smiles, c.score) for c in _run("qed", Budget(30), seed=s)[1].log]
+            for s in (0, 0, 1)]
+    assert logs[0] == logs[1] and logs[0] != logs[2]
+    _, oracle = _run("qed", Budget(20), start="c1ccccc1")
+    from dt.chem import to_mol
+    ring = to_mol("c1ccccc1")
+    assert all(to_mol(c.smiles).HasSubstructMatch(ring) for c in oracle.log)
+
+
+@pytest.mark.slow  # about 10 s
+def test_reinvent_learns_molecular_weight_against_its_first_iteration():
+    result, _ = _run("mw", Budget(10**9, env_steps=12000), batch_size=16, sigma=1.0,
+                     learning_rate=2e-3, replay=8)
+    first = result.history[0]["mean_return"]
+    last = float(np.mean(result.episode_returns[-32:]))
+    assert result.stopped_by == "environment-step cap"
+    assert last > 1.15 * first, (first, last)  # measured (seed 0): 303 -> 388
+
+
+def _main(argv):
+    return load_script("online.py").main(argv)
+
+
+@pytest.mark.slow  # rolls out, trains and writes a checkpoint
+def test_online_py_runs_reinvent_and_generate_py_samples_its_agent(tmp_path, capsys):
+    out = tmp_path / "rv"
+    assert _main(["--method", "reinvent", "--objective", "qed", "--budget", "50", "--out",
+                  str(out), "--progress", "false", "--batch_size", "16", "--replay", "4"]) == 0
+    rows = list(csv.DictReader((out / "oracle_calls.csv").open()))
+    assert len(rows) == 50
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["method"] == "reinvent" and summary["oracle_calls"] == 50
+    from dt.checkpoint import load_model
+    agent, prior = load_model(str(out / "model")), load_model(str(reinvent.DEFAULT_PRIOR))
+    assert agent.config.metadata["online_fine_tuning"]["method"] == "reinvent"
+    assert any(not np.allclose(a.detach().numpy(), b.detach().numpy())
+               for a, b in zip(agent.parameters(), prior.parameters()))
+    assert (out / "model" / "README.md").read_text().startswith(
+        "# Fine-tuned online (molDT reinvent)")
+    capsys.readouterr()
+    gen = load_script("generate.py").main(["--model", str(out / "model"), "--num", "4",
+                                           "--out", str(tmp_path / "g.csv"), "--workers", "0"])
+    assert gen == 0 and len(list(csv.DictReader((tmp_path / "g.csv").open()))) == 4
+
+
+def test_reinvent_bad_input_is_one_line_and_exit_2(tiny_model, tmp_path, capsys):
+    cases = [
+        (["--prior", str(tiny_model)], "is a return-conditioned model"),
+        (["--prior", str(tmp_path / "missing")], "grammar source not found"),
+        (["--sigma", "0"], "--sigma must be a positive number"),
+        (["--replay", "-1"], "--replay must be >= 0"),
+        (["--batch_size", "0"], "--batch_size and --memory_size must be at least 1"),
+    ]
+    for argv, message in cases:
+        out = tmp_path / "out"
+        assert _main(["--method", "reinvent", *argv, "--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+        assert not out.exists()
