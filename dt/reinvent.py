@@ -1,6 +1,6 @@
 """REINVENT: reinforcement learning from a chemistry prior (Olivecrona et al. 2017, "Molecular
-de-novo design through deep reinforcement learning"; the form of REINVENT 2.0 that PMO, Gao et
-al. 2022, benchmarks), in the style of cleanrl: one dataclass of arguments, one training loop.
+de-novo design through deep reinforcement learning", the form that PMO, Gao et al. 2022,
+benchmarks), in the style of cleanrl: one dataclass of arguments, one training loop.
 
 The agent is a copy of a return-free molDT prior (``--prior``, default ``priors/moses``), the
 prior itself stays frozen beside it. Each round:
@@ -9,21 +9,25 @@ prior itself stays frozen beside it. Each round:
    grammar's masks, temperature 1). A prior reads no objective, so no intermediate state is
    scored: **each finished molecule is one oracle call** (when it is new to the run), as for
    random search, where the environment's agents pay one call per new partial molecule. A
-   rollout cut at the step limit is scored as it stands.
+   rollout cut at the step limit is scored, and trained on, as it stands.
 2. **The augmented likelihood.** For each molecule x with score S(x) (the environment's scalar
    reward of the final molecule, ``Oracle.scalar``; NaN counts as 0): log P_aug(x) =
-   log P_prior(x) + sigma S(x), and the loss is the mean of (log P_aug(x) - log P_agent(x))^2.
+   log P_prior(x) + sigma S(x), and the loss is the mean of (log P_aug(x) - log P_agent(x))^2
+   over the batch's distinct molecules, plus Olivecrona's penalty on likely sequences,
+   ``likelihood_penalty`` times the mean of -1 / log P_agent(x) (it grows as a sequence's
+   likelihood nears 1: against collapse onto a few molecules).
    The agent moves towards molecules the prior finds likely *and* the objective rewards, so it
    keeps the prior's chemistry instead of collapsing onto whatever the score exploits; sigma
    sets the trade. Likelihoods are sums of the masked log-probabilities of the steps the
    policy chose (a start fragment's forced steps left out), the whole sequence in one causal
    forward (a prior's context holds its longest rollout).
-3. **Experience replay.** The ``memory_size`` best distinct molecules so far are kept, and
-   ``replay`` of them, drawn at random, join each round's loss (REINVENT 2.0's experience
-   replay: PMO's REINVENT uses 24).
+3. **Experience replay.** The ``memory_size`` best distinct molecules so far are kept; once
+   it holds more than ``replay``, that many of them, drawn without replacement with
+   probability proportional to their score (shifted to be positive), join each round's loss
+   (PMO's REINVENT replays 24).
 
 The defaults are PMO's tuned REINVENT settings (batch 64, sigma 500, learning rate 5e-4,
-replay 24), for scores in [0, 1] (QED, desirabilities, similarities). For an unbounded score
+replay 24, penalty 5e3), for scores in [0, 1] (QED, desirabilities, similarities). For an unbounded score
 (penalised logP, molecular weight) scale sigma down by the score's range, or the squared loss
 is dominated by sigma S(x).
 
@@ -46,7 +50,6 @@ import torch
 
 from dt.agents import Budget, Meter, TrainResult, arg, mean_or_nan, one_thread
 from dt.env import EnvError, MolEditEnv
-from dt.grammar import GrammarError
 
 if TYPE_CHECKING:  # dt.policy loads transformers: imported where used (see dt/odt.py)
     from dt.policy import Policy
@@ -68,6 +71,8 @@ class Args:
     replay: int = arg(24, "Molecules from the memory of the best ones added to each round's "
                       "loss (0: no experience replay).")
     memory_size: int = arg(100, "Best distinct molecules the replay memory keeps.")
+    likelihood_penalty: float = arg(5e3, "Weight of Olivecrona's penalty on likely sequences, "
+                                    "the mean of -1 / log P_agent (0: off).")
 
     def check(self) -> None:
         """ValueError (one line) for a setting outside its meaning (the prior itself is read
@@ -76,6 +81,8 @@ class Args:
             raise ValueError("--batch_size and --memory_size must be at least 1")
         if self.replay < 0:
             raise ValueError(f"--replay must be >= 0, got {self.replay}")
+        if not (self.likelihood_penalty >= 0 and np.isfinite(self.likelihood_penalty)):
+            raise ValueError(f"--likelihood_penalty must be >= 0, got {self.likelihood_penalty}")
         if not (self.sigma > 0 and np.isfinite(self.sigma)):
             raise ValueError(f"--sigma must be a positive number, got {self.sigma}")
         if not (self.learning_rate > 0 and np.isfinite(self.learning_rate)):
@@ -107,6 +114,10 @@ def check_env(args: Args, env: MolEditEnv) -> Policy:
     if env.grammar.to_json() != policy.grammar.to_json():
         raise EnvError("the environment's grammar is not the prior's: leave --grammar out "
                        "with --method reinvent (it acts in its prior's grammar)")
+    from dt.features import feature_names
+    if policy.metadata["features"].get("names") != feature_names([]):
+        raise EnvError(f"the prior {args.prior} reads other state features than this molDT "
+                       "computes (retrain it with this molDT)")
     return policy
 
 
@@ -129,16 +140,23 @@ class Sample:
 
 def replay_actions(policy: Policy, actions: Sequence[int], fragment: int, ring_limits: bool
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Replay a rollout's ``actions`` through the prior's grammar: the normalised state
-    features [T, D] the model read, the legal masks [T, A] it sampled under and the chosen
-    steps [T] (``dt.odt.legal_masks``). Raises GrammarError for a state RDKit rejects."""
+    """Replay a rollout's ``actions`` (ended by STOP or cut at the step limit) through the
+    prior's grammar: the normalised state features [T, D] the model read (computed as
+    ``dt.sampling`` does, for a prior's K = 0 objectives), the legal masks [T, A] it sampled
+    under and the chosen steps [T] (``dt.odt.legal_masks``)."""
+    from dt.features import chem_features, state_features
     from dt.odt import legal_masks
-    from dt.scoring import Scorer
-    from dt.trajectories import rollout_episode
 
-    ep = rollout_episode(policy.grammar, actions, Scorer(policy.objectives))  # K = 0: no score
-    legal, chosen = legal_masks(policy.grammar, actions, fragment, ring_limits)
-    return policy.spec.normalize_states(ep.states), legal, chosen
+    grammar, none = policy.grammar, np.zeros(0)
+    state = grammar.new_state()
+    chem = chem_features(state, none)
+    feats = []
+    for a in actions:
+        feats.append(state_features(state, chem))
+        if grammar.apply(state, int(a)):  # the features change only with the molecule
+            chem = chem_features(state, none)
+    legal, chosen = legal_masks(grammar, actions, fragment, ring_limits)
+    return policy.spec.normalize_states(np.stack(feats)), legal, chosen
 
 
 def sequence_logliks(model, seqs: Sequence[Sample]) -> torch.Tensor:
@@ -185,11 +203,15 @@ class Memory:
             self.items = dict(best)
 
     def sample(self, n: int, rng: np.random.Generator) -> list[Sample]:
-        """``n`` molecules drawn without replacement (all of them if fewer)."""
+        """``n`` molecules drawn without replacement with probability proportional to their
+        score shifted to be positive (score - min + 1e-10, PMO's draw for scores >= 0); none
+        while the memory holds ``n`` or fewer."""
         items = list(self.items.values())
-        if len(items) <= n:
-            return items
-        return [items[i] for i in sorted(rng.choice(len(items), n, replace=False))]
+        if len(items) <= n or n == 0:
+            return []
+        score = np.array([s.score for s in items], dtype=np.float64)
+        p = score - score.min() + 1e-10
+        return [items[i] for i in sorted(rng.choice(len(items), n, replace=False, p=p / p.sum()))]
 
 
 # -- the loop ---------------------------------------------------------------------------------
@@ -205,7 +227,7 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
 
     Raises ValueError for bad ``args``, EnvError for a prior that does not fit.
     """
-    from dt.chem import canonical_smiles, quiet_rdkit, to_mol
+    from dt.chem import quiet_rdkit, to_mol
     from dt.odt import _round_seed, save_model
     from dt.sampling import SamplingConfig, rollout
     from dt.scoring import Scorer
@@ -236,36 +258,41 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
             # -- score the final molecules: one oracle call per new one ----------------------
             smiles, seqs, scores = [], [], []
             for r in outs:
+                # r.smiles is the grammar state's canonical SMILES, the oracle's key as in
+                # MolEditEnv; empty for a molecule RDKit rejects (no call, score NaN)
                 mol = to_mol(r.smiles) if r.smiles else None
-                key = canonical_smiles(mol) if mol is not None else None
-                score = oracle.scalar(oracle.score_mol(mol, key))
+                score = oracle.scalar(oracle.score_mol(mol, r.smiles or None))
                 scores.append(score)
                 if meter.step(0):
                     spent = True  # the budget ends mid-batch: that batch is not trained on
                     break
-                try:
-                    states, legal, chosen = replay_actions(policy, r.actions, fragment,
-                                                           env.ring_limits)
-                except GrammarError:
-                    continue  # an intermediate state RDKit rejects: no likelihood to fit
-                smiles.append(key)
+                if mol is None or r.smiles in smiles:
+                    continue  # nothing to fit, or a duplicate: each molecule once per round
+                states, legal, chosen = replay_actions(policy, r.actions, fragment,
+                                                       env.ring_limits)
+                smiles.append(r.smiles)
                 seqs.append(Sample(np.asarray(r.actions), states, legal, chosen,
-                                      score if score == score else 0.0))
+                                   score if score == score else 0.0))
             meter.step(sum(r.steps - fragment for r in outs))  # as MolEditEnv counts steps
             spent = spent or meter.budget.spent(oracle.calls, meter.env_steps)
             result.episode_returns += scores
-            if spent or not seqs:
+            if spent:
                 break
+            if not seqs:  # nothing RDKit could read: sample the next round
+                iteration += 1
+                continue
             # -- fit log P_agent to log P_prior + sigma S, with replay -----------------------
             with torch.no_grad():
                 prior_ll = sequence_logliks(prior, seqs)
             for s, ll in zip(seqs, prior_ll.tolist()):
                 s.prior_ll = ll
-            batch = seqs + memory.sample(args.replay, rng) if args.replay else seqs
+            batch = seqs + memory.sample(args.replay, rng)
             memory.add(smiles, seqs)
             target = torch.tensor([s.prior_ll + args.sigma * s.score for s in batch])
             agent_ll = sequence_logliks(agent, batch)
             loss = ((target - agent_ll) ** 2).mean()
+            if args.likelihood_penalty:  # -1 / log P grows as P nears 1 (log P < 0)
+                loss = loss + args.likelihood_penalty * (-1.0 / agent_ll.clamp(max=-1e-6)).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -20,12 +20,27 @@ from dt import reinvent
 SMALL = dict(batch_size=8, replay=4, memory_size=10)
 
 
-def _run(objective: str, budget: Budget, seed: int = 0, start: str | None = None, **kw):
+def _run(objective: str, budget: Budget, seed: int = 0, start: str | None = None,
+         max_steps: int | None = None, **kw):
     oracle = Oracle(ObjectiveSet.parse(objective))
-    result = reinvent.train(lambda: MolEditEnv(oracle=oracle, start=start,
+    result = reinvent.train(lambda: MolEditEnv(oracle=oracle, start=start, max_steps=max_steps,
                                                illegal_action="raise"),
-                            reinvent.Args(**{**SMALL, **kw}), 0 if seed is None else seed, budget)
+                            reinvent.Args(**{**SMALL, **kw}), seed, budget)
     return result, oracle
+
+
+def _first_round(batch: int = 8, seed: int = 0) -> list[str]:
+    """The distinct SMILES of round 0's rollouts, drawn from the prior itself (the agent
+    before any step), in order of first appearance."""
+    from dt.odt import _round_seed
+    from dt.policy import Policy
+    from dt.sampling import SamplingConfig, rollout
+    from dt.scoring import Scorer
+
+    policy = Policy.load(reinvent.DEFAULT_PRIOR)
+    cfg = SamplingConfig(temperature=1.0, batch_size=batch, seed=_round_seed(seed, 0))
+    outs = rollout(policy, np.zeros((batch, 0)), cfg, Scorer(policy.objectives))
+    return list(dict.fromkeys(r.smiles for r in outs if r.smiles))
 
 
 def test_sequence_logliks_are_the_samplers_own():
@@ -54,20 +69,44 @@ def test_sequence_logliks_are_the_samplers_own():
 
 
 def test_the_agent_starts_as_the_prior_and_pays_one_call_per_new_molecule():
-    result, oracle = _run("qed", Budget(40), sigma=10.0)
+    # finished molecules only: round 0's calls are exactly the prior's own round-0 molecules
+    first_round = _first_round()
+    _, oracle = _run("qed", Budget(len(first_round)))
+    assert [c.smiles for c in oracle.log] == first_round
+    result, oracle = _run("qed", Budget(40), sigma=10.0, likelihood_penalty=0.0)
     first = result.history[0]
     # before its first step the agent is the prior: equal likelihoods, and the loss is the
-    # mean of (sigma S)^2 over the first batch (the memory is still empty: no replay)
+    # mean of (sigma S)^2 over the first batch's distinct molecules (no replay yet)
     assert first["agent_loglik"] == pytest.approx(first["prior_loglik"], abs=1e-4)
-    scores = np.array(result.episode_returns[:8])
+    scores = np.array([c.score for c in oracle.log[:first["oracle_calls"]]])
     assert first["loss"] == pytest.approx(float(np.mean((10.0 * scores) ** 2)), rel=1e-4)
-    # finished molecules only: every logged call is a rollout's final molecule
     assert oracle.calls == 40 and result.stopped_by == "oracle budget"
-    assert len(result.episode_returns) >= 40
     from dt.scores import score_mol
     from dt.chem import to_mol
     for c in oracle.log[:5]:
         assert c.score == pytest.approx(score_mol("qed", to_mol(c.smiles)))
+
+
+def test_rollouts_cut_at_the_step_limit_are_scored_and_trained_on():
+    result, oracle = _run("qed", Budget(30), max_steps=8)
+    assert oracle.calls == 30 and result.stopped_by == "oracle budget"
+    assert len(result.history) >= 2  # rounds trained on molecules no rollout STOPped
+
+
+def test_memory_keeps_the_best_once_and_replays_by_score():
+    def sample(score):
+        return reinvent.Sample(np.zeros(1), np.zeros((1, 1)), np.ones((1, 1), bool),
+                               np.ones(1, bool), score)
+
+    memory = reinvent.Memory(3)
+    memory.add(["a", "b", "c", "a"], [sample(0.1), sample(0.9), sample(0.5), sample(1.0)])
+    memory.add(["d"], [sample(0.7)])
+    assert sorted(memory.items) == ["b", "c", "d"]  # "a" kept once (its first score), then out
+    rng = np.random.default_rng(0)
+    assert memory.sample(3, rng) == []  # replay only once the memory holds more than asked
+    drawn = [memory.sample(1, rng)[0].score for _ in range(400)]
+    # p proportional to score - min: 0.9 -> 0.4/0.6, 0.7 -> 0.2/0.6, 0.5 -> ~0
+    assert drawn.count(0.9) > 1.5 * drawn.count(0.7) > 0 and drawn.count(0.5) < 5
 
 
 def test_a_seed_repeats_the_run_and_a_fragment_is_kept():
@@ -87,7 +126,7 @@ def test_reinvent_learns_molecular_weight_against_its_first_iteration():
     first = result.history[0]["mean_return"]
     last = float(np.mean(result.episode_returns[-32:]))
     assert result.stopped_by == "environment-step cap"
-    assert last > 1.15 * first, (first, last)  # measured (seed 0): 303 -> 388
+    assert last > 1.15 * first, (first, last)  # measured (seed 0): 303 -> 573
 
 
 def _main(argv):
