@@ -26,7 +26,7 @@ if __name__ == "__main__":
 import transformers  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.calibration import calibrate_on_data  # noqa: E402
+from dt.calibration import CALIBRATION_MOLECULES, calibrate_on_data  # noqa: E402
 from dt.prior import PriorError  # noqa: E402
 from dt.scoring import ScoringError  # noqa: E402
 from dt.corpus import BuildError  # noqa: E402
@@ -47,7 +47,7 @@ class ScriptArguments:
     dataset: str = field(default=DEFAULT_DATASET, metadata={
         "help": "Trajectory dataset: a directory built by data/build_dataset.py or a Hub "
                 "dataset id of the same layout. The default is built if it is missing."})
-    calibrate_rollouts: int = field(default=64, metadata={
+    calibrate_rollouts: int = field(default=CALIBRATION_MOLECULES, metadata={
         "help": "After training, choose the default sampling temperature (0.5/0.7/1.0) and, "
                 "with --return_dropout, the guidance weight (1/2/4) by the calibration error "
                 "on this many validation molecules' returns, and record those molecules' "

@@ -26,7 +26,7 @@ from transformers import TrainerCallback  # noqa: E402
 
 from dt.metrics import calibration  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
-from dt.calibration import calibrate_checkpoint  # noqa: E402
+from dt.calibration import CALIBRATION_MOLECULES, calibrate_on_data  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.sampling import SamplingConfig, rollout  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
@@ -58,9 +58,7 @@ def run(layout: str, data, out: Path, seconds: float, batch: int, seed: int) -> 
                                disable_tqdm=False, report_to="none", logging_steps=25,
                                per_device_train_batch_size=batch, seed=seed)
     res = train(data, margs, args, callbacks=[TimeBudgetCallback(seconds)])
-    rng = np.random.default_rng(seed)
-    val = data.validation.returns
-    calibrate_checkpoint(res.output_dir, val[rng.choice(len(val), min(64, len(val)), False)])
+    calibrate_on_data(res.output_dir, data, CALIBRATION_MOLECULES, seed=seed, likelihoods=False)
     return {"layout": layout, "pilot_step_s": step_s, "planned_steps": steps, "steps": res.steps,
             "train_s": res.train_runtime_s, "eval_loss": res.eval.get("eval_loss"),
             "eval_accuracy": res.eval.get("eval_accuracy"), "dir": res.output_dir}

@@ -46,7 +46,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 from dt import metrics  # noqa: E402
-from dt.calibration import calibrate_checkpoint, loglik_threshold  # noqa: E402
+from dt.calibration import (CALIBRATION_MOLECULES, calibrate_on_data,  # noqa: E402
+                            loglik_threshold)
 from dt.chem import to_mol  # noqa: E402
 from dt.cli import machine_line  # noqa: E402
 from dt.corpus import sample_smiles  # noqa: E402
@@ -119,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse", action="store_true", help="reuse trained models of the same name")
     ap.add_argument("--recalibrate", action="store_true",
                     help="with --reuse: choose the sampling defaults of reused models again")
+    ap.add_argument("--calibrate", type=int, default=CALIBRATION_MOLECULES,
+                    help="validation molecules the sampling defaults are calibrated on")
     ap.add_argument("--variants", default="all", help="sampling variants to run, comma-"
                     "separated (default, w, no ring limits, reject unlikely, filters pains,brenk, "
                     "filters rings) or all")
@@ -139,6 +142,9 @@ def main(argv=None) -> int:
     lower = args.task in LOWER_IS_BETTER
     rng = np.random.default_rng(args.seed)
     ref_rows = rng.choice(len(data.train), len(targets), replace=False)
+
+    def calibrate(model_dir: Path) -> None:  # as train.py does, on the validation split
+        calibrate_on_data(model_dir, data, args.calibrate, seed=args.seed)
     rows = {"data (training molecules)": evaluate(
         [data.train.smiles[i] for i in ref_rows], None, None, args.task, fcd_ref)}
     out = {"task": args.task, "dataset": args.dataset, "steps": args.steps,
@@ -163,17 +169,13 @@ def main(argv=None) -> int:
                                         disable_tqdm=True, report_to="none", seed=args.seed,
                                         logging_steps=50)
             result = train(load(), ModelArguments(**spec), targs)
-            pick = rng.choice(len(data.validation), min(64, len(data.validation)), replace=False)
-            calibrate_checkpoint(model_dir, data.validation.returns[pick],
-                                 [data.validation.smiles[i] for i in pick], seed=args.seed)
+            calibrate(model_dir)
             train_info = {"train_s": result.train_runtime_s, "wall_s": time.perf_counter() - t0,
                           "eval_loss": result.eval.get("eval_loss"), "init": result.init,
                           "parameters": result.parameters}
             write_text_atomic(model_dir / "levers_train.json", json.dumps(train_info))
         elif args.recalibrate:
-            pick = rng.choice(len(data.validation), min(64, len(data.validation)), replace=False)
-            calibrate_checkpoint(model_dir, data.validation.returns[pick],
-                                 [data.validation.smiles[i] for i in pick], seed=args.seed)
+            calibrate(model_dir)
         train_info = json.loads((model_dir / "levers_train.json").read_text())
         policy = Policy.load(model_dir)
         sampling = policy.metadata.get("sampling", {})

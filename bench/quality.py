@@ -45,6 +45,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.append(str(Path(__file__).resolve().parent))  # quality_cache, also when imported
 
+from dt.calibration import CALIBRATION_MOLECULES  # noqa: E402
 from dt.cli import machine_info  # noqa: E402
 from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, targets_markdown, targets_table,  # noqa: E402
                        task_report, write_json)
@@ -56,7 +57,8 @@ TASKS = ("qed", "logp", "sa", "tpsa", "logp,tpsa,sa")
 # Budgets per mode; every entry is also a flag (an explicit flag wins).
 PROFILES = {
     "full": {"molecules": 10_000, "steps": 3000, "eval_steps": 250, "patience": 3, "targets": 7,
-             "per_target": 64, "extrapolate": 64, "calibrate": 64, "batch_size": 64,
+             "per_target": 64, "extrapolate": 64, "calibrate": CALIBRATION_MOLECULES,
+             "batch_size": 64,
              "hidden_size": 128, "n_layer": 4, "n_head": 4, "fcd_reference": 2000},
     "quick": {"molecules": 1500, "steps": 200, "eval_steps": 50, "patience": 0, "targets": 5,
               "per_target": 32, "extrapolate": 32, "calibrate": 16, "batch_size": 32,
@@ -105,7 +107,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--extrapolate", type=int, default=None,
                    help="rollouts at the beyond-the-best target (0: skip)")
     p.add_argument("--calibrate", type=int, default=None,
-                   help="validation returns for the temperature calibration (0: skip)")
+                   help="validation molecules the sampling defaults (temperature, "
+                   "guidance) are calibrated on (0: skip)")
     p.add_argument("--fcd_reference", type=int, default=None, help="MOSES test molecules "
                    "(seeded sample of --test_corpus) for FCD; 0 skips FCD")
     p.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"),

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from dt.dataset import LoadedData
+from dt.evaluation import target_sweep
 from dt.features import chem_features, state_features
 from dt.files import write_text_atomic
 from dt.grammar import GrammarError
@@ -30,6 +31,13 @@ from dt.scoring import Scorer, default_workers
 
 TEMPERATURES = (0.5, 0.7, 1.0)
 GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
+# Validation molecules whose returns are the calibration targets (train.py, tune.py and the
+# benchmarks). With 64 the choice was noise: two draws of 64 targets gave the same model's
+# T = 0.5 errors of 0.89 and 1.28 (return sd units), and on the 100k-molecule QED model 64
+# chose w = 1 where the 336-compound sweep (and 256 targets) prefer w = 2 (BENCHMARKS.md,
+# "Calibration targets"). 256 roughly halves the error's noise for about 4x the cost of
+# rollouts (35 s instead of 10 s on the main job's model, 2-vCPU machine).
+CALIBRATION_MOLECULES = 256
 
 
 def calibration_error(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
@@ -79,13 +87,39 @@ def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMP
 
 def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEIGHTS,
                        temperature: float | None = None, seed: int = 0,
-                       scorer: Scorer | None = None) -> dict:
-    """The calibration error for each guidance weight; {"best": w, "mad": {w: err}}."""
+                       scorer: Scorer | None = None, known: dict | None = None) -> dict:
+    """The calibration error for each guidance weight; {"best": w, "mad": {w: err}}. Errors
+    in ``known`` ({w: err}, measured with the same targets, temperature and seed) are not
+    measured again."""
     scorer = scorer or Scorer(policy.objectives)
-    mads = {w: calibration_error(policy, targets, SamplingConfig(temperature=temperature,
-                                                                  seed=seed, guidance=w), scorer)
+    known = known or {}
+    mads = {w: known[w] if w in known else calibration_error(
+                policy, targets, SamplingConfig(temperature=temperature, seed=seed, guidance=w),
+                scorer)
             for w in weights}
     return {"best": _best(mads), "mad": mads}
+
+
+def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
+                    weights=GUIDANCE_WEIGHTS, seed: int = 0, scorer: Scorer | None = None
+                    ) -> dict:
+    """The sampling defaults by calibration error on ``targets`` [N, K] (a conditional
+    model): the temperature first, then, for a model trained with return dropout, the
+    guidance weight at that temperature. Returns {"temperature": sweep, "guidance": sweep or
+    None}, the sweeps of :func:`calibrate_temperature` and :func:`calibrate_guidance`.
+    Nothing is saved (:func:`calibrate_checkpoint` does that)."""
+    scorer = scorer or Scorer(policy.objectives)
+    # The temperature is chosen for the conditional policy itself, w = 1 (whatever guidance a
+    # recalibrated checkpoint already has saved); that sweep's best is then the w = 1 entry
+    # of the guidance sweep, not measured twice.
+    guided = policy.model.has_null_return
+    temp = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer,
+                                 guidance=1.0 if guided else None)
+    guide = None
+    if guided:
+        guide = calibrate_guidance(policy, targets, weights, temperature=temp["best"],
+                                   seed=seed, scorer=scorer, known={1.0: temp["mad"][temp["best"]]})
+    return {"temperature": temp, "guidance": guide}
 
 
 @torch.no_grad()
@@ -146,17 +180,35 @@ def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
     return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
+def calibration_targets(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """The [n, K] targets the sampling defaults are chosen on, from validation ``returns``
+    [N, K]: for one objective n values evenly spaced from p05 to p95 (the range users ask
+    for, weighted as the quality benchmark weighs it, and the same every time: only the
+    rollouts are random); for several, the return vectors of n validation molecules drawn
+    (seeded), so that every combination is one a real molecule has. bench/calibration.py
+    measured the evenly spaced targets as the steadier judge (BENCHMARKS.md, "Calibration
+    targets"). A prior (K = 0) gets [n, 0]."""
+    returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
+    if returns.shape[1] == 1 and np.isfinite(returns).any():
+        return target_sweep(returns, n)
+    pick = np.random.default_rng(seed).choice(len(returns), min(n, len(returns)),
+                                              replace=False)
+    return returns[pick]
+
+
 def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence[str] = (),
                          temperatures=TEMPERATURES, weights=GUIDANCE_WEIGHTS,
-                         seed: int = 0) -> dict:
+                         seed: int = 0, smiles_returns: np.ndarray | None = None) -> dict:
     """Choose a checkpoint's sampling defaults on validation molecules and save them in its
     config (``metadata.sampling``; the file is replaced atomically).
 
-    ``targets`` [N, K] are returns of validation molecules (temperature and, for a model
-    trained with return dropout, guidance are chosen by the calibration error on them; a
-    prior, K = 0, skips both); ``smiles`` are validation molecules whose least-likely-step
-    log-likelihoods are recorded for ``--reject_unlikely``. Returns {"temperature": sweep,
-    "guidance": sweep or None, "loglik": n molecules}.
+    ``targets`` [N, K] are calibration targets (:func:`calibration_targets`; temperature
+    and, for a model trained with return dropout, guidance are chosen by the calibration
+    error on them; a prior, K = 0, skips both); ``smiles`` are validation molecules whose
+    least-likely-step log-likelihoods are recorded for ``--reject_unlikely``, with their
+    logged returns ``smiles_returns`` [len(smiles), K] (what gives a measured objective its
+    value there). Returns {"temperature": sweep, "guidance": sweep or None, "loglik": n
+    molecules}.
     """
     policy = Policy.load(path)
     sampling = dict(policy.model.config.metadata.get("sampling", {}))
@@ -168,20 +220,18 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
         # a model of measured objectives only has nothing to calibrate against: its
         # defaults (temperature, no guidance) stay
         if policy.conditional and len(targets) and not policy.objectives.measured().all():
-            temp = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer)
+            chosen = choose_sampling(policy, targets, temperatures, weights, seed, scorer)
+            temp, guide = chosen["temperature"], chosen["guidance"]
             sampling.update(temperature=temp["best"], calibrated=True,
                             calibration_mad={str(k): v for k, v in temp["mad"].items()},
                             calibration_targets=len(targets))
-            result["temperature"] = temp
-            if policy.model.has_null_return:
-                guide = calibrate_guidance(policy, targets, weights, temperature=temp["best"],
-                                           seed=seed, scorer=scorer)
+            if guide is not None:
                 sampling.update(guidance=guide["best"],
                                 guidance_mad={str(k): v for k, v in guide["mad"].items()})
-                result["guidance"] = guide
+            result.update(chosen)
         if len(smiles):
-            aligned = targets if len(targets) == len(smiles) else None  # the same molecules
-            ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"), aligned)
+            ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"),
+                                  smiles_returns)
             finite = np.isfinite(ll[:, 1])  # -inf: a step the mask forbids (an older grammar)
             sampling["validation_min_step_loglik"] = sorted(round(v, 4) for v in ll[finite, 1])
             sampling["validation_illegal_steps"] = int((~finite).sum())
@@ -194,16 +244,18 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
 
 def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
                       likelihoods: bool = True) -> dict:
-    """:func:`calibrate_checkpoint` on a seeded sample of ``n`` molecules of the validation
-    split of ``data`` (of the training split when it has none): their returns as targets and,
-    with ``likelihoods``, their least-likely-step log-likelihoods. The result also says which
-    split was used ("source")."""
+    """:func:`calibrate_checkpoint` on the validation split of ``data`` (on the training split
+    when it has none): n :func:`calibration_targets` of its returns and, with
+    ``likelihoods``, the least-likely-step log-likelihoods of a seeded sample of n of its
+    molecules. The result also says which split was used ("source")."""
     source = data.validation if data.validation is not None and len(data.validation) else None
     name = "validation" if source is not None else "train"
     source = source if source is not None else data.train
     pick = np.random.default_rng(seed).choice(len(source), min(n, len(source)), replace=False)
     smiles = [source.smiles[i] for i in pick] if likelihoods else ()
-    result = calibrate_checkpoint(path, source.returns[pick], smiles, seed=seed)  # [n, 0]: a prior
+    targets = calibration_targets(source.returns, n, seed)  # [n, 0]: a prior
+    result = calibrate_checkpoint(path, targets, smiles, seed=seed,
+                                  smiles_returns=source.returns[pick])
     result["source"] = name
     return result
 

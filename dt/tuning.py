@@ -30,6 +30,8 @@ from pathlib import Path
 import numpy as np
 from transformers import TrainerCallback
 
+from dt.calibration import CALIBRATION_MOLECULES
+
 
 MODEL_KEYS = ("n_layer", "hidden_size", "dropout", "context_steps", "return_dropout")
 ARCHITECTURE_KEYS = ("n_layer", "hidden_size", "context_steps")  # fixed by a prior
@@ -74,8 +76,8 @@ class SweepConfig:
                         "calibration error is measured; the best of them is the sweep's best.")
     calibration_targets: int = _arg(16, "Targets of the calibration sweep (p05..p95 of the "
                                     "training returns; one rollout each).")
-    calibrate_rollouts: int = _arg(64, "After the sweep, calibrate the best model's sampling "
-                                   "defaults as train.py does (0: skip).")
+    calibrate_rollouts: int = _arg(CALIBRATION_MOLECULES, "After the sweep, calibrate the best "
+                                   "model's sampling defaults as train.py does (0: skip).")
     progress: bool = _arg(True, "Tune's progress table.")
 
 

@@ -63,6 +63,14 @@ def tiny_model(tiny_dataset, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_guided_model(tiny_dataset, tmp_path_factory) -> Path:
+    """Like ``tiny_model`` but trained with return dropout 0.3: it has a null return, so
+    classifier-free guidance."""
+    return _train_tiny(tiny_dataset, tmp_path_factory.mktemp("runs") / "guided",
+                       init_from="none", return_dropout=0.3)
+
+
+@pytest.fixture(scope="session")
 def tiny_prior(tiny_prior_dataset, tmp_path_factory) -> Path:
     """A small return-free model (a prior) trained for a few steps."""
     return _train_tiny(tiny_prior_dataset, tmp_path_factory.mktemp("runs") / "prior")

@@ -1,0 +1,59 @@
+"""bench/calibration.py at a tiny size: every draw chooses (T, w); bad input is one line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow  # rolls out the tiny model a few dozen times
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "bench" / "calibration.py"), *args],
+                          capture_output=True, text=True, cwd=ROOT, timeout=600)
+
+
+def test_calibration_size_smoke(tiny_guided_model, tiny_dataset, tmp_path):
+    out = tmp_path / "cal.json"
+    r = run("--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), "--sizes", "3,6",
+            "--draws", "2", "--json", str(out), "--no_progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert set(res["schemes"]) == {"validation", "sweep"} and res["units"] == "objective"
+    assert all(set(by_size) == {"3", "6"} for by_size in res["schemes"].values())
+    for size in (s for by_size in res["schemes"].values() for s in by_size.values()):
+        assert size["draws"] == 2 and 1 <= size["agree"] <= 2 and len(size["choices"]) == 2
+        for draw in size["per_draw"]:
+            assert draw["guidance"] in (1.0, 2.0, 4.0)
+            # the T sweep at w = 1 is the guidance sweep's w = 1 entry
+            t = draw["temperature"]
+            assert draw["errors"][f"T={t:g}"] == draw["errors"][f"T={t:g},w=1"]
+        # a setting every draw measured (each temperature of the grid) has a spread
+        every = set.intersection(*(set(d["errors"]) for d in size["per_draw"]))
+        assert {"T=0.5", "T=0.7", "T=1"} <= every <= set(size["error_sd"])
+    assert "agree on" in r.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--sizes", "0"], "--sizes"),
+    (["--draws", "0"], "--draws"),
+    (["--schemes", "grid"], "--schemes"),
+])
+def test_bad_input_is_one_line(args, message, tiny_guided_model, tiny_dataset):
+    r = run("--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), *args)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1 and message in err[0]
+
+
+def test_a_prior_or_a_missing_model_is_one_line(tiny_prior, tiny_dataset, tmp_path):
+    for model, message in ((tiny_prior, "nothing to calibrate"),
+                           (tmp_path / "none", "not found")):
+        r = run("--model", str(model), "--dataset", str(tiny_dataset))
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(err) == 1 and message in err[0], r.stderr
