@@ -12,8 +12,9 @@ that choice ``--draws`` times for each n of ``--sizes`` and each target scheme o
   objective), the same every time: only the rollouts change.
 
 It prints, per scheme and n: the (T, w) chosen on every draw, how many draws agree with the
-most common choice, and the spread (sd over the draws that measured it) of each setting's
-error. Errors are in the objective's units for one objective (return-sd units for several).
+most common choice, and the mean and sd (over the draws that measured it) of each
+setting's error. Errors are in the objective's units for one objective (return-sd units
+for several).
 
     python bench/calibration.py --model runs/default --dataset data/default-traj
 """
@@ -72,8 +73,9 @@ def summarise(draws: list[dict]) -> dict:
     keys = sorted({k for d in draws for k in d["errors"]})
     values = {k: [d["errors"][k] for d in draws if k in d["errors"]] for k in keys}
     spread = {k: float(np.std(v)) for k, v in values.items() if len(v) > 1}
+    mean = {k: float(np.mean(v)) for k, v in values.items() if len(v) > 1}
     return {"mode": {"temperature": mode[0], "guidance": mode[1]}, "agree": agree,
-            "draws": len(draws), "error_sd": spread,
+            "draws": len(draws), "error_mean": mean, "error_sd": spread,
             "choices": [[d["temperature"], d["guidance"]] for d in draws]}
 
 
@@ -140,8 +142,9 @@ def main(argv=None) -> int:
                 print(f"{scheme} n={n}: choices (T, w) {s['choices']}; {s['agree']}/"
                       f"{s['draws']} agree on T={s['mode']['temperature']}, "
                       f"w={s['mode']['guidance']}; {s['seconds_per_draw']:.0f} s a draw")
-                print("  error sd over draws: " + ", ".join(
-                    f"{k} {v:.4f}" for k, v in s["error_sd"].items()), flush=True)
+                print("  error mean ± sd over draws: " + ", ".join(
+                    f"{k} {s['error_mean'][k]:.4f} ± {v:.4f}" for k, v in s["error_sd"].items()),
+                    flush=True)
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(result, indent=1))

@@ -37,6 +37,7 @@ def test_calibration_size_smoke(tiny_guided_model, tiny_dataset, tmp_path):
         # a setting every draw measured (each temperature of the grid) has a spread
         every = set.intersection(*(set(d["errors"]) for d in size["per_draw"]))
         assert {"T=0.5", "T=0.7", "T=1"} <= every <= set(size["error_sd"])
+        assert set(size["error_sd"]) == set(size["error_mean"])
     assert "agree on" in r.stdout
 
 
