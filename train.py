@@ -50,8 +50,10 @@ class ScriptArguments:
     calibrate_rollouts: int = field(default=CALIBRATION_MOLECULES, metadata={
         "help": "After training, choose the default sampling temperature (0.5/0.7/1.0) and, "
                 "with --return_dropout, the guidance weight (1/2/4) by the calibration error "
-                "on this many validation molecules' returns, and record those molecules' "
-                "likelihoods for generate.py --reject_unlikely (0: skip)."})
+                "on this many targets (one objective: evenly spaced from p05 to p95 of the "
+                "validation returns; several: drawn validation molecules' returns), and "
+                "record as many validation molecules' likelihoods for generate.py "
+                "--reject_unlikely (0: skip)."})
     max_minutes: float | None = field(default=None, metadata={
         "help": "Stop training after this many minutes of wall time (the model is saved as "
                 "after the last step); for equal-time comparisons and fixed budgets."})
