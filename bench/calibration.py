@@ -33,25 +33,26 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from dt.calibration import choose_sampling  # noqa: E402
+from dt.calibration import calibration_targets, choose_sampling  # noqa: E402
 from dt.cli import bar_options, machine_line  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
-from dt.evaluation import target_sweep  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
-from dt.policy import Policy  # noqa: E402
-from dt.scoring import Scorer, default_workers  # noqa: E402
+from dt.policy import Policy, SamplingError  # noqa: E402
+from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 
 
 SCHEMES = ("validation", "sweep")
 
 
 def draw_targets(returns: np.ndarray, n: int, scheme: str, draw_seed: int) -> np.ndarray:
-    """[n, K] calibration targets of ``scheme`` from validation ``returns`` [N, K]."""
+    """[n, K] calibration targets of ``scheme`` from validation ``returns`` [N, K]: "sweep"
+    is what train.py uses (``calibration_targets``: evenly spaced for one objective),
+    "validation" the returns of n drawn molecules (rows with a NaN skipped)."""
     if scheme == "sweep":
-        return target_sweep(returns, n)
-    pick = np.random.default_rng(draw_seed).choice(len(returns), min(n, len(returns)),
-                                                   replace=False)
-    return returns[pick]
+        return calibration_targets(returns, n, draw_seed)
+    ok = returns[~np.isnan(returns).any(1)]
+    pick = np.random.default_rng(draw_seed).choice(len(ok), min(n, len(ok)), replace=False)
+    return ok[pick]
 
 
 def one_draw(policy: Policy, targets: np.ndarray, seed: int, scorer: Scorer,
@@ -79,52 +80,9 @@ def summarise(draws: list[dict]) -> dict:
             "choices": [[d["temperature"], d["guidance"]] for d in draws]}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", required=True, help="a trained, conditional checkpoint")
-    ap.add_argument("--dataset", required=True, help="its trajectory dataset (validation "
-                    "split used)")
-    ap.add_argument("--sizes", default="64,256", help="comma-separated calibration sizes")
-    ap.add_argument("--schemes", default=",".join(SCHEMES), help="comma-separated target "
-                    "schemes: validation (drawn molecules' returns), sweep (p05..p95)")
-    ap.add_argument("--draws", type=int, default=5, help="draws per scheme and size")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", default="bench/out/calibration.json")
-    ap.add_argument("--no_progress", action="store_true")
-    args = ap.parse_args(argv)
-    try:
-        sizes = [int(s) for s in args.sizes.split(",")]
-    except ValueError:
-        sizes = []
-    schemes = [x.strip() for x in args.schemes.split(",") if x.strip()]
-    if not sizes or min(sizes) < 1 or args.draws < 1:
-        print("error: --sizes needs positive integers and --draws at least 1", file=sys.stderr)
-        return 2
-    if not schemes or set(schemes) - set(SCHEMES):
-        print(f"error: --schemes must be among {', '.join(SCHEMES)}", file=sys.stderr)
-        return 2
-    try:
-        data = load_trajectories(args.dataset)
-        policy = Policy.load(args.model)
-    except (OSError, ValueError) as err:  # BuildError, SamplingError: already one line
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    if data.validation is None or not len(data.validation):
-        print(f"error: {args.dataset} has no validation split", file=sys.stderr)
-        return 2
-    if not policy.conditional:
-        print(f"error: {args.model} has no return input: nothing to calibrate", file=sys.stderr)
-        return 2
-    returns = data.validation.returns.astype(np.float64)
-    scale = np.asarray(policy.spec.return_scale, dtype=np.float64).reshape(-1)
-    unit = float(scale[0]) if len(policy.names) == 1 else 1.0
-    if "sweep" in schemes and len(policy.names) > 1:
-        print("error: the sweep scheme is for one objective", file=sys.stderr)
-        return 2
-    print(f"# calibration: {args.model} on {args.dataset} ({len(returns)} validation "
-          f"molecules); schemes {schemes}, sizes {sizes}, {args.draws} draws each")
-    result = {"model": args.model, "dataset": args.dataset, "machine": machine_line(),
-              "units": "objective" if unit != 1.0 else "return sd", "schemes": {}}
+def measure(args, policy: Policy, returns: np.ndarray, schemes: list[str], sizes: list[int],
+            unit: float, result: dict) -> None:
+    """Every scheme and size, ``args.draws`` choices each, into ``result["schemes"]``."""
     with Scorer(policy.objectives, workers=default_workers()) as scorer:
         for scheme in schemes:
             result["schemes"][scheme] = {}
@@ -143,8 +101,66 @@ def main(argv=None) -> int:
                       f"{s['draws']} agree on T={s['mode']['temperature']}, "
                       f"w={s['mode']['guidance']}; {s['seconds_per_draw']:.0f} s a draw")
                 print("  error mean ± sd over draws: " + ", ".join(
-                    f"{k} {s['error_mean'][k]:.4f} ± {v:.4f}" for k, v in s["error_sd"].items()),
-                    flush=True)
+                    f"{k} {s['error_mean'][k]:.4f} ± {v:.4f}"
+                    for k, v in s["error_sd"].items()), flush=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True, help="a trained, conditional checkpoint")
+    ap.add_argument("--dataset", required=True, help="its trajectory dataset (validation "
+                    "split used)")
+    ap.add_argument("--sizes", default="64,256", help="comma-separated calibration sizes")
+    ap.add_argument("--schemes", default=None, help="comma-separated target schemes: "
+                    "validation (drawn molecules' returns), sweep (p05..p95; one objective). "
+                    "Default: both for one objective, validation for several")
+    ap.add_argument("--draws", type=int, default=5, help="draws per scheme and size")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default="bench/out/calibration.json")
+    ap.add_argument("--no_progress", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        sizes = [int(s) for s in args.sizes.split(",")]
+    except ValueError:
+        sizes = []
+    schemes = [x.strip() for x in (args.schemes or ",".join(SCHEMES)).split(",") if x.strip()]
+    if not sizes or min(sizes) < 1 or args.draws < 1:
+        print("error: --sizes needs positive integers and --draws at least 1", file=sys.stderr)
+        return 2
+    if not schemes or set(schemes) - set(SCHEMES):
+        print(f"error: --schemes must be among {', '.join(SCHEMES)}", file=sys.stderr)
+        return 2
+    try:
+        data = load_trajectories(args.dataset)
+        policy = Policy.load(args.model)
+    except (OSError, ValueError) as err:  # BuildError, SamplingError: already one line
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if data.validation is None or not len(data.validation):
+        print(f"error: {args.dataset} has no validation split", file=sys.stderr)
+        return 2
+    if not policy.conditional or policy.objectives.measured().all():
+        print(f"error: {args.model} has no computed objective to calibrate on (a prior, or "
+              "measured objectives only)", file=sys.stderr)
+        return 2
+    returns = data.validation.returns.astype(np.float64)
+    scale = np.asarray(policy.spec.return_scale, dtype=np.float64).reshape(-1)
+    single = len(policy.names) == 1
+    unit = float(scale[0]) if single else 1.0
+    if not single and args.schemes is None:
+        schemes = ["validation"]
+    elif not single and "sweep" in schemes:
+        print("error: the sweep scheme is for one objective", file=sys.stderr)
+        return 2
+    print(f"# calibration: {args.model} on {args.dataset} ({len(returns)} validation "
+          f"molecules); schemes {schemes}, sizes {sizes}, {args.draws} draws each")
+    result = {"model": args.model, "dataset": args.dataset, "machine": machine_line(),
+              "units": "objective" if single else "return sd", "schemes": {}}
+    try:
+        measure(args, policy, returns, schemes, sizes, unit, result)
+    except (SamplingError, ScoringError, ValueError) as err:  # e.g. a model of other data
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(result, indent=1))

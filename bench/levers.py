@@ -121,7 +121,8 @@ def main(argv=None) -> int:
     ap.add_argument("--recalibrate", action="store_true",
                     help="with --reuse: choose the sampling defaults of reused models again")
     ap.add_argument("--calibrate", type=int, default=CALIBRATION_MOLECULES,
-                    help="validation molecules the sampling defaults are calibrated on")
+                    help="calibration targets (and likelihood molecules) of the sampling "
+                    "defaults, as train.py --calibrate_rollouts")
     ap.add_argument("--variants", default="all", help="sampling variants to run, comma-"
                     "separated (default, w, no ring limits, reject unlikely, filters pains,brenk, "
                     "filters rings) or all")

@@ -107,8 +107,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--extrapolate", type=int, default=None,
                    help="rollouts at the beyond-the-best target (0: skip)")
     p.add_argument("--calibrate", type=int, default=None,
-                   help="validation molecules the sampling defaults (temperature, "
-                   "guidance) are calibrated on (0: skip)")
+                   help="calibration targets of the sampling defaults (temperature, "
+                   "guidance), as train.py --calibrate_rollouts (0: skip)")
     p.add_argument("--fcd_reference", type=int, default=None, help="MOSES test molecules "
                    "(seeded sample of --test_corpus) for FCD; 0 skips FCD")
     p.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"),
@@ -152,12 +152,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def rollouts_per_task(args, task: str) -> int:
-    """Rollouts a task costs: 3 policies over the sweep, extrapolation x2, calibration x2x3."""
+    """Rollouts a task costs: 3 policies over the sweep, extrapolation x2, the DT's
+    calibration x5 (3 temperatures, then 2 guidance weights beside w = 1)."""
     n = 3 * args.targets * args.per_target  # DT, DT constant, uniform (BC below)
     n += args.targets * args.per_target  # BC
     if "," not in task:
         n += 2 * args.extrapolate
-    return n + 2 * 3 * args.calibrate
+    return n + 5 * args.calibrate
 
 
 def estimate_task_s(args, task: str, dataset_built: bool) -> float:

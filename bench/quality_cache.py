@@ -77,6 +77,8 @@ def training_key(args, dataset_info: dict, kind: str) -> dict:
             "batch_size": args.batch_size,
             "hidden_size": args.hidden_size, "n_layer": args.n_layer, "n_head": args.n_head,
             "seed": args.seed, "calibrate": args.calibrate,
+            # the targets' scheme (dt.calibration.calibration_targets) since commit 888464d
+            "calibration": "one objective: evenly p05..p95; several: drawn validation rows",
             "selection": f"top {BC_FRACTION:g}, lower-is-better aware" if kind == "bc" else "all"}
 
 

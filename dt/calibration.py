@@ -31,12 +31,12 @@ from dt.scoring import Scorer, default_workers
 
 TEMPERATURES = (0.5, 0.7, 1.0)
 GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
-# Validation molecules whose returns are the calibration targets (train.py, tune.py and the
-# benchmarks). With 64 the choice was noise: two draws of 64 targets gave the same model's
-# T = 0.5 errors of 0.89 and 1.28 (return sd units), and on the 100k-molecule QED model 64
-# chose w = 1 where the 336-compound sweep (and 256 targets) prefer w = 2 (BENCHMARKS.md,
-# "Calibration targets"). 256 roughly halves the error's noise for about 4x the cost of
-# rollouts (35 s instead of 10 s on the main job's model, 2-vCPU machine).
+# Calibration targets (calibration_targets), and validation molecules whose likelihoods are
+# recorded, by default (train.py, tune.py and the benchmarks). 64 targets drawn from
+# validation molecules made the choice noise: on the 100k-molecule QED model five draws
+# chose three different (T, w); 256 evenly spaced targets chose the setting the
+# 336-compound sweep ranks first in five of five (BENCHMARKS.md, "Calibration targets"), for
+# about 3x the time (19-25 s against 6-7 s on that model, 2-vCPU machine).
 CALIBRATION_MOLECULES = 256
 
 
@@ -189,8 +189,11 @@ def calibration_targets(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarra
     measured the evenly spaced targets as the steadier judge (BENCHMARKS.md, "Calibration
     targets"). A prior (K = 0) gets [n, 0]."""
     returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
+    if n < 1:
+        return returns[:0]
     if returns.shape[1] == 1 and np.isfinite(returns).any():
         return target_sweep(returns, n)
+    returns = returns[~np.isnan(returns).any(1)]  # rows with a NaN skipped, as target_sweep
     pick = np.random.default_rng(seed).choice(len(returns), min(n, len(returns)),
                                               replace=False)
     return returns[pick]

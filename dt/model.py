@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -147,11 +148,18 @@ class RolloutCache:
     Finished rollouts are dropped in place, copying only the tokens written so far, so they
     cost nothing further: :meth:`keep` (what rollouts use) moves only as many rows as were
     dropped and reorders the rest; :meth:`select` keeps a given order.
+
+    ``weights`` (set by :meth:`DecisionTransformerModel.new_cache`) holds each block's four
+    weight matrices transposed to [in, out] and contiguous, copied when the cache is made:
+    the cached step multiplies by them directly, which on CPU is 15–40% faster per matmul at
+    these sizes than by the transposed view of an ``nn.Linear`` weight (BENCHMARKS.md,
+    "Generation speed of the own blocks"). A cache therefore belongs to the weights of the
+    moment it was made: make a new one after a training step (rollouts always do).
     """
 
     def __init__(self, layers: int, batch_size: int, heads: int, head_dim: int, capacity: int,
                  dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu",
-                 paired: bool = False):
+                 paired: bool = False, weights: list[BlockWeights] | None = None):
         rows = 2 * batch_size if paired else batch_size
         # empty, not zeros: only written slots (tokens :length) are ever read
         self.kv = torch.empty(layers, 2, rows, heads, capacity, head_dim, dtype=dtype,
@@ -160,6 +168,7 @@ class RolloutCache:
         self.capacity = capacity
         self.paired = paired
         self.length = 0
+        self.weights = weights
 
     @property
     def rows(self) -> int:
@@ -228,6 +237,15 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, past: int,
     return w.softmax(-1) @ v
 
 
+class BlockWeights(NamedTuple):
+    """A block's matmul weights as [in, out] contiguous copies, for the cached step."""
+
+    qkv: torch.Tensor  # [H, 3H]
+    attn_proj: torch.Tensor  # [H, H]
+    fc: torch.Tensor  # [H, 4H]
+    mlp_proj: torch.Tensor  # [4H, H]
+
+
 class Block(nn.Module):
     """A pre-LayerNorm transformer block: x + attn(ln_1(x)), then x + mlp(ln_2(x)).
 
@@ -249,20 +267,30 @@ class Block(nn.Module):
             proj.residual_projection = True
         self.dropout, self.attn_dropout = dropout, attn_dropout
 
-    def forward(self, x: torch.Tensor, kv: torch.Tensor | None = None, past: int = 0
-                ) -> torch.Tensor:
+    def transposed(self) -> BlockWeights:
+        """Copies of the matmul weights as [in, out], contiguous (no autograd)."""
+        with torch.no_grad():
+            return BlockWeights(*(m.weight.t().contiguous() for m in
+                                  (self.qkv, self.attn_proj, self.fc, self.mlp_proj)))
+
+    def forward(self, x: torch.Tensor, kv: torch.Tensor | None = None, past: int = 0,
+                weights: BlockWeights | None = None) -> torch.Tensor:
         """x: [B, n, H] -> [B, n, H].
 
         kv: None (no cache: the n tokens are a whole causal sequence), or this layer's slice
         of a :class:`RolloutCache` [2, rows >= B, heads, capacity, d], holding ``past``
-        tokens; the n new keys and values are written after them.
+        tokens; the n new keys and values are written after them. ``weights``: the
+        :meth:`transposed` copies to multiply by instead of the parameters' transposed
+        views (the same values; inference only, as they carry no gradient).
         """
         b, n, h = x.shape
         heads, d = self.heads, h // self.heads
         drop = self.dropout if self.training else 0.0
+        w = weights or BlockWeights(self.qkv.weight.t(), self.attn_proj.weight.t(),
+                                    self.fc.weight.t(), self.mlp_proj.weight.t())
         x = x.reshape(b * n, h)  # 2-D matmuls (addmm) throughout: fewer kernels per token
         a = F.layer_norm(x, (h,), self.ln_1.weight, self.ln_1.bias, self.ln_1.eps)
-        qkv = torch.addmm(self.qkv.bias, a, self.qkv.weight.t())  # [B*n, 3H]
+        qkv = torch.addmm(self.qkv.bias, a, w.qkv)  # [B*n, 3H]
         q, k, v = qkv.view(b, n, 3, heads, d).permute(2, 0, 3, 1, 4)  # each [B, heads, n, d]
         if kv is not None:
             kv[0, :b, :, past:past + n] = k
@@ -270,17 +298,19 @@ class Block(nn.Module):
             k, v = kv[0, :b, :, :past + n], kv[1, :b, :, :past + n]
         y = attend(q, k, v, past, self.attn_dropout if self.training else 0.0)
         y = y.transpose(1, 2).reshape(b * n, h)
-        x = self._residual(x, y, self.attn_proj, drop)
+        x = self._residual(x, y, w.attn_proj, self.attn_proj.bias, drop)
         a = F.layer_norm(x, (h,), self.ln_2.weight, self.ln_2.bias, self.ln_2.eps)
-        a = F.gelu(torch.addmm(self.fc.bias, a, self.fc.weight.t()), approximate="tanh")
-        return self._residual(x, a, self.mlp_proj, drop).view(b, n, h)
+        a = F.gelu(torch.addmm(self.fc.bias, a, w.fc), approximate="tanh")
+        return self._residual(x, a, w.mlp_proj, self.mlp_proj.bias, drop).view(b, n, h)
 
-    def _residual(self, x: torch.Tensor, y: torch.Tensor, proj: nn.Linear, drop: float
-                  ) -> torch.Tensor:
-        """x + dropout(proj(y)) on [B*n, ...] rows; without dropout one fused addmm."""
+    @staticmethod
+    def _residual(x: torch.Tensor, y: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                  drop: float) -> torch.Tensor:
+        """x + dropout(y @ weight + bias) on [B*n, ...] rows (weight [in, out]); without
+        dropout one fused addmm."""
         if drop > 0:
-            return x + F.dropout(torch.addmm(proj.bias, y, proj.weight.t()), drop, True)
-        return torch.addmm(x, y, proj.weight.t()).add_(proj.bias)
+            return x + F.dropout(torch.addmm(bias, y, weight), drop, True)
+        return torch.addmm(x, y, weight).add_(bias)
 
 
 # -- the model ---------------------------------------------------------------------------------
@@ -400,8 +430,9 @@ class DecisionTransformerModel(PreTrainedModel):
                 raise ValueError(f"cache full: {past} + {n} tokens > capacity {cache.capacity}")
             # .forward, not the module call: at one token per rollout per step, nn.Module's
             # dispatch (hooks) is a measurable share of a small model's time
+            weights = cache.weights or [None] * len(self.blocks)
             for layer, block in enumerate(self.blocks):
-                x = block.forward(x, cache.kv[layer], past)
+                x = block.forward(x, cache.kv[layer], past, weights[layer])
             cache.length = past + n
         return F.layer_norm(x, x.shape[-1:], self.ln_f.weight, self.ln_f.bias, self.ln_f.eps)
 
@@ -543,4 +574,4 @@ class DecisionTransformerModel(PreTrainedModel):
         cfg = self.config
         return RolloutCache(cfg.n_layer, batch_size, cfg.n_head, cfg.hidden_size // cfg.n_head,
                             cfg.tokens_per_step * max_steps, self.dtype, self.device,
-                            paired=guidance)
+                            paired=guidance, weights=[b.transposed() for b in self.blocks])

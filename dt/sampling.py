@@ -327,6 +327,8 @@ class _Lane:
             raise SamplingError("guidance needs a conditional model trained with "
                                 "--return_dropout > 0"
                                 + ("; this one is a prior" if not policy.conditional else ""))
+        if guidance == 1.0:  # uncond + 1 (cond - uncond) is the conditional policy itself:
+            guidance = None  # one row per rollout instead of two, and exactly cond's logits
         b = len(targets)
         self.batch = _Batch(policy, targets)
         self.active = np.arange(b)  # rows still running, in the stepper's row order

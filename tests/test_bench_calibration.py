@@ -28,7 +28,9 @@ def test_calibration_size_smoke(tiny_guided_model, tiny_dataset, tmp_path):
     assert set(res["schemes"]) == {"validation", "sweep"} and res["units"] == "objective"
     assert all(set(by_size) == {"3", "6"} for by_size in res["schemes"].values())
     for size in (s for by_size in res["schemes"].values() for s in by_size.values()):
-        assert size["draws"] == 2 and 1 <= size["agree"] <= 2 and len(size["choices"]) == 2
+        assert size["draws"] == 2 and len(size["choices"]) == 2
+        mode = [size["mode"]["temperature"], size["mode"]["guidance"]]
+        assert size["agree"] == size["choices"].count(mode) >= 1
         for draw in size["per_draw"]:
             assert draw["guidance"] in (1.0, 2.0, 4.0)
             # the T sweep at w = 1 is the guidance sweep's w = 1 entry
@@ -53,7 +55,7 @@ def test_bad_input_is_one_line(args, message, tiny_guided_model, tiny_dataset):
 
 
 def test_a_prior_or_a_missing_model_is_one_line(tiny_prior, tiny_dataset, tmp_path):
-    for model, message in ((tiny_prior, "nothing to calibrate"),
+    for model, message in ((tiny_prior, "no computed objective"),
                            (tmp_path / "none", "not found")):
         r = run("--model", str(model), "--dataset", str(tiny_dataset))
         err = r.stderr.strip().splitlines()

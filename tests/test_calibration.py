@@ -86,9 +86,11 @@ def test_choose_sampling_is_for_the_conditional_policy_whatever_is_saved(
         t = a["temperature"]["best"]
         w1 = calibration_error(fresh, targets, SamplingConfig(temperature=t, seed=3,
                                                               guidance=1.0), scorer)
+    # precondition: w = 4 samples differently, so a sweep at the saved w = 4 would differ
+    assert a["guidance"]["mad"][4.0] != a["guidance"]["mad"][1.0]
     assert a == b
     assert set(a["guidance"]["mad"]) == {1.0, 2.0, 4.0}
-    assert a["guidance"]["mad"][1.0] == a["temperature"]["mad"][t] == pytest.approx(w1)
+    assert a["guidance"]["mad"][1.0] == pytest.approx(w1)
 
 
 def test_calibrate_checkpoint_saves_the_guidance_weight(tiny_guided_model, tmp_path):

@@ -170,6 +170,32 @@ def test_cached_generation_matches_full_forward(layout):
     assert cache.get_seq_length() == tokens_in_cache
 
 
+def test_the_cache_holds_the_weights_of_the_moment_it_was_made():
+    """The cached step multiplies by [in, out] copies of the block weights; they equal the
+    parameters' transposes, carry no gradient, and stepping with them gives the same logits
+    as stepping with the parameters' own (transposed) views."""
+    model = make_model("single").eval()
+    cache = model.new_cache(B, T)
+    for block, w in zip(model.blocks, cache.weights):
+        for name, copy in w._asdict().items():
+            weight = getattr(block, name).weight
+            assert copy.is_contiguous() and not copy.requires_grad
+            assert copy.data_ptr() != weight.data_ptr()
+            torch.testing.assert_close(copy, weight.t(), atol=0, rtol=0)
+    batch = make_batch()
+    with torch.no_grad():
+        fast, _ = rollout(model, batch)
+        views = model.new_cache(B, T)
+        views.weights = None  # the parameters' transposed views instead of the copies
+        slow = [model.generation_step(batch["returns_to_go"][:, t], batch["states"][:, t],
+                                      None if t == 0 else batch["actions"][:, t - 1],
+                                      batch["timesteps"][:, t], views) for t in range(T)]
+    torch.testing.assert_close(torch.stack(fast), torch.stack(slow), atol=1e-6, rtol=0)
+    with torch.no_grad():  # a later weight update does not reach a cache made before it
+        model.blocks[0].qkv.weight.add_(1.0)
+    assert not torch.equal(cache.weights[0].qkv, model.blocks[0].qkv.weight.t())
+
+
 @pytest.mark.parametrize("guidance", [None, 2.0])
 @pytest.mark.parametrize("layout", LAYOUTS)
 def test_select_drops_rows(layout, guidance):
