@@ -151,10 +151,10 @@ class RolloutCache:
 
     ``weights`` (set by :meth:`DecisionTransformerModel.new_cache`) holds each block's four
     weight matrices transposed to [in, out] and contiguous, copied when the cache is made:
-    the cached step multiplies by them directly, which on CPU is 15–40% faster per matmul at
-    these sizes than by the transposed view of an ``nn.Linear`` weight (BENCHMARKS.md,
-    "Generation speed of the own blocks"). A cache therefore belongs to the weights of the
-    moment it was made: make a new one after a training step (rollouts always do).
+    the cached step multiplies by them directly, which CPU BLAS does faster at these small
+    sizes than by the transposed view of an ``nn.Linear`` weight (BENCHMARKS.md, "Generation
+    speed of the own blocks"). A cache therefore belongs to the weights of the moment it was
+    made: make a new one after a training step (rollouts always do).
     """
 
     def __init__(self, layers: int, batch_size: int, heads: int, head_dim: int, capacity: int,
