@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from dt.calibration import calibration_targets, choose_sampling  # noqa: E402
 from dt.cli import bar_options, machine_line  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
+from dt.evaluation import sampled_targets  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy, SamplingError  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
@@ -50,9 +51,7 @@ def draw_targets(returns: np.ndarray, n: int, scheme: str, draw_seed: int) -> np
     "validation" the returns of n drawn molecules (rows with a NaN skipped)."""
     if scheme == "sweep":
         return calibration_targets(returns, n, draw_seed)
-    ok = returns[~np.isnan(returns).any(1)]
-    pick = np.random.default_rng(draw_seed).choice(len(ok), min(n, len(ok)), replace=False)
-    return ok[pick]
+    return sampled_targets(returns, n, draw_seed)
 
 
 def one_draw(policy: Policy, targets: np.ndarray, seed: int, scorer: Scorer,

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from dt.dataset import LoadedData
-from dt.evaluation import target_sweep
+from dt.evaluation import sampled_targets, target_sweep
 from dt.features import chem_features, state_features
 from dt.files import write_text_atomic
 from dt.grammar import GrammarError
@@ -185,18 +185,18 @@ def calibration_targets(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarra
     [N, K]: for one objective n values evenly spaced from p05 to p95 (the range users ask
     for, weighted as the quality benchmark weighs it, and the same every time: only the
     rollouts are random); for several, the return vectors of n validation molecules drawn
-    (seeded), so that every combination is one a real molecule has. bench/calibration.py
-    measured the evenly spaced targets as the steadier judge (BENCHMARKS.md, "Calibration
-    targets"). A prior (K = 0) gets [n, 0]."""
+    (seeded, :func:`dt.evaluation.sampled_targets`), so that every combination is one a real
+    molecule has. bench/calibration.py measured the evenly spaced targets as the steadier
+    judge (BENCHMARKS.md, "Calibration targets"). A prior (K = 0) gets [n, 0]; no complete
+    row, or n < 1, gives no targets (calibration is skipped)."""
     returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
-    if n < 1:
+    if n < 1 or not (~np.isnan(returns).any(1)).any():
         return returns[:0]
-    if returns.shape[1] == 1 and np.isfinite(returns).any():
+    if returns.shape[1] == 0:  # a prior: nothing to target
+        return np.zeros((n, 0))
+    if returns.shape[1] == 1:
         return target_sweep(returns, n)
-    returns = returns[~np.isnan(returns).any(1)]  # rows with a NaN skipped, as target_sweep
-    pick = np.random.default_rng(seed).choice(len(returns), min(n, len(returns)),
-                                              replace=False)
-    return returns[pick]
+    return sampled_targets(returns, n, seed)
 
 
 def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence[str] = (),

@@ -112,3 +112,5 @@ def test_calibration_targets_known_answers():
     assert len({tuple(r) for r in picked}) == 8  # drawn without replacement
     np.testing.assert_array_equal(picked, calibration_targets(two, 8, seed=1))  # seeded
     assert calibration_targets(np.zeros((5, 0)), 3).shape == (3, 0)  # a prior
+    assert calibration_targets(np.full((4, 2), np.nan), 3).shape == (0, 2)  # nothing complete
+    assert calibration_targets(one, 0).shape == (0, 1)
