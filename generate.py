@@ -157,8 +157,12 @@ def _summary(policy, results, training, drawn: int, rejected: Counter) -> str:
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
+            cond = results[0].conditioned if results else None
+            via = (f", conditioned on {cond[j]:.3f} by the target map"
+                   if cond is not None and cond[j] != tgt else "")
             lines.append(f"{name}: achieved {np.nanmean(ach[:, j]):.3f} ± {np.nanstd(ach[:, j]):.3f}"
-                         f"  (target {tgt:g}, mean |error| {np.nanmean(np.abs(ach[:, j] - tgt)):.3f})")
+                         f"  (target {tgt:g}{via}, mean |error| "
+                         f"{np.nanmean(np.abs(ach[:, j] - tgt)):.3f})")
     known = [j for j, n in enumerate(policy.names) if n not in unmeasured]
     if not known:
         return "\n".join(lines)  # no achieved value: nothing is closer to the target

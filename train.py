@@ -54,6 +54,10 @@ class ScriptArguments:
                 "validation returns; several: drawn validation molecules' returns), and "
                 "record as many validation molecules' likelihoods for generate.py "
                 "--reject_unlikely (0: skip)."})
+    target_map: bool = field(default=True, metadata={
+        "help": "With calibration: also fit the target map (which return to condition on so "
+                "that the mean achieved value meets a target, dt.target_map) on as many more "
+                "validation returns, and save it when it lowers the calibration error."})
     max_minutes: float | None = field(default=None, metadata={
         "help": "Stop training after this many minutes of wall time (the model is saved as "
                 "after the last step); for equal-time comparisons and fixed budgets."})
@@ -77,6 +81,17 @@ def _calibration_line(what: str, symbol: str, sweep: dict, calibration: dict) ->
         errs = sweep["mad"]
     return (f"{what} {sweep['best']} ({unit}: "
             + ", ".join(f"{symbol}={k}: {v:.3f}" for k, v in errs.items()) + ")")
+
+
+def _map_line(calibration: dict) -> str:
+    """One line: whether the target map was kept, with the error with and without it."""
+    fit = calibration["target_map"]
+    if fit["mad"] is None:
+        return "target map: none (the achieved value does not rise with the return)"
+    scale = calibration["scale"][0] if len(calibration["names"]) == 1 else 1.0
+    verdict = "kept" if fit["map"] is not None else "not kept"
+    return (f"target map {verdict} (calibration error {fit['baseline'] * scale:.3f} without, "
+            f"{fit['mad'] * scale:.3f} with)")
 
 
 def _check_model_args(m: ModelArguments) -> str | None:
@@ -141,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         calibration = None
         if is_main_process() and script.calibrate_rollouts > 0:
             calibration = calibrate_on_data(result.output_dir, data, script.calibrate_rollouts,
-                                            seed=args.seed)
+                                            seed=args.seed, target_map=script.target_map)
     except (BuildError, TrainingError, PriorError, ValueError, ScoringError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -169,6 +184,8 @@ def main(argv: list[str] | None = None) -> int:
                       "tried: it trades diversity for calibration)")
         if calibration and calibration["guidance"]:
             print(_calibration_line("guidance weight", "w", calibration["guidance"], calibration))
+        if calibration and calibration["target_map"]:
+            print(_map_line(calibration))
         print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")
     return 0
 

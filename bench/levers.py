@@ -16,7 +16,9 @@ Each trained model is then sampled under several sampling settings, on the same 
 sweep (``--targets`` values evenly from p05 to p95 of the training returns, ``--per_target``
 rollouts each):
 
-  default          the calibrated defaults (temperature; guidance w for prior_rd)
+  default          the calibrated defaults (temperature; guidance w for prior_rd; the
+                   target map, when calibration kept one)
+  no target map    the same, conditioned on the target itself (dt.target_map)
   w=0/1/2/4        guidance weights (prior_rd only; w=0 is the unconditional policy)
   no ring limits   the legal-action mask without the corpus's ring sizes
   reject unlikely  rollouts whose least likely step is below the 5% quantile of validation
@@ -36,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
 import time
 from dataclasses import replace
@@ -102,6 +105,56 @@ def draw(policy, targets, cfg, scorer, accept=None, cap: int = 4) -> tuple[list,
     return [kept[i] for i in rows], drawn
 
 
+def trained_model(args, setting: str, load, calibrate, n_train: int) -> tuple[str, Path]:
+    """Train (or with --reuse, reuse) the model of one setting; (row label, its directory,
+    which holds levers_train.json)."""
+    spec = dict(SETTINGS[setting])
+    if spec.get("init_from") == "PRIOR":
+        spec["init_from"] = args.prior
+    label = setting + (f" {n_train // 1000}k" if args.train_molecules else "")
+    model_dir = Path(args.models_dir) / f"{args.task}-{label.replace(' ', '-')}"
+    t0 = time.perf_counter()
+    if not (args.reuse and (model_dir / "levers_train.json").is_file()):
+        targs = DTTrainingArguments(output_dir=str(model_dir), max_steps=args.steps,
+                                    eval_steps=args.steps // 4, save_strategy="no",
+                                    disable_tqdm=True, report_to="none", seed=args.seed,
+                                    logging_steps=50)
+        result = train(load(), ModelArguments(**spec), targs)
+        calibrate(model_dir)
+        train_info = {"train_s": result.train_runtime_s, "wall_s": time.perf_counter() - t0,
+                      "eval_loss": result.eval.get("eval_loss"), "init": result.init,
+                      "parameters": result.parameters}
+        write_text_atomic(model_dir / "levers_train.json", json.dumps(train_info))
+    elif args.recalibrate:
+        calibrate(model_dir)
+    return label, model_dir
+
+
+def existing_model(args, calibrate) -> tuple[str, Path]:
+    """--model: a checkpoint trained elsewhere (train.py), copied into --models_dir (so
+    that --recalibrate never touches the original) with a levers_train.json read from its
+    training log: (row label, the copy)."""
+    src = Path(args.model)
+    label = f"model {src.name}"
+    model_dir = Path(args.models_dir) / f"{args.task}-model-{src.name}"
+    if not (args.reuse and (model_dir / "levers_train.json").is_file()):
+        if model_dir.exists():
+            shutil.rmtree(model_dir)
+        shutil.copytree(src, model_dir, ignore=shutil.ignore_patterns("checkpoint-*"))
+        log = [json.loads(line) for line in
+               (src / "training_log.jsonl").read_text().splitlines() if line.strip()]
+        evals = [r["eval_loss"] for r in log if "eval_loss" in r]
+        runtime = [r["train_runtime"] for r in log if "train_runtime" in r]
+        write_text_atomic(model_dir / "levers_train.json", json.dumps({
+            "train_s": runtime[-1] if runtime else None,
+            "eval_loss": evals[-1] if evals else None, "source": str(src)}))
+        if args.recalibrate:
+            calibrate(model_dir)
+    elif args.recalibrate:
+        calibrate(model_dir)
+    return label, model_dir
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--task", default="qed")
@@ -117,6 +170,10 @@ def main(argv=None) -> int:
     ap.add_argument("--fcd_reference", type=int, default=2000)
     ap.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"))
     ap.add_argument("--models_dir", default="bench/out/levers")
+    ap.add_argument("--model", default=None,
+                    help="evaluate this trained checkpoint (train.py's output, e.g. "
+                    "runs/default) instead of training --settings; it is copied into "
+                    "--models_dir first, and --recalibrate recalibrates the copy")
     ap.add_argument("--reuse", action="store_true", help="reuse trained models of the same name")
     ap.add_argument("--recalibrate", action="store_true",
                     help="with --reuse: choose the sampling defaults of reused models again")
@@ -129,6 +186,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if args.model and not (Path(args.model) / "training_log.jsonl").is_file():
+        ap.error(f"--model {args.model}: not a checkpoint written by train.py "
+                 "(no training_log.jsonl)")
 
     def load():
         d = load_trajectories(args.dataset)
@@ -157,26 +217,11 @@ def main(argv=None) -> int:
     if json_path.is_file():  # rows of earlier runs into the same file are kept
         rows.update({k: v for k, v in json.loads(json_path.read_text())["rows"].items()
                      if k not in rows})
-    for setting in args.settings.split(","):
-        spec = dict(SETTINGS[setting])
-        if spec.get("init_from") == "PRIOR":
-            spec["init_from"] = args.prior
-        label = setting + (f" {len(data.train) // 1000}k" if args.train_molecules else "")
-        model_dir = Path(args.models_dir) / f"{args.task}-{label.replace(' ', '-')}"
-        t0 = time.perf_counter()
-        if not (args.reuse and (model_dir / "levers_train.json").is_file()):
-            targs = DTTrainingArguments(output_dir=str(model_dir), max_steps=args.steps,
-                                        eval_steps=args.steps // 4, save_strategy="no",
-                                        disable_tqdm=True, report_to="none", seed=args.seed,
-                                        logging_steps=50)
-            result = train(load(), ModelArguments(**spec), targs)
-            calibrate(model_dir)
-            train_info = {"train_s": result.train_runtime_s, "wall_s": time.perf_counter() - t0,
-                          "eval_loss": result.eval.get("eval_loss"), "init": result.init,
-                          "parameters": result.parameters}
-            write_text_atomic(model_dir / "levers_train.json", json.dumps(train_info))
-        elif args.recalibrate:
-            calibrate(model_dir)
+    for setting in ([None] if args.model else args.settings.split(",")):
+        if setting is None:  # a trained checkpoint, read only (recalibrated as a copy)
+            label, model_dir = existing_model(args, calibrate)
+        else:
+            label, model_dir = trained_model(args, setting, load, calibrate, len(data.train))
         train_info = json.loads((model_dir / "levers_train.json").read_text())
         policy = Policy.load(model_dir)
         sampling = policy.metadata.get("sampling", {})
@@ -186,6 +231,8 @@ def main(argv=None) -> int:
         if policy.model.has_null_return:
             for w in (0.0, 1.0, 2.0, 4.0):
                 variants[f"w={w:g}"] = (SamplingConfig(seed=args.seed, guidance=w), None)
+        if policy.target_map is not None:
+            variants["no target map"] = (SamplingConfig(seed=args.seed, target_map=False), None)
         variants["no ring limits"] = (SamplingConfig(seed=args.seed, ring_limits=False), None)
         threshold = loglik_threshold(policy, 0.05)
         variants["reject unlikely"] = (SamplingConfig(seed=args.seed),

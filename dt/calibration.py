@@ -5,6 +5,9 @@ Three things are chosen from measurements after training and saved in the checkp
 
 - the temperature, by the calibration error (target vs achieved) of a small sweep;
 - the guidance weight w (models trained with ``--return_dropout``), the same way;
+- the target map (:mod:`dt.target_map`): which return to condition on so that the mean
+  achieved value meets a target, fitted at that temperature and guidance and kept only when
+  it lowers the calibration error;
 - the likelihood of real molecules: the least likely step of each validation molecule under
   the model (teacher-forced, masked, temperature 1). ``generate.py --reject_unlikely``
   rejects a compound whose least likely step is less likely than that of all but a small
@@ -14,6 +17,7 @@ Three things are chosen from measurements after training and saved in the checkp
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,6 +32,7 @@ from dt.grammar import GrammarError
 from dt.policy import Policy
 from dt.sampling import SamplingConfig, rollout
 from dt.scoring import Scorer, default_workers
+from dt.target_map import fit_target_map
 
 TEMPERATURES = (0.5, 0.7, 1.0)
 GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
@@ -72,8 +77,8 @@ def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMP
     scorer = scorer or Scorer(policy.objectives)
 
     def error(t: float) -> float:
-        return calibration_error(policy, targets, SamplingConfig(temperature=t, seed=seed,
-                                                                 guidance=guidance), scorer)
+        return calibration_error(policy, targets, SamplingConfig(
+            temperature=t, seed=seed, guidance=guidance, target_map=False), scorer)
     mads = {t: error(t) for t in temperatures}
     extended = 0
     while extended < extend and _best(mads) == max(mads):
@@ -94,20 +99,64 @@ def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEI
     scorer = scorer or Scorer(policy.objectives)
     known = known or {}
     mads = {w: known[w] if w in known else calibration_error(
-                policy, targets, SamplingConfig(temperature=temperature, seed=seed, guidance=w),
-                scorer)
+                policy, targets, SamplingConfig(temperature=temperature, seed=seed, guidance=w,
+                                                target_map=False), scorer)
             for w in weights}
     return {"best": _best(mads), "mad": mads}
 
 
+def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
+                         baseline: float, temperature: float, guidance: float | None,
+                         seed: int = 0, scorer: Scorer | None = None) -> dict:
+    """Fit a target map on rollouts conditioned on ``grid`` [M, K] (wider than the targets,
+    so that a target the model undershoots can be reached by conditioning beyond it), at the
+    chosen temperature and guidance, and measure its calibration error on ``targets`` [N, K]
+    with the same seed. ``baseline`` is the error without a map there. Returns {"map":
+    TargetMap or None (not kept), "mad": error with the map or None, "baseline": baseline}."""
+    scorer = scorer or Scorer(policy.objectives)
+    cfg = SamplingConfig(temperature=temperature, seed=seed + 1, guidance=guidance,
+                         target_map=False)
+    res = rollout(policy, grid, cfg, scorer)
+    computed = ~policy.objectives.measured()  # [K]: a measured objective is not observed
+    achieved = np.stack([r.achieved for r in res])  # [M, K]
+    achieved[:, ~computed] = np.nan
+    fitted = fit_target_map(grid, achieved)
+    out: dict = {"map": None, "mad": None, "baseline": baseline}
+    if fitted is None:
+        return out
+    sampling = {**policy.metadata.get("sampling", {}), "target_map": fitted.to_json()}
+    mapped = replace(policy, metadata={**policy.metadata, "sampling": sampling})
+    err = calibration_error(mapped, targets, SamplingConfig(
+        temperature=temperature, seed=seed, guidance=guidance), scorer)
+    out["mad"] = err
+    if np.isfinite(err) and err < baseline:
+        out["map"] = fitted
+    return out
+
+
+def map_grid(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """The [n, K] returns a target map is fitted on, from validation ``returns`` [N, K]:
+    for one objective evenly spaced from p01 to p99.5 (wider than the calibration targets'
+    p05-p95, to reach their ends); for several, drawn validation return vectors (seed + 1:
+    other molecules than the targets'). Empty when there is no complete row or n < 1."""
+    returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
+    if n < 1 or returns.shape[1] == 0 or not (~np.isnan(returns).any(1)).any():
+        return returns[:0]
+    if returns.shape[1] == 1:
+        return target_sweep(returns, n, 1.0, 99.5)
+    return sampled_targets(returns, n, seed + 1)
+
+
 def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
-                    weights=GUIDANCE_WEIGHTS, seed: int = 0, scorer: Scorer | None = None
-                    ) -> dict:
+                    weights=GUIDANCE_WEIGHTS, seed: int = 0, scorer: Scorer | None = None,
+                    grid: np.ndarray | None = None) -> dict:
     """The sampling defaults by calibration error on ``targets`` [N, K] (a conditional
     model): the temperature first, then, for a model trained with return dropout, the
-    guidance weight at that temperature. Returns {"temperature": sweep, "guidance": sweep or
-    None}, the sweeps of :func:`calibrate_temperature` and :func:`calibrate_guidance`.
-    Nothing is saved (:func:`calibrate_checkpoint` does that)."""
+    guidance weight at that temperature, then (given a ``grid``, :func:`map_grid`) the target
+    map at both. Returns {"temperature": sweep, "guidance": sweep or None, "target_map":
+    :func:`calibrate_target_map`'s result or None}, the sweeps of
+    :func:`calibrate_temperature` and :func:`calibrate_guidance`. Nothing is saved
+    (:func:`calibrate_checkpoint` does that)."""
     scorer = scorer or Scorer(policy.objectives)
     # The temperature is chosen for the conditional policy itself, w = 1 (whatever guidance a
     # recalibrated checkpoint already has saved); that sweep's best is then the w = 1 entry
@@ -119,7 +168,13 @@ def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATUR
     if guided:
         guide = calibrate_guidance(policy, targets, weights, temperature=temp["best"],
                                    seed=seed, scorer=scorer, known={1.0: temp["mad"][temp["best"]]})
-    return {"temperature": temp, "guidance": guide}
+    mapped = None
+    if grid is not None and len(grid):
+        w = guide["best"] if guide is not None else None
+        baseline = guide["mad"][w] if guide is not None else temp["mad"][temp["best"]]
+        mapped = calibrate_target_map(policy, grid, targets, baseline, temp["best"], w, seed,
+                                      scorer)
+    return {"temperature": temp, "guidance": guide, "target_map": mapped}
 
 
 @torch.no_grad()
@@ -201,7 +256,8 @@ def calibration_targets(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarra
 
 def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence[str] = (),
                          temperatures=TEMPERATURES, weights=GUIDANCE_WEIGHTS,
-                         seed: int = 0, smiles_returns: np.ndarray | None = None) -> dict:
+                         seed: int = 0, smiles_returns: np.ndarray | None = None,
+                         grid: np.ndarray | None = None) -> dict:
     """Choose a checkpoint's sampling defaults on validation molecules and save them in its
     config (``metadata.sampling``; the file is replaced atomically).
 
@@ -210,12 +266,15 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
     error on them; a prior, K = 0, skips both); ``smiles`` are validation molecules whose
     least-likely-step log-likelihoods are recorded for ``--reject_unlikely``, with their
     logged returns ``smiles_returns`` [len(smiles), K] (what gives a measured objective its
-    value there). Returns {"temperature": sweep, "guidance": sweep or None, "loglik": n
-    molecules}.
+    value there). ``grid`` [M, K] (:func:`map_grid`) fits a target map, saved when it lowers
+    the error; without one, or when it does not, the checkpoint has none (a map saved
+    before belongs to the old temperature and guidance, and is dropped). Returns
+    {"temperature": sweep, "guidance": sweep or None, "target_map": result or None,
+    "loglik": n molecules}.
     """
     policy = Policy.load(path)
     sampling = dict(policy.model.config.metadata.get("sampling", {}))
-    result: dict = {"temperature": None, "guidance": None, "loglik": 0,
+    result: dict = {"temperature": None, "guidance": None, "target_map": None, "loglik": 0,
                     # the errors are in units of the training returns' sd; one objective:
                     # multiply by this to read them in the objective's own units
                     "scale": policy.spec.return_scale, "names": policy.names}
@@ -223,14 +282,20 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
         # a model of measured objectives only has nothing to calibrate against: its
         # defaults (temperature, no guidance) stay
         if policy.conditional and len(targets) and not policy.objectives.measured().all():
-            chosen = choose_sampling(policy, targets, temperatures, weights, seed, scorer)
-            temp, guide = chosen["temperature"], chosen["guidance"]
+            chosen = choose_sampling(policy, targets, temperatures, weights, seed, scorer, grid)
+            temp, guide, mapped = chosen["temperature"], chosen["guidance"], chosen["target_map"]
+            sampling.pop("target_map", None)
+            sampling.pop("target_map_mad", None)
             sampling.update(temperature=temp["best"], calibrated=True,
                             calibration_mad={str(k): v for k, v in temp["mad"].items()},
                             calibration_targets=len(targets))
             if guide is not None:
                 sampling.update(guidance=guide["best"],
                                 guidance_mad={str(k): v for k, v in guide["mad"].items()})
+            if mapped is not None:  # both errors, kept or not: the record says why
+                sampling["target_map_mad"] = {"off": mapped["baseline"], "on": mapped["mad"]}
+                if mapped["map"] is not None:
+                    sampling["target_map"] = mapped["map"].to_json()
             result.update(chosen)
         if len(smiles):
             ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"),
@@ -246,11 +311,12 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
 
 
 def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
-                      likelihoods: bool = True) -> dict:
+                      likelihoods: bool = True, target_map: bool = True) -> dict:
     """:func:`calibrate_checkpoint` on the validation split of ``data`` (on the training split
-    when it has none): n :func:`calibration_targets` of its returns and, with
-    ``likelihoods``, the least-likely-step log-likelihoods of a seeded sample of n of its
-    molecules. The result also says which split was used ("source")."""
+    when it has none): n :func:`calibration_targets` of its returns, with ``target_map`` a
+    target map fitted on n more (:func:`map_grid`), and, with ``likelihoods``, the
+    least-likely-step log-likelihoods of a seeded sample of n of its molecules. The result
+    also says which split was used ("source")."""
     source = data.validation if data.validation is not None and len(data.validation) else None
     name = "validation" if source is not None else "train"
     source = source if source is not None else data.train
@@ -258,7 +324,8 @@ def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
     smiles = [source.smiles[i] for i in pick] if likelihoods else ()
     targets = calibration_targets(source.returns, n, seed)  # [n, 0]: a prior
     result = calibrate_checkpoint(path, targets, smiles, seed=seed,
-                                  smiles_returns=source.returns[pick])
+                                  smiles_returns=source.returns[pick],
+                                  grid=map_grid(source.returns, n, seed) if target_map else None)
     result["source"] = name
     return result
 

@@ -518,10 +518,12 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
         while True:
             # -- rollouts at a target above the best seen ------------------------------------
             target = target_returns(buffer.returns(), policy, direction, args)  # [K]
+            # target_map off: the target is meant to lie beyond the best seen, where a map
+            # (fitted on the offline weights, which this loop changes) would clip it
             cfg = SamplingConfig(temperature=args.temperature, guidance=args.guidance,
                                  max_steps=env.max_steps, batch_size=n,
                                  seed=_round_seed(seed, iteration), start=env.start,
-                                 ring_limits=env.ring_limits)
+                                 ring_limits=env.ring_limits, target_map=False)
             model.eval()  # no dropout while acting
             try:
                 outs = rollout(policy, np.tile(target, (n, 1)), cfg, scorer)
@@ -590,7 +592,11 @@ def save_model(model, source: Path, directory: Path, info: dict) -> None:
     def fill(tmp: Path) -> None:
         shutil.copytree(source, tmp, ignore=shutil.ignore_patterns("checkpoint-*"),
                         dirs_exist_ok=True)
-        model.config.metadata = {**model.config.metadata, "online_fine_tuning": info}
+        # the target map was fitted on the offline weights: it does not describe these
+        sampling = {k: v for k, v in model.config.metadata.get("sampling", {}).items()
+                    if k not in ("target_map", "target_map_mad")}
+        model.config.metadata = {**model.config.metadata, "sampling": sampling,
+                                 "online_fine_tuning": info}
         model.save_pretrained(tmp)
         card = tmp / "README.md"
         head = (f"# Fine-tuned online (molDT {info.get('method', NAME)})\n\nThe model "

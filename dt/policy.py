@@ -14,6 +14,7 @@ from dt.model import DecisionTransformerModel
 from dt.objectives import ObjectiveSet
 from dt.proxy import Proxy, ProxyError, load_proxy
 from dt.sequences import SequenceSpec
+from dt.target_map import TargetMap
 
 
 class SamplingError(ValueError):
@@ -67,7 +68,12 @@ class Policy:
         if proxy is not None and proxy.names != measured:
             raise SamplingError(f"model {path}: its proxy predicts {', '.join(proxy.names)}, "
                                 f"the model's measured objectives are {', '.join(measured)}")
-        return cls(model, grammar, objectives, spec, meta, str(path), proxy)
+        policy = cls(model, grammar, objectives, spec, meta, str(path), proxy)
+        try:
+            policy.target_map  # noqa: B018 -- a corrupt map is an error at load, not mid-run
+        except (KeyError, TypeError, ValueError) as err:
+            raise SamplingError(f"model {path} has a corrupt target map: {err}") from None
+        return policy
 
     @property
     def names(self) -> list[str]:
@@ -96,6 +102,13 @@ class Policy:
         return dropout or not calibrated for it."""
         w = self.metadata.get("sampling", {}).get("guidance")
         return None if w is None else float(w)
+
+    @property
+    def target_map(self) -> TargetMap | None:
+        """The calibrated map from a requested target to the return conditioned on
+        (:mod:`dt.target_map`), or None when calibration kept none."""
+        record = self.metadata.get("sampling", {}).get("target_map")
+        return None if record is None else TargetMap.from_json(record, len(self.names))
 
     @property
     def default_max_steps(self) -> int:

@@ -89,6 +89,9 @@ class SamplingConfig:
                                   "train.py, else off.")
     ring_limits: bool = _arg(True, "Allow only ring closures of cycle sizes the training "
                              "corpus has (when the grammar records them).")
+    target_map: bool = _arg(True, "Condition on the return that reached the target on "
+                            "validation molecules (the map train.py calibrates and saves; "
+                            "false: condition on the target itself).")
 
 
 @dataclass
@@ -99,7 +102,9 @@ class Rollout:
     steps: int  # actions taken, STOP included
     stopped: bool  # False: cut at the step limit
     actions: list[int] = field(default_factory=list)
-    final_rtg: np.ndarray | None = None  # [K] R̂ after the last step (target − achieved;
+    conditioned: np.ndarray | None = None  # [K] the return conditioned on, when the target
+    # map (dt.target_map) moved it from the target; None: the target itself
+    final_rtg: np.ndarray | None = None  # [K] R̂ after the last step (conditioned − achieved;
     # the target itself for a measured objective, whose R̂ is held; with a proxy, the target
     # minus the final molecule's prediction)
     # Log-likelihood of the sampled actions under the model's own (masked, guided,
@@ -250,6 +255,9 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
         raise SamplingError(f"targets have {targets.shape[1]} values, the model has "
                             f"{len(policy.names)} objectives ({', '.join(policy.names)})")
     start = policy.start_actions(cfg.start) if cfg.start else []
+    mapping = policy.target_map if cfg.target_map else None
+    # [N, K] the returns the model is conditioned on; each Rollout keeps the requested target
+    conditioned = mapping(targets) if mapping is not None else targets
     gen = torch.Generator().manual_seed(cfg.seed)
     out: list[Rollout] = []
     bar = tqdm(total=len(targets), desc="rollouts", unit="mol", disable=not progress,
@@ -261,12 +269,15 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
         torch.set_num_threads(max(1, min(threads, available_cores() - scorer.workers)))
     try:
         for lo in range(0, len(targets), cfg.batch_size):
-            out += _rollout_batch(policy, targets[lo:lo + cfg.batch_size], cfg, scorer, gen,
-                                  start, steps or CachedSteps)
+            out += _rollout_batch(policy, conditioned[lo:lo + cfg.batch_size], cfg, scorer,
+                                  gen, start, steps or CachedSteps)
             bar.update(min(cfg.batch_size, len(targets) - lo))
     finally:
         torch.set_num_threads(threads)
         bar.close()
+    if mapping is not None:
+        for r, t in zip(out, targets):
+            r.conditioned, r.target = r.target, t
     return out
 
 

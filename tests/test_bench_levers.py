@@ -51,3 +51,31 @@ def test_levers_smoke(tiny_dataset, tiny_prior, tmp_path):
                          cwd=ROOT, timeout=120)
     assert bad.returncode == 2 and bad.stderr.startswith("error: cannot read")
     assert bad.stderr.count("\n") == 1
+
+
+def test_levers_on_a_trained_checkpoint(tiny_dataset, tiny_model, tmp_path):
+    """--model evaluates a train.py checkpoint without training, and --recalibrate works on a
+    copy: the original's config is untouched."""
+    before = (Path(tiny_model) / "config.json").read_text()
+    test_corpus = tmp_path / "test.smi"
+    test_corpus.write_text("\n".join(["CCO", "c1ccccc1O", "CC(=O)Nc1ccccc1", "CCN(CC)CC"]))
+    out = tmp_path / "levers.json"
+    env = {**os.environ, "HF_DATASETS_OFFLINE": "1", "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    args = [sys.executable, str(ROOT / "bench" / "levers.py"), "--dataset", str(tiny_dataset),
+            "--targets", "2", "--per_target", "3", "--fcd_reference", "4", "--calibrate", "16",
+            "--test_corpus", str(test_corpus), "--models_dir", str(tmp_path / "m"),
+            "--variants", "default,no target map", "--json", str(out)]
+    r = subprocess.run(args + ["--model", str(tiny_model), "--recalibrate"], capture_output=True,
+                       text=True, cwd=ROOT, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    name = Path(tiny_model).name
+    rows = json.loads(out.read_text())["rows"]
+    row = rows[f"model {name} / default"]
+    assert row["eval_loss"] is not None and "sa_mean" in row
+    assert (Path(tiny_model) / "config.json").read_text() == before
+    copy = json.loads((tmp_path / "m" / f"qed-model-{name}" / "config.json").read_text())
+    assert "target_map_mad" in copy["metadata"]["sampling"]  # recalibrated with a map fit
+    bad = subprocess.run(args + ["--model", str(tmp_path)], capture_output=True, text=True,
+                         cwd=ROOT, env=env, timeout=120)
+    assert bad.returncode == 2 and "not a checkpoint written by train.py" in bad.stderr
+    assert "Traceback" not in bad.stderr

@@ -332,3 +332,21 @@ def test_a_terminal_reward_model_holds_its_target_end_to_end(tmp_path, capsys):
     for row in rows:
         expect = describe(Chem.MolFromSmiles(row["smiles"]))["qed"]
         assert float(row["qed"]) == pytest.approx(expect, abs=1e-3)
+
+
+def test_the_summary_names_the_return_the_target_map_conditioned_on(tiny_model, tmp_path,
+                                                                     capsys):
+    import shutil
+    model = tmp_path / "m"
+    shutil.copytree(tiny_model, model)
+    config = json.loads((model / "config.json").read_text())
+    config["metadata"].setdefault("sampling", {})["target_map"] = {
+        "conditioned": [[0.2, 1.0]], "achieved": [[0.4, 0.8]]}
+    (model / "config.json").write_text(json.dumps(config))
+    args = ["--model", str(model), "--target", "0.5", "--num", "4", "--max_steps", "8",
+            "--workers", "0"]
+    code, out = _main(capsys, *args)
+    assert code == 0, out.err
+    assert "(target 0.5, conditioned on 0.400 by the target map" in out.out  # 0.2 + 2 (0.5-0.4)
+    code, out = _main(capsys, *args, "--no_target_map")
+    assert code == 0 and "conditioned on" not in out.out

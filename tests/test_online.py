@@ -329,3 +329,22 @@ def test_dt_online_bad_input_is_one_line_and_exit_2(tiny_model, tiny_dataset, tm
         err = capsys.readouterr().err
         assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
         assert not out.exists()
+
+
+def test_the_online_checkpoint_drops_the_offline_target_map(tiny_model, tmp_path):
+    """The target map describes the offline weights; online fine-tuning changes them, so
+    the saved checkpoint has none (its other sampling defaults stay)."""
+    from dt.checkpoint import load_model
+    from dt.odt import save_model
+    from dt.policy import Policy
+
+    model = load_model(str(tiny_model))
+    model.config.metadata["sampling"] = {**model.config.metadata.get("sampling", {}),
+                                         "target_map": {"conditioned": [[0.2, 1.0]],
+                                                        "achieved": [[0.4, 0.8]]},
+                                         "target_map_mad": {"off": 1.0, "on": 0.9}}
+    save_model(model, Path(tiny_model), tmp_path / "tuned", {"source": str(tiny_model),
+               "oracle_calls": 1, "rounds": 1, "seed": 0})
+    policy = Policy.load(tmp_path / "tuned")
+    assert policy.target_map is None and "target_map_mad" not in policy.metadata["sampling"]
+    assert "temperature" in policy.metadata["sampling"]
