@@ -26,7 +26,7 @@ if __name__ == "__main__":
 import transformers  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.calibration import CALIBRATION_MOLECULES, calibrate_on_data  # noqa: E402
+from dt.calibration import CALIBRATION_MOLECULES, MAP_MIN_Z, calibrate_on_data  # noqa: E402
 from dt.prior import PriorError  # noqa: E402
 from dt.scoring import ScoringError  # noqa: E402
 from dt.corpus import BuildError  # noqa: E402
@@ -91,7 +91,8 @@ def _map_line(calibration: dict) -> str:
     scale = calibration["scale"][0] if len(calibration["names"]) == 1 else 1.0
     verdict = "kept" if fit["map"] is not None else "not kept"
     return (f"target map {verdict} (calibration error {fit['baseline'] * scale:.3f} without, "
-            f"{fit['mad'] * scale:.3f} with)")
+            f"{fit['mad'] * scale:.3f} with: {fit['z']:.1f} standard errors; kept above "
+            f"{MAP_MIN_Z:g})")
 
 
 def _check_model_args(m: ModelArguments) -> str | None:

@@ -43,21 +43,35 @@ GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
 # 336-compound sweep ranks first in five of five (BENCHMARKS.md, "Calibration targets"), for
 # about 3x the time (19-25 s against 6-7 s on that model, 2-vCPU machine).
 CALIBRATION_MOLECULES = 256
+# A target map is kept when it lowers the calibration error by more than this many standard
+# errors of the paired per-target differences (a one-sided test at about 2.5%).
+MAP_MIN_Z = 2.0
 
 
-def calibration_error(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
-                      scorer: Scorer) -> float:
-    """Mean absolute error between target and achieved, averaged over the computed objectives
-    (a measured one is not observed at generation), each in units of its return scale (NaN
-    scores skipped)."""
+def calibration_errors(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
+                       scorer: Scorer) -> np.ndarray:
+    """[N, Kc] |achieved - target| of one rollout per target row, for the computed objectives
+    (a measured one is not observed at generation), each in units of its return scale (NaN:
+    not scored)."""
     res = rollout(policy, targets, cfg, scorer)
     ach = np.stack([r.achieved for r in res])
     computed = ~policy.objectives.measured()  # [K]
     scale = np.asarray(policy.spec.return_scale, dtype=np.float64).reshape(-1)
     scale = np.broadcast_to(scale, (ach.shape[1],))
+    return np.abs(ach - targets)[:, computed] / scale[computed]
+
+
+def _nanmean(x: np.ndarray, axis=None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return float(np.nanmean(np.abs(ach - targets)[:, computed] / scale[computed]))
+        return np.nanmean(x, axis=axis)
+
+
+def calibration_error(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
+                      scorer: Scorer) -> float:
+    """Mean absolute error between target and achieved (:func:`calibration_errors`),
+    averaged over the computed objectives and the targets (NaN scores skipped)."""
+    return float(_nanmean(calibration_errors(policy, targets, cfg, scorer)))
 
 
 def _best(errors: dict) -> float:
@@ -106,13 +120,18 @@ def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEI
 
 
 def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
-                         baseline: float, temperature: float, guidance: float | None,
-                         seed: int = 0, scorer: Scorer | None = None) -> dict:
+                         temperature: float, guidance: float | None, seed: int = 0,
+                         scorer: Scorer | None = None) -> dict:
     """Fit a target map on rollouts conditioned on ``grid`` [M, K] (wider than the targets,
     so that a target the model undershoots can be reached by conditioning beyond it), at the
-    chosen temperature and guidance, and measure its calibration error on ``targets`` [N, K]
-    with the same seed. ``baseline`` is the error without a map there. Returns {"map":
-    TargetMap or None (not kept), "mad": error with the map or None, "baseline": baseline}."""
+    chosen temperature and guidance, and measure the calibration error on ``targets`` [N, K]
+    with and without it (the same seed: without it, the sweeps' own rollouts). The map is
+    kept only when it lowers the error by more than MAP_MIN_Z standard errors of the paired
+    per-target differences: on a model whose achieved value hardly rises with the return, a map fitted
+    to noise conditions on extreme returns and can do worse at the ends than no map
+    (BENCHMARKS.md, "The target map"). Returns {"map": TargetMap or None (not kept), "mad":
+    error with the map or None, "baseline": error without, "z": improvement / its standard
+    error or None}."""
     scorer = scorer or Scorer(policy.objectives)
     cfg = SamplingConfig(temperature=temperature, seed=seed + 1, guidance=guidance,
                          target_map=False)
@@ -121,17 +140,29 @@ def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
     achieved = np.stack([r.achieved for r in res])  # [M, K]
     achieved[:, ~computed] = np.nan
     fitted = fit_target_map(grid, achieved)
-    out: dict = {"map": None, "mad": None, "baseline": baseline}
+    out: dict = {"map": None, "mad": None, "baseline": None, "z": None}
     if fitted is None:
         return out
     sampling = {**policy.metadata.get("sampling", {}), "target_map": fitted.to_json()}
     mapped = replace(policy, metadata={**policy.metadata, "sampling": sampling})
-    err = calibration_error(mapped, targets, SamplingConfig(
-        temperature=temperature, seed=seed, guidance=guidance), scorer)
-    out["mad"] = err
-    if np.isfinite(err) and err < baseline:
+    cfg = SamplingConfig(temperature=temperature, seed=seed, guidance=guidance)
+    off = calibration_errors(policy, targets, replace(cfg, target_map=False), scorer)  # [N, Kc]
+    on = calibration_errors(mapped, targets, cfg, scorer)
+    out.update(mad=float(_nanmean(on)), baseline=float(_nanmean(off)), z=paired_z(off, on))
+    if out["z"] is not None and out["z"] > MAP_MIN_Z:
         out["map"] = fitted
     return out
+
+
+def paired_z(before: np.ndarray, after: np.ndarray) -> float | None:
+    """The mean per-row improvement (row means of ``before`` minus those of ``after``, both
+    [N, K] errors, NaN skipped) over its standard error; None with fewer than two rows."""
+    d = _nanmean(before, 1) - _nanmean(after, 1)  # [N]
+    d = d[np.isfinite(d)]
+    if len(d) < 2:
+        return None
+    se = max(float(d.std(ddof=1) / np.sqrt(len(d))), 1e-12)  # finite, for the JSON
+    return float(d.mean() / se)
 
 
 def map_grid(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
@@ -171,9 +202,7 @@ def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATUR
     mapped = None
     if grid is not None and len(grid):
         w = guide["best"] if guide is not None else None
-        baseline = guide["mad"][w] if guide is not None else temp["mad"][temp["best"]]
-        mapped = calibrate_target_map(policy, grid, targets, baseline, temp["best"], w, seed,
-                                      scorer)
+        mapped = calibrate_target_map(policy, grid, targets, temp["best"], w, seed, scorer)
     return {"temperature": temp, "guidance": guide, "target_map": mapped}
 
 
@@ -293,7 +322,8 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
                 sampling.update(guidance=guide["best"],
                                 guidance_mad={str(k): v for k, v in guide["mad"].items()})
             if mapped is not None:  # both errors, kept or not: the record says why
-                sampling["target_map_mad"] = {"off": mapped["baseline"], "on": mapped["mad"]}
+                sampling["target_map_mad"] = {"off": mapped["baseline"], "on": mapped["mad"],
+                                              "z": mapped["z"]}
                 if mapped["map"] is not None:
                     sampling["target_map"] = mapped["map"].to_json()
             result.update(chosen)

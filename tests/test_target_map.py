@@ -119,3 +119,23 @@ def test_calibration_keeps_a_map_only_when_it_lowers_the_error(tiny_model, tmp_p
     # temperature and guidance
     calibrate_checkpoint(model, targets, temperatures=(1.0,))
     assert "target_map" not in Policy.load(model).metadata["sampling"]
+
+
+def test_the_keep_rule_is_a_paired_test():
+    from dt.calibration import MAP_MIN_Z, paired_z
+
+    rng = np.random.default_rng(0)
+    before = rng.uniform(0, 1, (256, 1))
+    # the same errors shifted by 0.05: a clear improvement, far above the threshold
+    assert paired_z(before, before - 0.05) > 100
+    # an improvement of 0.003 mean with noise of sd 0.1 per target: not kept
+    noisy = before - 0.003 + rng.normal(0, 0.1, (256, 1))
+    assert paired_z(before, noisy) < MAP_MIN_Z
+    # known answer: differences 1, 2, 3 -> mean 2, sd 1, se 1/sqrt(3)
+    z = paired_z(np.array([[1.0], [2.0], [3.0]]), np.zeros((3, 1)))
+    assert z == pytest.approx(2 * np.sqrt(3))
+    assert paired_z(np.array([[1.0]]), np.array([[0.0]])) is None
+    # NaN rows are skipped; a row mean skips NaN entries
+    z2 = paired_z(np.array([[1.0, np.nan], [2.0, 2.0], [3.0, 3.0], [np.nan, np.nan]]),
+                  np.zeros((4, 2)))
+    assert z2 == pytest.approx(z)
