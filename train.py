@@ -54,10 +54,12 @@ class ScriptArguments:
                 "validation returns; several: drawn validation molecules' returns), and "
                 "record as many validation molecules' likelihoods for generate.py "
                 "--reject_unlikely (0: skip)."})
-    target_map: bool = field(default=True, metadata={
+    target_map: bool = field(default=False, metadata={
         "help": "With calibration: also fit the target map (which return to condition on so "
                 "that the mean achieved value meets a target, dt.target_map) on as many more "
-                "validation returns, and save it when it lowers the calibration error."})
+                "validation returns, and save it when it lowers the calibration error "
+                "significantly. Off by default: on logP it lowered MAD by 12%% but cost "
+                "uniqueness and SA; on the main job's QED it was noise (BENCHMARKS.md)."})
     max_minutes: float | None = field(default=None, metadata={
         "help": "Stop training after this many minutes of wall time (the model is saved as "
                 "after the last step); for equal-time comparisons and fixed budgets."})

@@ -175,6 +175,9 @@ def main(argv=None) -> int:
                     "runs/default) instead of training --settings; it is copied into "
                     "--models_dir first, and --recalibrate recalibrates the copy")
     ap.add_argument("--reuse", action="store_true", help="reuse trained models of the same name")
+    ap.add_argument("--target_map", action="store_true",
+                    help="calibrate as train.py --target_map does (fit the target map, kept "
+                    "when significant); the 'no target map' variant then shows the difference")
     ap.add_argument("--recalibrate", action="store_true",
                     help="with --reuse: choose the sampling defaults of reused models again")
     ap.add_argument("--calibrate", type=int, default=CALIBRATION_MOLECULES,
@@ -205,7 +208,8 @@ def main(argv=None) -> int:
     ref_rows = rng.choice(len(data.train), len(targets), replace=False)
 
     def calibrate(model_dir: Path) -> None:  # as train.py does, on the validation split
-        calibrate_on_data(model_dir, data, args.calibrate, seed=args.seed)
+        calibrate_on_data(model_dir, data, args.calibrate, seed=args.seed,
+                          target_map=args.target_map)
     rows = {"data (training molecules)": evaluate(
         [data.train.smiles[i] for i in ref_rows], None, None, args.task, fcd_ref)}
     out = {"task": args.task, "dataset": args.dataset, "steps": args.steps,

@@ -5,9 +5,11 @@ Three things are chosen from measurements after training and saved in the checkp
 
 - the temperature, by the calibration error (target vs achieved) of a small sweep;
 - the guidance weight w (models trained with ``--return_dropout``), the same way;
-- the target map (:mod:`dt.target_map`): which return to condition on so that the mean
-  achieved value meets a target, fitted at that temperature and guidance and kept only when
-  it lowers the calibration error;
+- on request, the target map (:mod:`dt.target_map`): which return to condition on so that
+  the mean achieved value meets a target, fitted at that temperature and guidance and kept
+  only when it lowers the calibration error significantly (``train.py --target_map``; off
+  by default: where it helps calibration it costs realism, BENCHMARKS.md, "The target
+  map");
 - the likelihood of real molecules: the least likely step of each validation molecule under
   the model (teacher-forced, masked, temperature 1). ``generate.py --reject_unlikely``
   rejects a compound whose least likely step is less likely than that of all but a small
@@ -44,8 +46,11 @@ GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
 # about 3x the time (19-25 s against 6-7 s on that model, 2-vCPU machine).
 CALIBRATION_MOLECULES = 256
 # A target map is kept when it lowers the calibration error by more than this many standard
-# errors of the paired per-target differences (a one-sided test at about 2.5%).
-MAP_MIN_Z = 2.0
+# errors of the paired per-target differences: a one-sided test at 5%. With one rollout per
+# target the test has little power; the logP model of BENCHMARKS.md ("The target map"), whose
+# map lowered MAD by 12% on an independent sweep, scored z = 1.97 on its 256 targets, the
+# main job's QED model, whose map was noise, 0.52.
+MAP_MIN_Z = 1.645
 
 
 def calibration_errors(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
@@ -341,7 +346,7 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
 
 
 def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
-                      likelihoods: bool = True, target_map: bool = True) -> dict:
+                      likelihoods: bool = True, target_map: bool = False) -> dict:
     """:func:`calibrate_checkpoint` on the validation split of ``data`` (on the training split
     when it has none): n :func:`calibration_targets` of its returns, with ``target_map`` a
     target map fitted on n more (:func:`map_grid`), and, with ``likelihoods``, the

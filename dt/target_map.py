@@ -8,10 +8,11 @@ measures that function on validation rollouts and inverts it, one objective at a
     achieved_k(c)  ~  a_k(c)        (binned means of validation rollouts, made monotone)
     condition on   c = a_k^-1(t)    for a requested target t
 
-It is fitted by ``dt.calibration`` after the temperature and guidance are chosen, kept only
-when it lowers the calibration error on fresh rollouts, and saved in the checkpoint's
-``metadata.sampling.target_map`` as knots. ``dt.sampling.rollout`` applies it by default
-(``generate.py --no_target_map`` turns it off). A target beyond what the model reaches on
+It is fitted by ``dt.calibration`` on request (``train.py --target_map``) after the
+temperature and guidance are chosen, kept only when a paired test says it lowers the
+calibration error, and saved in the checkpoint's ``metadata.sampling.target_map`` as knots.
+``dt.sampling.rollout`` applies a saved map by default (``generate.py --no_target_map``
+turns it off). A target beyond what the model reaches on
 validation molecules maps to the highest (lowest) return measured: the map does not
 extrapolate.
 """

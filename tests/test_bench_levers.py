@@ -65,7 +65,8 @@ def test_levers_on_a_trained_checkpoint(tiny_dataset, tiny_model, tmp_path):
             "--targets", "2", "--per_target", "3", "--fcd_reference", "4", "--calibrate", "16",
             "--test_corpus", str(test_corpus), "--models_dir", str(tmp_path / "m"),
             "--variants", "default,no target map", "--json", str(out)]
-    r = subprocess.run(args + ["--model", str(tiny_model), "--recalibrate"], capture_output=True,
+    r = subprocess.run(args + ["--model", str(tiny_model), "--recalibrate", "--target_map"],
+                       capture_output=True,
                        text=True, cwd=ROOT, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     name = Path(tiny_model).name
