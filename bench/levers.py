@@ -148,9 +148,7 @@ def existing_model(args, calibrate) -> tuple[str, Path]:
         write_text_atomic(model_dir / "levers_train.json", json.dumps({
             "train_s": runtime[-1] if runtime else None,
             "eval_loss": evals[-1] if evals else None, "source": str(src)}))
-        if args.recalibrate:
-            calibrate(model_dir)
-    elif args.recalibrate:
+    if args.recalibrate:
         calibrate(model_dir)
     return label, model_dir
 

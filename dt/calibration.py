@@ -130,11 +130,12 @@ def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
     """Fit a target map on rollouts conditioned on ``grid`` [M, K] (wider than the targets,
     so that a target the model undershoots can be reached by conditioning beyond it), at the
     chosen temperature and guidance, and measure the calibration error on ``targets`` [N, K]
-    with and without it (the same seed: without it, the sweeps' own rollouts). The map is
+    with and without it, the same seed (without it, these are the sweeps' rollouts again:
+    the sweeps keep only their means, so the 256 rollouts are run a second time). The map is
     kept only when it lowers the error by more than MAP_MIN_Z standard errors of the paired
-    per-target differences: on a model whose achieved value hardly rises with the return, a map fitted
-    to noise conditions on extreme returns and can do worse at the ends than no map
-    (BENCHMARKS.md, "The target map"). Returns {"map": TargetMap or None (not kept), "mad":
+    per-target differences: on a model whose achieved value hardly rises with the return, a
+    map fitted to noise conditions on extreme returns and can do worse at the ends than no
+    map (BENCHMARKS.md, "The target map"). Returns {"map": TargetMap or None (not kept), "mad":
     error with the map or None, "baseline": error without, "z": improvement / its standard
     error or None}."""
     scorer = scorer or Scorer(policy.objectives)
@@ -301,7 +302,7 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
     least-likely-step log-likelihoods are recorded for ``--reject_unlikely``, with their
     logged returns ``smiles_returns`` [len(smiles), K] (what gives a measured objective its
     value there). ``grid`` [M, K] (:func:`map_grid`) fits a target map, saved when it lowers
-    the error; without one, or when it does not, the checkpoint has none (a map saved
+    the error significantly (:func:`calibrate_target_map`); without one, or when it does not, the checkpoint has none (a map saved
     before belongs to the old temperature and guidance, and is dropped). Returns
     {"temperature": sweep, "guidance": sweep or None, "target_map": result or None,
     "loglik": n molecules}.

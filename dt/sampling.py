@@ -90,8 +90,9 @@ class SamplingConfig:
     ring_limits: bool = _arg(True, "Allow only ring closures of cycle sizes the training "
                              "corpus has (when the grammar records them).")
     target_map: bool = _arg(True, "Condition on the return that reached the target on "
-                            "validation molecules (the map train.py calibrates and saves; "
-                            "false: condition on the target itself).")
+                            "validation molecules, for a model whose calibration saved a "
+                            "target map (train.py --target_map); false: condition on the "
+                            "target itself.")
 
 
 @dataclass

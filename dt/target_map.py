@@ -1,9 +1,9 @@
 """The calibrated target map: which return to condition on so that a target is reached.
 
-A return-conditioned policy's achieved value is a monotone but compressed function of the
-return it is conditioned on: it undershoots high targets and overshoots low ones, because
-the logged data thin out towards both ends (BENCHMARKS.md, "The target map"). The map
-measures that function on validation rollouts and inverts it, one objective at a time:
+A return-conditioned policy's mean achieved value rises with the return it is conditioned
+on, but not one for one: the logP model of BENCHMARKS.md ("The target map") undershoots
+its high targets by up to 0.44. The map measures that function on validation rollouts and
+inverts it, one objective at a time:
 
     achieved_k(c)  ~  a_k(c)        (binned means of validation rollouts, made monotone)
     condition on   c = a_k^-1(t)    for a requested target t
@@ -12,9 +12,8 @@ It is fitted by ``dt.calibration`` on request (``train.py --target_map``) after 
 temperature and guidance are chosen, kept only when a paired test says it lowers the
 calibration error, and saved in the checkpoint's ``metadata.sampling.target_map`` as knots.
 ``dt.sampling.rollout`` applies a saved map by default (``generate.py --no_target_map``
-turns it off). A target beyond what the model reaches on
-validation molecules maps to the highest (lowest) return measured: the map does not
-extrapolate.
+turns it off). A target beyond what the model reaches on validation molecules maps to the
+highest (lowest) return measured: the map does not extrapolate.
 """
 
 from __future__ import annotations

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from dt.calibration import calibrate_checkpoint, map_grid
+from dt.calibration import MAP_MIN_Z, calibrate_checkpoint, map_grid
 from dt.policy import Policy, SamplingError
 from dt.sampling import SamplingConfig, rollout
 from dt.scoring import Scorer
@@ -67,7 +68,7 @@ def test_map_grid_is_wider_than_the_calibration_targets():
     assert map_grid(returns, 0).shape == (0, 1)
 
 
-def _with_map(model, tmp_path, record) -> Policy:
+def _with_map(model, tmp_path, record) -> Path:
     path = tmp_path / "m"
     shutil.copytree(model, path)
     config = json.loads((path / "config.json").read_text())
@@ -100,7 +101,7 @@ def test_a_corrupt_map_is_a_one_line_error_at_load(tiny_model, tmp_path):
         Policy.load(path)
 
 
-def test_calibration_keeps_a_map_only_when_it_lowers_the_error(tiny_model, tmp_path):
+def test_calibration_keeps_a_map_only_when_the_paired_test_says_so(tiny_model, tmp_path):
     model = tmp_path / "cal"
     shutil.copytree(tiny_model, model)
     targets = np.linspace(0.5, 0.85, 16)[:, None]
@@ -111,18 +112,22 @@ def test_calibration_keeps_a_map_only_when_it_lowers_the_error(tiny_model, tmp_p
     assert sampling["target_map_mad"]["off"] == pytest.approx(fit["baseline"])
     temp = result["temperature"]
     assert fit["baseline"] == pytest.approx(temp["mad"][temp["best"]])
-    if fit["map"] is not None:
-        assert fit["mad"] < fit["baseline"] and "target_map" in sampling
-    else:
-        assert "target_map" not in sampling
-    # recalibrating without a grid drops whatever map was saved: it belonged to the old
-    # temperature and guidance
-    calibrate_checkpoint(model, targets, temperatures=(1.0,))
-    assert "target_map" not in Policy.load(model).metadata["sampling"]
+    assert sampling["target_map_mad"]["z"] == pytest.approx(fit["z"])
+    kept = fit["z"] is not None and fit["z"] > MAP_MIN_Z
+    assert (fit["map"] is not None) == kept == ("target_map" in sampling)
+    if kept:
+        assert fit["mad"] < fit["baseline"]
+    # recalibrating without a grid drops a saved map: it belonged to the old temperature
+    # and guidance
+    stale = _with_map(model, tmp_path / "stale",
+                      {"conditioned": [[0.2, 1.0]], "achieved": [[0.4, 0.8]]})
+    assert Policy.load(stale).target_map is not None
+    calibrate_checkpoint(stale, targets, temperatures=(1.0,))
+    assert "target_map" not in Policy.load(stale).metadata["sampling"]
 
 
 def test_the_keep_rule_is_a_paired_test():
-    from dt.calibration import MAP_MIN_Z, paired_z
+    from dt.calibration import paired_z
 
     rng = np.random.default_rng(0)
     before = rng.uniform(0, 1, (256, 1))
