@@ -302,8 +302,9 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
     least-likely-step log-likelihoods are recorded for ``--reject_unlikely``, with their
     logged returns ``smiles_returns`` [len(smiles), K] (what gives a measured objective its
     value there). ``grid`` [M, K] (:func:`map_grid`) fits a target map, saved when it lowers
-    the error significantly (:func:`calibrate_target_map`); without one, or when it does not, the checkpoint has none (a map saved
-    before belongs to the old temperature and guidance, and is dropped). Returns
+    the error significantly (:func:`calibrate_target_map`); without a grid, or when it does
+    not, the checkpoint has none (a map saved before belongs to the old temperature and
+    guidance, and is dropped). Returns
     {"temperature": sweep, "guidance": sweep or None, "target_map": result or None,
     "loglik": n molecules}.
     """
