@@ -34,7 +34,8 @@ from dt.metrics import (calibration, calibration_table, drift_profile,  # noqa: 
 from dt.outputs import compound_rows, plot_calibration, write_csv, write_grid, write_sdf  # noqa: E402
 from dt.dataset import load_training_molecules  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
-from dt.policy import Policy, SamplingError, extrapolation_warning, parse_target  # noqa: E402
+from dt.policy import (Policy, SamplingError, extrapolation_warning, parse_target,  # noqa: E402
+                       target_names)
 from dt.sampling import SamplingConfig, check_config, rollout  # noqa: E402
 from dt.selection import Acceptance, draw  # noqa: E402
 
@@ -253,6 +254,22 @@ def main(argv: list[str] | None = None) -> int:
                 raise SamplingError(f"cannot write {flag} {path}: {reason}")
     except SamplingError as err:
         return _fail(str(err))
+    unconditional = False  # a conditional prior sampled with every objective masked
+    if policy.is_conditional_prior:
+        # Condition on the objectives the target names, the others masked; without a target,
+        # sample unconditionally (every objective masked: guidance 0).
+        try:
+            names = target_names(args.target) if args.target else policy.names[:1]
+            policy = policy.restricted(names)
+        except SamplingError as err:
+            return _fail(str(err))
+        if args.target is None and not args.sweep:
+            cfg.guidance, unconditional = 0.0, True
+            print(f"{args.model} is a conditional prior: sampling unconditionally (every "
+                  f"objective masked; the {names[0]} target below is its training median, "
+                  f"which guidance 0 ignores); condition with e.g. --target {names[0]}=VALUE")
+        elif cfg.guidance is None:
+            cfg.guidance = 1.0  # the conditional policy: a prior is not calibrated
     training = load_training_molecules(args.model)
     workers = default_workers() if args.workers is None else args.workers
     scorer = Scorer(policy.objectives, workers=workers)
@@ -266,9 +283,12 @@ def main(argv: list[str] | None = None) -> int:
             target = np.zeros(0)
         elif args.sweep:
             return _sweep(policy, args, cfg, scorer, training)
-        elif args.target is None:
+        elif args.target is None and not unconditional:
             print(_describe_range(policy))
             return 0
+        elif unconditional:  # any return: guidance 0 ignores it
+            target = np.asarray(policy.metadata.get("return_range", {}).get(
+                policy.names[0], {}).get("p50", 0.0), dtype=float).reshape(1)
         else:
             target = parse_target(args.target, policy.names)
             msg = extrapolation_warning(policy, target)

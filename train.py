@@ -102,7 +102,7 @@ def _check_model_args(m: ModelArguments) -> str | None:
     for name in ("hidden_size", "n_layer", "n_head", "context_steps"):
         if getattr(m, name) < 1:
             return f"--{name} must be at least 1, got {getattr(m, name)}"
-    for name in ("dropout", "attn_dropout", "return_dropout"):
+    for name in ("dropout", "attn_dropout", "return_dropout", "objective_dropout"):
         if not 0 <= getattr(m, name) < 1:
             return f"--{name} must lie in [0, 1), got {getattr(m, name)}"
     if not m.return_lr_scale > 0:

@@ -69,6 +69,11 @@ class DecisionTransformerConfig(PretrainedConfig):
             slower (BENCHMARKS.md, "Training throughput").
         return_dropout: probability that training replaces a sequence's return embedding by
             the learned null return (classifier-free guidance); 0 = never.
+        objective_dropout: probability that training masks each objective of a sequence
+            independently (STGG+-style): a masked objective's term of the return embedding is
+            replaced by its own learned null vector, so that one model conditions on any
+            subset of its objectives (a conditional prior; 0.5 makes all subsets equally
+            likely). 0 = never.
         metadata: free-form JSON-serialisable dict stored in ``config.json``.
     """
 
@@ -88,6 +93,7 @@ class DecisionTransformerConfig(PretrainedConfig):
         dropout: float = 0.1,
         attn_dropout: float = 0.0,
         return_dropout: float = 0.0,
+        objective_dropout: float = 0.0,
         metadata: dict | None = None,
         **kwargs,
     ):
@@ -99,6 +105,8 @@ class DecisionTransformerConfig(PretrainedConfig):
             raise ValueError("a return-free model (return_dim 0) needs token_layout 'single'")
         if not 0.0 <= return_dropout < 1.0:
             raise ValueError(f"return_dropout must lie in [0, 1), got {return_dropout}")
+        if not 0.0 <= objective_dropout < 1.0:
+            raise ValueError(f"objective_dropout must lie in [0, 1), got {objective_dropout}")
         self.state_dim = state_dim
         self.num_actions = num_actions
         self.return_dim = return_dim
@@ -111,6 +119,7 @@ class DecisionTransformerConfig(PretrainedConfig):
         self.dropout = dropout
         self.attn_dropout = attn_dropout
         self.return_dropout = return_dropout
+        self.objective_dropout = objective_dropout
         self.metadata = dict(metadata) if metadata else {}
         self.initializer_range = kwargs.pop("initializer_range", 0.02)
         self.model_version = kwargs.pop("model_version", MODEL_VERSION)
@@ -335,6 +344,11 @@ class DecisionTransformerModel(PreTrainedModel):
             # half). Only a model trained with return dropout has it: it would learn nothing
             # otherwise, and an unused parameter breaks distributed training.
             self.null_return = nn.Parameter(torch.zeros(h))
+        if config.return_dim and config.objective_dropout > 0:
+            # [K, H]: row k stands in for objective k's term W[:, k] r_k of embed(R̂) when it
+            # is masked. Fine-tuning on a subset folds the others' rows into the bias
+            # (dt.prior), so only a conditional prior carries them.
+            self.null_objectives = nn.Parameter(torch.zeros(config.return_dim, h))
         # A plain Linear: ``embed_ln`` below normalises every token after the sum anyway.
         self.embed_state = nn.Linear(config.state_dim, h)
         self.embed_action = nn.Embedding(config.num_actions + 1, h)
@@ -361,13 +375,21 @@ class DecisionTransformerModel(PreTrainedModel):
         elif isinstance(module, nn.LayerNorm):
             nn.init.ones_(module.weight)
             nn.init.zeros_(module.bias)
-        elif isinstance(module, DecisionTransformerModel) and module.has_null_return:
-            nn.init.zeros_(module.null_return)
+        elif isinstance(module, DecisionTransformerModel):
+            if module.has_null_return:
+                nn.init.zeros_(module.null_return)
+            if module.has_null_objectives:
+                nn.init.zeros_(module.null_objectives)
 
     @property
     def has_null_return(self) -> bool:
         """Whether the model can drop its return (trained with ``return_dropout`` > 0)."""
         return hasattr(self, "null_return")
+
+    @property
+    def has_null_objectives(self) -> bool:
+        """Whether the model can mask single objectives (trained with ``objective_dropout``)."""
+        return hasattr(self, "null_objectives")
 
     # -- embeddings --------------------------------------------------------------------------
 
@@ -381,13 +403,27 @@ class DecisionTransformerModel(PreTrainedModel):
             invalid = invalid | (attention_mask == 0)
         return actions.masked_fill(invalid, self.bos_action)
 
-    def _returns(self, returns_to_go: torch.Tensor | None, drop: torch.Tensor | None
-                 ) -> torch.Tensor | float:
-        """embed(R̂) [B, ..., H], with the null return on rows where ``drop`` [B] is True;
-        0 for a return-free model."""
+    def _returns(self, returns_to_go: torch.Tensor | None, drop: torch.Tensor | None,
+                 mask: torch.Tensor | None = None) -> torch.Tensor | float:
+        """embed(R̂) [B, ..., H], with the null return on rows where ``drop`` [B] is True and
+        objective k's null vector in place of its term where ``mask`` [B, K] is True; 0 for a
+        return-free model."""
         if not self.config.return_dim:
             return 0.0
-        r = self.embed_return(returns_to_go.to(self.dtype))
+        rtg = returns_to_go.to(self.dtype)
+        if mask is not None and not self.has_null_objectives:
+            raise ValueError("this model cannot mask objectives: train it with "
+                             "--objective_dropout > 0")
+        if self.has_null_objectives:  # always in the graph, as the null return below
+            if mask is None:
+                mask = torch.zeros(rtg.shape[0], rtg.shape[-1], dtype=torch.bool,
+                                   device=rtg.device)
+            middle = (1,) * (rtg.dim() - 2)  # the time axis, if any
+            keep = (~mask).to(rtg.dtype).view(mask.shape[0], *middle, -1)  # [B, (1,) K]
+            nulls = mask.to(rtg.dtype) @ self.null_objectives.to(rtg.dtype)  # [B, H]
+            r = self.embed_return(rtg * keep) + nulls.view(nulls.shape[0], *middle, -1)
+        else:
+            r = self.embed_return(rtg)
         if drop is not None and not self.has_null_return:
             raise ValueError("this model has no null return: train it with --return_dropout > 0 "
                              "to drop returns or use guidance")
@@ -398,11 +434,12 @@ class DecisionTransformerModel(PreTrainedModel):
             r = torch.where(drop.view(shape), self.null_return.to(r.dtype), r)
         return r
 
-    def _embed(self, returns_to_go, states, actions, timesteps, attention_mask, drop):
+    def _embed(self, returns_to_go, states, actions, timesteps, attention_mask, drop,
+               mask=None):
         """Token embeddings [B, tokens_per_step * T, H]."""
         b, t = actions.shape
         time = self._time(timesteps)  # [B, T, H]
-        r = self._returns(returns_to_go, drop) + time
+        r = self._returns(returns_to_go, drop, mask) + time
         s = self.embed_state(states.to(self.dtype)) + time
         actions = self._action_inputs(actions, attention_mask)
         if self.config.token_layout == "single":
@@ -447,6 +484,7 @@ class DecisionTransformerModel(PreTrainedModel):
         attention_mask: torch.Tensor | None = None,
         labels: torch.Tensor | None = None,
         drop_returns: torch.Tensor | None = None,
+        mask_objectives: torch.Tensor | None = None,
         return_dict: bool = True,
         num_items_in_batch: int | torch.Tensor | None = None,
         **kwargs,
@@ -465,6 +503,9 @@ class DecisionTransformerModel(PreTrainedModel):
             drop_returns: [B] bool, rows whose returns are replaced by the null return. In
                 training mode with ``return_dropout`` p > 0 and no ``drop_returns``, each row
                 is dropped with probability p (torch's seeded RNG).
+            mask_objectives: [B, K] bool, objectives replaced by their null vectors. In
+                training mode with ``objective_dropout`` q > 0 and no ``mask_objectives``,
+                each objective of each row is masked with probability q.
             num_items_in_batch: set by ``Trainer`` (because ``forward`` takes ``**kwargs``): the
                 number of non-ignored labels over all gradient-accumulation micro-batches. The
                 loss is then the summed cross-entropy divided by it, so accumulation gives the
@@ -478,8 +519,11 @@ class DecisionTransformerModel(PreTrainedModel):
         b, t = actions.shape
         if drop_returns is None and self.training and self.has_null_return:
             drop_returns = torch.rand(b, device=states.device) < self.config.return_dropout
+        if mask_objectives is None and self.training and self.has_null_objectives:
+            mask_objectives = (torch.rand(b, self.config.return_dim, device=states.device)
+                               < self.config.objective_dropout)
         tokens = self._embed(returns_to_go, states, actions, timesteps, attention_mask,
-                             drop_returns)
+                             drop_returns, mask_objectives)
         hidden = self._transformer(tokens)
         if self.config.token_layout == "triple":
             hidden = hidden.reshape(b, t, 3, -1)[:, :, 1]  # the s_t tokens predict a_t

@@ -92,6 +92,26 @@ class Policy:
         return [n for n, m in zip(self.names, self.objectives.measured()) if m]
 
     @property
+    def is_conditional_prior(self) -> bool:
+        """True for a conditional prior (trained with ``--objective_dropout``): it conditions
+        on any subset of its objectives through :meth:`restricted`."""
+        return self.model.has_null_objectives
+
+    def restricted(self, names: list[str]) -> Policy:
+        """A conditional prior conditioned on ``names`` only, the others masked
+        (:func:`dt.prior.restrict`): an ordinary one-objective-set policy whose guidance w = 0
+        is the prior with every objective masked. SamplingError for an unknown name."""
+        from dt.prior import PriorError, restrict
+
+        try:
+            model = restrict(self.model, names)
+        except PriorError as err:
+            raise SamplingError(str(err)) from None
+        meta = model.config.metadata
+        return Policy(model, self.grammar, ObjectiveSet.from_json(meta["objectives"]),
+                      SequenceSpec.from_json(meta["sequence"]), meta, self.path)
+
+    @property
     def conditional(self) -> bool:
         """False for a prior (no return input: it samples unconditionally)."""
         return len(self.objectives) > 0
@@ -162,6 +182,15 @@ def parse_target(text: str, names: list[str]) -> np.ndarray:
         return _finite_target(np.array([float(pairs[n]) for n in names]), text)
     except ValueError:
         raise SamplingError(f"cannot read --target {text!r}: values must be numbers") from None
+
+
+def target_names(text: str) -> list[str]:
+    """The objective names of a 'qed=0.9,logp=2.5' target, in its order (a conditional
+    prior conditions on those). SamplingError for a target without names."""
+    if "=" not in text:
+        raise SamplingError(f"--target {text!r}: a conditional prior needs name=value for each "
+                            "objective to condition on (e.g. qed=0.9 or qed=0.9,logp=2.5)")
+    return [p.split("=", 1)[0].strip() for p in text.split(",")]
 
 
 def _finite_target(values: np.ndarray, text: str) -> np.ndarray:

@@ -32,14 +32,20 @@ class SequenceSpec:
     context_steps: int = 64
     state_clip: float = 10.0
     condition: bool = True  # False: the model never sees returns (behaviour cloning)
+    # [K] subtracted before scaling (the mean of final returns), so that the model sees
+    # returns centred on 0; None (models before it) = 0
+    return_shift: list[float] | None = None
 
     def scale_returns(self, rtg: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-        """[..., K] raw returns-to-go -> model units (all zeros when not conditioning)."""
+        """[..., K] raw returns-to-go -> model units, (R̂ − shift) / scale (all zeros when not
+        conditioning)."""
         scale = self.return_scale
+        shift = self.return_shift if self.return_shift is not None else [0.0] * len(scale)
         if isinstance(rtg, torch.Tensor):
-            out = rtg / torch.as_tensor(scale, dtype=rtg.dtype, device=rtg.device)
+            out = ((rtg - torch.as_tensor(shift, dtype=rtg.dtype, device=rtg.device))
+                   / torch.as_tensor(scale, dtype=rtg.dtype, device=rtg.device))
             return out if self.condition else torch.zeros_like(out)
-        out = (rtg / np.asarray(scale)).astype(np.float32)
+        out = ((rtg - np.asarray(shift)) / np.asarray(scale)).astype(np.float32)
         return out if self.condition else np.zeros_like(out)
 
     def normalize_states(self, states: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
@@ -60,18 +66,29 @@ class SequenceSpec:
         return cls(**d)
 
 
-def make_spec(train: Episodes, features: dict, context_steps: int, condition: bool = True
-              ) -> SequenceSpec:
+def make_spec(train: Episodes, features: dict, context_steps: int, condition: bool = True,
+              center: bool | np.ndarray = False) -> SequenceSpec:
     """The scaling of a training split: the standard deviation of the final returns per
     objective (so a target one sd higher is one unit higher: the model sees the spread
     that conditioning must resolve, not the magnitude), and the state statistics recorded
-    by the dataset builder."""
-    scale = train.returns.std(axis=0) if len(train) else np.ones(train.returns.shape[1])
+    by the dataset builder.
+
+    ``center`` (True, or a [K] bool mask) also subtracts the mean final return of those
+    objectives first. Training centres the held ones (terminal and measured rewards, whose
+    return-to-go is the final value on every step): a constant input far from 0 learns
+    slowly, its offset dominating the gradient of the return weights. A dense return-to-go
+    falls to 0 over an episode, so centring it on the final mean helps nothing (measured:
+    BENCHMARKS.md, "Conditional prior")."""
+    k = train.returns.shape[1]
+    scale = train.returns.std(axis=0) if len(train) else np.ones(k)
     scale = np.where(scale > 1e-6, scale, 1.0)
-    condition = condition and train.returns.shape[1] > 0  # a prior's data has no returns
+    mask = np.broadcast_to(np.asarray(center, dtype=bool), (k,))
+    shift = np.where(mask, train.returns.mean(axis=0), 0.0) if len(train) else np.zeros(k)
+    condition = condition and k > 0  # a prior's data has no returns
     norm = features["normalization"]
     return SequenceSpec(return_scale=[float(s) for s in scale], state_mean=norm["mean"],
-                        state_std=norm["std"], context_steps=context_steps, condition=condition)
+                        state_std=norm["std"], context_steps=context_steps, condition=condition,
+                        return_shift=[float(s) for s in shift] if mask.any() else None)
 
 
 class TrajectoryWindows(Dataset):

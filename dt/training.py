@@ -32,8 +32,9 @@ from dt.metrics import drift_profile
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 from dt.objectives import ObjectiveSet
 from dt.proxy import PROXY_DIR, ProxyError, load_proxy
-from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, init_from_prior,
-                      load_prior, merge_normalization, remap_actions)
+from dt.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, PriorError, action_map, grammar_misfit,
+                      init_from_prior, load_prior, merge_normalization, objective_slots,
+                      remap_actions)
 from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 
 DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is calibrated
@@ -73,6 +74,16 @@ class ModelArguments:
         "help": "Probability of replacing a training sequence's return by a learned null "
                 "return, so that one model is conditional and unconditional (needed for "
                 "generate.py --guidance; 0 turns it off). Default 0.1."})
+    center_returns: bool = field(default=True, metadata={
+        "help": "For objectives whose return-to-go is held at the final value (terminal "
+                "rewards, measured values), subtract the mean final return before scaling, so "
+                "that the model's return input is centred on 0 (false: scaled only, as "
+                "before this option; dense returns are never centred)."})
+    objective_dropout: float = field(default=0.0, metadata={
+        "help": "Probability of masking each objective of a training sequence on its own "
+                "(STGG+-style), so that the model conditions on any subset of its objectives: "
+                "how a conditional prior is trained (priors/train_moses_cond.sh uses 0.5, "
+                "which makes every subset equally likely). Default 0."})
     return_lr_scale: float = field(default=1.0, metadata={
         "help": "Learning-rate multiplier of the return embedding (and null return), e.g. to "
                 "let a fine-tuned prior's new return input learn faster than its trunk."})
@@ -151,25 +162,41 @@ def build_model(data: LoadedData, args: ModelArguments, spec: SequenceSpec
         n_layer=args.n_layer, n_head=args.n_head, max_timestep=max_length + 2,
         context_steps=args.context_steps, token_layout=args.token_layout, dropout=args.dropout,
         attn_dropout=args.attn_dropout, return_dropout=args.return_dropout,
+        objective_dropout=args.objective_dropout,
         metadata=_metadata(meta, meta.grammar, spec, None))
     return DecisionTransformerModel(config)
 
 
-def choose_prior(init_from: str, meta: DatasetMeta) -> tuple[DecisionTransformerModel | None, str]:
-    """The prior to fine-tune from, and a one-line note saying what was chosen and why.
+def choose_prior(init_from: str, meta: DatasetMeta
+                 ) -> tuple[DecisionTransformerModel | None, str, str | None]:
+    """The prior to fine-tune from, a one-line note saying what was chosen and why, and the
+    prior's path (None from scratch).
 
-    ``init_from``: "none", "auto" (the shipped prior if it exists, the dataset has objectives
-    and its grammar fits; else from scratch) or a prior's path. Raises PriorError for an
-    explicit path that cannot be read or does not fit.
+    ``init_from``: "none", "auto" or a prior's path. "auto" takes the shipped conditional
+    prior (priors/moses-cond) when the dataset shares one of its objectives (same score, same
+    reward form) and its grammar fits, else the shipped return-free prior (priors/moses) when
+    the dataset has objectives and its grammar fits, else trains from scratch. Raises
+    PriorError for an explicit path that cannot be read or does not fit.
     """
     k = len(meta.objectives.get("objectives", []))
     if init_from == "none":
-        return None, "from scratch (--init_from none)"
+        return None, "from scratch (--init_from none)", None
     auto = init_from == "auto"
+    if auto and k and (CONDITIONAL_PRIOR / "model.safetensors").is_file():
+        try:
+            prior = load_prior(CONDITIONAL_PRIOR)
+        except PriorError:
+            prior = None  # unreadable: the return-free prior below decides
+        fits = prior is not None and not grammar_misfit(meta.grammar,
+                                                        prior.config.metadata["grammar"])
+        if fits:
+            shared = [s for s in objective_slots(meta.objectives, prior) if s is not None]
+            if shared:
+                return prior, _prior_note(prior, CONDITIONAL_PRIOR, meta), str(CONDITIONAL_PRIOR)
     path = DEFAULT_PRIOR if auto else Path(init_from)
     if auto and (k == 0 or not (path / "model.safetensors").is_file()):
         return None, ("from scratch (a return-free dataset trains a prior)" if k == 0
-                      else f"from scratch (no prior at {path})")
+                      else f"from scratch (no prior at {path})"), None
     if k == 0:
         raise PriorError("--init_from needs a dataset with objectives: a return-free dataset "
                          "trains a prior from scratch (--init_from none)")
@@ -178,11 +205,21 @@ def choose_prior(init_from: str, meta: DatasetMeta) -> tuple[DecisionTransformer
     if problems:
         if auto:
             return None, (f"from scratch: the dataset's grammar does not fit the prior {path} "
-                          f"(it lacks {'; '.join(problems)})")
+                          f"(it lacks {'; '.join(problems)})"), None
         raise PriorError(f"the dataset's grammar does not fit the prior {path}: the prior "
                          f"lacks {'; '.join(problems)} (rebuild the dataset from molecules the "
                          "prior's corpus covers, or train with --init_from none)")
-    return prior, f"fine-tuned from the prior {path}"
+    return prior, _prior_note(prior, path, meta), str(path)
+
+
+def _prior_note(prior: DecisionTransformerModel, path: Path, meta: DatasetMeta) -> str:
+    """"fine-tuned from the prior P", naming the objectives a conditional prior shares."""
+    if not prior.config.return_dim:
+        return f"fine-tuned from the prior {path}"
+    names = [o["name"] for o in prior.config.metadata["objectives"]["objectives"]]
+    shared = [names[s] for s in objective_slots(meta.objectives, prior) if s is not None]
+    return (f"fine-tuned from the conditional prior {path} (conditioning on "
+            f"{', '.join(shared) if shared else 'none of its objectives'} kept)")
 
 
 def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: str,
@@ -194,10 +231,14 @@ def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: s
     mapping = action_map(data.meta.grammar, pmeta["grammar"])
     data = LoadedData(data.meta, remap_actions(data.train, mapping),
                       remap_actions(data.validation, mapping), data.path)
-    spec = merge_normalization(spec, data.meta.features["names"], prior)
+    slots = objective_slots(data.meta.objectives, prior)
+    spec = merge_normalization(spec, data.meta.features["names"], prior, slots)
     spec.context_steps = prior.config.context_steps
     record = {"path": prior_path, "dataset": pmeta.get("dataset", {}),
               "parameters": prior.num_parameters()}
+    if prior.config.return_dim:
+        names = [o["name"] for o in pmeta["objectives"]["objectives"]]
+        record["objectives"] = [None if k is None else names[k] for k in slots]
     # The prior's grammar, with the dataset's ring and closure sizes added: its own molecules
     # must stay legal under the mask (dt.grammar).
     grammar = dict(pmeta["grammar"])
@@ -207,8 +248,8 @@ def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: s
         elif key in grammar:
             del grammar[key]  # unknown for the dataset: no limit rather than a wrong one
     metadata = _metadata(data.meta, grammar, spec, record)
-    model = init_from_prior(prior, data.meta.features, len(data.meta.objectives["objectives"]),
-                            args.dropout, args.return_dropout, metadata)
+    model = init_from_prior(prior, data.meta.features, data.meta.objectives, args.dropout,
+                            args.return_dropout, metadata, args.objective_dropout)
     return data, spec, model
 
 
@@ -354,17 +395,18 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         proxy = load_proxy(data.path) if data.path is not None else None
     except ProxyError as err:
         raise TrainingError(str(err)) from None
+    held = ObjectiveSet.from_json(data.meta.objectives).held()
     spec = make_spec(data.train, data.meta.features, model_args.context_steps,
-                     condition=model_args.condition_on_returns)
+                     condition=model_args.condition_on_returns,
+                     center=held & model_args.center_returns)
     # Seed before the weights are drawn: Trainer seeds only when it is built, after them, so
     # without this two runs with one seed started from different weights.
     set_seed(args.seed)
-    prior, note = choose_prior(model_args.init_from, data.meta)
+    prior, note, prior_path = choose_prior(model_args.init_from, data.meta)
     prior_molecules = None
     if prior is None:
         model = build_model(data, model_args, spec)
     else:
-        prior_path = str(DEFAULT_PRIOR if model_args.init_from == "auto" else model_args.init_from)
         data, spec, model = _from_prior(data, prior, prior_path, model_args, spec)
         prior_molecules = load_training_molecules(prior_path)
     episodes = data.train

@@ -3,6 +3,7 @@
 
     python priors/card.py --prior priors/moses --num 10000 \
         --train_corpus ../shared/data/moses_train.csv.gz --test_corpus ../shared/data/moses_test.csv.gz
+    python priors/card.py --prior priors/moses-cond --command "bash priors/train_moses_cond.sh"
 
 Samples ``--num`` molecules unconditionally (the prior's default temperature, seed 0) and
 reports validity, uniqueness, novelty against the whole training corpus file (every MOSES
@@ -11,6 +12,13 @@ PAINS+Brenk pass rate, the share of molecules with a ring of 8+ atoms, and the F
 ``fcd`` package's ChemNet, shipped inside it) against a seeded random sample of
 ``--fcd_reference`` test molecules, beside the same figures for as many training-corpus
 molecules (what a perfect sampler would score).
+
+A conditional prior (trained with ``--objective_dropout``) is sampled unconditionally with
+every objective masked (guidance w = 0 of :func:`dt.prior.restrict`), and its card adds how
+well it conditions on each objective alone: ``--per_target`` rollouts at each of 7 targets
+evenly from p05 to p95 of its training returns, at temperature 1 and w = 1 (the raw prior,
+uncalibrated), against the no-conditioning floor (its unconditional samples' error at the
+same targets).
 """
 
 from __future__ import annotations
@@ -32,6 +40,8 @@ from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
 from dt.metrics import (drift_profile, fcd, internal_diversity, novelty, uniqueness,  # noqa: E402
                         validity)
+from dt.metrics import spearman  # noqa: E402
+from dt.objectives import ObjectiveSet  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.sampling import SamplingConfig, rollout  # noqa: E402
 from dt.scoring import Scorer  # noqa: E402
@@ -64,6 +74,50 @@ def set_metrics(smiles: list[str], train_hashes: np.ndarray, fcd_ref: list[str])
     return out
 
 
+def conditioning(prior: Path, names: list[str], uncond: np.ndarray, per_target: int,
+                 seed: int) -> dict:
+    """Per objective alone: targets p05..p95, the mean achieved at each (T 1, w 1), MAD and
+    Spearman, and the floor (the unconditional samples ``uncond`` [N, K] at those targets)."""
+    out = {}
+    ranges = json.loads((prior / "config.json").read_text())["metadata"]["return_range"]
+    for k, name in enumerate(names):
+        targets = np.linspace(ranges[name]["p05"], ranges[name]["p95"], 7)
+        policy = Policy.load(prior).restricted([name])
+        with Scorer(policy.objectives) as scorer:
+            res = rollout(policy, np.repeat(targets, per_target)[:, None],
+                          SamplingConfig(seed=seed, temperature=1.0, guidance=1.0), scorer,
+                          progress=True)
+        got = np.array([r.achieved[0] for r in res])
+        want = np.repeat(targets, per_target)
+        ok = np.isfinite(got)
+        floor = np.mean([np.nanmean(np.abs(uncond[:, k] - t)) for t in targets])
+        out[name] = {"targets": targets.round(4).tolist(),
+                     "achieved_mean": [float(np.nanmean(got[want == t])) for t in targets],
+                     "mad": float(np.mean(np.abs(got[ok] - want[ok]))),
+                     "spearman": float(spearman(want[ok], got[ok])), "floor_mad": float(floor),
+                     "n": int(ok.sum())}
+    return out
+
+
+def conditioning_section(cond: dict, per_target: int) -> str:
+    rows = "\n".join(
+        f"| {n} | {' / '.join(f'{t:.3g}' for t in c['targets'][::3])} | "
+        f"{' / '.join(f'{a:.3g}' for a in c['achieved_mean'][::3])} | {c['mad']:.3g} | "
+        f"{c['spearman']:.2f} | {c['floor_mad']:.3g} |" for n, c in cond.items())
+    return f"""
+## Conditioning on one objective at a time
+
+Each objective alone (the others masked), {per_target} rollouts at each of 7 targets evenly
+from p05 to p95 of the training returns, temperature 1 and guidance w = 1: the raw prior, not
+calibrated as `train.py` calibrates a fine-tuned model. The floor is the error of the
+unconditional samples at the same targets.
+
+| objective | targets p05 / p50 / p95 | mean achieved there | MAD | Spearman | floor MAD |
+|---|---|---|---|---|---|
+{rows}
+"""
+
+
 def training_record(prior: Path) -> dict:
     log = [json.loads(line) for line in open(prior / "training_log.jsonl")]
     evals = [r for r in log if "eval_loss" in r]
@@ -80,7 +134,8 @@ def fmt(v, digits=3):
     return "n/a" if v is None else (f"{v:.{digits}f}" if isinstance(v, float) else str(v))
 
 
-def card(prior: Path, policy: Policy, m: dict, ref: dict, rec: dict, args, tokens: float) -> str:
+def card(prior: Path, policy: Policy, m: dict, ref: dict, rec: dict, args, tokens: float,
+         cond: dict | None = None) -> str:
     cfg = policy.model.config
     data = cfg.metadata.get("dataset", {})
     build = data.get("config", {})
@@ -93,6 +148,28 @@ def card(prior: Path, policy: Policy, m: dict, ref: dict, rec: dict, args, token
     table = "\n".join(f"| {label} | {fmt(m.get(k), d)} | {fmt(ref.get(k), d)} |"
                       for label, k, d in rows)
     runtime = rec["train_runtime_s"] or 0
+    if cond:
+        names = ", ".join(cond)
+        title = f"MOSES, conditional ({names})"
+        intro = f"""A conditional Decision Transformer trained on molecules of the MOSES train split
+(Polykovskiy et al. 2020, MIT licence) scored for {names}, with terminal rewards (the
+return-to-go is the final value on every step). Each objective of each training sequence
+was masked at random (`--objective_dropout`, STGG+-style), so the model conditions on any
+subset of them, and with all masked it is unconditional. It started from the return-free
+prior `priors/moses`. `train.py --init_from auto` fine-tunes it for a dataset that shares one
+of these objectives with the same reward form (`build_dataset.py --rewards terminal`),
+keeping what it learned of that objective; the others stay masked."""
+        how = ("with every objective masked (guidance w = 0 of `dt.prior.restrict`), at "
+               f"temperature {policy.default_temperature}")
+    else:
+        title = "MOSES"
+        intro = """A return-free Decision Transformer (states and actions only) trained on molecules of the
+MOSES train split (Polykovskiy et al. 2020, MIT licence). It knows what a MOSES-like,
+drug-like molecule looks like; `train.py` fine-tunes it on a scored dataset by default
+(`--init_from auto`), adding the return input at zero so that fine-tuning starts from it.
+
+    python generate.py --model priors/moses --num 1000 --out prior.csv   # unconditional samples"""
+        how = f"at the prior's default temperature ({policy.default_temperature})"
     return f"""---
 library_name: moldt
 tags:
@@ -105,14 +182,9 @@ datasets:
 license: mit
 ---
 
-# molDT prior: MOSES
+# molDT prior: {title}
 
-A return-free Decision Transformer (states and actions only) trained on molecules of the
-MOSES train split (Polykovskiy et al. 2020, MIT licence). It knows what a MOSES-like,
-drug-like molecule looks like; `train.py` fine-tunes it on a scored dataset by default
-(`--init_from auto`), adding the return input at zero so that fine-tuning starts from it.
-
-    python generate.py --model priors/moses --num 1000 --out prior.csv   # unconditional samples
+{intro}
 
 ## Corpus and grammar
 
@@ -140,7 +212,7 @@ last; curve: {', '.join(f'{s}: {v}' for s, v in rec['eval_curve'])}
 
 ## {m['n']:,} unconditional samples
 
-Sampled at the prior's default temperature ({policy.default_temperature}), seed 0, with
+Sampled {how}, seed 0, with
 `python priors/card.py` (this file's figures come from its `metrics.json`). Beside them, the
 same figures for {ref['n']:,} molecules drawn from MOSES train: what a sampler that had
 learned the corpus exactly would score.
@@ -153,7 +225,7 @@ Novelty counts a molecule as known when it is anywhere in the MOSES train file (
 molecules, stereochemistry dropped), not only among the molecules the prior saw. PAINS+Brenk
 are RDKit's FilterCatalogs (MOSES's own filter list is not in RDKit). FCD uses the `fcd`
 package's ChemNet (its weights ship inside the package; nothing is downloaded).
-"""
+{conditioning_section(cond, args.per_target) if cond else ""}"""
 
 
 def main(argv=None) -> int:
@@ -168,19 +240,30 @@ def main(argv=None) -> int:
                     "(default: HEAD)")
     ap.add_argument("--machine", default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--per_target", type=int, default=64,
+                    help="a conditional prior: rollouts per conditioning target")
     args = ap.parse_args(argv)
     prior = Path(args.prior)
     args.measured_at = subprocess.run(["git", "rev-parse", "--short", "HEAD"],
                                       capture_output=True, text=True).stdout.strip()
     args.commit = args.commit or args.measured_at
     args.machine = args.machine or machine_line()
-    policy = Policy.load(prior)
+    names = [o["name"] for o in json.loads((prior / "config.json").read_text())["metadata"]
+             ["objectives"].get("objectives", [])]
+    # a conditional prior samples unconditionally through its null return (w = 0)
+    policy = Policy.load(prior).restricted(names[:1]) if names else Policy.load(prior)
+    targets = np.zeros((args.num, len(names[:1])))
+    cfg = SamplingConfig(seed=args.seed, guidance=0.0 if names else None)
     t0 = time.perf_counter()
     with Scorer(policy.objectives) as scorer:
-        res = rollout(policy, np.zeros((args.num, 0)), SamplingConfig(seed=args.seed), scorer,
-                      progress=True)
+        res = rollout(policy, targets, cfg, scorer, progress=True)
     sample_s = time.perf_counter() - t0
     smiles = [r.smiles for r in res]
+    cond = None
+    if names:
+        with Scorer(ObjectiveSet.parse(",".join(names))) as scorer:
+            uncond = scorer.score(smiles)  # [N, K]
+        cond = conditioning(prior, names, uncond, args.per_target, args.seed)
     print(f"sampled {len(smiles)} in {sample_s:.0f} s; hashing the training corpus ...")
     train_hashes = corpus_hashes(args.train_corpus)
     fcd_ref = sample_smiles(args.test_corpus, args.fcd_reference, args.seed)
@@ -193,10 +276,11 @@ def main(argv=None) -> int:
     mean_len = float(policy.metadata.get("dataset", {}).get("mean_steps") or 36.0)
     tokens = rec["steps"] * 64 * mean_len
     write_text_atomic(prior / "metrics.json", json.dumps(
-        {"samples": m, "reference": ref, "training": rec, "tokens_estimate": tokens,
+        {"samples": m, "reference": ref, "conditioning": cond, "training": rec,
+         "tokens_estimate": tokens,
          "commit": args.commit, "measured_at": args.measured_at, "machine": args.machine,
          "command": args.command}, indent=1))
-    write_text_atomic(prior / "README.md", card(prior, policy, m, ref, rec, args, tokens))
+    write_text_atomic(prior / "README.md", card(prior, policy, m, ref, rec, args, tokens, cond))
     print(json.dumps({"samples": m, "reference": ref}, indent=1))
     return 0
 

@@ -71,6 +71,20 @@ def tiny_guided_model(tiny_dataset, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_conditional_dataset(tmp_path_factory) -> Path:
+    """60 molecules, objectives qed and logp with terminal rewards (a conditional prior's)."""
+    return _build(tmp_path_factory, "cond", max_molecules=60, objective="qed,logp",
+                  rewards="terminal", val_fraction=0.2)
+
+
+@pytest.fixture(scope="session")
+def tiny_conditional_prior(tiny_conditional_dataset, tmp_path_factory) -> Path:
+    """A small conditional prior: qed and logp, each masked with probability 0.5."""
+    return _train_tiny(tiny_conditional_dataset, tmp_path_factory.mktemp("runs") / "cprior",
+                       init_from="none", return_dropout=0.0, objective_dropout=0.5)
+
+
+@pytest.fixture(scope="session")
 def tiny_prior(tiny_prior_dataset, tmp_path_factory) -> Path:
     """A small return-free model (a prior) trained for a few steps."""
     return _train_tiny(tiny_prior_dataset, tmp_path_factory.mktemp("runs") / "prior")

@@ -350,3 +350,24 @@ def test_the_summary_names_the_return_the_target_map_conditioned_on(tiny_model, 
     assert "(target 0.5, conditioned on 0.400 by the target map" in out.out  # 0.2 + 2 (0.5-0.4)
     code, out = _main(capsys, *args, "--no_target_map")
     assert code == 0 and "conditioned on" not in out.out
+
+
+def test_a_conditional_prior_conditions_on_the_named_objectives(tiny_conditional_prior, tmp_path,
+                                                               capsys):
+    out = tmp_path / "logp.csv"
+    code, cap = _main(capsys, "--model", str(tiny_conditional_prior), "--target", "logp=2.5",
+                      "--num", "4", "--max_steps", "20", "--workers", "0", "--out", str(out))
+    assert code == 0, cap.err
+    rows = list(csv.DictReader(open(out)))
+    assert len(rows) == 4 and rows[0]["target_logp"] == "2.5" and "target_qed" not in rows[0]
+    assert "logp: achieved" in cap.out
+    # no target: unconditional samples (guidance 0), said so
+    code, cap = _main(capsys, "--model", str(tiny_conditional_prior), "--num", "3",
+                      "--max_steps", "20", "--workers", "0")
+    assert code == 0, cap.err
+    assert "sampling unconditionally" in cap.out and "3 compounds" in cap.out
+    # a bare number names no objective; an objective it lacks is refused
+    for target, message in (("0.8", "needs name=value"),
+                            ("tpsa=60", "cannot condition it on tpsa")):
+        code, cap = _main(capsys, "--model", str(tiny_conditional_prior), "--target", target)
+        assert code == 2 and message in cap.err and "\n" not in cap.err.strip()

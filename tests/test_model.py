@@ -306,9 +306,51 @@ def test_timesteps_beyond_table_are_clamped(layout):
     torch.testing.assert_close(logits, out.logits[:, 0], atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_a_masked_objective_is_its_null_vector(layout):
+    model = make_model(layout, return_dim=3, objective_dropout=0.5)
+    with torch.no_grad():  # non-zero nulls and return weights: a known answer to check
+        model.null_objectives.copy_(torch.randn(3, H, generator=torch.Generator().manual_seed(5)))
+    batch = make_batch()
+    batch["returns_to_go"] = torch.randn(B, T, 3, generator=torch.Generator().manual_seed(6))
+    mask = torch.tensor([[False, True, False], [True, True, True], [False, False, False]])
+    with torch.no_grad():
+        out = model(**batch, mask_objectives=mask).logits
+        # a masked objective's value is ignored
+        other = {**batch, "returns_to_go": batch["returns_to_go"] + 5.0 * mask[:, None].float()}
+        torch.testing.assert_close(model(**other, mask_objectives=mask).logits, out)
+        # and its term of embed(R̂) is its null vector: the same logits from an unmasked
+        # model whose return bias carries the nulls and whose masked inputs are 0
+        e = model._returns(batch["returns_to_go"], None, mask)
+        w, b = model.embed_return.weight, model.embed_return.bias
+        by_hand = (b + (batch["returns_to_go"] * (~mask[:, None])) @ w.T
+                   + (mask.float() @ model.null_objectives)[:, None])
+        torch.testing.assert_close(e, by_hand)
+    # no mask: every objective is used; a model without nulls refuses a mask
+    torch.testing.assert_close(model._returns(batch["returns_to_go"], None),
+                               model.embed_return(batch["returns_to_go"]))
+    with pytest.raises(ValueError, match="objective_dropout"):
+        make_model(layout)(**make_batch(), mask_objectives=torch.zeros(B, R, dtype=torch.bool))
+    with pytest.raises(ValueError, match="objective_dropout"):
+        DecisionTransformerConfig(objective_dropout=1.0)
+
+
+def test_objective_dropout_masks_single_objectives_in_training():
+    model = make_model("single", return_dim=3, objective_dropout=0.5, dropout=0.0).train()
+    batch = make_batch()
+    batch["returns_to_go"] = torch.randn(B, T, 3, generator=torch.Generator().manual_seed(6))
+    torch.manual_seed(3)
+    out = model(**batch).logits
+    torch.manual_seed(3)
+    mask = torch.rand(B, 3) < 0.5
+    assert mask.any() and not mask.all()  # the seed masks some objectives, not all
+    torch.testing.assert_close(out, model(**batch, mask_objectives=mask).logits)
+
+
 @pytest.mark.parametrize("return_dropout", [0.0, 0.3])
 def test_training_step_gives_gradients(return_dropout):
-    model = make_model("triple", return_dropout=return_dropout).train()
+    model = make_model("triple", return_dropout=return_dropout,
+                       objective_dropout=return_dropout).train()
     model(**make_batch()).loss.backward()
     # Every parameter gets a gradient (no unused tables), as distributed training requires.
     missing = [n for n, p in model.named_parameters() if p.grad is None]

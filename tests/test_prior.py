@@ -88,9 +88,9 @@ def test_grammar_misfit_names_the_missing_tokens(tiny_prior, tiny_dataset):
     prior_path = training.DEFAULT_PRIOR
     try:
         training.DEFAULT_PRIOR = Path(tiny_prior)
-        model, note = choose_prior("auto", meta)
+        model, note, _ = choose_prior("auto", meta)
         assert model is None and "does not fit" in note and "[Se]" in note
-        model, note = choose_prior("auto", data.meta)
+        model, note, _ = choose_prior("auto", data.meta)
         fits = not grammar_misfit(data.meta.grammar, pg)
         assert (model is not None) == fits
     finally:
@@ -155,3 +155,150 @@ def test_train_script_fine_tunes_the_shipped_prior_by_default(tiny_dataset, tmp_
     assert model.config.hidden_size == prior.config.hidden_size
     assert model.config.metadata["sampling"]["guidance"] in (1.0, 2.0, 4.0)
     assert model.config.metadata["sampling"]["validation_min_step_loglik"]
+
+
+def _perturbed(prior_dir):
+    """The conditional prior with random return weights and null vectors: a few training
+    steps leave them near 0, which would let a wrong fold pass."""
+    prior = load_prior(prior_dir)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in (prior.embed_return.weight, prior.embed_return.bias, prior.null_objectives):
+            p.copy_(torch.randn(p.shape, generator=g))
+    return prior
+
+
+@pytest.mark.parametrize("rewards", ["terminal", "dense"])
+def test_fine_tuning_a_conditional_prior_starts_as_it_on_the_shared_objective(
+        tiny_conditional_prior, tmp_path_factory, rewards):
+    from tests.conftest import _build
+    prior = _perturbed(tiny_conditional_prior)
+    data = load_trajectories(str(_build(tmp_path_factory, f"qed-{rewards}", max_molecules=30,
+                                        objective="qed", rewards=rewards, val_fraction=0.2)))
+    spec = make_spec(data.train, data.meta.features, 64)
+    ft_data, ft_spec, model = _from_prior(data, prior, str(tiny_conditional_prior),
+                                          ModelArguments(return_dropout=0.2), spec)
+    model.eval()
+    prior_spec = SequenceSpec.from_json(prior.config.metadata["sequence"])
+    shared = rewards == "terminal"  # dense QED returns mean something else: not shared
+    assert model.config.metadata["prior"]["objectives"] == (["qed"] if shared else [None])
+    assert (ft_spec.return_scale[0] == prior_spec.return_scale[0]) == shared
+    # the prior's terminal returns were centred in training; a shared slot keeps its shift
+    assert prior_spec.return_shift is not None and all(prior_spec.return_shift)
+    if shared:
+        assert ft_spec.return_shift[0] == prior_spec.return_shift[0]
+    else:  # dense returns are not centred
+        assert ft_spec.return_shift is None
+    batch = TrajectoryCollator()([TrajectoryWindows(ft_data.train, ft_spec)[i] for i in range(5)])
+    raw = _raw_states(ft_data, 5, batch)
+    names = data.meta.features["names"]
+    prior_names = prior.config.metadata["features"]["names"]
+    # the prior's inputs: its own features (obj_logp, always 0 in its data, the dataset lacks)
+    prior_raw = torch.zeros(*raw.shape[:2], len(prior_names))
+    for k, n in enumerate(prior_names):
+        if n in names and not (n == "obj_qed" and not shared):
+            prior_raw[..., k] = raw[..., names.index(n)]
+    states = prior_spec.normalize_states(prior_raw)
+    real = batch["attention_mask"].bool()
+    b = batch["returns_to_go"].shape[0]
+    for returns in (batch["returns_to_go"], batch["returns_to_go"] + 1.5):
+        prior_returns = torch.cat([returns, torch.full_like(returns, 7.0)], -1)  # logp: masked
+        mask = torch.tensor([[not shared, True]] * b)
+        with torch.no_grad():
+            expected = prior(prior_returns, states, batch["actions"], batch["timesteps"],
+                             attention_mask=batch["attention_mask"], mask_objectives=mask).logits
+            got = model(returns, batch["states"], batch["actions"], batch["timesteps"],
+                        attention_mask=batch["attention_mask"]).logits
+        torch.testing.assert_close(got[real], expected[real], atol=1e-5, rtol=0)
+    # the null return is the prior with every objective masked
+    with torch.no_grad():
+        expected = prior(prior_returns, states, batch["actions"], batch["timesteps"],
+                         attention_mask=batch["attention_mask"],
+                         mask_objectives=torch.ones(b, 2, dtype=torch.bool)).logits
+        got = model(returns, batch["states"], batch["actions"], batch["timesteps"],
+                    attention_mask=batch["attention_mask"],
+                    drop_returns=torch.ones(b, dtype=torch.bool)).logits
+    torch.testing.assert_close(got[real], expected[real], atol=1e-5, rtol=0)
+    # and the conditioning differs from the unconditional policy where the slot is shared
+    with torch.no_grad():
+        cond = model(batch["returns_to_go"] + 1.5, batch["states"], batch["actions"],
+                     batch["timesteps"], attention_mask=batch["attention_mask"]).logits
+    assert (not torch.allclose(cond[real], got[real], atol=1e-3)) == shared
+
+
+def test_a_model_without_objective_masking_is_not_a_prior(tiny_guided_model):
+    with pytest.raises(PriorError, match="without --objective_dropout"):
+        load_prior(tiny_guided_model)
+
+
+def test_restrict_gives_the_prior_on_a_subset_and_unconditionally(tiny_conditional_prior):
+    from dt.prior import restrict
+    prior = _perturbed(tiny_conditional_prior)
+    model = restrict(prior, ["logp"])
+    meta = model.config.metadata
+    assert meta["objectives"]["objectives"] == [{"name": "logp"}]
+    assert "obj_qed" not in meta["features"]["names"] and "obj_logp" in meta["features"]["names"]
+    assert model.config.state_dim == len(meta["features"]["names"]) == prior.config.state_dim - 1
+    g = torch.Generator().manual_seed(1)
+    b, t = 3, 5
+    states = torch.randn(b, t, prior.config.state_dim, generator=g)
+    for n in ("obj_qed", "obj_logp"):  # terminal objectives' features: always 0
+        states[..., prior.config.metadata["features"]["names"].index(n)] = 0.0
+    keep = [j for j, n in enumerate(prior.config.metadata["features"]["names"]) if n != "obj_qed"]
+    actions = torch.randint(0, prior.config.num_actions, (b, t), generator=g)
+    steps = torch.arange(t).expand(b, t)
+    r = torch.randn(b, t, 2, generator=g)
+    with torch.no_grad():
+        for mask, drop in (([True, False], False), ([True, True], True)):
+            want = prior(r, states, actions, steps,
+                         mask_objectives=torch.tensor([mask] * b)).logits
+            got = model(r[..., 1:], states[..., keep], actions, steps,
+                        drop_returns=torch.full((b,), drop)).logits
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+    with pytest.raises(PriorError, match="cannot condition it on tpsa"):
+        restrict(prior, ["tpsa"])
+    with pytest.raises(PriorError, match="objectives are none"):
+        restrict(load_prior(DEFAULT_PRIOR), ["qed"])
+
+
+def test_auto_prefers_the_conditional_prior_when_an_objective_is_shared(
+        tiny_conditional_prior, tiny_prior, tiny_dataset, tmp_path_factory, monkeypatch):
+    import dt.training as training
+    from tests.conftest import _build
+    monkeypatch.setattr(training, "CONDITIONAL_PRIOR", Path(tiny_conditional_prior))
+    monkeypatch.setattr(training, "DEFAULT_PRIOR", Path(tiny_prior))
+    terminal = load_trajectories(str(_build(tmp_path_factory, "qed-term", max_molecules=20,
+                                            objective="qed", rewards="terminal")))
+    prior, note, path = choose_prior("auto", terminal.meta)
+    assert path == str(tiny_conditional_prior) and prior.config.return_dim == 2
+    assert "conditional prior" in note and "qed" in note
+    # dense QED is not the conditional prior's (terminal) QED: the return-free prior
+    prior, note, path = choose_prior("auto", load_trajectories(str(tiny_dataset)).meta)
+    assert path == str(tiny_prior) and prior.config.return_dim == 0
+    assert note == f"fine-tuned from the prior {tiny_prior}"
+
+
+def test_the_shipped_conditional_prior_samples_and_conditions():
+    from dt.prior import CONDITIONAL_PRIOR, restrict
+    prior = load_prior(CONDITIONAL_PRIOR)
+    names = [o["name"] for o in prior.config.metadata["objectives"]["objectives"]]
+    assert names == ["qed", "sa", "logp", "tpsa"] and prior.has_null_objectives
+    assert prior.config.metadata["objectives"]["rewards"] == "terminal"
+    assert (CONDITIONAL_PRIOR / "README.md").is_file()
+    assert sum(p.stat().st_size for p in CONDITIONAL_PRIOR.iterdir() if p.is_file()) <= 25 * 2**20
+    # the grammar is the return-free prior's, so a dataset that fits one fits both
+    assert prior.config.metadata["grammar"]["tokens"] == \
+        load_prior(DEFAULT_PRIOR).config.metadata["grammar"]["tokens"]
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        restrict(prior, ["logp"]).save_pretrained(tmp)
+        policy = Policy.load(tmp)
+        with Scorer(policy.objectives) as scorer:
+            low = rollout(policy, np.full((32, 1), 1.0), SamplingConfig(seed=0, guidance=1.0,
+                                                                         temperature=0.7), scorer)
+            high = rollout(policy, np.full((32, 1), 4.0), SamplingConfig(seed=0, guidance=1.0,
+                                                                          temperature=0.7), scorer)
+    for r in low + high:
+        assert Chem.MolFromSmiles(r.smiles) is not None, r.smiles
+    # logP conditioning is learned: 3 units apart in the target give well apart compounds
+    assert np.mean([r.achieved[0] for r in high]) - np.mean([r.achieved[0] for r in low]) > 1.0

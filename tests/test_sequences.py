@@ -52,12 +52,24 @@ def test_windows_cover_long_episodes(tiny_dataset, episodes):
 
 
 def test_scaling_and_normalisation_in_one_place(episodes, tiny_dataset):
-    spec = make_spec(episodes, load_meta(tiny_dataset).features, 64)
+    spec = make_spec(episodes, load_meta(tiny_dataset).features, 64, center=True)
     assert spec.return_scale[0] == pytest.approx(episodes.returns[:, 0].std(), rel=1e-5)
+    assert spec.return_shift[0] == pytest.approx(episodes.returns[:, 0].mean(), rel=1e-5)
     x = np.array([[2.0]])
-    assert np.allclose(spec.scale_returns(x), 2.0 / spec.return_scale[0])
-    assert torch.allclose(spec.scale_returns(torch.tensor(x)), torch.tensor(2.0 / spec.return_scale[0],
-                                                                            dtype=torch.float64))
+    want = (2.0 - spec.return_shift[0]) / spec.return_scale[0]
+    assert np.allclose(spec.scale_returns(x), want)
+    assert torch.allclose(spec.scale_returns(torch.tensor(x)),
+                          torch.tensor(want, dtype=torch.float64))
+    # the final returns come out centred, with unit spread
+    z = spec.scale_returns(episodes.returns)
+    assert abs(z.mean()) < 1e-4 and z.std() == pytest.approx(1.0, rel=1e-4)
+    # uncentred (models saved before the shift, or --center_returns false): scaled only
+    plain = make_spec(episodes, load_meta(tiny_dataset).features, 64)
+    assert plain.return_shift is None
+    assert np.allclose(plain.scale_returns(x), 2.0 / plain.return_scale[0])
+    old = spec.to_json()
+    del old["return_shift"]
+    assert SequenceSpec.from_json(old).return_shift is None
     z = spec.normalize_states(episodes.states)
     assert np.abs(z).max() <= spec.state_clip
     assert SequenceSpec.from_json(spec.to_json()) == spec
