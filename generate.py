@@ -120,7 +120,10 @@ def _drift_lines(policy, smiles: list[str]) -> list[str]:
             f"{pair('ring8_fraction', '.1%')}"]
 
 
-def _summary(policy, results, training, drawn: int, rejected: Counter) -> str:
+def _summary(policy, results, training, drawn: int, rejected: Counter,
+             unconditional: bool = False) -> str:
+    """The printed summary; ``unconditional`` (a conditional prior with every objective
+    masked) stops, as for a prior, before any achieved-against-target line."""
     smiles = [r.smiles for r in results if r.smiles]
     n = len(results)
     stopped = sum(r.stopped for r in results)
@@ -133,7 +136,7 @@ def _summary(policy, results, training, drawn: int, rejected: Counter) -> str:
               + f"  internal diversity {internal_diversity(smiles):.3f}"]
     if smiles:
         lines += _drift_lines(policy, smiles)
-    if not policy.conditional:
+    if not policy.conditional or unconditional:
         return "\n".join(lines)
     ach = np.stack([r.achieved for r in results]) if results else np.zeros((0, len(policy.names)))
     unmeasured = policy.measured_names
@@ -266,8 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.target is None and not args.sweep:
             cfg.guidance, unconditional = 0.0, True
             print(f"{args.model} is a conditional prior: sampling unconditionally (every "
-                  f"objective masked; the {names[0]} target below is its training median, "
-                  f"which guidance 0 ignores); condition with e.g. --target {names[0]}=VALUE")
+                  f"objective masked); condition with e.g. --target {names[0]}=VALUE")
         elif cfg.guidance is None:
             cfg.guidance = 1.0  # the conditional policy: a prior is not calibrated
     training = load_training_molecules(args.model)
@@ -303,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         scorer.close()
     rows = compound_rows(policy, results, training)
-    print(_summary(policy, results, training, drawn, rejected))
+    print(_summary(policy, results, training, drawn, rejected, unconditional))
     if args.out:
         write_csv(args.out, rows)
         print(f"wrote {args.out}")

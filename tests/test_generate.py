@@ -366,6 +366,7 @@ def test_a_conditional_prior_conditions_on_the_named_objectives(tiny_conditional
                       "--max_steps", "20", "--workers", "0")
     assert code == 0, cap.err
     assert "sampling unconditionally" in cap.out and "3 compounds" in cap.out
+    assert "achieved" not in cap.out  # no target was asked for
     # a bare number names no objective; an objective it lacks is refused
     for target, message in (("0.8", "needs name=value"),
                             ("tpsa=60", "cannot condition it on tpsa")):
