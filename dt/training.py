@@ -65,11 +65,13 @@ class ModelArguments:
     condition_on_returns: bool = field(default=True, metadata={
         "help": "Feed returns-to-go to the model (false: behaviour cloning, the baseline)."})
     init_from: str = field(default="auto", metadata={
-        "help": "Start from a prior (a return-free checkpoint, e.g. priors/moses): its weights "
-                "and grammar, with the return input added at zero so that the model starts out "
-                "as the prior. 'auto' (default): the shipped prior when the dataset's grammar "
-                "fits it and the dataset has objectives, else from scratch; 'none': from "
-                "scratch; a path: that prior (a one-line error if the grammar does not fit)."})
+        "help": "Start from a prior (priors/moses-cond, conditional, or priors/moses, "
+                "return-free): its weights and grammar, the objectives it shares with the "
+                "dataset keeping its conditioning and the others added at zero, so that the "
+                "model starts out as the prior. 'auto' (default): the shipped conditional prior "
+                "(else the return-free one) when the dataset's grammar fits it and the dataset "
+                "has objectives, else from scratch; 'none': from scratch; a path: that prior (a "
+                "one-line error if the grammar does not fit)."})
     return_dropout: float = field(default=0.1, metadata={
         "help": "Probability of replacing a training sequence's return by a learned null "
                 "return, so that one model is conditional and unconditional (needed for "
@@ -172,10 +174,12 @@ def choose_prior(init_from: str, meta: DatasetMeta
     """The prior to fine-tune from, a one-line note saying what was chosen and why, and the
     prior's path (None from scratch).
 
-    ``init_from``: "none", "auto" or a prior's path. "auto" takes the shipped conditional
-    prior (priors/moses-cond) when the dataset shares one of its objectives (same score, same
-    reward form) and its grammar fits, else the shipped return-free prior (priors/moses) when
-    the dataset has objectives and its grammar fits, else trains from scratch. Raises
+    ``init_from``: "none", "auto" or a prior's path. "auto", for a dataset with objectives,
+    takes the shipped conditional prior (priors/moses-cond) when its grammar fits: it keeps
+    the objectives the dataset shares with it (same score, same reward form) and starts the
+    others from its unconditional model, and it fine-tuned better than the return-free prior
+    on dense QED and logP data too (BENCHMARKS.md, "Conditional prior"). Else the shipped
+    return-free prior (priors/moses) when the grammar fits, else from scratch. Raises
     PriorError for an explicit path that cannot be read or does not fit.
     """
     k = len(meta.objectives.get("objectives", []))
@@ -190,9 +194,7 @@ def choose_prior(init_from: str, meta: DatasetMeta
         fits = prior is not None and not grammar_misfit(meta.grammar,
                                                         prior.config.metadata["grammar"])
         if fits:
-            shared = [s for s in objective_slots(meta.objectives, prior) if s is not None]
-            if shared:
-                return prior, _prior_note(prior, CONDITIONAL_PRIOR, meta), str(CONDITIONAL_PRIOR)
+            return prior, _prior_note(prior, CONDITIONAL_PRIOR, meta), str(CONDITIONAL_PRIOR)
     path = DEFAULT_PRIOR if auto else Path(init_from)
     if auto and (k == 0 or not (path / "model.safetensors").is_file()):
         return None, ("from scratch (a return-free dataset trains a prior)" if k == 0
@@ -218,8 +220,9 @@ def _prior_note(prior: DecisionTransformerModel, path: Path, meta: DatasetMeta) 
         return f"fine-tuned from the prior {path}"
     names = [o["name"] for o in prior.config.metadata["objectives"]["objectives"]]
     shared = [names[s] for s in objective_slots(meta.objectives, prior) if s is not None]
-    return (f"fine-tuned from the conditional prior {path} (conditioning on "
-            f"{', '.join(shared) if shared else 'none of its objectives'} kept)")
+    kept = (f"its conditioning on {', '.join(shared)} kept" if shared else
+            "none of its objectives shared: starting from its unconditional model")
+    return f"fine-tuned from the conditional prior {path} ({kept})"
 
 
 def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: str,

@@ -156,9 +156,10 @@ def card(prior: Path, policy: Policy, m: dict, ref: dict, rec: dict, args, token
 return-to-go is the final value on every step). Each objective of each training sequence
 was masked at random (`--objective_dropout`, STGG+-style), so the model conditions on any
 subset of them, and with all masked it is unconditional. It started from the return-free
-prior `priors/moses`. `train.py --init_from auto` fine-tunes it for a dataset that shares one
-of these objectives with the same reward form (`build_dataset.py --rewards terminal`),
-keeping what it learned of that objective; the others stay masked."""
+prior `priors/moses`. `train.py --init_from auto` fine-tunes it for every dataset whose
+grammar fits: an objective the dataset shares with it (the same score with the same reward
+form, `build_dataset.py --rewards terminal`) keeps what it learned of it, the others stay
+masked, and with nothing shared fine-tuning starts from its unconditional model."""
         how = ("with every objective masked (guidance w = 0 of `dt.prior.restrict`), at "
                f"temperature {policy.default_temperature}")
     else:

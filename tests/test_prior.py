@@ -85,16 +85,17 @@ def test_grammar_misfit_names_the_missing_tokens(tiny_prior, tiny_dataset):
     assert "\n" not in str(err.value)
     # auto falls back to training from scratch, and says why
     import dt.training as training
-    prior_path = training.DEFAULT_PRIOR
+    prior_path, cond_path = training.DEFAULT_PRIOR, training.CONDITIONAL_PRIOR
     try:
         training.DEFAULT_PRIOR = Path(tiny_prior)
+        training.CONDITIONAL_PRIOR = Path(tiny_prior) / "absent"
         model, note, _ = choose_prior("auto", meta)
         assert model is None and "does not fit" in note and "[Se]" in note
         model, note, _ = choose_prior("auto", data.meta)
         fits = not grammar_misfit(data.meta.grammar, pg)
         assert (model is not None) == fits
     finally:
-        training.DEFAULT_PRIOR = prior_path
+        training.DEFAULT_PRIOR, training.CONDITIONAL_PRIOR = prior_path, cond_path
     mapping = action_map(data.meta.grammar, data.meta.grammar)
     assert mapping.tolist() == list(range(len(mapping)))
 
@@ -149,7 +150,7 @@ def test_train_script_fine_tunes_the_shipped_prior_by_default(tiny_dataset, tmp_
                        env={"HF_DATASETS_OFFLINE": "1", "HF_HUB_OFFLINE": "1",
                             "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"})
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "fine-tuned from the prior" in r.stdout and "guidance weight" in r.stdout
+    assert "fine-tuned from the conditional prior" in r.stdout and "guidance weight" in r.stdout
     model = load_model(out)
     prior = load_model(DEFAULT_PRIOR)
     assert model.config.hidden_size == prior.config.hidden_size
@@ -261,7 +262,7 @@ def test_restrict_gives_the_prior_on_a_subset_and_unconditionally(tiny_condition
         restrict(load_prior(DEFAULT_PRIOR), ["qed"])
 
 
-def test_auto_prefers_the_conditional_prior_when_an_objective_is_shared(
+def test_auto_prefers_the_conditional_prior(
         tiny_conditional_prior, tiny_prior, tiny_dataset, tmp_path_factory, monkeypatch):
     import dt.training as training
     from tests.conftest import _build
@@ -272,8 +273,12 @@ def test_auto_prefers_the_conditional_prior_when_an_objective_is_shared(
     prior, note, path = choose_prior("auto", terminal.meta)
     assert path == str(tiny_conditional_prior) and prior.config.return_dim == 2
     assert "conditional prior" in note and "qed" in note
-    # dense QED is not the conditional prior's (terminal) QED: the return-free prior
+    # dense QED is not the conditional prior's (terminal) QED: nothing shared, still that prior
     prior, note, path = choose_prior("auto", load_trajectories(str(tiny_dataset)).meta)
+    assert path == str(tiny_conditional_prior) and "none of its objectives shared" in note
+    # without a conditional prior the return-free one is chosen
+    monkeypatch.setattr(training, "CONDITIONAL_PRIOR", Path(tiny_dataset))
+    prior, note, path = choose_prior("auto", terminal.meta)
     assert path == str(tiny_prior) and prior.config.return_dim == 0
     assert note == f"fine-tuned from the prior {tiny_prior}"
 
