@@ -289,8 +289,7 @@ def main(argv: list[str] | None = None) -> int:
             print(_describe_range(policy))
             return 0
         elif unconditional:  # any return: guidance 0 ignores it
-            target = np.asarray(policy.metadata.get("return_range", {}).get(
-                policy.names[0], {}).get("p50", 0.0), dtype=float).reshape(1)
+            target = np.zeros(len(policy.names))
         else:
             target = parse_target(args.target, policy.names)
             msg = extrapolation_warning(policy, target)

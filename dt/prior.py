@@ -44,7 +44,7 @@ from dt.sequences import SequenceSpec
 
 DEFAULT_PRIOR = Path(__file__).resolve().parent.parent / "priors" / "moses"
 # The conditional prior of the same molecules (QED, SA, logP, TPSA; terminal rewards):
-# ``--init_from auto`` prefers it for a dataset that shares one of its objectives.
+# ``--init_from auto`` prefers it whenever a dataset's grammar fits (dt.training.choose_prior).
 CONDITIONAL_PRIOR = DEFAULT_PRIOR.parent / "moses-cond"
 
 
@@ -130,8 +130,8 @@ def _constant_features(prior: DecisionTransformerModel) -> set[str]:
 def merge_normalization(spec: SequenceSpec, dataset_names: list[str], prior: DecisionTransformerModel,
                         slots: list[int | None] | None = None) -> SequenceSpec:
     """``spec`` with the prior's mean and std for every state feature the prior knows (but
-    those always 0 in the prior's data), and the prior's return scale for every objective
-    ``slots`` maps onto one of the prior's (see :func:`objective_slots`)."""
+    those always 0 in the prior's data), and the prior's return scale and shift for every
+    objective ``slots`` maps onto one of the prior's (see :func:`objective_slots`)."""
     prior_spec = SequenceSpec.from_json(prior.config.metadata["sequence"])
     prior_pos = {n: i for i, n in enumerate(prior.config.metadata["features"]["names"])}
     constant = _constant_features(prior)

@@ -74,15 +74,15 @@ def set_metrics(smiles: list[str], train_hashes: np.ndarray, fcd_ref: list[str])
     return out
 
 
-def conditioning(prior: Path, names: list[str], uncond: np.ndarray, per_target: int,
-                 seed: int) -> dict:
-    """Per objective alone: targets p05..p95, the mean achieved at each (T 1, w 1), MAD and
-    Spearman, and the floor (the unconditional samples ``uncond`` [N, K] at those targets)."""
+def conditioning(prior: Policy, uncond: np.ndarray, per_target: int, seed: int) -> dict:
+    """Per objective of a conditional prior alone: targets p05..p95, the mean achieved at each
+    (T 1, w 1), MAD and Spearman, and the floor (the unconditional samples ``uncond`` [N, K]
+    at those targets)."""
     out = {}
-    ranges = json.loads((prior / "config.json").read_text())["metadata"]["return_range"]
-    for k, name in enumerate(names):
+    ranges = prior.metadata["return_range"]
+    for k, name in enumerate(prior.names):
         targets = np.linspace(ranges[name]["p05"], ranges[name]["p95"], 7)
-        policy = Policy.load(prior).restricted([name])
+        policy = prior.restricted([name])
         with Scorer(policy.objectives) as scorer:
             res = rollout(policy, np.repeat(targets, per_target)[:, None],
                           SamplingConfig(seed=seed, temperature=1.0, guidance=1.0), scorer,
@@ -249,10 +249,10 @@ def main(argv=None) -> int:
                                       capture_output=True, text=True).stdout.strip()
     args.commit = args.commit or args.measured_at
     args.machine = args.machine or machine_line()
-    names = [o["name"] for o in json.loads((prior / "config.json").read_text())["metadata"]
-             ["objectives"].get("objectives", [])]
+    loaded = Policy.load(prior)
+    names = loaded.names  # [] for a return-free prior
     # a conditional prior samples unconditionally through its null return (w = 0)
-    policy = Policy.load(prior).restricted(names[:1]) if names else Policy.load(prior)
+    policy = loaded.restricted(names[:1]) if names else loaded
     targets = np.zeros((args.num, len(names[:1])))
     cfg = SamplingConfig(seed=args.seed, guidance=0.0 if names else None)
     t0 = time.perf_counter()
@@ -264,7 +264,7 @@ def main(argv=None) -> int:
     if names:
         with Scorer(ObjectiveSet.parse(",".join(names))) as scorer:
             uncond = scorer.score(smiles)  # [N, K]
-        cond = conditioning(prior, names, uncond, args.per_target, args.seed)
+        cond = conditioning(loaded, uncond, args.per_target, args.seed)
     print(f"sampled {len(smiles)} in {sample_s:.0f} s; hashing the training corpus ...")
     train_hashes = corpus_hashes(args.train_corpus)
     fcd_ref = sample_smiles(args.test_corpus, args.fcd_reference, args.seed)

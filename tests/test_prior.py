@@ -284,7 +284,7 @@ def test_auto_prefers_the_conditional_prior(
 
 
 def test_the_shipped_conditional_prior_samples_and_conditions():
-    from dt.prior import CONDITIONAL_PRIOR, restrict
+    from dt.prior import CONDITIONAL_PRIOR
     prior = load_prior(CONDITIONAL_PRIOR)
     names = [o["name"] for o in prior.config.metadata["objectives"]["objectives"]]
     assert names == ["qed", "sa", "logp", "tpsa"] and prior.has_null_objectives
@@ -294,15 +294,11 @@ def test_the_shipped_conditional_prior_samples_and_conditions():
     # the grammar is the return-free prior's, so a dataset that fits one fits both
     assert prior.config.metadata["grammar"]["tokens"] == \
         load_prior(DEFAULT_PRIOR).config.metadata["grammar"]["tokens"]
-    import tempfile
-    with tempfile.TemporaryDirectory() as tmp:
-        restrict(prior, ["logp"]).save_pretrained(tmp)
-        policy = Policy.load(tmp)
-        with Scorer(policy.objectives) as scorer:
-            low = rollout(policy, np.full((32, 1), 1.0), SamplingConfig(seed=0, guidance=1.0,
-                                                                         temperature=0.7), scorer)
-            high = rollout(policy, np.full((32, 1), 4.0), SamplingConfig(seed=0, guidance=1.0,
-                                                                          temperature=0.7), scorer)
+    policy = Policy.load(CONDITIONAL_PRIOR).restricted(["logp"])
+    cfg = SamplingConfig(seed=0, guidance=1.0, temperature=0.7)
+    with Scorer(policy.objectives) as scorer:
+        low = rollout(policy, np.full((32, 1), 1.0), cfg, scorer)
+        high = rollout(policy, np.full((32, 1), 4.0), cfg, scorer)
     for r in low + high:
         assert Chem.MolFromSmiles(r.smiles) is not None, r.smiles
     # logP conditioning is learned: 3 units apart in the target give well apart compounds
