@@ -112,6 +112,24 @@ def _check_model_args(m: ModelArguments) -> str | None:
     return None
 
 
+def stale_default_note(objectives: dict) -> str | None:
+    """A note when the default dataset (its ``objectives.json``) was built with other reward
+    forms than a default build gives now (before --rewards auto: dense QED), else None."""
+    from dt.objectives import ObjectiveError, ObjectiveSet
+
+    default = BuildConfig()
+    try:
+        theirs = ObjectiveSet.from_json(objectives)
+        ours = ObjectiveSet.parse(default.objective).with_rewards(default.rewards)
+    except ObjectiveError:
+        return None
+    if theirs.objectives != ours.objectives or theirs.forms == ours.forms:
+        return None
+    return (f"note: {DEFAULT_DATASET} has {theirs.rewards} rewards; a default build now gives "
+            f"{ours.rewards} ones (--rewards {default.rewards}), which condition better: "
+            f"python data/build_dataset.py --overwrite rebuilds it")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = HfArgumentParser((ScriptArguments, ModelArguments, DTTrainingArguments),
                               description=__doc__.split("\n\n")[0],
@@ -147,6 +165,10 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 raise BuildError(f"build {DEFAULT_DATASET} before a multi-process launch")
         data = load_trajectories(script.dataset)
+        if script.dataset == DEFAULT_DATASET:
+            stale = stale_default_note(data.meta.objectives)
+            if stale:
+                print(stale, file=sys.stderr)
         if script.eval_episodes is not None and data.validation is not None:
             data.validation = data.validation.sample(script.eval_episodes, seed=args.seed)
         resume = args.resume_from_checkpoint

@@ -31,8 +31,9 @@ from dt.trajectories import BuildConfig, build_dataset, encode_molecule  # noqa:
 
 
 def timed_build(n: int, workers: int, objective: str, out: Path) -> float:
+    # dense rewards: every state scored, the workload the figures in BENCHMARKS.md measure
     cfg = BuildConfig(max_molecules=n, workers=workers, objective=objective, out=str(out),
-                      overwrite=True, progress=False)
+                      overwrite=True, progress=False, rewards="dense")
     t = time.perf_counter()
     build_dataset(cfg)
     return time.perf_counter() - t
@@ -63,7 +64,7 @@ def peak_rss_mb(n: int, objective: str) -> float:
     code = (f"import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent.parent)!r});"
             "import tempfile; from dt.trajectories import BuildConfig, build_dataset;"
             f"d = tempfile.mkdtemp(); build_dataset(BuildConfig(max_molecules={n}, "
-            f"objective={objective!r}, out=d + '/o', progress=False));"
+            f"objective={objective!r}, out=d + '/o', progress=False, rewards='dense'));"
             # VmHWM, not ru_maxrss: ru_maxrss survives exec, so a child would report the
             # parent's peak; VmHWM is this process image's own high-water mark.
             "print([int(l.split()[1]) for l in open('/proc/self/status') "

@@ -238,7 +238,10 @@ def dataset_config(args, objective: str, molecules: int):
 
     return BuildConfig(input=str(DEFAULT_CORPUS), objective=objective, out=".",
                        max_molecules=molecules, workers=args.workers, seed=0, val_fraction=0.05,
-                       progress=False, overwrite=True)
+                       progress=False, overwrite=True,
+                       # dense: every state scored, so the dataset's log counts oracle calls
+                       # as the online methods do (dataset_log sums the rewards)
+                       rewards="dense")
 
 
 def ensure_dataset(args, task: str, objective: str, molecules: int, log) -> tuple[Path, dict]:

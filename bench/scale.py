@@ -55,7 +55,7 @@ with ray:
     t1 = time.perf_counter()
     s = build_dataset(BuildConfig(input={input!r}, max_molecules={n}, workers={workers},
                                   engine={engine!r}, objective={objective!r}, out={out!r},
-                                  overwrite=True, progress=False))
+                                  overwrite=True, progress=False, rewards="dense"))
     t2 = time.perf_counter()
 hwm = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0]
 print(json.dumps({{"start_s": t1 - t0, "build_s": t2 - t1, "total_s": t2 - t0,

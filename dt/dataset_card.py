@@ -13,6 +13,20 @@ from dt.measured import measured_card
 from dt.objectives import ObjectiveSet
 
 
+def _terminal_sentence(objectives: ObjectiveSet) -> str:
+    """The card's sentence on the computed objectives with terminal rewards ("" if none)."""
+    computed = ~objectives.measured()
+    terminal = [n for n, f, c in zip(objectives.names, objectives.forms, computed)
+                if f == "terminal" and c]
+    if not terminal:
+        return ""
+    which = ("every computed objective's reward is" if len(terminal) == computed.sum()
+             else f"the reward of {', '.join(terminal)} is")
+    return (f" Built with terminal rewards (`--rewards`): {which} its final score, on the STOP "
+            "step, so its return-to-go is the final value on every step and its state feature "
+            "is 0.")
+
+
 def dataset_card(cfg: Any, objectives: ObjectiveSet, grammar: Grammar, summary: Any,
                  shards: dict[str, list[str]]) -> str:
     """The dataset card (README.md) of a build with config ``cfg`` (a ``BuildConfig``) and
@@ -41,10 +55,7 @@ def dataset_card(cfg: Any, objectives: ObjectiveSet, grammar: Grammar, summary: 
             if getattr(summary, "proxy", None) else
             "; a measured objective's reward is terminal (below).")
            if objectives.measured().any() else ".")
-        + (" Built with `--rewards terminal`: every computed objective's reward is terminal "
-           "too (its final score, on the STOP step), so its return-to-go is the final value "
-           "on every step and its state feature is 0." if objectives.rewards == "terminal"
-           else ""),
+        + _terminal_sentence(objectives),
         "",
         "## Source",
         "",

@@ -402,7 +402,25 @@ def _drop_comments(x: Any) -> Any:
 
 
 NO_OBJECTIVE = "none"  # the spec of a return-free dataset (a prior's): K = 0
-REWARDS = ("dense", "terminal")  # how a computed objective's reward is spread (ObjectiveSet)
+FORMS = ("dense", "terminal")  # how one computed objective's reward is spread
+REWARDS = FORMS + ("auto",)  # what --rewards takes (ObjectiveSet)
+# --rewards auto gives these scores terminal rewards and every other one dense rewards. QED and
+# SA are not sums over atoms: one edit can move them either way, so the change after each edit
+# says little about the final value, and the conditional prior holds them terminal. Measured
+# (BENCHMARKS.md, "Reward forms"): terminal beats dense for QED and is ahead for SA; dense
+# beats terminal for the additive logP (TPSA, a sum of fragment contributions, follows it).
+AUTO_TERMINAL = frozenset({"qed", "sa"})
+
+
+def auto_form(objective: Objective | Measured) -> str:
+    """The reward form ``--rewards auto`` gives ``objective``: "terminal" for a plain QED or
+    SA score (one untransformed component, :data:`AUTO_TERMINAL`), else "dense" (a measured
+    objective's reward is terminal whatever its form says)."""
+    if isinstance(objective, Objective) and len(objective.components) == 1:
+        c = objective.components[0]
+        if c.name in AUTO_TERMINAL and c.transform is None:
+            return "terminal"
+    return "dense"
 
 
 class ObjectiveSet:
@@ -416,20 +434,40 @@ class ObjectiveSet:
     gained and generation decrements it; or "terminal", as for a measured objective: 0 on
     every step but STOP, whose reward is f(final molecule), so the return-to-go is the final
     value on every step (the condition MolGPT prepends), generation holds it at the target,
-    and the objective's state feature stays 0. A measured objective is always terminal
-    (without a learned proxy). :meth:`held` gives the objectives whose return-to-go is held.
+    and the objective's state feature stays 0. One form for all, "auto" (:func:`auto_form`:
+    terminal for QED and SA, dense for the rest), or a list of K forms, one per objective. A
+    measured objective is always terminal (without a learned proxy). :meth:`held` gives the
+    objectives whose return-to-go is held. Raises ObjectiveError for an unknown form.
     """
 
-    def __init__(self, objectives: Sequence[Objective | Measured], rewards: str = "dense"):
-        if rewards not in REWARDS:
-            raise ObjectiveError(f"rewards must be one of {', '.join(REWARDS)}, got {rewards!r}")
-        self.rewards = rewards
+    def __init__(self, objectives: Sequence[Objective | Measured],
+                 rewards: str | Sequence[str] = "dense"):
         self.objectives: list[Objective | Measured] = list(objectives)
         seen: set[str] = set()
         for o in self.objectives:
             if o.name in seen:
                 raise ObjectiveError(f"objective name {o.name!r} appears twice")
             seen.add(o.name)
+        if isinstance(rewards, str):
+            if rewards not in REWARDS:
+                raise ObjectiveError(f"rewards must be one of {', '.join(REWARDS)}, "
+                                     f"got {rewards!r}")
+            forms = [auto_form(o) if rewards == "auto" else rewards for o in self.objectives]
+        else:
+            forms = list(rewards)
+            if len(forms) != len(self.objectives) or not all(f in FORMS for f in forms):
+                raise ObjectiveError(f"rewards must be one of {', '.join(REWARDS)}, or a list "
+                                     f"of {len(self.objectives)} forms ({', '.join(FORMS)}), "
+                                     f"got {rewards!r}")
+        self.forms: tuple[str, ...] = tuple(forms)  # [K] "dense" or "terminal"
+
+    @property
+    def rewards(self) -> str | list[str]:
+        """The reward forms: "dense" or "terminal" when every objective has that form (and
+        for K = 0, "dense"), else the list of K forms."""
+        if len(set(self.forms)) <= 1:
+            return self.forms[0] if self.forms else "dense"
+        return list(self.forms)
 
     @property
     def names(self) -> list[str]:
@@ -448,12 +486,12 @@ class ObjectiveSet:
         return np.array([o.measured for o in self.objectives], dtype=bool)
 
     def held(self) -> np.ndarray:
-        """[K] bool: True where the reward is terminal (a measured objective, or every one
-        with ``rewards="terminal"``): its return-to-go is the final value on every step and
-        its state feature 0, in the datasets and in generation (without a learned proxy)."""
-        return self.measured() | (self.rewards == "terminal")
+        """[K] bool: True where the reward is terminal (a measured objective, or one whose form
+        is "terminal"): its return-to-go is the final value on every step and its state
+        feature 0, in the datasets and in generation (without a learned proxy)."""
+        return self.measured() | np.array([f == "terminal" for f in self.forms], dtype=bool)
 
-    def with_rewards(self, rewards: str) -> ObjectiveSet:
+    def with_rewards(self, rewards: str | Sequence[str]) -> ObjectiveSet:
         """The same objectives with another ``rewards`` setting (ObjectiveError if unknown)."""
         return ObjectiveSet(self.objectives, rewards)
 
@@ -464,7 +502,7 @@ class ObjectiveSet:
 
     def __eq__(self, other: object) -> bool:
         return (isinstance(other, ObjectiveSet) and self.objectives == other.objectives
-                and self.rewards == other.rewards)
+                and self.forms == other.forms)
 
     def __repr__(self) -> str:
         return f"ObjectiveSet({self.names})"
@@ -520,8 +558,8 @@ class ObjectiveSet:
             raise ObjectiveError(f"{path}: {e}") from None
 
     def to_json(self) -> dict:
-        """A JSON-able dict, ``{"objectives": [entry, ...]}`` (plus ``"rewards": "terminal"``
-        when not dense); ``from_json`` inverts it."""
+        """A JSON-able dict, ``{"objectives": [entry, ...]}`` (plus ``"rewards"``, "terminal"
+        or a list of K forms, when not all dense); ``from_json`` inverts it."""
         out: dict = {"objectives": [o.to_dict() for o in self.objectives]}
         if self.rewards != "dense":
             out["rewards"] = self.rewards

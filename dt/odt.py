@@ -69,6 +69,7 @@ from dt.grammar import Grammar, GrammarError
 # online.py's parsing (it reads Args), --help and its one-line errors should not wait for.
 if TYPE_CHECKING:
     from dt.dataset import Episode, Episodes
+    from dt.objectives import ObjectiveSet
     from dt.policy import Policy
     from dt.sampling import Rollout
     from dt.scoring import Scorer
@@ -202,11 +203,9 @@ def check_env(args: Args, env: MolEditEnv) -> Policy:
     if not policy.conditional:
         raise EnvError(f"--model {args.model} is a prior (no return input): dt-online "
                        "fine-tunes a return-conditioned model")
-    if policy.objectives.rewards == "terminal":
-        raise EnvError(f"--model {args.model} was trained with terminal rewards (build_dataset.py "
-                       "--rewards terminal): dt-online relabels rollouts with the environment's "
-                       "dense rewards, so it fine-tunes dense-reward models only")
-    if policy.objectives != env.objectives:
+    # the reward forms may differ: the environment's rewards are dense, and a model trained
+    # with terminal ones is relabelled with its own forms (relabel)
+    if policy.objectives.with_rewards("dense") != env.objectives.with_rewards("dense"):
         model_says, env_says = ", ".join(policy.names), ", ".join(env.objectives.names)
         if model_says == env_says:  # same names, other settings (a similarity reference)
             model_says, env_says = policy.objectives.to_json(), env.objectives.to_json()
@@ -311,18 +310,21 @@ def fragment_prefixes(grammar: Grammar, start_actions: Sequence[int]) -> set[str
 # -- hindsight relabelling and the replay buffer ----------------------------------------------
 
 
-def relabel(grammar: Grammar, r: Rollout, scorer: Scorer) -> Episode | None:
+def relabel(grammar: Grammar, r: Rollout, scorer: Scorer,
+            objectives: ObjectiveSet | None = None) -> Episode | None:
     """The rollout ``r`` as a logged episode: its actions replayed through ``grammar``
     (``rollout_episode``) give the states [T, D] and rewards [T, K] a dataset would hold, so
     its return-to-go is what it reached (hindsight), f(final) = ``r.achieved``. ``scorer``
-    holds every state already (the oracle's cache): no oracle call. None for a rollout cut at
-    the step limit or with a molecule RDKit rejects or cannot score."""
+    holds every state already (the oracle's cache): no oracle call. ``objectives`` (the
+    model's: the scorer's with the model's reward forms, dense or terminal) sets the forms.
+    None for a rollout cut at the step limit or with a molecule RDKit rejects or cannot
+    score."""
     from dt.trajectories import rollout_episode
 
     if not r.stopped:
         return None
     try:
-        return rollout_episode(grammar, r.actions, scorer)
+        return rollout_episode(grammar, r.actions, scorer, objectives=objectives)
     except GrammarError:
         return None
 
@@ -532,8 +534,9 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
             # environment steps as MolEditEnv counts them: the start fragment is built in reset
             spent = meter.step(sum(r.steps - fragment for r in outs))
             # -- hindsight relabelling into the buffer ---------------------------------------
-            new = [ep for ep in (relabel(policy.grammar, r, oracle.scorer) for r in outs)
-                   if ep is not None]
+            relabelled = (relabel(policy.grammar, r, oracle.scorer, policy.objectives)
+                          for r in outs)
+            new = [ep for ep in relabelled if ep is not None]
             buffer.add(new, fragment)
             scores = [oracle.scalar(r.achieved) for r in outs]
             result.episode_returns += scores

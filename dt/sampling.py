@@ -7,8 +7,8 @@ was trained on, and the return-to-go is decremented by the reward actually obser
 R̂_{t+1} = R̂_t − (f(s_{t+1}) − f(s_t)). STOP ends a rollout; a rollout still running at the
 step limit is cut there (and reported as cut, not as stopped).
 
-A computed objective of a model trained with terminal rewards (``build_dataset.py --rewards
-terminal``) is conditioned as in its data: its return-to-go is held at the target (its only
+A computed objective of a model trained with terminal rewards (``build_dataset.py``'s default
+for QED and SA, or ``--rewards terminal``) is conditioned as in its data: its return-to-go is held at the target (its only
 reward came at STOP) and its state feature reads 0; it is still scored along the way, for
 its achieved value.
 

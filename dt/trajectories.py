@@ -7,10 +7,12 @@ and the reward r_t = f(s_{t+1}) - f(s_t). f of the empty molecule is defined as 
 objective, and STOP leaves the molecule unchanged (r = 0), so the rewards of an episode sum
 to the score of its final molecule. With K objectives f and r are vectors of K entries.
 
-With ``--rewards terminal`` every computed objective is treated that way too (see the
-next paragraph, and ``dt.objectives.ObjectiveSet``): 0 on every step but STOP, whose reward
-is the final molecule's score, so its return-to-go is that score on every step and its state
-feature stays 0; only the final molecule is scored for it.
+A computed objective with a terminal reward form is treated as a measured one (see the next
+paragraph, and ``dt.objectives.ObjectiveSet``): 0 on every step but STOP, whose reward is the
+final molecule's score, so its return-to-go is that score on every step and its state feature
+stays 0; only the final molecule is scored for it. ``--rewards terminal`` gives every
+computed objective that form, ``--rewards auto`` (the default) QED and SA only
+(``dt.objectives.auto_form``), ``--rewards dense`` none.
 
 A measured objective (``dt.objectives.Measured``: a value logged in the input, such as an
 assay's pIC50) is known only for the whole molecule, so it gives a terminal reward: 0 on every
@@ -112,7 +114,8 @@ def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: i
 
 
 def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
-                    measured: np.ndarray | None = None, proxy: Proxy | None = None) -> Episode:
+                    measured: np.ndarray | None = None, proxy: Proxy | None = None,
+                    objectives: ObjectiveSet | None = None) -> Episode:
     """Replay ``actions`` through the grammar, scoring each new state.
 
     A state is rescored only when the action changed the molecule; with no objective
@@ -123,13 +126,16 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
     prediction instead, batched over the episode's states, and STOP's reward is the value
     minus the last prediction (dense rewards that still sum to the value). A computed
     objective of an ObjectiveSet with ``rewards="terminal"`` is treated as a measured one whose
-    value is the final molecule's score: only that molecule is scored for it.
+    value is the final molecule's score: only that molecule is scored for it. ``objectives``
+    (default ``scorer.objectives``) gives the reward forms instead: the scorer's objectives,
+    in its order, with other forms (a terminal model relabelled with a dense oracle's scorer).
     Raises GrammarError if a score is NaN or RDKit rejects an intermediate state, ValueError
     if a measured objective has no finite value in ``measured``.
     """
     k = len(scorer.names)
-    is_measured = scorer.objectives.measured()
-    held = scorer.objectives.held()  # terminal rewards: measured, or rewards="terminal"
+    objectives = scorer.objectives if objectives is None else objectives
+    is_measured = objectives.measured()
+    held = objectives.held()  # terminal rewards: measured, or a terminal form
     if is_measured.any():
         if measured is None or not np.isfinite(np.asarray(measured)[is_measured]).all():
             raise ValueError("rollout_episode needs a finite value of every measured objective")
@@ -283,12 +289,12 @@ class BuildConfig:
                        "cluster with --address). Same input and seed: the same rows.")
     address: str | None = _arg(None, "--engine ray only: the Ray cluster to join ('auto', or "
                                "HOST:PORT); default: start a local Ray on this machine.")
-    rewards: str = _arg("dense", "How a computed objective's reward is spread: dense (the "
+    rewards: str = _arg("auto", "How a computed objective's reward is spread: dense (the "
                         "change of its score at each step; the return-to-go is what is still "
-                        "to gain) or terminal (its final score at STOP only, as a measured "
+                        "to gain), terminal (its final score at STOP only, as a measured "
                         "objective; the return-to-go is the final value on every step, held "
                         "at the target during generation, and only final molecules are "
-                        "scored).")
+                        "scored), or auto (terminal for qed and sa, dense for the others).")
     proxy: bool = _arg(False, "Fit a learned proxy of the measured objectives (column=NAME) "
                        "on the training split (a ridge ensemble over Morgan fingerprints, "
                        "scored on the validation split) and give their intermediate states "

@@ -158,7 +158,8 @@ was masked at random (`--objective_dropout`, STGG+-style), so the model conditio
 subset of them, and with all masked it is unconditional. It started from the return-free
 prior `priors/moses`. `train.py --init_from auto` fine-tunes it for every dataset whose
 grammar fits: an objective the dataset shares with it (the same score with the same reward
-form, `build_dataset.py --rewards terminal`) keeps what it learned of it, the others stay
+form: QED and SA as `build_dataset.py` builds them by default, logP and TPSA with
+`--rewards terminal`) keeps what it learned of it, the others stay
 masked, and with nothing shared fine-tuning starts from its unconditional model."""
         how = ("with every objective masked (guidance w = 0 of `dt.prior.restrict`), at "
                f"temperature {policy.default_temperature}")

@@ -253,7 +253,7 @@ def measured_model(tmp_path_factory) -> Path:
                                                          for i, s in enumerate(smis)))
     build_dataset(BuildConfig(input=str(tmp / "m.csv"), out=str(tmp / "ds"), progress=False,
                               objective="column=pIC50:higher:log units,qed", val_fraction=0.2,
-                              workers=1))
+                              workers=1, rewards="dense"))  # QED decremented beside it
     return _train_tiny(tmp / "ds", tmp / "model", init_from="none", return_dropout=0.0)
 
 

@@ -373,5 +373,25 @@ def test_terminal_rewards_round_trip_and_hold_every_objective():
     assert terminal.held().tolist() == [True, True] and terminal != dense
     back = ObjectiveSet.from_json(terminal.to_json())
     assert back == terminal and back.rewards == "terminal"
-    with pytest.raises(ObjectiveError, match="rewards must be one of dense, terminal"):
+    with pytest.raises(ObjectiveError, match="rewards must be one of dense, terminal, auto"):
         ObjectiveSet.from_json({"objectives": [{"name": "qed"}], "rewards": "sparse"})
+
+
+def test_auto_rewards_give_qed_and_sa_terminal_forms_and_round_trip():
+    auto = ObjectiveSet.parse("qed,logp,sa,tpsa,column=pIC50").with_rewards("auto")
+    assert auto.forms == ("terminal", "dense", "terminal", "dense", "dense")
+    assert auto.held().tolist() == [True, False, True, False, True]  # measured: always held
+    assert auto.rewards == ["terminal", "dense", "terminal", "dense", "dense"]
+    back = ObjectiveSet.from_json(auto.to_json())
+    assert back == auto and back != auto.with_rewards("terminal")
+    assert ObjectiveSet.parse("qed").with_rewards("auto").rewards == "terminal"
+    assert "rewards" not in ObjectiveSet.parse("logp").with_rewards("auto").to_json()
+    # a transformed or aggregated QED is not the plain score: dense
+    spec = {"objectives": [{"name": "q", "components": [
+        {"name": "qed", "transform": {"type": "sigmoid", "low": 0.5, "high": 0.9}}]}],
+        "rewards": "auto"}
+    assert ObjectiveSet.from_json(spec).forms == ("dense",)
+    with pytest.raises(ObjectiveError, match="or a list of 2 forms"):
+        ObjectiveSet.parse("qed,logp").with_rewards(["terminal"])
+    with pytest.raises(ObjectiveError, match="or a list of 1 forms"):
+        ObjectiveSet.from_json({"objectives": [{"name": "qed"}], "rewards": ["sparse"]})

@@ -184,6 +184,39 @@ def test_dt_online_relabels_its_rollouts_exactly_and_bounds_its_buffer(tiny_mode
     assert batch["returns_to_go"].shape[0] == 5 and batch["attention_mask"].sum() > 0
 
 
+def test_dt_online_fine_tunes_a_terminal_reward_model_with_its_own_reward_form(tmp_path):
+    """A model trained with terminal QED (the --rewards auto default for qed) is fine-tuned
+    against the dense environment: its rollouts are relabelled with terminal rewards (0 until
+    STOP, whose reward is the final QED), from the oracle's cache."""
+    from conftest import _train_tiny
+    from dt.agents import Meter
+    from dt.grammar import STOP
+    from dt.odt import OracleScorer, relabel
+    from dt.policy import Policy
+    from dt.sampling import SamplingConfig, rollout
+    from dt.trajectories import BuildConfig, build_dataset
+
+    data = tmp_path / "term"
+    build_dataset(BuildConfig(out=str(data), max_molecules=40, val_fraction=0.2, progress=False))
+    model = _train_tiny(data, tmp_path / "model", init_from="none", return_dropout=0.0)
+    policy = Policy.load(model)
+    assert policy.objectives.forms == ("terminal",)  # the default for qed
+    oracle = Oracle(ObjectiveSet.parse("qed"))  # the environment's: dense
+    scorer = OracleScorer(oracle, Meter(oracle, Budget(10**6), False, "test"))
+    outs = rollout(policy, np.full((4, 1), 0.9), SamplingConfig(batch_size=4, seed=0), scorer)
+    calls = oracle.calls
+    eps = [ep for ep in (relabel(policy.grammar, r, oracle.scorer, policy.objectives)
+                         for r in outs) if ep is not None]
+    assert eps and oracle.calls == calls  # relabelling costs no call
+    for ep in eps:
+        assert ep.actions[-1] == STOP and np.all(ep.rewards[:-1] == 0)
+        assert ep.rewards[-1, 0] == pytest.approx(oracle.scorer.score([ep.smiles])[0, 0])
+    out = tmp_path / "odt"
+    assert _main(["--method", "dt-online", "--model", str(model), "--dataset", str(data),
+                  "--budget", "40", "--out", str(out), "--progress", "false", *ODT_SMALL]) == 0
+    assert json.loads((out / "summary.json").read_text())["oracle_calls"] == 40
+
+
 def test_dt_online_masks_are_the_rollouts_masks_and_the_entropy_a_known_answer(tiny_model):
     import torch
     from dt.odt import legal_masks, mean_entropy

@@ -161,7 +161,8 @@ def proxy_build(tmp_path_factory):
     values = _write_csv(tmp / "m.csv", _smiles(40))
     summary = build_dataset(BuildConfig(input=str(tmp / "m.csv"), out=str(tmp / "ds"),
                                         objective="column=clogp,qed", proxy=True, augment=2,
-                                        val_fraction=0.0, workers=1, progress=False))
+                                        val_fraction=0.0, workers=1, progress=False,
+                                        rewards="dense"))
     return tmp / "ds", summary, {canonical_smiles(s): v for s, v in values.items()}
 
 

@@ -182,3 +182,17 @@ def test_two_processes_with_torchrun(tiny_dataset, tmp_path):
     assert r.stdout.count("trained ") == 1  # only rank 0 reports
     model = load_model(out)
     assert model.config.metadata["grammar"]["tokens"][0] == "[STOP]"
+
+
+def test_a_default_dataset_built_before_auto_rewards_gets_a_note():
+    """data/default-traj built with dense QED (the default before --rewards auto) is still
+    trained on, with a note saying how to rebuild it; a current build gets none."""
+    from dt.objectives import ObjectiveSet
+
+    stale_default_note = load_script("train.py").stale_default_note
+    dense = ObjectiveSet.parse("qed").to_json()
+    note = stale_default_note(dense)
+    assert note.startswith("note: data/default-traj has dense rewards")
+    assert "terminal ones (--rewards auto)" in note and "--overwrite" in note
+    assert stale_default_note(ObjectiveSet.parse("qed").with_rewards("auto").to_json()) is None
+    assert stale_default_note(ObjectiveSet.parse("logp").to_json()) is None  # another objective

@@ -66,12 +66,12 @@ def test_terminal_rewards_hold_the_return_and_zero_the_objective_feature(tmp_pat
     from dt.dataset import load_trajectories
 
     data = {}
-    for rewards in ("dense", "terminal"):
+    for rewards in ("dense", "terminal", "auto"):
         out = tmp_path / rewards
         build_dataset(BuildConfig(max_molecules=24, out=str(out), progress=False,
                                   objective="qed,logp", rewards=rewards))
         data[rewards] = load_trajectories(out)
-    dense, term = data["dense"].train, data["terminal"].train
+    dense, term, auto = data["dense"].train, data["terminal"].train, data["auto"].train
     assert dense.smiles == term.smiles
     np.testing.assert_allclose(term.returns, dense.returns, atol=1e-6)
     names = data["terminal"].meta.features["names"]
@@ -85,7 +85,16 @@ def test_terminal_rewards_hold_the_return_and_zero_the_objective_feature(tmp_pat
                                    atol=1e-5)
     objectives = ObjectiveSet.from_json(data["terminal"].meta.objectives)
     assert objectives.rewards == "terminal" and objectives.held().all()
-    assert "--rewards terminal" in (tmp_path / "terminal" / "README.md").read_text()
+    card = (tmp_path / "terminal" / "README.md").read_text()
+    assert "Built with terminal rewards (`--rewards`): every computed objective's" in card
+    # auto: QED's rewards are terminal's, logP's dense's, the states' features likewise
+    np.testing.assert_allclose(auto.rewards[:, 0], term.rewards[:, 0], atol=1e-6)
+    np.testing.assert_allclose(auto.rewards[:, 1], dense.rewards[:, 1], atol=1e-6)
+    assert np.abs(auto.states[:, obj[0]]).max() == 0
+    np.testing.assert_allclose(auto.states[:, obj[1]], dense.states[:, obj[1]], atol=1e-6)
+    objectives = ObjectiveSet.from_json(data["auto"].meta.objectives)
+    assert objectives.forms == ("terminal", "dense") and objectives.held().tolist() == [True, False]
+    assert "the reward of qed is its final score" in (tmp_path / "auto" / "README.md").read_text()
 
 
 def test_vector_rewards_for_several_objectives(tiny_dataset_multi):
@@ -389,7 +398,8 @@ def measured_build(tmp_path_factory):
     out = tmp / "ds"
     summary = build_dataset(BuildConfig(input=str(tmp / "m.csv"), out=str(out), progress=False,
                                         objective="qed,column=pIC50:higher:log units",
-                                        augment=2, val_fraction=0.0, workers=1))
+                                        augment=2, val_fraction=0.0, workers=1,
+                                        rewards="dense"))
     expected = {canonical_smiles(s): 5 + 0.5 * i for i, s in enumerate(smis)}
     expected[canonical_smiles(smis[0])] = (5.0 + 8.0) / 2  # the duplicate rows, averaged
     return out, summary, expected
