@@ -8,9 +8,9 @@ R̂_{t+1} = R̂_t − (f(s_{t+1}) − f(s_t)). STOP ends a rollout; a rollout st
 step limit is cut there (and reported as cut, not as stopped).
 
 A computed objective of a model trained with terminal rewards (``build_dataset.py``'s default
-for QED and SA, or ``--rewards terminal``) is conditioned as in its data: its return-to-go is held at the target (its only
-reward came at STOP) and its state feature reads 0; it is still scored along the way, for
-its achieved value.
+for QED and SA, or ``--rewards terminal``) is conditioned as in its data: its return-to-go is
+held at the target (its only reward came at STOP) and its state feature reads 0; it is still
+scored along the way, for its achieved value.
 
 A measured objective (``dt.objectives.Measured``, read from a dataset's input) cannot be
 observed here: with no proxy its value is unknown until someone measures the compound. Its

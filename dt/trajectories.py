@@ -125,7 +125,7 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
     With a ``proxy`` (predicting the measured objectives, in order) their f is the proxy's
     prediction instead, batched over the episode's states, and STOP's reward is the value
     minus the last prediction (dense rewards that still sum to the value). A computed
-    objective of an ObjectiveSet with ``rewards="terminal"`` is treated as a measured one whose
+    objective with a terminal form (``ObjectiveSet.forms``) is treated as a measured one whose
     value is the final molecule's score: only that molecule is scored for it. ``objectives``
     (default ``scorer.objectives``) gives the reward forms instead: the scorer's objectives,
     in its order, with other forms (a terminal model relabelled with a dense oracle's scorer).

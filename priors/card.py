@@ -159,8 +159,8 @@ subset of them, and with all masked it is unconditional. It started from the ret
 prior `priors/moses`. `train.py --init_from auto` fine-tunes it for every dataset whose
 grammar fits: an objective the dataset shares with it (the same score with the same reward
 form: QED and SA as `build_dataset.py` builds them by default, logP and TPSA with
-`--rewards terminal`) keeps what it learned of it, the others stay
-masked, and with nothing shared fine-tuning starts from its unconditional model."""
+`--rewards terminal`) keeps what it learned of it, the others stay masked, and with nothing
+shared fine-tuning starts from its unconditional model."""
         how = ("with every objective masked (guidance w = 0 of `dt.prior.restrict`), at "
                f"temperature {policy.default_temperature}")
     else:
