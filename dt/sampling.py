@@ -9,8 +9,10 @@ step limit is cut there (and reported as cut, not as stopped).
 
 A computed objective of a model trained with terminal rewards (``build_dataset.py``'s default
 for QED and SA, or ``--rewards terminal``) is conditioned as in its data: its return-to-go is
-held at the target (its only reward came at STOP) and its state feature reads 0; it is still
-scored along the way, for its achieved value.
+held at the target (its only reward came at STOP) and its state feature reads 0. When every
+objective of a model is held so (:func:`scores_final_only`: the main job's model), no score
+taken along the way changes what the model sees, so only the final molecules are scored, in
+one batch per lane; otherwise a terminal objective is scored at every step with the others.
 
 A measured objective (``dt.objectives.Measured``, read from a dataset's input) cannot be
 observed here: with no proxy its value is unknown until someone measures the compound. Its
@@ -143,6 +145,22 @@ def _choose(logits: torch.Tensor, u: torch.Tensor, greedy: bool) -> torch.Tensor
     return idx.clamp_max(logits.shape[-1] - 1)
 
 
+def _proxy(policy: Policy):
+    """The learned proxy that predicts a policy's measured objectives, or None (getattr: a
+    stand-in policy of the tests may lack it)."""
+    return getattr(policy, "proxy", None) if policy.objectives.measured().any() else None
+
+
+def scores_final_only(policy: Policy) -> bool:
+    """True when a rollout's intermediate scores cannot change what the model sees: every
+    objective's R̂ is held and its state feature reads 0 (computed objectives with terminal
+    rewards, measured ones with no proxy), and at least one is computed. Such a policy's
+    rollouts score their final molecules only."""
+    measured = policy.objectives.measured()
+    held = policy.objectives.held()
+    return bool(held.all() and not measured.all()) and _proxy(policy) is None
+
+
 class _Batch:
     """Grammar states, objective values and returns-to-go of B lockstep rollouts."""
 
@@ -151,13 +169,16 @@ class _Batch:
         self.states: list[GrammarState] = [policy.grammar.new_state() for _ in targets]
         k = targets.shape[1]
         self.measured = policy.objectives.measured()  # [K] never observed
-        # predicts them, in order (getattr: a stand-in policy of the tests may lack it)
-        self.proxy = getattr(policy, "proxy", None) if self.measured.any() else None
+        self.proxy = _proxy(policy)  # predicts the measured objectives, in order
         # [K] terminal rewards of computed objectives (rewards="terminal"): scored, for the
         # achieved value, but their R̂ is held and their state feature reads 0, as in training
         self.terminal = policy.objectives.held() & ~self.measured
         # [K] whose R̂ is held: those, and the measured ones unless a proxy predicts them
         self.hold = self.terminal | (self.measured if self.proxy is None else False)
+        # Every R̂ held: the steps' scores would change nothing, so only the final molecules
+        # are scored (:meth:`submit_final`); `touched` marks the rows whose molecule changed.
+        self.final_only = scores_final_only(policy)
+        self.touched = np.zeros(len(targets), dtype=bool)
         self.values = np.zeros((len(targets), k))  # f(empty molecule) = 0 (p(empty) = 0 too)
         if self.proxy is None:  # R̂ held
             self.values[:, self.measured] = np.nan  # unknown (its state feature reads 0)
@@ -190,10 +211,29 @@ class _Batch:
             return None
         for i, pos in twins:
             self.states[i].share_molecule(self.states[changed[pos]])
+        self.touched[changed] = True
+        self.touched[[i for i, _ in twins]] = True
         predicted = self.proxy.predict_mols(mols)[0] if self.proxy is not None else None
-        if self.measured.all():  # a prior, or measured objectives only: nothing to score
+        # a prior or measured objectives only: nothing to score; every R̂ held: not yet
+        if self.measured.all() or self.final_only:
             return _Edit(changed, twins, _NoScores(len(changed), len(self.measured)), predicted)
         return _Edit(changed, twins, scorer.submit(mols, keys), predicted)  # cached by SMILES
+
+    def submit_final(self, scorer: Scorer) -> tuple[np.ndarray, PendingScores] | None:
+        """With :attr:`final_only`, once every rollout has ended: start scoring the final
+        molecule of each row whose molecule changed (the others keep f(empty) = 0); returns
+        the rows and their pending [R, K] scores for :meth:`finish_final` (None: no row)."""
+        rows = np.flatnonzero(self.touched)
+        if not self.final_only or len(rows) == 0:
+            return None
+        states = [self.states[i] for i in rows]
+        return rows, scorer.submit([st.mol() for st in states], [st.smiles() for st in states])
+
+    def finish_final(self, final: tuple[np.ndarray, PendingScores] | None) -> None:
+        """Record the final molecules' scores started by :meth:`submit_final`."""
+        if final is not None:
+            rows, pending = final
+            self.values[rows] = pending.result()
 
     def finish(self, edit: _Edit, closed_loop: bool = True) -> None:
         """Take the scores of a submitted edit: record the new objective values, (closed loop)
@@ -291,6 +331,8 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
     u = torch.rand(max_steps, b, generator=gen)
     # With scoring workers the batch runs as two lanes, stepped in turn: while the workers
     # score one lane's new molecules, this process runs the model and grammar of the other.
+    # (A final-only policy's lanes overlap only their final scoring; they are kept so that a
+    # worker count gives the same lanes, and threads, for every conditional model.)
     n_lanes = 2 if scorer.workers > 0 and b > 1 and policy.conditional else 1
     edges = np.linspace(0, b, n_lanes + 1).astype(int)
     lanes = [_Lane(policy, targets[lo:hi], u[:, lo:hi], cfg, scorer, start, max_steps, steps)
@@ -298,6 +340,9 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
     running = lanes
     while running:
         running = [lane for lane in running if lane.step()]
+    finals = [lane.batch.submit_final(scorer) for lane in lanes]  # all sent, then collected
+    for lane, final in zip(lanes, finals):
+        lane.batch.finish_final(final)
     return [r for lane in lanes for r in lane.results()]
 
 
@@ -396,7 +441,8 @@ class _Lane:
         return True
 
     def results(self) -> list[Rollout]:
-        """The B rollouts, in target order (after :meth:`step` has returned False)."""
+        """The B rollouts, in target order (after :meth:`step` has returned False and, for a
+        final-only policy, :meth:`_Batch.finish_final`)."""
         batch = self.batch
         out = []
         for i in range(len(self.targets)):

@@ -239,14 +239,17 @@ def test_prior_samples_unconditionally(tiny_prior):
     assert all(r.achieved.shape == (0,) for r in res)
 
 
-def _build_in_lockstep(batch, objectives, grammar, smiles: str) -> None:
-    """Every rollout of ``batch`` takes the actions of ``smiles``, scored as rollouts are."""
+def _build_in_lockstep(batch, objectives, grammar, smiles: str) -> int:
+    """Every rollout of ``batch`` takes the actions of ``smiles``, scored as rollouts are
+    (the final molecules too, for a final-only batch); returns the molecules scored."""
     rows = np.arange(len(batch.states))
     with Scorer(objectives) as scorer:
         for a in grammar.encode(smiles)[0]:
             edit = batch.submit(rows, np.full(len(rows), a), scorer)
             if edit is not None:
                 batch.finish(edit)
+        batch.finish_final(batch.submit_final(scorer))
+        return scorer.misses
 
 
 def test_a_measured_objective_holds_its_return_to_go_while_a_computed_one_decrements(policy):
@@ -261,7 +264,8 @@ def test_a_measured_objective_holds_its_return_to_go_while_a_computed_one_decrem
     objectives = ObjectiveSet.parse("qed,column=pIC50")
     batch = _Batch(SimpleNamespace(grammar=policy.grammar, objectives=objectives),
                    np.array([[0.8, 7.0], [0.6, 5.0]]))
-    _build_in_lockstep(batch, objectives, policy.grammar, "c1ccccc1O")
+    scored = _build_in_lockstep(batch, objectives, policy.grammar, "c1ccccc1O")
+    assert not batch.final_only and scored > 1  # qed decrements: every step is scored
     qed = objectives.score_mol(Chem.MolFromSmiles("Oc1ccccc1"))[0]
     assert batch.rtg[:, 0] == pytest.approx([0.8 - qed, 0.6 - qed], abs=1e-9)  # decremented
     assert batch.rtg[:, 1].tolist() == [7.0, 5.0]  # held at the target
@@ -315,12 +319,62 @@ def test_rollouts_of_a_terminal_reward_model_hold_the_target_and_score_the_resul
     objectives = ObjectiveSet.parse("qed,logp").with_rewards("terminal")
     batch = _Batch(SimpleNamespace(grammar=policy.grammar, objectives=objectives),
                    np.array([[0.8, 2.0], [0.6, 1.0]]))
-    _build_in_lockstep(batch, objectives, policy.grammar, "c1ccccc1O")
+    scored = _build_in_lockstep(batch, objectives, policy.grammar, "c1ccccc1O")
+    assert batch.final_only and scored == 1  # every R̂ held: phenol alone is scored
     assert batch.rtg.tolist() == [[0.8, 2.0], [0.6, 1.0]]  # held at the targets
     expect = objectives.score_mol(Chem.MolFromSmiles("Oc1ccccc1"))
     np.testing.assert_allclose(batch.values, np.tile(expect, (2, 1)))  # scored: achieved
     slot = len(CHEM_FEATURES)
     assert all(c[slot] == 0 and c[slot + 1] == 0 for c in batch.chem)  # features read 0
+
+
+@pytest.mark.parametrize("spec,rewards,proxy,expect", [
+    ("qed", "terminal", None, True),
+    ("qed", "dense", None, False),
+    ("qed,logp", ["terminal", "dense"], None, False),  # logP decrements
+    ("qed,column=pIC50", "terminal", None, True),  # pIC50 held, no proxy
+    ("qed,column=pIC50", "terminal", object(), False),  # a proxy predicts pIC50 each step
+    ("column=pIC50", "terminal", None, False),  # nothing computable to score at all
+])
+def test_which_policies_score_their_final_molecules_only(spec, rewards, proxy, expect):
+    from types import SimpleNamespace
+
+    from dt.objectives import ObjectiveSet
+    from dt.sampling import scores_final_only
+
+    objectives = ObjectiveSet.parse(spec).with_rewards(rewards)
+    assert scores_final_only(SimpleNamespace(objectives=objectives, proxy=proxy)) is expect
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_final_only_scoring_gives_the_rollouts_of_scoring_every_step(policy, monkeypatch,
+                                                                      workers):
+    """A policy whose every R̂ is held scores its final molecules only: the same compounds,
+    achieved values and returns as scoring every step, with fewer molecules scored."""
+    import copy
+
+    import dt.sampling as sampling
+    from dt.objectives import ObjectiveSet
+
+    terminal = copy.copy(policy)
+    terminal.objectives = ObjectiveSet.parse("qed").with_rewards("terminal")
+    cfg = SamplingConfig(batch_size=8, max_steps=30, seed=4)
+    targets = np.linspace(0.6, 0.9, 11)[:, None]
+
+    def run():
+        with Scorer(terminal.objectives, workers=workers) as scorer:
+            return rollout(terminal, targets, cfg, scorer), scorer.misses
+
+    fast, fast_scored = run()
+    monkeypatch.setattr(sampling, "scores_final_only", lambda p: False)
+    slow, slow_scored = run()
+    assert fast_scored <= len(targets) < slow_scored
+    assert [r.actions for r in fast] == [r.actions for r in slow]
+    assert any(r.steps > 3 for r in fast)
+    for a, b in zip(fast, slow):
+        assert a.smiles == b.smiles and a.stopped == b.stopped
+        np.testing.assert_allclose(a.achieved, b.achieved, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(a.final_rtg, b.final_rtg)
 
 
 # ============================================================================================
