@@ -271,6 +271,9 @@ class BuildConfig:
                           "rotb rings similarity.")
     out: str = _arg("data/default-traj", "Output dataset directory (Hugging Face Hub layout).")
     max_molecules: int | None = _arg(None, "Read at most this many molecules of the corpus.")
+    skip_molecules: int = _arg(0, "Skip the first N molecules of the corpus (before "
+                               "--max_molecules counts): builds over consecutive slices of a "
+                               "large corpus, as the conditional prior's second stage.")
     augment: int = _arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
                         "seeded random ones (data augmentation).")
     workers: int = _arg(min(2, os.cpu_count() or 1), "Worker processes for encoding, scoring "
@@ -424,14 +427,17 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     check_output_dir(out, cfg.overwrite)
     if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
         raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
+    if cfg.skip_molecules < 0 or (cfg.max_molecules is not None and cfg.max_molecules < 0):
+        raise BuildError("need --skip_molecules >= 0 and --max_molecules >= 0")
     if cfg.engine not in ("local", "ray"):
         raise BuildError(f"unknown --engine {cfg.engine!r}: choose local or ray")
     if cfg.address is not None and cfg.engine != "ray":
         raise BuildError("--address needs --engine ray")
     records = read_records(cfg.input, [o.column for o in objectives.measured_objectives])
     excluded = canonical_set(cfg.exclude, cfg.progress) if cfg.exclude else None
-    if cfg.max_molecules is not None:
-        records = islice(records, cfg.max_molecules)
+    if cfg.skip_molecules or cfg.max_molecules is not None:
+        stop = None if cfg.max_molecules is None else cfg.skip_molecules + cfg.max_molecules
+        records = islice(records, cfg.skip_molecules, stop)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     for note in remove_leftovers(out):

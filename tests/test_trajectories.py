@@ -45,6 +45,29 @@ def test_rebuild_in_place_is_not_read_from_a_stale_cache(tmp_path):
         assert len(_load(out)["train"]) == n
 
 
+def test_skip_molecules_builds_the_slice_of_the_corpus_after_them(tmp_path):
+    """--skip_molecules N --max_molecules M: the dataset of a corpus file holding just those
+    M molecules (the conditional prior's second stage is built so from MOSES train)."""
+    from dt.trajectories import DEFAULT_CORPUS
+
+    smiles = list(read_smiles(DEFAULT_CORPUS))[10:22]
+    sliced = tmp_path / "slice.smi"
+    sliced.write_text("\n".join(smiles) + "\n")
+    runs = {"skip": dict(skip_molecules=10, max_molecules=12), "file": dict(input=str(sliced))}
+    for name, kw in runs.items():
+        build_dataset(BuildConfig(out=str(tmp_path / name), progress=False, objective="logp",
+                                  **kw))
+    skip, file = _load(tmp_path / "skip"), _load(tmp_path / "file")
+    for split in ("train", "validation"):
+        assert skip[split]["smiles"] == file[split]["smiles"]
+        assert skip[split]["actions"] == file[split]["actions"]
+    assert sorted(list(skip["train"]["smiles"]) + list(skip["validation"]["smiles"])) == sorted(
+        canonical_smiles(s) for s in smiles)
+    with pytest.raises(Exception, match="skip_molecules"):
+        build_dataset(BuildConfig(out=str(tmp_path / "bad"), progress=False,
+                                  skip_molecules=-1))
+
+
 def test_rewards_telescope_to_the_final_score_for_every_row(tiny_dataset):
     ds = _load(tiny_dataset)
     objectives = ObjectiveSet.from_json(json.loads((tiny_dataset / "objectives.json").read_text()))
