@@ -134,6 +134,37 @@ def fmt(v, digits=3):
     return "n/a" if v is None else (f"{v:.{digits}f}" if isinstance(v, float) else str(v))
 
 
+def corpus_text(build: dict) -> str:
+    """Which molecules of which corpus file a build read (its build config)."""
+    name = Path(build.get("input", "?")).name
+    skip, n = int(build.get("skip_molecules") or 0), build.get("max_molecules")
+    if n is None:
+        part = f"every molecule after the first {skip:,}" if skip else "every molecule"
+    else:
+        part = f"molecules {skip + 1:,} to {skip + n:,}" if skip else f"the first {n:,} molecules"
+    return f"`{name}`, {part}"
+
+
+def lineage(policy: Policy) -> str:
+    """The sentence that says what a prior's training started from (``metadata["prior"]``;
+    an earlier stage's figures from its ``metrics.json`` where that is still on disk)."""
+    start = policy.metadata.get("prior") or {}
+    if not start.get("objectives"):
+        return "It started from the return-free prior `priors/moses`."
+    data = start.get("dataset", {})
+    earlier = ""
+    metrics = Path(start.get("path", "")) / "metrics.json"
+    if metrics.is_file():
+        rec = json.loads(metrics.read_text()).get("training", {})
+        if rec.get("steps"):
+            earlier = (f" for {rec['steps']:,} steps ({(rec.get('train_runtime_s') or 0) / 60:.0f} "
+                       f"minutes; validation loss {fmt(rec.get('last_eval_loss'), 4)} at its end)")
+    return (f"It is a second stage: it started from a conditional prior of the same objectives "
+            f"trained on {corpus_text(data.get('config', {}))} "
+            f"({data.get('trajectories', {}).get('train', 0):,} training molecules){earlier}, "
+            "which had itself started from the return-free prior `priors/moses`.")
+
+
 def card(prior: Path, policy: Policy, m: dict, ref: dict, rec: dict, args, tokens: float,
          cond: dict | None = None) -> str:
     cfg = policy.model.config
@@ -155,8 +186,8 @@ def card(prior: Path, policy: Policy, m: dict, ref: dict, rec: dict, args, token
 (Polykovskiy et al. 2020, MIT licence) scored for {names}, with terminal rewards (the
 return-to-go is the final value on every step). Each objective of each training sequence
 was masked at random (`--objective_dropout`, STGG+-style), so the model conditions on any
-subset of them, and with all masked it is unconditional. It started from the return-free
-prior `priors/moses`. `train.py --init_from auto` fine-tunes it for every dataset whose
+subset of them, and with all masked it is unconditional. {lineage(policy)}
+`train.py --init_from auto` fine-tunes it for every dataset whose
 grammar fits: an objective the dataset shares with it (the same score with the same reward
 form: QED and SA as `build_dataset.py` builds them by default, logP and TPSA with
 `--rewards terminal`) keeps what it learned of it, the others stay masked, and with nothing
@@ -190,8 +221,8 @@ license: mit
 
 ## Corpus and grammar
 
-- corpus: `{Path(build.get('input', '?')).name}`, the first {build.get('max_molecules', '?'):,}
-  molecules, with the embedded default corpus (`data/default_corpus.smi.gz`) excluded;
+- corpus: {corpus_text(build)}{args.corpus_note}, with the embedded default corpus
+  (`data/default_corpus.smi.gz`) excluded;
   {traj.get('train', '?'):,} training and {traj.get('validation', '?'):,} validation molecules
   (one canonical SELFIES ordering each, `--augment 1`)
 - grammar: {cfg.num_actions} SELFIES actions (STOP included), molecules of at most
@@ -241,6 +272,8 @@ def main(argv=None) -> int:
     ap.add_argument("--commit", default=None, help="the commit whose code trained the prior "
                     "(default: HEAD)")
     ap.add_argument("--machine", default=None)
+    ap.add_argument("--corpus_note", default="", help="text appended to the card's corpus "
+                    "line (e.g. which rows of a larger file a corpus file holds)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--per_target", type=int, default=64,
                     help="a conditional prior: rollouts per conditioning target")

@@ -10,19 +10,20 @@
 #    (--objective_dropout 0.5: every subset of the four equally likely, the empty one being
 #    the unconditional model), so that one model conditions on any subset of them.
 # 3. Stage 2 (STAGE=2): stage 1's model (runs/prior-cond) trained on as many again, the next
-#    520,000 molecules of MOSES train (--skip_molecules 520000), into runs/prior-cond2.
+#    520,000 molecules of MOSES train (--skip_molecules 520000), 6,000 steps, into
+#    runs/prior-cond2.
 # Resumable: rerun with RESUME=1 to continue from the newest checkpoint of the stage's run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MOSES=${1:-../shared/data/moses_train.csv.gz}
 MINUTES=${PRIOR_MINUTES:-55}
-STEPS=${PRIOR_STEPS:-10000}
 STAGE=${STAGE:-1}
 if [ "$STAGE" = 1 ]; then
-  DATA=data/moses-cond-traj SKIP=0 INIT=priors/moses OUT=runs/prior-cond
+  DATA=data/moses-cond-traj SKIP=0 INIT=priors/moses OUT=runs/prior-cond STEPS=10000
 else
-  DATA=data/moses-cond2-traj SKIP=520000 INIT=runs/prior-cond OUT=runs/prior-cond2
+  DATA=data/moses-cond2-traj SKIP=520000 INIT=runs/prior-cond OUT=runs/prior-cond2 STEPS=6000
 fi
+STEPS=${PRIOR_STEPS:-$STEPS}
 if [ ! -d "$DATA" ]; then
   python data/build_dataset.py --input "$MOSES" --objective qed,sa,logp,tpsa \
     --rewards terminal --out "$DATA" --exclude data/default_corpus.smi.gz \
