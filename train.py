@@ -120,13 +120,13 @@ def stale_default_note(objectives: dict) -> str | None:
     default = BuildConfig()
     try:
         theirs = ObjectiveSet.from_json(objectives)
-        ours = ObjectiveSet.parse(default.objective).with_rewards(default.rewards)
+        ours = ObjectiveSet.parse(default.objective, rewards=default.rewards or "auto")
     except ObjectiveError:
         return None
     if theirs.objectives != ours.objectives or theirs.forms == ours.forms:
         return None
     return (f"note: {DEFAULT_DATASET} has {theirs.rewards} rewards; a default build now gives "
-            f"{ours.rewards} ones (--rewards {default.rewards}), which condition better: "
+            f"{ours.rewards} ones (--rewards {default.rewards or 'auto'}), which condition better: "
             f"python data/build_dataset.py --overwrite rebuilds it")
 
 

@@ -42,6 +42,9 @@ def determining(config: dict) -> dict:
                                                         "overwrite", "chunk_size", "shard_rows")}
     if out.get("rewards") == "dense":  # the default, and what builds before the option had
         del out["rewards"]
+    elif out.get("rewards", "") is None and not str(out.get("objective", "")).lower().endswith(
+            (".json", ".toml")):
+        out["rewards"] = "auto"  # what an unset --rewards means for named objectives
     path = Path(out.get("input", ""))
     if path.is_absolute() and path.is_relative_to(ROOT):  # the same key on another checkout
         out["input"] = str(path.relative_to(ROOT))

@@ -508,17 +508,19 @@ class ObjectiveSet:
         return f"ObjectiveSet({self.names})"
 
     @classmethod
-    def parse(cls, spec: str) -> ObjectiveSet:
+    def parse(cls, spec: str, rewards: str | Sequence[str] = "dense") -> ObjectiveSet:
         """Objectives from a command-line spec: names, "similarity=<SMILES>",
         "column=NAME[:DIRECTION[:UNITS]]", or a file path.
 
-        Raises ObjectiveError (one line) for unknown names and malformed or missing files.
+        ``rewards`` is the reward setting of named objectives, and of a spec file that has no
+        "rewards" key of its own (a file's own key wins). Raises ObjectiveError (one line)
+        for unknown names and malformed or missing files.
         """
         spec = spec.strip()
         if spec.lower() == NO_OBJECTIVE:
             return cls([])
         if spec.lower().endswith((".json", ".toml")):
-            return cls._from_file(Path(spec))
+            return cls._from_file(Path(spec), rewards)
         objectives = []
         for token in spec.split(","):
             token = token.strip()
@@ -534,10 +536,10 @@ class ObjectiveSet:
                                      f"'=', got {token!r}")
             reference = value.strip() if sep else None
             objectives.append(Objective(name, [Component(name, reference=reference)]))
-        return cls(objectives)
+        return cls(objectives, rewards)
 
     @classmethod
-    def _from_file(cls, path: Path) -> ObjectiveSet:
+    def _from_file(cls, path: Path, rewards: str | Sequence[str] = "dense") -> ObjectiveSet:
         if not path.is_file():
             raise ObjectiveError(f"objective spec file {str(path)!r} not found")
         try:
@@ -553,7 +555,7 @@ class ObjectiveSet:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ObjectiveError(f"{path}: malformed {path.suffix[1:].upper()}: {msg}") from None
         try:
-            return cls.from_json(data)
+            return cls.from_json(data, rewards)
         except ObjectiveError as e:
             raise ObjectiveError(f"{path}: {e}") from None
 
@@ -566,15 +568,17 @@ class ObjectiveSet:
         return out
 
     @classmethod
-    def from_json(cls, d: Any) -> ObjectiveSet:
-        """Inverse of ``to_json``; keys starting with "_" are comments and are dropped."""
+    def from_json(cls, d: Any, rewards: str | Sequence[str] = "dense") -> ObjectiveSet:
+        """Inverse of ``to_json``; keys starting with "_" are comments and are dropped.
+        ``rewards``: the setting when ``d`` has no "rewards" key (``to_json`` leaves it out
+        for all-dense objectives, so the default "dense" inverts it)."""
         d = _drop_comments(d)
         if not isinstance(d, dict) or not isinstance(d.get("objectives"), list):
             raise ObjectiveError("spec must be an object with an 'objectives' list")
         unknown = set(d) - {"objectives", "rewards"}
         if unknown:
             raise ObjectiveError(f"spec: unknown key(s) {sorted(unknown)}")
-        rewards = d.get("rewards", "dense")
+        rewards = d.get("rewards", rewards)
         objectives = []
         for i, entry in enumerate(d["objectives"]):
             try:

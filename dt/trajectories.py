@@ -292,12 +292,14 @@ class BuildConfig:
                        "cluster with --address). Same input and seed: the same rows.")
     address: str | None = _arg(None, "--engine ray only: the Ray cluster to join ('auto', or "
                                "HOST:PORT); default: start a local Ray on this machine.")
-    rewards: str = _arg("auto", "How a computed objective's reward is spread: dense (the "
+    rewards: str | None = _arg(None, "How a computed objective's reward is spread: dense (the "
                         "change of its score at each step; the return-to-go is what is still "
                         "to gain), terminal (its final score at STOP only, as a measured "
                         "objective; the return-to-go is the final value on every step, held "
                         "at the target during generation, and only final molecules are "
-                        "scored), or auto (terminal for qed and sa, dense for the others).")
+                        "scored), or auto (terminal for qed and sa, dense for the others). "
+                        "Default: a .json/.toml spec file's own \"rewards\", else auto; given, "
+                        "it overrides the file's.")
     proxy: bool = _arg(False, "Fit a learned proxy of the measured objectives (column=NAME) "
                        "on the training split (a ridge ensemble over Morgan fingerprints, "
                        "scored on the validation split) and give their intermediate states "
@@ -416,7 +418,9 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     from dt.objectives import ObjectiveError
 
     try:
-        objectives = ObjectiveSet.parse(cfg.objective).with_rewards(cfg.rewards)
+        objectives = ObjectiveSet.parse(cfg.objective, rewards="auto")
+        if cfg.rewards is not None:  # given on the command line: it wins over a spec file's
+            objectives = objectives.with_rewards(cfg.rewards)
     except ObjectiveError as err:
         raise BuildError(f"--rewards: {err}" if "rewards must be" in str(err) else str(err)) \
             from None

@@ -128,3 +128,13 @@ def test_smoke_run(tmp_path):
     assert data["targets_table"] and {"metric", "ours", "molgpt", "target", "met"} <= set(
         data["targets_table"][0])
     assert data["reference"]["molgpt_guacamol"]["mad"]["qed"] == 0.056
+
+
+def test_cache_key_reads_an_unset_rewards_as_auto_for_named_objectives(quality):
+    """Builds recorded with --rewards auto and with --rewards unset (its default since a spec
+    file's own key may decide) are the same data for named objectives, so the same key."""
+    base = {"input": "corpus.smi", "objective": "qed", "seed": 0}
+    assert (quality.determining({**base, "rewards": None})
+            == quality.determining({**base, "rewards": "auto"}))
+    spec = {**base, "objective": "spec.json"}
+    assert quality.determining({**spec, "rewards": None})["rewards"] is None

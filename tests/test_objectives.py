@@ -377,6 +377,20 @@ def test_terminal_rewards_round_trip_and_hold_every_objective():
         ObjectiveSet.from_json({"objectives": [{"name": "qed"}], "rewards": "sparse"})
 
 
+def test_a_spec_files_own_rewards_win_over_the_default_setting(tmp_path):
+    """parse(spec, rewards): the setting of named objectives and of a file without its own
+    "rewards" key; a file's key wins (build_dataset.py applies an explicit --rewards after)."""
+    own = tmp_path / "own.json"
+    own.write_text(json.dumps({"objectives": [{"name": "logp"}], "rewards": "terminal"}))
+    plain = tmp_path / "plain.json"
+    plain.write_text(json.dumps({"objectives": [{"name": "logp"}]}))
+    assert ObjectiveSet.parse(str(own), rewards="auto").forms == ("terminal",)
+    assert ObjectiveSet.parse(str(plain), rewards="auto").forms == ("dense",)  # auto: logP dense
+    assert ObjectiveSet.parse(str(plain), rewards="terminal").forms == ("terminal",)
+    assert ObjectiveSet.parse("qed,logp", rewards="auto").forms == ("terminal", "dense")
+    assert ObjectiveSet.parse(str(own)).forms == ("terminal",)
+
+
 def test_auto_rewards_give_qed_and_sa_terminal_forms_and_round_trip():
     auto = ObjectiveSet.parse("qed,logp,sa,tpsa,column=pIC50").with_rewards("auto")
     assert auto.forms == ("terminal", "dense", "terminal", "dense", "dense")

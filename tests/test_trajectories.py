@@ -120,6 +120,21 @@ def test_terminal_rewards_hold_the_return_and_zero_the_objective_feature(tmp_pat
     assert "the reward of qed is its final score" in (tmp_path / "auto" / "README.md").read_text()
 
 
+def test_a_spec_files_rewards_hold_unless_rewards_is_given(tmp_path):
+    """A spec file's "rewards" key is the build's reward form when --rewards is not given;
+    --rewards given overrides it."""
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"objectives": [{"name": "logp"}], "rewards": "terminal"}))
+    forms = {}
+    for rewards in (None, "dense"):
+        out = tmp_path / str(rewards)
+        build_dataset(BuildConfig(max_molecules=8, out=str(out), progress=False,
+                                  objective=str(spec), rewards=rewards))
+        forms[rewards] = ObjectiveSet.from_json(
+            json.loads((out / "objectives.json").read_text())).forms
+    assert forms == {None: ("terminal",), "dense": ("dense",)}
+
+
 def test_vector_rewards_for_several_objectives(tiny_dataset_multi):
     ds = _load(tiny_dataset_multi)
     meta = load_meta(tiny_dataset_multi)
