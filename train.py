@@ -103,7 +103,7 @@ def _check_model_args(m: ModelArguments) -> str | None:
         if getattr(m, name) < 1:
             return f"--{name} must be at least 1, got {getattr(m, name)}"
     for name in ("dropout", "attn_dropout", "return_dropout", "objective_dropout"):
-        if not 0 <= getattr(m, name) < 1:
+        if getattr(m, name) is not None and not 0 <= getattr(m, name) < 1:  # None: default
             return f"--{name} must lie in [0, 1), got {getattr(m, name)}"
     if not m.return_lr_scale > 0:
         return f"--return_lr_scale must be positive, got {m.return_lr_scale}"

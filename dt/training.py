@@ -38,6 +38,15 @@ from dt.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, PriorError, action_map, 
 from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 
 DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is calibrated
+# Unset --dropout and --learning_rate: from scratch these; fine-tuned from a prior, the prior's
+# own dropout and PRIOR_LEARNING_RATE. The shipped priors were trained without dropout, and
+# the main job's held-out loss starts at the prior's 0.624: dropout 0.1 lifts it to 0.647
+# within 20 steps at 3e-5, a 6e-4 peak without dropout to 0.717 by step 300, and neither run
+# comes back below 0.645; without dropout at 3e-5 it falls to 0.612 (BENCHMARKS.md,
+# "Fine-tuning that keeps the prior").
+SCRATCH_DROPOUT = 0.1
+SCRATCH_LEARNING_RATE = 6e-4
+PRIOR_LEARNING_RATE = 3e-5
 
 
 class TrainingError(RuntimeError):
@@ -51,7 +60,10 @@ class ModelArguments:
     hidden_size: int = field(default=128, metadata={"help": "Width of every token embedding."})
     n_layer: int = field(default=4, metadata={"help": "Transformer blocks."})
     n_head: int = field(default=4, metadata={"help": "Attention heads (must divide hidden_size)."})
-    dropout: float = field(default=0.1, metadata={"help": "Dropout of embeddings and blocks."})
+    dropout: float | None = field(default=None, metadata={
+        "help": "Dropout of embeddings and blocks. Default: 0.1 from scratch; fine-tuned from a "
+                "prior, the prior's own (0 for the shipped ones: a dropout it was not trained "
+                "with costs it its held-out likelihood)."})
     attn_dropout: float = field(default=0.0, metadata={
         "help": "Dropout of attention weights (non-zero values disable the fused attention "
                 "kernel on CPU)."})
@@ -102,7 +114,9 @@ class DTTrainingArguments(TrainingArguments):
     Transformer on two CPU cores (every standard flag still works)."""
 
     output_dir: str = field(default="runs/default", metadata={"help": "Where the model goes."})
-    learning_rate: float = field(default=6e-4, metadata={"help": "Peak AdamW learning rate."})
+    learning_rate: float | None = field(default=None, metadata={
+        "help": "Peak AdamW learning rate. Default: 6e-4 from scratch, 3e-5 fine-tuned from a "
+                "prior (a larger peak undoes what the prior learned; BENCHMARKS.md)."})
     weight_decay: float = field(default=0.1, metadata={"help": "AdamW weight decay."})
     warmup_steps: float = field(default=0.05, metadata={"help": "Warm-up steps (or fraction)."})
     lr_scheduler_type: str = field(default="cosine", metadata={"help": "Learning-rate schedule."})
@@ -162,7 +176,8 @@ def build_model(data: LoadedData, args: ModelArguments, spec: SequenceSpec
         state_dim=int(meta.features["dim"]), num_actions=len(meta.grammar["tokens"]),
         return_dim=return_dim, hidden_size=args.hidden_size,
         n_layer=args.n_layer, n_head=args.n_head, max_timestep=max_length + 2,
-        context_steps=args.context_steps, token_layout=args.token_layout, dropout=args.dropout,
+        context_steps=args.context_steps, token_layout=args.token_layout,
+        dropout=SCRATCH_DROPOUT if args.dropout is None else args.dropout,
         attn_dropout=args.attn_dropout, return_dropout=args.return_dropout,
         objective_dropout=args.objective_dropout,
         metadata=_metadata(meta, meta.grammar, spec, None))
@@ -251,7 +266,8 @@ def _from_prior(data: LoadedData, prior: DecisionTransformerModel, prior_path: s
         elif key in grammar:
             del grammar[key]  # unknown for the dataset: no limit rather than a wrong one
     metadata = _metadata(data.meta, grammar, spec, record)
-    model = init_from_prior(prior, data.meta.features, data.meta.objectives, args.dropout,
+    dropout = prior.config.dropout if args.dropout is None else args.dropout
+    model = init_from_prior(prior, data.meta.features, data.meta.objectives, dropout,
                             args.return_dropout, metadata, args.objective_dropout)
     return data, spec, model
 
@@ -407,6 +423,8 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     set_seed(args.seed)
     prior, note, prior_path = choose_prior(model_args.init_from, data.meta)
     prior_molecules = None
+    if args.learning_rate is None:  # resolved before Trainer reads it (and records it)
+        args.learning_rate = SCRATCH_LEARNING_RATE if prior is None else PRIOR_LEARNING_RATE
     if prior is None:
         model = build_model(data, model_args, spec)
     else:

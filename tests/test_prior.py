@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -13,14 +14,14 @@ import torch
 from rdkit import Chem
 
 from dt.checkpoint import load_model
-from dt.prior import (DEFAULT_PRIOR, PriorError, action_map, grammar_misfit, load_prior,
-                      merge_normalization)
+from dt.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, PriorError, action_map, grammar_misfit,
+                      load_prior, merge_normalization)
 from dt.policy import Policy
 from dt.sampling import SamplingConfig, rollout
 from dt.scoring import Scorer
 from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 from dt.dataset import load_trajectories
-from dt.training import ModelArguments, _from_prior, choose_prior
+from dt.training import PRIOR_LEARNING_RATE, ModelArguments, _from_prior, choose_prior
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -156,6 +157,12 @@ def test_train_script_fine_tunes_the_shipped_prior_by_default(tiny_dataset, tmp_
     assert model.config.hidden_size == prior.config.hidden_size
     assert model.config.metadata["sampling"]["guidance"] in (1.0, 2.0, 4.0)
     assert model.config.metadata["sampling"]["validation_min_step_loglik"]
+    # unset --dropout and --learning_rate: the prior's own dropout (the shipped ones have
+    # none) and the gentler fine-tuning peak
+    cond = load_model(CONDITIONAL_PRIOR)
+    assert model.config.dropout == cond.config.dropout == 0.0
+    recorded = json.loads((out / "training_args.json").read_text())
+    assert recorded["learning_rate"] == PRIOR_LEARNING_RATE == 3e-5
 
 
 def _perturbed(prior_dir):

@@ -18,6 +18,7 @@ from safetensors.torch import load_file
 
 from dt.checkpoint import load_model
 from dt.dataset import load_training_molecules
+from dt.training import SCRATCH_DROPOUT, SCRATCH_LEARNING_RATE
 
 from conftest import load_script
 
@@ -49,7 +50,11 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
     assert "mean |achieved - target| qed" in r.stdout
     assert (out / "model.safetensors").is_file() and (out / "loss_curve.png").is_file()
     assert not (out / "training_args.bin").exists()  # no pickle in a model to hand out
-    assert json.loads((out / "training_args.json").read_text())["max_steps"] == 4
+    recorded = json.loads((out / "training_args.json").read_text())
+    assert recorded["max_steps"] == 4
+    # from scratch, unset --learning_rate and --dropout take the scratch defaults
+    assert recorded["learning_rate"] == SCRATCH_LEARNING_RATE == 6e-4
+    assert model.config.dropout == SCRATCH_DROPOUT == 0.1
     log = [json.loads(x) for x in (out / "training_log.jsonl").read_text().splitlines()]
     assert any("eval_loss" in row and "eval_stop_accuracy" in row for row in log)
     hashes = load_training_molecules(out)
