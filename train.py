@@ -105,7 +105,7 @@ def _check_model_args(m: ModelArguments) -> str | None:
     for name in ("dropout", "attn_dropout", "return_dropout", "objective_dropout"):
         if getattr(m, name) is not None and not 0 <= getattr(m, name) < 1:  # None: default
             return f"--{name} must lie in [0, 1), got {getattr(m, name)}"
-    if not m.return_lr_scale > 0:
+    if m.return_lr_scale is not None and not m.return_lr_scale > 0:
         return f"--return_lr_scale must be positive, got {m.return_lr_scale}"
     if m.hidden_size % m.n_head:
         return f"--hidden_size ({m.hidden_size}) must be divisible by --n_head ({m.n_head})"

@@ -43,7 +43,9 @@ DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is 
 # the main job's held-out loss starts at the prior's 0.624: dropout 0.1 lifts it to 0.647
 # within 20 steps at 3e-5, a 6e-4 peak without dropout to 0.717 by step 300, and neither run
 # comes back below 0.645; without dropout at 3e-5 it falls to 0.612 (BENCHMARKS.md,
-# "Fine-tuning that keeps the prior").
+# "Fine-tuning that keeps the prior"). A return input the prior lacks still learns at
+# SCRATCH_LEARNING_RATE (the unset --return_lr_scale): all at 3e-5, dense logP, which starts
+# from zero return weights, reached a calibration MAD of 0.52 against 0.37 at 6e-4.
 SCRATCH_DROPOUT = 0.1
 SCRATCH_LEARNING_RATE = 6e-4
 PRIOR_LEARNING_RATE = 3e-5
@@ -98,9 +100,12 @@ class ModelArguments:
                 "(STGG+-style), so that the model conditions on any subset of its objectives: "
                 "how a conditional prior is trained (priors/train_moses_cond.sh uses 0.5, "
                 "which makes every subset equally likely). Default 0."})
-    return_lr_scale: float = field(default=1.0, metadata={
-        "help": "Learning-rate multiplier of the return embedding (and null return), e.g. to "
-                "let a fine-tuned prior's new return input learn faster than its trunk."})
+    return_lr_scale: float | None = field(default=None, metadata={
+        "help": "Learning-rate multiplier of the return embedding (and null return), to let a "
+                "fine-tuned prior's new return input learn faster than its trunk. Default: 1, "
+                "but 20 when fine-tuning at the default learning rate and the dataset has an "
+                "objective the prior does not condition on (its return weights start at zero: "
+                "they learn at 6e-4, the trunk at 3e-5)."})
     top_fraction: float = field(default=1.0, metadata={
         "help": "Train on this best fraction (0 < f <= 1) of training trajectories: ranked by "
                 "the mean over objectives of return / p95, each in its own direction (lower "
@@ -423,8 +428,17 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     set_seed(args.seed)
     prior, note, prior_path = choose_prior(model_args.init_from, data.meta)
     prior_molecules = None
+    return_lr_scale = model_args.return_lr_scale
+    if return_lr_scale is None:
+        # a return input the prior never learned (zero weights) learns at the scratch rate
+        new = (prior is not None and args.learning_rate is None
+               and None in objective_slots(data.meta.objectives, prior))
+        return_lr_scale = SCRATCH_LEARNING_RATE / PRIOR_LEARNING_RATE if new else 1.0
     if args.learning_rate is None:  # resolved before Trainer reads it (and records it)
         args.learning_rate = SCRATCH_LEARNING_RATE if prior is None else PRIOR_LEARNING_RATE
+    note += (f"; peak learning rate {args.learning_rate:g}" + (
+        f", the return input's {args.learning_rate * return_lr_scale:g}"
+        if return_lr_scale != 1.0 else ""))
     if prior is None:
         model = build_model(data, model_args, spec)
     else:
@@ -453,7 +467,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         preprocess_logits_for_metrics=_preprocess_logits,
         callbacks=[_CheckpointCallback(data.train.smiles, prior_molecules, proxy),
                    *(callbacks or [])])
-    trainer.return_lr_scale = model_args.return_lr_scale
+    trainer.return_lr_scale = return_lr_scale
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     evals = [r for r in trainer.state.log_history if "eval_loss" in r]
     # best_global_step is recent (transformers >= 4.51); older ones name the checkpoint only

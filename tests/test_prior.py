@@ -163,6 +163,8 @@ def test_train_script_fine_tunes_the_shipped_prior_by_default(tiny_dataset, tmp_
     assert model.config.dropout == cond.config.dropout == 0.0
     recorded = json.loads((out / "training_args.json").read_text())
     assert recorded["learning_rate"] == PRIOR_LEARNING_RATE == 3e-5
+    # dense QED is not the prior's terminal QED: its return input learns at the scratch rate
+    assert "peak learning rate 3e-05, the return input's 0.0006" in r.stdout
 
 
 def _perturbed(prior_dir):

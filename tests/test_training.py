@@ -15,10 +15,12 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from safetensors.torch import load_file
+from transformers import TrainerCallback
 
 from dt.checkpoint import load_model
-from dt.dataset import load_training_molecules
-from dt.training import SCRATCH_DROPOUT, SCRATCH_LEARNING_RATE
+from dt.dataset import load_training_molecules, load_trajectories
+from dt.training import (PRIOR_LEARNING_RATE, SCRATCH_DROPOUT, SCRATCH_LEARNING_RATE,
+                         DTTrainingArguments, ModelArguments, train)
 
 from conftest import load_script
 
@@ -201,3 +203,42 @@ def test_a_default_dataset_built_before_auto_rewards_gets_a_note():
     assert "terminal ones (--rewards auto)" in note and "--overwrite" in note
     assert stale_default_note(ObjectiveSet.parse("qed").with_rewards("auto").to_json()) is None
     assert stale_default_note(ObjectiveSet.parse("logp").to_json()) is None  # another objective
+
+
+class _Rates(TrainerCallback):
+    """Records each parameter's peak learning rate (its group's initial_lr) at the start."""
+
+    def on_train_begin(self, args, state, control, model=None, optimizer=None, **kwargs):
+        peak = {id(p): g.get("initial_lr", g["lr"]) for g in optimizer.param_groups
+                for p in g["params"]}
+        self.rates = {n: peak[id(p)] for n, p in model.named_parameters() if id(p) in peak}
+
+
+def test_unset_rates_keep_the_prior_and_teach_a_new_return_input_faster(
+        tiny_conditional_prior, tiny_dataset, tmp_path_factory):
+    """Fine-tuned with --learning_rate and --return_lr_scale unset: the trunk at
+    PRIOR_LEARNING_RATE; the return input too when the prior conditions on every objective
+    (terminal QED), at SCRATCH_LEARNING_RATE when one is new (dense QED); an explicit rate
+    is taken as given."""
+    from conftest import _build
+
+    terminal = _build(tmp_path_factory, "qed-term-rates", max_molecules=20, objective="qed",
+                      rewards="terminal")
+    out = tmp_path_factory.mktemp("runs")
+    cases = [(terminal, None, PRIOR_LEARNING_RATE, PRIOR_LEARNING_RATE),
+             (tiny_dataset, None, PRIOR_LEARNING_RATE, SCRATCH_LEARNING_RATE),
+             (tiny_dataset, 1e-3, 1e-3, 1e-3)]
+    for i, (dataset, lr, trunk, ret) in enumerate(cases):
+        rates = _Rates()
+        args = DTTrainingArguments(output_dir=str(out / str(i)), max_steps=1,
+                                   eval_strategy="no", save_strategy="no", learning_rate=lr,
+                                   per_device_train_batch_size=8, disable_tqdm=True,
+                                   report_to="none")
+        result = train(load_trajectories(str(dataset)),
+                       ModelArguments(init_from=str(tiny_conditional_prior)), args,
+                       callbacks=[rates])
+        trunk_rates = [r for n, r in rates.rates.items() if n.startswith("blocks.")]
+        assert trunk_rates and trunk_rates == pytest.approx([trunk] * len(trunk_rates))
+        assert rates.rates["embed_return.weight"] == pytest.approx(ret)
+        assert f"peak learning rate {trunk:g}" in result.init
+        assert ("return input" in result.init) == (ret != trunk)
