@@ -38,8 +38,10 @@ def build_cfg_for(args, task: str, out: Path):
 
 def determining(config: dict) -> dict:
     """The build-config entries the data depends on (not where it went or how many workers)."""
+    # the engine and its address do not change the rows either (and build.json leaves them out)
     out = {k: v for k, v in config.items() if k not in ("out", "workers", "progress",
-                                                        "overwrite", "chunk_size", "shard_rows")}
+                                                        "overwrite", "chunk_size", "shard_rows",
+                                                        "engine", "address")}
     if out.get("rewards") == "dense":  # the default, and what builds before the option had
         del out["rewards"]
     elif out.get("rewards", "") is None and not str(out.get("objective", "")).lower().endswith(

@@ -138,3 +138,16 @@ def test_cache_key_reads_an_unset_rewards_as_auto_for_named_objectives(quality):
             == quality.determining({**base, "rewards": "auto"}))
     spec = {**base, "objective": "spec.json"}
     assert quality.determining({**spec, "rewards": None})["rewards"] is None
+
+
+def test_cache_key_of_a_config_matches_its_build_json(quality, tmp_path):
+    """The key the benchmark computes before a build equals the one it reads back from that
+    build's build.json, so a built dataset is reused (build.json leaves out the engine)."""
+    from dataclasses import asdict
+
+    from dt.trajectories import BuildConfig, build_dataset
+
+    cfg = BuildConfig(max_molecules=6, out=str(tmp_path / "ds"), progress=False)
+    build_dataset(cfg)
+    recorded = json.loads((tmp_path / "ds" / "build.json").read_text())["config"]
+    assert quality.determining(asdict(cfg)) == quality.determining(recorded)
