@@ -85,7 +85,7 @@ def training_key(args, dataset_info: dict, kind: str) -> dict:
             "seed": args.seed, "calibrate": args.calibrate,
             # the targets' scheme (dt.calibration.calibration_targets) since commit 888464d
             "calibration": "one objective: evenly p05..p95; several: drawn validation rows",
-            # train()'s unset dropout and learning rate since commit 0feeeb3 (dt.training)
+            # train()'s unset dropout and learning rate since commit 2cb7207 (dt.training)
             "fine_tuning": f"the prior's dropout, lr {PRIOR_LEARNING_RATE:g}; from scratch "
                            f"dropout {SCRATCH_DROPOUT:g}, lr {SCRATCH_LEARNING_RATE:g}",
             "selection": f"top {BC_FRACTION:g}, lower-is-better aware" if kind == "bc" else "all"}
