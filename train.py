@@ -115,18 +115,19 @@ def _check_model_args(m: ModelArguments) -> str | None:
 def stale_default_note(objectives: dict) -> str | None:
     """A note when the default dataset (its ``objectives.json``) was built with other reward
     forms than a default build gives now (before --rewards auto: dense QED), else None."""
-    from dt.objectives import ObjectiveError, ObjectiveSet
+    from dt.objectives import DEFAULT_REWARDS, ObjectiveError, ObjectiveSet
 
     default = BuildConfig()
     try:
         theirs = ObjectiveSet.from_json(objectives)
-        ours = ObjectiveSet.parse(default.objective, rewards=default.rewards or "auto")
+        rewards = default.rewards or DEFAULT_REWARDS
+        ours = ObjectiveSet.parse(default.objective, rewards=rewards)
     except ObjectiveError:
         return None
     if theirs.objectives != ours.objectives or theirs.forms == ours.forms:
         return None
     return (f"note: {DEFAULT_DATASET} has {theirs.rewards} rewards; a default build now gives "
-            f"{ours.rewards} ones (--rewards {default.rewards or 'auto'}), which condition better: "
+            f"{ours.rewards} ones (--rewards {rewards}), which condition better: "
             f"python data/build_dataset.py --overwrite rebuilds it")
 
 

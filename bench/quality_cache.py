@@ -11,6 +11,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from dt.objectives import DEFAULT_REWARDS, is_spec_file
 from dt.report import json_safe, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -44,9 +45,8 @@ def determining(config: dict) -> dict:
                                                         "engine", "address")}
     if out.get("rewards") == "dense":  # the default, and what builds before the option had
         del out["rewards"]
-    elif out.get("rewards", "") is None and not str(out.get("objective", "")).lower().endswith(
-            (".json", ".toml")):
-        out["rewards"] = "auto"  # what an unset --rewards means for named objectives
+    elif out.get("rewards", "") is None and not is_spec_file(str(out.get("objective", ""))):
+        out["rewards"] = DEFAULT_REWARDS  # what an unset --rewards means for named objectives
     path = Path(out.get("input", ""))
     if path.is_absolute() and path.is_relative_to(ROOT):  # the same key on another checkout
         out["input"] = str(path.relative_to(ROOT))

@@ -404,6 +404,13 @@ def _drop_comments(x: Any) -> Any:
 NO_OBJECTIVE = "none"  # the spec of a return-free dataset (a prior's): K = 0
 FORMS = ("dense", "terminal")  # how one computed objective's reward is spread
 REWARDS = FORMS + ("auto",)  # what --rewards takes (ObjectiveSet)
+DEFAULT_REWARDS = "auto"  # an unset --rewards, for named objectives and spec files without one
+SPEC_SUFFIXES = (".json", ".toml")  # an --objective ending so is a spec file
+
+
+def is_spec_file(spec: str) -> bool:
+    """Whether an --objective value names a spec file (rather than objectives)."""
+    return spec.strip().lower().endswith(SPEC_SUFFIXES)
 # --rewards auto gives these scores terminal rewards and every other one dense rewards. QED and
 # SA are not sums over atoms: one edit can move them either way, so the change after each edit
 # says little about the final value, and the conditional prior holds them terminal. Measured
@@ -519,7 +526,7 @@ class ObjectiveSet:
         spec = spec.strip()
         if spec.lower() == NO_OBJECTIVE:
             return cls([])
-        if spec.lower().endswith((".json", ".toml")):
+        if is_spec_file(spec):
             return cls._from_file(Path(spec), rewards)
         objectives = []
         for token in spec.split(","):

@@ -415,10 +415,10 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
     Raises BuildError (one line) for bad input: missing input, unknown objective, existing
     output without ``overwrite``, or a corpus with no encodable molecule.
     """
-    from dt.objectives import ObjectiveError
+    from dt.objectives import DEFAULT_REWARDS, ObjectiveError
 
     try:
-        objectives = ObjectiveSet.parse(cfg.objective, rewards="auto")
+        objectives = ObjectiveSet.parse(cfg.objective, rewards=DEFAULT_REWARDS)
         if cfg.rewards is not None:  # given on the command line: it wins over a spec file's
             objectives = objectives.with_rewards(cfg.rewards)
     except ObjectiveError as err:
