@@ -16,8 +16,10 @@ sampling temperature chosen by a sweep on validation returns, as train.py does).
 
 This script chooses the tasks and budgets, builds the datasets and trains the models; the
 evaluation is dt.evaluation's (its docstring defines the target sweeps, the rows of the
-tables: DT, DT constant R̂, BC top 10%, uniform random, no conditioning, best of dataset, and
-the extrapolation probe beyond the dataset's best) and the tables are dt.report's. Each
+tables: DT, DT constant R̂, BC top 10%, uniform random, no conditioning, data at the
+targets, best of dataset, and the extrapolation probe beyond the dataset's best) and the
+tables are dt.report's; its targets table checks the drift targets too (SA and PAINS+Brenk
+against the training molecules', per task). Each
 target gets --per_target unfiltered rollouts. BC trains on the top 10% as
 ModelArguments.top_fraction selects them (train.py --top_fraction 0.1): by the mean of
 returns / p95, with SA negated (lower is better).

@@ -13,6 +13,11 @@ molecules the same way (``dt.metrics``), beside these rows:
   uniform random     uniform over the grammar's legal actions, same step limit.
   no conditioning    for each target, a training molecule drawn at random (seeded): the MAD
                      floor any conditioning must beat.
+  data at the targets  for each target, the training molecules whose returns lie nearest
+                     it: what the data itself holds at the requested values. Its MAD is
+                     near zero by construction; its realism (SA, PAINS+Brenk, rings) is
+                     the reference of a sweep that asks for the tails, where real molecules
+                     differ from the average training molecule.
   best of dataset    the top training molecules: top-1/10/100 over the whole training set;
                      its set metrics are of the top N by the first objective, N = the
                      rollouts per method.
@@ -56,8 +61,9 @@ EXTRAPOLATE_FRACTION = 0.10  # target = best + 10% of the training range
 STILL_FALLING = 0.01  # last eval loss more than 1% below the previous one
 DRIFT_REFERENCE = 2000  # training molecules sampled for the drift reference
 BC_LABEL = "BC top 10%"
+AT_TARGETS = "data at the targets"
 GENERATIVE = ("DT", "DT constant R̂", BC_LABEL, "uniform random")  # rows that run rollouts
-METHODS = (*GENERATIVE, "no conditioning", "best of dataset")
+METHODS = (*GENERATIVE, "no conditioning", AT_TARGETS, "best of dataset")
 
 Log = Callable[[str], None]
 
@@ -141,12 +147,14 @@ def run_policy(policy: Policy, targets: np.ndarray, scorer: Scorer, seed: int,
 
 def training_reference(smiles: Sequence[str], rng: np.random.Generator, seed: int) -> dict:
     """Realism figures of at most DRIFT_REFERENCE training molecules drawn with ``rng``:
-    {"qed_mean", "qed_sd", "sa_mean", "sa_sd", "heavy_atoms_mean", "ring8_fraction"}."""
+    {"qed_mean", "qed_sd", "sa_mean", "sa_sd", "heavy_atoms_mean", "ring8_fraction",
+    "pass_all"} (the last: the PAINS+Brenk pass rate)."""
     rows = rng.choice(len(smiles), min(DRIFT_REFERENCE, len(smiles)), replace=False)
     picked = [smiles[i] for i in rows]
     ref = metrics.drift([], picked, seed=seed)
     out = {k.removeprefix("ref_"): v for k, v in ref.items() if k.startswith("ref_")}
     out["ring8_fraction"] = metrics.large_ring_fraction(picked)
+    out["pass_all"] = metrics.filter_pass_rate(picked)["all"]
     return out
 
 
@@ -179,6 +187,7 @@ def evaluate_set(smiles: list[str], achieved: np.ndarray, names: Sequence[str],
     out.update({f"ref_{k}": reference.get(k, math.nan) for k in props})
     out["ring8_fraction"] = metrics.large_ring_fraction(smiles)
     out["ref_ring8_fraction"] = reference.get("ring8_fraction", math.nan)
+    out["ref_pass_all"] = reference.get("pass_all", math.nan)
     out["fcd"] = metrics.fcd(smiles, fcd_ref) if fcd_ref is not None else math.nan
     out["stopped"] = float(np.mean(stopped)) if stopped is not None and len(stopped) else math.nan
     per = {}
@@ -209,6 +218,29 @@ def no_conditioning(smiles: Sequence[str], returns: np.ndarray, n: int,
     pick = rng.choice(len(smiles), n, replace=len(smiles) < n)
     return {"smiles": [smiles[i] for i in pick],
             "achieved": np.asarray(returns, dtype=np.float64)[pick], "stopped": None,
+            "seconds": 0.0}
+
+
+def data_at_targets(smiles: Sequence[str], returns: np.ndarray, levels: np.ndarray,
+                    per_target: int) -> dict:
+    """The lookup baseline as a :func:`run_policy` result, in the order of
+    ``np.repeat(levels, per_target, axis=0)``: for each of the [T, K] target ``levels``,
+    the ``per_target`` training molecules (``smiles`` [N], ``returns`` [N, K]) nearest it,
+    each objective in units of its training sd, nearest first (ties by index; repeated in
+    that order when fewer). Rows with a NaN return are never picked; ValueError when every
+    row has one."""
+    returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
+    ok = np.flatnonzero(~np.isnan(returns).any(axis=1))
+    if not len(ok):
+        raise ValueError("no training molecule has a return for every objective")
+    scale = returns[ok].std(axis=0)
+    scale[~(scale > 0)] = 1.0  # a constant objective: plain distance
+    picks = []
+    for level in np.asarray(levels, dtype=np.float64).reshape(len(levels), -1):
+        dist = (((returns[ok] - level) / scale) ** 2).sum(axis=1)  # [len(ok)]
+        nearest = ok[np.argsort(dist, kind="stable")[:per_target]]
+        picks.extend(np.resize(nearest, per_target).tolist())
+    return {"smiles": [smiles[i] for i in picks], "achieved": returns[picks], "stopped": None,
             "seconds": 0.0}
 
 
@@ -376,6 +408,7 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
         runs["uniform random"] = run_policy(policy, targets, scorer, seed, progress,
                                             uniform=True, max_steps=policy.default_max_steps)
         runs["no conditioning"] = no_conditioning(smiles, train_ret, len(targets), rng)
+        runs[AT_TARGETS] = data_at_targets(smiles, train_ret, levels, per_target)
         results = {}
         for name, r in runs.items():
             results[name] = evaluate_set(r["smiles"], r["achieved"], names, signs,

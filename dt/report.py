@@ -22,7 +22,10 @@ MOLGPT = {
     "mad_multi": {"tpsa": 3.80, "logp": 0.268, "sa": 0.180},
 }
 PROJECT_TARGETS = {"validity": 1.0, "uniqueness": 0.99, "novelty": 0.9,
-                   "mad": "below MolGPT's", "spearman": 0.9}
+                   "mad": "below MolGPT's", "spearman": 0.9,
+                   # drift on every task, against the training molecules: |SA mean - theirs|
+                   # and |PAINS+Brenk pass rate - theirs| at most these
+                   "sa_drift": 0.15, "pass_drift": 0.05}
 MODEL_LABELS = {"dt": "DT", "bc": "BC top 10%"}  # a result's "models" keys, in tables
 SHORT_LABELS = {"dt": "DT", "bc": "BC"}  # ... and in notes
 
@@ -80,8 +83,8 @@ def set_table(res: dict) -> str:
                      f"{fmt(m['sa_mean'])} ± {fmt(m['sa_sd'])}", m.get("ring8_fraction"),
                      m.get("fcd")])
     m = res["methods"]["DT"]
-    rows.append(["(training molecules)", None, None, None, None, None, None, None,
-                 m["ref_heavy_atoms_mean"], f"{fmt(m['ref_qed_mean'])} ± {fmt(m['ref_qed_sd'])}",
+    rows.append(["(training molecules)", None, None, None, None, None, m.get("ref_pass_all"),
+                 None, m["ref_heavy_atoms_mean"], f"{fmt(m['ref_qed_mean'])} ± {fmt(m['ref_qed_sd'])}",
                  f"{fmt(m['ref_sa_mean'])} ± {fmt(m['ref_sa_sd'])}",
                  m.get("ref_ring8_fraction"), None])
     return markdown(["method", "validity", "uniqueness", "unique@1000", "novelty", "IntDiv",
@@ -171,6 +174,7 @@ def targets_table(tasks: dict) -> list[dict]:
                          "molgpt": MOLGPT[metric], "target": f">= {goal}",
                          "met": bool(ours >= goal - 1e-12) if math.isfinite(ours) else False})
     for task, m in dts.items():
+        rows += _drift_rows(task, m)
         names = task.split(",")
         ref = MOLGPT["mad"] if len(names) == 1 else MOLGPT["mad_multi"]
         for n in names:
@@ -188,6 +192,20 @@ def targets_table(tasks: dict) -> list[dict]:
             rows.append({"metric": label.replace("MAD", "Spearman"), "ours": rho, "molgpt": None,
                          "target": f">= {PROJECT_TARGETS['spearman']}",
                          "met": bool(math.isfinite(rho) and rho >= PROJECT_TARGETS["spearman"])})
+    return rows
+
+
+def _drift_rows(task: str, m: dict) -> list[dict]:
+    """The drift targets of one task's DT row: mean SA and PAINS+Brenk pass rate, each
+    within its bound of the training molecules' (not met when either side is missing)."""
+    rows = []
+    for key, label, bound in (("sa_mean", "SA mean", PROJECT_TARGETS["sa_drift"]),
+                              ("pass_all", "PAINS+Brenk pass", PROJECT_TARGETS["pass_drift"])):
+        ours, ref = m.get(key), m.get(f"ref_{key}")
+        known = all(v is not None and math.isfinite(v) for v in (ours, ref))
+        rows.append({"metric": f"{label} ({task})", "ours": ours, "molgpt": None,
+                     "target": f"{fmt(ref)} ± {bound:g} (training molecules)",
+                     "met": bool(known and abs(ours - ref) <= bound + 1e-12)})
     return rows
 
 

@@ -112,7 +112,9 @@ def test_smoke_run(tmp_path):
     data = json.loads(out.read_text())
     task = data["tasks"]["qed"]
     methods = task["methods"]
-    for name in ("DT", "DT constant R̂", "BC top 10%", "uniform random", "no conditioning"):
+    assert "| data at the targets |" in r.stdout and "| PAINS+Brenk pass (qed) |" in r.stdout
+    for name in ("DT", "DT constant R̂", "BC top 10%", "uniform random", "no conditioning",
+                 "data at the targets"):
         m = methods[name]
         assert isinstance(m["validity"], float) and 0 <= m["validity"] <= 1, name
         assert isinstance(m["objectives"]["qed"]["mad"], float), name

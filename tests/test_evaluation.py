@@ -75,6 +75,25 @@ def test_baselines_pick_from_the_dataset():
     np.testing.assert_array_equal(run["achieved"], returns[rows])
 
 
+def test_data_at_the_targets_are_the_nearest_training_molecules():
+    smiles = ["C", "CC", "CCC", "CCCC", "CCCCC"]
+    one = np.array([[0.1], [0.5], [np.nan], [0.9], [0.45]])
+    run = evaluation.data_at_targets(smiles, one, np.array([[0.5], [1.0]]), 2)
+    # nearest first, per target in the sweep's order; the NaN row is never picked
+    assert run["smiles"] == ["CC", "CCCCC", "CCCC", "CC"] and run["stopped"] is None
+    np.testing.assert_array_equal(run["achieved"], one[[1, 4, 3, 1]])
+    assert evaluation.data_at_targets(smiles, one, np.array([[0.0]]), 6)["smiles"] == \
+        ["C", "CCCCC", "CC", "CCCC", "C", "CCCCC"]  # fewer than asked: repeated in order
+    # two objectives: distance in units of each one's sd, so that the wide one (tpsa-like)
+    # does not decide alone. In raw units the first row is nearer (0.5, 30) (0.5² + 0.5²
+    # against 3²); per sd (0.41 and 46) the second is
+    two = np.array([[0.0, 30.5], [0.5, 33.0], [1.0, 130.0]])
+    assert evaluation.data_at_targets(smiles[:3], two, np.array([[0.5, 30.0]]), 1)["smiles"] \
+        == ["CC"]
+    with pytest.raises(ValueError, match="no training molecule"):
+        evaluation.data_at_targets(["C"], np.array([[np.nan]]), np.array([[0.5]]), 1)
+
+
 def test_drift_warnings():
     m = {"sa_mean": 4.0, "ref_sa_mean": 3.0, "qed_mean": 0.7, "ref_qed_mean": 0.75,
          "heavy_atoms_mean": 40.0, "ref_heavy_atoms_mean": 25.0}
@@ -89,7 +108,7 @@ def _method(validity, mad, spearman=0.5) -> dict:
                           "pass_all", "stopped", "qed_mean", "qed_sd", "sa_mean", "sa_sd",
                           "ref_qed_mean", "ref_qed_sd", "ref_sa_mean", "ref_sa_sd")}
     m.update(validity=validity, heavy_atoms_mean=20.0, ref_heavy_atoms_mean=21.0, fcd=None,
-             ring8_fraction=0.0, ref_ring8_fraction=0.0)
+             ring8_fraction=0.0, ref_ring8_fraction=0.0, ref_pass_all=0.9)
     m["objectives"] = {"qed": {"top1": 0.9, "top10": 0.8, "top100": math.nan, "mad": mad,
                                "spearman": spearman, "within_tol": 0.25}}
     return m
@@ -106,6 +125,10 @@ def _result() -> dict:
             "extrapolation": None, "warnings": ["warning: made up"]}
 
 
+def rows_of(res: dict) -> dict:
+    return {r["metric"]: r for r in report.targets_table({"qed": res})}
+
+
 def test_tables_of_a_hand_made_result():
     assert [report.fmt(v) for v in (None, math.nan, True, 3, 0.12345, 12.345, 123.45, "x")] == \
         ["—", "—", "yes", "3", "0.123", "12.35", "123.5", "x"]
@@ -116,7 +139,7 @@ def test_tables_of_a_hand_made_result():
                         "| qed within ±0.050 |")
     assert lines[2] == "| DT | 0.900 | 0.800 | — | 0.040 | 0.950 | 0.250 |"
     assert report.set_table(res).splitlines()[-1].startswith(
-        "| (training molecules) | — | — | — | — | — | — | — | 21.00 | 0.500 ± 0.500 |")
+        "| (training molecules) | — | — | — | — | — | 0.900 | — | 21.00 | 0.500 ± 0.500 |")
     text = report.task_report(res)
     assert text.startswith("\n## qed\n\nDataset: 90 training / 10 validation molecules.\n")
     assert "Training (" not in text  # no training records: no training table
@@ -127,6 +150,13 @@ def test_tables_of_a_hand_made_result():
     assert rows["MAD qed"]["met"] and rows["MAD qed"]["molgpt"] == 0.056  # 0.04 < 0.056
     assert rows["MAD qed below the no-conditioning floor"]["target"] == "< 0.100"
     assert rows["Spearman qed"]["met"] and rows["validity (worst task)"]["met"]
+    sa, alerts = rows["SA mean (qed)"], rows["PAINS+Brenk pass (qed)"]
+    assert sa["met"] and sa["target"] == "0.500 ± 0.15 (training molecules)"  # 0.5 vs 0.5
+    assert not alerts["met"] and alerts["ours"] == 0.5  # 0.5 vs 0.9: more than 0.05 apart
+    res["methods"]["DT"]["pass_all"] = 0.86
+    assert rows_of(res)["PAINS+Brenk pass (qed)"]["met"]  # within 0.05 of 0.9
+    res["methods"]["DT"]["ref_pass_all"] = math.nan  # a result without the reference's
+    assert not rows_of(res)["PAINS+Brenk pass (qed)"]["met"]
     assert "| MAD qed | 0.040 | 0.056 | < 0.056 | yes |" in report.targets_markdown(
         list(rows.values()))
 
@@ -145,10 +175,14 @@ def test_evaluate_a_checkpoint(tiny_model, tiny_dataset, tiny_dataset_multi):
                          "methods", "extrapolation", "warnings", "seconds"]  # the bench's order
     assert res["task"] == "qed" and res["targets"]["n"] == 4 and lines[0].startswith("  rollouts: 4")
     assert list(res["methods"]) == ["DT", "DT constant R̂", "uniform random", "no conditioning",
-                                    "best of dataset"]  # no BC model given: no BC row
+                                    "data at the targets", "best of dataset"]  # no BC row
     for name, m in res["methods"].items():
         assert m["n"] == 4 and 0 <= m["validity"] <= 1, name
     assert res["tolerance"] == {"qed": 0.05}
+    near = res["methods"]["data at the targets"]
+    assert near["objectives"]["qed"]["mad"] <= res["methods"]["no conditioning"]["objectives"][
+        "qed"]["mad"] and near["novelty"] == 0.0  # looked up, not generated
+    assert 0 <= res["methods"]["DT"]["ref_pass_all"] <= 1
     assert set(res["extrapolation"]["methods"]) == {"DT", "DT constant R̂"}
     assert res["extrapolation"]["target"] > res["dataset"]["returns"]["qed"]["max"]
     assert res["models"]["dt"]["eval_trajectory"]["eval_steps"] == [3, 6]
