@@ -73,8 +73,9 @@ class GenerateArguments:
                 "beside the main process, at most 8."})
     filters: str | None = field(default=None, metadata={
         "help": "Keep only compounds that pass these filters (comma-separated): the RDKit "
-                "FilterCatalogs pains, brenk, nih, zinc, and rings (every ring of a size the "
-                "training corpus has); sampling more until --num pass or --max_draws."})
+                "FilterCatalogs pains, brenk, nih, zinc; rings (every ring of a size the "
+                "training corpus has); novel (none of the model's training molecules); "
+                "unique (no compound twice); sampling more until --num pass or --max_draws."})
     reject_unlikely: bool = field(default=False, metadata={
         "help": "Reject a compound whose least likely step is less likely (under the model) "
                 "than that of all but --loglik_quantile of the validation molecules, and "
@@ -296,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
             if msg:
                 print(f"warning: {msg}", file=sys.stderr)
         accept = Acceptance(policy, args.tolerance, args.filters, args.reject_unlikely,
-                            args.loglik_quantile)
+                            args.loglik_quantile, training)
         results, drawn, rejected = draw(policy, target, args.num, cfg, scorer, accept,
                                         args.max_draws)
     except (SamplingError, ScoringError, ValueError) as err:

@@ -11,9 +11,9 @@ from dataclasses import replace
 import numpy as np
 
 from dt.calibration import loglik_threshold
-from dt.chem import to_mol
+from dt.chem import canonical_smiles, to_mol
 from dt.grammar import ring_sizes_of
-from dt.metrics import passes_filters
+from dt.metrics import Training, is_novel, passes_filters
 from dt.policy import Policy, SamplingError
 from dt.sampling import Rollout, SamplingConfig, rollout
 from dt.scoring import Scorer
@@ -23,26 +23,36 @@ class Acceptance:
     """Which compounds a tolerance, structural filters and a likelihood threshold keep, and
     why the others were rejected (``rejected``, counted by reason). Called on a Rollout.
 
-    ``filters``: comma-separated RDKit FilterCatalog names (pains, brenk, nih, zinc) and
-    ``rings`` (every ring of a size the training corpus has). ``reject_unlikely``: reject a
-    compound whose least likely step is below the ``loglik_quantile`` of the validation
-    molecules' (saved by calibration). Raises SamplingError, or ValueError for an unknown
-    filter name, when a setting cannot be applied to ``policy``.
+    ``filters``: comma-separated RDKit FilterCatalog names (pains, brenk, nih, zinc),
+    ``rings`` (every ring of a size the training corpus has), ``novel`` (not one of the
+    ``training`` molecules: the model's novelty record, sorted hashes or canonical SMILES)
+    and ``unique`` (not a compound this object has already kept, by canonical SMILES).
+    ``reject_unlikely``: reject a compound whose least likely step is below the
+    ``loglik_quantile`` of the validation molecules' (saved by calibration). Raises
+    SamplingError, or ValueError for an unknown filter name, when a setting cannot be
+    applied to ``policy``.
     """
 
     def __init__(self, policy: Policy, tolerance: float | None = None,
                  filters: str | None = None, reject_unlikely: bool = False,
-                 loglik_quantile: float = 0.05):
+                 loglik_quantile: float = 0.05, training: Training | None = None):
         self.tolerance = tolerance
-        self.filters = [f.strip().upper() for f in filters.split(",")] if filters else []
-        self.rings = "RINGS" in self.filters  # ring sizes the corpus has, not a catalog
-        self.filters = [f for f in self.filters if f != "RINGS"]
+        names = [f.strip().upper() for f in filters.split(",")] if filters else []
+        # not catalogs: the corpus's ring sizes, the training record, the kept compounds
+        self.rings, self.novel, self.unique = ("RINGS" in names, "NOVEL" in names,
+                                               "UNIQUE" in names)
+        self.filters = [f for f in names if f not in ("RINGS", "NOVEL", "UNIQUE")]
         if self.filters:
             passes_filters(None, self.filters)  # ValueError (one line) for an unknown name
         self.ring_sizes = set(policy.grammar.ring_sizes or [])
         if self.rings and not self.ring_sizes:
             raise SamplingError(f"--filters rings: model {policy.path} does not know its "
                                 "corpus's ring sizes (its dataset predates them)")
+        if self.novel and training is None:
+            raise SamplingError(f"--filters novel: model {policy.path} has no record of its "
+                                "training molecules (training_molecules.safetensors)")
+        self.training = training
+        self.kept: set[str] = set()  # canonical SMILES of the compounds accepted so far
         self.threshold = None
         if reject_unlikely:
             if not 0 < loglik_quantile < 1:
@@ -55,8 +65,8 @@ class Acceptance:
 
     @property
     def active(self) -> bool:
-        return (self.tolerance is not None or bool(self.filters) or self.rings
-                or self.threshold is not None)
+        return (self.tolerance is not None or bool(self.filters) or self.rings or self.novel
+                or self.unique or self.threshold is not None)
 
     def __call__(self, r: Rollout) -> bool:
         if not r.smiles:
@@ -70,7 +80,13 @@ class Acceptance:
             self.rejected[f"fails {'+'.join(self.filters)}"] += 1
         elif self.rings and not set(ring_sizes_of([r.smiles])) <= self.ring_sizes:
             self.rejected["a ring size the corpus lacks"] += 1
+        elif self.novel and not is_novel([r.smiles], self.training)[0]:
+            self.rejected["a training molecule"] += 1
+        elif self.unique and canonical_smiles(r.smiles) in self.kept:
+            self.rejected["a duplicate"] += 1
         else:
+            if self.unique:  # last: only a compound that passed everything else counts
+                self.kept.add(canonical_smiles(r.smiles))
             return True
         return False
 

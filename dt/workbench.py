@@ -641,7 +641,8 @@ class Workbench:
         pool, keys = [], set()
         scorer = Scorer(policy.objectives, workers=0)
         try:
-            accept = Acceptance(policy, filters=filters)
+            accept = Acceptance(policy, filters=filters,
+                                training=load_training_molecules(self.model_dir))
             for attempt in range(3):  # more draws when too few new molecules come out
                 cfg = SamplingConfig(seed=seed + 104_729 * attempt, batch_size=256)
                 results, _, _ = draw(policy, tgt, n * oversample, cfg, scorer, accept,

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
+from dt.chem import canonical_smiles
 from dt.scores import describe
 
 from conftest import load_script
@@ -93,7 +94,8 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
 
     out = tmp_path / "f.csv"
     r = _gen("--model", str(tiny_model), "--target", "0.8", "--num", "4", "--filters",
-             "pains,brenk,rings", "--max_steps", "20", "--batch_size", "16", "--max_draws", "96",
+             "pains,brenk,rings,novel,unique", "--max_steps", "20", "--batch_size", "16",
+             "--max_draws", "96",
              "--out", str(out), "--workers", "0")
     assert r.returncode == 0, r.stderr[-2000:]
     rows = list(csv.DictReader(open(out)))
@@ -102,6 +104,8 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
     from dt.policy import Policy
     known = set(Policy.load(tiny_model).grammar.ring_sizes)
     assert all(set(ring_sizes_of([x["smiles"]])) <= known for x in rows)
+    assert all(x["novel"] == "True" for x in rows)  # none of the training molecules ...
+    assert len({canonical_smiles(x["smiles"]) for x in rows}) == len(rows)  # ... nor twice
     assert "drawn" in r.stdout and "drift: SA" in r.stdout
     assert "rejected:" in r.stdout or len(rows) == 4
 

@@ -1,0 +1,49 @@
+"""dt.selection: which compounds --tolerance and --filters keep, on hand-made rollouts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from dt.chem import canonical_smiles, molecule_hashes
+from dt.policy import SamplingError
+from dt.sampling import Rollout
+from dt.selection import Acceptance
+
+# all that Acceptance reads of a policy without --reject_unlikely
+POLICY = SimpleNamespace(path=Path("m"), grammar=SimpleNamespace(ring_sizes=[5, 6]))
+
+
+def _r(smiles: str, achieved: float = 0.5) -> Rollout:
+    return Rollout(smiles, np.array([0.5]), np.array([achieved]), steps=3, stopped=True)
+
+
+def test_novel_and_unique_keep_new_distinct_compounds_and_count_the_rest():
+    training = np.unique(molecule_hashes([canonical_smiles("CCO")]))  # the saved record's form
+    accept = Acceptance(POLICY, filters="novel,unique", training=training)
+    kept = [r.smiles for r in map(_r, ["OCC", "c1ccccc1", "C1=CC=CC=C1", "CCN", ""]) if accept(r)]
+    # OCC is ethanol (a training molecule); the Kekulé benzene repeats the aromatic one
+    assert kept == ["c1ccccc1", "CCN"]
+    assert accept.rejected == {"a training molecule": 1, "a duplicate": 1, "empty": 1}
+    assert Acceptance(POLICY, filters="unique").active  # no record needed without novel
+
+
+def test_unique_counts_only_compounds_that_passed_everything_else():
+    accept = Acceptance(POLICY, tolerance=0.1, filters="unique")
+    assert not accept(_r("CCN", achieved=0.9))  # outside the tolerance: not kept ...
+    assert accept(_r("CCN"))  # ... so the same molecule within it is not a duplicate
+    assert not accept(_r("NCC")) and accept.rejected["a duplicate"] == 1
+
+
+def test_rings_and_catalogs_and_their_errors():
+    accept = Acceptance(POLICY, filters="rings,pains")
+    assert accept(_r("c1ccccc1")) and not accept(_r("C1CCCCCCC1"))  # an 8-ring
+    assert accept.rejected == {"a ring size the corpus lacks": 1}
+    with pytest.raises(SamplingError, match="no record of its training molecules"):
+        Acceptance(POLICY, filters="novel")
+    with pytest.raises(ValueError, match="unknown filter"):
+        Acceptance(POLICY, filters="novel,nosuch", training=np.zeros(0, np.int64))
+    assert not Acceptance(POLICY).active
