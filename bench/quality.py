@@ -49,8 +49,8 @@ sys.path.append(str(Path(__file__).resolve().parent))  # quality_cache, also whe
 
 from dt.calibration import CALIBRATION_MOLECULES  # noqa: E402
 from dt.cli import machine_info  # noqa: E402
-from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, targets_markdown, targets_table,  # noqa: E402
-                       task_report, write_json)
+from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, summary_table, targets_markdown,  # noqa: E402
+                       targets_table, task_report, write_json)
 from quality_cache import (ROOT, build_cfg_for, config_hash, determining,  # noqa: E402
                            ensure_dataset, ensure_model, slug)
 
@@ -265,6 +265,9 @@ def main(argv=None) -> int:
             + (f"; ~{left / 60:.1f} min left" if i + 1 < len(args.task_list) else ""))
     for res in tasks.values():
         log(task_report(res))
+    log("\n## Summary (the DT row of each task; realism in parentheses: the training "
+        "molecules', then the data at the targets')\n")
+    log(summary_table(tasks))
     rows = targets_table(tasks)
     log("\n## Targets (DT rows; MolGPT on GuacaMol as published, not the same data)\n")
     log(targets_markdown(rows))

@@ -159,6 +159,38 @@ def task_report(res: dict) -> str:
     return "\n".join(out + list(res["warnings"]))
 
 
+def summary_table(tasks: dict) -> str:
+    """One row per task of ``tasks`` {task: result}: the DT's calibration (per objective,
+    "/"-joined for a joint task, beside the no-conditioning floor and MolGPT's MAD), its
+    realism beside the training molecules' and the data at the targets', its molecule
+    metrics, and its training (validation loss, seconds, calibrated T and w)."""
+    rows = []
+    for task, res in tasks.items():
+        m, floor = res["methods"]["DT"], res["methods"]["no conditioning"]
+        near = res["methods"].get("data at the targets", {})
+        names = res["objectives"]
+        ref = MOLGPT["mad"] if len(names) == 1 else MOLGPT["mad_multi"]
+
+        def joined(get) -> str:
+            return " / ".join(fmt(get(n)) for n in names)
+        dt = res["models"].get("dt", {})
+        train, cal = dt.get("train") or {}, dt.get("calibration") or {}
+        rows.append([
+            task, joined(lambda n: m["objectives"][n]["mad"]),
+            joined(lambda n: floor["objectives"][n]["mad"]), joined(ref.get),
+            joined(lambda n: m["objectives"][n]["spearman"]),
+            joined(lambda n: m["objectives"][n]["within_tol"]),
+            f"{fmt(m['sa_mean'], 2)} ({fmt(m['ref_sa_mean'], 2)}; {fmt(near.get('sa_mean'), 2)})",
+            f"{fmt(m['pass_all'])} ({fmt(m.get('ref_pass_all'))}; {fmt(near.get('pass_all'))})",
+            m.get("ring8_fraction"), m.get("fcd"), m["uniqueness"], m["novelty"],
+            (train.get("eval") or {}).get("eval_loss"), train.get("train_runtime_s"),
+            f"{fmt((cal.get('temperature') or {}).get('best'), 1)}, "
+            f"{fmt((cal.get('guidance') or {}).get('best'), 0)}"])
+    return markdown(["task", "MAD", "floor", "MolGPT", "Spearman", "within ±tol",
+                     "SA (data; at targets)", "PAINS+Brenk (data; at targets)", "ring 8+",
+                     "FCD", "uniqueness", "novelty", "val loss", "train s", "T, w"], rows)
+
+
 def targets_table(tasks: dict) -> list[dict]:
     """The project's targets, checked on the DT rows of ``tasks`` {task: result}: one
     {"metric", "ours", "molgpt", "target", "met"} per check."""

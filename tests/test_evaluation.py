@@ -153,6 +153,11 @@ def test_tables_of_a_hand_made_result():
     sa, alerts = rows["SA mean (qed)"], rows["PAINS+Brenk pass (qed)"]
     assert sa["met"] and sa["target"] == "0.500 ± 0.15 (training molecules)"  # 0.5 vs 0.5
     assert not alerts["met"] and alerts["ours"] == 0.5  # 0.5 vs 0.9: more than 0.05 apart
+    summary = report.summary_table({"qed": res}).splitlines()
+    assert summary[0].startswith("| task | MAD | floor | MolGPT | Spearman |")
+    # no data-at-the-targets row and no training record in this result: dashes, not errors
+    assert summary[2] == ("| qed | 0.040 | 0.100 | 0.056 | 0.950 | 0.250 | 0.50 (0.50; —) "
+                          "| 0.500 (0.900; —) | 0.000 | — | 0.500 | 0.500 | — | — | —, — |")
     res["methods"]["DT"]["pass_all"] = 0.86
     assert rows_of(res)["PAINS+Brenk pass (qed)"]["met"]  # within 0.05 of 0.9
     res["methods"]["DT"]["ref_pass_all"] = math.nan  # a result without the reference's
