@@ -411,6 +411,8 @@ SPEC_SUFFIXES = (".json", ".toml")  # an --objective ending so is a spec file
 def is_spec_file(spec: str) -> bool:
     """Whether an --objective value names a spec file (rather than objectives)."""
     return spec.strip().lower().endswith(SPEC_SUFFIXES)
+
+
 # --rewards auto gives these scores terminal rewards and every other one dense rewards. QED and
 # SA are not sums over atoms: one edit can move them either way, so the change after each edit
 # says little about the final value, and the conditional prior holds them terminal. Measured
