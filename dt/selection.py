@@ -13,10 +13,13 @@ import numpy as np
 from dt.calibration import loglik_threshold
 from dt.chem import canonical_smiles, to_mol
 from dt.grammar import ring_sizes_of
-from dt.metrics import Training, is_novel, passes_filters
+from dt.metrics import FILTER_CATALOGS, Training, is_novel, passes_filters
 from dt.policy import Policy, SamplingError
 from dt.sampling import Rollout, SamplingConfig, rollout
 from dt.scoring import Scorer
+
+
+OWN_FILTERS = ("RINGS", "NOVEL", "UNIQUE")  # --filters names that are not RDKit catalogs
 
 
 class Acceptance:
@@ -39,11 +42,14 @@ class Acceptance:
         self.tolerance = tolerance
         names = [f.strip().upper() for f in filters.split(",")] if filters else []
         # not catalogs: the corpus's ring sizes, the training record, the kept compounds
-        self.rings, self.novel, self.unique = ("RINGS" in names, "NOVEL" in names,
-                                               "UNIQUE" in names)
-        self.filters = [f for f in names if f not in ("RINGS", "NOVEL", "UNIQUE")]
+        self.rings, self.novel, self.unique = (f in names for f in OWN_FILTERS)
+        self.filters = [f for f in names if f not in OWN_FILTERS]
         if self.filters:
-            passes_filters(None, self.filters)  # ValueError (one line) for an unknown name
+            unknown = [f for f in self.filters if f not in FILTER_CATALOGS]
+            if unknown:
+                known = [c.lower() for c in (*FILTER_CATALOGS, *OWN_FILTERS)]
+                raise ValueError(f"unknown filter(s) {', '.join(f.lower() for f in unknown)}; "
+                                 f"known: {', '.join(known)}")
         self.ring_sizes = set(policy.grammar.ring_sizes or [])
         if self.rings and not self.ring_sizes:
             raise SamplingError(f"--filters rings: model {policy.path} does not know its "

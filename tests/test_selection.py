@@ -44,6 +44,7 @@ def test_rings_and_catalogs_and_their_errors():
     assert accept.rejected == {"a ring size the corpus lacks": 1}
     with pytest.raises(SamplingError, match="no record of its training molecules"):
         Acceptance(POLICY, filters="novel")
-    with pytest.raises(ValueError, match="unknown filter"):
+    with pytest.raises(ValueError, match="unknown filter.s. nosuch; known: pains, brenk, nih, "
+                       "zinc, rings, novel, unique"):
         Acceptance(POLICY, filters="novel,nosuch", training=np.zeros(0, np.int64))
     assert not Acceptance(POLICY).active
