@@ -88,11 +88,12 @@ class Acceptance:
             self.rejected["a ring size the corpus lacks"] += 1
         elif self.novel and not is_novel([r.smiles], self.training)[0]:
             self.rejected["a training molecule"] += 1
-        elif self.unique and canonical_smiles(r.smiles) in self.kept:
-            self.rejected["a duplicate"] += 1
+        elif not self.unique:
+            return True
+        elif (key := canonical_smiles(r.smiles)) in self.kept:  # last: only a compound
+            self.rejected["a duplicate"] += 1  # that passed everything else counts as kept
         else:
-            if self.unique:  # last: only a compound that passed everything else counts
-                self.kept.add(canonical_smiles(r.smiles))
+            self.kept.add(key)
             return True
         return False
 
