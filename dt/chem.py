@@ -44,6 +44,13 @@ def canonical_smiles(mol_or_smiles: Chem.Mol | str, stereo: bool = False) -> str
     return Chem.MolToSmiles(mol, isomericSmiles=stereo)
 
 
+def short_hashes(hashes: np.ndarray) -> np.ndarray:
+    """The top 32 bits (int32 [N]) of :func:`molecule_hashes` values [N], for a record half
+    the size: a query then falsely matches one of N recorded molecules with probability
+    about N / 2**32 (2e-4 for a million). The order is kept, so sorted input stays sorted."""
+    return (np.asarray(hashes, dtype=np.int64) >> 32).astype(np.int32)
+
+
 def molecule_hashes(smiles: list[str]) -> np.ndarray:
     """Stable 64-bit hashes (int64 [N]) of SMILES strings, for compact membership records.
 

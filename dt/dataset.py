@@ -25,8 +25,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from safetensors.numpy import load_file, save_file
 
-from dt.chem import molecule_hashes
+from dt.chem import molecule_hashes, short_hashes
 from dt.corpus import BuildError
+from dt.files import write_atomic
 
 DATASET_FORMAT = "moldt-trajectories"
 DATASET_VERSION = 1
@@ -326,15 +327,36 @@ def load_trajectories(name: str) -> LoadedData:
 def save_training_molecules(directory: str | Path, smiles: list[str],
                             extra: np.ndarray | None = None) -> None:
     """The compact novelty record: sorted unique 64-bit hashes of canonical SMILES (plus
-    ``extra`` hashes: a prior's molecules, which a fine-tuned model has also seen)."""
+    ``extra`` hashes: a prior's molecules, which a fine-tuned model has also seen). A short
+    (int32, ``dt.chem.short_hashes``) ``extra``, as the shipped conditional prior's record
+    is, makes the whole record short: one width per record."""
     hashes = molecule_hashes(smiles)
     if extra is not None:
-        hashes = np.concatenate([hashes, extra])
-    hashes = np.unique(hashes)
-    save_file({"hashes": hashes}, str(Path(directory) / TRAINING_MOLECULES))
+        if extra.dtype == np.int32:
+            hashes = short_hashes(hashes)
+        hashes = np.concatenate([hashes, extra.astype(hashes.dtype, copy=False)])
+    _write_record(directory, np.unique(hashes))
+
+
+def shorten_training_molecules(directory: str | Path) -> int:
+    """Rewrite ``directory``'s novelty record as short hashes (int32, half the bytes; how
+    the shipped conditional prior keeps its 975,000 molecules under 5 MB) and return how
+    many distinct hashes it holds. FileNotFoundError when there is no record."""
+    hashes = load_training_molecules(directory)
+    if hashes is None:
+        raise FileNotFoundError(f"{directory} has no {TRAINING_MOLECULES}")
+    short = np.unique(short_hashes(hashes))
+    _write_record(directory, short)
+    return len(short)
+
+
+def _write_record(directory: str | Path, hashes: np.ndarray) -> None:
+    write_atomic(Path(directory) / TRAINING_MOLECULES,
+                 lambda tmp: save_file({"hashes": hashes}, tmp))
 
 
 def load_training_molecules(directory: str | Path) -> np.ndarray | None:
-    """Sorted int64 hashes of the training molecules, or None if the record is absent."""
+    """Sorted hashes of the training molecules (int64, or int32 for a short record: see
+    :func:`save_training_molecules`), or None if the record is absent."""
     p = Path(directory) / TRAINING_MOLECULES
     return load_file(str(p))["hashes"] if p.is_file() else None

@@ -22,7 +22,7 @@ from rdkit import Chem, DataStructs
 from rdkit.Chem import rdFingerprintGenerator
 from rdkit.Chem.FilterCatalog import FilterCatalog, FilterCatalogParams
 
-from dt.chem import canonical_smiles, molecule_hashes, to_mol
+from dt.chem import canonical_smiles, molecule_hashes, short_hashes, to_mol
 from dt.scores import score_mol
 
 FILTER_CATALOGS: tuple[str, ...] = ("PAINS", "BRENK", "NIH", "ZINC")
@@ -31,8 +31,9 @@ DEFAULT_FILTERS: tuple[str, ...] = ("PAINS", "BRENK")
 MAX_DIVERSITY_MOLECULES = 5000
 MAX_DRIFT_MOLECULES = 10_000
 
-# A training set is either canonical SMILES or the sorted int64 hashes of them
-# (``dt.training.load_training_molecules``).
+# A training set is either canonical SMILES or the sorted hashes of them: int64
+# (``dt.chem.molecule_hashes``) or their int32 top halves (``dt.chem.short_hashes``), as
+# ``dt.dataset.load_training_molecules`` returns them.
 Training = np.ndarray | Collection[str]
 
 
@@ -114,7 +115,8 @@ def unique_at(smiles: Sequence[str | None], ks: Sequence[int] = (1000, 10000)) -
 def _in_training(keys: Sequence[str], training: Training) -> np.ndarray:
     """[N] bool: is each canonical SMILES in ``training`` (see :func:`novelty`)."""
     if isinstance(training, np.ndarray):
-        hashes = training.astype(np.int64, copy=False)
+        short = training.dtype == np.int32  # a short record: compare top halves
+        hashes = training if short else training.astype(np.int64, copy=False)
         if hashes.ndim != 1:
             raise ValueError(f"training hashes must be 1-D, got shape {hashes.shape}")
         if len(hashes) > 1 and not (hashes[:-1] <= hashes[1:]).all():
@@ -122,6 +124,8 @@ def _in_training(keys: Sequence[str], training: Training) -> np.ndarray:
         if len(keys) == 0 or len(hashes) == 0:
             return np.zeros(len(keys), dtype=bool)
         query = molecule_hashes(list(keys))
+        if short:
+            query = short_hashes(query)
         pos = np.searchsorted(hashes, query).clip(max=len(hashes) - 1)
         return hashes[pos] == query
     known = training if isinstance(training, (set, frozenset)) else set(training)
@@ -147,7 +151,8 @@ def novelty(smiles: Sequence[str | None], training: Training) -> float:
 
     ``training`` is either a collection of canonical SMILES (``dt.chem.canonical_smiles``)
     or a sorted int64 array of ``dt.chem.molecule_hashes`` of them (the record saved with a
-    model); both give the same answer, up to 64-bit hash collisions. Raises ValueError for
+    model; int32: their ``dt.chem.short_hashes``); both give the same answer, up to hash
+    collisions (about N / 2**32 per query for a short record of N molecules). Raises ValueError for
     an unsorted hash array. NaN when there is no valid molecule.
     """
     return _novelty(_valid(smiles).keys, training)

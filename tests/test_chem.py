@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit, to_mol
+from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit, short_hashes, to_mol
 
 # RDKit's parse-error line for an unclosed ring, as it prints it to stderr.
 _PARSE_ERROR = "SMILES Parse Error"
@@ -115,6 +115,15 @@ def test_molecule_hashes_are_pinned_int64_values():
     h = molecule_hashes(["CCO", "c1ccccc1", ""])
     assert h.dtype == np.int64 and h.shape == (3,)
     assert h.tolist() == [-4371986520294612883, -5212566591749869834, -5426141060434712860]
+
+
+def test_short_hashes_are_the_top_halves_and_keep_the_order():
+    h = molecule_hashes(["CCO", "c1ccccc1", ""])
+    short = short_hashes(h)
+    assert short.dtype == np.int32
+    assert short.tolist() == [-1017932436, -1213645235, -1263371916]  # the pinned values >> 32
+    ordered = np.sort(molecule_hashes([f"C{i}" for i in range(50)]))
+    assert (np.diff(short_hashes(ordered)) >= 0).all()  # a sorted record stays sorted
 
 
 def test_molecule_hashes_hash_the_string_not_the_molecule():

@@ -10,7 +10,7 @@ from rdkit import DataStructs
 from rdkit.Chem import rdFingerprintGenerator
 from rdkit.Chem.FilterCatalog import FilterCatalog, FilterCatalogParams
 
-from dt.chem import canonical_smiles, molecule_hashes, to_mol
+from dt.chem import canonical_smiles, molecule_hashes, short_hashes, to_mol
 from dt.metrics import (
     calibration,
     calibration_table,
@@ -91,6 +91,15 @@ def test_is_novel_per_compound():
         got = is_novel(generated, t)
         assert got.dtype == bool and got.shape == (6,)
         np.testing.assert_array_equal(got, expected)
+
+
+def test_a_short_record_gives_the_same_novelty():
+    training = ["CCO", "c1ccccc1", "CC(=O)O"]
+    generated = ["OCC", "CCO", "CCN", "C1=CC=CC=C1", "CCCC", None, "bad("]
+    short = np.unique(short_hashes(hashes_of(training)))
+    assert short.dtype == np.int32
+    assert novelty(generated, short) == pytest.approx(0.5)  # as with the 64-bit record
+    np.testing.assert_array_equal(is_novel(generated, short), is_novel(generated, hashes_of(training)))
 
 
 def test_novelty_against_empty_or_edge_hashes():

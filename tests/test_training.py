@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -64,6 +65,28 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
     assert load_training_molecules(out / "checkpoint-2") is not None  # every checkpoint complete
     assert not (out / "checkpoint-2" / "training_args.bin").exists()  # its arguments as JSON
     assert json.loads((out / "checkpoint-2" / "training_args.json").read_text())["max_steps"] == 4
+
+
+def test_a_short_prior_record_makes_a_short_record_and_records_can_be_shortened(tmp_path):
+    from dt.chem import canonical_smiles, molecule_hashes, short_hashes
+    from dt.dataset import save_training_molecules, shorten_training_molecules
+    from dt.metrics import novelty
+
+    ours, prior = ["CCO", "CCN"], ["c1ccccc1", "CCO"]
+    key = [canonical_smiles(s) for s in ours + prior]
+    save_training_molecules(tmp_path / "long", ours, np.unique(molecule_hashes(key[2:])))
+    long = load_training_molecules(tmp_path / "long")
+    assert long.dtype == np.int64 and len(long) == 3  # ethanol once
+    save_training_molecules(tmp_path / "short", ours, np.unique(short_hashes(
+        molecule_hashes(key[2:]))))
+    short = load_training_molecules(tmp_path / "short")
+    assert short.dtype == np.int32 and short.tolist() == sorted(short_hashes(long).tolist())
+    generated = ["OCC", "c1ccccc1", "CCCl", "CCBr"]  # two known, two new
+    assert novelty(generated, long) == novelty(generated, short) == 0.5
+    assert shorten_training_molecules(tmp_path / "long") == 3
+    np.testing.assert_array_equal(load_training_molecules(tmp_path / "long"), short)
+    with pytest.raises(FileNotFoundError, match="no training_molecules.safetensors"):
+        shorten_training_molecules(tmp_path)
 
 
 def test_same_seed_same_model_whatever_came_before(tiny_dataset, tmp_path):
