@@ -73,7 +73,8 @@ class ScriptArguments:
 
 def _calibration_line(what: str, symbol: str, sweep: dict, calibration: dict) -> str:
     """One line: the chosen value and each candidate's mean |achieved - target| on the
-    validation targets, in the objective's units (one objective) or in training sd."""
+    validation targets, in the objective's units (one objective) or in training sd, with
+    the realism checks a candidate failed in brackets."""
     names, scale = calibration["names"], calibration["scale"]
     if len(names) == 1:
         unit = f"mean |achieved - target| {names[0]}"
@@ -81,8 +82,13 @@ def _calibration_line(what: str, symbol: str, sweep: dict, calibration: dict) ->
     else:
         unit = "mean |achieved - target| in training sd, averaged over objectives"
         errs = sweep["mad"]
+    checks = sweep.get("checks", {})
+
+    def failed(k) -> str:
+        bad = checks.get(k, {}).get("failed")
+        return f" [fails {'+'.join(bad)}]" if bad else ""
     return (f"{what} {sweep['best']} ({unit}: "
-            + ", ".join(f"{symbol}={k}: {v:.3f}" for k, v in errs.items()) + ")")
+            + ", ".join(f"{symbol}={k}: {v:.3f}{failed(k)}" for k, v in errs.items()) + ")")
 
 
 def _map_line(calibration: dict) -> str:

@@ -95,7 +95,7 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
     """Train (or reuse) the DT (kind 'dt') or BC (kind 'bc') model; calibrate it."""
     from transformers import EarlyStoppingCallback
 
-    from dt.calibration import calibrate_on_data
+    from dt.calibration import CALIBRATION_RULE, calibrate_on_data
     from dt.evaluation import eval_trajectory
     from dt.training import DTTrainingArguments, ModelArguments, train
 
@@ -109,6 +109,13 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
             record = {}
         if record.get("key") == json_safe(key):
             log(f"  {kind}: reusing {out} (trained {record['train']['steps']} steps)")
+            if args.calibrate > 0 and record.get("calibration_rule") != CALIBRATION_RULE:
+                # calibration changed, not the weights: choose the sampling defaults again
+                log(f"  {kind}: recalibrating ({CALIBRATION_RULE})")
+                record["calibration"] = json_safe(calibrate_on_data(
+                    out, data, args.calibrate, seed=args.seed, likelihoods=False))
+                record["calibration_rule"] = CALIBRATION_RULE
+                write_json(record_path, record)
             return {**record, "dir": str(out), "reused": True}
     # BC: the top 10% by return, low SA counting as better (train()'s one selection)
     model_args = ModelArguments(hidden_size=args.hidden_size, n_layer=args.n_layer,
@@ -140,6 +147,6 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
                                         likelihoods=False)
     record = {"key": key, "train": {**asdict(result), "wall_s": wall},
               "eval_trajectory": eval_trajectory(out / "training_log.jsonl"),
-              "calibration": calibration}
+              "calibration": calibration, "calibration_rule": CALIBRATION_RULE}
     write_json(record_path, record)
     return {**json_safe(record), "dir": str(out), "reused": False}

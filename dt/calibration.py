@@ -3,7 +3,8 @@
 Three things are chosen from measurements after training and saved in the checkpoint's
 ``config.json`` (``metadata.sampling``), so that ``generate.py`` uses them by default:
 
-- the temperature, by the calibration error (target vs achieved) of a small sweep;
+- the temperature, by the calibration error (target vs achieved) of a small sweep, among
+  the settings whose compounds are realistic (:func:`realism_checks`);
 - the guidance weight w (models trained with ``--return_dropout``), the same way;
 - on request, the target map (:mod:`dt.target_map`): which return to condition on so that
   the mean achieved value meets a target, fitted at that temperature and guidance and kept
@@ -26,13 +27,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dt import metrics
 from dt.dataset import LoadedData
-from dt.evaluation import sampled_targets, target_sweep
+from dt.evaluation import data_at_targets, sampled_targets, target_sweep
 from dt.features import chem_features, state_features
 from dt.files import write_text_atomic
 from dt.grammar import GrammarError
 from dt.policy import Policy
-from dt.sampling import SamplingConfig, rollout
+from dt.report import PROJECT_TARGETS
+from dt.sampling import Rollout, SamplingConfig, rollout
 from dt.scoring import Scorer, default_workers
 from dt.target_map import fit_target_map
 
@@ -51,6 +54,63 @@ CALIBRATION_MOLECULES = 256
 # map lowered MAD by 12% on an independent sweep, scored z = 1.97 on its 256 targets, the
 # main job's QED model, whose map was noise, 0.52.
 MAP_MIN_Z = 1.645
+# The realism checks a sampling setting must pass to be chosen by its calibration error: the
+# quality benchmark's drift targets and uniqueness target (dt.report.PROJECT_TARGETS). A
+# colder or more strongly guided setting can calibrate better by reaching the targets with
+# molecules unlike real ones at those targets (more PAINS/Brenk alerts, higher SA) or by
+# repeating itself; BENCHMARKS.md, "Calibration that checks realism".
+# What chooses the defaults, recorded with a benchmark's reused models so that a changed rule
+# recalibrates them (the weights stay).
+CALIBRATION_RULE = "lowest error among the settings passing the realism checks"
+SA_DRIFT = PROJECT_TARGETS["sa_drift"]
+PASS_DRIFT = PROJECT_TARGETS["pass_drift"]
+MIN_UNIQUENESS = PROJECT_TARGETS["uniqueness"]
+
+
+def realism_reference(smiles: Sequence[str], returns: np.ndarray, targets: np.ndarray
+                      ) -> dict | None:
+    """What real molecules give at the calibration ``targets`` [N, K]: for each target the
+    molecule of ``smiles`` (with logged ``returns`` [M, K]) nearest it
+    (:func:`dt.evaluation.data_at_targets`), and of those N molecules {"sa_mean", "pass_all"
+    (PAINS + Brenk), "n"}. None when there is nothing to compare against (no targets, no
+    molecule with every return)."""
+    returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
+    if not len(targets) or not len(smiles) or returns.shape[1] == 0:
+        return None
+    try:
+        picked = data_at_targets(smiles, returns, targets, 1)["smiles"]
+    except ValueError:  # no molecule has every return
+        return None
+    prof = metrics.drift_profile(picked, max_molecules=None)
+    return {"sa_mean": prof["sa_mean"], "pass_all": prof["pass_all"], "n": len(picked)}
+
+
+def realism_checks(smiles: Sequence[str], reference: dict | None) -> dict:
+    """The realism of one sweep point's compounds (invalid ones as ""): {"sa_mean",
+    "pass_all", "uniqueness", "failed": names of the checks not passed}. The checks:
+    uniqueness at least MIN_UNIQUENESS; with a :func:`realism_reference`, mean SA within
+    SA_DRIFT of the reference's and the PAINS+Brenk pass rate at most PASS_DRIFT below it (a
+    higher one is no fault)."""
+    prof = metrics.drift_profile(list(smiles), max_molecules=None)
+    out = {"sa_mean": prof["sa_mean"], "pass_all": prof["pass_all"],
+           "uniqueness": metrics.uniqueness(list(smiles)), "failed": []}
+    if not out["uniqueness"] >= MIN_UNIQUENESS:  # NaN (nothing valid) fails too
+        out["failed"].append("uniqueness")
+    if reference is not None:
+        if not abs(out["sa_mean"] - reference["sa_mean"]) <= SA_DRIFT + 1e-12:
+            out["failed"].append("sa")
+        if not out["pass_all"] >= reference["pass_all"] - PASS_DRIFT - 1e-12:
+            out["failed"].append("pains_brenk")
+    return out
+
+
+def _errors(policy: Policy, res: Sequence[Rollout], targets: np.ndarray) -> np.ndarray:
+    """[N, Kc] |achieved - target| of rollouts ``res`` for ``targets`` [N, K]."""
+    ach = np.stack([r.achieved for r in res])
+    computed = ~policy.objectives.measured()  # [K]
+    scale = np.asarray(policy.spec.return_scale, dtype=np.float64).reshape(-1)
+    scale = np.broadcast_to(scale, (ach.shape[1],))
+    return np.abs(ach - targets)[:, computed] / scale[computed]
 
 
 def calibration_errors(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
@@ -58,12 +118,7 @@ def calibration_errors(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
     """[N, Kc] |achieved - target| of one rollout per target row, for the computed objectives
     (a measured one is not observed at generation), each in units of its return scale (NaN:
     not scored)."""
-    res = rollout(policy, targets, cfg, scorer)
-    ach = np.stack([r.achieved for r in res])
-    computed = ~policy.objectives.measured()  # [K]
-    scale = np.asarray(policy.spec.return_scale, dtype=np.float64).reshape(-1)
-    scale = np.broadcast_to(scale, (ach.shape[1],))
-    return np.abs(ach - targets)[:, computed] / scale[computed]
+    return _errors(policy, rollout(policy, targets, cfg, scorer), targets)
 
 
 def _nanmean(x: np.ndarray, axis=None):
@@ -79,14 +134,30 @@ def calibration_error(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
     return float(_nanmean(calibration_errors(policy, targets, cfg, scorer)))
 
 
-def _best(errors: dict) -> float:
-    return min(errors, key=lambda k: (np.nan_to_num(errors[k], nan=np.inf), k))
+def sweep_point(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
+                reference: dict | None = None) -> tuple[float, dict]:
+    """One setting of a calibration sweep: (calibration error as :func:`calibration_error`,
+    :func:`realism_checks` of the same rollouts against ``reference``)."""
+    res = rollout(policy, targets, cfg, scorer)
+    return (float(_nanmean(_errors(policy, res, targets))),
+            realism_checks([r.smiles for r in res], reference))
+
+
+def _best(errors: dict, checks: dict | None = None) -> float:
+    """The setting with the fewest failed realism checks, then the lowest error, then the
+    smallest value."""
+    checks = checks or {}
+    return min(errors, key=lambda k: (len(checks.get(k, {}).get("failed", ())),
+                                      np.nan_to_num(errors[k], nan=np.inf), k))
 
 
 def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
                           seed: int = 0, scorer: Scorer | None = None,
-                          guidance: float | None = None, extend: int = 2) -> dict:
-    """The calibration error for each temperature; returns {"best": T, "mad": {T: err},
+                          guidance: float | None = None, extend: int = 2,
+                          reference: dict | None = None) -> dict:
+    """The calibration error and realism checks (:func:`realism_checks` against
+    ``reference``) for each temperature; the best is the one with the fewest failed checks,
+    then the lowest error. Returns {"best": T, "mad": {T: err}, "checks": {T: checks},
     "extended": n, "at_lower_edge": bool}. When the best is the highest temperature tried,
     the grid is extended above it (x1.3, at most ``extend`` times, counted in "extended").
     It is not extended below its lowest value: colder sampling lowers the error by
@@ -94,34 +165,42 @@ def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMP
     (BENCHMARKS.md, "The levers on the default QED task"), so a best at the lower edge is
     reported as such instead."""
     scorer = scorer or Scorer(policy.objectives)
+    mads: dict = {}
+    checks: dict = {}
 
-    def error(t: float) -> float:
-        return calibration_error(policy, targets, SamplingConfig(
-            temperature=t, seed=seed, guidance=guidance, target_map=False), scorer)
-    mads = {t: error(t) for t in temperatures}
+    def measure(t: float) -> None:
+        mads[t], checks[t] = sweep_point(policy, targets, SamplingConfig(
+            temperature=t, seed=seed, guidance=guidance, target_map=False), scorer, reference)
+    for t in temperatures:
+        measure(t)
     extended = 0
-    while extended < extend and _best(mads) == max(mads):
-        new = round(_best(mads) * 1.3, 3)
-        mads[new] = error(new)
+    while extended < extend and _best(mads, checks) == max(mads):
+        measure(round(_best(mads, checks) * 1.3, 3))
         extended += 1
-    best = _best(mads)
-    return {"best": best, "mad": dict(sorted(mads.items())), "extended": extended,
+    best = _best(mads, checks)
+    return {"best": best, "mad": dict(sorted(mads.items())),
+            "checks": dict(sorted(checks.items())), "extended": extended,
             "at_lower_edge": best == min(mads)}
 
 
 def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEIGHTS,
                        temperature: float | None = None, seed: int = 0,
-                       scorer: Scorer | None = None, known: dict | None = None) -> dict:
-    """The calibration error for each guidance weight; {"best": w, "mad": {w: err}}. Errors
-    in ``known`` ({w: err}, measured with the same targets, temperature and seed) are not
-    measured again."""
+                       scorer: Scorer | None = None, known: dict | None = None,
+                       reference: dict | None = None) -> dict:
+    """The calibration error and realism checks for each guidance weight, chosen as
+    :func:`calibrate_temperature` chooses; {"best": w, "mad": {w: err}, "checks": {w:
+    checks}}. Points in ``known`` ({w: (err, checks)}, measured with the same targets,
+    temperature, seed and reference) are not measured again."""
     scorer = scorer or Scorer(policy.objectives)
     known = known or {}
-    mads = {w: known[w] if w in known else calibration_error(
-                policy, targets, SamplingConfig(temperature=temperature, seed=seed, guidance=w,
-                                                target_map=False), scorer)
-            for w in weights}
-    return {"best": _best(mads), "mad": mads}
+    points = {w: known[w] if w in known else sweep_point(
+                  policy, targets, SamplingConfig(temperature=temperature, seed=seed,
+                                                  guidance=w, target_map=False),
+                  scorer, reference)
+              for w in weights}
+    mads = {w: p[0] for w, p in points.items()}
+    checks = {w: p[1] for w, p in points.items()}
+    return {"best": _best(mads, checks), "mad": mads, "checks": checks}
 
 
 def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
@@ -186,30 +265,34 @@ def map_grid(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
 
 def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
                     weights=GUIDANCE_WEIGHTS, seed: int = 0, scorer: Scorer | None = None,
-                    grid: np.ndarray | None = None) -> dict:
+                    grid: np.ndarray | None = None, reference: dict | None = None) -> dict:
     """The sampling defaults by calibration error on ``targets`` [N, K] (a conditional
-    model): the temperature first, then, for a model trained with return dropout, the
-    guidance weight at that temperature, then (given a ``grid``, :func:`map_grid`) the target
-    map at both. Returns {"temperature": sweep, "guidance": sweep or None, "target_map":
-    :func:`calibrate_target_map`'s result or None}, the sweeps of
-    :func:`calibrate_temperature` and :func:`calibrate_guidance`. Nothing is saved
-    (:func:`calibrate_checkpoint` does that)."""
+    model), among the settings that pass the realism checks against ``reference``
+    (:func:`realism_reference`; None: uniqueness only): the temperature first, then, for a
+    model trained with return dropout, the guidance weight at that temperature, then (given
+    a ``grid``, :func:`map_grid`) the target map at both. Returns {"temperature": sweep,
+    "guidance": sweep or None, "target_map": :func:`calibrate_target_map`'s result or None,
+    "reference": reference}, the sweeps of :func:`calibrate_temperature` and
+    :func:`calibrate_guidance`. Nothing is saved (:func:`calibrate_checkpoint` does that)."""
     scorer = scorer or Scorer(policy.objectives)
     # The temperature is chosen for the conditional policy itself, w = 1 (whatever guidance a
     # recalibrated checkpoint already has saved); that sweep's best is then the w = 1 entry
     # of the guidance sweep, not measured twice.
     guided = policy.model.has_null_return
     temp = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer,
-                                 guidance=1.0 if guided else None)
+                                 guidance=1.0 if guided else None, reference=reference)
     guide = None
     if guided:
-        guide = calibrate_guidance(policy, targets, weights, temperature=temp["best"],
-                                   seed=seed, scorer=scorer, known={1.0: temp["mad"][temp["best"]]})
+        t = temp["best"]
+        guide = calibrate_guidance(policy, targets, weights, temperature=t, seed=seed,
+                                   scorer=scorer, known={1.0: (temp["mad"][t], temp["checks"][t])},
+                                   reference=reference)
     mapped = None
     if grid is not None and len(grid):
         w = guide["best"] if guide is not None else None
         mapped = calibrate_target_map(policy, grid, targets, temp["best"], w, seed, scorer)
-    return {"temperature": temp, "guidance": guide, "target_map": mapped}
+    return {"temperature": temp, "guidance": guide, "target_map": mapped,
+            "reference": reference}
 
 
 @torch.no_grad()
@@ -292,7 +375,7 @@ def calibration_targets(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarra
 def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence[str] = (),
                          temperatures=TEMPERATURES, weights=GUIDANCE_WEIGHTS,
                          seed: int = 0, smiles_returns: np.ndarray | None = None,
-                         grid: np.ndarray | None = None) -> dict:
+                         grid: np.ndarray | None = None, reference: dict | None = None) -> dict:
     """Choose a checkpoint's sampling defaults on validation molecules and save them in its
     config (``metadata.sampling``; the file is replaced atomically).
 
@@ -304,13 +387,15 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
     value there). ``grid`` [M, K] (:func:`map_grid`) fits a target map, saved when it lowers
     the error significantly (:func:`calibrate_target_map`); without a grid, or when it does
     not, the checkpoint has none (a map saved before belongs to the old temperature and
-    guidance, and is dropped). Returns
+    guidance, and is dropped). ``reference`` (:func:`realism_reference`) is what real
+    molecules give at the targets, for the realism checks (None: uniqueness only). Returns
     {"temperature": sweep, "guidance": sweep or None, "target_map": result or None,
-    "loglik": n molecules}.
+    "reference": reference, "loglik": n molecules}.
     """
     policy = Policy.load(path)
     sampling = dict(policy.model.config.metadata.get("sampling", {}))
-    result: dict = {"temperature": None, "guidance": None, "target_map": None, "loglik": 0,
+    result: dict = {"temperature": None, "guidance": None, "target_map": None,
+                    "reference": reference, "loglik": 0,
                     # the errors are in units of the training returns' sd; one objective:
                     # multiply by this to read them in the objective's own units
                     "scale": policy.spec.return_scale, "names": policy.names}
@@ -318,16 +403,20 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
         # a model of measured objectives only has nothing to calibrate against: its
         # defaults (temperature, no guidance) stay
         if policy.conditional and len(targets) and not policy.objectives.measured().all():
-            chosen = choose_sampling(policy, targets, temperatures, weights, seed, scorer, grid)
+            chosen = choose_sampling(policy, targets, temperatures, weights, seed, scorer, grid,
+                                     reference)
             temp, guide, mapped = chosen["temperature"], chosen["guidance"], chosen["target_map"]
-            sampling.pop("target_map", None)
-            sampling.pop("target_map_mad", None)
+            for stale in ("target_map", "target_map_mad", "guidance_checks"):
+                sampling.pop(stale, None)
             sampling.update(temperature=temp["best"], calibrated=True,
                             calibration_mad={str(k): v for k, v in temp["mad"].items()},
+                            calibration_checks={str(k): v for k, v in temp["checks"].items()},
+                            calibration_reference=reference,
                             calibration_targets=len(targets))
             if guide is not None:
                 sampling.update(guidance=guide["best"],
-                                guidance_mad={str(k): v for k, v in guide["mad"].items()})
+                                guidance_mad={str(k): v for k, v in guide["mad"].items()},
+                                guidance_checks={str(k): v for k, v in guide["checks"].items()})
             if mapped is not None:  # both errors, kept or not: the record says why
                 sampling["target_map_mad"] = {"off": mapped["baseline"], "on": mapped["mad"],
                                               "z": mapped["z"]}
@@ -350,10 +439,11 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
 def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
                       likelihoods: bool = True, target_map: bool = False) -> dict:
     """:func:`calibrate_checkpoint` on the validation split of ``data`` (on the training split
-    when it has none): n :func:`calibration_targets` of its returns, with ``target_map`` a
-    target map fitted on n more (:func:`map_grid`), and, with ``likelihoods``, the
-    least-likely-step log-likelihoods of a seeded sample of n of its molecules. The result
-    also says which split was used ("source")."""
+    when it has none): n :func:`calibration_targets` of its returns, judged for realism
+    against that split's molecules nearest them (:func:`realism_reference`), with
+    ``target_map`` a target map fitted on n more (:func:`map_grid`), and, with
+    ``likelihoods``, the least-likely-step log-likelihoods of a seeded sample of n of its
+    molecules. The result also says which split was used ("source")."""
     source = data.validation if data.validation is not None and len(data.validation) else None
     name = "validation" if source is not None else "train"
     source = source if source is not None else data.train
@@ -362,7 +452,9 @@ def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
     targets = calibration_targets(source.returns, n, seed)  # [n, 0]: a prior
     result = calibrate_checkpoint(path, targets, smiles, seed=seed,
                                   smiles_returns=source.returns[pick],
-                                  grid=map_grid(source.returns, n, seed) if target_map else None)
+                                  grid=map_grid(source.returns, n, seed) if target_map else None,
+                                  reference=realism_reference(source.smiles, source.returns,
+                                                              targets))
     result["source"] = name
     return result
 
