@@ -155,12 +155,12 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def rollouts_per_task(args, task: str) -> int:
     """Rollouts a task costs: 3 policies over the sweep, extrapolation x2, the DT's
-    calibration x5 (3 temperatures, then 2 guidance weights beside w = 1)."""
+    calibration x9 (3 temperatures x 3 guidance weights)."""
     n = 3 * args.targets * args.per_target  # DT, DT constant, uniform (BC below)
     n += args.targets * args.per_target  # BC
     if "," not in task:
         n += 2 * args.extrapolate
-    return n + 5 * args.calibrate
+    return n + 9 * args.calibrate
 
 
 def estimate_task_s(args, task: str, dataset_built: bool) -> float:

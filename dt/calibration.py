@@ -61,7 +61,8 @@ MAP_MIN_Z = 1.645
 # repeating itself; BENCHMARKS.md, "Calibration that checks realism".
 # What chooses the defaults, recorded with a benchmark's reused models so that a changed rule
 # recalibrates them (the weights stay).
-CALIBRATION_RULE = "lowest error among the settings passing the realism checks"
+CALIBRATION_RULE = ("temperature and guidance together: the lowest error among the settings "
+                    "passing the realism checks")
 SA_DRIFT = PROJECT_TARGETS["sa_drift"]
 PASS_DRIFT = PROJECT_TARGETS["pass_drift"]
 MIN_UNIQUENESS = PROJECT_TARGETS["uniqueness"]
@@ -143,64 +144,104 @@ def sweep_point(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer
             realism_checks([r.smiles for r in res], reference))
 
 
-def _best(errors: dict, checks: dict | None = None) -> float:
-    """The setting with the fewest failed realism checks, then the lowest error, then the
-    smallest value."""
+def _best(errors: dict, checks: dict | None = None):
+    """The key of ``errors`` ({setting: err}) with the fewest failed realism checks in
+    ``checks`` ({setting: realism_checks result}), then the lowest error, then the smallest
+    setting."""
     checks = checks or {}
     return min(errors, key=lambda k: (len(checks.get(k, {}).get("failed", ())),
                                       np.nan_to_num(errors[k], nan=np.inf), k))
+
+
+def calibrate_grid(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
+                   weights: Sequence[float | None] = (None,), seed: int = 0,
+                   scorer: Scorer | None = None, extend: int = 2,
+                   reference: dict | None = None) -> dict:
+    """The calibration error and realism checks (:func:`realism_checks` against
+    ``reference``) of every (temperature, guidance weight) pair; the best pair has the fewest
+    failed checks, then the lowest error (``weights`` (None,): no guidance). Returns {"best":
+    (T, w), "points": {(T, w): (err, checks)}, "extended": n, "at_lower_edge": bool}.
+
+    Both are searched together because they interact: on the main job's model the best
+    pair, T 0.5 with w 2, is missed by choosing the temperature at w = 1 first (T 0.7),
+    whose stronger guidance then fails the checks. When the best temperature is the
+    highest tried, the grid is extended above it (x1.3, at most ``extend`` times, counted in
+    "extended"). It is not extended below its lowest value: colder sampling lowers the error
+    by collapsing onto the most common molecules, losing uniqueness without calibrating
+    better (BENCHMARKS.md, "The levers on the default QED task"), so a best at the lower edge
+    is reported as such instead."""
+    scorer = scorer or Scorer(policy.objectives)
+    points: dict = {}
+
+    def measure(t: float) -> None:
+        for w in weights:
+            points[(t, w)] = sweep_point(policy, targets, SamplingConfig(
+                temperature=t, seed=seed, guidance=w, target_map=False), scorer, reference)
+
+    def best() -> tuple:
+        return _best({k: v[0] for k, v in points.items()},
+                     {k: v[1] for k, v in points.items()})
+    for t in temperatures:
+        measure(t)
+    extended = 0
+    while extended < extend and best()[0] == max(t for t, _ in points):
+        measure(round(best()[0] * 1.3, 3))
+        extended += 1
+    chosen = best()
+    order = sorted(points, key=lambda k: (k[0], -1.0 if k[1] is None else k[1]))
+    return {"best": chosen, "points": {k: points[k] for k in order}, "extended": extended,
+            "at_lower_edge": chosen[0] == min(t for t, _ in points)}
+
+
+def _slice(grid: dict, axis: int) -> dict:
+    """The sweep through the grid's best pair along one axis (0: temperature, 1: guidance):
+    {"best", "mad": {value: err}, "checks": {value: checks}}."""
+    best = grid["best"]
+    line = {k[axis]: v for k, v in grid["points"].items() if k[1 - axis] == best[1 - axis]}
+    return {"best": best[axis], "mad": {k: v[0] for k, v in line.items()},
+            "checks": {k: v[1] for k, v in line.items()}}
 
 
 def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
                           seed: int = 0, scorer: Scorer | None = None,
                           guidance: float | None = None, extend: int = 2,
                           reference: dict | None = None) -> dict:
-    """The calibration error and realism checks (:func:`realism_checks` against
-    ``reference``) for each temperature; the best is the one with the fewest failed checks,
-    then the lowest error. Returns {"best": T, "mad": {T: err}, "checks": {T: checks},
-    "extended": n, "at_lower_edge": bool}. When the best is the highest temperature tried,
-    the grid is extended above it (x1.3, at most ``extend`` times, counted in "extended").
-    It is not extended below its lowest value: colder sampling lowers the error by
-    collapsing onto the most common molecules, losing uniqueness without calibrating better
-    (BENCHMARKS.md, "The levers on the default QED task"), so a best at the lower edge is
-    reported as such instead."""
+    """:func:`calibrate_grid` over the temperatures at one guidance weight: {"best": T,
+    "mad": {T: err}, "checks": {T: checks}, "extended": n, "at_lower_edge": bool}."""
+    grid = calibrate_grid(policy, targets, temperatures, (guidance,), seed, scorer, extend,
+                          reference)
+    return {**_slice(grid, 0), "extended": grid["extended"],
+            "at_lower_edge": grid["at_lower_edge"]}
+
+
+def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
+                    weights=GUIDANCE_WEIGHTS, seed: int = 0, scorer: Scorer | None = None,
+                    grid: np.ndarray | None = None, reference: dict | None = None) -> dict:
+    """The sampling defaults by calibration error on ``targets`` [N, K] (a conditional
+    model), among the settings that pass the realism checks against ``reference``
+    (:func:`realism_reference`; None: uniqueness only): the temperature and, for a model
+    trained with return dropout, the guidance weight together (:func:`calibrate_grid`),
+    then (given a ``grid``, :func:`map_grid`) the target map at both. Returns
+    {"temperature": sweep, "guidance": sweep or None, "grid": [one dict per pair],
+    "target_map": :func:`calibrate_target_map`'s result or None, "reference": reference};
+    the two sweeps run through the chosen pair ({"best", "mad", "checks"}; the
+    temperature's also "extended" and "at_lower_edge"). Nothing is saved
+    (:func:`calibrate_checkpoint` does that)."""
     scorer = scorer or Scorer(policy.objectives)
-    mads: dict = {}
-    checks: dict = {}
-
-    def measure(t: float) -> None:
-        mads[t], checks[t] = sweep_point(policy, targets, SamplingConfig(
-            temperature=t, seed=seed, guidance=guidance, target_map=False), scorer, reference)
-    for t in temperatures:
-        measure(t)
-    extended = 0
-    while extended < extend and _best(mads, checks) == max(mads):
-        measure(round(_best(mads, checks) * 1.3, 3))
-        extended += 1
-    best = _best(mads, checks)
-    return {"best": best, "mad": dict(sorted(mads.items())),
-            "checks": dict(sorted(checks.items())), "extended": extended,
-            "at_lower_edge": best == min(mads)}
-
-
-def calibrate_guidance(policy: Policy, targets: np.ndarray, weights=GUIDANCE_WEIGHTS,
-                       temperature: float | None = None, seed: int = 0,
-                       scorer: Scorer | None = None, known: dict | None = None,
-                       reference: dict | None = None) -> dict:
-    """The calibration error and realism checks for each guidance weight, chosen as
-    :func:`calibrate_temperature` chooses; {"best": w, "mad": {w: err}, "checks": {w:
-    checks}}. Points in ``known`` ({w: (err, checks)}, measured with the same targets,
-    temperature, seed and reference) are not measured again."""
-    scorer = scorer or Scorer(policy.objectives)
-    known = known or {}
-    points = {w: known[w] if w in known else sweep_point(
-                  policy, targets, SamplingConfig(temperature=temperature, seed=seed,
-                                                  guidance=w, target_map=False),
-                  scorer, reference)
-              for w in weights}
-    mads = {w: p[0] for w, p in points.items()}
-    checks = {w: p[1] for w, p in points.items()}
-    return {"best": _best(mads, checks), "mad": mads, "checks": checks}
+    guided = policy.model.has_null_return  # else a saved guidance is not used
+    found = calibrate_grid(policy, targets, temperatures, tuple(weights) if guided else (None,),
+                           seed, scorer, reference=reference)
+    temp = {**_slice(found, 0), "extended": found["extended"],
+            "at_lower_edge": found["at_lower_edge"]}
+    guide = _slice(found, 1) if guided else None
+    mapped = None
+    if grid is not None and len(grid):
+        w = guide["best"] if guide is not None else None
+        mapped = calibrate_target_map(policy, grid, targets, temp["best"], w, seed, scorer)
+    return {"temperature": temp, "guidance": guide,
+            "grid": [{"temperature": t, "guidance": w, "mad": v[0], **v[1]}
+                     for (t, w), v in found["points"].items()],
+            "target_map": mapped, "reference": reference}
 
 
 def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
@@ -261,38 +302,6 @@ def map_grid(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     if returns.shape[1] == 1:
         return target_sweep(returns, n, 1.0, 99.5)
     return sampled_targets(returns, n, seed + 1)
-
-
-def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
-                    weights=GUIDANCE_WEIGHTS, seed: int = 0, scorer: Scorer | None = None,
-                    grid: np.ndarray | None = None, reference: dict | None = None) -> dict:
-    """The sampling defaults by calibration error on ``targets`` [N, K] (a conditional
-    model), among the settings that pass the realism checks against ``reference``
-    (:func:`realism_reference`; None: uniqueness only): the temperature first, then, for a
-    model trained with return dropout, the guidance weight at that temperature, then (given
-    a ``grid``, :func:`map_grid`) the target map at both. Returns {"temperature": sweep,
-    "guidance": sweep or None, "target_map": :func:`calibrate_target_map`'s result or None,
-    "reference": reference}, the sweeps of :func:`calibrate_temperature` and
-    :func:`calibrate_guidance`. Nothing is saved (:func:`calibrate_checkpoint` does that)."""
-    scorer = scorer or Scorer(policy.objectives)
-    # The temperature is chosen for the conditional policy itself, w = 1 (whatever guidance a
-    # recalibrated checkpoint already has saved); that sweep's best is then the w = 1 entry
-    # of the guidance sweep, not measured twice.
-    guided = policy.model.has_null_return
-    temp = calibrate_temperature(policy, targets, temperatures, seed=seed, scorer=scorer,
-                                 guidance=1.0 if guided else None, reference=reference)
-    guide = None
-    if guided:
-        t = temp["best"]
-        guide = calibrate_guidance(policy, targets, weights, temperature=t, seed=seed,
-                                   scorer=scorer, known={1.0: (temp["mad"][t], temp["checks"][t])},
-                                   reference=reference)
-    mapped = None
-    if grid is not None and len(grid):
-        w = guide["best"] if guide is not None else None
-        mapped = calibrate_target_map(policy, grid, targets, temp["best"], w, seed, scorer)
-    return {"temperature": temp, "guidance": guide, "target_map": mapped,
-            "reference": reference}
 
 
 @torch.no_grad()
@@ -411,7 +420,7 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
             sampling.update(temperature=temp["best"], calibrated=True,
                             calibration_mad={str(k): v for k, v in temp["mad"].items()},
                             calibration_checks={str(k): v for k, v in temp["checks"].items()},
-                            calibration_reference=reference,
+                            calibration_grid=chosen["grid"], calibration_reference=reference,
                             calibration_targets=len(targets))
             if guide is not None:
                 sampling.update(guidance=guide["best"],

@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 
 import numpy as np
 import pytest
 import torch
 
-from dt.calibration import (calibrate_checkpoint, calibration_error, calibration_targets,
-                            choose_sampling, loglik_threshold, molecule_logliks)
+from dt import metrics
+from dt.calibration import (_best, calibrate_checkpoint, calibrate_temperature,
+                            calibration_error, calibration_targets, choose_sampling,
+                            loglik_threshold, molecule_logliks, realism_checks,
+                            realism_reference)
+from dt.chem import to_mol
 from dt.policy import Policy
 from dt.sampling import SamplingConfig
 from dt.scoring import Scorer
@@ -54,6 +59,11 @@ def test_calibrate_checkpoint_saves_temperature_and_likelihoods(tiny_model, tmp_
     assert result["guidance"] is None and "guidance" not in sampling  # no null return
     assert len(sampling["validation_min_step_loglik"]) == 3
     assert loglik_threshold(policy, 0.0) == min(sampling["validation_min_step_loglik"])
+    # every candidate's realism checks are saved beside its error (here uniqueness only)
+    assert set(sampling["calibration_checks"]) == set(sampling["calibration_mad"])
+    assert sampling["calibration_reference"] is None
+    assert all(set(c) == {"sa_mean", "pass_all", "uniqueness", "failed"}
+               for c in sampling["calibration_checks"].values())
     with Scorer(policy.objectives) as scorer:
         err = calibration_error(policy, targets, SamplingConfig(temperature=0.5), scorer)
     assert err == pytest.approx(result["temperature"]["mad"][0.5])
@@ -114,3 +124,90 @@ def test_calibration_targets_known_answers():
     assert calibration_targets(np.zeros((5, 0)), 3).shape == (3, 0)  # a prior
     assert calibration_targets(np.full((4, 2), np.nan), 3).shape == (0, 2)  # nothing complete
     assert calibration_targets(one, 0).shape == (0, 1)
+
+
+# ----------------------------------------------------------------------------- realism checks
+
+
+def test_realism_checks_known_answers():
+    """Uniqueness, SA within 0.15 of the reference's (both ways) and a pass rate at most
+    0.05 below it (a higher one is no fault)."""
+    alert = "C=CC(=O)C"  # methyl vinyl ketone: a Michael acceptor, a Brenk alert
+    assert not metrics.passes_filters(to_mol(alert)) and metrics.passes_filters(to_mol("CCO"))
+    ethanol_sa = metrics.drift_profile(["CCO"], max_molecules=None)["sa_mean"]
+    ok = realism_checks(["CCO"], None)
+    assert ok["uniqueness"] == 1.0 and ok["pass_all"] == 1.0 and ok["failed"] == []
+    assert realism_checks(["CCO", "OCC", "CCN"], None)["failed"] == ["uniqueness"]  # 2 of 3
+    assert realism_checks(["", ""], None)["failed"] == ["uniqueness"]  # nothing valid
+    ref = {"sa_mean": ethanol_sa, "pass_all": 1.0}
+    assert realism_checks(["CCO"], ref)["failed"] == []
+    assert realism_checks(["CCO"], {**ref, "sa_mean": ethanol_sa + 0.2})["failed"] == ["sa"]
+    assert realism_checks(["CCO"], {**ref, "sa_mean": ethanol_sa - 0.2})["failed"] == ["sa"]
+    assert realism_checks(["CCO"], {**ref, "sa_mean": ethanol_sa + 0.1})["failed"] == []
+    half = realism_checks(["CCO", alert], {**ref, "sa_mean": math.nan})
+    assert half["pass_all"] == 0.5 and half["failed"] == ["sa", "pains_brenk"]
+    assert realism_checks(["CCO"], {**ref, "pass_all": 0.5})["failed"] == []  # above: fine
+    assert realism_checks(["CCO", alert], {"sa_mean": half["sa_mean"],
+                                           "pass_all": 0.55})["failed"] == []  # within 0.05
+
+
+def test_realism_reference_is_the_molecules_nearest_the_targets():
+    smiles = ["CCO", "c1ccccc1", "C=CC(=O)C"]
+    returns = np.array([[0.1], [0.5], [0.9]])
+    ref = realism_reference(smiles, returns, np.array([[0.45], [0.55], [0.85]]))
+    assert ref["n"] == 3  # benzene twice, the Michael acceptor once
+    assert ref["pass_all"] == pytest.approx(2 / 3)
+    expected = metrics.drift_profile(["c1ccccc1", "c1ccccc1", "C=CC(=O)C"], max_molecules=None)
+    assert ref["sa_mean"] == pytest.approx(expected["sa_mean"])
+    assert realism_reference(smiles, returns, np.zeros((0, 1))) is None
+    assert realism_reference(smiles, np.full((3, 1), np.nan), np.array([[0.5]])) is None
+
+
+def test_best_prefers_fewer_failed_checks_then_the_lower_error():
+    errors = {0.5: 0.10, 0.7: 0.20, 1.0: 0.15}
+    assert _best(errors) == 0.5
+    checks = {0.5: {"failed": ["uniqueness"]}, 0.7: {"failed": []},
+              1.0: {"failed": ["sa", "pains_brenk"]}}
+    assert _best(errors, checks) == 0.7
+    checks[0.7]["failed"] = ["sa"]  # equal counts: the error decides
+    assert _best(errors, checks) == 0.5
+    assert _best({0.5: math.nan, 0.7: 0.3}) == 0.7  # an error that could not be measured
+
+
+def test_calibrate_temperature_skips_a_setting_that_fails_the_checks(tiny_model):
+    """With a reference no rollout can meet (SA 100), every setting fails the SA check, so
+    the error alone decides; the sweep records the checks of every temperature."""
+    policy = Policy.load(tiny_model)
+    targets = np.array([[0.6], [0.8], [0.7], [0.65]])
+    with Scorer(policy.objectives) as scorer:
+        plain = calibrate_temperature(policy, targets, (0.5, 1.0), seed=2, scorer=scorer,
+                                      extend=0)
+        far = calibrate_temperature(policy, targets, (0.5, 1.0), seed=2, scorer=scorer,
+                                    extend=0, reference={"sa_mean": 100.0, "pass_all": 0.0})
+    assert set(far["checks"]) == {0.5, 1.0}
+    assert all("sa" in c["failed"] for c in far["checks"].values())
+    assert far["mad"] == plain["mad"]  # the same rollouts
+    fails = {t: len(c["failed"]) for t, c in far["checks"].items()}
+    expected = min(far["mad"], key=lambda t: (fails[t], far["mad"][t], t))
+    assert far["best"] == expected
+
+
+def test_temperature_and_guidance_are_chosen_together(tiny_guided_model):
+    """Every (T, w) pair is measured; the chosen pair is the best of all of them (not the
+    best w at the temperature chosen at w = 1), and both sweeps pass through it."""
+    policy = Policy.load(tiny_guided_model)
+    targets = np.array([[0.55], [0.7], [0.85], [0.6]])
+    with Scorer(policy.objectives) as scorer:
+        chosen = choose_sampling(policy, targets, temperatures=(0.5, 1.0), weights=(1.0, 4.0),
+                                 seed=1, scorer=scorer)
+        w4 = calibration_error(policy, targets, SamplingConfig(temperature=0.5, seed=1,
+                                                               guidance=4.0), scorer)
+    grid = {(p["temperature"], p["guidance"]): p for p in chosen["grid"]}
+    temps = {t for t, _ in grid}
+    assert {0.5, 1.0} <= temps and set(grid) == {(t, w) for t in temps for w in (1.0, 4.0)}
+    assert grid[(0.5, 4.0)]["mad"] == pytest.approx(w4)  # each pair its own rollouts
+    t, w = chosen["temperature"]["best"], chosen["guidance"]["best"]
+    key = {k: (len(p["failed"]), p["mad"], k) for k, p in grid.items()}
+    assert (t, w) == min(grid, key=key.get)
+    assert chosen["guidance"]["mad"] == {v: grid[(t, v)]["mad"] for v in (1.0, 4.0)}
+    assert chosen["temperature"]["mad"] == {v: grid[(v, w)]["mad"] for v in temps}
