@@ -33,7 +33,8 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from dt.calibration import calibration_targets, choose_sampling  # noqa: E402
+from dt.calibration import (calibration_targets, choose_sampling,  # noqa: E402
+                            realism_reference)
 from dt.cli import bar_options, machine_line  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
 from dt.evaluation import sampled_targets  # noqa: E402
@@ -55,14 +56,15 @@ def draw_targets(returns: np.ndarray, n: int, scheme: str, draw_seed: int) -> np
 
 
 def one_draw(policy: Policy, targets: np.ndarray, seed: int, scorer: Scorer,
-             unit: float) -> dict:
-    """Choose (T, w) on ``targets`` with rollout seed ``seed``; the errors of every setting
-    tried, in objective units (x ``unit``)."""
-    chosen = choose_sampling(policy, targets, seed=seed, scorer=scorer)
+             unit: float, reference: dict | None = None) -> dict:
+    """Choose (T, w) on ``targets`` with rollout seed ``seed``, as train.py does (realism
+    checked against ``reference``); the errors of every pair tried, in objective units (x
+    ``unit``)."""
+    chosen = choose_sampling(policy, targets, seed=seed, scorer=scorer, reference=reference)
     temp, guide = chosen["temperature"], chosen["guidance"]
-    errors = {f"T={t:g}": e * unit for t, e in temp["mad"].items()}
-    if guide is not None:
-        errors.update({f"T={temp['best']:g},w={w:g}": e * unit for w, e in guide["mad"].items()})
+    errors = {f"T={p['temperature']:g}" + ("" if p["guidance"] is None else
+                                           f",w={p['guidance']:g}"): p["mad"] * unit
+              for p in chosen["grid"]}
     return {"seed": seed, "temperature": temp["best"],
             "guidance": None if guide is None else guide["best"], "errors": errors}
 
@@ -80,8 +82,10 @@ def summarise(draws: list[dict]) -> dict:
 
 
 def measure(args, policy: Policy, returns: np.ndarray, schemes: list[str], sizes: list[int],
-            unit: float, result: dict) -> None:
-    """Every scheme and size, ``args.draws`` choices each, into ``result["schemes"]``."""
+            unit: float, result: dict, smiles: list[str] | None = None) -> None:
+    """Every scheme and size, ``args.draws`` choices each, into ``result["schemes"]``; the
+    realism checks against the molecules ``smiles`` (with ``returns``) nearest the targets
+    (none given: uniqueness only)."""
     with Scorer(policy.objectives, workers=default_workers()) as scorer:
         for scheme in schemes:
             result["schemes"][scheme] = {}
@@ -92,7 +96,8 @@ def measure(args, policy: Policy, returns: np.ndarray, schemes: list[str], sizes
                               disable=args.no_progress, **bar_options()):
                     seed = args.seed + i
                     targets = draw_targets(returns, n, scheme, 1000 + seed)
-                    draws.append(one_draw(policy, targets, seed, scorer, unit))
+                    ref = realism_reference(smiles, returns, targets) if smiles else None
+                    draws.append(one_draw(policy, targets, seed, scorer, unit, ref))
                 s = summarise(draws)
                 s["seconds_per_draw"] = (time.perf_counter() - t0) / args.draws
                 result["schemes"][scheme][str(n)] = {**s, "per_draw": draws}
@@ -156,7 +161,8 @@ def main(argv=None) -> int:
     result = {"model": args.model, "dataset": args.dataset, "machine": machine_line(),
               "units": "objective" if single else "return sd", "schemes": {}}
     try:
-        measure(args, policy, returns, schemes, sizes, unit, result)
+        measure(args, policy, returns, schemes, sizes, unit, result,
+                list(data.validation.smiles))
     except (SamplingError, ScoringError, ValueError) as err:  # e.g. a model of other data
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -3,9 +3,9 @@
 Three things are chosen from measurements after training and saved in the checkpoint's
 ``config.json`` (``metadata.sampling``), so that ``generate.py`` uses them by default:
 
-- the temperature, by the calibration error (target vs achieved) of a small sweep, among
-  the settings whose compounds are realistic (:func:`realism_checks`);
-- the guidance weight w (models trained with ``--return_dropout``), the same way;
+- the temperature and the guidance weight w (models trained with ``--return_dropout``),
+  together, by the calibration error (target vs achieved) of a small grid, among the
+  settings whose compounds are realistic (:func:`realism_checks`);
 - on request, the target map (:mod:`dt.target_map`): which return to condition on so that
   the mean achieved value meets a target, fitted at that temperature and guidance and kept
   only when it lowers the calibration error significantly (``train.py --target_map``; off
@@ -54,15 +54,15 @@ CALIBRATION_MOLECULES = 256
 # map lowered MAD by 12% on an independent sweep, scored z = 1.97 on its 256 targets, the
 # main job's QED model, whose map was noise, 0.52.
 MAP_MIN_Z = 1.645
-# The realism checks a sampling setting must pass to be chosen by its calibration error: the
-# quality benchmark's drift targets and uniqueness target (dt.report.PROJECT_TARGETS). A
-# colder or more strongly guided setting can calibrate better by reaching the targets with
-# molecules unlike real ones at those targets (more PAINS/Brenk alerts, higher SA) or by
-# repeating itself; BENCHMARKS.md, "Calibration that checks realism".
 # What chooses the defaults, recorded with a benchmark's reused models so that a changed rule
 # recalibrates them (the weights stay).
 CALIBRATION_RULE = ("temperature and guidance together: the lowest error among the settings "
                     "passing the realism checks")
+# The realism checks a sampling setting must pass to be chosen by its calibration error: the
+# quality benchmark's drift targets and uniqueness target (dt.report.PROJECT_TARGETS). A
+# hotter or more strongly guided setting can calibrate better by reaching the targets with
+# molecules unlike real ones at those targets (more PAINS/Brenk alerts, higher SA), a colder
+# one by repeating itself; BENCHMARKS.md, "Calibration that checks realism".
 SA_DRIFT = PROJECT_TARGETS["sa_drift"]
 PASS_DRIFT = PROJECT_TARGETS["pass_drift"]
 MIN_UNIQUENESS = PROJECT_TARGETS["uniqueness"]

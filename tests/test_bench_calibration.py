@@ -31,14 +31,15 @@ def test_calibration_size_smoke(tiny_guided_model, tiny_dataset, tmp_path):
         assert size["draws"] == 2 and len(size["choices"]) == 2
         mode = [size["mode"]["temperature"], size["mode"]["guidance"]]
         assert size["agree"] == size["choices"].count(mode) >= 1
+        grid = {f"T={t:g},w={w:g}" for t in (0.5, 0.7, 1.0) for w in (1, 2, 4)}
         for draw in size["per_draw"]:
             assert draw["guidance"] in (1.0, 2.0, 4.0)
-            # the T sweep at w = 1 is the guidance sweep's w = 1 entry
-            t = draw["temperature"]
-            assert draw["errors"][f"T={t:g}"] == draw["errors"][f"T={t:g},w=1"]
-        # a setting every draw measured (each temperature of the grid) has a spread
+            # every pair of the grid measured, the chosen one among them
+            assert grid <= set(draw["errors"])
+            assert f"T={draw['temperature']:g},w={draw['guidance']:g}" in draw["errors"]
+        # a setting every draw measured (each pair of the grid) has a spread
         every = set.intersection(*(set(d["errors"]) for d in size["per_draw"]))
-        assert {"T=0.5", "T=0.7", "T=1"} <= every <= set(size["error_sd"])
+        assert grid <= every <= set(size["error_sd"])
         assert set(size["error_sd"]) == set(size["error_mean"])
     assert "agree on" in r.stdout
 

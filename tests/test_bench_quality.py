@@ -89,7 +89,7 @@ def test_flags_fill_the_profile_and_name_the_tasks(quality, tmp_path):
     assert args.task_list == ["qed", "logp,tpsa,sa"]  # "multi" is the joint task, deduplicated
     assert args.models_dir == tmp_path / "models" and args.json.name == "quality-quick.json"
     one = quality.parse_args(["--smoke", "--tasks", "qed"])
-    assert quality.rollouts_per_task(one, "qed") == 4 * 3 * 4 + 2 * 4 + 5 * 4  # calibration x5
+    assert quality.rollouts_per_task(one, "qed") == 4 * 3 * 4 + 2 * 4 + 9 * 4  # calibration x9
     with pytest.raises(SystemExit):
         quality.parse_args(["--tasks", "qed,nope"])
 

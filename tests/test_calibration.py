@@ -80,8 +80,8 @@ def test_a_priors_calibration_records_only_likelihoods(tiny_prior, tmp_path):
 
 def test_choose_sampling_is_for_the_conditional_policy_whatever_is_saved(
         tiny_guided_model, tmp_path):
-    """The temperature is chosen at w = 1 even when the checkpoint already has a guidance
-    saved, and that sweep's best is the guidance sweep's w = 1 entry (known answer)."""
+    """The choice does not depend on a guidance weight already saved in the checkpoint, and
+    the guidance sweep's w = 1 entry is the error at the chosen temperature with w = 1."""
     saved = tmp_path / "saved"
     shutil.copytree(tiny_guided_model, saved)
     config = json.loads((saved / "config.json").read_text())
