@@ -109,8 +109,10 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
             record = {}
         if record.get("key") == json_safe(key):
             log(f"  {kind}: reusing {out} (trained {record['train']['steps']} steps)")
-            if args.calibrate > 0 and record.get("calibration_rule") != CALIBRATION_RULE:
-                # calibration changed, not the weights: choose the sampling defaults again
+            if (kind == "dt" and args.calibrate > 0
+                    and record.get("calibration_rule") != CALIBRATION_RULE):
+                # calibration changed, not the weights: choose the sampling defaults again (the
+                # target-blind BC has none to choose)
                 log(f"  {kind}: recalibrating ({CALIBRATION_RULE})")
                 record["calibration"] = json_safe(calibrate_on_data(
                     out, data, args.calibrate, seed=args.seed, likelihoods=False))
