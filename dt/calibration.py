@@ -202,16 +202,20 @@ def _slice(grid: dict, axis: int) -> dict:
             "checks": {k: v[1] for k, v in line.items()}}
 
 
+def _temperature_sweep(grid: dict) -> dict:
+    """The grid's temperature line (:func:`_slice`) with its "extended" and "at_lower_edge"."""
+    return {**_slice(grid, 0), "extended": grid["extended"],
+            "at_lower_edge": grid["at_lower_edge"]}
+
+
 def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
                           seed: int = 0, scorer: Scorer | None = None,
                           guidance: float | None = None, extend: int = 2,
                           reference: dict | None = None) -> dict:
     """:func:`calibrate_grid` over the temperatures at one guidance weight: {"best": T,
     "mad": {T: err}, "checks": {T: checks}, "extended": n, "at_lower_edge": bool}."""
-    grid = calibrate_grid(policy, targets, temperatures, (guidance,), seed, scorer, extend,
-                          reference)
-    return {**_slice(grid, 0), "extended": grid["extended"],
-            "at_lower_edge": grid["at_lower_edge"]}
+    return _temperature_sweep(calibrate_grid(policy, targets, temperatures, (guidance,), seed,
+                                             scorer, extend, reference))
 
 
 def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
@@ -231,8 +235,7 @@ def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATUR
     guided = policy.model.has_null_return  # else a saved guidance is not used
     found = calibrate_grid(policy, targets, temperatures, tuple(weights) if guided else (None,),
                            seed, scorer, reference=reference)
-    temp = {**_slice(found, 0), "extended": found["extended"],
-            "at_lower_edge": found["at_lower_edge"]}
+    temp = _temperature_sweep(found)
     guide = _slice(found, 1) if guided else None
     mapped = None
     if grid is not None and len(grid):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -94,8 +96,6 @@ def tiny_prior(tiny_prior_dataset, tmp_path_factory) -> Path:
 def load_script(name: str):
     """Import a top-level script (train.py, generate.py) as a module, to call its main()
     in-process: the bad-input checks need its exit code and stderr, not a new interpreter."""
-    import sys
-
     mod_name = f"_moldt_script_{name.removesuffix('.py')}"
     if mod_name in sys.modules:
         return sys.modules[mod_name]
@@ -104,3 +104,10 @@ def load_script(name: str):
     sys.modules[mod_name] = module  # dataclasses look their module up while being built
     spec.loader.exec_module(module)
     return module
+
+
+def run_script(path: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Run a script of the checkout (``path`` from its root, e.g. "bench/sampling.py") in a
+    fresh interpreter from the root, as a user would; stdout and stderr captured as text."""
+    return subprocess.run([sys.executable, str(ROOT / path), *args], capture_output=True,
+                          text=True, cwd=ROOT, timeout=timeout)

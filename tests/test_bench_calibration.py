@@ -4,19 +4,16 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.slow  # rolls out the tiny model a few dozen times
+from conftest import run_script
 
-ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.slow  # rolls out the tiny model a few dozen times
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "bench" / "calibration.py"), *args],
-                          capture_output=True, text=True, cwd=ROOT, timeout=600)
+    return run_script("bench/calibration.py", *args)
 
 
 def test_calibration_size_smoke(tiny_guided_model, tiny_dataset, tmp_path):

@@ -174,9 +174,46 @@ def test_best_prefers_fewer_failed_checks_then_the_lower_error():
     assert _best({0.5: math.nan, 0.7: 0.3}) == 0.7  # an error that could not be measured
 
 
-def test_calibrate_temperature_skips_a_setting_that_fails_the_checks(tiny_model):
-    """With a reference no rollout can meet (SA 100), every setting fails the SA check, so
-    the error alone decides; the sweep records the checks of every temperature."""
+def test_calibrate_grid_skips_a_pair_that_fails_the_checks(monkeypatch):
+    """Known answers with each pair's error and checks set by hand (no rollouts): a pair
+    that fails a check loses to a worse-calibrated one that passes, fewer failures beat
+    more, and the grid is extended above its highest temperature while that is the best."""
+    import dt.calibration as cal
+
+    def fake(table):
+        def point(policy, targets, cfg, scorer, reference=None):
+            err, failed = table[(cfg.temperature, cfg.guidance)]
+            return err, {"sa_mean": 2.0, "pass_all": 0.9, "uniqueness": 1.0, "failed": failed}
+        return point
+    table = {(0.5, 1.0): (0.30, []), (0.5, 2.0): (0.10, ["pains_brenk"]),
+             (1.0, 1.0): (0.20, []), (1.0, 2.0): (0.05, ["sa", "pains_brenk"])}
+    monkeypatch.setattr(cal, "sweep_point", fake(table))
+    found = cal.calibrate_grid(None, np.zeros((1, 1)), (0.5, 1.0), (1.0, 2.0), extend=0,
+                               scorer=object())
+    assert found["best"] == (1.0, 1.0)  # 0.20, the lowest error of the pairs that pass
+    assert found["points"][(0.5, 2.0)][0] == 0.10 and found["extended"] == 0
+    table[(1.0, 1.0)] = (0.20, ["uniqueness"])  # now every pair fails something
+    found = cal.calibrate_grid(None, np.zeros((1, 1)), (0.5, 1.0), (1.0, 2.0), extend=0,
+                               scorer=object())
+    assert found["best"] == (0.5, 1.0)  # the only one with no failure
+    table[(0.5, 1.0)] = (0.30, ["sa"])  # one failure each, but (1.0, 2.0) has two
+    assert cal.calibrate_grid(None, np.zeros((1, 1)), (0.5, 1.0), (1.0, 2.0), extend=0,
+                              scorer=object())["best"] == (0.5, 2.0)  # 0.10 < 0.20, 0.30
+    # extension: the best is at the highest temperature, so 1.3 and then 1.69 are tried
+    ext = {(0.5, None): (0.3, []), (1.0, None): (0.2, []), (1.3, None): (0.1, []),
+           (1.69, None): (0.05, ["sa"])}
+    monkeypatch.setattr(cal, "sweep_point", fake(ext))
+    found = cal.calibrate_grid(None, np.zeros((1, 1)), (0.5, 1.0), scorer=object())
+    assert found["extended"] == 2 and set(found["points"]) == set(ext)
+    assert found["best"] == (1.3, None) and not found["at_lower_edge"]  # 1.69 fails sa
+    sweep = cal._temperature_sweep(found)
+    assert sweep["best"] == 1.3 and sweep["mad"] == {0.5: 0.3, 1.0: 0.2, 1.3: 0.1, 1.69: 0.05}
+    assert sweep["checks"][1.69]["failed"] == ["sa"]
+
+
+def test_calibrate_temperature_records_the_checks_of_real_rollouts(tiny_model):
+    """On a real model: a reference no rollout can meet (SA 100) fails every temperature's
+    SA check without changing its rollouts, so the errors decide as without it."""
     policy = Policy.load(tiny_model)
     targets = np.array([[0.6], [0.8], [0.7], [0.65]])
     with Scorer(policy.objectives) as scorer:
@@ -187,9 +224,8 @@ def test_calibrate_temperature_skips_a_setting_that_fails_the_checks(tiny_model)
     assert set(far["checks"]) == {0.5, 1.0}
     assert all("sa" in c["failed"] for c in far["checks"].values())
     assert far["mad"] == plain["mad"]  # the same rollouts
-    fails = {t: len(c["failed"]) for t, c in far["checks"].items()}
-    expected = min(far["mad"], key=lambda t: (fails[t], far["mad"][t], t))
-    assert far["best"] == expected
+    extra = {t: set(far["checks"][t]["failed"]) - {"sa"} for t in far["checks"]}
+    assert extra == {t: set(c["failed"]) for t, c in plain["checks"].items()}  # sa added only
 
 
 def test_temperature_and_guidance_are_chosen_together(tiny_guided_model):

@@ -1,0 +1,154 @@
+#!/usr/bin/env python
+"""Sampling settings side by side on one trained model: the quality benchmark's sweep.
+
+    python bench/sampling.py --model runs/quality-keep/qed-dt-5e9b48c9df \
+        --dataset bench/out/quality-work/datasets/qed-cf82028754 \
+        --settings 0.5:1:2,1.0:0.8:2,1.0:0.95:2 --json bench/out/sampling-qed.json
+
+Each setting is ``T:top_p:w`` (w ``-``: the model's calibrated guidance). Every setting rolls
+the model out on the same targets as ``bench/quality.py``'s DT row (``dt.evaluation``'s
+target levels of the dataset, ``--per_target`` rollouts each, rollout seed ``--seed``) and
+is scored as that row is (``dt.evaluation.evaluate_set``): calibration MAD and Spearman per
+objective, SA, PAINS+Brenk, rings of 8+ atoms, uniqueness, novelty against the model's own
+record, and FCD against ``--fcd_reference`` MOSES test molecules (0: skipped). Beside them
+it prints the realism of the training molecules nearest the targets (the benchmark's "data
+at the targets" row). With seed 0
+and the defaults, the setting of the model's calibrated T and w reproduces the benchmark's
+DT row. Nothing is trained; the model is read only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+from dt import metrics  # noqa: E402
+from dt.cli import machine_line  # noqa: E402
+from dt.corpus import sample_smiles  # noqa: E402
+from dt.dataset import load_trajectories, load_training_molecules  # noqa: E402
+from dt.evaluation import (TOLERANCE, data_at_targets, evaluate_set, run_policy,  # noqa: E402
+                           target_levels, training_reference)
+from dt.files import write_text_atomic  # noqa: E402
+from dt.policy import Policy  # noqa: E402
+from dt.report import fmt, json_safe, markdown  # noqa: E402
+from dt.scoring import Scorer, default_workers  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def parse_settings(text: str) -> list[tuple[float, float, float | None]]:
+    """``T:top_p:w,...`` as [(T, top_p, w or None)]; ValueError (one line) when malformed."""
+    out = []
+    for item in (s.strip() for s in text.split(",") if s.strip()):
+        parts = item.split(":")
+        if len(parts) != 3:
+            raise ValueError(f"--settings: {item!r} is not T:top_p:w")
+        try:
+            t, p = float(parts[0]), float(parts[1])
+            w = None if parts[2] == "-" else float(parts[2])
+        except ValueError:
+            raise ValueError(f"--settings: {item!r} is not T:top_p:w (numbers, w may be -)")
+        out.append((t, p, w))
+    if not out:
+        raise ValueError("--settings: no setting given")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True, help="a trained, conditional checkpoint")
+    ap.add_argument("--dataset", required=True, help="the dataset it was trained on")
+    ap.add_argument("--settings", required=True, help="comma-separated T:top_p:w")
+    ap.add_argument("--targets", type=int, default=7, help="target levels (as bench/quality.py)")
+    ap.add_argument("--per_target", type=int, default=64, help="rollouts per target")
+    ap.add_argument("--fcd_reference", type=int, default=0,
+                    help="MOSES test molecules for the FCD (0: no FCD)")
+    ap.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    try:
+        settings = parse_settings(args.settings)
+        if args.targets < 1 or args.per_target < 1:
+            raise ValueError("--targets and --per_target must be at least 1")
+        data = load_trajectories(args.dataset)
+        policy = Policy.load(args.model)
+        fcd_ref = (metrics.fcd_reference(sample_smiles(args.test_corpus, args.fcd_reference,
+                                                       args.seed))
+                   if args.fcd_reference > 0 else None)
+    except (OSError, ValueError) as err:  # BuildError, SamplingError: already one line
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    names, signs = policy.names, policy.objectives.signs()
+    if not names:
+        print(f"error: {args.model} is a prior: it has no objective to target", file=sys.stderr)
+        return 2
+    levels, how = target_levels(data, args.targets, args.seed)
+    targets = np.repeat(levels, args.per_target, axis=0)  # [T * per_target, K]
+    # the benchmark's reference: the same seeded draw of training molecules
+    reference = training_reference(data.train.smiles, np.random.default_rng(args.seed),
+                                   args.seed)
+    # what real molecules give at these targets: the training molecules nearest each
+    near = metrics.drift_profile(data_at_targets(
+        data.train.smiles, data.train.returns, levels, args.per_target)["smiles"],
+        max_molecules=None)
+    training = load_training_molecules(policy.path)
+    tolerance = {n: TOLERANCE.get(n, math.nan) for n in names}  # NaN: no within-tol
+    print(f"{args.model}: {len(targets)} rollouts a setting ({how}); calibrated T "
+          f"{policy.default_temperature}, w {policy.default_guidance}", flush=True)
+    rows = []
+    try:
+        with Scorer(policy.objectives, workers=default_workers()) as scorer:
+            for t, p, w in settings:
+                kw = {"temperature": t, "top_p": p, **({"guidance": w} if w is not None else {})}
+                r = run_policy(policy, targets, scorer, args.seed, **kw)
+                m = evaluate_set(r["smiles"], r["achieved"], names, signs, targets=targets,
+                                 stopped=r["stopped"], training=training, reference=reference,
+                                 tolerance=tolerance, seed=args.seed, fcd_ref=fcd_ref)
+                rows.append({"temperature": t, "top_p": p,
+                             "guidance": w if w is not None else policy.default_guidance,
+                             "rollout_s": r["seconds"], **m})
+                print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}: " + ", ".join(
+                    f"{n} MAD {fmt(o['mad'])} Spearman {fmt(o['spearman'])}"
+                    for n, o in m["objectives"].items()), flush=True)
+    except ValueError as err:  # SamplingError, ScoringError
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(table(rows, names))
+    print(f"data at the targets: SA {fmt(near['sa_mean'], 2)}, PAINS+Brenk "
+          f"{fmt(near['pass_all'])}, ring 8+ {100 * near['ring8_fraction']:.1f}%; training "
+          f"molecules: SA {fmt(reference['sa_mean'], 2)}, PAINS+Brenk "
+          f"{fmt(reference['pass_all'])}")
+    out = {"model": args.model, "dataset": args.dataset, "targets": how,
+           "per_target": args.per_target, "seed": args.seed, "machine": machine_line(),
+           "reference": reference, "at_targets": near, "rows": rows}
+    path = Path(args.json or ROOT / "bench" / "out" / "sampling.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, json.dumps(json_safe(out), indent=1))
+    print(f"wrote {path}")
+    return 0
+
+
+def table(rows: list[dict], names: list[str]) -> str:
+    """One markdown row per setting."""
+    def pct(v) -> str:
+        return "—" if v is None or not math.isfinite(v) else f"{100 * v:.1f}%"
+    return markdown(
+        ["T", "top-p", "w", "MAD", "Spearman", "SA", "PAINS+Brenk", "ring 8+", "FCD",
+         "uniqueness", "novelty"],
+        [[f"{r['temperature']:g}", f"{r['top_p']:g}", fmt(r["guidance"], 1),
+          " / ".join(fmt(r["objectives"][n]["mad"]) for n in names),
+          " / ".join(fmt(r["objectives"][n]["spearman"], 2) for n in names),
+          fmt(r["sa_mean"], 2), r["pass_all"], pct(r["ring8_fraction"]), r["fcd"],
+          r["uniqueness"], r["novelty"]] for r in rows])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""bench/sampling.py at a tiny size: the settings side by side; bad input is one line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+
+from conftest import run_script
+
+pytestmark = pytest.mark.slow  # rolls out the tiny model a few times
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return run_script("bench/sampling.py", *args)
+
+
+def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
+    out = tmp_path / "s.json"
+    args = ("--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), "--targets", "2",
+            "--per_target", "3", "--json", str(out))
+    r = run(*args, "--settings", "0.5:1:1,1.0:0.8:-")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    a, b = res["rows"]
+    assert (a["temperature"], a["top_p"], a["guidance"]) == (0.5, 1.0, 1.0)
+    assert (b["temperature"], b["top_p"]) == (1.0, 0.8)  # w "-": the model's own (none saved)
+    for row in res["rows"]:
+        assert row["n"] == 6 and 0 <= row["validity"] <= 1
+        assert set(row["objectives"]) == {"qed"} and "novelty" in row
+    assert "| T | top-p | w | MAD |" in r.stdout and "data at the targets: SA" in r.stdout
+    assert 0 <= res["at_targets"]["pass_all"] <= 1 and res["at_targets"]["n"] == 6
+    # the same seed gives the same rollouts: the first setting again, on its own
+    again = tmp_path / "again.json"
+    r2 = run(*args[:-1], str(again), "--settings", "0.5:1:1")
+    assert r2.returncode == 0, r2.stderr[-2000:]
+    assert json.loads(again.read_text())["rows"][0]["objectives"] == a["objectives"]
+
+
+@pytest.mark.parametrize("settings, message", [("0.5:1", "is not T:top_p:w"),
+                                               ("a:1:2", "is not T:top_p:w"), ("", "no setting")])
+def test_bad_settings_are_one_line(tiny_model, tiny_dataset, settings, message):
+    r = run("--model", str(tiny_model), "--dataset", str(tiny_dataset), "--settings", settings)
+    assert r.returncode == 2 and message in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
