@@ -36,7 +36,7 @@ from dt.dataset import load_training_molecules  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 from dt.policy import (Policy, SamplingError, extrapolation_warning, parse_target,  # noqa: E402
                        target_names)
-from dt.sampling import SamplingConfig, check_config, rollout  # noqa: E402
+from dt.sampling import DEFAULT_RERANK, SamplingConfig, check_config, rollout  # noqa: E402
 from dt.selection import Acceptance, draw  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
@@ -273,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"objective masked); condition with e.g. --target {names[0]}=VALUE")
         elif cfg.guidance is None:
             cfg.guidance = 1.0  # the conditional policy: a prior is not calibrated
+    if cfg.rerank is None:  # the surrogate screen, wherever the model has a surrogate
+        cfg.rerank = DEFAULT_RERANK if policy.surrogate is not None and policy.conditional else 1
     training = load_training_molecules(args.model)
     workers = default_workers() if args.workers is None else args.workers
     scorer = Scorer(policy.objectives, workers=workers)
@@ -305,7 +307,13 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         scorer.close()
     rows = compound_rows(policy, results, training)
-    print(_summary(policy, results, training, drawn, rejected, unconditional))
+    print(_summary(policy, results, training, drawn * (cfg.rerank or 1), rejected,
+                   unconditional))
+    if cfg.rerank > 1:
+        r2 = policy.surrogate.validation.get("r2", {})
+        print(f"surrogate screen: each compound the best of {cfg.rerank} candidates by "
+              "predicted distance to the target (validation R² "
+              + ", ".join(f"{n} {v:.2f}" for n, v in r2.items()) + ")")
     if args.out:
         write_csv(args.out, rows)
         print(f"wrote {args.out}")

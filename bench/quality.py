@@ -49,8 +49,10 @@ sys.path.append(str(Path(__file__).resolve().parent))  # quality_cache, also whe
 
 from dt.calibration import CALIBRATION_MOLECULES  # noqa: E402
 from dt.cli import machine_info  # noqa: E402
+from dt.evaluation import SCREENED  # noqa: E402
 from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, summary_table, targets_markdown,  # noqa: E402
                        targets_table, task_report, write_json)
+from dt.sampling import DEFAULT_RERANK  # noqa: E402
 from quality_cache import (ROOT, build_cfg_for, config_hash, determining,  # noqa: E402
                            ensure_dataset, ensure_model, slug)
 
@@ -115,6 +117,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "(seeded sample of --test_corpus) for FCD; 0 skips FCD")
     p.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"),
                    help="held-out molecules for FCD")
+    p.add_argument("--rerank", type=int, default=DEFAULT_RERANK,
+                   help="k > 1 adds the row 'DT + surrogate screen' (generate.py's default: "
+                   "each compound the best of k rollouts by the model's surrogate) with its "
+                   "own summary and targets tables; 1: the DT alone")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="dataset-build worker processes")
@@ -148,6 +154,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.corpus = str(Path(args.corpus).resolve()) if args.corpus else None
     if args.device not in ("cpu", "cuda"):
         p.error("--device must be cpu or cuda")
+    if args.rerank < 1:
+        p.error(f"--rerank must be at least 1 (1: the DT alone), got {args.rerank}")
     if args.fcd_reference > 0 and not Path(args.test_corpus).is_file():
         p.error(f"--test_corpus {args.test_corpus} not found (or pass --fcd_reference 0)")
     return args
@@ -155,9 +163,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def rollouts_per_task(args, task: str) -> int:
     """Rollouts a task costs: 3 policies over the sweep, extrapolation x2, the DT's
-    calibration x9 (3 temperatures x 3 guidance weights)."""
+    calibration x9 (3 temperatures x 3 guidance weights), the screen's k per target."""
     n = 3 * args.targets * args.per_target  # DT, DT constant, uniform (BC below)
     n += args.targets * args.per_target  # BC
+    if args.rerank > 1:
+        n += args.rerank * args.targets * args.per_target
     if "," not in task:
         n += 2 * args.extrapolate
     return n + 9 * args.calibrate
@@ -214,7 +224,7 @@ def run_task(args, task: str, log) -> dict:
     res = evaluate_policies(
         data, Policy.load(models["dt"]["dir"]), Policy.load(models["bc"]["dir"]),
         n_targets=args.targets, per_target=args.per_target, extrapolate=args.extrapolate,
-        seed=args.seed, fcd_reference=fcd_ref,
+        seed=args.seed, fcd_reference=fcd_ref, rerank=args.rerank,
         progress=not args.no_progress, log=log)
     return {"task": task, "objectives": names, "dataset": ds_info,
             "models": {k: {kk: v.get(kk) for kk in ("dir", "reused", "train", "eval_trajectory",
@@ -271,9 +281,19 @@ def main(argv=None) -> int:
     rows = targets_table(tasks)
     log("\n## Targets (DT rows; MolGPT on GuacaMol as published, not the same data)\n")
     log(targets_markdown(rows))
+    screened = None
+    if args.rerank > 1:
+        log(f"\n## Summary with the surrogate screen (each compound the best of {args.rerank} "
+            f"DT rollouts by the surrogate's prediction; generate.py's default)\n")
+        log(summary_table(tasks, SCREENED))
+        screened = targets_table(tasks, SCREENED)
+        log("\n## Targets with the surrogate screen\n")
+        log(targets_markdown(screened))
     elapsed = time.perf_counter() - t0
-    log(f"\n{sum(r['met'] for r in rows)}/{len(rows)} targets met; "
-        f"{elapsed / 60:.1f} min (estimate was {sum(est.values()) / 60:.1f} min)")
+    log(f"\n{sum(r['met'] for r in rows)}/{len(rows)} targets met by the DT"
+        + (f", {sum(r['met'] for r in screened)}/{len(screened)} with the screen"
+           if screened else "")
+        + f"; {elapsed / 60:.1f} min (estimate was {sum(est.values()) / 60:.1f} min)")
     out = {
         "mode": args.mode, "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
@@ -281,7 +301,9 @@ def main(argv=None) -> int:
         "tasks": tasks, "reference": {"molgpt_guacamol": MOLGPT,
                                       "project_targets": PROJECT_TARGETS},
         "targets_table": rows, "targets_met": sum(r["met"] for r in rows),
-        "targets_total": len(rows), "estimate_s": est, "cost_model": COST,
+        "targets_total": len(rows), "targets_table_screened": screened,
+        "targets_met_screened": sum(r["met"] for r in screened) if screened else None,
+        "estimate_s": est, "cost_model": COST,
         "elapsed_s": elapsed,
     }
     write_json(args.json, out)

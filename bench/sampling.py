@@ -5,7 +5,10 @@
         --dataset bench/out/quality-work/datasets/qed-cf82028754 \
         --settings 0.5:1:2,1.0:0.8:2,1.0:0.95:2 --json bench/out/sampling-qed.json
 
-Each setting is ``T:top_p:w`` (w ``-``: the model's calibrated guidance). Every setting rolls
+Each setting is ``T:top_p:w`` or ``T:top_p:w:k`` (T or w ``-``: the model's calibrated
+value; k: ``--rerank``, each compound the best of k candidates by the surrogate screen,
+:mod:`dt.surrogate`; default 1). A model without a surrogate gets one fitted in memory from
+``--dataset`` as train.py fits it (nothing is written). Every setting rolls
 the model out on the same targets as ``bench/quality.py``'s DT row (``dt.evaluation``'s
 target levels of the dataset, ``--per_target`` rollouts each, rollout seed ``--seed``) and
 is scored as that row is (``dt.evaluation.evaluate_set``): calibration MAD and Spearman per
@@ -39,23 +42,28 @@ from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
 from dt.scoring import Scorer, default_workers  # noqa: E402
+from dt.surrogate import fit_surrogate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def parse_settings(text: str) -> list[tuple[float, float, float | None]]:
-    """``T:top_p:w,...`` as [(T, top_p, w or None)]; ValueError (one line) when malformed."""
+def parse_settings(text: str) -> list[tuple[float | None, float, float | None, int]]:
+    """``T:top_p:w[:k],...`` as [(T or None, top_p, w or None, k)] (None: ``-``, the model's
+    calibrated value); ValueError (one line) when malformed."""
     out = []
     for item in (s.strip() for s in text.split(",") if s.strip()):
         parts = item.split(":")
-        if len(parts) != 3:
-            raise ValueError(f"--settings: {item!r} is not T:top_p:w")
+        if len(parts) not in (3, 4):
+            raise ValueError(f"--settings: {item!r} is not T:top_p:w or T:top_p:w:k")
         try:
-            t, p = float(parts[0]), float(parts[1])
+            t = None if parts[0] == "-" else float(parts[0])
+            p = float(parts[1])
             w = None if parts[2] == "-" else float(parts[2])
+            k = int(parts[3]) if len(parts) == 4 else 1
         except ValueError:
-            raise ValueError(f"--settings: {item!r} is not T:top_p:w (numbers, w may be -)")
-        out.append((t, p, w))
+            raise ValueError(f"--settings: {item!r} is not T:top_p:w[:k] (numbers, T and w "
+                             "may be -, k a whole number)")
+        out.append((t, p, w, k))
     if not out:
         raise ValueError("--settings: no setting given")
     return out
@@ -100,22 +108,32 @@ def main(argv=None) -> int:
         data.train.smiles, data.train.returns, levels, args.per_target)["smiles"],
         max_molecules=None)
     training = load_training_molecules(policy.path)
+    if policy.surrogate is None and any(k > 1 for *_, k in settings):
+        policy.surrogate = fit_surrogate(data, names)  # as train.py fits it; not written
+        if policy.surrogate is None:
+            print(f"error: {args.dataset} has too few scored molecules for a surrogate",
+                  file=sys.stderr)
+            return 2
+        print(f"surrogate fitted from {args.dataset}: validation R² " + ", ".join(
+            f"{n} {v:.2f}" for n, v in policy.surrogate.validation["r2"].items()))
     tolerance = {n: TOLERANCE.get(n, math.nan) for n in names}  # NaN: no within-tol
     print(f"{args.model}: {len(targets)} rollouts a setting ({how}); calibrated T "
           f"{policy.default_temperature}, w {policy.default_guidance}", flush=True)
     rows = []
     try:
         with Scorer(policy.objectives, workers=default_workers()) as scorer:
-            for t, p, w in settings:
-                kw = {"temperature": t, "top_p": p, **({"guidance": w} if w is not None else {})}
+            for t, p, w, k in settings:
+                t = policy.default_temperature if t is None else t
+                kw = {"temperature": t, "top_p": p, "rerank": k,
+                      **({"guidance": w} if w is not None else {})}
                 r = run_policy(policy, targets, scorer, args.seed, **kw)
                 m = evaluate_set(r["smiles"], r["achieved"], names, signs, targets=targets,
                                  stopped=r["stopped"], training=training, reference=reference,
                                  tolerance=tolerance, seed=args.seed, fcd_ref=fcd_ref)
-                rows.append({"temperature": t, "top_p": p,
+                rows.append({"temperature": t, "top_p": p, "rerank": k,
                              "guidance": w if w is not None else policy.default_guidance,
                              "rollout_s": r["seconds"], **m})
-                print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}: " + ", ".join(
+                print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}, k {k}: " + ", ".join(
                     f"{n} MAD {fmt(o['mad'])} Spearman {fmt(o['spearman'])}"
                     for n, o in m["objectives"].items()), flush=True)
     except ValueError as err:  # SamplingError, ScoringError
@@ -141,9 +159,9 @@ def table(rows: list[dict], names: list[str]) -> str:
     def pct(v) -> str:
         return "—" if v is None or not math.isfinite(v) else f"{100 * v:.1f}%"
     return markdown(
-        ["T", "top-p", "w", "MAD", "Spearman", "SA", "PAINS+Brenk", "ring 8+", "FCD",
+        ["T", "top-p", "w", "k", "MAD", "Spearman", "SA", "PAINS+Brenk", "ring 8+", "FCD",
          "uniqueness", "novelty"],
-        [[f"{r['temperature']:g}", f"{r['top_p']:g}", fmt(r["guidance"], 1),
+        [[f"{r['temperature']:g}", f"{r['top_p']:g}", fmt(r["guidance"], 1), r.get("rerank", 1),
           " / ".join(fmt(r["objectives"][n]["mad"]) for n in names),
           " / ".join(fmt(r["objectives"][n]["spearman"], 2) for n in names),
           fmt(r["sa_mean"], 2), r["pass_all"], pct(r["ring8_fraction"]), r["fcd"],

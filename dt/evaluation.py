@@ -50,6 +50,7 @@ from dt.objectives import ObjectiveSet
 from dt.policy import Policy
 from dt.sampling import SamplingConfig, rollout
 from dt.scoring import Scorer, default_workers
+from dt.surrogate import fit_surrogate
 
 if TYPE_CHECKING:
     from dt.dataset import LoadedData
@@ -63,6 +64,7 @@ DRIFT_REFERENCE = 2000  # training molecules sampled for the drift reference
 BC_LABEL = "BC top 10%"
 AT_TARGETS = "data at the targets"
 GENERATIVE = ("DT", "DT constant R̂", BC_LABEL, "uniform random")  # rows that run rollouts
+SCREENED = "DT + surrogate screen"  # with rerank k > 1: k rollouts a row, one kept
 METHODS = (*GENERATIVE, "no conditioning", AT_TARGETS, "best of dataset")
 
 Log = Callable[[str], None]
@@ -349,7 +351,7 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
                       training: metrics.Training | None = None,
                       fcd_reference: Sequence[str] | metrics.FCDReference | None = None,
                       tolerance: dict[str, float] | None = None, bc_label: str = BC_LABEL,
-                      progress: bool = False, log: Log | None = None) -> dict:
+                      rerank: int = 1, progress: bool = False, log: Log | None = None) -> dict:
     """Every row of the tables for a loaded ``policy`` (and optional target-blind
     ``bc_policy``) on ``data``, its training dataset.
 
@@ -357,7 +359,10 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
     run ``per_target`` times; ``extrapolate`` rollouts probe beyond the best (one objective;
     0 skips). ``training`` is the novelty record (None: the checkpoint's, else the dataset's
     training molecules); ``fcd_reference`` SMILES or statistics for the FCD (None skips it);
-    ``tolerance`` per objective overrides TOLERANCE. Returns {"objectives", "targets": {"how",
+    ``tolerance`` per objective overrides TOLERANCE. ``rerank`` k > 1 adds the row
+    :data:`SCREENED`: the DT's rollouts through the surrogate screen, each the best of k
+    (:mod:`dt.surrogate`; a policy without a surrogate gets one fitted from ``data`` as
+    train.py fits it, in memory). Returns {"objectives", "targets": {"how",
     "levels", "per_target", "n"}, "tolerance", "methods": {row: evaluate_set result +
     "rollout_s"}, "extrapolation": probe or None, "warnings"}. Raises ValueError when the
     model's objectives are not the dataset's, an objective has no tolerance or a count is
@@ -403,6 +408,15 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
         runs = {"DT": run_policy(policy, targets, scorer, seed, progress),
                 "DT constant R̂": run_policy(policy, targets, scorer, seed, progress,
                                             closed_loop=False)}
+        if rerank > 1:
+            if policy.surrogate is None:
+                policy.surrogate = fit_surrogate(data, names)
+                if policy.surrogate is None:
+                    raise ValueError("too few scored molecules to fit a surrogate for rerank")
+                if log:
+                    log("  surrogate fitted from the dataset: validation R² " + ", ".join(
+                        f"{n} {v:.2f}" for n, v in policy.surrogate.validation["r2"].items()))
+            runs[SCREENED] = run_policy(policy, targets, scorer, seed, progress, rerank=rerank)
         if bc_policy is not None:
             runs[bc_label] = run_policy(bc_policy, targets, scorer, seed, progress)
         runs["uniform random"] = run_policy(policy, targets, scorer, seed, progress,

@@ -60,6 +60,10 @@ def compound_rows(policy: Policy, results: list[Rollout], training: np.ndarray |
         row["steps"] = r.steps
         row["stopped"] = r.stopped
         row["min_step_loglik"] = round(r.min_step_loglik, 3)
+        if r.predicted is not None:  # --rerank: the surrogate's prediction it was kept by
+            for j, n in enumerate(names):
+                v = float(r.predicted[j])
+                row[f"surrogate_{n}"] = round(v, 4) if v == v else ""
         rows.append(row)
     return rows
 

@@ -14,6 +14,7 @@ from dt.model import DecisionTransformerModel
 from dt.objectives import ObjectiveSet
 from dt.proxy import Proxy, ProxyError, load_proxy
 from dt.sequences import SequenceSpec
+from dt.surrogate import load_surrogate
 from dt.target_map import TargetMap
 
 
@@ -34,12 +35,16 @@ class Policy:
     proxy: Proxy | None = None
     """The learned proxy of the measured objectives (``proxy/`` in the model directory, copied
     from a ``--proxy`` dataset), or None: their return-to-go is then held."""
+    surrogate: Proxy | None = None
+    """The surrogate of every objective (``surrogate/``, fitted by train.py) that
+    ``--rerank`` screens candidates with (:mod:`dt.surrogate`), or None."""
 
     @classmethod
     def load(cls, path: str | Path) -> Policy:
-        """Read a checkpoint directory (and its ``proxy/``, if any); SamplingError (one line)
-        if it is missing or not a molDT checkpoint with the metadata generation needs, or its
-        proxy is corrupt or predicts other objectives than the model's measured ones."""
+        """Read a checkpoint directory (and its ``proxy/`` and ``surrogate/``, if any);
+        SamplingError (one line) if it is missing or not a molDT checkpoint with the metadata
+        generation needs, or its proxy or surrogate is corrupt or predicts other objectives
+        than the model's (measured ones, for the proxy)."""
         try:
             model = load_model(str(path))
         except (ValueError, OSError) as err:
@@ -68,7 +73,15 @@ class Policy:
         if proxy is not None and proxy.names != measured:
             raise SamplingError(f"model {path}: its proxy predicts {', '.join(proxy.names)}, "
                                 f"the model's measured objectives are {', '.join(measured)}")
-        policy = cls(model, grammar, objectives, spec, meta, str(path), proxy)
+        try:
+            surrogate = load_surrogate(path)
+        except ProxyError as err:
+            raise SamplingError(str(err)) from None
+        if surrogate is not None and surrogate.names != objectives.names:
+            raise SamplingError(f"model {path}: its surrogate predicts "
+                                f"{', '.join(surrogate.names)}, the model's objectives are "
+                                f"{', '.join(objectives.names)}")
+        policy = cls(model, grammar, objectives, spec, meta, str(path), proxy, surrogate)
         try:
             policy.target_map  # noqa: B018 -- a corrupt map is an error at load, not mid-run
         except (KeyError, TypeError, ValueError) as err:

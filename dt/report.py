@@ -159,14 +159,15 @@ def task_report(res: dict) -> str:
     return "\n".join(out + list(res["warnings"]))
 
 
-def summary_table(tasks: dict) -> str:
-    """One row per task of ``tasks`` {task: result}: the DT's calibration (per objective,
+def summary_table(tasks: dict, method: str = "DT") -> str:
+    """One row per task of ``tasks`` {task: result}: the ``method`` row's (the DT's)
+    calibration (per objective,
     "/"-joined for a joint task, beside the no-conditioning floor and MolGPT's MAD), its
     realism beside the training molecules' and the data at the targets', its molecule
     metrics, and its training (validation loss, seconds, calibrated T and w)."""
     rows = []
     for task, res in tasks.items():
-        m, floor = res["methods"]["DT"], res["methods"]["no conditioning"]
+        m, floor = res["methods"][method], res["methods"]["no conditioning"]
         near = res["methods"].get("data at the targets", {})
         names = res["objectives"]
         ref = MOLGPT["mad"] if len(names) == 1 else MOLGPT["mad_multi"]
@@ -191,11 +192,11 @@ def summary_table(tasks: dict) -> str:
                      "FCD", "uniqueness", "novelty", "val loss", "train s", "T, w"], rows)
 
 
-def targets_table(tasks: dict) -> list[dict]:
-    """The project's targets, checked on the DT rows of ``tasks`` {task: result}: one
-    {"metric", "ours", "molgpt", "target", "met"} per check."""
+def targets_table(tasks: dict, method: str = "DT") -> list[dict]:
+    """The project's targets, checked on the ``method`` rows (the DT's) of ``tasks`` {task:
+    result}: one {"metric", "ours", "molgpt", "target", "met"} per check."""
     rows = []
-    dts = {t: r["methods"]["DT"] for t, r in tasks.items()}
+    dts = {t: r["methods"][method] for t, r in tasks.items()}
     if dts:
         for metric in ("validity", "uniqueness", "novelty"):
             vals = [m[metric] for m in dts.values()

@@ -57,6 +57,11 @@ from dt.tokens import GrammarState
 from dt.model import DecisionTransformerModel
 from dt.policy import Policy, SamplingError
 from dt.scoring import PendingScores, Scorer, available_cores
+from dt.surrogate import choose
+
+
+DEFAULT_RERANK = 4  # generate.py's screen: k 4 against 8 measured (BENCHMARKS.md, "The
+# surrogate screen"): most of the gain at half the rollouts
 
 
 def _arg(default, help: str):
@@ -95,6 +100,12 @@ class SamplingConfig:
                             "validation molecules, for a model whose calibration saved a "
                             "target map (train.py --target_map); false: condition on the "
                             "target itself.")
+    rerank: int | None = _arg(None, "Draw this many rollouts per compound and keep the one "
+                              "whose values the model's surrogate (a fingerprint regressor "
+                              "fitted by train.py on the training molecules) predicts nearest "
+                              "the target; no objective is called (1: off). Default: "
+                              f"{DEFAULT_RERANK} in generate.py for a model with a surrogate, "
+                              "else 1.")
 
 
 @dataclass
@@ -115,6 +126,7 @@ class Rollout:
     # forced): the sum, and that of the least likely step (-inf impossible; 0 if none).
     loglik: float = 0.0
     min_step_loglik: float = 0.0
+    predicted: np.ndarray | None = None  # [K] with --rerank: the surrogate's prediction
 
 
 def _filter_logits(logits: torch.Tensor, cfg: SamplingConfig, temperature: float) -> torch.Tensor:
@@ -299,9 +311,15 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     mapping = policy.target_map if cfg.target_map else None
     # [N, K] the returns the model is conditioned on; each Rollout keeps the requested target
     conditioned = mapping(targets) if mapping is not None else targets
+    k = cfg.rerank or 1  # None (the library's default): no screen
+    if k > 1:
+        if policy.surrogate is None:
+            raise SamplingError(f"--rerank needs the model's surrogate, and {policy.path} has "
+                                "none (train.py fits one for a scored dataset; retrain)")
+        conditioned = np.repeat(conditioned, k, axis=0)  # [N k, K]: row i's k candidates
     gen = torch.Generator().manual_seed(cfg.seed)
     out: list[Rollout] = []
-    bar = tqdm(total=len(targets), desc="rollouts", unit="mol", disable=not progress,
+    bar = tqdm(total=len(conditioned), desc="rollouts", unit="mol", disable=not progress,
                **bar_options())
     threads = torch.get_num_threads()
     if scorer.workers > 0 and policy.conditional:  # a prior scores nothing
@@ -309,13 +327,19 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
         # a core a worker needs slows both (BENCHMARKS.md, "Generation throughput").
         torch.set_num_threads(max(1, min(threads, available_cores() - scorer.workers)))
     try:
-        for lo in range(0, len(targets), cfg.batch_size):
+        for lo in range(0, len(conditioned), cfg.batch_size):
             out += _rollout_batch(policy, conditioned[lo:lo + cfg.batch_size], cfg, scorer,
                                   gen, start, steps or CachedSteps)
-            bar.update(min(cfg.batch_size, len(targets) - lo))
+            bar.update(min(cfg.batch_size, len(conditioned) - lo))
     finally:
         torch.set_num_threads(threads)
         bar.close()
+    if k > 1:  # the surrogate screen: each row keeps its candidate predicted nearest its target
+        predicted = policy.surrogate.predict([r.smiles for r in out])[0]  # [N k, K]
+        keep = choose(predicted, targets, policy.surrogate.std, k)
+        out = [out[i] for i in keep]
+        for r, i in zip(out, keep):
+            r.predicted = predicted[i]
     if mapping is not None:
         for r, t in zip(out, targets):
             r.conditioned, r.target = r.target, t
@@ -471,6 +495,8 @@ def check_config(cfg: SamplingConfig) -> None:
         (cfg.batch_size < 1, f"--batch_size must be at least 1, got {cfg.batch_size}"),
         (cfg.guidance is not None and not np.isfinite(cfg.guidance),
          f"--guidance must be a finite number, got {cfg.guidance}"),
+        (cfg.rerank is not None and cfg.rerank < 1,
+         f"--rerank must be at least 1 (1: off), got {cfg.rerank}"),
     ]
     for bad, message in checks:
         if bad:

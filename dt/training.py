@@ -32,6 +32,8 @@ from dt.metrics import drift_profile
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel
 from dt.objectives import ObjectiveSet
 from dt.proxy import PROXY_DIR, ProxyError, load_proxy
+from dt.surrogate import fit_surrogate, save_surrogate
+from dt.surrogate import summary as surrogate_summary
 from dt.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, PriorError, action_map, grammar_misfit,
                       init_from_prior, load_prior, merge_normalization, objective_slots,
                       remap_actions)
@@ -490,6 +492,10 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     model.config.metadata["reference"] = {
         k: (round(v, 4) if isinstance(v, float) else v)
         for k, v in drift_profile(data.train.smiles, 1000, args.seed).items()}
+    # generate.py --rerank's screen (dt.surrogate): seconds of ridge fitting, no objective call
+    surrogate = fit_surrogate(data, ObjectiveSet.from_json(data.meta.objectives).names)
+    if surrogate is not None:
+        model.config.metadata["surrogate"] = surrogate_summary(surrogate)
     trainer.save_model(args.output_dir)
     if trainer.is_world_process_zero():
         _args_as_json(args.output_dir, args)  # the model directory holds no pickle
@@ -498,6 +504,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
             proxy.save(Path(args.output_dir) / PROXY_DIR)
         else:  # an earlier model's proxy in a reused directory is not this model's
             shutil.rmtree(Path(args.output_dir) / PROXY_DIR, ignore_errors=True)
+        save_surrogate(surrogate, args.output_dir)  # None: an earlier one is removed
         write_log(trainer.state.log_history, args.output_dir)
     steps_per_window = model.config.tokens_per_step
     tokens = float(np.mean(train_ds.lengths)) * steps_per_window

@@ -89,9 +89,14 @@ def test_flags_fill_the_profile_and_name_the_tasks(quality, tmp_path):
     assert args.task_list == ["qed", "logp,tpsa,sa"]  # "multi" is the joint task, deduplicated
     assert args.models_dir == tmp_path / "models" and args.json.name == "quality-quick.json"
     one = quality.parse_args(["--smoke", "--tasks", "qed"])
-    assert quality.rollouts_per_task(one, "qed") == 4 * 3 * 4 + 2 * 4 + 9 * 4  # calibration x9
+    # 4 policies x 3 targets x 4, extrapolation x2, calibration x9, the screen's k = 4 a row
+    assert quality.rollouts_per_task(one, "qed") == 4 * 3 * 4 + 2 * 4 + 9 * 4 + 4 * 3 * 4
+    alone = quality.parse_args(["--smoke", "--tasks", "qed", "--rerank", "1"])
+    assert quality.rollouts_per_task(alone, "qed") == 4 * 3 * 4 + 2 * 4 + 9 * 4
     with pytest.raises(SystemExit):
         quality.parse_args(["--tasks", "qed,nope"])
+    with pytest.raises(SystemExit):
+        quality.parse_args(["--rerank", "0"])
 
 
 @pytest.mark.slow
@@ -113,8 +118,10 @@ def test_smoke_run(tmp_path):
     task = data["tasks"]["qed"]
     methods = task["methods"]
     assert "| data at the targets |" in r.stdout and "| PAINS+Brenk pass (qed) |" in r.stdout
+    assert "## Targets with the surrogate screen" in r.stdout  # --rerank's default, 4
+    assert data["targets_table_screened"] and data["targets_met_screened"] is not None
     for name in ("DT", "DT constant R̂", "BC top 10%", "uniform random", "no conditioning",
-                 "data at the targets"):
+                 "data at the targets", "DT + surrogate screen"):
         m = methods[name]
         assert isinstance(m["validity"], float) and 0 <= m["validity"] <= 1, name
         assert isinstance(m["objectives"]["qed"]["mad"], float), name

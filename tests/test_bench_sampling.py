@@ -20,16 +20,17 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
     out = tmp_path / "s.json"
     args = ("--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), "--targets", "2",
             "--per_target", "3", "--json", str(out))
-    r = run(*args, "--settings", "0.5:1:1,1.0:0.8:-")
+    r = run(*args, "--settings=0.5:1:1,1.0:0.8:-,-:1:1:3")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
-    a, b = res["rows"]
-    assert (a["temperature"], a["top_p"], a["guidance"]) == (0.5, 1.0, 1.0)
+    a, b, c = res["rows"]
+    assert (a["temperature"], a["top_p"], a["guidance"], a["rerank"]) == (0.5, 1.0, 1.0, 1)
     assert (b["temperature"], b["top_p"]) == (1.0, 0.8)  # w "-": the model's own (none saved)
+    assert (c["temperature"], c["rerank"]) == (0.7, 3)  # T "-": the model's own (uncalibrated)
     for row in res["rows"]:
         assert row["n"] == 6 and 0 <= row["validity"] <= 1
         assert set(row["objectives"]) == {"qed"} and "novelty" in row
-    assert "| T | top-p | w | MAD |" in r.stdout and "data at the targets: SA" in r.stdout
+    assert "| T | top-p | w | k | MAD |" in r.stdout and "data at the targets: SA" in r.stdout
     assert 0 <= res["at_targets"]["pass_all"] <= 1 and res["at_targets"]["n"] == 6
     # the same seed gives the same rollouts: the first setting again, on its own
     again = tmp_path / "again.json"
@@ -39,7 +40,9 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
 
 
 @pytest.mark.parametrize("settings, message", [("0.5:1", "is not T:top_p:w"),
-                                               ("a:1:2", "is not T:top_p:w"), ("", "no setting")])
+                                               ("a:1:2", "is not T:top_p:w"),
+                                               ("0.5:1:2:x", "k a whole number"),
+                                               ("", "no setting")])
 def test_bad_settings_are_one_line(tiny_model, tiny_dataset, settings, message):
     r = run("--model", str(tiny_model), "--dataset", str(tiny_dataset), "--settings", settings)
     assert r.returncode == 2 and message in r.stderr

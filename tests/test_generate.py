@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -77,6 +78,30 @@ def test_sweep_writes_table_and_plot(tiny_model, tmp_path):
     assert "Spearman" in r.stdout
 
 
+def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, capsys):
+    out = tmp_path / "screened.csv"
+    code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "5",
+                      "--rerank", "3", "--max_steps", "20", "--workers", "0", "--out", str(out))
+    assert code == 0, cap.err
+    assert "5 compounds (15 drawn)" in cap.out
+    assert "best of 3 candidates" in cap.out and "validation R² qed" in cap.out
+    rows = list(csv.DictReader(open(out)))
+    assert len(rows) == 5 and all(row["surrogate_qed"] != "" for row in rows)
+    # the default: k 4 for a model with a surrogate
+    code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
+                      "--max_steps", "20", "--workers", "0")
+    assert code == 0 and "2 compounds (8 drawn)" in cap.out and "best of 4" in cap.out
+    # a model without a surrogate (trained before the screen) samples as before
+    old = tmp_path / "old"
+    shutil.copytree(tiny_model, old, ignore=shutil.ignore_patterns("checkpoint-*"))
+    shutil.rmtree(old / "surrogate")
+    code, cap = _main(capsys, "--model", str(old), "--target", "0.7", "--num", "2",
+                      "--max_steps", "20", "--workers", "0")
+    assert code == 0 and "2 compounds (2 drawn)" in cap.out and "best of" not in cap.out
+    code, cap = _main(capsys, "--model", str(old), "--target", "0.7", "--rerank", "2")
+    assert code == 2 and "--rerank needs the model's surrogate" in cap.err
+
+
 @pytest.mark.slow
 def test_tolerance_keeps_only_compounds_within_it(tiny_model, tmp_path):
     out = tmp_path / "tol.csv"
@@ -112,7 +137,6 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
 
 @pytest.mark.slow
 def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path):
-    import shutil
 
     from dt.calibration import calibrate_checkpoint, loglik_threshold
     from dt.policy import Policy
@@ -173,6 +197,7 @@ def test_extrapolation_warns_then_runs(tiny_model):
     (["--target", "0.8", "--top_k", "-1"], "--top_k must be at least 0"),
     (["--target", "0.8", "--max_steps", "0"], "--max_steps must be at least 1"),
     (["--target", "0.8", "--tolerance", "0.1", "--max_draws", "0"], "--max_draws"),
+    (["--target", "0.8", "--rerank", "0"], "--rerank must be at least 1"),
 ])
 def test_bad_input_is_one_line_error(tiny_model, capsys, args, message):
     code, cap = _main(capsys, "--model", str(tiny_model), *args)
@@ -340,7 +365,6 @@ def test_a_terminal_reward_model_holds_its_target_end_to_end(tmp_path, capsys):
 
 def test_the_summary_names_the_return_the_target_map_conditioned_on(tiny_model, tmp_path,
                                                                      capsys):
-    import shutil
     model = tmp_path / "m"
     shutil.copytree(tiny_model, model)
     config = json.loads((model / "config.json").read_text())

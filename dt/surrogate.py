@@ -1,0 +1,102 @@
+"""The surrogate screen: draw k rollouts per compound, keep the one predicted nearest its target.
+
+``generate.py --rerank k`` (``SamplingConfig.rerank``) asks the policy for k candidates per
+requested compound and keeps, for each, the candidate whose *predicted* objective values lie
+nearest the target. The prediction comes from a surrogate fitted by ``train.py`` on the
+training molecules' logged values, never from the objectives themselves, so the screen calls
+no oracle: it is the generate-then-screen step of a campaign, with the QSAR model the logs
+allow.
+
+* Surrogate: :class:`dt.proxy.Proxy`, the bootstrap ridge ensemble over Morgan fingerprints
+  that ``build_dataset.py --proxy`` fits for measured objectives, here fitted on every
+  objective: the training split's final molecules and their returns (a return is the final
+  molecule's value: dense rewards sum to it, a terminal one is it). Scored on the validation
+  split (R², MAE in ``surrogate/proxy.json`` and the model's metadata). Fitting takes seconds
+  (ridge in closed form).
+* Choice: the smallest sum over objectives of ((prediction − target) / training sd)²; the
+  first such candidate on a tie, a candidate that is no molecule never.
+
+The screen narrows the spread of what the policy proposes; it cannot make the candidates more
+realistic or more novel than the policy's own (BENCHMARKS.md, "The surrogate screen").
+
+On disk: ``surrogate/`` in the model directory (``proxy.safetensors`` and ``proxy.json``, the
+proxy format: safetensors and JSON, nothing unpickled).
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from dt.dataset import LoadedData
+from dt.proxy import MIN_TRAIN, MIN_VALIDATION, Proxy, fit_proxy, smiles_fingerprints
+
+SURROGATE_DIR = "surrogate"  # inside a model directory
+
+
+def _finite_rows(smiles, returns: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """The molecules whose every return is finite (a measured one may be missing)."""
+    returns = np.asarray(returns, dtype=np.float64).reshape(len(smiles), -1)
+    keep = np.isfinite(returns).all(1)
+    return [s for s, k in zip(smiles, keep) if k], returns[keep]
+
+
+def fit_surrogate(data: LoadedData, names: list[str]) -> Proxy | None:
+    """The surrogate of a scored dataset's objectives ``names``: fitted on the training
+    split's final molecules and returns, scored on the validation split. None for a dataset
+    without objectives (a prior's), without a validation split, or with fewer usable
+    molecules than :data:`dt.proxy.MIN_TRAIN` / :data:`dt.proxy.MIN_VALIDATION`."""
+    if not names or data.validation is None:
+        return None
+    smiles, y = _finite_rows(data.train.smiles, data.train.returns)
+    val_smiles, val_y = _finite_rows(data.validation.smiles, data.validation.returns)
+    fps, ok = smiles_fingerprints(smiles)
+    val_fps, val_ok = smiles_fingerprints(val_smiles)
+    if ok.sum() < MIN_TRAIN or val_ok.sum() < MIN_VALIDATION:
+        return None
+    return fit_proxy(fps[ok], y[ok], list(names), val_fps[val_ok], val_y[val_ok])
+
+
+def save_surrogate(surrogate: Proxy | None, model_dir: str | Path) -> None:
+    """Write ``model_dir/surrogate`` (atomically, file by file); with None, remove an earlier
+    model's from a reused directory."""
+    d = Path(model_dir) / SURROGATE_DIR
+    if surrogate is None:
+        shutil.rmtree(d, ignore_errors=True)
+    else:
+        surrogate.save(d)
+
+
+def load_surrogate(model_dir: str | Path) -> Proxy | None:
+    """The surrogate in ``model_dir/surrogate``, or None if the model has none. Raises
+    ProxyError (one line) for a corrupt one."""
+    d = Path(model_dir) / SURROGATE_DIR
+    return Proxy.load(d) if d.exists() else None
+
+
+def summary(surrogate: Proxy) -> dict:
+    """What the model's metadata records of its surrogate: objectives, molecules, validation."""
+    return {"objectives": surrogate.names,
+            "training_molecules": surrogate.info.get("training_molecules"),
+            "validation": surrogate.validation}
+
+
+def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int) -> np.ndarray:
+    """The kept candidate of each of N groups of k consecutive candidates.
+
+    Args:
+        predicted: [N k, K] surrogate predictions (NaN: not a molecule).
+        targets: [N, K] the requested targets, in the objectives' units.
+        scale: [K] the objectives' training sd (the distance's units).
+        k: candidates per group.
+
+    Returns:
+        [N] indices into the N k candidates.
+    """
+    targets = np.asarray(targets, dtype=np.float64).reshape(len(targets), len(scale))
+    predicted = np.asarray(predicted, dtype=np.float64).reshape(len(targets), k, len(scale))
+    z = (predicted - targets[:, None, :]) / scale  # [N, k, K]
+    dist = np.where(np.isnan(z).any(-1), np.inf, (z ** 2).sum(-1))  # [N, k]
+    return np.arange(len(targets)) * k + dist.argmin(1)  # argmin: the first on a tie

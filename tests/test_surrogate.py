@@ -1,0 +1,95 @@
+"""The surrogate screen: the choice rule by known answers, the fit on a dataset, the files, and
+``rollout(..., rerank=k)`` keeping each row's candidate predicted nearest its target."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dt.dataset import load_trajectories
+from dt.policy import Policy, SamplingError
+from dt.proxy import ProxyError
+from dt.sampling import SamplingConfig, check_config, rollout
+from dt.scoring import Scorer
+from dt.surrogate import SURROGATE_DIR, choose, fit_surrogate, load_surrogate, save_surrogate
+
+
+def test_choose_known_answers():
+    # two groups of three candidates, one objective with sd 0.1
+    pred = np.array([[0.50], [0.72], [0.69],    # target 0.7: 0.69 is nearest (0.01)
+                     [np.nan], [0.95], [0.95]])  # target 0.9: not a molecule never; a tie
+    keep = choose(pred, np.array([[0.7], [0.9]]), np.array([0.1]), 3)
+    assert keep.tolist() == [2, 4]  # the first of the tied candidates
+    assert choose(np.zeros((0, 1)), np.zeros((0, 1)), np.array([0.1]), 3).tolist() == []
+
+
+def test_choose_weighs_objectives_by_their_sd():
+    # target (logp 2, tpsa 60); sd 1 and 20: candidate 0 is 0.5 sd off in logP only, candidate
+    # 1 is 10 units off in TPSA only (0.5 sd) plus 0.1 in logP: candidate 0 wins
+    pred = np.array([[2.5, 60.0], [2.1, 70.0]])
+    assert choose(pred, np.array([[2.0, 60.0]]), np.array([1.0, 20.0]), 2).tolist() == [0]
+    # with TPSA's sd 100, ten units of TPSA are only 0.1 sd: candidate 1 wins
+    assert choose(pred, np.array([[2.0, 60.0]]), np.array([1.0, 100.0]), 2).tolist() == [1]
+
+
+def test_fit_on_a_dataset_predicts_its_objective(tiny_dataset, tiny_prior_dataset):
+    data = load_trajectories(str(tiny_dataset))
+    surrogate = fit_surrogate(data, ["qed"])
+    assert surrogate is not None and surrogate.names == ["qed"]
+    assert surrogate.info["training_molecules"] == len(data.train.smiles)
+    assert surrogate.validation["molecules"] == len(data.validation.smiles)
+    pred, _ = surrogate.predict(["CCO", "not a smiles"])
+    assert np.isfinite(pred[0, 0]) and np.isnan(pred[1, 0])
+    # ridge on the training molecules: their own values are predicted better than the mean
+    y = data.train.returns[:, 0]
+    fit = surrogate.predict(data.train.smiles)[0][:, 0]
+    assert np.abs(fit - y).mean() < np.abs(y - y.mean()).mean()
+    # a prior's dataset has nothing to predict
+    assert fit_surrogate(load_trajectories(str(tiny_prior_dataset)), []) is None
+
+
+def test_files_round_trip_and_removal(tiny_dataset, tmp_path):
+    surrogate = fit_surrogate(load_trajectories(str(tiny_dataset)), ["qed"])
+    save_surrogate(surrogate, tmp_path)
+    again = load_surrogate(tmp_path)
+    pred = surrogate.predict(["CCO", "c1ccccc1O"])[0]
+    assert np.allclose(again.predict(["CCO", "c1ccccc1O"])[0], pred)
+    (tmp_path / SURROGATE_DIR / "proxy.safetensors").write_bytes(b"garbage")
+    with pytest.raises(ProxyError, match="corrupted"):
+        load_surrogate(tmp_path)
+    save_surrogate(None, tmp_path)  # a model without one: an earlier one is removed
+    assert load_surrogate(tmp_path) is None
+
+
+def test_training_saves_a_surrogate(tiny_model):
+    policy = Policy.load(tiny_model)
+    assert policy.surrogate is not None and policy.surrogate.names == ["qed"]
+    assert policy.metadata["surrogate"]["objectives"] == ["qed"]
+
+
+def test_rerank_keeps_each_rows_candidate_nearest_its_target(tiny_model):
+    policy = Policy.load(tiny_model)
+    targets = np.array([[0.4], [0.6], [0.8]])
+    cfg = dict(batch_size=64, max_steps=30, seed=3)
+    with Scorer(policy.objectives) as scorer:
+        kept = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer)
+        # the same seed and batch on the repeated targets draws the very same candidates
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
+    pred = policy.surrogate.predict([r.smiles for r in cands])[0][:, 0]
+    assert len(kept) == 3
+    for i, r in enumerate(kept):
+        group = range(4 * i, 4 * i + 4)
+        dist = [abs(pred[j] - targets[i, 0]) if np.isfinite(pred[j]) else np.inf for j in group]
+        best = 4 * i + int(np.argmin(dist))
+        assert r.actions == cands[best].actions
+        assert r.predicted[0] == pytest.approx(pred[best])
+        assert r.target[0] == targets[i, 0]
+
+
+def test_rerank_needs_a_surrogate_and_k_at_least_one(tiny_model):
+    with pytest.raises(SamplingError, match="--rerank must be at least 1"):
+        check_config(SamplingConfig(rerank=0))
+    policy = Policy.load(tiny_model)
+    policy.surrogate = None
+    with Scorer(policy.objectives) as scorer, pytest.raises(SamplingError, match="surrogate"):
+        rollout(policy, np.array([[0.5]]), SamplingConfig(rerank=2, max_steps=5), scorer)
