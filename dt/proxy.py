@@ -77,10 +77,16 @@ def fingerprints(mols: Sequence[Chem.Mol | None]) -> np.ndarray:
 
 def smiles_fingerprints(smiles: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """Fingerprints [N, FP_BITS] of SMILES and which parsed ([N] bool; a blank or
-    unparseable one gets a zero row and False)."""
+    unparseable one gets a zero row and False). One molecule at a time: a list of N RDKit
+    molecules would hold hundreds of MB for a training split."""
+    out = np.zeros((len(smiles), FP_BITS), dtype=np.uint8)
+    ok = np.zeros(len(smiles), dtype=bool)
     with quiet_rdkit():
-        mols = [to_mol(s) if s else None for s in smiles]
-    return fingerprints(mols), np.array([m is not None for m in mols], dtype=bool)
+        for i, smi in enumerate(smiles):
+            mol = to_mol(smi) if smi else None
+            if mol is not None:
+                out[i], ok[i] = _FPGEN.GetFingerprintAsNumPy(mol), True
+    return out, ok
 
 
 def max_tanimoto(fps: np.ndarray, reference_bits: np.ndarray, chunk: int = 8192) -> np.ndarray:
