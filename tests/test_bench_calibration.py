@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from conftest import run_script
+from conftest import load_script, run_script
 
 pytestmark = pytest.mark.slow  # rolls out the tiny model a few dozen times
 
@@ -46,15 +46,20 @@ def test_calibration_size_smoke(tiny_guided_model, tiny_dataset, tmp_path):
     (["--draws", "0"], "--draws"),
     (["--schemes", "grid"], "--schemes"),
 ])
-def test_bad_input_is_one_line(args, message, tiny_guided_model, tiny_dataset):
-    r = run("--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), *args)
+def test_bad_input_is_one_line(args, message, tiny_guided_model, tiny_dataset, capsys):
+    # in-process (main's exit code and stderr): a new interpreter per case costs seconds;
+    # the real script's one-line errors are checked below
+    code = load_script("bench/calibration.py").main(
+        ["--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0]
+
+
+def test_a_prior_or_a_missing_model_is_one_line(tiny_prior, tiny_dataset, tmp_path, capsys):
+    r = run("--model", str(tiny_prior), "--dataset", str(tiny_dataset))  # the real script
     err = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and len(err) == 1 and message in err[0]
-
-
-def test_a_prior_or_a_missing_model_is_one_line(tiny_prior, tiny_dataset, tmp_path):
-    for model, message in ((tiny_prior, "no computed objective"),
-                           (tmp_path / "none", "not found")):
-        r = run("--model", str(model), "--dataset", str(tiny_dataset))
-        err = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(err) == 1 and message in err[0], r.stderr
+    assert r.returncode == 2 and len(err) == 1 and "no computed objective" in err[0], r.stderr
+    code = load_script("bench/calibration.py").main(
+        ["--model", str(tmp_path / "none"), "--dataset", str(tiny_dataset)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "not found" in err[0]

@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from conftest import run_script
+from conftest import load_script, run_script
 
 pytestmark = pytest.mark.slow  # rolls out the tiny model a few times
 
@@ -43,7 +43,15 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
                                                ("a:1:2", "is not T:top_p:w"),
                                                ("0.5:1:2:x", "k a whole number"),
                                                ("", "no setting")])
-def test_bad_settings_are_one_line(tiny_model, tiny_dataset, settings, message):
-    r = run("--model", str(tiny_model), "--dataset", str(tiny_dataset), "--settings", settings)
-    assert r.returncode == 2 and message in r.stderr
+def test_bad_settings_are_one_line(tiny_model, tiny_dataset, settings, message, capsys):
+    # in-process (main's exit code and stderr); the real script's run is the test below
+    code = load_script("bench/sampling.py").main(
+        ["--model", str(tiny_model), "--dataset", str(tiny_dataset), f"--settings={settings}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0]
+
+
+def test_a_bad_setting_through_the_real_script_has_no_traceback(tiny_model, tiny_dataset):
+    r = run("--model", str(tiny_model), "--dataset", str(tiny_dataset), "--settings", "0.5:1")
+    assert r.returncode == 2 and "is not T:top_p:w" in r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
