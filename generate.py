@@ -38,6 +38,7 @@ from dt.policy import (Policy, SamplingError, extrapolation_warning, parse_targe
                        target_names)
 from dt.sampling import DEFAULT_RERANK, SamplingConfig, check_config, rollout  # noqa: E402
 from dt.selection import Acceptance, draw  # noqa: E402
+from dt.surrogate import r2_text  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
 
@@ -274,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         elif cfg.guidance is None:
             cfg.guidance = 1.0  # the conditional policy: a prior is not calibrated
     if cfg.rerank is None:  # the surrogate screen, wherever the model has a surrogate
-        cfg.rerank = DEFAULT_RERANK if policy.surrogate is not None and policy.conditional else 1
+        cfg.rerank = DEFAULT_RERANK if policy.surrogate is not None else 1
     training = load_training_molecules(args.model)
     workers = default_workers() if args.workers is None else args.workers
     scorer = Scorer(policy.objectives, workers=workers)
@@ -307,13 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         scorer.close()
     rows = compound_rows(policy, results, training)
-    print(_summary(policy, results, training, drawn * (cfg.rerank or 1), rejected,
-                   unconditional))
+    print(_summary(policy, results, training, drawn * cfg.rerank, rejected, unconditional))
     if cfg.rerank > 1:
-        r2 = policy.surrogate.validation.get("r2", {})
         print(f"surrogate screen: each compound the best of {cfg.rerank} candidates by "
-              "predicted distance to the target (validation R² "
-              + ", ".join(f"{n} {v:.2f}" for n, v in r2.items()) + ")")
+              f"predicted distance to the target ({r2_text(policy.surrogate.validation)})")
     if args.out:
         write_csv(args.out, rows)
         print(f"wrote {args.out}")

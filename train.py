@@ -30,7 +30,7 @@ from dt.calibration import CALIBRATION_MOLECULES, MAP_MIN_Z, calibrate_on_data  
 from dt.prior import PriorError  # noqa: E402
 from dt.sampling import DEFAULT_RERANK  # noqa: E402
 from dt.scoring import ScoringError  # noqa: E402
-from dt.surrogate import load_surrogate  # noqa: E402
+from dt.surrogate import r2_text  # noqa: E402
 from dt.corpus import BuildError  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
 from dt.trajectories import BuildConfig, build_dataset  # noqa: E402
@@ -220,12 +220,10 @@ def main(argv: list[str] | None = None) -> int:
             print(_calibration_line("guidance weight", "w", calibration["guidance"], calibration))
         if calibration and calibration["target_map"]:
             print(_map_line(calibration))
-        surrogate = load_surrogate(result.output_dir)
-        if surrogate is not None:
-            print("surrogate screen: validation R² " + ", ".join(
-                f"{n} {v:.2f}" for n, v in surrogate.validation.get("r2", {}).items())
-                + f" (generate.py keeps the best of {DEFAULT_RERANK} rollouts a compound by "
-                "it; --rerank 1 turns it off)")
+        if result.surrogate is not None:
+            print(f"surrogate screen: {r2_text(result.surrogate['validation'])} (generate.py "
+                  f"keeps the best of {DEFAULT_RERANK} rollouts a compound by it; --rerank 1 "
+                  "turns it off)")
         print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")
     return 0
 

@@ -42,7 +42,7 @@ from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
 from dt.scoring import Scorer, default_workers  # noqa: E402
-from dt.surrogate import fit_surrogate  # noqa: E402
+from dt.surrogate import fit_for_screen, r2_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -109,13 +109,12 @@ def main(argv=None) -> int:
         max_molecules=None)
     training = load_training_molecules(policy.path)
     if policy.surrogate is None and any(k > 1 for *_, k in settings):
-        policy.surrogate = fit_surrogate(data, names)  # as train.py fits it; not written
-        if policy.surrogate is None:
-            print(f"error: {args.dataset} has too few scored molecules for a surrogate",
-                  file=sys.stderr)
+        try:  # as train.py fits it; not written
+            policy.surrogate = fit_for_screen(data, names)
+        except ValueError as err:
+            print(f"error: {args.dataset}: {err}", file=sys.stderr)
             return 2
-        print(f"surrogate fitted from {args.dataset}: validation R² " + ", ".join(
-            f"{n} {v:.2f}" for n, v in policy.surrogate.validation["r2"].items()))
+        print(f"surrogate fitted from {args.dataset}: {r2_text(policy.surrogate.validation)}")
     tolerance = {n: TOLERANCE.get(n, math.nan) for n in names}  # NaN: no within-tol
     print(f"{args.model}: {len(targets)} rollouts a setting ({how}); calibrated T "
           f"{policy.default_temperature}, w {policy.default_guidance}", flush=True)

@@ -50,7 +50,7 @@ from dt.objectives import ObjectiveSet
 from dt.policy import Policy
 from dt.sampling import SamplingConfig, rollout
 from dt.scoring import Scorer, default_workers
-from dt.surrogate import fit_surrogate
+from dt.surrogate import fit_for_screen, r2_text
 
 if TYPE_CHECKING:
     from dt.dataset import LoadedData
@@ -410,12 +410,9 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
                                             closed_loop=False)}
         if rerank > 1:
             if policy.surrogate is None:
-                policy.surrogate = fit_surrogate(data, names)
-                if policy.surrogate is None:
-                    raise ValueError("too few scored molecules to fit a surrogate for rerank")
+                policy.surrogate = fit_for_screen(data, names)
                 if log:
-                    log("  surrogate fitted from the dataset: validation R² " + ", ".join(
-                        f"{n} {v:.2f}" for n, v in policy.surrogate.validation["r2"].items()))
+                    log(f"  surrogate fitted from the dataset: {r2_text(policy.surrogate.validation)}")
             runs[SCREENED] = run_policy(policy, targets, scorer, seed, progress, rerank=rerank)
         if bc_policy is not None:
             runs[bc_label] = run_policy(bc_policy, targets, scorer, seed, progress)

@@ -59,6 +59,23 @@ def fit_surrogate(data: LoadedData, names: list[str]) -> Proxy | None:
     return fit_proxy(fps[ok], y[ok], list(names), val_fps[val_ok], val_y[val_ok])
 
 
+def fit_for_screen(data: LoadedData, names: list[str]) -> Proxy:
+    """:func:`fit_surrogate`, for a model that has none but is asked to screen (a benchmark's
+    model trained before the screen existed); ValueError (one line) when none can be fitted."""
+    surrogate = fit_surrogate(data, names)
+    if surrogate is None:
+        raise ValueError("too few scored molecules (training and validation) to fit a "
+                         "surrogate for the screen")
+    return surrogate
+
+
+def r2_text(validation: dict) -> str:
+    """"validation R² qed 0.57, ..." for a printed line, from a surrogate's ``validation``
+    (or its :func:`summary`'s)."""
+    return "validation R² " + ", ".join(f"{n} {v:.2f}" for n, v in
+                                       validation.get("r2", {}).items())
+
+
 def save_surrogate(surrogate: Proxy | None, model_dir: str | Path) -> None:
     """Write ``model_dir/surrogate`` (atomically, file by file); with None, remove an earlier
     model's from a reused directory."""

@@ -404,6 +404,7 @@ class TrainResult:
     parameters: int
     best_step: int | None = None  # the step whose weights were kept (best-model selection)
     init: str = ""  # how the weights started: from scratch or from which prior, and why
+    surrogate: dict | None = None  # dt.surrogate.summary of the screen's regressor, if fitted
 
 
 def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArguments,
@@ -492,8 +493,11 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     model.config.metadata["reference"] = {
         k: (round(v, 4) if isinstance(v, float) else v)
         for k, v in drift_profile(data.train.smiles, 1000, args.seed).items()}
-    # generate.py --rerank's screen (dt.surrogate): seconds of ridge fitting, no objective call
-    surrogate = fit_surrogate(data, ObjectiveSet.from_json(data.meta.objectives).names)
+    # generate.py --rerank's screen (dt.surrogate): seconds of ridge fitting, no objective
+    # call; by the process that saves the model only (under torchrun the others need none)
+    surrogate = (fit_surrogate(data, ObjectiveSet.from_json(data.meta.objectives).names)
+                 if trainer.is_world_process_zero() else None)
+    model.config.metadata.pop("surrogate", None)  # a prior's is not this model's
     if surrogate is not None:
         model.config.metadata["surrogate"] = surrogate_summary(surrogate)
     trainer.save_model(args.output_dir)
@@ -513,7 +517,8 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         output_dir=args.output_dir, train_loss=float(out.training_loss), eval=metrics,
         steps=int(trainer.state.global_step), train_runtime_s=out.metrics.get("train_runtime", 0.0),
         tokens_per_s=samples_per_s * tokens, parameters=model.num_parameters(),
-        best_step=best or None, init=note)
+        best_step=best or None, init=note,
+        surrogate=model.config.metadata.get("surrogate"))
 
 
 def write_log(log_history: list[dict], output_dir: str | Path) -> Path | None:
