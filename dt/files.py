@@ -1,11 +1,15 @@
 """Atomic file writes: a file a user relies on is either the old one or the complete new one.
 
 Every writer goes through a temporary file in the target's directory (same file system, so
-the final ``os.replace`` is atomic) that is renamed into place only once fully written.
+the final ``os.replace`` is atomic) that is renamed into place only once fully written. And
+the reading side of a (JSON config, safetensors weights) pair whose config holds the
+weights' digest (:func:`read_config_and_tensors`): a learned proxy's or surrogate's files.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import tempfile
 from collections.abc import Callable
@@ -96,3 +100,43 @@ def _umask() -> int:
     umask = os.umask(0)
     os.umask(umask)
     return umask
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """The blake2b-128 hex digest of a file's bytes (a weights file's, recorded in its JSON)."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_config_and_tensors(directory: str | os.PathLike, config_name: str, weights_name: str,
+                            error: type[Exception], what: str) -> tuple[dict, dict]:
+    """(JSON config, numpy tensors) of ``directory/config_name`` and
+    ``directory/weights_name``: JSON and safetensors only, nothing unpickled. Raises ``error``
+    (one line) when a file is missing or unreadable, the config is no JSON object, or the
+    weights' digest differs from the ``weights_blake2b`` the config records (if any)."""
+    from safetensors.numpy import load_file
+
+    d = Path(directory)
+    cfg_path, weights = d / config_name, d / weights_name
+    for p in (cfg_path, weights):
+        if not p.is_file():
+            raise error(f"{what} {d} lacks {p.name}")
+    try:
+        config = json.loads(cfg_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise error(f"cannot read {cfg_path}: {str(err).splitlines()[0]}") from None
+    if not isinstance(config, dict):
+        raise error(f"{cfg_path} is not a JSON object")
+    digest = config.get("weights_blake2b")
+    if digest is not None and digest != file_digest(weights):
+        raise error(f"{weights} is corrupted: its digest differs from the one {config_name} "
+                    "recorded")
+    try:
+        tensors = load_file(str(weights))  # a header and raw arrays, never a pickle
+    except Exception as err:  # SafetensorError, OSError: a truncated or foreign file
+        raise error(f"{weights} is not a readable safetensors file "
+                    f"({type(err).__name__}: {str(err).splitlines()[0][:120]})") from None
+    return config, tensors

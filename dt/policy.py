@@ -14,7 +14,7 @@ from dt.model import DecisionTransformerModel
 from dt.objectives import ObjectiveSet
 from dt.proxy import Proxy, ProxyError, load_proxy
 from dt.sequences import SequenceSpec
-from dt.surrogate import load_surrogate
+from dt.surrogate import Surrogate, load_surrogate
 from dt.target_map import TargetMap
 
 
@@ -35,7 +35,7 @@ class Policy:
     proxy: Proxy | None = None
     """The learned proxy of the measured objectives (``proxy/`` in the model directory, copied
     from a ``--proxy`` dataset), or None: their return-to-go is then held."""
-    surrogate: Proxy | None = None
+    surrogate: Surrogate | None = None
     """The surrogate of every objective (``surrogate/``, fitted by train.py) that
     ``--rerank`` screens candidates with (:mod:`dt.surrogate`), or None."""
 

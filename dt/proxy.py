@@ -26,7 +26,6 @@ no code runs.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
 import time
@@ -41,7 +40,7 @@ from rdkit.Chem import rdFingerprintGenerator
 from tqdm.auto import tqdm
 
 from dt.chem import quiet_rdkit, to_mol
-from dt.files import write_atomic, write_text_atomic
+from dt.files import file_digest, read_config_and_tensors, write_atomic, write_text_atomic
 
 PROXY_DIR = "proxy"  # inside a dataset or model directory
 WEIGHTS = "proxy.safetensors"
@@ -254,7 +253,7 @@ class Proxy:
         d.mkdir(parents=True, exist_ok=True)
         config, tensors = self.payload()
         write_atomic(d / WEIGHTS, lambda tmp: save_file(tensors, tmp))
-        config["weights_blake2b"] = _digest(d / WEIGHTS)
+        config["weights_blake2b"] = file_digest(d / WEIGHTS)
         write_text_atomic(d / CONFIG, json.dumps(config, indent=1))
         return d
 
@@ -262,35 +261,9 @@ class Proxy:
     def load(cls, directory: str | Path) -> Proxy:
         """Read a proxy directory: safetensors and JSON only, nothing unpickled. ProxyError
         (one line) when a file is missing, unreadable, altered (its digest) or inconsistent."""
-        from safetensors.numpy import load_file
-
         d = Path(directory)
-        cfg_path, weights = d / CONFIG, d / WEIGHTS
-        for p in (cfg_path, weights):
-            if not p.is_file():
-                raise ProxyError(f"proxy {d} lacks {p.name}")
-        try:
-            config = json.loads(cfg_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, ValueError) as err:
-            raise ProxyError(f"cannot read {cfg_path}: {str(err).splitlines()[0]}") from None
-        digest = config.get("weights_blake2b") if isinstance(config, dict) else None
-        if digest is not None and digest != _digest(weights):
-            raise ProxyError(f"{weights} is corrupted: its digest differs from the one "
-                             f"{CONFIG} recorded")
-        try:
-            tensors = load_file(str(weights))  # a header and raw arrays, never a pickle
-        except Exception as err:  # SafetensorError, OSError: a truncated or foreign file
-            raise ProxyError(f"{weights} is not a readable safetensors file "
-                             f"({type(err).__name__}: {str(err).splitlines()[0][:120]})") from None
+        config, tensors = read_config_and_tensors(d, CONFIG, WEIGHTS, ProxyError, "proxy")
         return cls.from_payload(config, tensors, str(d))
-
-
-def _digest(path: Path) -> str:
-    h = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def load_proxy(directory: str | Path) -> Proxy | None:

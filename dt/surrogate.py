@@ -7,20 +7,21 @@ training molecules' logged values, never from the objectives themselves, so the 
 no oracle: it is the generate-then-screen step of a campaign, with the QSAR model the logs
 allow.
 
-* Surrogate: :class:`dt.proxy.Proxy`, the bootstrap ridge ensemble over Morgan fingerprints
-  that ``build_dataset.py --proxy`` fits for measured objectives, here fitted on every
-  objective: the training split's final molecules and their returns (a return is the final
-  molecule's value: dense rewards sum to it, a terminal one is it). Scored on the validation
-  split (R², MAE in ``surrogate/proxy.json`` and the model's metadata). Fitting takes seconds
-  (ridge in closed form).
+* Surrogate: :class:`dt.kernel.KernelSurrogate`, kernel ridge regression with the MinMax
+  kernel over Morgan count fingerprints, fitted on every objective: the training split's
+  final molecules and their returns (a return is the final molecule's value: dense rewards
+  sum to it, a terminal one is it). Scored on the validation split (R², MAE in
+  ``surrogate/surrogate.json`` and the model's metadata). Fitting takes seconds to a minute
+  (one Cholesky factorisation of the [N, N] kernel). Models saved before it have the ridge
+  ensemble of ``dt.proxy`` (``surrogate/proxy.json``) and still load.
 * Choice: the smallest sum over objectives of ((prediction − target) / training sd)²; the
   first such candidate on a tie, a candidate that is no molecule never.
 
 The screen narrows the spread of what the policy proposes; it cannot make the candidates more
 realistic or more novel than the policy's own (BENCHMARKS.md, "The surrogate screen").
 
-On disk: ``surrogate/`` in the model directory (``proxy.safetensors`` and ``proxy.json``, the
-proxy format: safetensors and JSON, nothing unpickled).
+On disk: ``surrogate/`` in the model directory (``surrogate.safetensors`` and
+``surrogate.json``: safetensors and JSON, nothing unpickled).
 """
 
 from __future__ import annotations
@@ -31,9 +32,11 @@ from pathlib import Path
 import numpy as np
 
 from dt.dataset import LoadedData
-from dt.proxy import MIN_TRAIN, MIN_VALIDATION, Proxy, fit_proxy, smiles_fingerprints
+from dt.kernel import CONFIG, MIN_TRAIN, MIN_VALIDATION, KernelSurrogate, fit_kernel, smiles_counts
+from dt.proxy import Proxy
 
 SURROGATE_DIR = "surrogate"  # inside a model directory
+Surrogate = KernelSurrogate | Proxy  # a Proxy: the ridge ensemble of a model saved before
 
 
 def _finite_rows(smiles, returns: np.ndarray) -> tuple[list[str], np.ndarray]:
@@ -43,23 +46,22 @@ def _finite_rows(smiles, returns: np.ndarray) -> tuple[list[str], np.ndarray]:
     return [s for s, k in zip(smiles, keep) if k], returns[keep]
 
 
-def fit_surrogate(data: LoadedData, names: list[str]) -> Proxy | None:
+def fit_surrogate(data: LoadedData, names: list[str]) -> KernelSurrogate | None:
     """The surrogate of a scored dataset's objectives ``names``: fitted on the training
     split's final molecules and returns, scored on the validation split. None for a dataset
     without objectives (a prior's), without a validation split, or with fewer usable
-    molecules than :data:`dt.proxy.MIN_TRAIN` / :data:`dt.proxy.MIN_VALIDATION`."""
+    molecules than :data:`dt.kernel.MIN_TRAIN` / :data:`dt.kernel.MIN_VALIDATION`."""
     if not names or data.validation is None:
         return None
     smiles, y = _finite_rows(data.train.smiles, data.train.returns)
     val_smiles, val_y = _finite_rows(data.validation.smiles, data.validation.returns)
-    fps, ok = smiles_fingerprints(smiles)
-    val_fps, val_ok = smiles_fingerprints(val_smiles)
-    if ok.sum() < MIN_TRAIN or val_ok.sum() < MIN_VALIDATION:
+    counts, val_counts = smiles_counts(smiles), smiles_counts(val_smiles)
+    if counts.ok.sum() < MIN_TRAIN or val_counts.ok.sum() < MIN_VALIDATION:
         return None
-    return fit_proxy(fps[ok], y[ok], list(names), val_fps[val_ok], val_y[val_ok])
+    return fit_kernel(counts, y, list(names), val_counts, val_y)
 
 
-def fit_for_screen(data: LoadedData, names: list[str]) -> Proxy:
+def fit_for_screen(data: LoadedData, names: list[str]) -> KernelSurrogate:
     """:func:`fit_surrogate`, for a model that has none but is asked to screen (a benchmark's
     model trained before the screen existed); ValueError (one line) when none can be fitted."""
     surrogate = fit_surrogate(data, names)
@@ -76,24 +78,27 @@ def r2_text(validation: dict) -> str:
                                        validation.get("r2", {}).items())
 
 
-def save_surrogate(surrogate: Proxy | None, model_dir: str | Path) -> None:
-    """Write ``model_dir/surrogate`` (atomically, file by file); with None, remove an earlier
-    model's from a reused directory."""
+def save_surrogate(surrogate: Surrogate | None, model_dir: str | Path) -> None:
+    """Write ``model_dir/surrogate`` (atomically, file by file), after removing an earlier
+    model's from a reused directory (with None, only that)."""
     d = Path(model_dir) / SURROGATE_DIR
-    if surrogate is None:
-        shutil.rmtree(d, ignore_errors=True)
-    else:
+    shutil.rmtree(d, ignore_errors=True)
+    if surrogate is not None:
         surrogate.save(d)
 
 
-def load_surrogate(model_dir: str | Path) -> Proxy | None:
-    """The surrogate in ``model_dir/surrogate``, or None if the model has none. Raises
-    ProxyError (one line) for a corrupt one."""
+def load_surrogate(model_dir: str | Path) -> Surrogate | None:
+    """The surrogate in ``model_dir/surrogate`` (a :class:`KernelSurrogate`, or the ridge
+    ensemble of a model saved before it), or None if the model has none. Raises ProxyError
+    (one line) for a corrupt one."""
     d = Path(model_dir) / SURROGATE_DIR
-    return Proxy.load(d) if d.exists() else None
+    if not d.exists():
+        return None
+    return KernelSurrogate.load(d) if (d / CONFIG).exists() or not (d / "proxy.json").exists() \
+        else Proxy.load(d)
 
 
-def summary(surrogate: Proxy) -> dict:
+def summary(surrogate: Surrogate) -> dict:
     """What the model's metadata records of its surrogate: objectives, molecules, validation."""
     return {"objectives": surrogate.names,
             "training_molecules": surrogate.info.get("training_molecules"),

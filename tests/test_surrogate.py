@@ -8,7 +8,8 @@ import pytest
 
 from dt.dataset import load_trajectories
 from dt.policy import Policy, SamplingError
-from dt.proxy import ProxyError
+from dt.kernel import KernelSurrogate
+from dt.proxy import Proxy, ProxyError, fit_proxy, smiles_fingerprints
 from dt.sampling import SamplingConfig, check_config, rollout
 from dt.scoring import Scorer
 from dt.surrogate import SURROGATE_DIR, choose, fit_surrogate, load_surrogate, save_surrogate
@@ -40,7 +41,7 @@ def test_fit_on_a_dataset_predicts_its_objective(tiny_dataset, tiny_prior_datase
     assert surrogate.validation["molecules"] == len(data.validation.smiles)
     pred, _ = surrogate.predict(["CCO", "not a smiles"])
     assert np.isfinite(pred[0, 0]) and np.isnan(pred[1, 0])
-    # ridge on the training molecules: their own values are predicted better than the mean
+    # the kernel ridge on its training molecules: their own values nearer than the mean
     y = data.train.returns[:, 0]
     fit = surrogate.predict(data.train.smiles)[0][:, 0]
     assert np.abs(fit - y).mean() < np.abs(y - y.mean()).mean()
@@ -54,16 +55,32 @@ def test_files_round_trip_and_removal(tiny_dataset, tmp_path):
     again = load_surrogate(tmp_path)
     pred = surrogate.predict(["CCO", "c1ccccc1O"])[0]
     assert np.allclose(again.predict(["CCO", "c1ccccc1O"])[0], pred)
-    (tmp_path / SURROGATE_DIR / "proxy.safetensors").write_bytes(b"garbage")
+    (tmp_path / SURROGATE_DIR / "surrogate.safetensors").write_bytes(b"garbage")
     with pytest.raises(ProxyError, match="corrupted"):
         load_surrogate(tmp_path)
     save_surrogate(None, tmp_path)  # a model without one: an earlier one is removed
     assert load_surrogate(tmp_path) is None
 
 
+def test_a_ridge_surrogate_saved_before_the_kernel_still_loads(tiny_dataset, tmp_path):
+    # models saved before the kernel surrogate hold dt.proxy's ridge ensemble in surrogate/
+    data = load_trajectories(str(tiny_dataset))
+    fps, _ = smiles_fingerprints(data.train.smiles)
+    val_fps, _ = smiles_fingerprints(data.validation.smiles)
+    ridge = fit_proxy(fps, data.train.returns, ["qed"], val_fps, data.validation.returns)
+    ridge.save(tmp_path / SURROGATE_DIR)
+    again = load_surrogate(tmp_path)
+    assert isinstance(again, Proxy) and again.names == ["qed"]
+    assert np.allclose(again.predict(["CCO"])[0], ridge.predict(["CCO"])[0])
+    # and a kernel surrogate saved into that directory replaces it whole
+    save_surrogate(fit_surrogate(data, ["qed"]), tmp_path)
+    assert isinstance(load_surrogate(tmp_path), KernelSurrogate)
+    assert not (tmp_path / SURROGATE_DIR / "proxy.json").exists()
+
+
 def test_training_saves_a_surrogate(tiny_model):
     policy = Policy.load(tiny_model)
-    assert policy.surrogate is not None and policy.surrogate.names == ["qed"]
+    assert isinstance(policy.surrogate, KernelSurrogate) and policy.surrogate.names == ["qed"]
     assert policy.metadata["surrogate"]["objectives"] == ["qed"]
 
 

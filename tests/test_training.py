@@ -52,7 +52,7 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
     assert str(meta["sampling"]["temperature"]) in meta["sampling"]["calibration_mad"]
     assert "mean |achieved - target| qed" in r.stdout
     assert (out / "model.safetensors").is_file() and (out / "loss_curve.png").is_file()
-    assert (out / "surrogate" / "proxy.json").is_file()  # the screen's regressor
+    assert (out / "surrogate" / "surrogate.json").is_file()  # the screen's regressor
     assert "surrogate screen: validation R² qed" in r.stdout
     assert not (out / "training_args.bin").exists()  # no pickle in a model to hand out
     recorded = json.loads((out / "training_args.json").read_text())

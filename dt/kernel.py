@@ -1,0 +1,316 @@
+"""MinMax-kernel ridge regression over Morgan count fingerprints (the surrogate screen's model).
+
+The surrogate screen (``dt.surrogate``) ranks a policy's candidates by predicted objective
+values, so it needs the most accurate regressor the logs allow. Kernel ridge regression with
+the MinMax kernel (the Tanimoto kernel generalised to counts,
+k(a, b) = Σ min(a_i, b_i) / Σ max(a_i, b_i)) is the standard QSAR kernel on count
+fingerprints. On 9,500 MOSES molecules, held-out R² against the ridge ensemble on bit
+fingerprints (``dt.proxy``): QED 0.79 / 0.54, SA 0.93 / 0.85, logP 0.95 / 0.81, TPSA 0.97 /
+0.85, and 0.92 / 0.85 on a non-additive stand-in assay, the atom-pair similarity to
+celecoxib (``bench/proxy_models.py``; BENCHMARKS.md, "The kernel surrogate").
+
+* Input: Morgan count fingerprints, radius 2, 2048 bits, each count capped at
+  :data:`COUNT_CAP`. A capped count vector is a set of *tokens* (bit, level): bit i with count
+  c contributes the tokens (i, 1) .. (i, c). Then Σ min(a_i, b_i) is the number of tokens two
+  molecules share, and the kernel is a Tanimoto similarity of token sets, computed as a
+  sparse [N, T] by dense [T, B] product (T = FP_BITS COUNT_CAP token ids).
+* Model: α solves (K + λI) α = z, with K [N, N] the training molecules' kernel and z their
+  standardised values; a prediction is k(x, training) α, undone to the objectives' units.
+  One Cholesky factorisation in float32, in place: [N, N] once in memory (1.4 GB at 19,000
+  molecules), so at most :data:`MAX_MOLECULES` training molecules are used (a seeded sample
+  of more).
+
+On disk: ``surrogate.safetensors`` (the training molecules' sparse counts, α [N, M] float32)
+and ``surrogate.json`` (format, objectives, normalisation, fit settings, validation R² and
+MAE, and a digest of the weights file). Loading reads safetensors and JSON only.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from rdkit.Chem import rdFingerprintGenerator
+
+from dt.chem import quiet_rdkit, to_mol
+from dt.files import file_digest, read_config_and_tensors, write_atomic, write_text_atomic
+from dt.proxy import ProxyError, metrics
+
+WEIGHTS = "surrogate.safetensors"
+CONFIG = "surrogate.json"
+FORMAT = "moldt-kernel-surrogate"
+VERSION = 1
+FP_RADIUS = 2
+FP_BITS = 2048
+COUNT_CAP = 16  # counts above this are read as this (a token id is bit * COUNT_CAP + level - 1)
+MAX_MOLECULES = 20_000  # the kernel matrix [N, N] float32: 1.6 GB at this size
+MIN_TRAIN = 20
+MIN_VALIDATION = 5
+TOKENS = FP_BITS * COUNT_CAP  # token ids: bit * COUNT_CAP + level - 1
+_TENSORS = ("indptr", "bits", "counts", "alpha")
+_FPGEN = rdFingerprintGenerator.GetMorganGenerator(radius=FP_RADIUS, fpSize=FP_BITS)
+
+
+class KernelError(ProxyError):
+    """A one-line, user-facing error: too little data to fit, a missing or corrupt file (a
+    ProxyError, so that a caller handles both learned regressors alike)."""
+
+
+@dataclass
+class KernelConfig:
+    """How the kernel ridge is fitted (recorded in surrogate.json)."""
+
+    ridge: float = 0.03  # λ on standardised targets (the best of 0.03, 0.1, 0.3, 1 measured)
+    seed: int = 0  # the sample of MAX_MOLECULES when there are more
+
+
+# -- sparse count fingerprints ---------------------------------------------------------------
+
+
+@dataclass
+class Counts:
+    """Sparse capped Morgan counts of N molecules, CSR: molecule n's on bits are
+    ``bits[indptr[n]:indptr[n + 1]]`` with their ``counts``; ``ok`` [N] says which parsed
+    (a blank or unparseable SMILES has no bits)."""
+
+    indptr: np.ndarray  # [N + 1] int64
+    bits: np.ndarray  # [nnz] int32
+    counts: np.ndarray  # [nnz] uint8, 1 .. COUNT_CAP
+    ok: np.ndarray  # [N] bool
+
+    def __len__(self) -> int:
+        return len(self.indptr) - 1
+
+    @property
+    def sizes(self) -> np.ndarray:
+        """[N] float64: the tokens of each molecule (Σ of its capped counts)."""
+        return np.add.reduceat(np.append(self.counts, 0).astype(np.float64),
+                               self.indptr[:-1]) * (np.diff(self.indptr) > 0)
+
+    def take(self, rows: np.ndarray) -> Counts:
+        """The molecules ``rows``, in that order."""
+        lo, hi = self.indptr[rows], self.indptr[rows + 1]
+        idx = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi)] or [np.zeros(0, int)])
+        return Counts(np.concatenate([[0], np.cumsum(hi - lo)]).astype(np.int64),
+                      self.bits[idx], self.counts[idx], self.ok[rows])
+
+    def token_columns(self) -> tuple[np.ndarray, np.ndarray]:
+        """The molecules' token sets in CSR form: (row pointers [N + 1], token ids [Σ sizes])."""
+        reps = self.counts.astype(np.int64)
+        col = np.repeat(self.bits.astype(np.int64) * COUNT_CAP, reps)
+        # the levels 0 .. c-1 of each bit: a running index within each repeated run
+        col += np.arange(len(col)) - np.repeat(np.cumsum(reps) - reps, reps)
+        crow = np.concatenate([[0], np.cumsum(self.sizes.astype(np.int64))])
+        return crow, col
+
+    def tokens(self) -> torch.Tensor:
+        """[N, FP_BITS COUNT_CAP] sparse CSR float32 0/1: the molecules' token sets."""
+        crow, col = self.token_columns()
+        row = np.repeat(np.arange(len(self)), np.diff(crow))
+        coo = torch.sparse_coo_tensor(torch.from_numpy(np.stack([row, col])),
+                                      torch.ones(len(col)), size=(len(self), TOKENS),
+                                      is_coalesced=True, check_invariants=True)
+        with warnings.catch_warnings():  # CSR is "beta"; its product is 20x COO's on the CPU
+            warnings.filterwarnings("ignore", "Sparse CSR tensor support", UserWarning)
+            return coo.to_sparse_csr()
+
+
+def smiles_counts(smiles: Sequence[str]) -> Counts:
+    """The capped count fingerprints of SMILES, one molecule at a time (a blank or
+    unparseable one gets no bits and ``ok`` False)."""
+    indptr, bits, counts = [0], [], []
+    ok = np.zeros(len(smiles), dtype=bool)
+    with quiet_rdkit():
+        for i, smi in enumerate(smiles):
+            mol = to_mol(smi) if smi else None
+            if mol is not None:
+                fp = _FPGEN.GetCountFingerprintAsNumPy(mol)  # [FP_BITS] folded counts
+                on = np.flatnonzero(fp)
+                bits.append(on.astype(np.int32))
+                counts.append(np.minimum(fp[on], COUNT_CAP))
+                ok[i] = True
+            indptr.append(indptr[-1] + (len(bits[-1]) if ok[i] else 0))
+    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))
+    return Counts(np.asarray(indptr, np.int64), cat(bits, np.int32), cat(counts, np.uint8), ok)
+
+
+def minmax_kernel(a: Counts, b: Counts, chunk: int = 1024) -> torch.Tensor:
+    """[len(a), len(b)] float32 MinMax similarities (0 where either molecule has no bits).
+    The larger set is the sparse side and the smaller is made dense ``chunk`` molecules at a
+    time: memory [chunk, FP_BITS COUNT_CAP], work Σ tokens of the larger times the smaller."""
+    if len(a) < len(b):
+        return minmax_kernel(b, a, chunk).T.contiguous()
+    ta = a.tokens()  # [Na, T] sparse
+    crow, col = b.token_columns()
+    size_a = torch.from_numpy(a.sizes).float()[:, None]  # [Na, 1]
+    size_b = torch.from_numpy(b.sizes).float()  # [Nb]
+    out = torch.empty(len(a), len(b))
+    for lo in range(0, len(b), chunk):
+        hi = min(lo + chunk, len(b))
+        dense = torch.zeros(hi - lo, TOKENS)  # [C, T] the token sets of b[lo:hi]
+        rows = np.repeat(np.arange(hi - lo), np.diff(crow[lo:hi + 1]))
+        dense[torch.from_numpy(rows), torch.from_numpy(col[crow[lo]:crow[hi]])] = 1.0
+        common = (ta @ dense.T) if len(a) else torch.zeros(0, hi - lo)  # [Na, C] shared tokens
+        union = size_a + size_b[None, lo:hi] - common
+        out[:, lo:hi] = torch.where(union > 0, common / union.clamp_min(1), 0.0)
+    return out
+
+
+# -- the model -------------------------------------------------------------------------------
+
+
+class KernelSurrogate:
+    """Kernel ridge over MinMax similarities to N training molecules, predicting M objectives.
+
+    ``train`` the training molecules' counts, ``alpha`` [N, M] float32 the dual weights on
+    standardised targets, ``mean`` / ``std`` [M] undo the standardisation; ``info`` holds what
+    surrogate.json records besides (fit settings, validation metrics).
+    """
+
+    def __init__(self, names: list[str], train: Counts, alpha: np.ndarray, mean: np.ndarray,
+                 std: np.ndarray, info: dict | None = None):
+        self.names = list(names)
+        self.train = train
+        self.alpha = torch.from_numpy(np.ascontiguousarray(alpha, np.float32))
+        self.mean = np.asarray(mean, dtype=np.float64)
+        self.std = np.asarray(std, dtype=np.float64)
+        self.info = dict(info or {})
+
+    @property
+    def validation(self) -> dict:
+        """{"r2": {name: R²}, "mae": {name: MAE}, "molecules": n, "source": ...}."""
+        return self.info.get("validation", {})
+
+    @torch.no_grad()
+    def predict_counts(self, counts: Counts) -> np.ndarray:
+        """[N, M] float64 predictions in the objectives' units; NaN rows where ``ok`` is False."""
+        k = minmax_kernel(counts, self.train)  # [N, Ntrain]
+        y = (k @ self.alpha).double().numpy() * self.std + self.mean
+        y[~counts.ok] = np.nan
+        return y
+
+    def predict(self, smiles: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(predictions [N, M], NaN spread [N, M]) of SMILES, the interface of
+        ``dt.proxy.Proxy.predict``; NaN rows for a blank or unparseable SMILES."""
+        pred = self.predict_counts(smiles_counts(smiles))
+        return pred, np.full_like(pred, np.nan)
+
+    # -- files -------------------------------------------------------------------------------
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``directory/surrogate.safetensors`` and ``surrogate.json``, each atomically
+        (the JSON last: it holds the weights' digest, so a torn pair fails to load)."""
+        from safetensors.numpy import save_file
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        tensors = {"indptr": self.train.indptr, "bits": self.train.bits,
+                   "counts": self.train.counts, "alpha": self.alpha.numpy()}
+        write_atomic(d / WEIGHTS, lambda tmp: save_file(tensors, tmp))
+        config = {"format": FORMAT, "version": VERSION, "objectives": self.names,
+                  "fingerprint": {"type": "morgan_counts", "radius": FP_RADIUS, "bits": FP_BITS,
+                                  "count_cap": COUNT_CAP},
+                  "model": "minmax_kernel_ridge",
+                  "normalization": {"mean": self.mean.tolist(), "std": self.std.tolist()},
+                  **{k: v for k, v in self.info.items()
+                     if k not in ("format", "version", "objectives", "fingerprint", "model",
+                                  "normalization", "weights_blake2b")},
+                  "weights_blake2b": file_digest(d / WEIGHTS)}
+        write_text_atomic(d / CONFIG, json.dumps(config, indent=1))
+        return d
+
+    @classmethod
+    def load(cls, directory: str | Path) -> KernelSurrogate:
+        """Read a surrogate directory: safetensors and JSON only, nothing unpickled.
+        KernelError (one line) when a file is missing, unreadable, altered or inconsistent."""
+        d = Path(directory)
+        config, t = read_config_and_tensors(d, CONFIG, WEIGHTS, KernelError, "surrogate")
+        if config.get("format") != FORMAT:
+            raise KernelError(f"{d}: not a molDT kernel surrogate")
+        if config.get("version") != VERSION:
+            raise KernelError(f"{d}: surrogate version {config.get('version')!r}, this molDT "
+                              f"reads version {VERSION}")
+        if not isinstance(config.get("weights_blake2b"), str):
+            raise KernelError(f"{d / CONFIG} records no digest of {WEIGHTS}")
+        try:
+            names = [str(n) for n in config["objectives"]]
+            mean = np.asarray(config["normalization"]["mean"], dtype=np.float64)
+            std = np.asarray(config["normalization"]["std"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as err:
+            raise KernelError(f"{d}: surrogate.json lacks or garbles {err}") from None
+        if sorted(t) != sorted(_TENSORS):
+            raise KernelError(f"{d}: surrogate tensors {sorted(t)}, expected {list(_TENSORS)}")
+        indptr, alpha = t["indptr"], t["alpha"]
+        n, m = len(indptr) - 1, len(names)
+        ok = (n >= 1 and alpha.shape == (n, m) and mean.shape == (m,) and std.shape == (m,)
+              and indptr[0] == 0 and indptr[-1] == len(t["bits"]) == len(t["counts"])
+              and (np.diff(indptr) >= 0).all() and np.isfinite(alpha).all()
+              and (std > 0).all() and ((t["bits"] >= 0) & (t["bits"] < FP_BITS)).all()
+              and ((t["counts"] >= 1) & (t["counts"] <= COUNT_CAP)).all())
+        if not ok:
+            raise KernelError(f"{d}: surrogate arrays do not fit together (alpha "
+                              f"{alpha.shape}, {n} molecules, {m} objectives)")
+        train = Counts(indptr.astype(np.int64), t["bits"].astype(np.int32),
+                       t["counts"].astype(np.uint8), np.diff(indptr) > 0)
+        info = {k: v for k, v in config.items() if k != "normalization"}
+        return cls(names, train, alpha, mean, std, info)
+
+
+# -- fitting ---------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def fit_kernel(train: Counts, y: np.ndarray, names: list[str], val: Counts, val_y: np.ndarray,
+               cfg: KernelConfig | None = None,
+               validation_source: str = "validation split") -> KernelSurrogate:
+    """Fit the kernel ridge on the parsed molecules of ``train`` with values ``y`` [N, M] and
+    score it on ``val`` / ``val_y`` (R², MAE per objective, in ``info``). More than
+    :data:`MAX_MOLECULES` molecules: a seeded sample of that many.
+
+    The same data and seed give the same surrogate (on one machine). Raises KernelError for
+    fewer than MIN_TRAIN training or MIN_VALIDATION validation molecules, or non-finite values.
+    """
+    cfg = cfg or KernelConfig()
+    y = np.asarray(y, dtype=np.float64).reshape(len(train), len(names))
+    val_y = np.asarray(val_y, dtype=np.float64).reshape(len(val), len(names))
+    rows, val_rows = np.flatnonzero(train.ok), np.flatnonzero(val.ok)
+    if len(rows) < MIN_TRAIN:
+        raise KernelError(f"a surrogate needs at least {MIN_TRAIN} training molecules, got "
+                          f"{len(rows)}")
+    if len(val_rows) < MIN_VALIDATION:
+        raise KernelError(f"a surrogate needs at least {MIN_VALIDATION} validation molecules, "
+                          f"got {len(val_rows)}")
+    if not (np.isfinite(y[rows]).all() and np.isfinite(val_y[val_rows]).all()):
+        raise KernelError("a surrogate's training value is not finite")
+    t0 = time.perf_counter()
+    if len(rows) > MAX_MOLECULES:
+        rng = np.random.default_rng(cfg.seed)
+        rows = np.sort(rng.choice(rows, MAX_MOLECULES, replace=False))
+    train, y = train.take(rows), y[rows]
+    mean, std = y.mean(0), y.std(0)
+    std = np.where(std > 1e-12, std, 1.0)  # a constant column: predict its mean
+    z = torch.from_numpy((y - mean) / std).float()  # [N, M]
+    gram = minmax_kernel(train, train)  # [N, N]
+    gram.diagonal().add_(cfg.ridge)
+    # factorised in place: the lower triangle becomes L (K + λI = L Lᵀ), no second [N, N]
+    chol, info = torch.linalg.cholesky_ex(gram, out=(gram, torch.empty((), dtype=torch.int32)))
+    if int(info) != 0:  # λ > 0 keeps K + λI positive definite; float32 rounding might not
+        raise KernelError(f"the surrogate's kernel matrix is not positive definite (ridge "
+                          f"{cfg.ridge}); raise KernelConfig.ridge")
+    alpha = torch.cholesky_solve(z, chol).numpy()  # [N, M]
+    del gram, chol
+    surrogate = KernelSurrogate(names, train, alpha, mean, std)
+    val = val.take(val_rows)
+    pred = surrogate.predict_counts(val)
+    surrogate.info = {"fit": asdict(cfg), "fit_seconds": round(time.perf_counter() - t0, 2),
+                      "training_molecules": int(len(rows)),
+                      "validation": {**metrics(val_y[val_rows], pred, names),
+                                     "molecules": int(len(val_rows)),
+                                     "source": validation_source}}
+    return surrogate

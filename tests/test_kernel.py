@@ -1,0 +1,141 @@
+"""The MinMax-kernel surrogate: the kernel by known answers and against a brute-force count
+comparison, the fit (interpolation, the sample cap, seeds), the files and their errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from rdkit import Chem
+from rdkit.Chem import Descriptors, rdFingerprintGenerator
+
+from dt import kernel
+from dt.kernel import (COUNT_CAP, Counts, KernelConfig, KernelError, KernelSurrogate, fit_kernel,
+                       minmax_kernel, smiles_counts)
+from dt.proxy import ProxyError
+
+SMILES = ["CCO", "CCCO", "c1ccccc1", "c1ccccc1O", "CC(=O)Nc1ccc(O)cc1", "CCN(CC)CC",
+          "O=C(O)c1ccccc1O", "CC(C)Cc1ccc(C(C)C(=O)O)cc1", "C1CCCCC1", "CCOC(=O)C",
+          "Nc1ccccc1", "CC(C)O", "OCCO", "c1ccncc1", "CC#N", "ClCCl", "CCCCCC", "CC(=O)O",
+          "c1ccc2ccccc2c1", "OC1CCCCC1", "CCOCC", "NCCO", "CCS", "c1ccsc1", "CC=O", "COc1ccccc1"]
+
+
+def _counts(rows: list[dict[int, int]]) -> Counts:
+    bits = [np.array(sorted(r), np.int32) for r in rows]
+    return Counts(np.concatenate([[0], np.cumsum([len(b) for b in bits])]).astype(np.int64),
+                  np.concatenate(bits).astype(np.int32) if rows else np.zeros(0, np.int32),
+                  np.concatenate([[r[i] for i in sorted(r)] for r in rows]).astype(np.uint8),
+                  np.array([bool(r) for r in rows]))
+
+
+def test_minmax_known_answers():
+    a = _counts([{0: 2, 5: 1}, {}])
+    b = _counts([{0: 1, 5: 1, 7: 3}, {0: 2, 5: 1}, {9: 4}])
+    k = minmax_kernel(a, b).numpy()
+    # min: 1 + 1 = 2; max: 2 + 1 + 3 = 6
+    assert k[0].tolist() == pytest.approx([1 / 3, 1.0, 0.0])
+    assert k[1].tolist() == [0.0, 0.0, 0.0]  # no bits: similar to nothing
+    assert np.allclose(minmax_kernel(b, a).numpy(), k.T)  # the sparse side does not matter
+
+
+def test_minmax_matches_a_brute_force_count_comparison():
+    gen = rdFingerprintGenerator.GetMorganGenerator(radius=2, fpSize=2048)
+    dense = np.minimum(np.array([gen.GetCountFingerprintAsNumPy(Chem.MolFromSmiles(s))
+                                 for s in SMILES], np.float64), COUNT_CAP)  # [N, 2048]
+    want = (np.minimum(dense[:, None], dense[None]).sum(-1)
+            / np.maximum(dense[:, None], dense[None]).sum(-1))
+    counts = smiles_counts(SMILES)
+    got = minmax_kernel(counts, counts, chunk=7).numpy()  # several chunks
+    assert np.allclose(got, want, atol=1e-6)
+    assert np.allclose(np.diag(got), 1.0)
+
+
+def test_counts_mark_bad_smiles_and_take_reorders():
+    counts = smiles_counts(["CCO", "", "not a smiles", "c1ccccc1"])
+    assert counts.ok.tolist() == [True, False, False, True]
+    assert counts.sizes[1] == counts.sizes[2] == 0
+    k = minmax_kernel(counts.take(np.array([3, 0])), counts).numpy()  # [2, 4]
+    assert k[0, 3] == pytest.approx(1.0) and k[1, 0] == pytest.approx(1.0)  # the rows moved
+    assert (k[:, 1:3] == 0).all() and k[0, 0] == k[1, 3] < 1
+
+
+def _logp(smiles):
+    return np.array([[Descriptors.MolLogP(Chem.MolFromSmiles(s))] for s in smiles])
+
+
+def test_fit_interpolates_its_training_molecules_and_scores_validation():
+    train, val = smiles_counts(SMILES[:20]), smiles_counts(SMILES[20:])
+    s = fit_kernel(train, _logp(SMILES[:20]), ["logp"], val, _logp(SMILES[20:]),
+                   KernelConfig(ridge=1e-4))
+    # a tiny ridge: the training molecules' own values come back
+    assert s.predict(SMILES[:20])[0][:, 0] == pytest.approx(_logp(SMILES[:20])[:, 0], abs=1e-2)
+    assert s.validation["molecules"] == 6 and set(s.validation["r2"]) == {"logp"}
+    pred, spread = s.predict(["CCO", "garbage"])
+    assert np.isfinite(pred[0, 0]) and np.isnan(pred[1, 0]) and np.isnan(spread).all()
+
+
+def test_fit_samples_at_most_max_molecules_by_seed(monkeypatch):
+    monkeypatch.setattr(kernel, "MAX_MOLECULES", 12)
+    train, val = smiles_counts(SMILES[:20]), smiles_counts(SMILES[20:])
+    y, vy = _logp(SMILES[:20]), _logp(SMILES[20:])
+    a = fit_kernel(train, y, ["logp"], val, vy)
+    b = fit_kernel(train, y, ["logp"], val, vy)
+    c = fit_kernel(train, y, ["logp"], val, vy, KernelConfig(seed=1))
+    assert a.info["training_molecules"] == len(a.train) == 12
+    assert np.array_equal(a.alpha.numpy(), b.alpha.numpy())  # the same seed, the same fit
+    assert not np.array_equal(a.train.indptr, c.train.indptr)  # another seed, another sample
+
+
+def test_fit_refuses_too_little_or_non_finite_data():
+    val = smiles_counts(SMILES[20:])
+    with pytest.raises(KernelError, match="at least 20 training"):
+        fit_kernel(smiles_counts(SMILES[:5]), _logp(SMILES[:5]), ["logp"], val,
+                   _logp(SMILES[20:]))
+    y = _logp(SMILES[:20])
+    y[3] = np.nan
+    with pytest.raises(KernelError, match="not finite"):
+        fit_kernel(smiles_counts(SMILES[:20]), y, ["logp"], val, _logp(SMILES[20:]))
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    s = fit_kernel(smiles_counts(SMILES[:20]), _logp(SMILES[:20]), ["logp"],
+                   smiles_counts(SMILES[20:]), _logp(SMILES[20:]))
+    d = tmp_path_factory.mktemp("kernel") / "surrogate"
+    s.save(d)
+    return s, d
+
+
+def test_files_round_trip(saved):
+    s, d = saved
+    again = KernelSurrogate.load(d)
+    assert again.names == ["logp"] and again.info["validation"] == s.validation
+    assert np.array_equal(again.predict(SMILES)[0], s.predict(SMILES)[0])
+    config = json.loads((d / kernel.CONFIG).read_text())
+    assert config["model"] == "minmax_kernel_ridge" and config["fit"]["ridge"] == 0.03
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("missing", "lacks surrogate.safetensors"),
+    ("garbage", "corrupted"),
+    ("format", "not a molDT kernel surrogate"),
+    ("version", "version 99"),
+])
+def test_damaged_files_are_one_line_errors(saved, tmp_path, damage, message):
+    import shutil
+
+    _, d = saved
+    copy = tmp_path / "surrogate"
+    shutil.copytree(d, copy)
+    config = json.loads((copy / kernel.CONFIG).read_text())
+    if damage == "missing":
+        (copy / kernel.WEIGHTS).unlink()
+    elif damage == "garbage":
+        (copy / kernel.WEIGHTS).write_bytes(b"garbage")
+    else:
+        config.update(format="other") if damage == "format" else config.update(version=99)
+        (copy / kernel.CONFIG).write_text(json.dumps(config))
+    with pytest.raises(ProxyError, match=message) as err:
+        KernelSurrogate.load(copy)
+    assert "\n" not in str(err.value)
