@@ -5,9 +5,12 @@
         --n_train 1000 5000 --n_val 2000
 
 Ridge regressions (three penalties), Tanimoto kNN, the chosen bootstrap ridge ensemble
-(``dt.proxy.fit_proxy``) and an MLP ensemble, on Morgan fingerprints of a seeded sample of
-the corpus, with noisy RDKit properties (Crippen logP, 10 x QED, Gaussian noise of sd 0.3)
-as stand-in assay values; prints one JSON row per model: held-out R², MAE, fit seconds.
+(``dt.proxy.fit_proxy``), an MLP ensemble, and kernel ridge with the Tanimoto kernel on bit
+fingerprints and with the MinMax kernel on count fingerprints (``dt.kernel``, the surrogate
+screen's model), on Morgan fingerprints of a seeded sample of the corpus, with noisy stand-in
+assay values: Crippen logP, 10 x QED, and 10 x the atom-pair Tanimoto similarity to celecoxib
+(a property that is no sum of atom contributions), each with Gaussian noise of sd 0.3. Prints
+one JSON row per model: held-out R², MAE, fit seconds.
 """
 
 from __future__ import annotations
@@ -25,7 +28,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from dt.chem import quiet_rdkit, to_mol  # noqa: E402
+from dt.kernel import KernelConfig, fit_kernel, smiles_counts  # noqa: E402
 from dt.proxy import FP_BITS, FitConfig, fingerprints, fit_proxy, metrics  # noqa: E402
+
+CELECOXIB = "Cc1ccc(-c2cc(C(F)(F)F)nn2-c2ccc(S(N)(=O)=O)cc2)cc1"
 
 
 def _fit_mlp_ensemble(fps: np.ndarray, z: np.ndarray, members: int = 5, hidden: int = 256,
@@ -81,13 +87,17 @@ def _ridge(x: np.ndarray, z: np.ndarray, lam: float) -> tuple[np.ndarray, np.nda
 
 def _knn(train_fps: np.ndarray, y: np.ndarray, fps: np.ndarray, k: int = 5) -> np.ndarray:
     """Tanimoto-weighted mean of the k nearest training molecules' values: [N, M]."""
-    a = torch.from_numpy(fps.astype(np.float32))
-    b = torch.from_numpy(train_fps.astype(np.float32))
-    common = a @ b.T
-    sim = common / (a.sum(1, keepdim=True) + b.sum(1)[None] - common).clamp_min(1)
-    top, idx = sim.topk(k, dim=1)
+    sim = _tanimoto(fps, train_fps)
+    top, idx = torch.from_numpy(sim).topk(k, dim=1)
     wts = (top + 1e-6) / (top + 1e-6).sum(1, keepdim=True)
     return (wts[..., None].numpy() * y[idx.numpy()]).sum(1)
+
+
+def _tanimoto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[Na, Nb] float64 Tanimoto similarities of bit fingerprints (0/1)."""
+    x, r = torch.from_numpy(a.astype(np.float32)), torch.from_numpy(b.astype(np.float32))
+    common = x @ r.T
+    return (common / (x.sum(1, keepdim=True) + r.sum(1)[None] - common).clamp_min(1)).double().numpy()
 
 
 def compare(path: str, n_train: int, n_val: int, seed: int = 0, mlp: bool = True
@@ -106,10 +116,17 @@ def compare(path: str, n_train: int, n_val: int, seed: int = 0, mlp: bool = True
     with quiet_rdkit():
         mols = [to_mol(s) for s in smiles]
     fps = fingerprints(mols)
-    # stand-in assays: logP and QED (x10) with measurement noise
-    y = np.array([[Crippen.MolLogP(m), 10 * QED.qed(m)] for m in mols])
-    y = y + rng.normal(0, [0.3, 0.3], y.shape)
-    names = ["logp_noisy", "qed10_noisy"]
+    # stand-in assays: logP, QED (x10) and a similarity (x10) with measurement noise
+    from rdkit import Chem, DataStructs
+    from rdkit.Chem import rdFingerprintGenerator
+
+    pairs = rdFingerprintGenerator.GetAtomPairGenerator(fpSize=2048)
+    ref = pairs.GetFingerprint(Chem.MolFromSmiles(CELECOXIB))
+    y = np.array([[Crippen.MolLogP(m), 10 * QED.qed(m),
+                   10 * DataStructs.TanimotoSimilarity(pairs.GetFingerprint(m), ref)]
+                  for m in mols])
+    y = y + rng.normal(0, 0.3, y.shape)
+    names = ["logp_noisy", "qed10_noisy", "sim10_noisy"]
     tr, va = slice(0, n_train), slice(n_train, None)
     mean, std = y[tr].mean(0), y[tr].std(0)
     rows = []
@@ -130,6 +147,22 @@ def compare(path: str, n_train: int, n_val: int, seed: int = 0, mlp: bool = True
     proxy = fit_proxy(fps[tr], y[tr], names, fps[va], y[va], FitConfig(seed=seed))
     add("ridge bootstrap ensemble x5 lambda=10 (chosen)", proxy.predict_fps(fps[va])[0],
         time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    gram = torch.from_numpy(_tanimoto(fps[tr], fps[tr]))
+    gram.diagonal().add_(KernelConfig().ridge)
+    alpha = torch.linalg.solve(gram, torch.from_numpy((y[tr] - mean) / std)).numpy()
+    add(f"Tanimoto kernel ridge, bits, lambda={KernelConfig().ridge:g}",
+        _tanimoto(fps[va], fps[tr]) @ alpha * std + mean, time.perf_counter() - t0)
+    counts = smiles_counts(smiles)
+    for lam in (KernelConfig().ridge, 0.3):
+        t0 = time.perf_counter()
+        surrogate = fit_kernel(counts.take(np.arange(n_train)), y[tr], names,
+                               counts.take(np.arange(n_train, len(smiles))), y[va],
+                               KernelConfig(ridge=lam))
+        add(f"MinMax kernel ridge, counts, lambda={lam:g}"
+            + (" (the screen's)" if lam == KernelConfig().ridge else ""),
+            surrogate.predict_counts(counts.take(np.arange(n_train, len(smiles)))),
+            time.perf_counter() - t0)
     if mlp:
         t0 = time.perf_counter()
         w1, b1, w2, b2 = (torch.from_numpy(a) for a in

@@ -493,7 +493,7 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     model.config.metadata["reference"] = {
         k: (round(v, 4) if isinstance(v, float) else v)
         for k, v in drift_profile(data.train.smiles, 1000, args.seed).items()}
-    # generate.py --rerank's screen (dt.surrogate): seconds of ridge fitting, no objective
+    # generate.py --rerank's screen (dt.surrogate): kernel ridge, under a minute, no objective
     # call; by the process that saves the model only (under torchrun the others need none)
     surrogate = (fit_surrogate(data, ObjectiveSet.from_json(data.meta.objectives).names)
                  if trainer.is_world_process_zero() else None)
