@@ -140,7 +140,7 @@ def smiles_counts(smiles: Sequence[str]) -> Counts:
     return Counts(np.asarray(indptr, np.int64), cat(bits, np.int32), cat(counts, np.uint8), ok)
 
 
-def minmax_kernel(a: Counts, b: Counts, chunk: int = 1024) -> torch.Tensor:
+def minmax_kernel(a: Counts, b: Counts, chunk: int = 512) -> torch.Tensor:
     """[len(a), len(b)] float32 MinMax similarities (0 where either molecule has no bits).
     The larger set is the sparse side and the smaller is made dense ``chunk`` molecules at a
     time: memory [chunk, FP_BITS COUNT_CAP], work Σ tokens of the larger times the smaller."""
@@ -157,8 +157,8 @@ def minmax_kernel(a: Counts, b: Counts, chunk: int = 1024) -> torch.Tensor:
         rows = np.repeat(np.arange(hi - lo), np.diff(crow[lo:hi + 1]))
         dense[torch.from_numpy(rows), torch.from_numpy(col[crow[lo]:crow[hi]])] = 1.0
         common = (ta @ dense.T) if len(a) else torch.zeros(0, hi - lo)  # [Na, C] shared tokens
-        union = size_a + size_b[None, lo:hi] - common
-        out[:, lo:hi] = torch.where(union > 0, common / union.clamp_min(1), 0.0)
+        union = (size_a + size_b[None, lo:hi]).sub_(common).clamp_min_(1)  # 0 only if both
+        out[:, lo:hi] = common.div_(union)  # are empty, and then common is 0 too
     return out
 
 
