@@ -298,13 +298,18 @@ def fit_kernel(train: Counts, y: np.ndarray, names: list[str], val: Counts, val_
     z = torch.from_numpy((y - mean) / std).float()  # [N, M]
     gram = minmax_kernel(train, train)  # [N, N]
     gram.diagonal().add_(cfg.ridge)
-    # factorised in place: the lower triangle becomes L (K + λI = L Lᵀ), no second [N, N]
-    chol, info = torch.linalg.cholesky_ex(gram, out=(gram, torch.empty((), dtype=torch.int32)))
+    # Factorised in place, K + λI = L Lᵀ, with no second [N, N]: the symmetric matrix's
+    # transpose is column-major, as LAPACK wants it (the matrix itself would be copied), and
+    # two triangular solves (cholesky_solve copies its factor).
+    col_major = gram.mT
+    chol, info = torch.linalg.cholesky_ex(col_major, out=(col_major,
+                                                          torch.empty((), dtype=torch.int32)))
     if int(info) != 0:  # λ > 0 keeps K + λI positive definite; float32 rounding might not
         raise KernelError(f"the surrogate's kernel matrix is not positive definite (ridge "
                           f"{cfg.ridge}); raise KernelConfig.ridge")
-    alpha = torch.cholesky_solve(z, chol).numpy()  # [N, M]
-    del gram, chol
+    half = torch.linalg.solve_triangular(chol, z, upper=False)  # L y = z
+    alpha = torch.linalg.solve_triangular(chol.mT, half, upper=True).numpy()  # Lᵀ α = y, [N, M]
+    del gram, col_major, chol
     surrogate = KernelSurrogate(names, train, alpha, mean, std)
     val = val.take(val_rows)
     pred = surrogate.predict_counts(val)
