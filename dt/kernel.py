@@ -5,9 +5,10 @@ values, so it needs the most accurate regressor the logs allow. Kernel ridge reg
 the MinMax kernel (the Tanimoto kernel generalised to counts,
 k(a, b) = Σ min(a_i, b_i) / Σ max(a_i, b_i)) is the standard QSAR kernel on count
 fingerprints. On 9,500 MOSES molecules, held-out R² against the ridge ensemble on bit
-fingerprints (``dt.proxy``): QED 0.79 / 0.54, SA 0.93 / 0.85, logP 0.95 / 0.81, TPSA 0.97 /
-0.85, and 0.92 / 0.85 on a non-additive stand-in assay, the atom-pair similarity to
-celecoxib (``bench/proxy_models.py``; BENCHMARKS.md, "The kernel surrogate").
+fingerprints (``dt.proxy``): QED 0.81 / 0.54, SA 0.93 / 0.85, logP 0.96 / 0.81, TPSA 0.98 /
+0.85; with noise of sd 0.3 (``bench/proxy_models.py``) 10 x QED 0.71 / 0.47 and, on a
+stand-in assay that is no sum of atom contributions (10 x the atom-pair similarity to
+celecoxib), 0.66 / 0.61 (BENCHMARKS.md, "The kernel surrogate").
 
 * Input: Morgan count fingerprints, radius 2, 2048 bits, each count capped at
   :data:`COUNT_CAP`. A capped count vector is a set of *tokens* (bit, level): bit i with count
