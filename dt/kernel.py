@@ -67,7 +67,7 @@ class KernelError(ProxyError):
 class KernelConfig:
     """How the kernel ridge is fitted (recorded in surrogate.json)."""
 
-    ridge: float = 0.03  # λ on standardised targets (the best of 0.03, 0.1, 0.3, 1 measured)
+    ridge: float = 0.03  # λ on standardised targets: on a plateau from 0.01 to 0.1 (README)
     seed: int = 0  # the sample of MAX_MOLECULES when there are more
 
 
@@ -117,7 +117,7 @@ class Counts:
         coo = torch.sparse_coo_tensor(torch.from_numpy(np.stack([row, col])),
                                       torch.ones(len(col)), size=(len(self), TOKENS),
                                       is_coalesced=True, check_invariants=True)
-        with warnings.catch_warnings():  # CSR is "beta"; its product is 20x COO's on the CPU
+        with warnings.catch_warnings():  # CSR is "beta", but its product is 20x COO's speed
             warnings.filterwarnings("ignore", "Sparse CSR tensor support", UserWarning)
             return coo.to_sparse_csr()
 
