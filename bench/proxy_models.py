@@ -154,15 +154,15 @@ def compare(path: str, n_train: int, n_val: int, seed: int = 0, mlp: bool = True
     add(f"Tanimoto kernel ridge, bits, lambda={KernelConfig().ridge:g}",
         _tanimoto(fps[va], fps[tr]) @ alpha * std + mean, time.perf_counter() - t0)
     counts = smiles_counts(smiles)
+    train_counts = counts.take(np.arange(n_train))
+    val_counts = counts.take(np.arange(n_train, len(smiles)))
     for lam in (KernelConfig().ridge, 0.3):
         t0 = time.perf_counter()
-        surrogate = fit_kernel(counts.take(np.arange(n_train)), y[tr], names,
-                               counts.take(np.arange(n_train, len(smiles))), y[va],
+        surrogate = fit_kernel(train_counts, y[tr], names, val_counts, y[va],
                                KernelConfig(ridge=lam))
         add(f"MinMax kernel ridge, counts, lambda={lam:g}"
             + (" (the screen's)" if lam == KernelConfig().ridge else ""),
-            surrogate.predict_counts(counts.take(np.arange(n_train, len(smiles)))),
-            time.perf_counter() - t0)
+            surrogate.predict_counts(val_counts), time.perf_counter() - t0)
     if mlp:
         t0 = time.perf_counter()
         w1, b1, w2, b2 = (torch.from_numpy(a) for a in

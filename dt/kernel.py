@@ -96,17 +96,16 @@ class Counts:
 
     def take(self, rows: np.ndarray) -> Counts:
         """The molecules ``rows``, in that order."""
-        lo, hi = self.indptr[rows], self.indptr[rows + 1]
-        idx = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi)] or [np.zeros(0, int)])
-        return Counts(np.concatenate([[0], np.cumsum(hi - lo)]).astype(np.int64),
+        lo, lengths = self.indptr[rows], self.indptr[rows + 1] - self.indptr[rows]
+        idx = np.repeat(lo, lengths) + _run_index(lengths)  # the entries of each row, in turn
+        return Counts(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
                       self.bits[idx], self.counts[idx], self.ok[rows])
 
     def token_columns(self) -> tuple[np.ndarray, np.ndarray]:
         """The molecules' token sets in CSR form: (row pointers [N + 1], token ids [Σ sizes])."""
         reps = self.counts.astype(np.int64)
-        col = np.repeat(self.bits.astype(np.int64) * COUNT_CAP, reps)
-        # the levels 0 .. c-1 of each bit: a running index within each repeated run
-        col += np.arange(len(col)) - np.repeat(np.cumsum(reps) - reps, reps)
+        # bit i with count c gives the tokens i COUNT_CAP + 0 .. c - 1
+        col = np.repeat(self.bits.astype(np.int64) * COUNT_CAP, reps) + _run_index(reps)
         crow = np.concatenate([[0], np.cumsum(self.sizes.astype(np.int64))])
         return crow, col
 
@@ -120,6 +119,12 @@ class Counts:
         with warnings.catch_warnings():  # CSR is "beta", but its product is 20x COO's speed
             warnings.filterwarnings("ignore", "Sparse CSR tensor support", UserWarning)
             return coo.to_sparse_csr()
+
+
+def _run_index(lengths: np.ndarray) -> np.ndarray:
+    """[Σ lengths] int64: 0 .. n - 1 for each run length n, concatenated."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    return np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
 
 
 def smiles_counts(smiles: Sequence[str]) -> Counts:
@@ -157,7 +162,7 @@ def minmax_kernel(a: Counts, b: Counts, chunk: int = 512) -> torch.Tensor:
         dense = torch.zeros(hi - lo, TOKENS)  # [C, T] the token sets of b[lo:hi]
         rows = np.repeat(np.arange(hi - lo), np.diff(crow[lo:hi + 1]))
         dense[torch.from_numpy(rows), torch.from_numpy(col[crow[lo]:crow[hi]])] = 1.0
-        common = (ta @ dense.T) if len(a) else torch.zeros(0, hi - lo)  # [Na, C] shared tokens
+        common = ta @ dense.T  # [Na, C] shared tokens (Na >= Nb > 0 here)
         union = (size_a + size_b[None, lo:hi]).sub_(common).clamp_min_(1)  # 0 only if both
         out[:, lo:hi] = common.div_(union)  # are empty, and then common is 0 too
     return out

@@ -33,6 +33,7 @@ import numpy as np
 
 from dt.dataset import LoadedData
 from dt.kernel import CONFIG, MIN_TRAIN, MIN_VALIDATION, KernelSurrogate, fit_kernel, smiles_counts
+from dt.proxy import CONFIG as PROXY_CONFIG
 from dt.proxy import Proxy
 
 SURROGATE_DIR = "surrogate"  # inside a model directory
@@ -94,8 +95,9 @@ def load_surrogate(model_dir: str | Path) -> Surrogate | None:
     d = Path(model_dir) / SURROGATE_DIR
     if not d.exists():
         return None
-    return KernelSurrogate.load(d) if (d / CONFIG).exists() or not (d / "proxy.json").exists() \
-        else Proxy.load(d)
+    if (d / PROXY_CONFIG).exists() and not (d / CONFIG).exists():  # saved before the kernel
+        return Proxy.load(d)
+    return KernelSurrogate.load(d)
 
 
 def summary(surrogate: Surrogate) -> dict:
