@@ -60,8 +60,9 @@ from dt.scoring import PendingScores, Scorer, available_cores
 from dt.surrogate import choose
 
 
-DEFAULT_RERANK = 4  # generate.py's screen: k 4 against 8 measured (BENCHMARKS.md, "The
-# surrogate screen"): most of the gain at half the rollouts
+DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 against 4 met 30 of
+# the quality benchmark's 34 targets against 25, for 1.6x the main job's generation time
+# (BENCHMARKS.md, "Distinct compounds under the screen")
 
 
 def _arg(default, help: str):
@@ -334,9 +335,11 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     finally:
         torch.set_num_threads(threads)
         bar.close()
-    if k > 1:  # the surrogate screen: each row keeps its candidate predicted nearest its target
-        predicted = policy.surrogate.predict([r.smiles for r in out])[0]  # [N k, K]
-        keep = choose(predicted, targets, policy.surrogate.std, k)
+    if k > 1:  # the surrogate screen: each row keeps its candidate predicted nearest its
+        # target, a molecule no earlier row kept where it has one
+        smiles = [r.smiles for r in out]
+        predicted = policy.surrogate.predict(smiles)[0]  # [N k, K]
+        keep = choose(predicted, targets, policy.surrogate.std, k, smiles)
         out = [out[i] for i in keep]
         for r, i in zip(out, keep):
             r.predicted = predicted[i]

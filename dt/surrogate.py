@@ -15,7 +15,12 @@ allow.
   (one Cholesky factorisation of the [N, N] kernel). Models saved before it have the ridge
   ensemble of ``dt.proxy`` (``surrogate/proxy.json``) and still load.
 * Choice: the smallest sum over objectives of ((prediction − target) / training sd)²; the
-  first such candidate on a tie, a candidate that is no molecule never.
+  first such candidate on a tie, a candidate that is no molecule never. Among the compounds
+  of one call the screen keeps a molecule once where it can: a request whose nearest
+  candidate an earlier request already kept takes its nearest one not yet kept. Without
+  that, a sharper screen returns the same well-predicted compound for several requests
+  (BENCHMARKS.md, "Distinct compounds under the screen"); the policy's own repeats stay
+  visible with ``--rerank 1``.
 
 The screen narrows the spread of what the policy proposes; it cannot make the candidates more
 realistic or more novel than the policy's own (BENCHMARKS.md, "The surrogate screen").
@@ -27,6 +32,7 @@ On disk: ``surrogate/`` in the model directory (``surrogate.safetensors`` and
 from __future__ import annotations
 
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -107,7 +113,8 @@ def summary(surrogate: Surrogate) -> dict:
             "validation": surrogate.validation}
 
 
-def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int) -> np.ndarray:
+def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int,
+           smiles: Sequence[str] | None = None) -> np.ndarray:
     """The kept candidate of each of N groups of k consecutive candidates.
 
     Args:
@@ -115,6 +122,9 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
         targets: [N, K] the requested targets, in the objectives' units.
         scale: [K] the objectives' training sd (the distance's units).
         k: candidates per group.
+        smiles: [N k] the candidates' canonical SMILES, or None. Given, the groups choose in
+            order, and a group whose nearest candidate an earlier group already kept keeps
+            its nearest one not yet kept (its nearest still, when all k are kept already).
 
     Returns:
         [N] indices into the N k candidates.
@@ -123,4 +133,13 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
     predicted = np.asarray(predicted, dtype=np.float64).reshape(len(targets), k, len(scale))
     z = (predicted - targets[:, None, :]) / scale  # [N, k, K]
     dist = np.where(np.isnan(z).any(-1), np.inf, (z ** 2).sum(-1))  # [N, k]
-    return np.arange(len(targets)) * k + dist.argmin(1)  # argmin: the first on a tie
+    if smiles is None:
+        return np.arange(len(targets)) * k + dist.argmin(1)  # argmin: the first on a tie
+    if len(smiles) != dist.size:
+        raise ValueError(f"choose: {len(smiles)} SMILES for {dist.size} candidates")
+    keep, kept = np.empty(len(targets), dtype=np.int64), set()
+    for i, order in enumerate(np.argsort(dist, axis=1, kind="stable")):  # nearest first
+        free = [j for j in order if np.isfinite(dist[i, j]) and smiles[i * k + j] not in kept]
+        keep[i] = i * k + (free[0] if free else order[0])
+        kept.add(smiles[keep[i]])
+    return keep

@@ -118,7 +118,7 @@ def test_smoke_run(tmp_path):
     task = data["tasks"]["qed"]
     methods = task["methods"]
     assert "| data at the targets |" in r.stdout and "| PAINS+Brenk pass (qed) |" in r.stdout
-    assert "## Targets with the surrogate screen" in r.stdout  # --rerank's default, 4
+    assert "## Targets with the surrogate screen" in r.stdout  # --rerank's default, 8
     assert data["targets_table_screened"] and data["targets_met_screened"] is not None
     for name in ("DT", "DT constant R̂", "BC top 10%", "uniform random", "no conditioning",
                  "data at the targets", "DT + surrogate screen"):

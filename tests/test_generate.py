@@ -87,10 +87,10 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     assert "best of 3 candidates" in cap.out and "validation R² qed" in cap.out
     rows = list(csv.DictReader(open(out)))
     assert len(rows) == 5 and all(row["surrogate_qed"] != "" for row in rows)
-    # the default: k 4 for a model with a surrogate
+    # the default: k 8 for a model with a surrogate
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0")
-    assert code == 0 and "2 compounds (8 drawn)" in cap.out and "best of 4" in cap.out
+    assert code == 0 and "2 compounds (16 drawn)" in cap.out and "best of 8" in cap.out
     # a model without a surrogate (trained before the screen) samples as before
     old = tmp_path / "old"
     shutil.copytree(tiny_model, old, ignore=shutil.ignore_patterns("checkpoint-*"))

@@ -1,5 +1,6 @@
 """The surrogate screen: the choice rule by known answers, the fit on a dataset, the files, and
-``rollout(..., rerank=k)`` keeping each row's candidate predicted nearest its target."""
+``rollout(..., rerank=k)`` keeping each row's candidate predicted nearest its target, a
+molecule no earlier row kept where it has one."""
 
 from __future__ import annotations
 
@@ -22,6 +23,20 @@ def test_choose_known_answers():
     keep = choose(pred, np.array([[0.7], [0.9]]), np.array([0.1]), 3)
     assert keep.tolist() == [2, 4]  # the first of the tied candidates
     assert choose(np.zeros((0, 1)), np.zeros((0, 1)), np.array([0.1]), 3).tolist() == []
+
+
+def test_choose_keeps_a_molecule_once_where_it_can():
+    # four groups of two candidates for target 0.7, sd 0.1; A is always predicted on target
+    pred = np.array([[0.70], [0.60],      # A, B: A
+                     [0.70], [0.65],      # A again, C: A is kept, so C
+                     [0.70], [0.70],      # A, A: no other candidate, so A (the first)
+                     [np.nan], [0.90]])   # no molecule, B: B, never the non-molecule
+    smiles = ["A", "B", "A", "C", "A", "A", "", "B"]
+    targets, sd = np.full((4, 1), 0.7), np.array([0.1])
+    assert choose(pred, targets, sd, 2, smiles).tolist() == [0, 3, 4, 7]
+    assert choose(pred, targets, sd, 2).tolist() == [0, 2, 4, 7]  # without SMILES: nearest
+    with pytest.raises(ValueError, match="7 SMILES for 8 candidates"):
+        choose(pred, targets, sd, 2, smiles[:7])
 
 
 def test_choose_weighs_objectives_by_their_sd():
@@ -94,13 +109,36 @@ def test_rerank_keeps_each_rows_candidate_nearest_its_target(tiny_model):
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
     pred = policy.surrogate.predict([r.smiles for r in cands])[0][:, 0]
     assert len(kept) == 3
+    taken: set[str] = set()
     for i, r in enumerate(kept):
         group = range(4 * i, 4 * i + 4)
         dist = [abs(pred[j] - targets[i, 0]) if np.isfinite(pred[j]) else np.inf for j in group]
-        best = 4 * i + int(np.argmin(dist))
+        # the nearest candidate whose molecule no earlier row kept (else the nearest)
+        ranked = [4 * i + int(j) for j in np.argsort(dist, kind="stable")]
+        free = [j for j in ranked if np.isfinite(pred[j]) and cands[j].smiles not in taken]
+        best = free[0] if free else ranked[0]
+        taken.add(cands[best].smiles)
         assert r.actions == cands[best].actions
         assert r.predicted[0] == pytest.approx(pred[best])
         assert r.target[0] == targets[i, 0]
+
+
+def test_rerank_keeps_distinct_compounds_where_the_candidates_allow(tiny_model):
+    # short rollouts at one target repeat molecules often: the nearest candidate alone would
+    # keep one twice, the screen keeps each molecule once while a group offers another
+    policy = Policy.load(tiny_model)
+    targets = np.full((16, 1), 0.6)
+    cfg = dict(batch_size=64, max_steps=2, seed=0)
+    with Scorer(policy.objectives) as scorer:
+        kept = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer)
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
+    smiles = [r.smiles for r in cands]
+    pred = policy.surrogate.predict(smiles)[0]
+    nearest = [smiles[i] for i in choose(pred, targets, policy.surrogate.std, 4)]
+    assert len(set(nearest)) < len(nearest)  # the case this test is about occurs
+    distinct = choose(pred, targets, policy.surrogate.std, 4, smiles)
+    assert [r.smiles for r in kept] == [smiles[i] for i in distinct]
+    assert len({r.smiles for r in kept}) > len(set(nearest))
 
 
 def test_rerank_needs_a_surrogate_and_k_at_least_one(tiny_model):
