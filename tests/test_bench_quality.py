@@ -89,8 +89,8 @@ def test_flags_fill_the_profile_and_name_the_tasks(quality, tmp_path):
     assert args.task_list == ["qed", "logp,tpsa,sa"]  # "multi" is the joint task, deduplicated
     assert args.models_dir == tmp_path / "models" and args.json.name == "quality-quick.json"
     one = quality.parse_args(["--smoke", "--tasks", "qed"])
-    # 4 policies x 3 targets x 4, extrapolation x2, calibration x9, the screen's k = 4 a row
-    assert quality.rollouts_per_task(one, "qed") == 4 * 3 * 4 + 2 * 4 + 9 * 4 + 4 * 3 * 4
+    # 4 policies x 3 targets x 4, extrapolation x2, calibration x9, the screen's k = 8 a row
+    assert quality.rollouts_per_task(one, "qed") == 4 * 3 * 4 + 2 * 4 + 9 * 4 + 8 * 3 * 4
     alone = quality.parse_args(["--smoke", "--tasks", "qed", "--rerank", "1"])
     assert quality.rollouts_per_task(alone, "qed") == 4 * 3 * 4 + 2 * 4 + 9 * 4
     with pytest.raises(SystemExit):
