@@ -61,7 +61,7 @@ from dt.surrogate import choose
 
 
 DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 against 4 met 30 of
-# the quality benchmark's 34 targets against 25, for 1.6x the main job's generation time
+# the quality benchmark's 34 targets against 25, for 1.44x the main job's generation time
 # (BENCHMARKS.md, "Distinct compounds under the screen")
 
 
@@ -104,7 +104,8 @@ class SamplingConfig:
     rerank: int | None = _arg(None, "Draw this many rollouts per compound and keep the one "
                               "whose values the model's surrogate (a fingerprint regressor "
                               "fitted by train.py on the training molecules) predicts nearest "
-                              "the target; no objective is called (1: off). Default: "
+                              "the target, a molecule once per call where the candidates "
+                              "allow; no objective is called (1: off). Default: "
                               f"{DEFAULT_RERANK} in generate.py for a model with a surrogate, "
                               "else 1.")
 
