@@ -44,6 +44,7 @@ may be scored from either (its scores then differ by about 1e-16).
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -294,10 +295,13 @@ class _Edit:
 
 @torch.no_grad()
 def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
-            progress: bool = False, steps: type | None = None) -> list[Rollout]:
+            progress: bool = False, steps: type | None = None,
+            exclude: Collection[str] = ()) -> list[Rollout]:
     """Run one rollout per row of ``targets`` [N, K] (raw objective units). ``steps`` runs
     the model on each new step (default :class:`CachedSteps`; the tests pass an uncached
-    reference with the same interface).
+    reference with the same interface). With ``cfg.rerank`` above 1, the screen avoids
+    keeping the canonical SMILES in ``exclude`` (an earlier round's compounds) as it avoids
+    keeping one molecule twice, where a row's candidates allow.
 
     Returns N :class:`Rollout` in input order. Raises SamplingError for a bad start fragment,
     ScoringError if a scoring worker process died.
@@ -340,7 +344,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
         # target, a molecule no earlier row kept where it has one
         smiles = [r.smiles for r in out]
         predicted = policy.surrogate.predict(smiles)[0]  # [N k, K]
-        keep = choose(predicted, targets, policy.surrogate.std, k, smiles)
+        keep = choose(predicted, targets, policy.surrogate.std, k, smiles, exclude)
         out = [out[i] for i in keep]
         for r, i in zip(out, keep):
             r.predicted = predicted[i]

@@ -112,7 +112,9 @@ def draw(policy: Policy, target: np.ndarray, num: int, cfg: SamplingConfig, scor
     while len(kept) < num and drawn < cap:
         n = min(max(cfg.batch_size, num), cap - drawn)
         cfg_r = replace(cfg, seed=cfg.seed + 1_000_003 * rnd)
-        batch = rollout(policy, np.tile(target, (n, 1)), cfg_r, scorer, progress=progress)
+        # the screen, if any, keeps this round's compounds apart from those kept before
+        batch = rollout(policy, np.tile(target, (n, 1)), cfg_r, scorer, progress=progress,
+                        exclude={r.smiles for r in kept})
         drawn += n
         rnd += 1
         kept += [r for r in batch if accept(r)]

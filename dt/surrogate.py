@@ -17,7 +17,8 @@ allow.
 * Choice: the smallest sum over objectives of ((prediction − target) / training sd)²; the
   first such candidate on a tie, a candidate that is no molecule never. Among the compounds
   of one call the screen keeps a molecule once where it can: a request whose nearest
-  candidate an earlier request already kept takes its nearest one not yet kept. Without
+  candidate an earlier request already kept takes its nearest one not yet kept, and a round
+  of resampling (``dt.selection.draw``) avoids the earlier rounds' compounds alike. Without
   that, a sharper screen returns the same well-predicted compound for several requests
   (BENCHMARKS.md, "Distinct compounds under the screen"); the policy's own repeats stay
   visible with ``--rerank 1``.
@@ -32,7 +33,7 @@ On disk: ``surrogate/`` in the model directory (``surrogate.safetensors`` and
 from __future__ import annotations
 
 import shutil
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -114,7 +115,7 @@ def summary(surrogate: Surrogate) -> dict:
 
 
 def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int,
-           smiles: Sequence[str] | None = None) -> np.ndarray:
+           smiles: Sequence[str] | None = None, taken: Collection[str] = ()) -> np.ndarray:
     """The kept candidate of each of N groups of k consecutive candidates.
 
     Args:
@@ -125,6 +126,7 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
         smiles: [N k] the candidates' canonical SMILES, or None. Given, the groups choose in
             order, and a group whose nearest candidate an earlier group already kept keeps
             its nearest one not yet kept (its nearest still, when all k are kept already).
+        taken: molecules kept before this call (an earlier round's), avoided the same way.
 
     Returns:
         [N] indices into the N k candidates.
@@ -137,7 +139,7 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
         return np.arange(len(targets)) * k + dist.argmin(1)  # argmin: the first on a tie
     if len(smiles) != dist.size:
         raise ValueError(f"choose: {len(smiles)} SMILES for {dist.size} candidates")
-    keep, kept = np.empty(len(targets), dtype=np.int64), set()
+    keep, kept = np.empty(len(targets), dtype=np.int64), set(taken)
     for i, order in enumerate(np.argsort(dist, axis=1, kind="stable")):  # nearest first
         free = [j for j in order if np.isfinite(dist[i, j]) and smiles[i * k + j] not in kept]
         keep[i] = i * k + (free[0] if free else order[0])

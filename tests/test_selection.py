@@ -1,4 +1,5 @@
-"""dt.selection: which compounds --tolerance and --filters keep, on hand-made rollouts."""
+"""dt.selection: which compounds --tolerance and --filters keep, on hand-made rollouts, and
+draw's rounds of resampling."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ import pytest
 
 from dt.chem import canonical_smiles, molecule_hashes
 from dt.policy import SamplingError
-from dt.sampling import Rollout
-from dt.selection import Acceptance
+from dt.sampling import Rollout, SamplingConfig
+from dt.selection import Acceptance, draw
 
 # all that Acceptance reads of a policy without --reject_unlikely
 POLICY = SimpleNamespace(path=Path("m"), grammar=SimpleNamespace(ring_sizes=[5, 6]))
@@ -48,3 +49,20 @@ def test_rings_and_catalogs_and_their_errors():
                        "zinc, rings, novel, unique"):
         Acceptance(POLICY, filters="novel,nosuch", training=np.zeros(0, np.int64))
     assert not Acceptance(POLICY).active
+
+
+def test_draw_tells_each_round_what_earlier_rounds_kept(monkeypatch):
+    # a stand-in for rollout: two compounds a round, the second outside the tolerance
+    rounds = iter([["CCN", "CCO"], ["CCC", "CCS"], ["CCF", "CCl"]])
+    seen = []
+
+    def fake_rollout(policy, targets, cfg, scorer, progress=False, exclude=()):
+        seen.append((cfg.seed, set(exclude)))
+        a, b = next(rounds)
+        return [_r(a), _r(b, achieved=0.9)]
+    monkeypatch.setattr("dt.selection.rollout", fake_rollout)
+    kept, drawn, _ = draw(POLICY, np.array([0.5]), 2, SamplingConfig(batch_size=2, seed=4),
+                          None, Acceptance(POLICY, tolerance=0.1), progress=False)
+    assert [r.smiles for r in kept] == ["CCN", "CCC"] and drawn == 4
+    # the screen of round 2 avoids round 1's kept compound, not its rejected one
+    assert seen == [(4, set()), (4 + 1_000_003, {"CCN"})]

@@ -35,6 +35,8 @@ def test_choose_keeps_a_molecule_once_where_it_can():
     targets, sd = np.full((4, 1), 0.7), np.array([0.1])
     assert choose(pred, targets, sd, 2, smiles).tolist() == [0, 3, 4, 7]
     assert choose(pred, targets, sd, 2).tolist() == [0, 2, 4, 7]  # without SMILES: nearest
+    # molecules kept before this call (an earlier round's) are avoided the same way
+    assert choose(pred, targets, sd, 2, smiles, taken={"A"}).tolist() == [1, 3, 4, 7]
     with pytest.raises(ValueError, match="7 SMILES for 8 candidates"):
         choose(pred, targets, sd, 2, smiles[:7])
 
@@ -132,6 +134,9 @@ def test_rerank_keeps_distinct_compounds_where_the_candidates_allow(tiny_model):
     with Scorer(policy.objectives) as scorer:
         kept = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer)
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
+        # a later round of the same draw, told what the first kept
+        later = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer,
+                        exclude={kept[0].smiles})
     smiles = [r.smiles for r in cands]
     pred = policy.surrogate.predict(smiles)[0]
     nearest = [smiles[i] for i in choose(pred, targets, policy.surrogate.std, 4)]
@@ -139,6 +144,9 @@ def test_rerank_keeps_distinct_compounds_where_the_candidates_allow(tiny_model):
     distinct = choose(pred, targets, policy.surrogate.std, 4, smiles)
     assert [r.smiles for r in kept] == [smiles[i] for i in distinct]
     assert len({r.smiles for r in kept}) > len(set(nearest))
+    taken = choose(pred, targets, policy.surrogate.std, 4, smiles, {kept[0].smiles})
+    assert [r.smiles for r in later] == [smiles[i] for i in taken]
+    assert later[0].smiles != kept[0].smiles  # its group had another candidate
 
 
 def test_rerank_needs_a_surrogate_and_k_at_least_one(tiny_model):
