@@ -13,7 +13,8 @@ the model out on the same targets as ``bench/quality.py``'s DT row (``dt.evaluat
 target levels of the dataset, ``--per_target`` rollouts each, rollout seed ``--seed``) and
 is scored as that row is (``dt.evaluation.evaluate_set``): calibration MAD and Spearman per
 objective, SA, PAINS+Brenk, rings of 8+ atoms, uniqueness, novelty against the model's own
-record, and FCD against ``--fcd_reference`` MOSES test molecules (0: skipped). Beside them
+record, and FCD against ``--fcd_reference`` MOSES test molecules (0: skipped); with
+``--alerts N``, the N most frequent PAINS/Brenk alerts too. Beside them
 it prints the realism of the training molecules nearest the targets (the benchmark's "data
 at the targets" row). With seed 0
 and the defaults, the setting of the model's calibrated T and w reproduces the benchmark's
@@ -81,11 +82,16 @@ def main(argv=None) -> int:
     ap.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--alerts", type=int, default=0,
+                    help="also list each setting's N most frequent PAINS/Brenk alerts beside "
+                         "their share in the data at the targets (0: none)")
     args = ap.parse_args(argv)
     try:
         settings = parse_settings(args.settings)
         if args.targets < 1 or args.per_target < 1:
             raise ValueError("--targets and --per_target must be at least 1")
+        if args.alerts < 0:
+            raise ValueError(f"--alerts must be at least 0, got {args.alerts}")
         data = load_trajectories(args.dataset)
         policy = Policy.load(args.model)
         fcd_ref = (metrics.fcd_reference(sample_smiles(args.test_corpus, args.fcd_reference,
@@ -104,9 +110,10 @@ def main(argv=None) -> int:
     reference = training_reference(data.train.smiles, np.random.default_rng(args.seed),
                                    args.seed)
     # what real molecules give at these targets: the training molecules nearest each
-    near = metrics.drift_profile(data_at_targets(
-        data.train.smiles, data.train.returns, levels, args.per_target)["smiles"],
-        max_molecules=None)
+    near_smiles = data_at_targets(data.train.smiles, data.train.returns, levels,
+                                  args.per_target)["smiles"]
+    near = metrics.drift_profile(near_smiles, max_molecules=None)
+    near_alerts = metrics.alert_frequencies(near_smiles) if args.alerts else {}
     training = load_training_molecules(policy.path)
     if policy.surrogate is None and any(k > 1 for *_, k in settings):
         try:  # as train.py fits it; not written
@@ -132,6 +139,8 @@ def main(argv=None) -> int:
                 rows.append({"temperature": t, "top_p": p, "rerank": k,
                              "guidance": w if w is not None else policy.default_guidance,
                              "rollout_s": r["seconds"], **m})
+                if args.alerts:
+                    rows[-1]["alerts"] = metrics.alert_frequencies(r["smiles"])
                 print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}, k {k}: " + ", ".join(
                     f"{n} MAD {fmt(o['mad'])} Spearman {fmt(o['spearman'])}"
                     for n, o in m["objectives"].items()), flush=True)
@@ -139,13 +148,16 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(table(rows, names))
+    if args.alerts:
+        print(alerts_table(rows, near_alerts, args.alerts))
     print(f"data at the targets: SA {fmt(near['sa_mean'], 2)}, PAINS+Brenk "
           f"{fmt(near['pass_all'])}, ring 8+ {100 * near['ring8_fraction']:.1f}%; training "
           f"molecules: SA {fmt(reference['sa_mean'], 2)}, PAINS+Brenk "
           f"{fmt(reference['pass_all'])}")
     out = {"model": args.model, "dataset": args.dataset, "targets": how,
            "per_target": args.per_target, "seed": args.seed, "machine": machine_line(),
-           "reference": reference, "at_targets": near, "rows": rows}
+           "reference": reference, "at_targets": near, "rows": rows,
+           **({"at_targets_alerts": near_alerts} if args.alerts else {})}
     path = Path(args.json or ROOT / "bench" / "out" / "sampling.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(json_safe(out), indent=1))
@@ -165,6 +177,21 @@ def table(rows: list[dict], names: list[str]) -> str:
           " / ".join(fmt(r["objectives"][n]["spearman"], 2) for n in names),
           fmt(r["sa_mean"], 2), r["pass_all"], pct(r["ring8_fraction"]), r["fcd"],
           r["uniqueness"], r["novelty"]] for r in rows])
+
+
+def alerts_table(rows: list[dict], near: dict[str, float], n: int) -> str:
+    """The ``n`` alerts most frequent over the settings' compounds (by their largest share),
+    one markdown row each: the share of every setting's compounds, then of the data at the
+    targets (``near``)."""
+    peak: dict[str, float] = {}
+    for r in rows:
+        for a, f in r["alerts"].items():
+            peak[a] = max(peak.get(a, 0.0), f)
+    top = sorted(peak, key=lambda a: (-peak[a], a))[:n]
+    labels = [f"T {r['temperature']:g}, k {r.get('rerank', 1)}" for r in rows]
+    return markdown(["alert", *labels, "data at the targets"],
+                    [[a, *(f"{100 * r['alerts'].get(a, 0.0):.1f}%" for r in rows),
+                      f"{100 * near.get(a, 0.0):.1f}%"] for a in top])
 
 
 if __name__ == "__main__":

@@ -390,6 +390,16 @@ def _catalog(name: str) -> FilterCatalog:
     return FilterCatalog(params)
 
 
+def _catalog_names(catalogs: Sequence[str]) -> list[str]:
+    """The upper-case FilterCatalog names of ``catalogs``; ValueError naming any unknown one."""
+    names = [c.upper() for c in catalogs]
+    unknown = [c for c in names if c not in FILTER_CATALOGS]
+    if unknown:
+        raise ValueError(f"unknown filter catalog(s) {', '.join(unknown)}; "
+                         f"known: {', '.join(c.lower() for c in FILTER_CATALOGS)}")
+    return names
+
+
 def filter_pass_rate(
     smiles: Sequence[str | None], catalogs: Sequence[str] = DEFAULT_FILTERS
 ) -> dict[str, float]:
@@ -405,10 +415,7 @@ def filter_pass_rate(
 
 
 def _filter_pass_rate(valid: _Valid, catalogs: Sequence[str]) -> dict[str, float]:
-    names = [c.upper() for c in catalogs]
-    unknown = [c for c in names if c not in FILTER_CATALOGS]
-    if unknown:
-        raise ValueError(f"unknown filter catalog(s) {unknown}; known: {', '.join(FILTER_CATALOGS)}")
+    names = _catalog_names(catalogs)
     mols, keys = valid
     if not mols:
         return {**{c: math.nan for c in names}, "all": math.nan}
@@ -422,14 +429,29 @@ def _filter_pass_rate(valid: _Valid, catalogs: Sequence[str]) -> dict[str, float
     return out
 
 
+def alert_frequencies(smiles: Sequence[str | None],
+                      catalogs: Sequence[str] = DEFAULT_FILTERS) -> dict[str, float]:
+    """Which alerts of the named RDKit FilterCatalogs the valid molecules of ``smiles`` carry:
+    {alert description: fraction of valid molecules matching it}, most frequent first
+    (duplicates kept, as :func:`filter_pass_rate`; a molecule counts once per alert). Empty
+    when no molecule is valid or none matches; ValueError for an unknown catalog name."""
+    names = _catalog_names(catalogs)
+    mols, keys = _valid(smiles)
+    per_key: dict[str, set[str]] = {}  # each distinct molecule matched once
+    for m, k in zip(mols, keys):
+        if k not in per_key:
+            per_key[k] = {e.GetDescription() for c in names for e in _catalog(c).GetMatches(m)}
+    counts: dict[str, int] = {}
+    for k in keys:
+        for alert in per_key[k]:
+            counts[alert] = counts.get(alert, 0) + 1
+    return {a: n / len(keys) for a, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))}
+
+
 def passes_filters(mol: Chem.Mol | None, catalogs: Sequence[str] = DEFAULT_FILTERS) -> bool:
     """True when ``mol`` matches no entry of the named RDKit FilterCatalogs (False for None).
     ValueError for an unknown catalog name."""
-    names = [c.upper() for c in catalogs]
-    unknown = [c for c in names if c not in FILTER_CATALOGS]
-    if unknown:
-        raise ValueError(f"unknown filter catalog(s) {', '.join(unknown)}; known: "
-                         f"{', '.join(c.lower() for c in FILTER_CATALOGS)}")
+    names = _catalog_names(catalogs)
     return mol is not None and not any(_catalog(c).HasMatch(mol) for c in names)
 
 

@@ -20,9 +20,17 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
     out = tmp_path / "s.json"
     args = ("--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), "--targets", "2",
             "--per_target", "3", "--json", str(out))
-    r = run(*args, "--settings=0.5:1:1,1.0:0.8:-,-:1:1:3")
+    r = run(*args, "--settings=0.5:1:1,1.0:0.8:-,-:1:1:3", "--alerts", "5")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
+    # --alerts: a row has alerts exactly when some compound fails PAINS+Brenk, and no alert
+    # is carried by more compounds than fail
+    assert "| alert | T 0.5, k 1 |" in r.stdout and "data at the targets |" in r.stdout
+    for row in res["rows"] + [{"alerts": res["at_targets_alerts"], **res["at_targets"]}]:
+        fail = 1 - row["pass_all"]
+        assert bool(row["alerts"]) == (fail > 0)
+        assert all(0 < f <= fail + 1e-9 for f in row["alerts"].values())
+    assert any(row["alerts"] for row in res["rows"])  # the tiny model's compounds carry some
     a, b, c = res["rows"]
     assert (a["temperature"], a["top_p"], a["guidance"], a["rerank"]) == (0.5, 1.0, 1.0, 1)
     assert (b["temperature"], b["top_p"]) == (1.0, 0.8)  # w "-": the model's own (none saved)
@@ -49,6 +57,14 @@ def test_bad_settings_are_one_line(tiny_model, tiny_dataset, settings, message, 
         ["--model", str(tiny_model), "--dataset", str(tiny_dataset), f"--settings={settings}"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and message in err[0]
+
+
+def test_negative_alerts_is_one_line(tiny_model, tiny_dataset, capsys):
+    code = load_script("bench/sampling.py").main(
+        ["--model", str(tiny_model), "--dataset", str(tiny_dataset), "--settings=0.5:1:1",
+         "--alerts", "-1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--alerts must be at least 0" in err[0]
 
 
 def test_a_bad_setting_through_the_real_script_has_no_traceback(tiny_model, tiny_dataset):

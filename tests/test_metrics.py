@@ -12,6 +12,7 @@ from rdkit.Chem.FilterCatalog import FilterCatalog, FilterCatalogParams
 
 from dt.chem import canonical_smiles, molecule_hashes, short_hashes, to_mol
 from dt.metrics import (
+    alert_frequencies,
     calibration,
     calibration_table,
     drift,
@@ -298,6 +299,21 @@ def test_passes_filters_known_answers():
     assert not passes_filters(None)
     with pytest.raises(ValueError, match="unknown filter"):
         passes_filters(to_mol("CC"), ["mcf"])
+
+
+def test_alert_frequencies_known_answers():
+    # methyl vinyl ketone twice (a Michael acceptor), an imine, benzene (no alert), an invalid
+    got = alert_frequencies(["C=CC(=O)C", "CC(=O)C=C", "CC=NC", "c1ccccc1", "xx", None])
+    assert got == {"Michael_acceptor_1": pytest.approx(2 / 4), "imine_1": pytest.approx(1 / 4)}
+    assert list(got) == ["Michael_acceptor_1", "imine_1"]  # most frequent first
+    assert alert_frequencies(["C=CC(=O)C"], ["pains"]) == {}  # no PAINS alert there
+    # the shares agree with the pass rate: the molecules with no alert pass
+    mols = ["C=CC(=O)C", "CC(=O)Nc1ccccc1", "CCCCCCCCCCCC(=O)O"]
+    assert set(alert_frequencies(mols)) == {"Michael_acceptor_1", "Aliphatic_long_chain"}
+    assert filter_pass_rate(mols)["all"] == pytest.approx(1 / 3)
+    assert alert_frequencies(["xx"]) == {}
+    with pytest.raises(ValueError, match="unknown filter catalog.s. MCF"):
+        alert_frequencies(["CC"], ["mcf"])
 
 
 def test_drift_profile_matches_its_parts():
