@@ -28,11 +28,11 @@ if __name__ == "__main__":
 import numpy as np  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
+from dt.corpus_limits import PREFERRED, parse_preferences  # noqa: E402
 from dt.files import unwritable_reason  # noqa: E402
 from dt.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
                         internal_diversity, novelty, uniqueness)
 from dt.outputs import compound_rows, plot_calibration, write_csv, write_grid, write_sdf  # noqa: E402
-from dt.dataset import load_training_molecules  # noqa: E402
 from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 from dt.policy import (Policy, SamplingError, extrapolation_warning, parse_target,  # noqa: E402
                        target_names)
@@ -75,7 +75,9 @@ class GenerateArguments:
     filters: str | None = field(default=None, metadata={
         "help": "Keep only compounds that pass these filters (comma-separated): the RDKit "
                 "FilterCatalogs pains, brenk, nih, zinc; rings (every ring of a size the "
-                "training corpus has); novel (none of the model's training molecules); "
+                "training corpus has); alerts (no PAINS/Brenk alert that fewer than 1 in "
+                "1,000 training molecules carry); novel (none of the model's training "
+                "molecules); "
                 "unique (no compound twice); sampling more until --num pass or --max_draws."})
     reject_unlikely: bool = field(default=False, metadata={
         "help": "Reject a compound whose least likely step is less likely (under the model) "
@@ -276,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg.guidance = 1.0  # the conditional policy: a prior is not calibrated
     if cfg.rerank is None:  # the surrogate screen, wherever the model has a surrogate
         cfg.rerank = DEFAULT_RERANK if policy.surrogate is not None else 1
-    training = load_training_molecules(args.model)
+    training = policy.training
     workers = default_workers() if args.workers is None else args.workers
     scorer = Scorer(policy.objectives, workers=workers)
     try:
@@ -310,8 +312,11 @@ def main(argv: list[str] | None = None) -> int:
     rows = compound_rows(policy, results, training)
     print(_summary(policy, results, training, drawn * cfg.rerank, rejected, unconditional))
     if cfg.rerank > 1:
-        print(f"surrogate screen: each compound the best of {cfg.rerank} candidates by "
-              f"predicted distance to the target ({r2_text(policy.surrogate.validation)})")
+        prefers = " then ".join(PREFERRED[p] for p in parse_preferences(cfg.screen_prefers))
+        print(f"surrogate screen: each compound the best of {cfg.rerank} candidates"
+              + (f", preferring {prefers}, then" if prefers else "")
+              + f" by predicted distance to the target "
+              f"({r2_text(policy.surrogate.validation)})")
     if args.out:
         write_csv(args.out, rows)
         print(f"wrote {args.out}")

@@ -5,10 +5,12 @@
         --dataset bench/out/quality-work/datasets/qed-cf82028754 \
         --settings 0.5:1:2,1.0:0.8:2,1.0:0.95:2 --json bench/out/sampling-qed.json
 
-Each setting is ``T:top_p:w`` or ``T:top_p:w:k`` (T or w ``-``: the model's calibrated
-value; k: ``--rerank``, each compound the best of k candidates by the surrogate screen,
-:mod:`dt.surrogate`; default 1). A model without a surrogate gets one fitted in memory from
-``--dataset`` as train.py fits it (nothing is written). Every setting rolls
+Each setting is ``T:top_p:w``, ``T:top_p:w:k`` or ``T:top_p:w:k:prefers`` (T or w ``-``:
+the model's calibrated value; k: ``--rerank``, each compound the best of k candidates by the
+surrogate screen, :mod:`dt.surrogate`; default 1; prefers: the screen's ``--screen_prefers``
+with ``+`` for the comma, e.g. ``limits+novel`` or ``none``; default generate.py's). A model
+without a surrogate gets one fitted in memory from ``--dataset`` as train.py fits it, and one
+without a record of its corpus's alerts gets one from the dataset (nothing is written). Every setting rolls
 the model out on the same targets as ``bench/quality.py``'s DT row (``dt.evaluation``'s
 target levels of the dataset, ``--per_target`` rollouts each, rollout seed ``--seed``) and
 is scored as that row is (``dt.evaluation.evaluate_set``): calibration MAD and Spearman per
@@ -35,6 +37,7 @@ import numpy as np  # noqa: E402
 
 from dt import metrics  # noqa: E402
 from dt.cli import machine_line  # noqa: E402
+from dt.corpus_limits import parse_preferences  # noqa: E402
 from dt.corpus import sample_smiles  # noqa: E402
 from dt.dataset import load_trajectories, load_training_molecules  # noqa: E402
 from dt.evaluation import (TOLERANCE, data_at_targets, evaluate_set, run_policy,  # noqa: E402
@@ -42,29 +45,33 @@ from dt.evaluation import (TOLERANCE, data_at_targets, evaluate_set, run_policy,
 from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
+from dt.sampling import DEFAULT_PREFERENCES  # noqa: E402
 from dt.scoring import Scorer, default_workers  # noqa: E402
 from dt.surrogate import fit_for_screen, r2_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def parse_settings(text: str) -> list[tuple[float | None, float, float | None, int]]:
-    """``T:top_p:w[:k],...`` as [(T or None, top_p, w or None, k)] (None: ``-``, the model's
-    calibrated value); ValueError (one line) when malformed."""
+def parse_settings(text: str) -> list[tuple[float | None, float, float | None, int, str]]:
+    """``T:top_p:w[:k[:prefers]],...`` as [(T or None, top_p, w or None, k, prefers)] (None:
+    ``-``, the model's calibrated value; prefers as ``--screen_prefers`` takes it);
+    ValueError (one line) when malformed."""
     out = []
     for item in (s.strip() for s in text.split(",") if s.strip()):
         parts = item.split(":")
-        if len(parts) not in (3, 4):
-            raise ValueError(f"--settings: {item!r} is not T:top_p:w or T:top_p:w:k")
+        if len(parts) not in (3, 4, 5):
+            raise ValueError(f"--settings: {item!r} is not T:top_p:w[:k[:prefers]]")
         try:
             t = None if parts[0] == "-" else float(parts[0])
             p = float(parts[1])
             w = None if parts[2] == "-" else float(parts[2])
-            k = int(parts[3]) if len(parts) == 4 else 1
+            k = int(parts[3]) if len(parts) >= 4 else 1
         except ValueError:
             raise ValueError(f"--settings: {item!r} is not T:top_p:w[:k] (numbers, T and w "
                              "may be -, k a whole number)")
-        out.append((t, p, w, k))
+        prefers = parts[4].replace("+", ",") if len(parts) == 5 else DEFAULT_PREFERENCES
+        parse_preferences(prefers)  # LimitsError (a ValueError): one line
+        out.append((t, p, w, k, prefers))
     if not out:
         raise ValueError("--settings: no setting given")
     return out
@@ -115,7 +122,10 @@ def main(argv=None) -> int:
     near = metrics.drift_profile(near_smiles, max_molecules=None)
     near_alerts = metrics.alert_frequencies(near_smiles) if args.alerts else {}
     training = load_training_molecules(policy.path)
-    if policy.surrogate is None and any(k > 1 for *_, k in settings):
+    if any(k > 1 for *_, k, _ in settings) and policy.ensure_corpus_alerts(data.train.smiles,
+                                                                         args.seed):
+        print(f"the corpus's alerts recorded from {args.dataset} (the model predates them)")
+    if policy.surrogate is None and any(k > 1 for *_, k, _ in settings):
         try:  # as train.py fits it; not written
             policy.surrogate = fit_for_screen(data, names)
         except ValueError as err:
@@ -128,20 +138,22 @@ def main(argv=None) -> int:
     rows = []
     try:
         with Scorer(policy.objectives, workers=default_workers()) as scorer:
-            for t, p, w, k in settings:
+            for t, p, w, k, prefers in settings:
                 t = policy.default_temperature if t is None else t
-                kw = {"temperature": t, "top_p": p, "rerank": k,
+                kw = {"temperature": t, "top_p": p, "rerank": k, "screen_prefers": prefers,
                       **({"guidance": w} if w is not None else {})}
                 r = run_policy(policy, targets, scorer, args.seed, **kw)
                 m = evaluate_set(r["smiles"], r["achieved"], names, signs, targets=targets,
                                  stopped=r["stopped"], training=training, reference=reference,
                                  tolerance=tolerance, seed=args.seed, fcd_ref=fcd_ref)
                 rows.append({"temperature": t, "top_p": p, "rerank": k,
+                             "prefers": prefers if k > 1 else None,
                              "guidance": w if w is not None else policy.default_guidance,
                              "rollout_s": r["seconds"], **m})
                 if args.alerts:
                     rows[-1]["alerts"] = metrics.alert_frequencies(r["smiles"])
-                print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}, k {k}: " + ", ".join(
+                print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}, k {k}"
+                      f"{_prefers(rows[-1])}: " + ", ".join(
                     f"{n} MAD {fmt(o['mad'])} Spearman {fmt(o['spearman'])}"
                     for n, o in m["objectives"].items()), flush=True)
     except ValueError as err:  # SamplingError, ScoringError
@@ -165,14 +177,20 @@ def main(argv=None) -> int:
     return 0
 
 
+def _prefers(row: dict) -> str:
+    """", prefers limits,novel" for a screened row's label ("" without the screen)."""
+    return f", prefers {row['prefers']}" if row.get("prefers") else ""
+
+
 def table(rows: list[dict], names: list[str]) -> str:
     """One markdown row per setting."""
     def pct(v) -> str:
         return "—" if v is None or not math.isfinite(v) else f"{100 * v:.1f}%"
     return markdown(
-        ["T", "top-p", "w", "k", "MAD", "Spearman", "SA", "PAINS+Brenk", "ring 8+", "FCD",
+        ["T", "top-p", "w", "k", "prefers", "MAD", "Spearman", "SA", "PAINS+Brenk", "ring 8+", "FCD",
          "uniqueness", "novelty"],
         [[f"{r['temperature']:g}", f"{r['top_p']:g}", fmt(r["guidance"], 1), r.get("rerank", 1),
+          r.get("prefers") or "—",
           " / ".join(fmt(r["objectives"][n]["mad"]) for n in names),
           " / ".join(fmt(r["objectives"][n]["spearman"], 2) for n in names),
           fmt(r["sa_mean"], 2), r["pass_all"], pct(r["ring8_fraction"]), r["fcd"],
@@ -188,7 +206,7 @@ def alerts_table(rows: list[dict], near: dict[str, float], n: int) -> str:
         for a, f in r["alerts"].items():
             peak[a] = max(peak.get(a, 0.0), f)
     top = sorted(peak, key=lambda a: (-peak[a], a))[:n]
-    labels = [f"T {r['temperature']:g}, k {r.get('rerank', 1)}" for r in rows]
+    labels = [f"T {r['temperature']:g}, k {r.get('rerank', 1)}{_prefers(r)}" for r in rows]
     return markdown(["alert", *labels, "data at the targets"],
                     [[a, *(f"{100 * r['alerts'].get(a, 0.0):.1f}%" for r in rows),
                       f"{100 * near.get(a, 0.0):.1f}%"] for a in top])

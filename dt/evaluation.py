@@ -413,6 +413,8 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
                 policy.surrogate = fit_for_screen(data, names)
                 if log:
                     log(f"  surrogate fitted from the dataset: {r2_text(policy.surrogate.validation)}")
+            if policy.ensure_corpus_alerts(smiles, seed) and log:
+                log("  the corpus's alerts recorded from the dataset (the model predates them)")
             runs[SCREENED] = run_policy(policy, targets, scorer, seed, progress, rerank=rerank)
         if bc_policy is not None:
             runs[bc_label] = run_policy(bc_policy, targets, scorer, seed, progress)

@@ -440,12 +440,19 @@ def alert_frequencies(smiles: Sequence[str | None],
     per_key: dict[str, set[str]] = {}  # each distinct molecule matched once
     for m, k in zip(mols, keys):
         if k not in per_key:
-            per_key[k] = {e.GetDescription() for c in names for e in _catalog(c).GetMatches(m)}
+            per_key[k] = alerts_of(m, names)
     counts: dict[str, int] = {}
     for k in keys:
         for alert in per_key[k]:
             counts[alert] = counts.get(alert, 0) + 1
     return {a: n / len(keys) for a, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))}
+
+
+def alerts_of(mol: Chem.Mol, catalogs: Sequence[str] = DEFAULT_FILTERS) -> set[str]:
+    """The descriptions of the alerts of the named RDKit FilterCatalogs that ``mol`` matches
+    (empty for a clean molecule); ValueError for an unknown catalog name."""
+    return {e.GetDescription() for c in _catalog_names(catalogs)
+            for e in _catalog(c).GetMatches(mol)}
 
 
 def passes_filters(mol: Chem.Mol | None, catalogs: Sequence[str] = DEFAULT_FILTERS) -> bool:

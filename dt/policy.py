@@ -3,6 +3,7 @@ scaling (:class:`Policy`), and targets read and checked against it."""
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -10,6 +11,8 @@ import numpy as np
 
 from dt.grammar import Grammar, GrammarError
 from dt.checkpoint import load_model
+from dt.corpus_limits import CorpusLimits, corpus_alerts
+from dt.dataset import load_training_molecules
 from dt.model import DecisionTransformerModel
 from dt.objectives import ObjectiveSet
 from dt.proxy import Proxy, ProxyError, load_proxy
@@ -87,6 +90,26 @@ class Policy:
         except (KeyError, TypeError, ValueError) as err:
             raise SamplingError(f"model {path} has a corrupt target map: {err}") from None
         return policy
+
+    @functools.cached_property
+    def limits(self) -> CorpusLimits:
+        """What the training corpus allows (:mod:`dt.corpus_limits`): its alerts and ring
+        sizes, as far as the model records them."""
+        return CorpusLimits.of(self.metadata, self.grammar.ring_sizes)
+
+    def ensure_corpus_alerts(self, smiles: list[str], seed: int = 0) -> bool:
+        """For a model saved before train.py recorded its corpus's alerts: record them (in
+        memory) from ``smiles``, its training molecules. True when they were computed."""
+        if "corpus_alerts" in self.metadata:
+            return False
+        self.metadata["corpus_alerts"] = corpus_alerts(smiles, seed)
+        self.__dict__.pop("limits", None)  # recomputed from the new record
+        return True
+
+    @functools.cached_property
+    def training(self) -> np.ndarray | None:
+        """The record of the training (and prior) molecules, sorted hashes, or None."""
+        return load_training_molecules(self.path)
 
     @property
     def names(self) -> list[str]:

@@ -52,6 +52,7 @@ import torch
 from tqdm.auto import tqdm
 
 from dt.cli import bar_options
+from dt.corpus_limits import LimitsError, parse_preferences, screen_tier
 from dt.features import chem_features, state_features
 from dt.grammar import STOP
 from dt.tokens import GrammarState
@@ -61,6 +62,8 @@ from dt.scoring import PendingScores, Scorer, available_cores
 from dt.surrogate import choose
 
 
+DEFAULT_PREFERENCES = "limits,novel"  # the screen's (dt.corpus_limits); BENCHMARKS.md,
+# "The screen's preferences"
 DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 against 4 met 30 of
 # the quality benchmark's 34 targets against 25, for 1.44x the main job's generation time
 # (BENCHMARKS.md, "Distinct compounds under the screen")
@@ -109,6 +112,11 @@ class SamplingConfig:
                               "allow; no objective is called (1: off). Default: "
                               f"{DEFAULT_RERANK} in generate.py for a model with a surrogate, "
                               "else 1.")
+    screen_prefers: str = _arg(DEFAULT_PREFERENCES, "What the screen ranks before the "
+                               "predicted distance, comma-separated, first first: 'limits' "
+                               "(no PAINS/Brenk alert fewer than 1 in 1,000 training molecules "
+                               "carry, no ring size the corpus lacks), 'novel' (not a training "
+                               "or prior molecule); 'none': the distance alone.")
 
 
 @dataclass
@@ -344,7 +352,10 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
         # target, a molecule no earlier row kept where it has one
         smiles = [r.smiles for r in out]
         predicted = policy.surrogate.predict(smiles)[0]  # [N k, K]
-        keep = choose(predicted, targets, policy.surrogate.std, k, smiles, exclude)
+        prefs = parse_preferences(cfg.screen_prefers)
+        tier = screen_tier(prefs, policy.limits,
+                           policy.training if "novel" in prefs else None)
+        keep = choose(predicted, targets, policy.surrogate.std, k, smiles, exclude, tier)
         out = [out[i] for i in keep]
         for r, i in zip(out, keep):
             r.predicted = predicted[i]
@@ -509,5 +520,9 @@ def check_config(cfg: SamplingConfig) -> None:
     for bad, message in checks:
         if bad:
             raise SamplingError(message)
+    try:
+        parse_preferences(cfg.screen_prefers)
+    except LimitsError as err:
+        raise SamplingError(str(err)) from None
 
 

@@ -19,7 +19,7 @@ from dt.sampling import Rollout, SamplingConfig, rollout
 from dt.scoring import Scorer
 
 
-OWN_FILTERS = ("RINGS", "NOVEL", "UNIQUE")  # --filters names that are not RDKit catalogs
+OWN_FILTERS = ("RINGS", "ALERTS", "NOVEL", "UNIQUE")  # --filters names that are not RDKit catalogs
 
 
 class Acceptance:
@@ -27,7 +27,8 @@ class Acceptance:
     why the others were rejected (``rejected``, counted by reason). Called on a Rollout.
 
     ``filters``: comma-separated RDKit FilterCatalog names (pains, brenk, nih, zinc),
-    ``rings`` (every ring of a size the training corpus has), ``novel`` (not one of the
+    ``rings`` (every ring of a size the training corpus has), ``alerts`` (no PAINS/Brenk
+    alert foreign to the training corpus, :mod:`dt.corpus_limits`), ``novel`` (not one of the
     ``training`` molecules: the model's novelty record, sorted hashes or canonical SMILES)
     and ``unique`` (not a compound this object has already kept, by canonical SMILES).
     ``reject_unlikely``: reject a compound whose least likely step is below the
@@ -42,7 +43,7 @@ class Acceptance:
         self.tolerance = tolerance
         names = [f.strip().upper() for f in filters.split(",")] if filters else []
         # not catalogs: the corpus's ring sizes, the training record, the kept compounds
-        self.rings, self.novel, self.unique = (f in names for f in OWN_FILTERS)
+        self.rings, self.alerts, self.novel, self.unique = (f in names for f in OWN_FILTERS)
         self.filters = [f for f in names if f not in OWN_FILTERS]
         if self.filters:
             unknown = [f for f in self.filters if f not in FILTER_CATALOGS]
@@ -54,6 +55,10 @@ class Acceptance:
         if self.rings and not self.ring_sizes:
             raise SamplingError(f"--filters rings: model {policy.path} does not know its "
                                 "corpus's ring sizes (its dataset predates them)")
+        self.limits = policy.limits
+        if self.alerts and self.limits.seen is None:
+            raise SamplingError(f"--filters alerts: model {policy.path} has no record of its "
+                                "corpus's alerts (trained before train.py kept one; retrain)")
         if self.novel and training is None:
             raise SamplingError(f"--filters novel: model {policy.path} has no record of its "
                                 "training molecules (training_molecules.safetensors)")
@@ -71,8 +76,8 @@ class Acceptance:
 
     @property
     def active(self) -> bool:
-        return (self.tolerance is not None or bool(self.filters) or self.rings or self.novel
-                or self.unique or self.threshold is not None)
+        return (self.tolerance is not None or bool(self.filters) or self.rings or self.alerts
+                or self.novel or self.unique or self.threshold is not None)
 
     def __call__(self, r: Rollout) -> bool:
         if not r.smiles:
@@ -86,6 +91,8 @@ class Acceptance:
             self.rejected[f"fails {'+'.join(self.filters)}"] += 1
         elif self.rings and not set(ring_sizes_of([r.smiles])) <= self.ring_sizes:
             self.rejected["a ring size the corpus lacks"] += 1
+        elif self.alerts and self.limits.foreign_alerts(r.smiles):
+            self.rejected["an alert the corpus lacks"] += 1
         elif self.novel and not is_novel([r.smiles], self.training)[0]:
             self.rejected["a training molecule"] += 1
         elif not self.unique:

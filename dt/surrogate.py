@@ -22,9 +22,14 @@ allow.
   that, a sharper screen returns the same well-predicted compound for several requests
   (BENCHMARKS.md, "Distinct compounds under the screen"); the policy's own repeats stay
   visible with ``--rerank 1``.
+* Preferences (``--screen_prefers``, :func:`dt.corpus_limits.screen_tier`): before the
+  distance, a request prefers its candidates within the training corpus's limits (no alert
+  the corpus lacks, no ring size it lacks), then new molecules; the nearest of the best such
+  tier is kept. ``--screen_prefers none`` ranks by the distance alone.
 
-The screen narrows the spread of what the policy proposes; it cannot make the candidates more
-realistic or more novel than the policy's own (BENCHMARKS.md, "The surrogate screen").
+The screen narrows the spread of what the policy proposes and, by its preferences, chooses
+among the policy's candidates; it cannot make the policy itself more realistic or more novel
+(its own figures are those of ``--rerank 1``).
 
 On disk: ``surrogate/`` in the model directory (``surrogate.safetensors`` and
 ``surrogate.json``: safetensors and JSON, nothing unpickled).
@@ -33,7 +38,7 @@ On disk: ``surrogate/`` in the model directory (``surrogate.safetensors`` and
 from __future__ import annotations
 
 import shutil
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -115,7 +120,8 @@ def summary(surrogate: Surrogate) -> dict:
 
 
 def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int,
-           smiles: Sequence[str] | None = None, taken: Collection[str] = ()) -> np.ndarray:
+           smiles: Sequence[str] | None = None, taken: Collection[str] = (),
+           tier: Callable[[str], int] | None = None) -> np.ndarray:
     """The kept candidate of each of N groups of k consecutive candidates.
 
     Args:
@@ -127,6 +133,10 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
             order, and a group whose nearest candidate an earlier group already kept keeps
             its nearest one not yet kept (its nearest still, when all k are kept already).
         taken: molecules kept before this call (an earlier round's), avoided the same way.
+        tier: ranks a candidate's SMILES before its distance (0 the best:
+            :func:`dt.corpus_limits.screen_tier`); needs ``smiles``. A group keeps its
+            nearest candidate of the lowest tier among those not yet kept. Called lazily,
+            nearest first, until a candidate of tier 0 turns up.
 
     Returns:
         [N] indices into the N k candidates.
@@ -136,12 +146,29 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
     z = (predicted - targets[:, None, :]) / scale  # [N, k, K]
     dist = np.where(np.isnan(z).any(-1), np.inf, (z ** 2).sum(-1))  # [N, k]
     if smiles is None:
+        if tier is not None:
+            raise ValueError("choose: a tier needs the candidates' SMILES")
         return np.arange(len(targets)) * k + dist.argmin(1)  # argmin: the first on a tie
     if len(smiles) != dist.size:
         raise ValueError(f"choose: {len(smiles)} SMILES for {dist.size} candidates")
     keep, kept = np.empty(len(targets), dtype=np.int64), set(taken)
     for i, order in enumerate(np.argsort(dist, axis=1, kind="stable")):  # nearest first
         free = [j for j in order if np.isfinite(dist[i, j]) and smiles[i * k + j] not in kept]
-        keep[i] = i * k + (free[0] if free else order[0])
+        keep[i] = i * k + (_best_tier(free, [smiles[i * k + j] for j in free], tier)
+                           if free else order[0])
         kept.add(smiles[keep[i]])
     return keep
+
+
+def _best_tier(order: list[int], smiles: list[str], tier: Callable[[str], int] | None) -> int:
+    """The first of ``order`` (nearest first) of the lowest tier; stops at a tier 0."""
+    if tier is None:
+        return order[0]
+    best, best_tier = order[0], None
+    for j, s in zip(order, smiles):
+        t = tier(s)
+        if best_tier is None or t < best_tier:
+            best, best_tier = j, t
+        if t == 0:
+            break
+    return best

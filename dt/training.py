@@ -25,6 +25,7 @@ import torch
 from transformers import Trainer, TrainerCallback, TrainingArguments, set_seed
 from transformers.trainer_pt_utils import LengthGroupedSampler
 
+from dt.corpus_limits import corpus_alerts
 from dt.dataset import DatasetMeta, LoadedData, load_training_molecules, save_training_molecules
 from dt.files import write_text_atomic
 from dt.grammar import STOP
@@ -493,6 +494,8 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     model.config.metadata["reference"] = {
         k: (round(v, 4) if isinstance(v, float) else v)
         for k, v in drift_profile(data.train.smiles, 1000, args.seed).items()}
+    # the alerts the corpus carries, for the screen's and --filters alerts' limits
+    model.config.metadata["corpus_alerts"] = corpus_alerts(data.train.smiles, args.seed)
     # generate.py --rerank's screen (dt.surrogate): kernel ridge, under a minute, no objective
     # call; by the process that saves the model only (under torchrun the others need none)
     surrogate = (fit_surrogate(data, ObjectiveSet.from_json(data.meta.objectives).names)

@@ -20,7 +20,7 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
     out = tmp_path / "s.json"
     args = ("--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), "--targets", "2",
             "--per_target", "3", "--json", str(out))
-    r = run(*args, "--settings=0.5:1:1,1.0:0.8:-,-:1:1:3", "--alerts", "5")
+    r = run(*args, "--settings=0.5:1:1,1.0:0.8:-,-:1:1:3,-:1:1:3:none", "--alerts", "5")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
     # --alerts: a row has alerts exactly when some compound fails PAINS+Brenk, and no alert
@@ -31,14 +31,17 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
         assert bool(row["alerts"]) == (fail > 0)
         assert all(0 < f <= fail + 1e-9 for f in row["alerts"].values())
     assert any(row["alerts"] for row in res["rows"])  # the tiny model's compounds carry some
-    a, b, c = res["rows"]
+    a, b, c, d = res["rows"]
     assert (a["temperature"], a["top_p"], a["guidance"], a["rerank"]) == (0.5, 1.0, 1.0, 1)
     assert (b["temperature"], b["top_p"]) == (1.0, 0.8)  # w "-": the model's own (none saved)
     assert (c["temperature"], c["rerank"]) == (0.7, 3)  # T "-": the model's own (uncalibrated)
+    # the screen's preferences: generate.py's default unless the setting names them
+    assert (a["prefers"], c["prefers"], d["prefers"]) == (None, "limits,novel", "none")
     for row in res["rows"]:
         assert row["n"] == 6 and 0 <= row["validity"] <= 1
         assert set(row["objectives"]) == {"qed"} and "novelty" in row
-    assert "| T | top-p | w | k | MAD |" in r.stdout and "data at the targets: SA" in r.stdout
+    assert "| T | top-p | w | k | prefers | MAD |" in r.stdout
+    assert "| 0.7 | 1 | 1.0 | 3 | none |" in r.stdout and "data at the targets: SA" in r.stdout
     assert 0 <= res["at_targets"]["pass_all"] <= 1 and res["at_targets"]["n"] == 6
     # the same seed gives the same rollouts: the first setting again, on its own
     again = tmp_path / "again.json"
@@ -50,6 +53,8 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
 @pytest.mark.parametrize("settings, message", [("0.5:1", "is not T:top_p:w"),
                                                ("a:1:2", "is not T:top_p:w"),
                                                ("0.5:1:2:x", "k a whole number"),
+                                               ("0.5:1:2:4:rings", "unknown rings"),
+                                               ("0.5:1:2:4:none:x", "T:top_p:w[:k[:prefers]]"),
                                                ("", "no setting")])
 def test_bad_settings_are_one_line(tiny_model, tiny_dataset, settings, message, capsys):
     # in-process (main's exit code and stderr); the real script's run is the test below

@@ -91,6 +91,11 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0")
     assert code == 0 and "2 compounds (16 drawn)" in cap.out and "best of 8" in cap.out
+    assert ("preferring compounds within the corpus's alerts and ring sizes then new "
+            "molecules, then by predicted distance") in cap.out
+    code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
+                      "--max_steps", "20", "--workers", "0", "--screen_prefers", "none")
+    assert code == 0 and "best of 8 candidates by predicted distance" in cap.out
     # a model without a surrogate (trained before the screen) samples as before
     old = tmp_path / "old"
     shutil.copytree(tiny_model, old, ignore=shutil.ignore_patterns("checkpoint-*"))
@@ -119,7 +124,7 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
 
     out = tmp_path / "f.csv"
     r = _gen("--model", str(tiny_model), "--target", "0.8", "--num", "4", "--filters",
-             "pains,brenk,rings,novel,unique", "--max_steps", "20", "--batch_size", "16",
+             "pains,brenk,rings,alerts,novel,unique", "--max_steps", "20", "--batch_size", "16",
              "--max_draws", "96",
              "--out", str(out), "--workers", "0")
     assert r.returncode == 0, r.stderr[-2000:]
@@ -198,6 +203,8 @@ def test_extrapolation_warns_then_runs(tiny_model):
     (["--target", "0.8", "--max_steps", "0"], "--max_steps must be at least 1"),
     (["--target", "0.8", "--tolerance", "0.1", "--max_draws", "0"], "--max_draws"),
     (["--target", "0.8", "--rerank", "0"], "--rerank must be at least 1"),
+    (["--target", "0.8", "--screen_prefers", "best"], "--screen_prefers: unknown best"),
+    (["--target", "0.8", "--filters", "alert"], "unknown filter(s) alert"),
 ])
 def test_bad_input_is_one_line_error(tiny_model, capsys, args, message):
     code, cap = _main(capsys, "--model", str(tiny_model), *args)

@@ -10,12 +10,16 @@ import numpy as np
 import pytest
 
 from dt.chem import canonical_smiles, molecule_hashes
+from dt.corpus_limits import CorpusLimits, corpus_alerts
 from dt.policy import SamplingError
 from dt.sampling import Rollout, SamplingConfig
 from dt.selection import Acceptance, draw
 
-# all that Acceptance reads of a policy without --reject_unlikely
-POLICY = SimpleNamespace(path=Path("m"), grammar=SimpleNamespace(ring_sizes=[5, 6]))
+# all that Acceptance reads of a policy without --reject_unlikely: a corpus of 6-rings, of
+# 5-rings and a few anilines
+ALERTS = corpus_alerts(["c1ccccc1", "C1CCCC1", "CCO"] * 33 + ["Nc1ccccc1"])
+POLICY = SimpleNamespace(path=Path("m"), grammar=SimpleNamespace(ring_sizes=[5, 6]),
+                         limits=CorpusLimits(ALERTS, [5, 6]))
 
 
 def _r(smiles: str, achieved: float = 0.5) -> Rollout:
@@ -46,9 +50,22 @@ def test_rings_and_catalogs_and_their_errors():
     with pytest.raises(SamplingError, match="no record of its training molecules"):
         Acceptance(POLICY, filters="novel")
     with pytest.raises(ValueError, match="unknown filter.s. nosuch; known: pains, brenk, nih, "
-                       "zinc, rings, novel, unique"):
+                       "zinc, rings, alerts, novel, unique"):
         Acceptance(POLICY, filters="novel,nosuch", training=np.zeros(0, np.int64))
     assert not Acceptance(POLICY).active
+
+
+def test_alerts_rejects_only_alerts_the_corpus_lacks():
+    accept = Acceptance(POLICY, filters="alerts")
+    # an aniline is a Brenk alert the corpus carries; an imine and a thiol it never does
+    kept = [s for s in ["Nc1cccc(C)c1", "CC=NC", "CCS", "CCCO"] if accept(_r(s))]
+    assert kept == ["Nc1cccc(C)c1", "CCCO"]
+    assert accept.rejected == {"an alert the corpus lacks": 2}
+    # brenk itself rejects the aniline too
+    assert not Acceptance(POLICY, filters="brenk")(_r("Nc1cccc(C)c1"))
+    bare = SimpleNamespace(path=Path("m"), grammar=POLICY.grammar, limits=CorpusLimits(None, None))
+    with pytest.raises(SamplingError, match="no record of its corpus's alerts"):
+        Acceptance(bare, filters="alerts")
 
 
 def test_draw_tells_each_round_what_earlier_rounds_kept(monkeypatch):

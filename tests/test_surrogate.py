@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dt.corpus_limits import screen_tier
 from dt.dataset import load_trajectories
 from dt.policy import Policy, SamplingError
 from dt.kernel import KernelSurrogate
@@ -39,6 +40,30 @@ def test_choose_keeps_a_molecule_once_where_it_can():
     assert choose(pred, targets, sd, 2, smiles, taken={"A"}).tolist() == [1, 3, 4, 7]
     with pytest.raises(ValueError, match="7 SMILES for 8 candidates"):
         choose(pred, targets, sd, 2, smiles[:7])
+
+
+def test_choose_prefers_the_lowest_tier_then_the_nearest():
+    # two groups of three for target 0.7, sd 0.1; tiers by name: A* 0, B* 1, C* 2
+    pred = np.array([[0.70], [0.60], [0.50],     # C1 (2), B1 (1), A1 (0): A1, the only 0
+                     [0.70], [0.65], [np.nan]])  # C2 (2), B2 (1), no molecule: B2
+    smiles = ["C1", "B1", "A1", "C2", "B2", ""]
+    calls = []
+
+    def tier(s):
+        calls.append(s)
+        return {"A": 0, "B": 1, "C": 2}[s[0]]
+    targets, sd = np.full((2, 1), 0.7), np.array([0.1])
+    assert choose(pred, targets, sd, 3, smiles, tier=tier).tolist() == [2, 4]
+    assert calls == ["C1", "B1", "A1", "C2", "B2"]  # nearest first; never the non-molecule
+    calls.clear()
+    # a tier 0 nearest: nothing further is asked
+    assert choose(pred[:3], targets[:1], sd, 3, ["A1", "B1", "C1"], tier=tier).tolist() == [0]
+    assert calls == ["A1"]
+    # kept molecules still come first: A1 taken before, so B1
+    assert choose(pred[:3], targets[:1], sd, 3, smiles[:3], taken={"A1"}, tier=tier).tolist() \
+        == [1]
+    with pytest.raises(ValueError, match="a tier needs the candidates' SMILES"):
+        choose(pred, targets, sd, 3, tier=tier)
 
 
 def test_choose_weighs_objectives_by_their_sd():
@@ -106,7 +131,8 @@ def test_rerank_keeps_each_rows_candidate_nearest_its_target(tiny_model):
     targets = np.array([[0.4], [0.6], [0.8]])
     cfg = dict(batch_size=64, max_steps=30, seed=3)
     with Scorer(policy.objectives) as scorer:
-        kept = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer)
+        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_prefers="none", **cfg),
+                       scorer)
         # the same seed and batch on the repeated targets draws the very same candidates
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
     pred = policy.surrogate.predict([r.smiles for r in cands])[0][:, 0]
@@ -131,6 +157,7 @@ def test_rerank_keeps_distinct_compounds_where_the_candidates_allow(tiny_model):
     policy = Policy.load(tiny_model)
     targets = np.full((16, 1), 0.6)
     cfg = dict(batch_size=64, max_steps=2, seed=0)
+    cfg["screen_prefers"] = "none"  # the distance alone
     with Scorer(policy.objectives) as scorer:
         kept = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer)
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
@@ -147,6 +174,28 @@ def test_rerank_keeps_distinct_compounds_where_the_candidates_allow(tiny_model):
     taken = choose(pred, targets, policy.surrogate.std, 4, smiles, {kept[0].smiles})
     assert [r.smiles for r in later] == [smiles[i] for i in taken]
     assert later[0].smiles != kept[0].smiles  # its group had another candidate
+
+
+def test_rerank_prefers_candidates_within_the_corpus_then_new_ones(tiny_model):
+    # the default preferences: each row keeps its nearest candidate of the lowest tier
+    policy = Policy.load(tiny_model)
+    assert policy.metadata["corpus_alerts"]["molecules"] > 0  # train.py recorded them
+    targets = np.full((12, 1), 0.6)
+    cfg = dict(batch_size=64, max_steps=30, seed=1)
+    with Scorer(policy.objectives) as scorer:
+        kept = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer)
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
+    smiles = [r.smiles for r in cands]
+    tier = screen_tier(("limits", "novel"), policy.limits, policy.training)
+    tiers = [tier(s) if s else 9 for s in smiles]
+    assert len(set(tiers)) > 1  # the candidates differ in tier: the case the test is about
+    pred = policy.surrogate.predict(smiles)[0]
+    want = choose(pred, targets, policy.surrogate.std, 4, smiles, tier=tier)
+    assert [r.smiles for r in kept] == [smiles[i] for i in want]
+    nearest = choose(pred, targets, policy.surrogate.std, 4, smiles)
+    assert sum(tiers[i] for i in want) < sum(tiers[i] for i in nearest)
+    with pytest.raises(SamplingError, match="--screen_prefers: unknown rings"):
+        check_config(SamplingConfig(screen_prefers="limits,rings"))
 
 
 def test_rerank_needs_a_surrogate_and_k_at_least_one(tiny_model):
