@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = compound_rows(policy, results, training)
     print(_summary(policy, results, training, drawn * cfg.rerank, rejected, unconditional))
     if cfg.rerank > 1:
-        prefers = " then ".join(PREFERRED[p] for p in parse_preferences(cfg.screen_prefers))
+        prefers = ", then ".join(PREFERRED[p] for p in parse_preferences(cfg.screen_prefers))
         print(f"surrogate screen: each compound the best of {cfg.rerank} candidates"
               + (f", preferring {prefers}, then" if prefers else "")
               + f" by predicted distance to the target "

@@ -91,7 +91,7 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0")
     assert code == 0 and "2 compounds (16 drawn)" in cap.out and "best of 8" in cap.out
-    assert ("preferring compounds within the corpus's alerts and ring sizes then new "
+    assert ("preferring compounds within the corpus's alerts and ring sizes, then new "
             "molecules, then by predicted distance") in cap.out
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0", "--screen_prefers", "none")
