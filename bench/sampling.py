@@ -39,7 +39,7 @@ from dt import metrics  # noqa: E402
 from dt.cli import machine_line  # noqa: E402
 from dt.corpus_limits import parse_preferences  # noqa: E402
 from dt.corpus import sample_smiles  # noqa: E402
-from dt.dataset import load_trajectories, load_training_molecules  # noqa: E402
+from dt.dataset import load_trajectories  # noqa: E402
 from dt.evaluation import (TOLERANCE, data_at_targets, evaluate_set, run_policy,  # noqa: E402
                            target_levels, training_reference)
 from dt.files import write_text_atomic  # noqa: E402
@@ -121,11 +121,11 @@ def main(argv=None) -> int:
                                   args.per_target)["smiles"]
     near = metrics.drift_profile(near_smiles, max_molecules=None)
     near_alerts = metrics.alert_frequencies(near_smiles) if args.alerts else {}
-    training = load_training_molecules(policy.path)
-    if any(k > 1 for *_, k, _ in settings) and policy.ensure_corpus_alerts(data.train.smiles,
-                                                                         args.seed):
+    training = policy.training
+    screened = any(k > 1 for *_, k, _ in settings)
+    if screened and policy.ensure_corpus_alerts(data.train.smiles, args.seed):
         print(f"the corpus's alerts recorded from {args.dataset} (the model predates them)")
-    if policy.surrogate is None and any(k > 1 for *_, k, _ in settings):
+    if policy.surrogate is None and screened:
         try:  # as train.py fits it; not written
             policy.surrogate = fit_for_screen(data, names)
         except ValueError as err:

@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from dt.chem import quiet_rdkit, to_mol
-from dt.grammar import ring_sizes_of
+from dt.grammar import mol_ring_sizes
 from dt.metrics import DEFAULT_FILTERS, Training, alert_frequencies, alerts_of, is_novel
 
 FOREIGN_SHARE = 0.001  # an alert fewer than 1 in 1,000 training molecules carry is foreign
@@ -35,7 +35,7 @@ PREFERRED = {"limits": "compounds within the corpus's alerts and ring sizes",
 
 
 class LimitsError(ValueError):
-    """A one-line error: a preference or filter that this model's records cannot support."""
+    """A one-line error: an unknown ``--screen_prefers`` name."""
 
 
 def corpus_alerts(smiles: Sequence[str], seed: int = 0, max_molecules: int = ALERT_SAMPLE
@@ -81,21 +81,31 @@ class CorpusLimits:
 
     def foreign_alerts(self, smiles: str) -> list[str]:
         """The alerts of ``smiles`` that the corpus does not carry ([] without a record)."""
-        if self.seen is None:
-            return []
         with quiet_rdkit():
             mol = to_mol(smiles)
-        return [] if mol is None else sorted(alerts_of(mol, self.catalogs) - self.seen)
+        return [] if mol is None else self._foreign_alerts(mol)
+
+    def foreign_rings(self, smiles: str) -> bool:
+        """True when ``smiles`` has a ring of a size the corpus lacks (False without a
+        record of the corpus's ring sizes, or for no molecule)."""
+        with quiet_rdkit():
+            mol = to_mol(smiles)
+        return mol is not None and self._foreign_rings(mol)
 
     def within(self, smiles: str) -> bool:
         """No foreign alert and no ring size the corpus lacks (False for no molecule)."""
         if smiles not in self._cache:
             with quiet_rdkit():
-                ok = to_mol(smiles) is not None
-            if ok and self.ring_sizes is not None:
-                ok = set(ring_sizes_of([smiles])) <= self.ring_sizes
-            self._cache[smiles] = ok and not self.foreign_alerts(smiles)
+                mol = to_mol(smiles)  # parsed once for both checks: the screen's hot path
+            self._cache[smiles] = (mol is not None and not self._foreign_rings(mol)
+                                   and not self._foreign_alerts(mol))
         return self._cache[smiles]
+
+    def _foreign_rings(self, mol) -> bool:
+        return self.ring_sizes is not None and not mol_ring_sizes(mol) <= self.ring_sizes
+
+    def _foreign_alerts(self, mol) -> list[str]:
+        return [] if self.seen is None else sorted(alerts_of(mol, self.catalogs) - self.seen)
 
 
 def parse_preferences(text: str | None) -> tuple[str, ...]:

@@ -279,6 +279,11 @@ def _distances(state: GrammarState, source: int) -> dict[int, int]:
     return dist
 
 
+def mol_ring_sizes(mol) -> set[int]:
+    """The distinct ring sizes (atoms per SSSR ring) of one RDKit molecule."""
+    return {len(r) for r in mol.GetRingInfo().AtomRings()}
+
+
 def ring_sizes_of(smiles: Iterable[str]) -> list[int]:
     """The distinct ring sizes (atoms per SSSR ring) of a corpus's molecules."""
     sizes: set[int] = set()
@@ -286,5 +291,5 @@ def ring_sizes_of(smiles: Iterable[str]) -> list[int]:
         for smi in smiles:
             mol = to_mol(smi)
             if mol is not None:
-                sizes.update(len(r) for r in mol.GetRingInfo().AtomRings())
+                sizes |= mol_ring_sizes(mol)
     return sorted(sizes)

@@ -12,7 +12,6 @@ import numpy as np
 
 from dt.calibration import loglik_threshold
 from dt.chem import canonical_smiles, to_mol
-from dt.grammar import ring_sizes_of
 from dt.metrics import FILTER_CATALOGS, Training, is_novel, passes_filters
 from dt.policy import Policy, SamplingError
 from dt.sampling import Rollout, SamplingConfig, rollout
@@ -51,11 +50,10 @@ class Acceptance:
                 known = [c.lower() for c in (*FILTER_CATALOGS, *OWN_FILTERS)]
                 raise ValueError(f"unknown filter(s) {', '.join(f.lower() for f in unknown)}; "
                                  f"known: {', '.join(known)}")
-        self.ring_sizes = set(policy.grammar.ring_sizes or [])
-        if self.rings and not self.ring_sizes:
+        self.limits = policy.limits  # the corpus's ring sizes and alerts
+        if self.rings and not self.limits.ring_sizes:
             raise SamplingError(f"--filters rings: model {policy.path} does not know its "
                                 "corpus's ring sizes (its dataset predates them)")
-        self.limits = policy.limits
         if self.alerts and self.limits.seen is None:
             raise SamplingError(f"--filters alerts: model {policy.path} has no record of its "
                                 "corpus's alerts (trained before train.py kept one; retrain)")
@@ -89,7 +87,7 @@ class Acceptance:
             self.rejected["unlikely (--reject_unlikely)"] += 1
         elif self.filters and not passes_filters(to_mol(r.smiles), self.filters):
             self.rejected[f"fails {'+'.join(self.filters)}"] += 1
-        elif self.rings and not set(ring_sizes_of([r.smiles])) <= self.ring_sizes:
+        elif self.rings and self.limits.foreign_rings(r.smiles):
             self.rejected["a ring size the corpus lacks"] += 1
         elif self.alerts and self.limits.foreign_alerts(r.smiles):
             self.rejected["an alert the corpus lacks"] += 1
