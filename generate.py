@@ -310,10 +310,15 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         scorer.close()
     rows = compound_rows(policy, results, training)
-    print(_summary(policy, results, training, drawn * cfg.rerank, rejected, unconditional))
+    print(_summary(policy, results, training, drawn, rejected, unconditional))
     if cfg.rerank > 1:
         prefers = ", then ".join(PREFERRED[p] for p in parse_preferences(cfg.screen_prefers))
-        print(f"surrogate screen: each compound the best of {cfg.rerank} candidates"
+        most = cfg.rerank * cfg.screen_draws
+        again = (f", up to {most} where the kept one was predicted farther than "
+                 f"{cfg.screen_tolerance:g} sd from the target "
+                 f"({np.mean([r.candidates for r in results]):.1f} a kept compound on average)"
+                 if most > cfg.rerank and np.isfinite(cfg.screen_tolerance) and results else "")
+        print(f"surrogate screen: each compound the best of {cfg.rerank} candidates{again}"
               + (f", preferring {prefers}, then" if prefers else "")
               + f" by predicted distance to the target "
               f"({r2_text(policy.surrogate.validation)})")

@@ -28,7 +28,7 @@ from transformers import HfArgumentParser  # noqa: E402
 
 from dt.calibration import CALIBRATION_MOLECULES, MAP_MIN_Z, calibrate_on_data  # noqa: E402
 from dt.prior import PriorError  # noqa: E402
-from dt.sampling import DEFAULT_RERANK  # noqa: E402
+from dt.sampling import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS  # noqa: E402
 from dt.scoring import ScoringError  # noqa: E402
 from dt.surrogate import r2_text  # noqa: E402
 from dt.corpus import BuildError  # noqa: E402
@@ -222,8 +222,9 @@ def main(argv: list[str] | None = None) -> int:
             print(_map_line(calibration))
         if result.surrogate is not None:
             print(f"surrogate screen: {r2_text(result.surrogate['validation'])} (generate.py "
-                  f"keeps the best of {DEFAULT_RERANK} rollouts a compound by it; --rerank 1 "
-                  "turns it off)")
+                  f"keeps the best of {DEFAULT_RERANK} rollouts a compound by it, up to "
+                  f"{DEFAULT_RERANK * DEFAULT_SCREEN_DRAWS} where they miss; --rerank 1 turns "
+                  "it off)")
         print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")
     return 0
 

@@ -55,7 +55,6 @@ from dt.chem import to_mol  # noqa: E402
 from dt.cli import machine_line  # noqa: E402
 from dt.corpus import sample_smiles  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
-from dt.grammar import ring_sizes_of  # noqa: E402
 from dt.scores import LOWER_IS_BETTER  # noqa: E402
 from dt.prior import DEFAULT_PRIOR  # noqa: E402
 from dt.policy import Policy  # noqa: E402
@@ -241,10 +240,9 @@ def main(argv=None) -> int:
                                        lambda r: r.min_step_loglik >= threshold)
         variants["filters pains,brenk"] = (SamplingConfig(seed=args.seed),
                                            lambda r: metrics.passes_filters(to_mol(r.smiles)))
-        sizes = set(policy.grammar.ring_sizes or [])
-        if sizes:
+        if policy.grammar.ring_sizes:  # the same check as generate.py --filters rings
             variants["filters rings"] = (SamplingConfig(seed=args.seed),
-                                         lambda r: set(ring_sizes_of([r.smiles])) <= sizes)
+                                         lambda r: not policy.limits.foreign_rings(r.smiles))
         if args.variants != "all":
             wanted = {v.strip() for v in args.variants.split(",")}
             variants = {k: v for k, v in variants.items()

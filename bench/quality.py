@@ -52,7 +52,7 @@ from dt.cli import machine_info  # noqa: E402
 from dt.evaluation import SCREENED  # noqa: E402
 from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, summary_table, targets_markdown,  # noqa: E402
                        targets_table, task_report, write_json)
-from dt.sampling import DEFAULT_RERANK  # noqa: E402
+from dt.sampling import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS, DEFAULT_SCREEN_TOLERANCE  # noqa: E402
 from quality_cache import (ROOT, build_cfg_for, config_hash, determining,  # noqa: E402
                            ensure_dataset, ensure_model, slug)
 
@@ -163,7 +163,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def rollouts_per_task(args, task: str) -> int:
     """Rollouts a task costs: 3 policies over the sweep, extrapolation x2, the DT's
-    calibration x9 (3 temperatures x 3 guidance weights), the screen's k per target."""
+    calibration x9 (3 temperatures x 3 guidance weights), the screen's k per target (its
+    first draw: a far target draws again, up to DEFAULT_SCREEN_DRAWS times)."""
     n = 3 * args.targets * args.per_target  # DT, DT constant, uniform (BC below)
     n += args.targets * args.per_target  # BC
     if args.rerank > 1:
@@ -284,7 +285,9 @@ def main(argv=None) -> int:
     screened = None
     if args.rerank > 1:
         log(f"\n## Summary with the surrogate screen (each compound the best of {args.rerank} "
-            f"DT rollouts by the surrogate's prediction; generate.py's default)\n")
+            f"DT rollouts by the surrogate's prediction, up to {args.rerank * DEFAULT_SCREEN_DRAWS} "
+            f"where the kept one is predicted farther than {DEFAULT_SCREEN_TOLERANCE:g} sd from "
+            "its target; generate.py's default)\n")
         log(summary_table(tasks, SCREENED))
         screened = targets_table(tasks, SCREENED)
         log("\n## Targets with the surrogate screen\n")

@@ -7,8 +7,10 @@
 
 Each setting is ``T:top_p:w``, ``T:top_p:w:k`` or ``T:top_p:w:k:prefers`` (T or w ``-``:
 the model's calibrated value; k: ``--rerank``, each compound the best of k candidates by the
-surrogate screen, :mod:`dt.surrogate`; default 1; prefers: the screen's ``--screen_prefers``
-with ``+`` for the comma, e.g. ``limits+novel`` or ``none``; default generate.py's). A model
+surrogate screen, :mod:`dt.surrogate`; default 1; ``KxD``: at most D draws of K candidates,
+``--screen_draws``, a plain K the default; prefers: the screen's ``--screen_prefers``
+with ``+`` for the comma, e.g. ``limits+novel`` or ``none``; default generate.py's).
+``--screen_tolerance`` applies to every setting. A model
 without a surrogate gets one fitted in memory from ``--dataset`` as train.py fits it, and one
 without a record of its corpus's alerts gets one from the dataset (nothing is written). Every setting rolls
 the model out on the same targets as ``bench/quality.py``'s DT row (``dt.evaluation``'s
@@ -45,17 +47,19 @@ from dt.evaluation import (TOLERANCE, data_at_targets, evaluate_set, run_policy,
 from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
-from dt.sampling import DEFAULT_PREFERENCES  # noqa: E402
+from dt.sampling import (DEFAULT_PREFERENCES, DEFAULT_SCREEN_DRAWS,  # noqa: E402
+                         DEFAULT_SCREEN_TOLERANCE)
 from dt.scoring import Scorer, default_workers  # noqa: E402
 from dt.surrogate import fit_for_screen, r2_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def parse_settings(text: str) -> list[tuple[float | None, float, float | None, int, str]]:
-    """``T:top_p:w[:k[:prefers]],...`` as [(T or None, top_p, w or None, k, prefers)] (None:
-    ``-``, the model's calibrated value; prefers as ``--screen_prefers`` takes it);
-    ValueError (one line) when malformed."""
+def parse_settings(text: str) -> list[tuple[float | None, float, float | None, int, int, str]]:
+    """``T:top_p:w[:k[xD][:prefers]],...`` as [(T or None, top_p, w or None, k, draws,
+    prefers)] (None: ``-``, the model's calibrated value; draws: at most D draws of k
+    candidates, default generate.py's; prefers as ``--screen_prefers`` takes it); ValueError
+    (one line) when malformed."""
     out = []
     for item in (s.strip() for s in text.split(",") if s.strip()):
         parts = item.split(":")
@@ -65,13 +69,15 @@ def parse_settings(text: str) -> list[tuple[float | None, float, float | None, i
             t = None if parts[0] == "-" else float(parts[0])
             p = float(parts[1])
             w = None if parts[2] == "-" else float(parts[2])
-            k = int(parts[3]) if len(parts) >= 4 else 1
+            k_text, _, d_text = (parts[3] if len(parts) >= 4 else "1").partition("x")
+            k = int(k_text)
+            draws = int(d_text) if d_text else DEFAULT_SCREEN_DRAWS
         except ValueError:
-            raise ValueError(f"--settings: {item!r} is not T:top_p:w[:k] (numbers, T and w "
-                             "may be -, k a whole number)")
+            raise ValueError(f"--settings: {item!r} is not T:top_p:w[:k[:prefers]] (numbers, "
+                             "T and w may be -, k a whole number or KxD)")
         prefers = parts[4].replace("+", ",") if len(parts) == 5 else DEFAULT_PREFERENCES
         parse_preferences(prefers)  # LimitsError (a ValueError): one line
-        out.append((t, p, w, k, prefers))
+        out.append((t, p, w, k, draws, prefers))
     if not out:
         raise ValueError("--settings: no setting given")
     return out
@@ -89,6 +95,8 @@ def main(argv=None) -> int:
     ap.add_argument("--test_corpus", default=str(ROOT.parent / "shared/data/moses_test.csv.gz"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--screen_tolerance", type=float, default=DEFAULT_SCREEN_TOLERANCE,
+                    help="as generate.py's, for every screened setting")
     ap.add_argument("--alerts", type=int, default=0,
                     help="also list each setting's N most frequent PAINS/Brenk alerts beside "
                          "their share in the data at the targets (0: none)")
@@ -138,9 +146,10 @@ def main(argv=None) -> int:
     rows = []
     try:
         with Scorer(policy.objectives, workers=default_workers()) as scorer:
-            for t, p, w, k, prefers in settings:
+            for t, p, w, k, draws, prefers in settings:
                 t = policy.default_temperature if t is None else t
                 kw = {"temperature": t, "top_p": p, "rerank": k, "screen_prefers": prefers,
+                      "screen_draws": draws, "screen_tolerance": args.screen_tolerance,
                       **({"guidance": w} if w is not None else {})}
                 r = run_policy(policy, targets, scorer, args.seed, **kw)
                 m = evaluate_set(r["smiles"], r["achieved"], names, signs, targets=targets,
@@ -148,12 +157,16 @@ def main(argv=None) -> int:
                                  tolerance=tolerance, seed=args.seed, fcd_ref=fcd_ref)
                 rows.append({"temperature": t, "top_p": p, "rerank": k,
                              "prefers": prefers if k > 1 else None,
+                             "draws": draws if k > 1 else 1,
+                             "tolerance": args.screen_tolerance if k > 1 else None,
+                             "rollouts_a_compound": float(np.mean(r["candidates"])),
                              "guidance": w if w is not None else policy.default_guidance,
                              "rollout_s": r["seconds"], **m})
                 if args.alerts:
                     rows[-1]["alerts"] = metrics.alert_frequencies(r["smiles"])
-                print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}, k {k}"
-                      f"{_prefers(rows[-1])}: " + ", ".join(
+                print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}, k {_k(rows[-1])}"
+                      f"{_prefers(rows[-1])} ({rows[-1]['rollouts_a_compound']:.2f} rollouts a "
+                      "compound): " + ", ".join(
                     f"{n} MAD {fmt(o['mad'])} Spearman {fmt(o['spearman'])}"
                     for n, o in m["objectives"].items()), flush=True)
     except ValueError as err:  # SamplingError, ScoringError
@@ -182,15 +195,21 @@ def _prefers(row: dict) -> str:
     return f", prefers {row['prefers']}" if row.get("prefers") else ""
 
 
+def _k(row: dict) -> str:
+    """A row's k: "8", or "8x4" with at most 4 draws of 8."""
+    k, draws = row.get("rerank", 1), row.get("draws", 1)
+    return f"{k}x{draws}" if k > 1 and draws > 1 else str(k)
+
+
 def table(rows: list[dict], names: list[str]) -> str:
     """One markdown row per setting."""
     def pct(v) -> str:
         return "—" if v is None or not math.isfinite(v) else f"{100 * v:.1f}%"
     return markdown(
-        ["T", "top-p", "w", "k", "prefers", "MAD", "Spearman", "SA", "PAINS+Brenk", "ring 8+", "FCD",
-         "uniqueness", "novelty"],
-        [[f"{r['temperature']:g}", f"{r['top_p']:g}", fmt(r["guidance"], 1), r.get("rerank", 1),
-          r.get("prefers") or "—",
+        ["T", "top-p", "w", "k", "prefers", "rollouts a compound", "MAD", "Spearman", "SA",
+         "PAINS+Brenk", "ring 8+", "FCD", "uniqueness", "novelty"],
+        [[f"{r['temperature']:g}", f"{r['top_p']:g}", fmt(r["guidance"], 1), _k(r),
+          r.get("prefers") or "—", fmt(r.get("rollouts_a_compound"), 2),
           " / ".join(fmt(r["objectives"][n]["mad"]) for n in names),
           " / ".join(fmt(r["objectives"][n]["spearman"], 2) for n in names),
           fmt(r["sa_mean"], 2), r["pass_all"], pct(r["ring8_fraction"]), r["fcd"],
@@ -206,7 +225,7 @@ def alerts_table(rows: list[dict], near: dict[str, float], n: int) -> str:
         for a, f in r["alerts"].items():
             peak[a] = max(peak.get(a, 0.0), f)
     top = sorted(peak, key=lambda a: (-peak[a], a))[:n]
-    labels = [f"T {r['temperature']:g}, k {r.get('rerank', 1)}{_prefers(r)}" for r in rows]
+    labels = [f"T {r['temperature']:g}, k {_k(r)}{_prefers(r)}" for r in rows]
     return markdown(["alert", *labels, "data at the targets"],
                     [[a, *(f"{100 * r['alerts'].get(a, 0.0):.1f}%" for r in rows),
                       f"{100 * near.get(a, 0.0):.1f}%"] for a in top])

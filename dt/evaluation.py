@@ -137,13 +137,15 @@ def run_policy(policy: Policy, targets: np.ndarray, scorer: Scorer, seed: int,
                progress: bool = False, **cfg_kw) -> dict:
     """One unfiltered rollout per row of ``targets`` [N, K]; ``cfg_kw`` are
     :class:`SamplingConfig` fields (closed_loop, uniform, max_steps, ...). Returns {"smiles"
-    [N] ("" where invalid), "achieved" [N, K], "stopped" [N] bool, "seconds"}. Raises what
+    [N] ("" where invalid), "achieved" [N, K], "stopped" [N] bool, "candidates" [N] (the
+    rollouts each compound's screen drew; 1 without it), "seconds"}. Raises what
     :func:`dt.sampling.rollout` raises."""
     t0 = time.perf_counter()
     res = rollout(policy, targets, SamplingConfig(seed=seed, **cfg_kw), scorer, progress=progress)
     return {"smiles": [r.smiles for r in res],
             "achieved": np.stack([r.achieved for r in res]).astype(np.float64),
             "stopped": np.array([r.stopped for r in res]),
+            "candidates": np.array([r.candidates for r in res]),
             "seconds": time.perf_counter() - t0}
 
 
@@ -416,6 +418,9 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
             if policy.ensure_corpus_alerts(smiles, seed) and log:
                 log("  the corpus's alerts recorded from the dataset (the model predates them)")
             runs[SCREENED] = run_policy(policy, targets, scorer, seed, progress, rerank=rerank)
+            if log:
+                log(f"  the screen drew {np.mean(runs[SCREENED]['candidates']):.2f} rollouts a "
+                    "compound")
         if bc_policy is not None:
             runs[bc_label] = run_policy(bc_policy, targets, scorer, seed, progress)
         runs["uniform random"] = run_policy(policy, targets, scorer, seed, progress,

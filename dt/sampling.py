@@ -44,7 +44,7 @@ may be scored from either (its scores then differ by about 1e-16).
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,7 +59,7 @@ from dt.tokens import GrammarState
 from dt.model import DecisionTransformerModel
 from dt.policy import Policy, SamplingError
 from dt.scoring import PendingScores, Scorer, available_cores
-from dt.surrogate import choose
+from dt.surrogate import choose, predicted_distance
 
 
 DEFAULT_PREFERENCES = "limits,novel"  # the screen's (dt.corpus_limits); BENCHMARKS.md,
@@ -67,6 +67,9 @@ DEFAULT_PREFERENCES = "limits,novel"  # the screen's (dt.corpus_limits); BENCHMA
 DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 against 4 met 30 of
 # the quality benchmark's 34 targets against 25, for 1.44x the main job's generation time
 # (BENCHMARKS.md, "Distinct compounds under the screen")
+DEFAULT_SCREEN_TOLERANCE = 0.3  # training sd; with 4 draws at most (BENCHMARKS.md, "The
+# screen draws again where it is far")
+DEFAULT_SCREEN_DRAWS = 4
 
 
 def _arg(default, help: str):
@@ -112,6 +115,13 @@ class SamplingConfig:
                               "allow; no objective is called (1: off). Default: "
                               f"{DEFAULT_RERANK} in generate.py for a model with a surrogate, "
                               "else 1.")
+    screen_tolerance: float = _arg(DEFAULT_SCREEN_TOLERANCE, "The screen draws --rerank "
+                                   "more candidates for a compound whose kept candidate is "
+                                   "predicted farther than this from its target, in the "
+                                   "objectives' training sd (root of the summed squares), up "
+                                   "to --screen_draws draws; inf: never.")
+    screen_draws: int = _arg(DEFAULT_SCREEN_DRAWS, "Draws of --rerank candidates a compound "
+                             "at most (1: one draw, k candidates for every compound).")
     screen_prefers: str = _arg(DEFAULT_PREFERENCES, "What the screen ranks before the "
                                "predicted distance, comma-separated, first first: 'limits' "
                                "(no PAINS/Brenk alert fewer than 1 in 1,000 training molecules "
@@ -138,6 +148,7 @@ class Rollout:
     loglik: float = 0.0
     min_step_loglik: float = 0.0
     predicted: np.ndarray | None = None  # [K] with --rerank: the surrogate's prediction
+    candidates: int = 1  # with --rerank: the candidates its request drew (k per draw)
 
 
 def _filter_logits(logits: torch.Tensor, cfg: SamplingConfig, temperature: float) -> torch.Tensor:
@@ -326,42 +337,82 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     # [N, K] the returns the model is conditioned on; each Rollout keeps the requested target
     conditioned = mapping(targets) if mapping is not None else targets
     k = cfg.rerank or 1  # None (the library's default): no screen
-    if k > 1:
-        if policy.surrogate is None:
-            raise SamplingError(f"--rerank needs the model's surrogate, and {policy.path} has "
-                                "none (train.py fits one for a scored dataset; retrain)")
-        conditioned = np.repeat(conditioned, k, axis=0)  # [N k, K]: row i's k candidates
+    if k > 1 and policy.surrogate is None:
+        raise SamplingError(f"--rerank needs the model's surrogate, and {policy.path} has "
+                            "none (train.py fits one for a scored dataset; retrain)")
     gen = torch.Generator().manual_seed(cfg.seed)
-    out: list[Rollout] = []
-    bar = tqdm(total=len(conditioned), desc="rollouts", unit="mol", disable=not progress,
+    bar = tqdm(total=len(targets) * k, desc="rollouts", unit="mol", disable=not progress,
                **bar_options())
     threads = torch.get_num_threads()
     if scorer.workers > 0 and policy.conditional:  # a prior scores nothing
         # Leave the workers their cores: torch's OpenMP threads spin-wait, and one spinning on
         # a core a worker needs slows both (BENCHMARKS.md, "Generation throughput").
         torch.set_num_threads(max(1, min(threads, available_cores() - scorer.workers)))
+
+    def draw(rows: np.ndarray) -> list[Rollout]:  # one rollout per row of ``rows`` [B, K]
+        got: list[Rollout] = []
+        for lo in range(0, len(rows), cfg.batch_size):
+            got += _rollout_batch(policy, rows[lo:lo + cfg.batch_size], cfg, scorer, gen,
+                                  start, steps or CachedSteps)
+            bar.update(min(cfg.batch_size, len(rows) - lo))
+        return got
+
     try:
-        for lo in range(0, len(conditioned), cfg.batch_size):
-            out += _rollout_batch(policy, conditioned[lo:lo + cfg.batch_size], cfg, scorer,
-                                  gen, start, steps or CachedSteps)
-            bar.update(min(cfg.batch_size, len(conditioned) - lo))
+        out = (draw(conditioned) if k == 1
+               else _screen(policy, targets, conditioned, cfg, exclude, draw, bar))
     finally:
         torch.set_num_threads(threads)
         bar.close()
-    if k > 1:  # the surrogate screen: each row keeps its candidate predicted nearest its
-        # target, a molecule no earlier row kept where it has one
-        smiles = [r.smiles for r in out]
-        predicted = policy.surrogate.predict(smiles)[0]  # [N k, K]
-        prefs = parse_preferences(cfg.screen_prefers)
-        tier = screen_tier(prefs, policy.limits,
-                           policy.training if "novel" in prefs else None)
-        keep = choose(predicted, targets, policy.surrogate.std, k, smiles, exclude, tier)
-        out = [out[i] for i in keep]
-        for r, i in zip(out, keep):
-            r.predicted = predicted[i]
     if mapping is not None:
         for r, t in zip(out, targets):
             r.conditioned, r.target = r.target, t
+    return out
+
+
+def _screen(policy: Policy, targets: np.ndarray, conditioned: np.ndarray, cfg: SamplingConfig,
+            exclude: Collection[str], draw: Callable[[np.ndarray], list[Rollout]],
+            bar: tqdm) -> list[Rollout]:
+    """The surrogate screen: each of the N rows of ``targets`` [N, K] draws k = cfg.rerank
+    candidates (conditioned on its row of ``conditioned``) and keeps the one
+    :func:`dt.surrogate.choose` ranks first, a molecule no earlier row kept where it has one.
+    A row whose kept candidate is predicted farther than ``cfg.screen_tolerance`` from its
+    target draws k more, up to ``cfg.screen_draws`` draws, and all rows choose again from
+    everything drawn (so a choice moved by another row's new candidates is rechecked)."""
+    k, n, m = cfg.rerank, len(targets), targets.shape[1]
+    prefs = parse_preferences(cfg.screen_prefers)
+    tier = screen_tier(prefs, policy.limits, policy.training if "novel" in prefs else None)
+    scale = policy.surrogate.std
+    # Row i's candidates sit at [i, :drawn[i]] of a pool padded to the most any row has drawn:
+    # a padded slot's prediction is NaN, which choose never keeps (nor an unparsed molecule).
+    pool: list[list[Rollout]] = [[] for _ in range(n)]
+    pred: list[list[np.ndarray]] = [[] for _ in range(n)]
+    rows = np.arange(n)
+    for d in range(cfg.screen_draws):
+        if d:
+            bar.total += len(rows) * k
+            bar.refresh()
+        new = draw(np.repeat(conditioned[rows], k, axis=0))  # [len(rows) k]: row by row
+        new_pred = policy.surrogate.predict([r.smiles for r in new])[0]  # [len(rows) k, K]
+        for j, i in enumerate(rows):
+            pool[i] += new[j * k:(j + 1) * k]
+            pred[i] += list(new_pred[j * k:(j + 1) * k])
+        width = max(len(c) for c in pool)
+        padded = np.full((n, width, m), np.nan)
+        smiles = [""] * (n * width)
+        for i, (cands, p) in enumerate(zip(pool, pred)):
+            padded[i, :len(cands)] = p
+            smiles[i * width:i * width + len(cands)] = [r.smiles for r in cands]
+        keep = choose(padded.reshape(n * width, m), targets, scale, width, smiles, exclude, tier)
+        far = predicted_distance(padded.reshape(n * width, m)[keep], targets, scale)
+        rows = np.flatnonzero((far > cfg.screen_tolerance)
+                              & (np.array([len(c) for c in pool]) < k * cfg.screen_draws))
+        if not len(rows):
+            break
+    out = []
+    for i, idx in enumerate(keep):
+        r = pool[i][idx % width]
+        r.predicted, r.candidates = padded[i, idx % width], len(pool[i])
+        out.append(r)
     return out
 
 
@@ -516,6 +567,10 @@ def check_config(cfg: SamplingConfig) -> None:
          f"--guidance must be a finite number, got {cfg.guidance}"),
         (cfg.rerank is not None and cfg.rerank < 1,
          f"--rerank must be at least 1 (1: off), got {cfg.rerank}"),
+        (not cfg.screen_tolerance >= 0,  # NaN fails too; inf: one draw
+         f"--screen_tolerance must be a number >= 0 (inf: never draw again), got "
+         f"{cfg.screen_tolerance}"),
+        (cfg.screen_draws < 1, f"--screen_draws must be at least 1, got {cfg.screen_draws}"),
     ]
     for bad, message in checks:
         if bad:

@@ -108,12 +108,13 @@ def draw(policy: Policy, target: np.ndarray, num: int, cfg: SamplingConfig, scor
          ) -> tuple[list[Rollout], int, Counter]:
     """``num`` rollouts for one target vector [K]; when ``accept`` is active, sample more
     (new seeds each round) until ``num`` are kept or ``max_draws`` (default 20 x num) are
-    drawn, with a warning on stderr if fewer were kept. Returns (kept, drawn, rejections)."""
+    drawn, with a warning on stderr if fewer were kept. Returns (kept, rollouts, rejections):
+    ``rollouts`` counts every rollout, a screen's candidates included."""
     if not accept.active:
         results = rollout(policy, np.tile(target, (num, 1)), cfg, scorer, progress=progress)
-        return results, num, accept.rejected
+        return results, sum(r.candidates for r in results), accept.rejected
     cap = max_draws or 20 * num
-    kept, drawn, rnd = [], 0, 0
+    kept, drawn, rollouts, rnd = [], 0, 0, 0
     while len(kept) < num and drawn < cap:
         n = min(max(cfg.batch_size, num), cap - drawn)
         cfg_r = replace(cfg, seed=cfg.seed + 1_000_003 * rnd)
@@ -121,9 +122,10 @@ def draw(policy: Policy, target: np.ndarray, num: int, cfg: SamplingConfig, scor
         batch = rollout(policy, np.tile(target, (n, 1)), cfg_r, scorer, progress=progress,
                         exclude={r.smiles for r in kept})
         drawn += n
+        rollouts += sum(r.candidates for r in batch)
         rnd += 1
         kept += [r for r in batch if accept(r)]
     if len(kept) < num:
         print(f"warning: only {len(kept)} of {drawn} drawn compounds were kept "
               f"(cap --max_draws {cap})", file=sys.stderr)
-    return kept[:num], drawn, accept.rejected
+    return kept[:num], rollouts, accept.rejected

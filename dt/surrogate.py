@@ -143,8 +143,7 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
     """
     targets = np.asarray(targets, dtype=np.float64).reshape(len(targets), len(scale))
     predicted = np.asarray(predicted, dtype=np.float64).reshape(len(targets), k, len(scale))
-    z = (predicted - targets[:, None, :]) / scale  # [N, k, K]
-    dist = np.where(np.isnan(z).any(-1), np.inf, (z ** 2).sum(-1))  # [N, k]
+    dist = _squared_distance(predicted, targets[:, None, :], scale)  # [N, k]
     if smiles is None:
         if tier is not None:
             raise ValueError("choose: a tier needs the candidates' SMILES")
@@ -158,6 +157,20 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
                            if free else order[0])
         kept.add(smiles[keep[i]])
     return keep
+
+
+def predicted_distance(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray
+                       ) -> np.ndarray:
+    """The screen's distance of predictions [..., K] from targets [..., K] (broadcast): the
+    root of the summed squared differences in units of ``scale`` [K] (the objectives'
+    training sd); inf where a prediction is NaN (not a molecule)."""
+    return np.sqrt(_squared_distance(predicted, targets, scale))
+
+
+def _squared_distance(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray
+                      ) -> np.ndarray:
+    z = (np.asarray(predicted, dtype=np.float64) - targets) / scale
+    return np.where(np.isnan(z).any(-1), np.inf, (z ** 2).sum(-1))
 
 
 def _best_tier(order: list[int], smiles: list[str], tier: Callable[[str], int] | None) -> int:

@@ -20,7 +20,7 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
     out = tmp_path / "s.json"
     args = ("--model", str(tiny_guided_model), "--dataset", str(tiny_dataset), "--targets", "2",
             "--per_target", "3", "--json", str(out))
-    r = run(*args, "--settings=0.5:1:1,1.0:0.8:-,-:1:1:3,-:1:1:3:none", "--alerts", "5")
+    r = run(*args, "--settings=0.5:1:1,1.0:0.8:-,-:1:1:3x1,-:1:1:3:none", "--alerts", "5")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
     # --alerts: a row has alerts exactly when some compound fails PAINS+Brenk, and no alert
@@ -37,11 +37,16 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
     assert (c["temperature"], c["rerank"]) == (0.7, 3)  # T "-": the model's own (uncalibrated)
     # the screen's preferences: generate.py's default unless the setting names them
     assert (a["prefers"], c["prefers"], d["prefers"]) == (None, "limits,novel", "none")
+    # k 3x1: one draw of 3; k 3: generate.py's default, at most 4 draws of 3
+    assert (a["draws"], a["rollouts_a_compound"]) == (1, 1.0)
+    assert (c["draws"], c["rollouts_a_compound"]) == (1, 3.0)
+    assert d["draws"] == 4 and 3 <= d["rollouts_a_compound"] <= 12
     for row in res["rows"]:
         assert row["n"] == 6 and 0 <= row["validity"] <= 1
         assert set(row["objectives"]) == {"qed"} and "novelty" in row
-    assert "| T | top-p | w | k | prefers | MAD |" in r.stdout
-    assert "| 0.7 | 1 | 1.0 | 3 | none |" in r.stdout and "data at the targets: SA" in r.stdout
+    assert "| T | top-p | w | k | prefers | rollouts a compound | MAD |" in r.stdout
+    assert "| 0.7 | 1 | 1.0 | 3 | limits,novel | 3.00 |" in r.stdout
+    assert "| 0.7 | 1 | 1.0 | 3x4 | none |" in r.stdout and "data at the targets: SA" in r.stdout
     assert 0 <= res["at_targets"]["pass_all"] <= 1 and res["at_targets"]["n"] == 6
     # the same seed gives the same rollouts: the first setting again, on its own
     again = tmp_path / "again.json"
@@ -53,6 +58,7 @@ def test_sampling_settings_smoke(tiny_guided_model, tiny_dataset, tmp_path):
 @pytest.mark.parametrize("settings, message", [("0.5:1", "is not T:top_p:w"),
                                                ("a:1:2", "is not T:top_p:w"),
                                                ("0.5:1:2:x", "k a whole number"),
+                                               ("0.5:1:2:4xq", "k a whole number or KxD"),
                                                ("0.5:1:2:4:rings", "unknown rings"),
                                                ("0.5:1:2:4:none:x", "T:top_p:w[:k[:prefers]]"),
                                                ("", "no setting")])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -81,21 +82,32 @@ def test_sweep_writes_table_and_plot(tiny_model, tmp_path):
 def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, capsys):
     out = tmp_path / "screened.csv"
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "5",
-                      "--rerank", "3", "--max_steps", "20", "--workers", "0", "--out", str(out))
+                      "--rerank", "3", "--screen_draws", "1", "--max_steps", "20", "--workers",
+                      "0", "--out", str(out))
     assert code == 0, cap.err
     assert "5 compounds (15 drawn)" in cap.out
-    assert "best of 3 candidates" in cap.out and "validation R² qed" in cap.out
+    assert "best of 3 candidates, preferring" in cap.out and "validation R² qed" in cap.out
     rows = list(csv.DictReader(open(out)))
     assert len(rows) == 5 and all(row["surrogate_qed"] != "" for row in rows)
-    # the default: k 8 for a model with a surrogate
+    # drawing again where the kept candidate is predicted far: 3 at a time, 9 at most
+    code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "5",
+                      "--rerank", "3", "--screen_draws", "3", "--max_steps", "20",
+                      "--workers", "0")
+    drawn = int(re.search(r"5 compounds \((\d+) drawn\)", cap.out).group(1))
+    assert code == 0 and 15 <= drawn <= 45 and drawn % 3 == 0
+    mean = float(re.search(r"predicted farther than 0.3 sd from the target \(([\d.]+) a kept "
+                           r"compound on average\)", cap.out).group(1))
+    assert "best of 3 candidates, up to 9 where" in cap.out and mean == pytest.approx(drawn / 5)
+    # the default: k 8 for a model with a surrogate, up to 4 draws
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0")
-    assert code == 0 and "2 compounds (16 drawn)" in cap.out and "best of 8" in cap.out
+    assert code == 0 and "best of 8 candidates, up to 32 where" in cap.out
     assert ("preferring compounds within the corpus's alerts and ring sizes, then new "
             "molecules, then by predicted distance") in cap.out
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0", "--screen_prefers", "none")
-    assert code == 0 and "best of 8 candidates by predicted distance" in cap.out
+    assert code == 0 and "by predicted distance to the target" in cap.out
+    assert "preferring" not in cap.out
     # a model without a surrogate (trained before the screen) samples as before
     old = tmp_path / "old"
     shutil.copytree(tiny_model, old, ignore=shutil.ignore_patterns("checkpoint-*"))

@@ -14,7 +14,8 @@ from dt.kernel import KernelSurrogate
 from dt.proxy import Proxy, ProxyError, fit_proxy, smiles_fingerprints
 from dt.sampling import SamplingConfig, check_config, rollout
 from dt.scoring import Scorer
-from dt.surrogate import SURROGATE_DIR, choose, fit_surrogate, load_surrogate, save_surrogate
+from dt.surrogate import (SURROGATE_DIR, choose, fit_surrogate, load_surrogate,
+                          predicted_distance, save_surrogate)
 
 
 def test_choose_known_answers():
@@ -131,8 +132,8 @@ def test_rerank_keeps_each_rows_candidate_nearest_its_target(tiny_model):
     targets = np.array([[0.4], [0.6], [0.8]])
     cfg = dict(batch_size=64, max_steps=30, seed=3)
     with Scorer(policy.objectives) as scorer:
-        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_prefers="none", **cfg),
-                       scorer)
+        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_prefers="none",
+                                                       screen_draws=1, **cfg), scorer)
         # the same seed and batch on the repeated targets draws the very same candidates
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
     pred = policy.surrogate.predict([r.smiles for r in cands])[0][:, 0]
@@ -159,11 +160,11 @@ def test_rerank_keeps_distinct_compounds_where_the_candidates_allow(tiny_model):
     cfg = dict(batch_size=64, max_steps=2, seed=0)
     cfg["screen_prefers"] = "none"  # the distance alone
     with Scorer(policy.objectives) as scorer:
-        kept = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer)
+        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, **cfg), scorer)
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
         # a later round of the same draw, told what the first kept
-        later = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer,
-                        exclude={kept[0].smiles})
+        later = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, **cfg),
+                        scorer, exclude={kept[0].smiles})
     smiles = [r.smiles for r in cands]
     pred = policy.surrogate.predict(smiles)[0]
     nearest = [smiles[i] for i in choose(pred, targets, policy.surrogate.std, 4)]
@@ -183,7 +184,7 @@ def test_rerank_prefers_candidates_within_the_corpus_then_new_ones(tiny_model):
     targets = np.full((12, 1), 0.6)
     cfg = dict(batch_size=64, max_steps=30, seed=1)
     with Scorer(policy.objectives) as scorer:
-        kept = rollout(policy, targets, SamplingConfig(rerank=4, **cfg), scorer)
+        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, **cfg), scorer)
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
     smiles = [r.smiles for r in cands]
     tier = screen_tier(("limits", "novel"), policy.limits, policy.training)
@@ -205,3 +206,47 @@ def test_rerank_needs_a_surrogate_and_k_at_least_one(tiny_model):
     policy.surrogate = None
     with Scorer(policy.objectives) as scorer, pytest.raises(SamplingError, match="surrogate"):
         rollout(policy, np.array([[0.5]]), SamplingConfig(rerank=2, max_steps=5), scorer)
+
+
+def test_the_screen_draws_again_for_rows_predicted_far_from_their_target(tiny_model):
+    # k 4; a row whose kept candidate is predicted farther than the tolerance draws 4 more,
+    # and every row chooses again from all it drew
+    policy = Policy.load(tiny_model)
+    targets = np.array([[0.3], [0.5], [0.6], [0.7], [0.8], [0.9]])
+    n, scale = len(targets), policy.surrogate.std
+    cfg = dict(max_steps=30, seed=5, screen_prefers="none")
+    with Scorer(policy.objectives) as scorer:
+        one = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, batch_size=4 * n,
+                                                      **cfg), scorer)
+        first = np.array([predicted_distance(r.predicted, t, scale) for r, t in zip(one, targets)])
+        tol = float(np.median(first))  # some rows near enough, some not
+        far = first > tol
+        assert 0 < far.sum() < n
+        again = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=2,
+                                                        screen_tolerance=tol,
+                                                        batch_size=4 * n, **cfg), scorer)
+        # the same candidates: the first draw is one batch, the far rows' draw the next
+        rows = np.concatenate([np.repeat(targets, 4, axis=0), np.repeat(targets[far], 4, axis=0)])
+        cands = rollout(policy, rows, SamplingConfig(batch_size=4 * n, **cfg), scorer)
+        never = rollout(policy, targets, SamplingConfig(rerank=4, screen_tolerance=float("inf"),
+                                                        batch_size=4 * n, **cfg), scorer)
+    assert [r.candidates for r in one] == [4] * n
+    assert [r.candidates for r in again] == [8 if f else 4 for f in far]
+    assert [r.smiles for r in never] == [r.smiles for r in one]  # inf: one draw
+    # the pool padded to 8 a row: row i's first 4, then its second 4 where it drew again
+    pool = np.full((n, 8), -1)
+    pool[:, :4] = np.arange(4 * n).reshape(n, 4)
+    pool[far, 4:] = 4 * n + np.arange(4 * far.sum()).reshape(-1, 4)
+    smiles = [cands[j].smiles if j >= 0 else "" for j in pool.ravel()]
+    pred = policy.surrogate.predict(smiles)[0]  # NaN for the padding ""
+    want = choose(pred, targets, scale, 8, smiles)
+    assert [r.smiles for r in again] == [smiles[i] for i in want]
+    got = np.array([predicted_distance(r.predicted, t, scale) for r, t in zip(again, targets)])
+    assert (got[far] < first[far]).any()  # the case the screen's second draw is for
+    # the distance: root of the summed squares in sd units, inf for no molecule
+    assert predicted_distance(np.array([[3.0, 8.0], [np.nan, 0.0]]), np.zeros(2),
+                              np.array([1.0, 2.0])).tolist() == [5.0, np.inf]
+    with pytest.raises(SamplingError, match="--screen_tolerance must be a number >= 0"):
+        check_config(SamplingConfig(screen_tolerance=float("nan")))
+    with pytest.raises(SamplingError, match="--screen_draws must be at least 1"):
+        check_config(SamplingConfig(screen_draws=0))
