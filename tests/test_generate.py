@@ -216,6 +216,9 @@ def test_extrapolation_warns_then_runs(tiny_model):
     (["--target", "0.8", "--tolerance", "0.1", "--max_draws", "0"], "--max_draws"),
     (["--target", "0.8", "--rerank", "0"], "--rerank must be at least 1"),
     (["--target", "0.8", "--screen_prefers", "best"], "--screen_prefers: unknown best"),
+    (["--target", "0.8", "--screen_draws", "0"], "--screen_draws must be at least 1"),
+    (["--target", "0.8", "--screen_tolerance", "-1"], "--screen_tolerance must be a number"),
+    (["--target", "0.8", "--screen_tolerance", "nan"], "--screen_tolerance must be a number"),
     (["--target", "0.8", "--filters", "alert"], "unknown filter(s) alert"),
 ])
 def test_bad_input_is_one_line_error(tiny_model, capsys, args, message):
