@@ -6,7 +6,7 @@
         --settings 0.5:1:2,1.0:0.8:2,1.0:0.95:2 --json bench/out/sampling-qed.json
 
 Each setting is ``T:top_p:w``, ``T:top_p:w:k`` or ``T:top_p:w:k:prefers`` (T or w ``-``:
-the model's calibrated value; k: ``--rerank``, each compound the best of k candidates by the
+the model's calibrated value, or with the screen its default, ``screen_sampling``; k: ``--rerank``, each compound the best of k candidates by the
 surrogate screen, :mod:`dt.surrogate`; default 1; ``KxD``: at most D draws of K candidates,
 ``--screen_draws``, a plain K the default; prefers: the screen's ``--screen_prefers``
 with ``+`` for the comma, e.g. ``limits+novel`` or ``none``; default generate.py's).
@@ -48,7 +48,7 @@ from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
 from dt.sampling import (DEFAULT_PREFERENCES, DEFAULT_SCREEN_DRAWS,  # noqa: E402
-                         DEFAULT_SCREEN_TOLERANCE)
+                         DEFAULT_SCREEN_TOLERANCE, SamplingConfig, screen_sampling)
 from dt.scoring import Scorer, default_workers  # noqa: E402
 from dt.surrogate import fit_for_screen, r2_text  # noqa: E402
 
@@ -147,10 +147,15 @@ def main(argv=None) -> int:
     try:
         with Scorer(policy.objectives, workers=default_workers()) as scorer:
             for t, p, w, k, draws, prefers in settings:
-                t = policy.default_temperature if t is None else t
-                kw = {"temperature": t, "top_p": p, "rerank": k, "screen_prefers": prefers,
+                kw = {"top_p": p, "rerank": k, "screen_prefers": prefers,
                       "screen_draws": draws, "screen_tolerance": args.screen_tolerance,
+                      **({"temperature": t} if t is not None else {}),
                       **({"guidance": w} if w is not None else {})}
+                # "-": the model's calibrated value, or with the screen the screen's default
+                drawn_at = screen_sampling(policy, SamplingConfig(**kw))
+                t = (policy.default_temperature if drawn_at.temperature is None
+                     else drawn_at.temperature)
+                w = drawn_at.guidance
                 r = run_policy(policy, targets, scorer, args.seed, **kw)
                 m = evaluate_set(r["smiles"], r["achieved"], names, signs, targets=targets,
                                  stopped=r["stopped"], training=training, reference=reference,

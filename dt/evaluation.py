@@ -48,7 +48,7 @@ from dt import metrics
 from dt.chem import canonical_smiles
 from dt.objectives import ObjectiveSet
 from dt.policy import Policy
-from dt.sampling import SamplingConfig, rollout
+from dt.sampling import SamplingConfig, rollout, screen_sampling
 from dt.scoring import Scorer, default_workers
 from dt.surrogate import fit_for_screen, r2_text
 
@@ -418,9 +418,14 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
             if policy.ensure_corpus_alerts(smiles, seed) and log:
                 log("  the corpus's alerts recorded from the dataset (the model predates them)")
             runs[SCREENED] = run_policy(policy, targets, scorer, seed, progress, rerank=rerank)
+            at = screen_sampling(policy, SamplingConfig(rerank=rerank))
+            screen = {"temperature": at.temperature,
+                      "guidance": at.guidance if at.guidance is not None
+                      else policy.default_guidance,
+                      "rollouts_a_compound": float(np.mean(runs[SCREENED]["candidates"]))}
             if log:
-                log(f"  the screen drew {np.mean(runs[SCREENED]['candidates']):.2f} rollouts a "
-                    "compound")
+                log(f"  the screen drew {screen['rollouts_a_compound']:.2f} rollouts a compound "
+                    f"at T {screen['temperature']:g}, w {screen['guidance']}")
         if bc_policy is not None:
             runs[bc_label] = run_policy(bc_policy, targets, scorer, seed, progress)
         runs["uniform random"] = run_policy(policy, targets, scorer, seed, progress,
@@ -432,6 +437,8 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
             results[name] = evaluate_set(r["smiles"], r["achieved"], names, signs,
                                          targets=targets, stopped=r["stopped"], **set_kw)
             results[name]["rollout_s"] = r["seconds"]
+        if SCREENED in results:
+            results[SCREENED]["drawn_at"] = screen  # the screen's T, w and rollouts a compound
         results["best of dataset"] = best_of_dataset(smiles, train_ret, names, signs,
                                                      len(targets), **set_kw)
         extrapolation = None

@@ -159,12 +159,18 @@ def task_report(res: dict) -> str:
     return "\n".join(out + list(res["warnings"]))
 
 
+def _t_w(sampling: dict) -> str:
+    """"0.5, 2": a row's temperature and guidance weight ("—" for none)."""
+    return f"{fmt(sampling.get('temperature'), 1)}, {fmt(sampling.get('guidance'), 0)}"
+
+
 def summary_table(tasks: dict, method: str = "DT") -> str:
     """One row per task of ``tasks`` {task: result}: the ``method`` row's (the DT's)
     calibration (per objective,
     "/"-joined for a joint task, beside the no-conditioning floor and MolGPT's MAD), its
     realism beside the training molecules' and the data at the targets', its molecule
-    metrics, and its training (validation loss, seconds, calibrated T and w)."""
+    metrics, and its training (validation loss, seconds, calibrated T and w; the screen's
+    own T and w for a row that records them, "drawn_at")."""
     rows = []
     for task, res in tasks.items():
         m, floor = res["methods"][method], res["methods"]["no conditioning"]
@@ -185,8 +191,8 @@ def summary_table(tasks: dict, method: str = "DT") -> str:
             f"{fmt(m['pass_all'])} ({fmt(m.get('ref_pass_all'))}; {fmt(near.get('pass_all'))})",
             m.get("ring8_fraction"), m.get("fcd"), m["uniqueness"], m["novelty"],
             (train.get("eval") or {}).get("eval_loss"), train.get("train_runtime_s"),
-            f"{fmt((cal.get('temperature') or {}).get('best'), 1)}, "
-            f"{fmt((cal.get('guidance') or {}).get('best'), 0)}"])
+            _t_w(m.get("drawn_at") or {"temperature": (cal.get("temperature") or {}).get("best"),
+                                        "guidance": (cal.get("guidance") or {}).get("best")})])
     return markdown(["task", "MAD", "floor", "MolGPT", "Spearman", "within ±tol",
                      "SA (data; at targets)", "PAINS+Brenk (data; at targets)", "ring 8+",
                      "FCD", "uniqueness", "novelty", "val loss", "train s", "T, w"], rows)

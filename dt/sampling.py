@@ -45,7 +45,7 @@ may be scored from either (its scores then differ by about 1e-16).
 from __future__ import annotations
 
 from collections.abc import Callable, Collection
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -70,6 +70,12 @@ DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 again
 DEFAULT_SCREEN_TOLERANCE = 0.3  # training sd; with 4 draws at most (BENCHMARKS.md, "The
 # screen draws again where it is far")
 DEFAULT_SCREEN_DRAWS = 4
+# The screen's candidates are drawn hotter and unguided unless --temperature / --guidance say
+# otherwise: the calibration sharpens the policy so that one rollout meets its target, and the
+# screen does that by choice, so its candidates are better drawn nearer the model's own
+# distribution (BENCHMARKS.md, "The screen samples nearer the model").
+DEFAULT_SCREEN_TEMPERATURE = 0.7
+DEFAULT_SCREEN_GUIDANCE = 1.0
 
 
 def _arg(default, help: str):
@@ -122,6 +128,13 @@ class SamplingConfig:
                                    "to --screen_draws draws; inf: never.")
     screen_draws: int = _arg(DEFAULT_SCREEN_DRAWS, "Draws of --rerank candidates a compound "
                              "at most (1: one draw, k candidates for every compound).")
+    screen_temperature: float = _arg(DEFAULT_SCREEN_TEMPERATURE, "With the screen and no "
+                                     "--temperature, candidates are drawn at the calibrated "
+                                     "temperature or this, whichever is higher (0: the "
+                                     "calibrated one).")
+    screen_guidance: float = _arg(DEFAULT_SCREEN_GUIDANCE, "With the screen and no "
+                                  "--guidance, the guidance weight of a guided model's "
+                                  "candidates (1: the conditional policy, one row a rollout).")
     screen_prefers: str = _arg(DEFAULT_PREFERENCES, "What the screen ranks before the "
                                "predicted distance, comma-separated, first first: 'limits' "
                                "(no PAINS/Brenk alert fewer than 1 in 1,000 training molecules "
@@ -340,6 +353,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     if k > 1 and policy.surrogate is None:
         raise SamplingError(f"--rerank needs the model's surrogate, and {policy.path} has "
                             "none (train.py fits one for a scored dataset; retrain)")
+    cfg = screen_sampling(policy, cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
     bar = tqdm(total=len(targets) * k, desc="rollouts", unit="mol", disable=not progress,
                **bar_options())
@@ -367,6 +381,20 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
         for r, t in zip(out, targets):
             r.conditioned, r.target = r.target, t
     return out
+
+
+def screen_sampling(policy: Policy, cfg: SamplingConfig) -> SamplingConfig:
+    """``cfg`` with the screen's temperature and guidance filled in where it leaves them to
+    the model: with ``cfg.rerank`` above 1, temperature max(calibrated, screen_temperature)
+    and, for a guided model, guidance screen_guidance. Without the screen, or where ``cfg``
+    sets them, unchanged."""
+    if (cfg.rerank or 1) <= 1:
+        return cfg
+    if cfg.temperature is None:
+        cfg = replace(cfg, temperature=max(policy.default_temperature, cfg.screen_temperature))
+    if cfg.guidance is None and policy.default_guidance is not None:
+        cfg = replace(cfg, guidance=cfg.screen_guidance)
+    return cfg
 
 
 def _screen(policy: Policy, targets: np.ndarray, conditioned: np.ndarray, cfg: SamplingConfig,
@@ -571,6 +599,11 @@ def check_config(cfg: SamplingConfig) -> None:
          f"--screen_tolerance must be a number >= 0 (inf: never draw again), got "
          f"{cfg.screen_tolerance}"),
         (cfg.screen_draws < 1, f"--screen_draws must be at least 1, got {cfg.screen_draws}"),
+        (not (np.isfinite(cfg.screen_temperature) and cfg.screen_temperature >= 0),
+         f"--screen_temperature must be a number >= 0 (0: the calibrated temperature), got "
+         f"{cfg.screen_temperature}"),
+        (not np.isfinite(cfg.screen_guidance),
+         f"--screen_guidance must be a finite number, got {cfg.screen_guidance}"),
     ]
     for bad, message in checks:
         if bad:

@@ -86,7 +86,8 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
                       "0", "--out", str(out))
     assert code == 0, cap.err
     assert "5 compounds (15 drawn)" in cap.out
-    assert "best of 3 candidates, preferring" in cap.out and "validation R² qed" in cap.out
+    assert re.search(r"best of 3 candidates drawn at T [\d.]+, preferring", cap.out)
+    assert "validation R² qed" in cap.out
     rows = list(csv.DictReader(open(out)))
     assert len(rows) == 5 and all(row["surrogate_qed"] != "" for row in rows)
     # drawing again where the kept candidate is predicted far: 3 at a time, 9 at most
@@ -97,11 +98,13 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     assert code == 0 and 15 <= drawn <= 45 and drawn % 3 == 0
     mean = float(re.search(r"predicted farther than 0.3 sd from the target \(([\d.]+) a kept "
                            r"compound on average\)", cap.out).group(1))
-    assert "best of 3 candidates, up to 9 where" in cap.out and mean == pytest.approx(drawn / 5)
+    assert re.search(r"best of 3 candidates drawn at T [\d.]+, up to 9 where", cap.out)
+    assert mean == pytest.approx(drawn / 5)
     # the default: k 8 for a model with a surrogate, up to 4 draws
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0")
-    assert code == 0 and "best of 8 candidates, up to 32 where" in cap.out
+    assert code == 0 and re.search(r"best of 8 candidates drawn at T [\d.]+, up to 32 where",
+                                   cap.out)
     assert ("preferring compounds within the corpus's alerts and ring sizes, then new "
             "molecules, then by predicted distance") in cap.out
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",

@@ -7,7 +7,7 @@ import pytest
 from rdkit import Chem
 
 from dt.policy import Policy, SamplingError, extrapolation_warning, parse_target
-from dt.sampling import SamplingConfig, rollout
+from dt.sampling import SamplingConfig, check_config, rollout, screen_sampling
 from dt.scoring import Scorer
 from full_history import FullHistorySteps
 
@@ -551,3 +551,37 @@ def test_choose_u_zero_does_not_pick_an_illegal_first_entry():
     logits = torch.tensor([[NEG, 0.0, 0.0]])  # index 0 (STOP) illegal, as on the empty molecule
     assert _choose(logits, torch.zeros(1), greedy=False).tolist() == [1]
 
+
+
+def test_the_screen_draws_hotter_and_unguided_unless_told(tiny_guided_model):
+    # known answers for screen_sampling, then rollout applying it
+    policy = Policy.load(tiny_guided_model)
+    assert policy.surrogate is not None and policy.model.has_null_return
+    policy.metadata["sampling"] = {**policy.metadata.get("sampling", {}),
+                                   "temperature": 0.5, "guidance": 2.0}
+    at = screen_sampling(policy, SamplingConfig(rerank=8))
+    assert (at.temperature, at.guidance) == (0.7, 1.0)  # max(0.5, 0.7); the conditional policy
+    told = screen_sampling(policy, SamplingConfig(rerank=8, temperature=0.4, guidance=3.0))
+    assert (told.temperature, told.guidance) == (0.4, 3.0)  # what the user says stands
+    off = screen_sampling(policy, SamplingConfig(rerank=1))
+    assert (off.temperature, off.guidance) == (None, None)  # no screen: the calibrated ones
+    own = screen_sampling(policy, SamplingConfig(rerank=8, screen_temperature=0.0,
+                                                 screen_guidance=2.0))
+    assert (own.temperature, own.guidance) == (0.5, 2.0)
+    policy.metadata["sampling"]["temperature"] = 1.2  # calibrated hotter than 0.7: kept
+    assert screen_sampling(policy, SamplingConfig(rerank=8)).temperature == 1.2
+    policy.metadata["sampling"]["temperature"] = 0.5
+    targets = np.array([[0.5], [0.7]])
+    cfg = dict(rerank=3, max_steps=20, seed=2, screen_draws=1)
+    with Scorer(policy.objectives) as scorer:
+        default = rollout(policy, targets, SamplingConfig(**cfg), scorer)
+        explicit = rollout(policy, targets, SamplingConfig(temperature=0.7, guidance=1.0, **cfg),
+                           scorer)
+        calibrated = rollout(policy, targets, SamplingConfig(temperature=0.5, guidance=2.0, **cfg),
+                             scorer)
+    assert [r.actions for r in default] == [r.actions for r in explicit]
+    assert [r.actions for r in default] != [r.actions for r in calibrated]
+    for bad, message in ((dict(screen_temperature=-1.0), "--screen_temperature must be"),
+                         (dict(screen_guidance=float("nan")), "--screen_guidance must be")):
+        with pytest.raises(SamplingError, match=message):
+            check_config(SamplingConfig(**bad))
