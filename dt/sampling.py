@@ -373,7 +373,9 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
 
     try:
         out = (draw(conditioned) if k == 1
-               else _screen(policy, targets, conditioned, cfg, exclude, draw, bar))
+               else screen(policy, targets, cfg,
+                           lambda rows: draw(np.repeat(conditioned[rows], k, axis=0)),
+                           exclude, bar))
     finally:
         torch.set_num_threads(threads)
         bar.close()
@@ -397,15 +399,20 @@ def screen_sampling(policy: Policy, cfg: SamplingConfig) -> SamplingConfig:
     return cfg
 
 
-def _screen(policy: Policy, targets: np.ndarray, conditioned: np.ndarray, cfg: SamplingConfig,
-            exclude: Collection[str], draw: Callable[[np.ndarray], list[Rollout]],
-            bar: tqdm) -> list[Rollout]:
+def screen(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
+           draw: Callable[[np.ndarray], list[Rollout]], exclude: Collection[str] = (),
+           bar: tqdm | None = None) -> list[Rollout]:
     """The surrogate screen: each of the N rows of ``targets`` [N, K] draws k = cfg.rerank
-    candidates (conditioned on its row of ``conditioned``) and keeps the one
-    :func:`dt.surrogate.choose` ranks first, a molecule no earlier row kept where it has one.
-    A row whose kept candidate is predicted farther than ``cfg.screen_tolerance`` from its
-    target draws k more, up to ``cfg.screen_draws`` draws, and all rows choose again from
-    everything drawn (so a choice moved by another row's new candidates is rechecked)."""
+    candidates and keeps the one :func:`dt.surrogate.choose` ranks first, a molecule no
+    earlier row (nor ``exclude``) kept where it has one. A row whose kept candidate is
+    predicted farther than ``cfg.screen_tolerance`` from its target draws k more, up to
+    ``cfg.screen_draws`` draws, and all rows choose again from everything drawn (so a choice
+    moved by another row's new candidates is rechecked).
+
+    ``draw(rows)`` returns k new candidates for each row index in ``rows`` [R], row by row
+    (:func:`rollout` draws them from the policy; ``bench/screen_draws.py`` serves them from a
+    pool drawn once). ``bar``, if given, grows by the rollouts of each further draw. Returns
+    N rollouts, each with ``predicted`` and ``candidates`` set."""
     k, n, m = cfg.rerank, len(targets), targets.shape[1]
     prefs = parse_preferences(cfg.screen_prefers)
     tier = screen_tier(prefs, policy.limits, policy.training if "novel" in prefs else None)
@@ -416,10 +423,10 @@ def _screen(policy: Policy, targets: np.ndarray, conditioned: np.ndarray, cfg: S
     pred: list[list[np.ndarray]] = [[] for _ in range(n)]
     rows = np.arange(n)
     for d in range(cfg.screen_draws):
-        if d:
+        if d and bar is not None:
             bar.total += len(rows) * k
             bar.refresh()
-        new = draw(np.repeat(conditioned[rows], k, axis=0))  # [len(rows) k]: row by row
+        new = draw(rows)  # [len(rows) k]: row by row
         new_pred = policy.surrogate.predict([r.smiles for r in new])[0]  # [len(rows) k, K]
         for j, i in enumerate(rows):
             pool[i] += new[j * k:(j + 1) * k]

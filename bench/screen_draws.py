@@ -1,0 +1,166 @@
+#!/usr/bin/env python
+"""The surrogate screen's draws side by side: one draw of k candidates against further draws
+where the kept one is predicted far, at equal rollouts, on one pool of candidates.
+
+    python bench/screen_draws.py --model runs/quality-keep/qed-dt-5e9b48c9df \
+        --dataset bench/out/quality-work/datasets/qed-cf82028754 \
+        --tolerances 0.1,0.2,0.3,0.5 --json bench/out/screen-draws-qed.json
+
+Every request of the quality benchmark's sweep (``dt.evaluation``'s target levels,
+``--per_target`` requests each, seed ``--seed``) gets ``--pool`` candidates, drawn once at the
+screen's sampling (``dt.sampling.screen_sampling``). Each setting then runs the real screen
+(``dt.sampling.screen``) with candidates served from that pool in order, so the settings
+differ only in how many of a request's candidates they look at and which one they keep:
+
+* ``k N``: one draw of the first N candidates of every request (N = k, 2k, ... up to the
+  pool);
+* ``tol X``: draws of k, another k for a request whose kept candidate is predicted farther
+  than X training sd from its target, up to the pool.
+
+The pool's candidates come from other random streams than ``generate.py``'s own draws, so a
+row matches ``bench/sampling.py``'s figures up to sampling noise, not exactly. Printed: the
+rollouts a compound, MAD and Spearman per objective and novelty (``dt.evaluation.evaluate_set``).
+Nothing is trained; the model is read only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+from dt.cli import machine_line  # noqa: E402
+from dt.dataset import load_trajectories  # noqa: E402
+from dt.evaluation import TOLERANCE, evaluate_set, target_levels  # noqa: E402
+from dt.files import write_text_atomic  # noqa: E402
+from dt.policy import Policy  # noqa: E402
+from dt.report import fmt, json_safe, markdown  # noqa: E402
+from dt.sampling import (DEFAULT_RERANK, Rollout, SamplingConfig, rollout,  # noqa: E402
+                         screen, screen_sampling)
+from dt.scoring import Scorer, default_workers  # noqa: E402
+from dt.surrogate import fit_for_screen  # noqa: E402
+
+
+def parse_tolerances(text: str) -> list[float]:
+    """"0.1,0.3" as [0.1, 0.3]; ValueError (one line) for a value that is not a number >= 0."""
+    try:
+        out = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ValueError(f"--tolerances: {text!r} is not comma-separated numbers") from None
+    if any(not t >= 0 for t in out):
+        raise ValueError(f"--tolerances must be numbers >= 0, got {text!r}")
+    return out
+
+
+def pooled_draw(pool: list[Rollout], n: int, size: int, k: int):
+    """A ``draw`` for :func:`dt.sampling.screen` that serves each of ``n`` requests the next
+    k of its ``size`` pooled candidates (request i's are ``pool[i size:(i + 1) size]``)."""
+    served = np.zeros(n, dtype=np.int64)
+
+    def draw(rows: np.ndarray) -> list[Rollout]:
+        out: list[Rollout] = []
+        for i in rows:
+            lo = i * size + served[i]
+            out += [replace(r) for r in pool[lo:lo + k]]  # copies: the screen marks them
+            served[i] += k
+        return out
+    return draw
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True, help="a trained, conditional checkpoint")
+    ap.add_argument("--dataset", required=True, help="the dataset it was trained on")
+    ap.add_argument("--k", type=int, default=DEFAULT_RERANK, help="candidates a draw")
+    ap.add_argument("--pool", type=int, default=4 * DEFAULT_RERANK,
+                    help="candidates drawn once for every request (a multiple of --k)")
+    ap.add_argument("--tolerances", default="0.1,0.2,0.3,0.5",
+                    help="the screen's tolerances to compare, training sd")
+    ap.add_argument("--targets", type=int, default=7, help="target levels (as bench/quality.py)")
+    ap.add_argument("--per_target", type=int, default=64, help="requests per target")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    try:
+        tolerances = parse_tolerances(args.tolerances)
+        if args.k < 2 or args.pool < args.k or args.pool % args.k:
+            raise ValueError(f"--k must be at least 2 and --pool a multiple of it, got k "
+                             f"{args.k}, pool {args.pool}")
+        if args.targets < 1 or args.per_target < 1:
+            raise ValueError("--targets and --per_target must be at least 1")
+        data = load_trajectories(args.dataset)
+        policy = Policy.load(args.model)
+    except (OSError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    names, signs = policy.names, policy.objectives.signs()
+    if not names:
+        print(f"error: {args.model} is a prior: it has no objective to target", file=sys.stderr)
+        return 2
+    if policy.surrogate is None:
+        try:
+            policy.surrogate = fit_for_screen(data, names)
+        except ValueError as err:
+            print(f"error: {args.dataset}: {err}", file=sys.stderr)
+            return 2
+    policy.ensure_corpus_alerts(data.train.smiles, args.seed)
+    levels, how = target_levels(data, args.targets, args.seed)
+    targets = np.repeat(levels, args.per_target, axis=0)  # [N, K]
+    n = len(targets)
+    at = screen_sampling(policy, SamplingConfig(rerank=args.k, seed=args.seed))
+    print(f"{args.model}: {n} requests ({how}), {args.pool} candidates each at T "
+          f"{at.temperature:g}, w {fmt(at.guidance if at.guidance is not None else policy.default_guidance)}",
+          flush=True)
+    tolerance = {m: TOLERANCE.get(m, math.nan) for m in names}
+    rows = []
+    try:
+        with Scorer(policy.objectives, workers=default_workers()) as scorer:
+            pool = rollout(policy, np.repeat(targets, args.pool, axis=0),
+                           SamplingConfig(seed=args.seed, temperature=at.temperature,
+                                          guidance=at.guidance), scorer, progress=True)
+    except ValueError as err:  # SamplingError, ScoringError
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    settings = ([(f"k {m}", SamplingConfig(rerank=m, screen_draws=1))
+                 for m in range(args.k, args.pool + 1, args.k)]
+                + [(f"tol {t:g}", SamplingConfig(rerank=args.k, screen_tolerance=t,
+                                                 screen_draws=args.pool // args.k))
+                   for t in tolerances])
+    for label, cfg in settings:
+        kept = screen(policy, targets, cfg, pooled_draw(pool, n, args.pool, cfg.rerank))
+        smiles = [r.smiles for r in kept]
+        m = evaluate_set(smiles, np.stack([r.achieved for r in kept]), names, signs,
+                         targets=targets, training=policy.training, tolerance=tolerance,
+                         seed=args.seed)
+        rows.append({"setting": label, "k": cfg.rerank, "draws": cfg.screen_draws,
+                     "tolerance": None if cfg.screen_draws == 1 else cfg.screen_tolerance,
+                     "rollouts_a_compound": float(np.mean([r.candidates for r in kept])),
+                     **{key: m[key] for key in ("uniqueness", "novelty", "pass_all", "sa_mean")},
+                     "objectives": m["objectives"]})
+        print(f"{label}: {rows[-1]['rollouts_a_compound']:.2f} rollouts a compound, " + ", ".join(
+            f"{o} MAD {fmt(v['mad'])} Spearman {fmt(v['spearman'])}"
+            for o, v in m["objectives"].items()), flush=True)
+    print(markdown(["setting", "rollouts a compound", "MAD", "Spearman", "PAINS+Brenk",
+                    "novelty"],
+                   [[r["setting"], fmt(r["rollouts_a_compound"], 2),
+                     " / ".join(fmt(r["objectives"][o]["mad"]) for o in names),
+                     " / ".join(fmt(r["objectives"][o]["spearman"]) for o in names),
+                     r["pass_all"], r["novelty"]] for r in rows]))
+    if args.json:
+        write_text_atomic(args.json, json.dumps(json_safe(
+            {"model": args.model, "dataset": args.dataset, "targets": how, "pool": args.pool,
+             "k": args.k, "seed": args.seed, "temperature": at.temperature,
+             "guidance": at.guidance, "machine": machine_line(), "rows": rows}), indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,39 @@
+"""bench/screen_draws.py at a tiny size: the screen's settings on one pool; bad input is one
+line."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from conftest import run_script
+
+pytestmark = pytest.mark.slow  # rolls out the tiny model once
+
+
+def test_screen_draws_smoke(tiny_model, tiny_dataset, tmp_path):
+    out = tmp_path / "d.json"
+    r = run_script("bench/screen_draws.py", "--model", str(tiny_model), "--dataset",
+                   str(tiny_dataset), "--k", "2", "--pool", "6", "--targets", "2",
+                   "--per_target", "3", "--tolerances", "0,0.3,inf", "--json", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = {row["setting"]: row for row in json.loads(out.read_text())["rows"]}
+    assert list(rows) == ["k 2", "k 4", "k 6", "tol 0", "tol 0.3", "tol inf"]
+    for m in (2, 4, 6):  # one draw of m: m rollouts a compound
+        assert rows[f"k {m}"]["rollouts_a_compound"] == m
+    # tolerance 0 draws the whole pool, inf never draws again: the fixed settings' choices
+    assert rows["tol 0"]["objectives"] == rows["k 6"]["objectives"]
+    assert rows["tol inf"]["objectives"] == rows["k 2"]["objectives"]
+    assert rows["tol 0"]["rollouts_a_compound"] == 6 and rows["tol inf"]["rollouts_a_compound"] == 2
+    assert 2 <= rows["tol 0.3"]["rollouts_a_compound"] <= 6
+    assert "| setting | rollouts a compound | MAD |" in r.stdout
+
+
+@pytest.mark.parametrize("args, message", [(["--k", "3", "--pool", "8"], "a multiple of it"),
+                                           (["--tolerances", "x"], "comma-separated numbers"),
+                                           (["--tolerances", "-1"], "numbers >= 0")])
+def test_bad_input_is_one_line(tiny_model, tiny_dataset, args, message):
+    r = run_script("bench/screen_draws.py", "--model", str(tiny_model), "--dataset",
+                   str(tiny_dataset), *args)
+    assert r.returncode == 2 and message in r.stderr.strip().splitlines()[-1], r.stderr
