@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from conftest import run_script
+from conftest import load_script, run_script
 
 pytestmark = pytest.mark.slow  # rolls out the tiny model once
 
@@ -33,7 +33,9 @@ def test_screen_draws_smoke(tiny_model, tiny_dataset, tmp_path):
 @pytest.mark.parametrize("args, message", [(["--k", "3", "--pool", "8"], "a multiple of it"),
                                            (["--tolerances", "x"], "comma-separated numbers"),
                                            (["--tolerances", "-1"], "numbers >= 0")])
-def test_bad_input_is_one_line(tiny_model, tiny_dataset, args, message):
-    r = run_script("bench/screen_draws.py", "--model", str(tiny_model), "--dataset",
-                   str(tiny_dataset), *args)
-    assert r.returncode == 2 and message in r.stderr.strip().splitlines()[-1], r.stderr
+def test_bad_input_is_one_line(tiny_model, tiny_dataset, args, message, capsys):
+    # in-process (main's exit code and stderr); the real script's run is the test above
+    code = load_script("bench/screen_draws.py").main(
+        ["--model", str(tiny_model), "--dataset", str(tiny_dataset), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0]
