@@ -37,7 +37,7 @@ from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
 from dt.policy import (Policy, SamplingError, extrapolation_warning, parse_target,  # noqa: E402
                        target_names)
 from dt.sampling import (DEFAULT_RERANK, SamplingConfig, check_config, rollout,  # noqa: E402
-                         screen_sampling)
+                         sampling_at)
 from dt.selection import Acceptance, draw  # noqa: E402
 from dt.surrogate import r2_text  # noqa: E402
 
@@ -319,10 +319,9 @@ def main(argv: list[str] | None = None) -> int:
                  f"{cfg.screen_tolerance:g} sd from the target "
                  f"({np.mean([r.candidates for r in results]):.1f} a kept compound on average)"
                  if most > cfg.rerank and np.isfinite(cfg.screen_tolerance) and results else "")
-        drawn_at = screen_sampling(policy, cfg)
-        w = drawn_at.guidance if drawn_at.guidance is not None else policy.default_guidance
+        t, w = sampling_at(policy, cfg)
         print(f"surrogate screen: each compound the best of {cfg.rerank} candidates drawn at "
-              f"T {drawn_at.temperature:g}" + (f", w {w:g}" if w is not None else "") + again
+              f"T {t:g}" + (f", w {w:g}" if w is not None else "") + again
               + (f", preferring {prefers}, then" if prefers else "")
               + f" by predicted distance to the target "
               f"({r2_text(policy.surrogate.validation)})")

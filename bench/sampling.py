@@ -42,15 +42,14 @@ from dt.cli import machine_line  # noqa: E402
 from dt.corpus_limits import parse_preferences  # noqa: E402
 from dt.corpus import sample_smiles  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
-from dt.evaluation import (TOLERANCE, data_at_targets, evaluate_set, run_policy,  # noqa: E402
-                           target_levels, training_reference)
+from dt.evaluation import (TOLERANCE, data_at_targets, evaluate_set,  # noqa: E402
+                           prepare_screen, run_policy, target_levels, training_reference)
 from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
 from dt.sampling import (DEFAULT_PREFERENCES, DEFAULT_SCREEN_DRAWS,  # noqa: E402
-                         DEFAULT_SCREEN_TOLERANCE, SamplingConfig, screen_sampling)
+                         DEFAULT_SCREEN_TOLERANCE, SamplingConfig, sampling_at)
 from dt.scoring import Scorer, default_workers  # noqa: E402
-from dt.surrogate import fit_for_screen, r2_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -130,16 +129,13 @@ def main(argv=None) -> int:
     near = metrics.drift_profile(near_smiles, max_molecules=None)
     near_alerts = metrics.alert_frequencies(near_smiles) if args.alerts else {}
     training = policy.training
-    screened = any(k > 1 for *_, k, _ in settings)
-    if screened and policy.ensure_corpus_alerts(data.train.smiles, args.seed):
-        print(f"the corpus's alerts recorded from {args.dataset} (the model predates them)")
-    if policy.surrogate is None and screened:
-        try:  # as train.py fits it; not written
-            policy.surrogate = fit_for_screen(data, names)
+    if any(k > 1 for *_, k, _, _ in settings):
+        try:
+            for line in prepare_screen(policy, data, args.seed):
+                print(f"{line} ({args.dataset})")
         except ValueError as err:
             print(f"error: {args.dataset}: {err}", file=sys.stderr)
             return 2
-        print(f"surrogate fitted from {args.dataset}: {r2_text(policy.surrogate.validation)}")
     tolerance = {n: TOLERANCE.get(n, math.nan) for n in names}  # NaN: no within-tol
     print(f"{args.model}: {len(targets)} rollouts a setting ({how}); calibrated T "
           f"{policy.default_temperature}, w {policy.default_guidance}", flush=True)
@@ -152,10 +148,7 @@ def main(argv=None) -> int:
                       **({"temperature": t} if t is not None else {}),
                       **({"guidance": w} if w is not None else {})}
                 # "-": the model's calibrated value, or with the screen the screen's default
-                drawn_at = screen_sampling(policy, SamplingConfig(**kw))
-                t = (policy.default_temperature if drawn_at.temperature is None
-                     else drawn_at.temperature)
-                w = drawn_at.guidance
+                t, w = sampling_at(policy, SamplingConfig(**kw))
                 r = run_policy(policy, targets, scorer, args.seed, **kw)
                 m = evaluate_set(r["smiles"], r["achieved"], names, signs, targets=targets,
                                  stopped=r["stopped"], training=training, reference=reference,
@@ -165,7 +158,7 @@ def main(argv=None) -> int:
                              "draws": draws if k > 1 else 1,
                              "tolerance": args.screen_tolerance if k > 1 else None,
                              "rollouts_a_compound": float(np.mean(r["candidates"])),
-                             "guidance": w if w is not None else policy.default_guidance,
+                             "guidance": w,
                              "rollout_s": r["seconds"], **m})
                 if args.alerts:
                     rows[-1]["alerts"] = metrics.alert_frequencies(r["smiles"])

@@ -38,14 +38,13 @@ import numpy as np  # noqa: E402
 
 from dt.cli import machine_line  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
-from dt.evaluation import TOLERANCE, evaluate_set, target_levels  # noqa: E402
+from dt.evaluation import TOLERANCE, evaluate_set, prepare_screen, target_levels  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
 from dt.sampling import (DEFAULT_RERANK, Rollout, SamplingConfig, rollout,  # noqa: E402
-                         screen, screen_sampling)
+                         sampling_at, screen)
 from dt.scoring import Scorer, default_workers  # noqa: E402
-from dt.surrogate import fit_for_screen  # noqa: E402
 
 
 def parse_tolerances(text: str) -> list[float]:
@@ -104,27 +103,25 @@ def main(argv=None) -> int:
     if not names:
         print(f"error: {args.model} is a prior: it has no objective to target", file=sys.stderr)
         return 2
-    if policy.surrogate is None:
-        try:
-            policy.surrogate = fit_for_screen(data, names)
-        except ValueError as err:
-            print(f"error: {args.dataset}: {err}", file=sys.stderr)
-            return 2
-    policy.ensure_corpus_alerts(data.train.smiles, args.seed)
+    try:
+        for line in prepare_screen(policy, data, args.seed):
+            print(f"{line} ({args.dataset})")
+    except ValueError as err:
+        print(f"error: {args.dataset}: {err}", file=sys.stderr)
+        return 2
     levels, how = target_levels(data, args.targets, args.seed)
     targets = np.repeat(levels, args.per_target, axis=0)  # [N, K]
     n = len(targets)
-    at = screen_sampling(policy, SamplingConfig(rerank=args.k, seed=args.seed))
-    print(f"{args.model}: {n} requests ({how}), {args.pool} candidates each at T "
-          f"{at.temperature:g}, w {fmt(at.guidance if at.guidance is not None else policy.default_guidance)}",
-          flush=True)
+    t, w = sampling_at(policy, SamplingConfig(rerank=args.k, seed=args.seed))
+    print(f"{args.model}: {n} requests ({how}), {args.pool} candidates each at T {t:g}, "
+          f"w {fmt(w)}", flush=True)
     tolerance = {m: TOLERANCE.get(m, math.nan) for m in names}
     rows = []
     try:
         with Scorer(policy.objectives, workers=default_workers()) as scorer:
             pool = rollout(policy, np.repeat(targets, args.pool, axis=0),
-                           SamplingConfig(seed=args.seed, temperature=at.temperature,
-                                          guidance=at.guidance), scorer, progress=True)
+                           SamplingConfig(seed=args.seed, temperature=t, guidance=w), scorer,
+                           progress=True)
     except ValueError as err:  # SamplingError, ScoringError
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -156,8 +153,7 @@ def main(argv=None) -> int:
     if args.json:
         write_text_atomic(args.json, json.dumps(json_safe(
             {"model": args.model, "dataset": args.dataset, "targets": how, "pool": args.pool,
-             "k": args.k, "seed": args.seed, "temperature": at.temperature,
-             "guidance": at.guidance, "machine": machine_line(), "rows": rows}), indent=1))
+             "k": args.k, "seed": args.seed, "temperature": t, "guidance": w, "machine": machine_line(), "rows": rows}), indent=1))
         print(f"wrote {args.json}")
     return 0
 

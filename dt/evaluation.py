@@ -48,7 +48,7 @@ from dt import metrics
 from dt.chem import canonical_smiles
 from dt.objectives import ObjectiveSet
 from dt.policy import Policy
-from dt.sampling import SamplingConfig, rollout, screen_sampling
+from dt.sampling import SamplingConfig, rollout, sampling_at
 from dt.scoring import Scorer, default_workers
 from dt.surrogate import fit_for_screen, r2_text
 
@@ -147,6 +147,20 @@ def run_policy(policy: Policy, targets: np.ndarray, scorer: Scorer, seed: int,
             "stopped": np.array([r.stopped for r in res]),
             "candidates": np.array([r.candidates for r in res]),
             "seconds": time.perf_counter() - t0}
+
+
+def prepare_screen(policy: Policy, data: LoadedData, seed: int = 0) -> list[str]:
+    """Give a model that predates them what the screen needs, in memory (nothing is
+    written): a surrogate fitted from ``data`` as train.py fits it, and the record of its
+    corpus's alerts from the training molecules. Returns a line for each thing done; raises
+    ValueError (one line) when no surrogate can be fitted."""
+    done = []
+    if policy.surrogate is None:
+        policy.surrogate = fit_for_screen(data, policy.names)
+        done.append(f"surrogate fitted from the dataset: {r2_text(policy.surrogate.validation)}")
+    if policy.ensure_corpus_alerts(data.train.smiles, seed):
+        done.append("the corpus's alerts recorded from the dataset (the model predates them)")
+    return done
 
 
 def training_reference(smiles: Sequence[str], rng: np.random.Generator, seed: int) -> dict:
@@ -410,22 +424,18 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
         runs = {"DT": run_policy(policy, targets, scorer, seed, progress),
                 "DT constant R̂": run_policy(policy, targets, scorer, seed, progress,
                                             closed_loop=False)}
+        screen = None  # the screen's T, w and rollouts a compound
         if rerank > 1:
-            if policy.surrogate is None:
-                policy.surrogate = fit_for_screen(data, names)
+            for line in prepare_screen(policy, data, seed):
                 if log:
-                    log(f"  surrogate fitted from the dataset: {r2_text(policy.surrogate.validation)}")
-            if policy.ensure_corpus_alerts(smiles, seed) and log:
-                log("  the corpus's alerts recorded from the dataset (the model predates them)")
+                    log(f"  {line}")
             runs[SCREENED] = run_policy(policy, targets, scorer, seed, progress, rerank=rerank)
-            at = screen_sampling(policy, SamplingConfig(rerank=rerank))
-            screen = {"temperature": at.temperature,
-                      "guidance": at.guidance if at.guidance is not None
-                      else policy.default_guidance,
+            t, w = sampling_at(policy, SamplingConfig(rerank=rerank))
+            screen = {"temperature": t, "guidance": w,
                       "rollouts_a_compound": float(np.mean(runs[SCREENED]["candidates"]))}
             if log:
                 log(f"  the screen drew {screen['rollouts_a_compound']:.2f} rollouts a compound "
-                    f"at T {screen['temperature']:g}, w {screen['guidance']}")
+                    f"at T {t:g}, w {w}")
         if bc_policy is not None:
             runs[bc_label] = run_policy(bc_policy, targets, scorer, seed, progress)
         runs["uniform random"] = run_policy(policy, targets, scorer, seed, progress,
@@ -437,8 +447,8 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
             results[name] = evaluate_set(r["smiles"], r["achieved"], names, signs,
                                          targets=targets, stopped=r["stopped"], **set_kw)
             results[name]["rollout_s"] = r["seconds"]
-        if SCREENED in results:
-            results[SCREENED]["drawn_at"] = screen  # the screen's T, w and rollouts a compound
+        if screen is not None:
+            results[SCREENED]["drawn_at"] = screen
         results["best of dataset"] = best_of_dataset(smiles, train_ret, names, signs,
                                                      len(targets), **set_kw)
         extrapolation = None

@@ -399,6 +399,15 @@ def screen_sampling(policy: Policy, cfg: SamplingConfig) -> SamplingConfig:
     return cfg
 
 
+def sampling_at(policy: Policy, cfg: SamplingConfig) -> tuple[float, float | None]:
+    """The temperature and guidance weight the rollouts of ``cfg`` are drawn at: cfg's own,
+    else the screen's (:func:`screen_sampling`), else the model's calibrated ones (guidance
+    None: none)."""
+    cfg = screen_sampling(policy, cfg)
+    return (policy.default_temperature if cfg.temperature is None else cfg.temperature,
+            policy.default_guidance if cfg.guidance is None else cfg.guidance)
+
+
 def screen(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
            draw: Callable[[np.ndarray], list[Rollout]], exclude: Collection[str] = (),
            bar: tqdm | None = None) -> list[Rollout]:
@@ -506,9 +515,7 @@ class _Lane:
                  steps: type):
         self.policy, self.targets, self.u, self.cfg, self.scorer = policy, targets, u, cfg, scorer
         self.start, self.max_steps = start, max_steps
-        self.temperature = (policy.default_temperature if cfg.temperature is None
-                            else cfg.temperature)
-        guidance = policy.default_guidance if cfg.guidance is None else cfg.guidance
+        self.temperature, guidance = sampling_at(policy, cfg)
         if guidance is not None and not policy.model.has_null_return:
             raise SamplingError("guidance needs a conditional model trained with "
                                 "--return_dropout > 0"

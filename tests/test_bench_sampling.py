@@ -82,3 +82,17 @@ def test_a_bad_setting_through_the_real_script_has_no_traceback(tiny_model, tiny
     r = run("--model", str(tiny_model), "--dataset", str(tiny_dataset), "--settings", "0.5:1")
     assert r.returncode == 2 and "is not T:top_p:w" in r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_model_without_surrogate_gets_one_for_a_single_draw_setting(tiny_model, tiny_dataset,
+                                                                       tmp_path, capsys):
+    # k 3x1 screens with one draw: the script must still fit the surrogate it needs
+    import shutil
+    old = tmp_path / "old"
+    shutil.copytree(tiny_model, old, ignore=shutil.ignore_patterns("checkpoint-*"))
+    shutil.rmtree(old / "surrogate")
+    code = load_script("bench/sampling.py").main(
+        ["--model", str(old), "--dataset", str(tiny_dataset), "--targets", "1",
+         "--per_target", "2", "--settings=-:1:-:3x1"])
+    out = capsys.readouterr().out
+    assert code == 0 and "surrogate fitted from the dataset" in out
