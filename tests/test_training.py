@@ -177,10 +177,13 @@ def test_bad_dataset_is_one_line_error(tiny_dataset, tmp_path, capsys, case, mes
 
 
 @pytest.mark.slow
-def test_unknown_flag_is_one_line_error(tmp_path):
-    r = _train("--no_such_flag", "1", "--output_dir", str(tmp_path / "o"))
-    assert r.returncode == 2 and r.stderr.strip().startswith("error:")
-    assert "Traceback" not in r.stderr
+def test_unknown_flag_is_one_line_error(capsys, tmp_path):
+    # in-process; the real script's --help (its parser) is run as a subprocess below
+    code = load_script("train.py").main(["--no_such_flag", "1", "--output_dir",
+                                         str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("error:") and "no_such_flag" in err[0]
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
+from conftest import load_script
 from dt.chem import canonical_smiles
 from dt.grammar import STOP, Grammar
 from dt.objectives import ObjectiveSet
@@ -253,7 +254,7 @@ def test_script_smoke(tmp_path):
     (["--input", "SMI", "--objective", "column=pIC50"], "SMILES file, which has no columns"),
     (["--rewards", "sparse"], "--rewards: rewards must be one of dense, terminal"),
 ])
-def test_bad_input_is_one_line_error(tmp_path, args, message):
+def test_bad_input_is_one_line_error(tmp_path, args, message, capsys):
     files = {"EMPTY": ("e.smi", ""), "BADSPEC": ("s.json", "{oops"),
              "NOSMILES": ("n.csv", "a,b\n1,2\n"), "ALLBAD": ("bad.smi", "xx\nyy\n"),
              "NOCOL": ("c.csv", "smiles,IC50\nCCO,1\n"),
@@ -265,13 +266,24 @@ def test_bad_input_is_one_line_error(tmp_path, args, message):
             name, text = files[a]
             (tmp_path / name).write_text(text)
             args[i] = str(tmp_path / name)
-    r = _run(*args, "--out", str(tmp_path / "o"))
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], r.stderr
-    assert "Traceback" not in r.stderr
+    # in-process (main's exit code and stderr): ten interpreters cost ~25 s of the suite; the
+    # real script's one-line errors are checked through a subprocess in the test below
+    code = load_script("data/build_dataset.py").main([*args, "--out", str(tmp_path / "o"),
+                                                      "--progress", "false"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], lines
     assert not (tmp_path / "o").exists()
     assert not list(tmp_path.glob(".o.tmp-*"))  # no half-written output left behind
+
+
+def test_the_real_script_reports_bad_input_in_one_line(tmp_path):
+    (tmp_path / "v.csv").write_text("smiles,pIC50\nCCO,active\n")
+    r = _run("--input", str(tmp_path / "v.csv"), "--objective", "column=pIC50",
+             "--out", str(tmp_path / "o"))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "never numeric" in lines[0], r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
 
 
 def test_return_free_dataset_has_no_reward_columns(tiny_prior_dataset, tiny_dataset):
