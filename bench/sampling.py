@@ -10,7 +10,7 @@ the model's calibrated value, or with the screen its default, ``screen_sampling`
 surrogate screen, :mod:`dt.surrogate`; default 1; ``KxD``: at most D draws of K candidates,
 ``--screen_draws``, a plain K the default; prefers: the screen's ``--screen_prefers``
 with ``+`` for the comma, e.g. ``limits+novel`` or ``none``; default generate.py's).
-``--screen_tolerance`` applies to every setting. A model
+``--screen_tolerance`` and ``--screen_uncertainty`` apply to every setting. A model
 without a surrogate gets one fitted in memory from ``--dataset`` as train.py fits it, and one
 without a record of its corpus's alerts gets one from the dataset (nothing is written). Every setting rolls
 the model out on the same targets as ``bench/quality.py``'s DT row (``dt.evaluation``'s
@@ -48,7 +48,8 @@ from dt.files import write_text_atomic  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
 from dt.sampling import (DEFAULT_PREFERENCES, DEFAULT_SCREEN_DRAWS,  # noqa: E402
-                         DEFAULT_SCREEN_TOLERANCE, SamplingConfig, sampling_at)
+                         DEFAULT_SCREEN_TOLERANCE, DEFAULT_SCREEN_UNCERTAINTY,
+                         SamplingConfig, sampling_at)
 from dt.scoring import Scorer, default_workers  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -95,6 +96,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     ap.add_argument("--screen_tolerance", type=float, default=DEFAULT_SCREEN_TOLERANCE,
+                    help="as generate.py's, for every screened setting")
+    ap.add_argument("--screen_uncertainty", type=float, default=DEFAULT_SCREEN_UNCERTAINTY,
                     help="as generate.py's, for every screened setting")
     ap.add_argument("--alerts", type=int, default=0,
                     help="also list each setting's N most frequent PAINS/Brenk alerts beside "
@@ -145,6 +148,7 @@ def main(argv=None) -> int:
             for t, p, w, k, draws, prefers in settings:
                 kw = {"top_p": p, "rerank": k, "screen_prefers": prefers,
                       "screen_draws": draws, "screen_tolerance": args.screen_tolerance,
+                      "screen_uncertainty": args.screen_uncertainty,
                       **({"temperature": t} if t is not None else {}),
                       **({"guidance": w} if w is not None else {})}
                 # "-": the model's calibrated value, or with the screen the screen's default
@@ -157,6 +161,7 @@ def main(argv=None) -> int:
                              "prefers": prefers if k > 1 else None,
                              "draws": draws if k > 1 else 1,
                              "tolerance": args.screen_tolerance if k > 1 else None,
+                             "uncertainty": args.screen_uncertainty if k > 1 else None,
                              "rollouts_a_compound": float(np.mean(r["candidates"])),
                              "guidance": w,
                              "rollout_s": r["seconds"], **m})

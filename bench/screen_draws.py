@@ -17,6 +17,9 @@ differ only in how many of a request's candidates they look at and which one the
 * ``tol X``: draws of k, another k for a request whose kept candidate is predicted farther
   than X training sd from its target, up to the pool.
 
+Each setting runs at each weight u of ``--uncertainties`` (``--screen_uncertainty``: the
+surrogate's spread in the screen's distance; ``u 0`` the predictions alone).
+
 The pool's candidates come from other random streams than ``generate.py``'s own draws, so a
 row matches ``bench/sampling.py``'s figures up to sampling noise, not exactly. Printed: the
 rollouts a compound, MAD and Spearman per objective and novelty (``dt.evaluation.evaluate_set``).
@@ -47,14 +50,15 @@ from dt.sampling import (DEFAULT_RERANK, Rollout, SamplingConfig, rollout,  # no
 from dt.scoring import Scorer, default_workers  # noqa: E402
 
 
-def parse_tolerances(text: str) -> list[float]:
-    """"0.1,0.3" as [0.1, 0.3]; ValueError (one line) for a value that is not a number >= 0."""
+def parse_tolerances(text: str, flag: str = "--tolerances") -> list[float]:
+    """"0.1,0.3" as [0.1, 0.3]; ValueError (one line, naming ``flag``) for a value that is
+    not a number >= 0, or for none at all."""
     try:
         out = [float(t) for t in text.split(",") if t.strip()]
     except ValueError:
-        raise ValueError(f"--tolerances: {text!r} is not comma-separated numbers") from None
-    if any(not t >= 0 for t in out):
-        raise ValueError(f"--tolerances must be numbers >= 0, got {text!r}")
+        raise ValueError(f"{flag}: {text!r} is not comma-separated numbers") from None
+    if not out or any(not t >= 0 for t in out):
+        raise ValueError(f"{flag} must be numbers >= 0, got {text!r}")
     return out
 
 
@@ -73,6 +77,26 @@ def pooled_draw(pool: list[Rollout], n: int, size: int, k: int):
     return draw
 
 
+def spread_quarters(policy: Policy, pool: list[Rollout]) -> dict[str, dict[str, list[float]]]:
+    """How the surrogate's error grows with its spread on the pool: for each objective, the
+    candidates split into quarters by the predicted sd, and each quarter's mean |prediction −
+    achieved| and largest sd. {name: {"mae": [4], "upper": [4]}}; a measured objective (no
+    achieved value) is left out."""
+    pred, sd = policy.surrogate.predict([r.smiles for r in pool])  # [P, K]
+    achieved = np.stack([r.achieved for r in pool])  # [P, K]
+    out = {}
+    for j, name in enumerate(policy.names):
+        ok = np.isfinite(pred[:, j]) & np.isfinite(sd[:, j]) & np.isfinite(achieved[:, j])
+        if ok.sum() < 4:
+            continue
+        order = np.argsort(sd[ok, j], kind="stable")
+        err = np.abs(pred[ok, j] - achieved[ok, j])[order]
+        parts = np.array_split(np.arange(len(order)), 4)
+        out[name] = {"mae": [float(err[q].mean()) for q in parts],
+                     "upper": [float(sd[ok, j][order][q[-1]]) for q in parts]}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True, help="a trained, conditional checkpoint")
@@ -82,6 +106,8 @@ def main(argv=None) -> int:
                     help="candidates drawn once for every request (a multiple of --k)")
     ap.add_argument("--tolerances", default="0.1,0.2,0.3,0.5",
                     help="the screen's tolerances to compare, training sd")
+    ap.add_argument("--uncertainties", default="0,1",
+                    help="the screen's uncertainty weights to compare (--screen_uncertainty)")
     ap.add_argument("--targets", type=int, default=7, help="target levels (as bench/quality.py)")
     ap.add_argument("--per_target", type=int, default=64, help="requests per target")
     ap.add_argument("--seed", type=int, default=0)
@@ -89,6 +115,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         tolerances = parse_tolerances(args.tolerances)
+        weights = parse_tolerances(args.uncertainties, "--uncertainties")
         if args.k < 2 or args.pool < args.k or args.pool % args.k:
             raise ValueError(f"--k must be at least 2 and --pool a multiple of it, got k "
                              f"{args.k}, pool {args.pool}")
@@ -125,11 +152,18 @@ def main(argv=None) -> int:
     except ValueError as err:  # SamplingError, ScoringError
         print(f"error: {err}", file=sys.stderr)
         return 2
-    settings = ([(f"k {m}", SamplingConfig(rerank=m, screen_draws=1))
+    spread = spread_quarters(policy, pool)
+    for name, q in spread.items():
+        print(f"{name}: the surrogate's mean |error| on the pool by quarter of its spread, "
+              f"lowest first: " + " / ".join(f"{e:.3g} (sd up to {top:.3g})"
+                                             for e, top in zip(q["mae"], q["upper"])))
+    settings = [(f"{label} u {u:g}", replace(cfg, screen_uncertainty=u)) for u in weights
+                for label, cfg in
+                [(f"k {m}", SamplingConfig(rerank=m, screen_draws=1))
                  for m in range(args.k, args.pool + 1, args.k)]
                 + [(f"tol {t:g}", SamplingConfig(rerank=args.k, screen_tolerance=t,
                                                  screen_draws=args.pool // args.k))
-                   for t in tolerances])
+                   for t in tolerances]]
     for label, cfg in settings:
         kept = screen(policy, targets, cfg, pooled_draw(pool, n, args.pool, cfg.rerank))
         smiles = [r.smiles for r in kept]
@@ -138,6 +172,7 @@ def main(argv=None) -> int:
                          seed=args.seed)
         rows.append({"setting": label, "k": cfg.rerank, "draws": cfg.screen_draws,
                      "tolerance": None if cfg.screen_draws == 1 else cfg.screen_tolerance,
+                     "uncertainty": cfg.screen_uncertainty,
                      "rollouts_a_compound": float(np.mean([r.candidates for r in kept])),
                      **{key: m[key] for key in ("uniqueness", "novelty", "pass_all", "sa_mean")},
                      "objectives": m["objectives"]})
@@ -153,7 +188,8 @@ def main(argv=None) -> int:
     if args.json:
         write_text_atomic(args.json, json.dumps(json_safe(
             {"model": args.model, "dataset": args.dataset, "targets": how, "pool": args.pool,
-             "k": args.k, "seed": args.seed, "temperature": t, "guidance": w, "machine": machine_line(), "rows": rows}), indent=1))
+             "k": args.k, "seed": args.seed, "temperature": t, "guidance": w,
+             "machine": machine_line(), "spread_quarters": spread, "rows": rows}), indent=1))
         print(f"wrote {args.json}")
     return 0
 

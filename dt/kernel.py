@@ -20,6 +20,17 @@ celecoxib), 0.66 / 0.61 (BENCHMARKS.md, "The kernel surrogate").
   One Cholesky factorisation in float32, in place: [N, N] once in memory (1.4 GB at 19,000
   molecules), so at most :data:`MAX_MOLECULES` training molecules are used (a seeded sample
   of more).
+* Spread: the kernel ridge's prediction is the posterior mean of a Gaussian process on the
+  standardised values (prior covariance k, noise λ), and the posterior's standard deviation,
+  sd(x) = sqrt(k(x, x) − k_Sᵀ (K_SS + λI)⁻¹ k_S) training sd, says how far the data leave the
+  prediction uncertain: near 0 for a training molecule's close analogue, near one training
+  sd for a molecule like none of them. It is conditioned on a seeded sample S of at most
+  :data:`SPREAD_MOLECULES` training molecules (a Cholesky factor of [S, S], built when first
+  asked for, nothing stored); conditioning on fewer molecules can only widen it, so it is
+  an upper bound of the whole set's. On the sa task's candidates it correlates with the
+  whole set's at 0.96, and the mean |error| of the prediction grows from 0.03 in the whole
+  set's lowest quarter of spread to 0.43 in its highest (BENCHMARKS.md, "The screen weighs
+  the surrogate's uncertainty").
 
 On disk: ``surrogate.safetensors`` (the training molecules' sparse counts, α [N, M] float32)
 and ``surrogate.json`` (format, objectives, normalisation, fit settings, validation R² and
@@ -51,6 +62,7 @@ FP_RADIUS = 2
 FP_BITS = 2048
 COUNT_CAP = 16  # counts above this are read as this (a token id is bit * COUNT_CAP + level - 1)
 MAX_MOLECULES = 20_000  # the kernel matrix [N, N] float32: 1.6 GB at this size
+SPREAD_MOLECULES = 2_000  # the spread's Gaussian process is conditioned on this many at most
 MIN_TRAIN = 20
 MIN_VALIDATION = 5
 TOKENS = FP_BITS * COUNT_CAP  # token ids: bit * COUNT_CAP + level - 1
@@ -187,6 +199,7 @@ class KernelSurrogate:
         self.mean = np.asarray(mean, dtype=np.float64)
         self.std = np.asarray(std, dtype=np.float64)
         self.info = dict(info or {})
+        self._spread_basis: tuple[np.ndarray, torch.Tensor] | None = None  # (rows, factor)
 
     @property
     def validation(self) -> dict:
@@ -196,16 +209,44 @@ class KernelSurrogate:
     @torch.no_grad()
     def predict_counts(self, counts: Counts) -> np.ndarray:
         """[N, M] float64 predictions in the objectives' units; NaN rows where ``ok`` is False."""
+        return self._predict(counts, spread=False)[0]
+
+    def predict(self, smiles: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(predictions [N, M], spreads [N, M]) of SMILES in the objectives' units, the
+        interface of ``dt.proxy.Proxy.predict``: the spread is the Gaussian process's posterior
+        standard deviation (module docstring). NaN rows for a blank or unparseable SMILES."""
+        return self._predict(smiles_counts(smiles), spread=True)
+
+    @torch.no_grad()
+    def _predict(self, counts: Counts, spread: bool) -> tuple[np.ndarray, np.ndarray | None]:
         k = minmax_kernel(counts, self.train)  # [N, Ntrain]
         y = (k @ self.alpha).double().numpy() * self.std + self.mean
         y[~counts.ok] = np.nan
-        return y
+        if not spread:
+            return y, None
+        rows, factor = self._spread_factor()
+        # v = k(x, x) - k_S^T (K_SS + λI)^-1 k_S, with k(x, x) = 1 for a molecule with bits:
+        # h = L^-1 k_S [S, N], v = 1 - Σ h²; rounding may take it a hair below 0
+        h = torch.linalg.solve_triangular(factor, k[:, rows].T.contiguous(), upper=False)
+        var = (1.0 - h.square().sum(0)).clamp_min_(0.0).double().numpy()  # [N]
+        sd = np.sqrt(var)[:, None] * self.std  # [N, M]: one kernel, so one v for every objective
+        sd[~counts.ok] = np.nan
+        return y, sd
 
-    def predict(self, smiles: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-        """(predictions [N, M], NaN spread [N, M]) of SMILES, the interface of
-        ``dt.proxy.Proxy.predict``; NaN rows for a blank or unparseable SMILES."""
-        pred = self.predict_counts(smiles_counts(smiles))
-        return pred, np.full_like(pred, np.nan)
+    def _spread_factor(self) -> tuple[np.ndarray, torch.Tensor]:
+        """(rows S of the training molecules, the Cholesky factor of K_SS + λI), built once."""
+        if self._spread_basis is None:
+            n = len(self.train)
+            rows = (np.arange(n) if n <= SPREAD_MOLECULES else
+                    np.sort(np.random.default_rng(0).choice(n, SPREAD_MOLECULES, replace=False)))
+            sub = self.train.take(rows)
+            gram = minmax_kernel(sub, sub)  # [S, S]
+            gram.diagonal().add_(float(self.info.get("fit", {}).get("ridge", KernelConfig.ridge)))
+            factor, info = torch.linalg.cholesky_ex(gram)
+            if int(info) != 0:
+                raise KernelError("the surrogate's kernel matrix is not positive definite")
+            self._spread_basis = (rows, factor)
+        return self._spread_basis
 
     # -- files -------------------------------------------------------------------------------
 

@@ -61,9 +61,10 @@ def compound_rows(policy: Policy, results: list[Rollout], training: np.ndarray |
         row["stopped"] = r.stopped
         row["min_step_loglik"] = round(r.min_step_loglik, 3)
         if r.predicted is not None:  # --rerank: the surrogate's prediction it was kept by
+            sd = r.predicted_sd if r.predicted_sd is not None else np.full(len(names), np.nan)
             for j, n in enumerate(names):
-                v = float(r.predicted[j])
-                row[f"surrogate_{n}"] = round(v, 4) if v == v else ""
+                for key, v in ((f"surrogate_{n}", r.predicted[j]), (f"surrogate_{n}_sd", sd[j])):
+                    row[key] = round(float(v), 4) if v == v else ""
         rows.append(row)
     return rows
 

@@ -70,6 +70,10 @@ DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 again
 DEFAULT_SCREEN_TOLERANCE = 0.3  # training sd; with 4 draws at most (BENCHMARKS.md, "The
 # screen draws again where it is far")
 DEFAULT_SCREEN_DRAWS = 4
+DEFAULT_SCREEN_UNCERTAINTY = 0.5  # half the spread's weight in the expected squared distance:
+# on one pool of candidates a request, sa MAD 0.111 against 0.110 at 1 and 0.134 at 0 (logp
+# 0.138, 0.144, 0.143), with PAINS+Brenk moved less (BENCHMARKS.md, "The screen weighs the
+# surrogate's uncertainty")
 # The screen's candidates are drawn hotter and unguided unless --temperature / --guidance say
 # otherwise: the calibration sharpens the policy so that one rollout meets its target, and the
 # screen does that by choice, so its candidates are better drawn nearer the model's own
@@ -128,6 +132,12 @@ class SamplingConfig:
                                    "to --screen_draws draws; inf: never.")
     screen_draws: int = _arg(DEFAULT_SCREEN_DRAWS, "Draws of --rerank candidates a compound "
                              "at most (1: one draw, k candidates for every compound).")
+    screen_uncertainty: float = _arg(DEFAULT_SCREEN_UNCERTAINTY, "The weight of the "
+                                     "surrogate's uncertainty (its posterior sd) in the "
+                                     "screen's choice: each candidate is ranked by the sum of "
+                                     "its squared predicted distance from the target and this "
+                                     "times its squared sd, in training sd (1: the expected "
+                                     "squared distance; 0: the predictions alone).")
     screen_temperature: float = _arg(DEFAULT_SCREEN_TEMPERATURE, "With the screen and no "
                                      "--temperature, candidates are drawn at the calibrated "
                                      "temperature or this, whichever is higher (0: the "
@@ -161,6 +171,7 @@ class Rollout:
     loglik: float = 0.0
     min_step_loglik: float = 0.0
     predicted: np.ndarray | None = None  # [K] with --rerank: the surrogate's prediction
+    predicted_sd: np.ndarray | None = None  # [K] with --rerank: its spread (NaN: none known)
     candidates: int = 1  # with --rerank: the candidates its request drew (k per draw)
 
 
@@ -421,7 +432,7 @@ def screen(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
     ``draw(rows)`` returns k new candidates for each row index in ``rows`` [R], row by row
     (:func:`rollout` draws them from the policy; ``bench/screen_draws.py`` serves them from a
     pool drawn once). ``bar``, if given, grows by the rollouts of each further draw. Returns
-    N rollouts, each with ``predicted`` and ``candidates`` set."""
+    N rollouts, each with ``predicted``, ``predicted_sd`` and ``candidates`` set."""
     k, n, m = cfg.rerank, len(targets), targets.shape[1]
     prefs = parse_preferences(cfg.screen_prefers)
     tier = screen_tier(prefs, policy.limits, policy.training if "novel" in prefs else None)
@@ -430,23 +441,26 @@ def screen(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
     # a padded slot's prediction is NaN, which choose never keeps (nor an unparsed molecule).
     pool: list[list[Rollout]] = [[] for _ in range(n)]
     pred: list[list[np.ndarray]] = [[] for _ in range(n)]
+    sd: list[list[np.ndarray]] = [[] for _ in range(n)]
     rows = np.arange(n)
     for d in range(cfg.screen_draws):
         if d and bar is not None:
             bar.total += len(rows) * k
             bar.refresh()
         new = draw(rows)  # [len(rows) k]: row by row
-        new_pred = policy.surrogate.predict([r.smiles for r in new])[0]  # [len(rows) k, K]
+        new_pred, new_sd = policy.surrogate.predict([r.smiles for r in new])  # [len(rows) k, K]
         for j, i in enumerate(rows):
             pool[i] += new[j * k:(j + 1) * k]
             pred[i] += list(new_pred[j * k:(j + 1) * k])
+            sd[i] += list(new_sd[j * k:(j + 1) * k])
         width = max(len(c) for c in pool)
-        padded = np.full((n, width, m), np.nan)
+        padded, padded_sd = np.full((n, width, m), np.nan), np.full((n, width, m), np.nan)
         smiles = [""] * (n * width)
-        for i, (cands, p) in enumerate(zip(pool, pred)):
-            padded[i, :len(cands)] = p
+        for i, (cands, p, s) in enumerate(zip(pool, pred, sd)):
+            padded[i, :len(cands)], padded_sd[i, :len(cands)] = p, s
             smiles[i * width:i * width + len(cands)] = [r.smiles for r in cands]
-        keep = choose(padded.reshape(n * width, m), targets, scale, width, smiles, exclude, tier)
+        keep = choose(padded.reshape(n * width, m), targets, scale, width, smiles, exclude, tier,
+                      padded_sd.reshape(n * width, m), cfg.screen_uncertainty)
         far = predicted_distance(padded.reshape(n * width, m)[keep], targets, scale)
         rows = np.flatnonzero((far > cfg.screen_tolerance)
                               & (np.array([len(c) for c in pool]) < k * cfg.screen_draws))
@@ -455,7 +469,8 @@ def screen(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
     out = []
     for i, idx in enumerate(keep):
         r = pool[i][idx % width]
-        r.predicted, r.candidates = padded[i, idx % width], len(pool[i])
+        r.predicted, r.predicted_sd = padded[i, idx % width], padded_sd[i, idx % width]
+        r.candidates = len(pool[i])
         out.append(r)
     return out
 
@@ -613,6 +628,9 @@ def check_config(cfg: SamplingConfig) -> None:
          f"--screen_tolerance must be a number >= 0 (inf: never draw again), got "
          f"{cfg.screen_tolerance}"),
         (cfg.screen_draws < 1, f"--screen_draws must be at least 1, got {cfg.screen_draws}"),
+        (not (np.isfinite(cfg.screen_uncertainty) and cfg.screen_uncertainty >= 0),
+         f"--screen_uncertainty must be a number >= 0 (0: the predictions alone), got "
+         f"{cfg.screen_uncertainty}"),
         (not (np.isfinite(cfg.screen_temperature) and cfg.screen_temperature >= 0),
          f"--screen_temperature must be a number >= 0 (0: the calibrated temperature), got "
          f"{cfg.screen_temperature}"),

@@ -14,8 +14,14 @@ allow.
   ``surrogate/surrogate.json`` and the model's metadata). Fitting takes seconds to a minute
   (one Cholesky factorisation of the [N, N] kernel). Models saved before it have the ridge
   ensemble of ``dt.proxy`` (``surrogate/proxy.json``) and still load.
-* Choice: the smallest sum over objectives of ((prediction − target) / training sd)²; the
-  first such candidate on a tie, a candidate that is no molecule never. Among the compounds
+* Choice: the smallest expected squared distance from the target, the sum over objectives
+  of ((prediction − target)² + u spread²) / training sd², where the spread is the kernel's
+  posterior standard deviation (``dt.kernel``; a ridge ensemble's spread for an old model)
+  and u is ``--screen_uncertainty`` (1: the Gaussian process's own expectation; 0: the
+  predictions alone). The first such candidate on a tie, a candidate that is no molecule
+  never. Weighing the spread keeps the screen from the winner's curse: among many
+  candidates, the one predicted nearest is often one the surrogate knows least, whose error
+  is largest (BENCHMARKS.md, "The screen weighs the surrogate's uncertainty"). Among the compounds
   of one call the screen keeps a molecule once where it can: a request whose nearest
   candidate an earlier request already kept takes its nearest one not yet kept, and a round
   of resampling (``dt.selection.draw``) avoids the earlier rounds' compounds alike. Without
@@ -121,8 +127,10 @@ def summary(surrogate: Surrogate) -> dict:
 
 def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int,
            smiles: Sequence[str] | None = None, taken: Collection[str] = (),
-           tier: Callable[[str], int] | None = None) -> np.ndarray:
-    """The kept candidate of each of N groups of k consecutive candidates.
+           tier: Callable[[str], int] | None = None, spread: np.ndarray | None = None,
+           uncertainty: float = 1.0) -> np.ndarray:
+    """The kept candidate of each of N groups of k consecutive candidates: the one of the
+    smallest expected squared distance (:func:`expected_squared_distance`).
 
     Args:
         predicted: [N k, K] surrogate predictions (NaN: not a molecule).
@@ -137,13 +145,18 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
             :func:`dt.corpus_limits.screen_tier`); needs ``smiles``. A group keeps its
             nearest candidate of the lowest tier among those not yet kept. Called lazily,
             nearest first, until a candidate of tier 0 turns up.
+        spread: [N k, K] the predictions' standard deviations (NaN: none known), or None.
+        uncertainty: the spread's weight u in the distance (0: the predictions alone).
 
     Returns:
         [N] indices into the N k candidates.
     """
     targets = np.asarray(targets, dtype=np.float64).reshape(len(targets), len(scale))
     predicted = np.asarray(predicted, dtype=np.float64).reshape(len(targets), k, len(scale))
-    dist = _squared_distance(predicted, targets[:, None, :], scale)  # [N, k]
+    if spread is not None:
+        spread = np.asarray(spread, dtype=np.float64).reshape(predicted.shape)
+    dist = expected_squared_distance(predicted, targets[:, None, :], scale, spread,
+                                     uncertainty)  # [N, k]
     if smiles is None:
         if tier is not None:
             raise ValueError("choose: a tier needs the candidates' SMILES")
@@ -165,6 +178,22 @@ def predicted_distance(predicted: np.ndarray, targets: np.ndarray, scale: np.nda
     root of the summed squared differences in units of ``scale`` [K] (the objectives'
     training sd); inf where a prediction is NaN (not a molecule)."""
     return np.sqrt(_squared_distance(predicted, targets, scale))
+
+
+def expected_squared_distance(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray,
+                              spread: np.ndarray | None = None, uncertainty: float = 1.0
+                              ) -> np.ndarray:
+    """The screen's ranking [...] of predictions [..., K] against targets [..., K]
+    (broadcast): Σ ((predicted − target)² + uncertainty spread²) / scale², in units of
+    ``scale`` [K] (the objectives' training sd); a NaN spread counts 0 (none known), and a
+    NaN prediction (not a molecule) gives inf. Under a Gaussian prediction of standard
+    deviation ``spread``, with uncertainty 1, it is the expected squared distance of the true
+    values from the target."""
+    dist = _squared_distance(predicted, targets, scale)
+    if spread is None or not uncertainty:
+        return dist
+    var = np.nan_to_num((np.asarray(spread, dtype=np.float64) / scale) ** 2, nan=0.0)
+    return dist + uncertainty * var.sum(-1)
 
 
 def _squared_distance(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray

@@ -62,9 +62,9 @@ def test_table_scores_match_fresh_rdkit(tiny_model, tmp_path):
 
 
 @pytest.mark.slow
-def test_without_target_explains_the_range(tiny_model):
-    r = _gen("--model", str(tiny_model))
-    assert r.returncode == 0 and "training return range" in r.stdout and "qed:" in r.stdout
+def test_without_target_explains_the_range(tiny_model, capsys):
+    code, cap = _main(capsys, "--model", str(tiny_model))
+    assert code == 0 and "training return range" in cap.out and "qed:" in cap.out
 
 
 @pytest.mark.slow
@@ -90,6 +90,7 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     assert "validation R² qed" in cap.out
     rows = list(csv.DictReader(open(out)))
     assert len(rows) == 5 and all(row["surrogate_qed"] != "" for row in rows)
+    assert all(float(row["surrogate_qed_sd"]) >= 0 for row in rows)  # its uncertainty
     # drawing again where the kept candidate is predicted far: 3 at a time, 9 at most
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "5",
                       "--rerank", "3", "--screen_draws", "3", "--max_steps", "20",
@@ -106,9 +107,11 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     assert code == 0 and re.search(r"best of 8 candidates drawn at T [\d.]+, up to 32 where",
                                    cap.out)
     assert ("preferring compounds within the corpus's alerts and ring sizes, then new "
-            "molecules, then by predicted distance") in cap.out
+            "molecules, then by expected distance to the target (the prediction and 0.5 x its "
+            "uncertainty)") in cap.out
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
-                      "--max_steps", "20", "--workers", "0", "--screen_prefers", "none")
+                      "--max_steps", "20", "--workers", "0", "--screen_prefers", "none",
+                      "--screen_uncertainty", "0")
     assert code == 0 and "by predicted distance to the target" in cap.out
     assert "preferring" not in cap.out
     # a model without a surrogate (trained before the screen) samples as before
@@ -123,12 +126,13 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
 
 
 @pytest.mark.slow
-def test_tolerance_keeps_only_compounds_within_it(tiny_model, tmp_path):
+def test_tolerance_keeps_only_compounds_within_it(tiny_model, tmp_path, capsys):
     out = tmp_path / "tol.csv"
-    r = _gen("--model", str(tiny_model), "--target", "0.5", "--num", "3", "--tolerance", "0.2",
-             "--max_steps", "20", "--batch_size", "16", "--max_draws", "64", "--out", str(out))
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "drawn" in r.stdout
+    code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.5", "--num", "3",
+                      "--tolerance", "0.2", "--max_steps", "20", "--batch_size", "16",
+                      "--max_draws", "64", "--out", str(out), "--workers", "0")
+    assert code == 0, cap.err[-2000:]
+    assert "drawn" in cap.out
     for row in csv.DictReader(open(out)):
         assert abs(float(row["qed"]) - 0.5) <= 0.2
 
@@ -156,7 +160,7 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
 
 
 @pytest.mark.slow
-def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path):
+def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path, capsys):
 
     from dt.calibration import calibrate_checkpoint, loglik_threshold
     from dt.policy import Policy
@@ -171,10 +175,11 @@ def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path):
     assert len(lls) == 4 and lls == sorted(lls) and all(v <= 0 for v in lls)
     assert loglik_threshold(policy, 0.5) == pytest.approx(float(np.quantile(lls, 0.5)))
     out = tmp_path / "u.csv"
-    r = _gen("--model", str(model), "--target", "0.8", "--num", "3", "--reject_unlikely",
-             "--loglik_quantile", "0.5", "--max_steps", "20", "--batch_size", "16",
-             "--max_draws", "64", "--out", str(out), "--workers", "0")
-    assert r.returncode == 0, r.stderr[-2000:]
+    code, cap = _main(capsys, "--model", str(model), "--target", "0.8", "--num", "3",
+                      "--reject_unlikely", "--loglik_quantile", "0.5", "--max_steps", "20",
+                      "--batch_size", "16", "--max_draws", "64", "--out", str(out),
+                      "--workers", "0")
+    assert code == 0, cap.err[-2000:]
     threshold = loglik_threshold(policy, 0.5)
     for row in csv.DictReader(open(out)):
         assert float(row["min_step_loglik"]) >= threshold - 1e-3
@@ -222,6 +227,7 @@ def test_extrapolation_warns_then_runs(tiny_model):
     (["--target", "0.8", "--screen_draws", "0"], "--screen_draws must be at least 1"),
     (["--target", "0.8", "--screen_tolerance", "-1"], "--screen_tolerance must be a number"),
     (["--target", "0.8", "--screen_tolerance", "nan"], "--screen_tolerance must be a number"),
+    (["--target", "0.8", "--screen_uncertainty", "-0.5"], "--screen_uncertainty must be a number"),
     (["--target", "0.8", "--filters", "alert"], "unknown filter(s) alert"),
 ])
 def test_bad_input_is_one_line_error(tiny_model, capsys, args, message):

@@ -72,7 +72,30 @@ def test_fit_interpolates_its_training_molecules_and_scores_validation():
     assert s.predict(SMILES[:20])[0][:, 0] == pytest.approx(_logp(SMILES[:20])[:, 0], abs=1e-2)
     assert s.validation["molecules"] == 6 and set(s.validation["r2"]) == {"logp"}
     pred, spread = s.predict(["CCO", "garbage"])
-    assert np.isfinite(pred[0, 0]) and np.isnan(pred[1, 0]) and np.isnan(spread).all()
+    assert np.isfinite(pred[0, 0]) and np.isnan(pred[1, 0]) and np.isnan(spread[1]).all()
+    assert 0 <= spread[0, 0] < s.std[0]
+
+
+def test_spread_is_the_gaussian_process_posterior_sd(monkeypatch):
+    train, val = smiles_counts(SMILES[:20]), smiles_counts(SMILES[20:])
+    fit = lambda: fit_kernel(train, _logp(SMILES[:20]), ["logp"], val, _logp(SMILES[20:]),
+                             KernelConfig(ridge=0.03))
+    s = fit()
+    query = SMILES[:3] + ["CCCCCCCCCCCCCCCCCCCCBr", "garbage"]
+    pred, spread = s.predict(query)
+    # known answer, in float64: sd = training sd sqrt(1 - k^T (K + λI)^-1 k), all 20 molecules
+    gram = minmax_kernel(train, train).double().numpy() + 0.03 * np.eye(20)
+    k = minmax_kernel(smiles_counts(query[:4]), train).double().numpy()  # [4, 20]
+    var = 1 - np.einsum("ij,ij->i", k, np.linalg.solve(gram, k.T).T)
+    expected = s.std[0] * np.sqrt(var)
+    assert spread[:4, 0] == pytest.approx(expected, abs=1e-3 * s.std[0])
+    assert np.isnan(spread[4, 0]) and np.isnan(pred[4, 0])
+    assert spread[:3, 0].max() < 0.3 * s.std[0] < spread[3, 0]  # a training molecule vs none like it
+    assert s.predict_counts(smiles_counts(query)) == pytest.approx(pred, nan_ok=True)
+    # conditioned on fewer molecules the spread can only widen: an upper bound
+    monkeypatch.setattr(kernel, "SPREAD_MOLECULES", 5)
+    _, wider = fit().predict(query)
+    assert (wider[:4, 0] >= spread[:4, 0] - 1e-5).all() and (wider[:4, 0] > spread[:4, 0]).any()
 
 
 def test_fit_samples_at_most_max_molecules_by_seed(monkeypatch):

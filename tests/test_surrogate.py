@@ -12,10 +12,10 @@ from dt.dataset import load_trajectories
 from dt.policy import Policy, SamplingError
 from dt.kernel import KernelSurrogate
 from dt.proxy import Proxy, ProxyError, fit_proxy, smiles_fingerprints
-from dt.sampling import SamplingConfig, check_config, rollout
+from dt.sampling import DEFAULT_SCREEN_UNCERTAINTY, SamplingConfig, check_config, rollout
 from dt.scoring import Scorer
-from dt.surrogate import (SURROGATE_DIR, choose, fit_surrogate, load_surrogate,
-                          predicted_distance, save_surrogate)
+from dt.surrogate import (SURROGATE_DIR, choose, expected_squared_distance, fit_surrogate,
+                          load_surrogate, predicted_distance, save_surrogate)
 
 
 def test_choose_known_answers():
@@ -133,7 +133,8 @@ def test_rerank_keeps_each_rows_candidate_nearest_its_target(tiny_model):
     cfg = dict(batch_size=64, max_steps=30, seed=3)
     with Scorer(policy.objectives) as scorer:
         kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_prefers="none",
-                                                       screen_draws=1, **cfg), scorer)
+                                                       screen_draws=1, screen_uncertainty=0,
+                                                       **cfg), scorer)
         # the same seed and batch on the repeated targets draws the very same candidates
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
     pred = policy.surrogate.predict([r.smiles for r in cands])[0][:, 0]
@@ -159,6 +160,7 @@ def test_rerank_keeps_distinct_compounds_where_the_candidates_allow(tiny_model):
     targets = np.full((16, 1), 0.6)
     cfg = dict(batch_size=64, max_steps=2, seed=0)
     cfg["screen_prefers"] = "none"  # the distance alone
+    cfg["screen_uncertainty"] = 0.0  # of the predictions alone
     with Scorer(policy.objectives) as scorer:
         kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, **cfg), scorer)
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
@@ -184,7 +186,8 @@ def test_rerank_prefers_candidates_within_the_corpus_then_new_ones(tiny_model):
     targets = np.full((12, 1), 0.6)
     cfg = dict(batch_size=64, max_steps=30, seed=1)
     with Scorer(policy.objectives) as scorer:
-        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, **cfg), scorer)
+        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1,
+                                                       screen_uncertainty=0, **cfg), scorer)
         cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
     smiles = [r.smiles for r in cands]
     tier = screen_tier(("limits", "novel"), policy.limits, policy.training)
@@ -238,8 +241,9 @@ def test_the_screen_draws_again_for_rows_predicted_far_from_their_target(tiny_mo
     pool[:, :4] = np.arange(4 * n).reshape(n, 4)
     pool[far, 4:] = 4 * n + np.arange(4 * far.sum()).reshape(-1, 4)
     smiles = [cands[j].smiles if j >= 0 else "" for j in pool.ravel()]
-    pred = policy.surrogate.predict(smiles)[0]  # NaN for the padding ""
-    want = choose(pred, targets, scale, 8, smiles)
+    pred, sd = policy.surrogate.predict(smiles)  # NaN for the padding ""
+    want = choose(pred, targets, scale, 8, smiles, spread=sd,
+                  uncertainty=DEFAULT_SCREEN_UNCERTAINTY)  # the screen's default weight
     assert [r.smiles for r in again] == [smiles[i] for i in want]
     got = np.array([predicted_distance(r.predicted, t, scale) for r, t in zip(again, targets)])
     assert (got[far] < first[far]).any()  # the case the screen's second draw is for
@@ -250,3 +254,40 @@ def test_the_screen_draws_again_for_rows_predicted_far_from_their_target(tiny_mo
         check_config(SamplingConfig(screen_tolerance=float("nan")))
     with pytest.raises(SamplingError, match="--screen_draws must be at least 1"):
         check_config(SamplingConfig(screen_draws=0))
+
+
+def test_the_screen_weighs_the_surrogates_uncertainty(tiny_model):
+    # known answers: target 0.7, sd 0.1; A is predicted on target but uncertain, B a little
+    # off but nearly certain
+    pred, spread = np.array([[0.70], [0.75]]), np.array([[0.2], [0.01]])
+    target, sd = np.array([[0.7]]), np.array([0.1])
+    assert expected_squared_distance(pred, target, sd, spread).tolist() == pytest.approx(
+        [4.0, 0.26])  # (0/0.1)² + (0.2/0.1)², (0.05/0.1)² + (0.01/0.1)²
+    assert expected_squared_distance(pred, target, sd, spread, 0.5).tolist() == pytest.approx(
+        [2.0, 0.255])
+    assert expected_squared_distance(pred, target, sd, np.full((2, 1), np.nan)).tolist() \
+        == pytest.approx([0.0, 0.25])  # no spread known: the predictions alone
+    assert expected_squared_distance(np.array([[np.nan]]), target, sd, np.array([[0.1]])
+                                     ).tolist() == [np.inf]
+    assert choose(pred, target, sd, 2, spread=spread, uncertainty=0).tolist() == [0]
+    assert choose(pred, target, sd, 2, spread=spread).tolist() == [1]
+    assert choose(pred, target, sd, 2, ["A", "B"], spread=spread).tolist() == [1]
+    # the screen ranks by the surrogate's own spread at the configured weight
+    policy = Policy.load(tiny_model)
+    targets = np.array([[0.4], [0.6], [0.8]])
+    cfg = dict(batch_size=64, max_steps=30, seed=5, screen_prefers="none", screen_draws=1)
+    with Scorer(policy.objectives) as scorer:
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**{
+            k: v for k, v in cfg.items() if k in ("batch_size", "max_steps", "seed")}), scorer)
+        kept = {u: rollout(policy, targets, SamplingConfig(rerank=4, screen_uncertainty=u,
+                                                           **cfg), scorer) for u in (0.0, 4.0)}
+    smiles = [r.smiles for r in cands]
+    p, s = policy.surrogate.predict(smiles)
+    assert np.isfinite(s[np.isfinite(p[:, 0])]).all() and (s[np.isfinite(p[:, 0])] >= 0).all()
+    for u, rows in kept.items():
+        want = choose(p, targets, policy.surrogate.std, 4, smiles, spread=s, uncertainty=u)
+        assert [r.smiles for r in rows] == [smiles[i] for i in want]
+        assert all(r.predicted_sd is not None and r.predicted_sd.shape == (1,) for r in rows)
+    assert [r.smiles for r in kept[0.0]] != [r.smiles for r in kept[4.0]]  # the weight matters
+    with pytest.raises(SamplingError, match="--screen_uncertainty must be a number >= 0"):
+        check_config(SamplingConfig(screen_uncertainty=-1))
