@@ -323,8 +323,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"surrogate screen: each compound the best of {cfg.rerank} candidates drawn at "
               f"T {t:g}" + (f", w {w:g}" if w is not None else "") + again
               + (f", preferring {prefers}, then" if prefers else "")
-              + (f" by expected distance to the target (the prediction and {cfg.screen_uncertainty:g} "
-                 "x its uncertainty)" if cfg.screen_uncertainty else
+              + (" by expected distance to the target (the prediction and "
+                 f"{cfg.screen_uncertainty:g} x its uncertainty)" if cfg.screen_uncertainty else
                  " by predicted distance to the target")
               + f" ({r2_text(policy.surrogate.validation)})")
     if args.out:

@@ -285,8 +285,7 @@ def main(argv=None) -> int:
     screened = None
     if args.rerank > 1:
         log(f"\n## Summary with the surrogate screen (each compound the best of {args.rerank} "
-            f"DT rollouts by the surrogate's prediction and its uncertainty, up to "
-            f"{args.rerank * DEFAULT_SCREEN_DRAWS} "
+            f"DT rollouts by the surrogate's prediction, up to {args.rerank * DEFAULT_SCREEN_DRAWS} "
             f"where the kept one is predicted farther than {DEFAULT_SCREEN_TOLERANCE:g} sd from "
             "its target; generate.py's default)\n")
         log(summary_table(tasks, SCREENED))

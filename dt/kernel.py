@@ -27,10 +27,9 @@ celecoxib), 0.66 / 0.61 (BENCHMARKS.md, "The kernel surrogate").
   sd for a molecule like none of them. It is conditioned on a seeded sample S of at most
   :data:`SPREAD_MOLECULES` training molecules (a Cholesky factor of [S, S], built when first
   asked for, nothing stored); conditioning on fewer molecules can only widen it, so it is
-  an upper bound of the whole set's. On the sa task's candidates it correlates with the
-  whole set's at 0.96, and the mean |error| of the prediction grows from 0.03 in the whole
-  set's lowest quarter of spread to 0.43 in its highest (BENCHMARKS.md, "The screen weighs
-  the surrogate's uncertainty").
+  an upper bound of the whole set's. ``bench/screen_draws.py`` prints how the prediction's
+  error grows with it on a pool of candidates (BENCHMARKS.md, "The screen weighs the
+  surrogate's uncertainty").
 
 On disk: ``surrogate.safetensors`` (the training molecules' sparse counts, α [N, M] float32)
 and ``surrogate.json`` (format, objectives, normalisation, fit settings, validation R² and

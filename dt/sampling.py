@@ -70,10 +70,10 @@ DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 again
 DEFAULT_SCREEN_TOLERANCE = 0.3  # training sd; with 4 draws at most (BENCHMARKS.md, "The
 # screen draws again where it is far")
 DEFAULT_SCREEN_DRAWS = 4
-DEFAULT_SCREEN_UNCERTAINTY = 0.5  # half the spread's weight in the expected squared distance:
-# on one pool of candidates a request, sa MAD 0.111 against 0.110 at 1 and 0.134 at 0 (logp
-# 0.138, 0.144, 0.143), with PAINS+Brenk moved less (BENCHMARKS.md, "The screen weighs the
-# surrogate's uncertainty")
+DEFAULT_SCREEN_UNCERTAINTY = 0.0  # off: weighing the spread calibrates better where the
+# surrogate is weak (sa MAD 0.134 -> 0.111 at 0.5 on one pool of candidates) but prefers the
+# simple molecules the training set covers densely (the main job's SA 2.41 -> 2.19, training
+# molecules 2.43; BENCHMARKS.md, "The screen weighs the surrogate's uncertainty")
 # The screen's candidates are drawn hotter and unguided unless --temperature / --guidance say
 # otherwise: the calibration sharpens the policy so that one rollout meets its target, and the
 # screen does that by choice, so its candidates are better drawn nearer the model's own
@@ -137,7 +137,9 @@ class SamplingConfig:
                                      "screen's choice: each candidate is ranked by the sum of "
                                      "its squared predicted distance from the target and this "
                                      "times its squared sd, in training sd (1: the expected "
-                                     "squared distance; 0: the predictions alone).")
+                                     "squared distance; 0, the default: the predictions "
+                                     "alone). It calibrates better where the surrogate is "
+                                     "weak, and prefers simpler molecules.")
     screen_temperature: float = _arg(DEFAULT_SCREEN_TEMPERATURE, "With the screen and no "
                                      "--temperature, candidates are drawn at the calibrated "
                                      "temperature or this, whichever is higher (0: the "

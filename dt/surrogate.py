@@ -17,11 +17,13 @@ allow.
 * Choice: the smallest expected squared distance from the target, the sum over objectives
   of ((prediction − target)² + u spread²) / training sd², where the spread is the kernel's
   posterior standard deviation (``dt.kernel``; a ridge ensemble's spread for an old model)
-  and u is ``--screen_uncertainty`` (1: the Gaussian process's own expectation; 0: the
-  predictions alone). The first such candidate on a tie, a candidate that is no molecule
-  never. Weighing the spread keeps the screen from the winner's curse: among many
+  and u is ``--screen_uncertainty`` (1: the Gaussian process's own expectation; 0, the
+  default: the predictions alone). The first such candidate on a tie, a candidate that is no molecule
+  never. Weighing the spread guards the screen against the winner's curse: among many
   candidates, the one predicted nearest is often one the surrogate knows least, whose error
-  is largest (BENCHMARKS.md, "The screen weighs the surrogate's uncertainty"). Among the compounds
+  is largest. It is off by default because it also prefers the simple molecules the
+  training set covers densely (BENCHMARKS.md, "The screen weighs the surrogate's
+  uncertainty"). Among the compounds
   of one call the screen keeps a molecule once where it can: a request whose nearest
   candidate an earlier request already kept takes its nearest one not yet kept, and a round
   of resampling (``dt.selection.draw``) avoids the earlier rounds' compounds alike. Without

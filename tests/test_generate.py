@@ -107,12 +107,12 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     assert code == 0 and re.search(r"best of 8 candidates drawn at T [\d.]+, up to 32 where",
                                    cap.out)
     assert ("preferring compounds within the corpus's alerts and ring sizes, then new "
-            "molecules, then by expected distance to the target (the prediction and 0.5 x its "
-            "uncertainty)") in cap.out
+            "molecules, then by predicted distance to the target") in cap.out
     code, cap = _main(capsys, "--model", str(tiny_model), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0", "--screen_prefers", "none",
-                      "--screen_uncertainty", "0")
-    assert code == 0 and "by predicted distance to the target" in cap.out
+                      "--screen_uncertainty", "0.5")
+    assert code == 0 and ("by expected distance to the target (the prediction and 0.5 x its "
+                          "uncertainty)") in cap.out
     assert "preferring" not in cap.out
     # a model without a surrogate (trained before the screen) samples as before
     old = tmp_path / "old"
