@@ -14,16 +14,15 @@ allow.
   ``surrogate/surrogate.json`` and the model's metadata). Fitting takes seconds to a minute
   (one Cholesky factorisation of the [N, N] kernel). Models saved before it have the ridge
   ensemble of ``dt.proxy`` (``surrogate/proxy.json``) and still load.
-* Choice: the smallest expected squared distance from the target, the sum over objectives
-  of ((prediction − target)² + u spread²) / training sd², where the spread is the kernel's
-  posterior standard deviation (``dt.kernel``; a ridge ensemble's spread for an old model)
-  and u is ``--screen_uncertainty`` (1: the Gaussian process's own expectation; 0, the
-  default: the predictions alone). The first such candidate on a tie, a candidate that is no molecule
-  never. Weighing the spread guards the screen against the winner's curse: among many
-  candidates, the one predicted nearest is often one the surrogate knows least, whose error
-  is largest. It is off by default because it also prefers the simple molecules the
-  training set covers densely (BENCHMARKS.md, "The screen weighs the surrogate's
-  uncertainty"). Among the compounds
+* Choice: the smallest sum over objectives of ((prediction − target) / training sd)²; the
+  first such candidate on a tie, a candidate that is no molecule never. With
+  ``--screen_uncertainty`` u > 0 (default 0), u spread² / training sd² is added for each
+  objective, where the spread is the kernel's posterior standard deviation (``dt.kernel``; a
+  ridge ensemble's spread for an old model); u 1 makes it the expected squared distance.
+  Weighing the spread guards the screen against the winner's curse (among many candidates,
+  the one predicted nearest is often one the surrogate misjudges), but it also prefers the
+  simple molecules the training set covers densely, so it is off by default (BENCHMARKS.md,
+  "The screen weighs the surrogate's uncertainty"). Among the compounds
   of one call the screen keeps a molecule once where it can: a request whose nearest
   candidate an earlier request already kept takes its nearest one not yet kept, and a round
   of resampling (``dt.selection.draw``) avoids the earlier rounds' compounds alike. Without
@@ -148,7 +147,8 @@ def choose(predicted: np.ndarray, targets: np.ndarray, scale: np.ndarray, k: int
             nearest candidate of the lowest tier among those not yet kept. Called lazily,
             nearest first, until a candidate of tier 0 turns up.
         spread: [N k, K] the predictions' standard deviations (NaN: none known), or None.
-        uncertainty: the spread's weight u in the distance (0: the predictions alone).
+        uncertainty: the spread's weight u in the distance (1, the expected squared
+            distance; 0: the predictions alone; the screen passes ``--screen_uncertainty``).
 
     Returns:
         [N] indices into the N k candidates.
