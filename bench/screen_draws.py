@@ -50,7 +50,7 @@ from dt.sampling import (DEFAULT_RERANK, Rollout, SamplingConfig, rollout,  # no
 from dt.scoring import Scorer, default_workers  # noqa: E402
 
 
-def parse_tolerances(text: str, flag: str = "--tolerances") -> list[float]:
+def parse_numbers(text: str, flag: str) -> list[float]:
     """"0.1,0.3" as [0.1, 0.3]; ValueError (one line, naming ``flag``) for a value that is
     not a number >= 0, or for none at all."""
     try:
@@ -114,8 +114,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     try:
-        tolerances = parse_tolerances(args.tolerances)
-        weights = parse_tolerances(args.uncertainties, "--uncertainties")
+        tolerances = parse_numbers(args.tolerances, "--tolerances")
+        weights = parse_numbers(args.uncertainties, "--uncertainties")
         if args.k < 2 or args.pool < args.k or args.pool % args.k:
             raise ValueError(f"--k must be at least 2 and --pool a multiple of it, got k "
                              f"{args.k}, pool {args.pool}")
@@ -157,13 +157,13 @@ def main(argv=None) -> int:
         print(f"{name}: the surrogate's mean |error| on the pool by quarter of its spread, "
               f"lowest first: " + " / ".join(f"{e:.3g} (sd up to {top:.3g})"
                                              for e, top in zip(q["mae"], q["upper"])))
-    settings = [(f"{label} u {u:g}", replace(cfg, screen_uncertainty=u)) for u in weights
-                for label, cfg in
-                [(f"k {m}", SamplingConfig(rerank=m, screen_draws=1))
-                 for m in range(args.k, args.pool + 1, args.k)]
-                + [(f"tol {t:g}", SamplingConfig(rerank=args.k, screen_tolerance=t,
-                                                 screen_draws=args.pool // args.k))
-                   for t in tolerances]]
+    draws = ([(f"k {m}", SamplingConfig(rerank=m, screen_draws=1))
+              for m in range(args.k, args.pool + 1, args.k)]
+             + [(f"tol {t:g}", SamplingConfig(rerank=args.k, screen_tolerance=t,
+                                              screen_draws=args.pool // args.k))
+                for t in tolerances])
+    settings = [(f"{label} u {u:g}", replace(cfg, screen_uncertainty=u))
+                for u in weights for label, cfg in draws]  # every draw setting at every weight
     for label, cfg in settings:
         kept = screen(policy, targets, cfg, pooled_draw(pool, n, args.pool, cfg.rerank))
         smiles = [r.smiles for r in kept]

@@ -205,7 +205,6 @@ class KernelSurrogate:
         """{"r2": {name: R²}, "mae": {name: MAE}, "molecules": n, "source": ...}."""
         return self.info.get("validation", {})
 
-    @torch.no_grad()
     def predict_counts(self, counts: Counts) -> np.ndarray:
         """[N, M] float64 predictions in the objectives' units; NaN rows where ``ok`` is False."""
         return self._predict(counts, spread=False)[0]

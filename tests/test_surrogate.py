@@ -275,11 +275,12 @@ def test_the_screen_weighs_the_surrogates_uncertainty(tiny_model):
     # the screen ranks by the surrogate's own spread at the configured weight
     policy = Policy.load(tiny_model)
     targets = np.array([[0.4], [0.6], [0.8]])
-    cfg = dict(batch_size=64, max_steps=30, seed=5, screen_prefers="none", screen_draws=1)
+    cfg = dict(batch_size=64, max_steps=30, seed=5)
+    screened = dict(rerank=4, screen_prefers="none", screen_draws=1)
     with Scorer(policy.objectives) as scorer:
-        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**{
-            k: v for k, v in cfg.items() if k in ("batch_size", "max_steps", "seed")}), scorer)
-        kept = {u: rollout(policy, targets, SamplingConfig(rerank=4, screen_uncertainty=u,
+        # the same seed and batch on the repeated targets draws the very same candidates
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
+        kept = {u: rollout(policy, targets, SamplingConfig(screen_uncertainty=u, **screened,
                                                            **cfg), scorer) for u in (0.0, 4.0)}
     smiles = [r.smiles for r in cands]
     p, s = policy.surrogate.predict(smiles)
@@ -287,7 +288,8 @@ def test_the_screen_weighs_the_surrogates_uncertainty(tiny_model):
     for u, rows in kept.items():
         want = choose(p, targets, policy.surrogate.std, 4, smiles, spread=s, uncertainty=u)
         assert [r.smiles for r in rows] == [smiles[i] for i in want]
-        assert all(r.predicted_sd is not None and r.predicted_sd.shape == (1,) for r in rows)
+        for r, i in zip(rows, want):  # each kept compound carries its own spread
+            assert r.predicted_sd.shape == (1,) and r.predicted_sd[0] == pytest.approx(s[i, 0])
     assert [r.smiles for r in kept[0.0]] != [r.smiles for r in kept[4.0]]  # the weight matters
     with pytest.raises(SamplingError, match="--screen_uncertainty must be a number >= 0"):
         check_config(SamplingConfig(screen_uncertainty=-1))
