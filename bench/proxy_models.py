@@ -7,10 +7,11 @@
 Ridge regressions (three penalties), Tanimoto kNN, the chosen bootstrap ridge ensemble
 (``dt.proxy.fit_proxy``), an MLP ensemble, and kernel ridge with the Tanimoto kernel on bit
 fingerprints and with the MinMax kernel on count fingerprints (``dt.kernel``, the surrogate
-screen's model), on Morgan fingerprints of a seeded sample of the corpus, with noisy stand-in
-assay values: Crippen logP, 10 x QED, and 10 x the atom-pair Tanimoto similarity to celecoxib
-(a property that is no sum of atom contributions), each with Gaussian noise of sd 0.3. Prints
-one JSON row per model: held-out R², MAE, fit seconds.
+screen's model, with and without its descriptors' linear part), on Morgan fingerprints of a
+seeded sample of the corpus, with noisy stand-in assay values: Crippen logP, 10 x QED, 2 x
+the SA score, and 10 x the atom-pair Tanimoto similarity to celecoxib (a property that is no
+sum of atom contributions), each with Gaussian noise of sd 0.3. Prints one JSON row per
+model: held-out R², MAE, fit seconds.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from dt.chem import quiet_rdkit, to_mol  # noqa: E402
-from dt.kernel import KernelConfig, fit_kernel, smiles_counts  # noqa: E402
+from dt.kernel import KernelConfig, featurize, fit_kernel  # noqa: E402
+from dt.scores import score_mol  # noqa: E402
 from dt.proxy import FP_BITS, FitConfig, fingerprints, fit_proxy, metrics  # noqa: E402
 
 CELECOXIB = "Cc1ccc(-c2cc(C(F)(F)F)nn2-c2ccc(S(N)(=O)=O)cc2)cc1"
@@ -122,11 +124,11 @@ def compare(path: str, n_train: int, n_val: int, seed: int = 0, mlp: bool = True
 
     pairs = rdFingerprintGenerator.GetAtomPairGenerator(fpSize=2048)
     ref = pairs.GetFingerprint(Chem.MolFromSmiles(CELECOXIB))
-    y = np.array([[Crippen.MolLogP(m), 10 * QED.qed(m),
+    y = np.array([[Crippen.MolLogP(m), 10 * QED.qed(m), 2 * score_mol("sa", m),
                    10 * DataStructs.TanimotoSimilarity(pairs.GetFingerprint(m), ref)]
                   for m in mols])
     y = y + rng.normal(0, 0.3, y.shape)
-    names = ["logp_noisy", "qed10_noisy", "sim10_noisy"]
+    names = ["logp_noisy", "qed10_noisy", "sa2_noisy", "sim10_noisy"]
     tr, va = slice(0, n_train), slice(n_train, None)
     mean, std = y[tr].mean(0), y[tr].std(0)
     rows = []
@@ -153,16 +155,19 @@ def compare(path: str, n_train: int, n_val: int, seed: int = 0, mlp: bool = True
     alpha = torch.linalg.solve(gram, torch.from_numpy((y[tr] - mean) / std)).numpy()
     add(f"Tanimoto kernel ridge, bits, lambda={KernelConfig().ridge:g}",
         _tanimoto(fps[va], fps[tr]) @ alpha * std + mean, time.perf_counter() - t0)
-    counts = smiles_counts(smiles)
-    train_counts = counts.take(np.arange(n_train))
-    val_counts = counts.take(np.arange(n_train, len(smiles)))
-    for lam in (KernelConfig().ridge, 0.3):
+    parsed = featurize(smiles)
+    train_mols = parsed.take(np.arange(n_train))
+    val_mols = parsed.take(np.arange(n_train, len(smiles)))
+    default = KernelConfig()
+    with_descriptors = default.descriptor_weight
+    for lam, weight in ((default.ridge, 0.0), (0.3, 0.0), (default.ridge, with_descriptors),
+                        (0.3, with_descriptors)):
         t0 = time.perf_counter()
-        surrogate = fit_kernel(train_counts, y[tr], names, val_counts, y[va],
-                               KernelConfig(ridge=lam))
-        add(f"MinMax kernel ridge, counts, lambda={lam:g}"
-            + (" (the screen's)" if lam == KernelConfig().ridge else ""),
-            surrogate.predict_counts(val_counts), time.perf_counter() - t0)
+        surrogate = fit_kernel(train_mols, y[tr], names, val_mols, y[va],
+                               KernelConfig(ridge=lam, descriptor_weight=weight))
+        add(f"MinMax kernel ridge, counts{' + descriptors' if weight else ''}, lambda={lam:g}"
+            + (" (the screen's)" if (lam, weight) == (default.ridge, with_descriptors) else ""),
+            surrogate.predict_molecules(val_mols), time.perf_counter() - t0)
     if mlp:
         t0 = time.perf_counter()
         w1, b1, w2, b2 = (torch.from_numpy(a) for a in

@@ -18,7 +18,10 @@ differ only in how many of a request's candidates they look at and which one the
   than X training sd from its target, up to the pool.
 
 Each setting runs at each weight u of ``--uncertainties`` (``--screen_uncertainty``: the
-surrogate's spread in the screen's distance; ``u 0`` the predictions alone).
+surrogate's spread in the screen's distance; ``u 0`` the predictions alone). With
+``--descriptor_weight s`` the surrogate is refitted from the dataset with that weight of its
+descriptors' linear part (``dt.kernel.KernelConfig``; 0: the MinMax kernel alone) instead of
+the model's own, so that two surrogates can be compared on the same pool.
 
 The pool's candidates come from other random streams than ``generate.py``'s own draws, so a
 row matches ``bench/sampling.py``'s figures up to sampling noise, not exactly. Printed: the
@@ -43,11 +46,13 @@ from dt.cli import machine_line  # noqa: E402
 from dt.dataset import load_trajectories  # noqa: E402
 from dt.evaluation import TOLERANCE, evaluate_set, prepare_screen, target_levels  # noqa: E402
 from dt.files import write_text_atomic  # noqa: E402
+from dt.kernel import KernelConfig  # noqa: E402
 from dt.policy import Policy  # noqa: E402
 from dt.report import fmt, json_safe, markdown  # noqa: E402
 from dt.sampling import (DEFAULT_RERANK, Rollout, SamplingConfig, rollout,  # noqa: E402
                          sampling_at, screen)
 from dt.scoring import Scorer, default_workers  # noqa: E402
+from dt.surrogate import fit_for_screen, r2_text  # noqa: E402
 
 
 def parse_numbers(text: str, flag: str) -> list[float]:
@@ -77,11 +82,12 @@ def pooled_draw(pool: list[Rollout], n: int, size: int, k: int):
     return draw
 
 
-def spread_quarters(policy: Policy, pool: list[Rollout]) -> dict[str, dict[str, list[float]]]:
-    """How the surrogate's error grows with its spread on the pool: for each objective, the
-    candidates split into quarters by the predicted sd, and each quarter's mean |prediction −
-    achieved| and largest sd. {name: {"mae": [4], "upper": [4]}}; a measured objective (no
-    achieved value) is left out."""
+def spread_quarters(policy: Policy, pool: list[Rollout]) -> dict[str, dict]:
+    """How the surrogate errs on the pool: for each objective, its mean |prediction −
+    achieved| ("all_mae") and mean prediction − achieved ("mean_error") over the candidates,
+    and, with the candidates split into quarters by the predicted sd, each quarter's mean
+    |error| and largest sd. {name: {"all_mae", "mean_error", "mae": [4], "upper": [4]}}; a
+    measured objective (no achieved value) is left out."""
     pred, sd = policy.surrogate.predict([r.smiles for r in pool])  # [P, K]
     achieved = np.stack([r.achieved for r in pool])  # [P, K]
     out = {}
@@ -90,9 +96,11 @@ def spread_quarters(policy: Policy, pool: list[Rollout]) -> dict[str, dict[str, 
         if ok.sum() < 4:
             continue
         order = np.argsort(sd[ok, j], kind="stable")
-        err = np.abs(pred[ok, j] - achieved[ok, j])[order]
+        signed = (pred[ok, j] - achieved[ok, j])[order]
+        err = np.abs(signed)
         parts = np.array_split(np.arange(len(order)), 4)
-        out[name] = {"mae": [float(err[q].mean()) for q in parts],
+        out[name] = {"all_mae": float(err.mean()), "mean_error": float(signed.mean()),
+                     "mae": [float(err[q].mean()) for q in parts],
                      "upper": [float(sd[ok, j][order][q[-1]]) for q in parts]}
     return out
 
@@ -110,6 +118,9 @@ def main(argv=None) -> int:
                     help="the screen's uncertainty weights to compare (--screen_uncertainty)")
     ap.add_argument("--targets", type=int, default=7, help="target levels (as bench/quality.py)")
     ap.add_argument("--per_target", type=int, default=64, help="requests per target")
+    ap.add_argument("--descriptor_weight", type=float, default=None,
+                    help="refit the surrogate from the dataset with this weight of its "
+                         "descriptors (0: the MinMax kernel alone); default: the model's own")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -121,6 +132,8 @@ def main(argv=None) -> int:
                              f"{args.k}, pool {args.pool}")
         if args.targets < 1 or args.per_target < 1:
             raise ValueError("--targets and --per_target must be at least 1")
+        if args.descriptor_weight is not None and not args.descriptor_weight >= 0:
+            raise ValueError(f"--descriptor_weight must be >= 0, got {args.descriptor_weight}")
         data = load_trajectories(args.dataset)
         policy = Policy.load(args.model)
     except (OSError, ValueError) as err:
@@ -131,6 +144,11 @@ def main(argv=None) -> int:
         print(f"error: {args.model} is a prior: it has no objective to target", file=sys.stderr)
         return 2
     try:
+        if args.descriptor_weight is not None:
+            policy.surrogate = fit_for_screen(
+                data, names, KernelConfig(descriptor_weight=args.descriptor_weight))
+            print(f"surrogate refitted from {args.dataset} with descriptor weight "
+                  f"{args.descriptor_weight:g}: {r2_text(policy.surrogate.validation)}")
         for line in prepare_screen(policy, data, args.seed):
             print(f"{line} ({args.dataset})")
     except ValueError as err:
@@ -154,6 +172,8 @@ def main(argv=None) -> int:
         return 2
     spread = spread_quarters(policy, pool)
     for name, q in spread.items():
+        print(f"{name}: the surrogate's mean |error| on the pool {q['all_mae']:.3g}, mean error "
+              f"(predicted - achieved) {q['mean_error']:+.3g}")
         print(f"{name}: the surrogate's mean |error| on the pool by quarter of its spread, "
               f"lowest first: " + " / ".join(f"{e:.3g} (sd up to {top:.3g})"
                                              for e, top in zip(q["mae"], q["upper"])))
@@ -188,6 +208,7 @@ def main(argv=None) -> int:
     if args.json:
         write_text_atomic(args.json, json.dumps(json_safe(
             {"model": args.model, "dataset": args.dataset, "targets": how, "pool": args.pool,
+             "descriptor_weight": args.descriptor_weight,
              "k": args.k, "seed": args.seed, "temperature": t, "guidance": w,
              "machine": machine_line(), "spread_quarters": spread, "rows": rows}), indent=1))
         print(f"wrote {args.json}")

@@ -8,12 +8,15 @@ no oracle: it is the generate-then-screen step of a campaign, with the QSAR mode
 allow.
 
 * Surrogate: :class:`dt.kernel.KernelSurrogate`, kernel ridge regression with the MinMax
-  kernel over Morgan count fingerprints, fitted on every objective: the training split's
-  final molecules and their returns (a return is the final molecule's value: dense rewards
-  sum to it, a terminal one is it). Scored on the validation split (R², MAE in
-  ``surrogate/surrogate.json`` and the model's metadata). Fitting takes seconds to a minute
-  (one Cholesky factorisation of the [N, N] kernel). Models saved before it have the ridge
-  ensemble of ``dt.proxy`` (``surrogate/proxy.json``) and still load.
+  kernel over Morgan count fingerprints plus a linear kernel on descriptors of fragment
+  commonness and skeletal complexity (``dt.descriptors``), fitted on every objective: the
+  training split's final molecules and their returns (a return is the final molecule's
+  value: dense rewards sum to it, a terminal one is it). Scored on the validation split (R²,
+  MAE in ``surrogate/surrogate.json`` and the model's metadata). Fitting takes seconds to a
+  minute (one Cholesky factorisation of the [N, N] kernel). Models saved before it have the
+  ridge ensemble of ``dt.proxy`` (``surrogate/proxy.json``), and models saved before the
+  descriptors a MinMax-only kernel surrogate (format version 1); both still load and screen
+  as they did, and a benchmark refits them (:func:`predates_descriptors`).
 * Choice: the smallest sum over objectives of ((prediction − target) / training sd)²; the
   first such candidate on a tie, a candidate that is no molecule never. With
   ``--screen_uncertainty`` u > 0 (default 0), u spread² / training sd² is added for each
@@ -51,7 +54,8 @@ from pathlib import Path
 import numpy as np
 
 from dt.dataset import LoadedData
-from dt.kernel import CONFIG, MIN_TRAIN, MIN_VALIDATION, KernelSurrogate, fit_kernel, smiles_counts
+from dt.kernel import (CONFIG, MIN_TRAIN, MIN_VALIDATION, KernelConfig, KernelSurrogate, featurize,
+                       fit_kernel)
 from dt.proxy import CONFIG as PROXY_CONFIG
 from dt.proxy import Proxy
 
@@ -66,25 +70,28 @@ def _finite_rows(smiles, returns: np.ndarray) -> tuple[list[str], np.ndarray]:
     return [s for s, k in zip(smiles, keep) if k], returns[keep]
 
 
-def fit_surrogate(data: LoadedData, names: list[str]) -> KernelSurrogate | None:
-    """The surrogate of a scored dataset's objectives ``names``: fitted on the training
-    split's final molecules and returns, scored on the validation split. None for a dataset
-    without objectives (a prior's), without a validation split, or with fewer usable
-    molecules than :data:`dt.kernel.MIN_TRAIN` / :data:`dt.kernel.MIN_VALIDATION`."""
+def fit_surrogate(data: LoadedData, names: list[str],
+                  cfg: KernelConfig | None = None) -> KernelSurrogate | None:
+    """The surrogate of a scored dataset's objectives ``names``: fitted (``cfg``, default
+    :class:`dt.kernel.KernelConfig`) on the training split's final molecules and returns,
+    scored on the validation split. None for a dataset without objectives (a prior's),
+    without a validation split, or with fewer usable molecules than
+    :data:`dt.kernel.MIN_TRAIN` / :data:`dt.kernel.MIN_VALIDATION`."""
     if not names or data.validation is None:
         return None
     smiles, y = _finite_rows(data.train.smiles, data.train.returns)
     val_smiles, val_y = _finite_rows(data.validation.smiles, data.validation.returns)
-    counts, val_counts = smiles_counts(smiles), smiles_counts(val_smiles)
-    if counts.ok.sum() < MIN_TRAIN or val_counts.ok.sum() < MIN_VALIDATION:
+    mols, val_mols = featurize(smiles), featurize(val_smiles)
+    if mols.ok.sum() < MIN_TRAIN or val_mols.ok.sum() < MIN_VALIDATION:
         return None
-    return fit_kernel(counts, y, list(names), val_counts, val_y)
+    return fit_kernel(mols, y, list(names), val_mols, val_y, cfg)
 
 
-def fit_for_screen(data: LoadedData, names: list[str]) -> KernelSurrogate:
+def fit_for_screen(data: LoadedData, names: list[str],
+                   cfg: KernelConfig | None = None) -> KernelSurrogate:
     """:func:`fit_surrogate`, for a model that has none but is asked to screen (a benchmark's
     model trained before the screen existed); ValueError (one line) when none can be fitted."""
-    surrogate = fit_surrogate(data, names)
+    surrogate = fit_surrogate(data, names, cfg)
     if surrogate is None:
         raise ValueError("too few scored molecules (training and validation) to fit a "
                          "surrogate for the screen")
@@ -117,6 +124,14 @@ def load_surrogate(model_dir: str | Path) -> Surrogate | None:
     if (d / PROXY_CONFIG).exists() and not (d / CONFIG).exists():  # saved before the kernel
         return Proxy.load(d)
     return KernelSurrogate.load(d)
+
+
+def predates_descriptors(surrogate: Surrogate) -> bool:
+    """Whether a model's surrogate was fitted before the kernel had its descriptors' linear
+    part (``dt.descriptors``): the ridge ensemble, or a version-1 kernel surrogate. One fitted
+    with ``descriptor_weight`` 0 on purpose does not."""
+    return (not isinstance(surrogate, KernelSurrogate)
+            or "descriptor_weight" not in surrogate.info.get("fit", {}))
 
 
 def summary(surrogate: Surrogate) -> dict:

@@ -200,3 +200,29 @@ def test_evaluate_a_checkpoint(tiny_model, tiny_dataset, tiny_dataset_multi):
     np.testing.assert_array_equal(given["targets"]["levels"], [[0.5]])
     with pytest.raises(ValueError, match="not the dataset's"):
         evaluation.evaluate(tiny_model, tiny_dataset_multi, per_target=1)
+
+
+def test_prepare_screen_refits_a_surrogate_that_predates_the_descriptors(tiny_model,
+                                                                          tiny_dataset):
+    from dt.dataset import load_trajectories
+    from dt.kernel import KernelConfig, featurize, fit_kernel
+    from dt.policy import Policy
+    from dt.surrogate import predates_descriptors
+
+    policy, data = Policy.load(tiny_model), load_trajectories(tiny_dataset)
+    assert policy.surrogate is not None and not predates_descriptors(policy.surrogate)
+    assert not [line for line in evaluation.prepare_screen(policy, data) if "surrogate" in line]
+    # as a version-1 file loads: no linear part, and a fit record without the weight
+    smiles = data.train.smiles
+    old = fit_kernel(featurize(smiles), data.train.returns, policy.names, featurize(smiles),
+                     data.train.returns, KernelConfig(descriptor_weight=0))
+    del old.info["fit"]["descriptor_weight"]
+    policy.surrogate = old
+    lines = evaluation.prepare_screen(policy, data)
+    assert any("predates the surrogate's descriptors" in line for line in lines)
+    assert policy.surrogate.linear is not None and not predates_descriptors(policy.surrogate)
+    # one fitted without descriptors on purpose is kept
+    policy.surrogate = fit_kernel(featurize(smiles), data.train.returns, policy.names,
+                                  featurize(smiles), data.train.returns,
+                                  KernelConfig(descriptor_weight=0))
+    assert not [line for line in evaluation.prepare_screen(policy, data) if "surrogate" in line]

@@ -11,8 +11,8 @@ from rdkit import Chem
 from rdkit.Chem import Descriptors, rdFingerprintGenerator
 
 from dt import kernel
-from dt.kernel import (COUNT_CAP, Counts, KernelConfig, KernelError, KernelSurrogate, fit_kernel,
-                       minmax_kernel, smiles_counts)
+from dt.kernel import (COUNT_CAP, Counts, KernelConfig, KernelError, KernelSurrogate, featurize,
+                       fit_kernel, minmax_kernel, smiles_counts)
 from dt.proxy import ProxyError
 
 SMILES = ["CCO", "CCCO", "c1ccccc1", "c1ccccc1O", "CC(=O)Nc1ccc(O)cc1", "CCN(CC)CC",
@@ -64,43 +64,88 @@ def _logp(smiles):
     return np.array([[Descriptors.MolLogP(Chem.MolFromSmiles(s))] for s in smiles])
 
 
-def test_fit_interpolates_its_training_molecules_and_scores_validation():
-    train, val = smiles_counts(SMILES[:20]), smiles_counts(SMILES[20:])
+@pytest.mark.parametrize("weight", [0.0, 1.0])
+def test_fit_interpolates_its_training_molecules_and_scores_validation(weight):
+    train, val = featurize(SMILES[:20]), featurize(SMILES[20:])
     s = fit_kernel(train, _logp(SMILES[:20]), ["logp"], val, _logp(SMILES[20:]),
-                   KernelConfig(ridge=1e-4))
-    # a tiny ridge: the training molecules' own values come back
-    assert s.predict(SMILES[:20])[0][:, 0] == pytest.approx(_logp(SMILES[:20])[:, 0], abs=1e-2)
+                   KernelConfig(ridge=1e-4, descriptor_weight=weight))
+    assert (s.linear is None) == (weight == 0)
+    # a tiny ridge: the training molecules' own values come back. With the linear part they
+    # do for the features they were fitted with, each left out of its own fragment counts;
+    # asked again as SMILES, a training molecule is counted in its own frequencies
+    k = minmax_kernel(s.train, s.train) @ s.alpha  # [20, 1]
+    if weight:
+        k += s.train_linear @ (s.train_linear.T @ s.alpha)
+    fitted = k[:, 0].double().numpy() * s.std[0] + s.mean[0]
+    assert fitted == pytest.approx(_logp(SMILES[:20])[:, 0], abs=1e-2)
+    if not weight:
+        assert s.predict(SMILES[:20])[0][:, 0] == pytest.approx(fitted, abs=1e-5)
     assert s.validation["molecules"] == 6 and set(s.validation["r2"]) == {"logp"}
     pred, spread = s.predict(["CCO", "garbage"])
     assert np.isfinite(pred[0, 0]) and np.isnan(pred[1, 0]) and np.isnan(spread[1]).all()
     assert 0 <= spread[0, 0] < s.std[0]
 
 
-def test_spread_is_the_gaussian_process_posterior_sd(monkeypatch):
-    train, val = smiles_counts(SMILES[:20]), smiles_counts(SMILES[20:])
-    fit = lambda: fit_kernel(train, _logp(SMILES[:20]), ["logp"], val, _logp(SMILES[20:]),
-                             KernelConfig(ridge=0.03))
+@pytest.mark.parametrize("weight", [0.0, 1.0])
+def test_prediction_and_spread_are_the_gaussian_process_posterior(monkeypatch, weight):
+    train_smiles = SMILES[:20]
+    fit = lambda: fit_kernel(featurize(train_smiles), _logp(train_smiles), ["logp"],
+                             featurize(SMILES[20:]), _logp(SMILES[20:]),
+                             KernelConfig(ridge=0.03, descriptor_weight=weight))
     s = fit()
-    query = SMILES[:3] + ["CCCCCCCCCCCCCCCCCCCCBr", "garbage"]
+    query = SMILES[:3] + ["CCCCCCCCCCCCCCCCCCCCBr", "C1CC2CCC1C2", "garbage"]
     pred, spread = s.predict(query)
-    # known answer, in float64: sd = training sd sqrt(1 - k^T (K + λI)^-1 k), all 20 molecules
-    gram = minmax_kernel(train, train).double().numpy() + 0.03 * np.eye(20)
-    k = minmax_kernel(smiles_counts(query[:4]), train).double().numpy()  # [4, 20]
-    var = 1 - np.einsum("ij,ij->i", k, np.linalg.solve(gram, k.T).T)
-    expected = s.std[0] * np.sqrt(var)
-    assert spread[:4, 0] == pytest.approx(expected, abs=1e-3 * s.std[0])
-    assert np.isnan(spread[4, 0]) and np.isnan(pred[4, 0])
+    # known answers in float64, all 20 molecules: mean = k^T (K + λI)^-1 z, sd = training sd
+    # sqrt(k(x, x) - k^T (K + λI)^-1 k), K the whole kernel (MinMax + the linear part). The
+    # training molecules' linear features leave each out of its own fragment counts, so the
+    # training kernel is built from the stored features, not from the SMILES again.
+    gram = minmax_kernel(s.train, s.train).double().numpy()
+    if weight:
+        u = s.train_linear.double().numpy()
+        gram += u @ u.T
+        assert u.shape == (20, len(kernel.DESCRIPTORS))
+    gram += 0.03 * np.eye(20)
+    fq = featurize(query[:5])
+    k = minmax_kernel(fq.counts, s.train).double().numpy()  # [5, 20]
+    prior = np.ones(5)
+    if weight:
+        uq = s.linear.features(fq.skeletons).double().numpy()  # [5, D]
+        k += uq @ u.T
+        prior += (uq ** 2).sum(1)
+    z = (_logp(train_smiles)[:, 0] - s.mean[0]) / s.std[0]
+    assert pred[:5, 0] == pytest.approx(k @ np.linalg.solve(gram, z) * s.std[0] + s.mean[0],
+                                        abs=1e-3)
+    var = prior - np.einsum("ij,ij->i", k, np.linalg.solve(gram, k.T).T)
+    assert spread[:5, 0] == pytest.approx(s.std[0] * np.sqrt(var), abs=1e-3 * s.std[0])
+    assert np.isnan(spread[5, 0]) and np.isnan(pred[5, 0])
     assert spread[:3, 0].max() < 0.3 * s.std[0] < spread[3, 0]  # a training molecule vs none like it
-    assert s.predict_counts(smiles_counts(query)) == pytest.approx(pred, nan_ok=True)
+    assert s.predict_molecules(featurize(query)) == pytest.approx(pred, nan_ok=True)
     # conditioned on fewer molecules the spread can only widen: an upper bound
     monkeypatch.setattr(kernel, "SPREAD_MOLECULES", 5)
     _, wider = fit().predict(query)
-    assert (wider[:4, 0] >= spread[:4, 0] - 1e-5).all() and (wider[:4, 0] > spread[:4, 0]).any()
+    assert (wider[:5, 0] >= spread[:5, 0] - 1e-5).all() and (wider[:5, 0] > spread[:5, 0]).any()
+
+
+def test_the_descriptors_reach_what_the_fingerprint_does_not():
+    # The value is the share of a molecule's environments that no other training molecule
+    # has: a pure descriptor function, which the linear part can fit and MinMax alone cannot
+    # extrapolate to a molecule made only of foreign environments.
+    train = SMILES[:20]
+    y = featurize(train)
+    from dt.descriptors import FragmentTable, describe
+    unseen = describe(y.skeletons, FragmentTable.count(y.skeletons), leave_out=True)[:, 1:2]
+    errors = {}
+    for weight in (0.0, 1.0):
+        s = fit_kernel(featurize(train), unseen, ["unseen"], featurize(SMILES[20:]),
+                       np.zeros((6, 1)), KernelConfig(descriptor_weight=weight))
+        pred = s.predict(["FC(F)(F)S(F)(F)(F)(F)F"])[0][0, 0]  # nothing like it in training
+        errors[weight] = abs(pred - 1.0)
+    assert errors[1.0] < 0.5 * errors[0.0]
 
 
 def test_fit_samples_at_most_max_molecules_by_seed(monkeypatch):
     monkeypatch.setattr(kernel, "MAX_MOLECULES", 12)
-    train, val = smiles_counts(SMILES[:20]), smiles_counts(SMILES[20:])
+    train, val = featurize(SMILES[:20]), featurize(SMILES[20:])
     y, vy = _logp(SMILES[:20]), _logp(SMILES[20:])
     a = fit_kernel(train, y, ["logp"], val, vy)
     b = fit_kernel(train, y, ["logp"], val, vy)
@@ -111,20 +156,23 @@ def test_fit_samples_at_most_max_molecules_by_seed(monkeypatch):
 
 
 def test_fit_refuses_too_little_or_non_finite_data():
-    val = smiles_counts(SMILES[20:])
+    val = featurize(SMILES[20:])
     with pytest.raises(KernelError, match="at least 20 training"):
-        fit_kernel(smiles_counts(SMILES[:5]), _logp(SMILES[:5]), ["logp"], val,
+        fit_kernel(featurize(SMILES[:5]), _logp(SMILES[:5]), ["logp"], val,
                    _logp(SMILES[20:]))
     y = _logp(SMILES[:20])
     y[3] = np.nan
     with pytest.raises(KernelError, match="not finite"):
-        fit_kernel(smiles_counts(SMILES[:20]), y, ["logp"], val, _logp(SMILES[20:]))
+        fit_kernel(featurize(SMILES[:20]), y, ["logp"], val, _logp(SMILES[20:]))
+    with pytest.raises(KernelError, match="descriptor_weight"):
+        fit_kernel(featurize(SMILES[:20]), _logp(SMILES[:20]), ["logp"], val, _logp(SMILES[20:]),
+                   KernelConfig(descriptor_weight=-1))
 
 
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory):
-    s = fit_kernel(smiles_counts(SMILES[:20]), _logp(SMILES[:20]), ["logp"],
-                   smiles_counts(SMILES[20:]), _logp(SMILES[20:]))
+    s = fit_kernel(featurize(SMILES[:20]), _logp(SMILES[:20]), ["logp"],
+                   featurize(SMILES[20:]), _logp(SMILES[20:]))
     d = tmp_path_factory.mktemp("kernel") / "surrogate"
     s.save(d)
     return s, d
@@ -135,8 +183,24 @@ def test_files_round_trip(saved):
     again = KernelSurrogate.load(d)
     assert again.names == ["logp"] and again.info["validation"] == s.validation
     assert np.array_equal(again.predict(SMILES)[0], s.predict(SMILES)[0])
+    assert np.array_equal(again.predict(SMILES)[1], s.predict(SMILES)[1])
     config = json.loads((d / kernel.CONFIG).read_text())
-    assert config["model"] == "minmax_kernel_ridge" and config["fit"]["ridge"] == 0.03
+    assert config["model"] == "minmax_plus_linear_descriptor_kernel_ridge"
+    assert config["fit"]["ridge"] == 0.03 and config["version"] == 2
+    assert config["descriptors"]["names"] == list(kernel.DESCRIPTORS)
+
+
+def test_a_version_1_surrogate_still_loads_as_the_minmax_kernel(tmp_path):
+    s = fit_kernel(featurize(SMILES[:20]), _logp(SMILES[:20]), ["logp"],
+                   featurize(SMILES[20:]), _logp(SMILES[20:]), KernelConfig(descriptor_weight=0))
+    d = s.save(tmp_path / "surrogate")
+    config = json.loads((d / kernel.CONFIG).read_text())
+    del config["descriptors"]  # as version 1 wrote it
+    config.update(version=1, model="minmax_kernel_ridge")
+    (d / kernel.CONFIG).write_text(json.dumps(config))
+    old = KernelSurrogate.load(d)
+    assert old.linear is None
+    assert np.array_equal(old.predict(SMILES)[0], s.predict(SMILES)[0])
 
 
 @pytest.mark.parametrize("damage, message", [
@@ -144,6 +208,7 @@ def test_files_round_trip(saved):
     ("garbage", "corrupted"),
     ("format", "not a molDT kernel surrogate"),
     ("version", "version 99"),
+    ("descriptors", "descriptors"),
 ])
 def test_damaged_files_are_one_line_errors(saved, tmp_path, damage, message):
     import shutil
@@ -157,7 +222,12 @@ def test_damaged_files_are_one_line_errors(saved, tmp_path, damage, message):
     elif damage == "garbage":
         (copy / kernel.WEIGHTS).write_bytes(b"garbage")
     else:
-        config.update(format="other") if damage == "format" else config.update(version=99)
+        if damage == "format":
+            config.update(format="other")
+        elif damage == "version":
+            config.update(version=99)
+        else:
+            config["descriptors"]["names"] = ["heavy_atoms"]
         (copy / kernel.CONFIG).write_text(json.dumps(config))
     with pytest.raises(ProxyError, match=message) as err:
         KernelSurrogate.load(copy)
