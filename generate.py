@@ -39,7 +39,7 @@ from dt.policy import (Policy, SamplingError, extrapolation_warning, parse_targe
 from dt.sampling import (DEFAULT_RERANK, SamplingConfig, check_config, rollout,  # noqa: E402
                          sampling_at)
 from dt.selection import Acceptance, draw  # noqa: E402
-from dt.surrogate import r2_text  # noqa: E402
+from dt.surrogate import predates_descriptors, r2_text  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
 
@@ -327,6 +327,10 @@ def main(argv: list[str] | None = None) -> int:
                  f"{cfg.screen_uncertainty:g} x its uncertainty)" if cfg.screen_uncertainty else
                  " by predicted distance to the target")
               + f" ({r2_text(policy.surrogate.validation)})")
+        if predates_descriptors(policy.surrogate):
+            print("note: this model's surrogate predates the surrogate's descriptors "
+                  "(dt/descriptors.py) and screens as it did; retraining fits the current one, "
+                  "which predicts unusual candidates better (README, \"Training\")")
     if args.out:
         write_csv(args.out, rows)
         print(f"wrote {args.out}")
