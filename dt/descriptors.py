@@ -85,6 +85,17 @@ def csr_rows(indptr: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
             np.repeat(lo, lengths) + run_index(lengths))
 
 
+def pack_rows(rows: Sequence[tuple[np.ndarray, ...] | None], dtypes: Sequence[type]
+              ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Per-molecule rows of equally long arrays (None: a molecule with none) as one CSR
+    layout: (row pointers [len(rows) + 1] int64, each array concatenated, as ``dtypes``)."""
+    kept = [r for r in rows if r is not None]
+    lengths = [0 if r is None else len(r[0]) for r in rows]
+    arrays = [np.concatenate([r[i] for r in kept]).astype(dt) if kept else np.zeros(0, dt)
+              for i, dt in enumerate(dtypes)]
+    return np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64), arrays
+
+
 def _structure(mol: Chem.Mol) -> list[float]:
     """The STRUCTURE counts of one molecule."""
     rings = mol.GetRingInfo()
@@ -111,15 +122,13 @@ def skeleton_row(mol: Chem.Mol | None) -> Row:
 
 def skeletons_of_rows(rows: Sequence[Row]) -> Skeletons:
     """The :class:`Skeletons` of :func:`skeleton_row` results, in order."""
-    kept = [r for r in rows if r is not None]
-    lengths = [0 if r is None else len(r[0]) for r in rows]
+    indptr, (ids, counts) = pack_rows([None if r is None else r[:2] for r in rows],
+                                      (np.int64, np.int64))
     structure = np.full((len(rows), len(STRUCTURE)), np.nan)
     for i, r in enumerate(rows):
         if r is not None:
             structure[i] = r[2]
-    cat = (lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64))
-    return Skeletons(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-                     cat([r[0] for r in kept]), cat([r[1] for r in kept]), structure)
+    return Skeletons(indptr, ids, counts, structure)
 
 
 def skeletons(mols: Sequence[Chem.Mol | None]) -> Skeletons:
@@ -143,9 +152,9 @@ class FragmentTable:
 
     def molecules_with(self, ids: np.ndarray) -> np.ndarray:
         """[len(ids)] int64: the training molecules that have each environment (0: none)."""
-        at = np.searchsorted(self.ids, ids).clip(max=max(len(self.ids) - 1, 0))
         if not len(self.ids):
             return np.zeros(len(ids), np.int64)
+        at = np.searchsorted(self.ids, ids).clip(max=len(self.ids) - 1)
         return np.where(self.ids[at] == ids, self.molecules[at], 0)
 
 
@@ -161,6 +170,5 @@ def describe(sk: Skeletons, table: FragmentTable, leave_out: bool = False) -> np
     if len(w):
         out[sk.ok, 0] = np.add.reduceat(w * np.log1p(np.maximum(seen, 0)), starts) / total
         out[sk.ok, 1] = np.add.reduceat(w * (seen <= 0), starts) / total
-    out[:, 2:] = sk.structure
-    out[~sk.ok] = np.nan
+    out[:, 2:] = sk.structure  # NaN rows already where a molecule did not parse
     return out

@@ -64,7 +64,7 @@ from rdkit.Chem import rdFingerprintGenerator
 
 from dt.chem import quiet_rdkit, to_mol
 from dt.descriptors import (DESCRIPTORS, ENV_RADIUS, FragmentTable, Skeletons, csr_rows, describe,
-                            run_index, skeleton_row, skeletons_of_rows)
+                            pack_rows, run_index, skeleton_row, skeletons_of_rows)
 from dt.files import file_digest, read_config_and_tensors, write_atomic, write_text_atomic
 from dt.proxy import ProxyError, metrics
 
@@ -163,19 +163,8 @@ def _fingerprint_row(mol) -> tuple[np.ndarray, np.ndarray] | None:
 
 def _counts_of_rows(rows: Sequence[tuple[np.ndarray, np.ndarray] | None]) -> Counts:
     """The :class:`Counts` of :func:`_fingerprint_row` results, in order."""
-    kept = [r for r in rows if r is not None]
-    lengths = [0 if r is None else len(r[0]) for r in rows]
-    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))
-    return Counts(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-                  cat([r[0] for r in kept], np.int32), cat([r[1] for r in kept], np.uint8),
-                  np.array([r is not None for r in rows], dtype=bool))
-
-
-def smiles_counts(smiles: Sequence[str]) -> Counts:
-    """The capped count fingerprints of SMILES, one molecule at a time (a blank or
-    unparseable one gets no bits and ``ok`` False)."""
-    with quiet_rdkit():
-        return _counts_of_rows([_fingerprint_row(to_mol(s) if s else None) for s in smiles])
+    indptr, (bits, counts) = pack_rows(rows, (np.int32, np.uint8))
+    return Counts(indptr, bits, counts, np.array([r is not None for r in rows], dtype=bool))
 
 
 @dataclass
@@ -317,7 +306,7 @@ class KernelSurrogate:
             u = self.linear.features(mols.skeletons)  # [N, D]
             z += u @ self._linear_weights
         y = z.double().numpy() * self.std + self.mean
-        bad = ~(mols.ok if self.linear is not None else mols.counts.ok)
+        bad = ~mols.ok
         y[bad] = np.nan
         if not spread:
             return y, None

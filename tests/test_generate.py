@@ -115,20 +115,14 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
                           "uncertainty)") in cap.out
     assert "preferring" not in cap.out and "predates" not in cap.out
     # a model whose surrogate predates the descriptors (format 1) screens with it, and says so
-    from dt.kernel import CONFIG, KernelConfig, KernelSurrogate, featurize, fit_kernel
+    from conftest import save_version1_surrogate
     from dt.surrogate import SURROGATE_DIR
 
     v1 = tmp_path / "v1"
     shutil.copytree(tiny_model, v1, ignore=shutil.ignore_patterns("checkpoint-*"))
-    own = KernelSurrogate.load(v1 / SURROGATE_DIR)
     smiles = ["CCO", "CCN", "c1ccccc1", "CC(=O)O", "CCCC", "OCCO"] * 4
     y = np.arange(len(smiles), dtype=float)[:, None] / len(smiles)
-    fit_kernel(featurize(smiles), y, own.names, featurize(smiles), y,
-               KernelConfig(descriptor_weight=0)).save(v1 / SURROGATE_DIR)
-    config = json.loads((v1 / SURROGATE_DIR / CONFIG).read_text())
-    del config["descriptors"], config["fit"]["descriptor_weight"]
-    config.update(version=1, model="minmax_kernel_ridge")
-    (v1 / SURROGATE_DIR / CONFIG).write_text(json.dumps(config))
+    save_version1_surrogate(v1 / SURROGATE_DIR, smiles, y, ["qed"])
     code, cap = _main(capsys, "--model", str(v1), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0")
     assert code == 0 and "best of 8" in cap.out and "predates the surrogate's descriptors" in cap.out

@@ -12,7 +12,7 @@ from rdkit.Chem import Descriptors, rdFingerprintGenerator
 
 from dt import kernel
 from dt.kernel import (COUNT_CAP, Counts, KernelConfig, KernelError, KernelSurrogate, featurize,
-                       fit_kernel, minmax_kernel, smiles_counts)
+                       fit_kernel, minmax_kernel)
 from dt.proxy import ProxyError
 
 SMILES = ["CCO", "CCCO", "c1ccccc1", "c1ccccc1O", "CC(=O)Nc1ccc(O)cc1", "CCN(CC)CC",
@@ -45,14 +45,14 @@ def test_minmax_matches_a_brute_force_count_comparison():
                                  for s in SMILES], np.float64), COUNT_CAP)  # [N, 2048]
     want = (np.minimum(dense[:, None], dense[None]).sum(-1)
             / np.maximum(dense[:, None], dense[None]).sum(-1))
-    counts = smiles_counts(SMILES)
+    counts = featurize(SMILES).counts
     got = minmax_kernel(counts, counts, chunk=7).numpy()  # several chunks
     assert np.allclose(got, want, atol=1e-6)
     assert np.allclose(np.diag(got), 1.0)
 
 
 def test_counts_mark_bad_smiles_and_take_reorders():
-    counts = smiles_counts(["CCO", "", "not a smiles", "c1ccccc1"])
+    counts = featurize(["CCO", "", "not a smiles", "c1ccccc1"]).counts
     assert counts.ok.tolist() == [True, False, False, True]
     assert counts.sizes[1] == counts.sizes[2] == 0
     k = minmax_kernel(counts.take(np.array([3, 0])), counts).numpy()  # [2, 4]
@@ -191,13 +191,10 @@ def test_files_round_trip(saved):
 
 
 def test_a_version_1_surrogate_still_loads_as_the_minmax_kernel(tmp_path):
-    s = fit_kernel(featurize(SMILES[:20]), _logp(SMILES[:20]), ["logp"],
-                   featurize(SMILES[20:]), _logp(SMILES[20:]), KernelConfig(descriptor_weight=0))
-    d = s.save(tmp_path / "surrogate")
-    config = json.loads((d / kernel.CONFIG).read_text())
-    del config["descriptors"]  # as version 1 wrote it
-    config.update(version=1, model="minmax_kernel_ridge")
-    (d / kernel.CONFIG).write_text(json.dumps(config))
+    from conftest import save_version1_surrogate
+
+    d = tmp_path / "surrogate"
+    s = save_version1_surrogate(d, SMILES[:20], _logp(SMILES[:20]), ["logp"])
     old = KernelSurrogate.load(d)
     assert old.linear is None
     assert np.array_equal(old.predict(SMILES)[0], s.predict(SMILES)[0])
