@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -28,18 +28,18 @@ if __name__ == "__main__":
 import numpy as np  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.corpus_limits import PREFERRED, parse_preferences  # noqa: E402
-from dt.files import unwritable_reason  # noqa: E402
-from dt.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
+from dt.data.limits import PREFERRED, parse_preferences  # noqa: E402
+from dt.utils.files import unwritable_reason  # noqa: E402
+from dt.chem.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
                         internal_diversity, novelty, uniqueness)
-from dt.outputs import compound_rows, plot_calibration, write_csv, write_grid, write_sdf  # noqa: E402
-from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
-from dt.policy import (Policy, SamplingError, extrapolation_warning, parse_target,  # noqa: E402
+from dt.generate.outputs import compound_rows, plot_calibration, write_csv, write_grid, write_sdf  # noqa: E402
+from dt.mdp.scorer import Scorer, ScoringError, default_workers  # noqa: E402
+from dt.generate.policy import (Policy, SamplingError, extrapolation_warning, parse_target,  # noqa: E402
                        target_names)
-from dt.sampling import (DEFAULT_RERANK, SamplingConfig, check_config, rollout,  # noqa: E402
+from dt.generate.rollout import (DEFAULT_RERANK, SamplingConfig, check_config, rollout,  # noqa: E402
                          sampling_at)
-from dt.selection import Acceptance, draw  # noqa: E402
-from dt.surrogate import predates_descriptors, r2_text  # noqa: E402
+from dt.generate.selection import Acceptance, draw  # noqa: E402
+from dt.surrogates.surrogate import predates_descriptors, r2_text  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
 
@@ -329,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
               + f" ({r2_text(policy.surrogate.validation)})")
         if predates_descriptors(policy.surrogate):
             print("note: this model's surrogate predates the surrogate's descriptors "
-                  "(dt/descriptors.py) and screens as it did; retraining fits the current one, "
+                  "(dt/surrogates/descriptors.py) and screens as it did; retraining fits the current one, "
                   "which predicts unusual candidates better (README, \"Training\")")
     if args.out:
         write_csv(args.out, rows)

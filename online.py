@@ -10,7 +10,7 @@ Decision Transformer recipe).
     python online.py --method a2c --help        # the flags of one method
 
 The budget counts oracle calls: distinct molecules scored (each new partial molecule an
-episode passes through is one; see dt/env.py; reinvent's prior reads no objective, so only
+episode passes through is one; see dt/online/env.py; reinvent's prior reads no objective, so only
 its finished molecules are scored). --out receives best.csv (the best compounds,
 with descriptors), oracle_calls.csv (every call: index, SMILES, score), top10.png (the mean of
 the 10 best against oracle calls) and summary.json; dt-online also writes model/, the fine-tuned
@@ -31,14 +31,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import (HelpFormatter, OneLineParser, UsageError, parse_bool,  # noqa: E402
+from dt.utils.cli import (HelpFormatter, OneLineParser, UsageError, parse_bool,  # noqa: E402
                     quiet_interrupts, run)
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
 
-from dt.agents import METHODS, method_module  # noqa: E402
-from dt.files import unwritable_dir_reason  # noqa: E402
+from dt.online.agents import METHODS, method_module  # noqa: E402
+from dt.utils.files import unwritable_dir_reason  # noqa: E402
 
 DEFAULT_METHOD = "ppo"
 ENV_STEPS_PER_CALL = 100  # the default cap on environment steps: this many per budgeted call
@@ -137,12 +137,12 @@ def main(argv: list[str] | None = None) -> int:
     if problem:
         return _fail(f"cannot write --out {out}: {problem}")
 
-    from dt.env import EnvError, MolEditEnv, Oracle, load_grammar
-    from dt.objectives import ObjectiveError, ObjectiveSet
-    from dt import online_outputs as report
-    from dt.outputs import write_csv
-    from dt.report import write_json
-    from dt.agents import Budget
+    from dt.online.env import EnvError, MolEditEnv, Oracle, load_grammar
+    from dt.mdp.objectives import ObjectiveError, ObjectiveSet
+    from dt.online import outputs as report
+    from dt.generate.outputs import write_csv
+    from dt.generate.report import write_json
+    from dt.online.agents import Budget
 
     module = method_module(args.method)
     try:
@@ -162,11 +162,11 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(err))
 
     budget = Budget(args.budget, args.max_env_steps or ENV_STEPS_PER_CALL * args.budget)
-    began = time.perf_counter()  # training runs on one torch thread (dt.agents)
+    began = time.perf_counter()  # training runs on one torch thread (dt.online.agents)
     result = module.train(make_env, method_args, args.seed, budget, progress=args.progress)
     elapsed = time.perf_counter() - began
 
-    log = oracle.log[:args.budget]  # a method may overshoot by a few calls (dt/ppo.py)
+    log = oracle.log[:args.budget]  # a method may overshoot by a few calls (dt/online/ppo.py)
     names = oracle.names
     curve = report.top_k_curve([c.score for c in log])
     best = report.best_rows(log, names, args.top)

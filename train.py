@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
@@ -26,15 +26,15 @@ if __name__ == "__main__":
 import transformers  # noqa: E402
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.calibration import CALIBRATION_MOLECULES, MAP_MIN_Z, calibrate_on_data  # noqa: E402
-from dt.prior import PriorError  # noqa: E402
-from dt.sampling import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS  # noqa: E402
-from dt.scoring import ScoringError  # noqa: E402
-from dt.surrogate import r2_text  # noqa: E402
-from dt.corpus import BuildError  # noqa: E402
-from dt.dataset import load_trajectories  # noqa: E402
-from dt.trajectories import BuildConfig, build_dataset  # noqa: E402
-from dt.training import (DTTrainingArguments, ModelArguments, TimeBudgetCallback,  # noqa: E402
+from dt.generate.calibration import CALIBRATION_MOLECULES, MAP_MIN_Z, calibrate_on_data  # noqa: E402
+from dt.train.prior import PriorError  # noqa: E402
+from dt.generate.rollout import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS  # noqa: E402
+from dt.mdp.scorer import ScoringError  # noqa: E402
+from dt.surrogates.surrogate import r2_text  # noqa: E402
+from dt.data.corpus import BuildError  # noqa: E402
+from dt.data.dataset import load_trajectories  # noqa: E402
+from dt.data.builder import BuildConfig, build_dataset  # noqa: E402
+from dt.train.trainer import (DTTrainingArguments, ModelArguments, TimeBudgetCallback,  # noqa: E402
                          TrainingError, is_main_process, last_checkpoint, train)
 
 DEFAULT_DATASET = "data/default-traj"
@@ -58,7 +58,7 @@ class ScriptArguments:
                 "--reject_unlikely (0: skip)."})
     target_map: bool = field(default=False, metadata={
         "help": "With calibration: also fit the target map (which return to condition on so "
-                "that the mean achieved value meets a target, dt.target_map) on as many more "
+                "that the mean achieved value meets a target, dt.generate.target_map) on as many more "
                 "validation returns, and save it when it lowers the calibration error "
                 "significantly. Off by default: on logP it lowered MAD by 12%% but cost "
                 "uniqueness and SA; on the main job's QED it was noise (BENCHMARKS.md)."})
@@ -123,7 +123,7 @@ def _check_model_args(m: ModelArguments) -> str | None:
 def stale_default_note(objectives: dict) -> str | None:
     """A note when the default dataset (its ``objectives.json``) was built with other reward
     forms than a default build gives now (before --rewards auto: dense QED), else None."""
-    from dt.objectives import DEFAULT_REWARDS, ObjectiveError, ObjectiveSet
+    from dt.mdp.objectives import DEFAULT_REWARDS, ObjectiveError, ObjectiveSet
 
     default = BuildConfig()
     try:

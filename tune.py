@@ -18,17 +18,17 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
 
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.corpus import BuildError  # noqa: E402
-from dt.prior import PriorError  # noqa: E402
-from dt.training import TrainingError  # noqa: E402
-from dt.tuning import SweepConfig, TuneError, best_config_line, run_sweep  # noqa: E402
+from dt.data.corpus import BuildError  # noqa: E402
+from dt.train.prior import PriorError  # noqa: E402
+from dt.train.trainer import TrainingError  # noqa: E402
+from dt.campaign.sweeps import SweepConfig, TuneError, best_config_line, run_sweep  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,7 @@
 
 Everything lives in W (JSON, Parquet, safetensors, each written atomically): a killed command
 loses at most itself and can be rerun; a second command on the same W while one runs fails at
-once with a clear error. dt/workbench.py and docs/workbench.md describe the state and rules.
+once with a clear error. dt/campaign/workbench.py and docs/workbench.md describe the state and rules.
 """
 
 from __future__ import annotations
@@ -23,13 +23,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.cli import (HelpFormatter, OneLineParser, UsageError, parse_bool,  # noqa: E402
+from dt.utils.cli import (HelpFormatter, OneLineParser, UsageError, parse_bool,  # noqa: E402
                     quiet_interrupts, run)
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
 
-from dt.workbench import UpdateSettings, Workbench, WorkbenchError  # noqa: E402
+from dt.campaign.workbench import UpdateSettings, Workbench, WorkbenchError  # noqa: E402
 
 
 
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"workbench {args.dir} created: objective {', '.join(st['objectives'])}, "
                   f"{st['observations']} observations in round 0")
         elif args.command == "suggest":
-            from dt.metrics import drift_profile
+            from dt.chem.metrics import drift_profile
 
             rows = Workbench(args.dir).suggest(args.n, args.target, args.out, args.oversample,
                                                args.filters, progress=args.progress)

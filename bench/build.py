@@ -23,11 +23,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from dt.grammar import Grammar  # noqa: E402
-from dt.objectives import ObjectiveSet  # noqa: E402
-from dt.scoring import Scorer  # noqa: E402
-from dt.corpus import DEFAULT_CORPUS, read_smiles  # noqa: E402
-from dt.trajectories import BuildConfig, build_dataset, encode_molecule  # noqa: E402
+from dt.mdp.grammar import Grammar  # noqa: E402
+from dt.mdp.objectives import ObjectiveSet  # noqa: E402
+from dt.mdp.scorer import Scorer  # noqa: E402
+from dt.data.corpus import DEFAULT_CORPUS, read_smiles  # noqa: E402
+from dt.data.builder import BuildConfig, build_dataset, encode_molecule  # noqa: E402
 
 
 def timed_build(n: int, workers: int, objective: str, out: Path) -> float:
@@ -62,7 +62,7 @@ def scoring_alone(n: int, objective: str, grammar: Grammar) -> tuple[float, int]
 def peak_rss_mb(n: int, objective: str) -> float:
     """Peak RSS (MB) of a fresh 1-worker build of n molecules, measured in a child."""
     code = (f"import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent.parent)!r});"
-            "import tempfile; from dt.trajectories import BuildConfig, build_dataset;"
+            "import tempfile; from dt.data.builder import BuildConfig, build_dataset;"
             f"d = tempfile.mkdtemp(); build_dataset(BuildConfig(max_molecules={n}, "
             f"objective={objective!r}, out=d + '/o', progress=False, rewards='dense'));"
             # VmHWM, not ru_maxrss: ru_maxrss survives exec, so a child would report the

@@ -3,7 +3,7 @@
 
 After training, ``train.py`` chooses a model's temperature and guidance weight by the
 calibration error (mean |achieved - target|) of n rollouts, one per target
-(``dt.calibration.choose_sampling``; n is ``--calibrate_rollouts``). This benchmark repeats
+(``dt.generate.calibration.choose_sampling``; n is ``--calibrate_rollouts``). This benchmark repeats
 that choice ``--draws`` times for each n of ``--sizes`` and each target scheme of
 ``--schemes``, with a new rollout seed on every draw:
 
@@ -33,14 +33,14 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from dt.calibration import (calibration_targets, choose_sampling,  # noqa: E402
+from dt.generate.calibration import (calibration_targets, choose_sampling,  # noqa: E402
                             realism_reference)
-from dt.cli import bar_options, machine_line  # noqa: E402
-from dt.dataset import load_trajectories  # noqa: E402
-from dt.evaluation import sampled_targets  # noqa: E402
-from dt.files import write_text_atomic  # noqa: E402
-from dt.policy import Policy, SamplingError  # noqa: E402
-from dt.scoring import Scorer, ScoringError, default_workers  # noqa: E402
+from dt.utils.cli import bar_options, machine_line  # noqa: E402
+from dt.data.dataset import load_trajectories  # noqa: E402
+from dt.generate.evaluation import sampled_targets  # noqa: E402
+from dt.utils.files import write_text_atomic  # noqa: E402
+from dt.generate.policy import Policy, SamplingError  # noqa: E402
+from dt.mdp.scorer import Scorer, ScoringError, default_workers  # noqa: E402
 
 
 SCHEMES = ("validation", "sweep")

@@ -16,7 +16,7 @@ Start: 500 logged compounds with their oracle values, a seeded sample of MOSES t
 Per round the report gives the best value and the top-10 mean (of everything observed, the
 logs included, and of the suggested compounds alone), the oracle calls spent, the drift
 figures of the batch (SA and QED means, PAINS+Brenk pass rate, share with a ring of 8+
-atoms: ``dt.metrics.drift_profile``, as generate.py prints them) and the wall time.
+atoms: ``dt.chem.metrics.drift_profile``, as generate.py prints them) and the wall time.
 
 Baselines at the same oracle calls (the calls after the logs):
 
@@ -25,7 +25,7 @@ Baselines at the same oracle calls (the calls after the logs):
   online      ``online.py --method M --objective <the oracle's spec>`` with that budget
               (REINFORCE, A2C, MaskablePPO). Their figures are read off their own oracle log
               at the workbench's call counts. They start without the logs, and every new
-              intermediate molecule of an episode is one of their calls (dt/env.py), so the
+              intermediate molecule of an episode is one of their calls (dt/online/env.py), so the
               comparison is at equal oracle calls, not equal information. ``dt-online`` cannot
               take part: it fine-tunes a model on its own (computed) objective, and the
               workbench's model knows only the measured column.
@@ -50,15 +50,15 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from dt.chem import canonical_smiles, to_mol  # noqa: E402
-from dt.cli import machine_info, machine_line  # noqa: E402
-from dt.corpus import sample_smiles  # noqa: E402
-from dt.files import write_atomic, write_text_atomic  # noqa: E402
-from dt.metrics import drift_profile  # noqa: E402
-from dt.objectives import ObjectiveSet  # noqa: E402
-from dt.online_outputs import top_k_curve  # noqa: E402
-from dt.report import write_json  # noqa: E402
-from dt.workbench import UpdateSettings, Workbench  # noqa: E402
+from dt.chem.molecules import canonical_smiles, to_mol  # noqa: E402
+from dt.utils.cli import machine_info, machine_line  # noqa: E402
+from dt.data.corpus import sample_smiles  # noqa: E402
+from dt.utils.files import write_atomic, write_text_atomic  # noqa: E402
+from dt.chem.metrics import drift_profile  # noqa: E402
+from dt.mdp.objectives import ObjectiveSet  # noqa: E402
+from dt.online.outputs import top_k_curve  # noqa: E402
+from dt.generate.report import write_json  # noqa: E402
+from dt.campaign.workbench import UpdateSettings, Workbench  # noqa: E402
 
 TARGET = "Cc1ccc(-c2cc(C(F)(F)F)nn2-c2ccc(S(N)(=O)=O)cc2)cc1"  # celecoxib
 ORACLE_SPEC = {"objectives": [{

@@ -30,10 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from dt.cli import machine_line  # noqa: E402
-from dt.scoring import Scorer  # noqa: E402
-from dt.policy import Policy  # noqa: E402
-from dt.sampling import SamplingConfig, rollout  # noqa: E402
+from dt.utils.cli import machine_line  # noqa: E402
+from dt.mdp.scorer import Scorer  # noqa: E402
+from dt.generate.policy import Policy  # noqa: E402
+from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
 
 
 @torch.no_grad()
@@ -128,7 +128,7 @@ def main() -> None:
                     help="target per objective for (b); default: the training median")
     ap.add_argument("--workers", default="0,1",
                     help="scoring worker counts for (b), comma-separated (0: score in this "
-                         "process; 1 or more: pipelined lanes, see dt.sampling)")
+                         "process; 1 or more: pipelined lanes, see dt.generate.rollout)")
     ap.add_argument("--skip_model", action="store_true", help="only (b)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3, help="best of N runs of each timing")

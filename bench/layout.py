@@ -24,13 +24,13 @@ import numpy as np  # noqa: E402
 import transformers  # noqa: E402
 from transformers import TrainerCallback  # noqa: E402
 
-from dt.metrics import calibration  # noqa: E402
-from dt.scoring import Scorer  # noqa: E402
-from dt.calibration import CALIBRATION_MOLECULES, calibrate_on_data  # noqa: E402
-from dt.policy import Policy  # noqa: E402
-from dt.sampling import SamplingConfig, rollout  # noqa: E402
-from dt.dataset import load_trajectories  # noqa: E402
-from dt.training import DTTrainingArguments, ModelArguments, TimeBudgetCallback, train  # noqa: E402
+from dt.chem.metrics import calibration  # noqa: E402
+from dt.mdp.scorer import Scorer  # noqa: E402
+from dt.generate.calibration import CALIBRATION_MOLECULES, calibrate_on_data  # noqa: E402
+from dt.generate.policy import Policy  # noqa: E402
+from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
+from dt.data.dataset import load_trajectories  # noqa: E402
+from dt.train.trainer import DTTrainingArguments, ModelArguments, TimeBudgetCallback, train  # noqa: E402
 
 
 class _StepClock(TrainerCallback):

@@ -18,7 +18,7 @@ rollouts each):
 
   default          the calibrated defaults (temperature; guidance w for prior_rd; the
                    target map, when calibration kept one)
-  no target map    the same, conditioned on the target itself (dt.target_map)
+  no target map    the same, conditioned on the target itself (dt.generate.target_map)
   w=0/1/2/4        guidance weights (prior_rd only; w=0 is the unconditional policy)
   no ring limits   the legal-action mask without the corpus's ring sizes
   reject unlikely  rollouts whose least likely step is below the 5% quantile of validation
@@ -48,20 +48,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from dt import metrics  # noqa: E402
-from dt.calibration import (CALIBRATION_MOLECULES, calibrate_on_data,  # noqa: E402
+from dt.chem import metrics# noqa: E402
+from dt.generate.calibration import (CALIBRATION_MOLECULES, calibrate_on_data,  # noqa: E402
                             loglik_threshold)
-from dt.chem import to_mol  # noqa: E402
-from dt.cli import machine_line  # noqa: E402
-from dt.corpus import sample_smiles  # noqa: E402
-from dt.files import write_text_atomic  # noqa: E402
-from dt.scores import LOWER_IS_BETTER  # noqa: E402
-from dt.prior import DEFAULT_PRIOR  # noqa: E402
-from dt.policy import Policy  # noqa: E402
-from dt.sampling import SamplingConfig, rollout  # noqa: E402
-from dt.scoring import Scorer, default_workers  # noqa: E402
-from dt.dataset import load_trajectories  # noqa: E402
-from dt.training import DTTrainingArguments, ModelArguments, train  # noqa: E402
+from dt.chem.molecules import to_mol  # noqa: E402
+from dt.utils.cli import machine_line  # noqa: E402
+from dt.data.corpus import sample_smiles  # noqa: E402
+from dt.utils.files import write_text_atomic  # noqa: E402
+from dt.chem.scores import LOWER_IS_BETTER  # noqa: E402
+from dt.train.prior import DEFAULT_PRIOR  # noqa: E402
+from dt.generate.policy import Policy  # noqa: E402
+from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
+from dt.mdp.scorer import Scorer, default_workers  # noqa: E402
+from dt.data.dataset import load_trajectories  # noqa: E402
+from dt.train.trainer import DTTrainingArguments, ModelArguments, train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SETTINGS = {

@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from dt.report import markdown  # noqa: E402
+from dt.generate.report import markdown  # noqa: E402
 
 HEADER = ["task", "dataset", "steps", "setting", "train s", "val loss",
           "MAD", "Spearman", "SA", "QED", "PAINS+Brenk", "ring 8+", "FCD", "drawn/kept",

@@ -7,33 +7,33 @@ the offline Decision Transformer and its online fine-tuning (dt-online) on the s
     python bench/online.py --tasks similarity --budgets 5000 --seeds 3
 
 Oracle calls are counted as ``online.py`` counts them: every molecule scored for the first
-time in a run, intermediate states included (``dt.env.Oracle``). The methods:
+time in a run, intermediate states included (``dt.online.env.Oracle``). The methods:
 
 * ``random``: molecules drawn without replacement from --random_corpus (MOSES train by
   default, not the embedded corpus the DT's datasets come from), one call each.
-* ``reinforce``, ``a2c``, ``ppo``: ``dt.reinforce``, ``dt.a2c``, ``dt.ppo`` with their
+* ``reinforce``, ``a2c``, ``ppo``: ``dt.online.reinforce``, ``dt.online.a2c``, ``dt.online.ppo`` with their
   default settings, on the shipped prior's grammar, stopped at the budget or after
   ENV_STEPS_PER_CALL x budget environment steps (a policy that only remakes molecules it has
   scored spends no calls; ``online.py``'s default cap is 100 x, too slow for 20,000 calls).
-* ``reinvent``: ``dt.reinvent`` (REINVENT from the shipped prior, PMO's settings), one call per
+* ``reinvent``: ``dt.online.reinvent`` (REINVENT from the shipped prior, PMO's settings), one call per
   new finished molecule; its step cap is REINVENT_STEPS_PER_CALL x budget (a molecule takes
   about 40 steps, so 20 x would stop it at half its budget with every molecule new).
 * ``dt-offline``: a DT fine-tuned from the prior (``train.py``'s default init) on a dataset
   of the embedded corpus's first molecules, as many as make about ``budget`` distinct scored
   states (train and validation splits), then sampled in batches of DT_ROLLOUTS closed-loop
-  rollouts at one fixed target, the dataset's best plus ``dt.odt``'s boost (0.5 return sd),
+  rollouts at one fixed target, the dataset's best plus ``dt.online.odt``'s boost (0.5 return sd),
   until its own calls reach the budget. Its row counts the generation's calls only; the row
   ``dt-offline+data`` puts the dataset's scored states first in the log (its molecules count
   as found), so that run spent dataset + budget calls and its AUC is over that total.
-* ``dt-online``: ``dt.odt`` from that same checkpoint, its buffer seeded with the dataset,
+* ``dt-online``: ``dt.online.odt`` from that same checkpoint, its buffer seeded with the dataset,
   for ``budget`` online calls (the dataset's cost comes on top, as for dt-offline+data).
 
-Per run: the AUC of the top-10 mean against oracle calls (``dt.online_outputs.auc``: the
+Per run: the AUC of the top-10 mean against oracle calls (``dt.online.outputs.auc``: the
 curve's mean over calls 1..budget, its last value held after a run that stopped early, as in
 PMO, Gao et al. 2022, whose published sums over its 23 tasks are REINVENT 14.2 and Graph GA
-13.75, other tasks, for orientation only), top-1/10/100 (``dt.metrics.top_k``), the internal
-diversity of the best 100 (``dt.metrics.internal_diversity``), their QED and SA means and
-PAINS + Brenk pass rate (``dt.metrics.drift_profile``), and wall time. Each cell is
+13.75, other tasks, for orientation only), top-1/10/100 (``dt.chem.metrics.top_k``), the internal
+diversity of the best 100 (``dt.chem.metrics.internal_diversity``), their QED and SA means and
+PAINS + Brenk pass rate (``dt.chem.metrics.drift_profile``), and wall time. Each cell is
 mean +- sd over the seeds. Datasets and models are cached under --work_dir by a hash of what
 determines them (``bench/quality_cache.py``), so a rerun reuses them. Each finished run's
 record is cached too (``--work_dir``/runs), keyed by everything that determines it and by a
@@ -62,8 +62,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.append(str(Path(__file__).resolve().parent))  # quality_cache, also when imported
 
-from dt.cli import machine_info  # noqa: E402
-from dt.report import fmt, markdown, write_json  # noqa: E402
+from dt.utils.cli import machine_info  # noqa: E402
+from dt.generate.report import fmt, markdown, write_json  # noqa: E402
 from quality_cache import ROOT, config_hash, determining, ensure_model  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"
@@ -193,9 +193,9 @@ def start_molecule(test_corpus: str, sample: int = 100) -> str:
     """The similarity task's reference: of ``sample`` MOSES test molecules drawn with seed 0,
     the one of lowest QED (the most room to improve, as the constrained-optimisation tasks
     of JT-VAE and PMO pick poor start molecules)."""
-    from dt.chem import to_mol
-    from dt.corpus import sample_smiles
-    from dt.scores import score_mol
+    from dt.chem.molecules import to_mol
+    from dt.data.corpus import sample_smiles
+    from dt.chem.scores import score_mol
 
     smiles = sample_smiles(test_corpus, sample, 0)
     qed = [score_mol("qed", to_mol(s)) for s in smiles]
@@ -208,9 +208,9 @@ def start_molecule(test_corpus: str, sample: int = 100) -> str:
 def molecules_for_budgets(budgets: list[int]) -> dict[int, int]:
     """Corpus lines (the embedded corpus, in order) whose molecules pass through about
     ``budget`` distinct states, each budget; counted with the prior's grammar, no scoring."""
-    from dt.corpus import DEFAULT_CORPUS, read_smiles
-    from dt.env import load_grammar
-    from dt.grammar import GrammarError
+    from dt.data.corpus import DEFAULT_CORPUS, read_smiles
+    from dt.online.env import load_grammar
+    from dt.mdp.grammar import GrammarError
 
     grammar, seen, out, lines = load_grammar(), set(), {}, 0
     for smi in read_smiles(DEFAULT_CORPUS):
@@ -233,8 +233,8 @@ def molecules_for_budgets(budgets: list[int]) -> dict[int, int]:
 
 def dataset_config(args, objective: str, molecules: int):
     """The BuildConfig of a task's DT dataset (``out`` still to be set)."""
-    from dt.corpus import DEFAULT_CORPUS
-    from dt.trajectories import BuildConfig
+    from dt.data.corpus import DEFAULT_CORPUS
+    from dt.data.builder import BuildConfig
 
     return BuildConfig(input=str(DEFAULT_CORPUS), objective=objective, out=".",
                        max_molecules=molecules, workers=args.workers, seed=0, val_fraction=0.05,
@@ -246,7 +246,7 @@ def dataset_config(args, objective: str, molecules: int):
 
 def ensure_dataset(args, task: str, objective: str, molecules: int, log) -> tuple[Path, dict]:
     """Build (or reuse) the task's dataset of the corpus's first ``molecules`` molecules."""
-    from dt.trajectories import build_dataset
+    from dt.data.builder import build_dataset
 
     cfg = dataset_config(args, objective, molecules)
     key = determining(asdict(cfg))
@@ -269,9 +269,9 @@ def ensure_dataset(args, task: str, objective: str, molecules: int, log) -> tupl
 def dataset_log(data) -> list:
     """The dataset's scored states as oracle calls, in build order (train, then validation):
     each molecule first reached by an episode, its values the cumulative rewards."""
-    from dt.env import OracleCall
-    from dt.grammar import Grammar
-    from dt.objectives import ObjectiveSet
+    from dt.online.env import OracleCall
+    from dt.mdp.grammar import Grammar
+    from dt.mdp.objectives import ObjectiveSet
 
     grammar = Grammar.from_json(data.meta.grammar)
     weights = ObjectiveSet.from_json(data.meta.objectives).signs()
@@ -293,7 +293,7 @@ def dataset_log(data) -> list:
 
 def prepend(first: list, then: list) -> list:
     """One log of ``first`` followed by the molecules of ``then`` not in it, renumbered."""
-    from dt.env import OracleCall
+    from dt.online.env import OracleCall
 
     seen = {c.smiles for c in first}
     rest = [c for c in then if c.smiles not in seen]
@@ -306,15 +306,15 @@ def prepend(first: list, then: list) -> list:
 @lru_cache(maxsize=1)
 def random_pool(path: str) -> tuple[str, ...]:
     """The non-empty SMILES of the random-search corpus, read once per process."""
-    from dt.corpus import read_smiles
+    from dt.data.corpus import read_smiles
     return tuple(s for s in read_smiles(path) if s)
 
 
 def run_random(objective: str, budget: int, seed: int, corpus: str) -> list:
     """Random search: seeded draws without replacement from the corpus, one call each."""
-    from dt.chem import canonical_smiles, quiet_rdkit, to_mol
-    from dt.env import Oracle
-    from dt.objectives import ObjectiveSet
+    from dt.chem.molecules import canonical_smiles, quiet_rdkit, to_mol
+    from dt.online.env import Oracle
+    from dt.mdp.objectives import ObjectiveSet
 
     oracle = Oracle(ObjectiveSet.parse(objective))
     pool = random_pool(corpus)
@@ -332,9 +332,9 @@ def run_random(objective: str, budget: int, seed: int, corpus: str) -> list:
 
 def run_agent(method: str, objective: str, budget: int, seed: int, odt_args=None) -> tuple:
     """An online method through its Python API, as ``online.py`` runs it; (log, TrainResult)."""
-    from dt.agents import Budget, method_module
-    from dt.env import MolEditEnv, Oracle, load_grammar
-    from dt.objectives import ObjectiveSet
+    from dt.online.agents import Budget, method_module
+    from dt.online.env import MolEditEnv, Oracle, load_grammar
+    from dt.mdp.objectives import ObjectiveSet
 
     module = method_module(method)
     method_args = odt_args if method == "dt-online" else module.Args()
@@ -360,11 +360,11 @@ def run_dt_offline(model_dir: Path, budget: int, seed: int) -> tuple[list, dict]
     step cap); (log, {"target", "rollouts", "env_steps", "stopped_by"})."""
     import torch
 
-    from dt.agents import Budget, Meter, one_thread
-    from dt.env import Oracle
-    from dt.odt import Args as OdtArgs, BudgetSpent, OracleScorer, target_returns
-    from dt.policy import Policy
-    from dt.sampling import SamplingConfig, rollout
+    from dt.online.agents import Budget, Meter, one_thread
+    from dt.online.env import Oracle
+    from dt.online.odt import Args as OdtArgs, BudgetSpent, OracleScorer, target_returns
+    from dt.generate.policy import Policy
+    from dt.generate.rollout import SamplingConfig, rollout
 
     policy = Policy.load(str(model_dir))
     oracle = Oracle(policy.objectives)
@@ -395,8 +395,8 @@ def run_dt_offline(model_dir: Path, budget: int, seed: int) -> tuple[list, dict]
 
 def measure(log: list, budget: int) -> dict:
     """The figures of one run's oracle log against its budget (see the module doc)."""
-    from dt.metrics import drift_profile, internal_diversity, top_k
-    from dt.online_outputs import auc, top_k_curve
+    from dt.chem.metrics import drift_profile, internal_diversity, top_k
+    from dt.online.outputs import auc, top_k_curve
 
     scores = [c.score for c in log]
     curve = top_k_curve(scores)
@@ -427,7 +427,7 @@ def run_cell(args, task: str, objective: str, budget: int, seed: int, method: st
     else:
         odt_args = None
         if method == "dt-online":
-            from dt.odt import Args as OdtArgs
+            from dt.online.odt import Args as OdtArgs
             odt_args = OdtArgs(model=str(dt["model"]), dataset=str(dt["dataset"]),
                                temperature=DT_TEMPERATURE,
                                entropy_target=args.entropy_target)
@@ -456,8 +456,8 @@ def run_cell(args, task: str, objective: str, budget: int, seed: int, method: st
 def prepare_dt(args, task: str, objective: str, budget: int, molecules: int, seed: int,
                log) -> dict:
     """The dataset (built once per task and budget) and the model (one per seed)."""
-    from dt.dataset import load_trajectories
-    from dt.online_outputs import top_k_curve
+    from dt.data.dataset import load_trajectories
+    from dt.online.outputs import top_k_curve
 
     ds_dir, ds_info = ensure_dataset(args, task, objective, molecules, log)
     data = load_trajectories(str(ds_dir))
@@ -594,7 +594,7 @@ def plot_task(path: Path, task: str, runs: dict, budgets: list[int]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dt.files import write_atomic
+    from dt.utils.files import write_atomic
 
     fig, axes = plt.subplots(1, len(budgets), figsize=(5.5 * len(budgets), 4), dpi=110,
                              squeeze=False)
@@ -650,7 +650,7 @@ def main(argv=None) -> int:
     import transformers
     from tqdm.auto import tqdm
 
-    from dt.cli import bar_options
+    from dt.utils.cli import bar_options
     transformers.logging.set_verbosity_error()
     datasets.disable_progress_bars()  # one bar: the runs'
     warnings.filterwarnings("ignore", message=".*use_cpu.*")

@@ -5,8 +5,8 @@
         --n_train 1000 5000 --n_val 2000
 
 Ridge regressions (three penalties), Tanimoto kNN, the chosen bootstrap ridge ensemble
-(``dt.proxy.fit_proxy``), an MLP ensemble, and kernel ridge with the Tanimoto kernel on bit
-fingerprints and with the MinMax kernel on count fingerprints (``dt.kernel``, the surrogate
+(``dt.mdp.proxy.fit_proxy``), an MLP ensemble, and kernel ridge with the Tanimoto kernel on bit
+fingerprints and with the MinMax kernel on count fingerprints (``dt.surrogates.kernel``, the surrogate
 screen's model, with and without its descriptors' linear part), on Morgan fingerprints of a
 seeded sample of the corpus, with noisy stand-in assay values: Crippen logP, 10 x QED, 2 x
 the SA score, and 10 x the atom-pair Tanimoto similarity to celecoxib (a property that is no
@@ -28,10 +28,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from dt.chem import quiet_rdkit, to_mol  # noqa: E402
-from dt.kernel import KernelConfig, featurize, fit_kernel  # noqa: E402
-from dt.scores import score_mol  # noqa: E402
-from dt.proxy import FP_BITS, FitConfig, fingerprints, fit_proxy, metrics  # noqa: E402
+from dt.chem.molecules import quiet_rdkit, to_mol  # noqa: E402
+from dt.surrogates.kernel import KernelConfig, featurize, fit_kernel  # noqa: E402
+from dt.chem.scores import score_mol  # noqa: E402
+from dt.mdp.proxy import FP_BITS, FitConfig, fingerprints, fit_proxy, metrics  # noqa: E402
 
 CELECOXIB = "Cc1ccc(-c2cc(C(F)(F)F)nn2-c2ccc(S(N)(=O)=O)cc2)cc1"
 

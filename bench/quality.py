@@ -15,10 +15,10 @@ same network without returns-to-go). Each is calibrated after training (the defa
 sampling temperature chosen by a sweep on validation returns, as train.py does).
 
 This script chooses the tasks and budgets, builds the datasets and trains the models; the
-evaluation is dt.evaluation's (its docstring defines the target sweeps, the rows of the
+evaluation is dt.generate.evaluation's (its docstring defines the target sweeps, the rows of the
 tables: DT, DT constant R̂, BC top 10%, uniform random, no conditioning, data at the
 targets, best of dataset, and the extrapolation probe beyond the dataset's best) and the
-tables are dt.report's; its targets table checks the drift targets too (SA and PAINS+Brenk
+tables are dt.generate.report's; its targets table checks the drift targets too (SA and PAINS+Brenk
 against the training molecules', per task). Each
 target gets --per_target unfiltered rollouts. BC trains on the top 10% as
 ModelArguments.top_fraction selects them (train.py --top_fraction 0.1): by the mean of
@@ -47,12 +47,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.append(str(Path(__file__).resolve().parent))  # quality_cache, also when imported
 
-from dt.calibration import CALIBRATION_MOLECULES  # noqa: E402
-from dt.cli import machine_info  # noqa: E402
-from dt.evaluation import SCREENED  # noqa: E402
-from dt.report import (MOLGPT, PROJECT_TARGETS, fmt, summary_table, targets_markdown,  # noqa: E402
+from dt.generate.calibration import CALIBRATION_MOLECULES  # noqa: E402
+from dt.utils.cli import machine_info  # noqa: E402
+from dt.generate.evaluation import SCREENED  # noqa: E402
+from dt.generate.report import (MOLGPT, PROJECT_TARGETS, fmt, summary_table, targets_markdown,  # noqa: E402
                        targets_table, task_report, write_json)
-from dt.sampling import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS, DEFAULT_SCREEN_TOLERANCE  # noqa: E402
+from dt.generate.rollout import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS, DEFAULT_SCREEN_TOLERANCE  # noqa: E402
 from quality_cache import (ROOT, build_cfg_for, config_hash, determining,  # noqa: E402
                            ensure_dataset, ensure_model, slug)
 
@@ -187,7 +187,7 @@ def estimate_task_s(args, task: str, dataset_built: bool) -> float:
 
 def measured_rates(res: dict) -> dict:
     """What one task actually cost: build s per molecule, training s per step, rollout s each."""
-    from dt.evaluation import GENERATIVE
+    from dt.generate.evaluation import GENERATIVE
     ds = res["dataset"]
     train = [m["train"] for m in res["models"].values() if not m["reused"]]
     roll = [m["rollout_s"] for k, m in res["methods"].items() if k in GENERATIVE]
@@ -206,10 +206,10 @@ def measured_rates(res: dict) -> dict:
 
 def run_task(args, task: str, log) -> dict:
     """Build (or reuse) the task's dataset, train (or reuse) DT and BC, evaluate both."""
-    from dt.dataset import load_trajectories
-    from dt.evaluation import dataset_info, evaluate_policies
-    from dt.objectives import ObjectiveSet
-    from dt.policy import Policy
+    from dt.data.dataset import load_trajectories
+    from dt.generate.evaluation import dataset_info, evaluate_policies
+    from dt.mdp.objectives import ObjectiveSet
+    from dt.generate.policy import Policy
 
     t_task = time.perf_counter()
     names = task.split(",")
@@ -220,7 +220,7 @@ def run_task(args, task: str, log) -> dict:
     models = {kind: ensure_model(args, task, data, ds_info, kind, log) for kind in ("dt", "bc")}
     fcd_ref = None
     if args.fcd_reference > 0:
-        from dt.corpus import sample_smiles  # the same seeded sample as the prior's card
+        from dt.data.corpus import sample_smiles  # the same seeded sample as the prior's card
         fcd_ref = sample_smiles(args.test_corpus, args.fcd_reference, args.seed)
     res = evaluate_policies(
         data, Policy.load(models["dt"]["dir"]), Policy.load(models["bc"]["dir"]),

@@ -11,8 +11,8 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from dt.objectives import DEFAULT_REWARDS, is_spec_file
-from dt.report import json_safe, write_json
+from dt.mdp.objectives import DEFAULT_REWARDS, is_spec_file
+from dt.generate.report import json_safe, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 BC_FRACTION = 0.10  # behaviour cloning on the best 10% of training trajectories
@@ -30,8 +30,8 @@ def config_hash(obj) -> str:
 
 
 def build_cfg_for(args, task: str, out: Path):
-    from dt.corpus import DEFAULT_CORPUS
-    from dt.trajectories import BuildConfig
+    from dt.data.corpus import DEFAULT_CORPUS
+    from dt.data.builder import BuildConfig
     return BuildConfig(input=args.corpus or str(DEFAULT_CORPUS), objective=task, out=str(out),
                        max_molecules=args.molecules, workers=args.workers, seed=args.seed,
                        val_fraction=0.05, progress=not args.no_progress, overwrite=True)
@@ -54,7 +54,7 @@ def determining(config: dict) -> dict:
 
 
 def ensure_dataset(args, task: str, log) -> tuple[Path, dict]:
-    from dt.trajectories import build_dataset
+    from dt.data.builder import build_dataset
     probe = build_cfg_for(args, task, Path("."))
     key = determining(asdict(probe))
     out = args.work_dir / "datasets" / f"{slug(task)}-{config_hash(key)}"
@@ -77,15 +77,15 @@ def ensure_dataset(args, task: str, log) -> tuple[Path, dict]:
 
 
 def training_key(args, dataset_info: dict, kind: str) -> dict:
-    from dt.training import PRIOR_LEARNING_RATE, SCRATCH_DROPOUT, SCRATCH_LEARNING_RATE
+    from dt.train.trainer import PRIOR_LEARNING_RATE, SCRATCH_DROPOUT, SCRATCH_LEARNING_RATE
     return {"dataset": dataset_info["config"], "kind": kind, "steps": args.steps,
             "eval_steps": args.eval_steps, "patience": args.patience if kind == "bc" else 0,
             "batch_size": args.batch_size,
             "hidden_size": args.hidden_size, "n_layer": args.n_layer, "n_head": args.n_head,
             "seed": args.seed, "calibrate": args.calibrate,
-            # the targets' scheme (dt.calibration.calibration_targets) since commit 888464d
+            # the targets' scheme (dt.generate.calibration.calibration_targets) since commit 888464d
             "calibration": "one objective: evenly p05..p95; several: drawn validation rows",
-            # train()'s unset dropout and learning rate since commit 2cb7207 (dt.training)
+            # train()'s unset dropout and learning rate since commit 2cb7207 (dt.train.trainer)
             "fine_tuning": f"the prior's dropout, lr {PRIOR_LEARNING_RATE:g}; from scratch "
                            f"dropout {SCRATCH_DROPOUT:g}, lr {SCRATCH_LEARNING_RATE:g}",
             "selection": f"top {BC_FRACTION:g}, lower-is-better aware" if kind == "bc" else "all"}
@@ -95,9 +95,9 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
     """Train (or reuse) the DT (kind 'dt') or BC (kind 'bc') model; calibrate it."""
     from transformers import EarlyStoppingCallback
 
-    from dt.calibration import CALIBRATION_RULE, calibrate_on_data
-    from dt.evaluation import eval_trajectory
-    from dt.training import DTTrainingArguments, ModelArguments, train
+    from dt.generate.calibration import CALIBRATION_RULE, calibrate_on_data
+    from dt.generate.evaluation import eval_trajectory
+    from dt.train.trainer import DTTrainingArguments, ModelArguments, train
 
     key = training_key(args, dataset_info, kind)
     out = args.models_dir / f"{slug(task)}-{kind}-{config_hash(key)}"

@@ -7,15 +7,15 @@
 
 Each setting is ``T:top_p:w``, ``T:top_p:w:k`` or ``T:top_p:w:k:prefers`` (T or w ``-``:
 the model's calibrated value, or with the screen its default, ``screen_sampling``; k: ``--rerank``, each compound the best of k candidates by the
-surrogate screen, :mod:`dt.surrogate`; default 1; ``KxD``: at most D draws of K candidates,
+surrogate screen, :mod:`dt.surrogates.surrogate`; default 1; ``KxD``: at most D draws of K candidates,
 ``--screen_draws``, a plain K the default; prefers: the screen's ``--screen_prefers``
 with ``+`` for the comma, e.g. ``limits+novel`` or ``none``; default generate.py's).
 ``--screen_tolerance`` and ``--screen_uncertainty`` apply to every setting. A model
 without a surrogate gets one fitted in memory from ``--dataset`` as train.py fits it, and one
 without a record of its corpus's alerts gets one from the dataset (nothing is written). Every setting rolls
-the model out on the same targets as ``bench/quality.py``'s DT row (``dt.evaluation``'s
+the model out on the same targets as ``bench/quality.py``'s DT row (``dt.generate.evaluation``'s
 target levels of the dataset, ``--per_target`` rollouts each, rollout seed ``--seed``) and
-is scored as that row is (``dt.evaluation.evaluate_set``): calibration MAD and Spearman per
+is scored as that row is (``dt.generate.evaluation.evaluate_set``): calibration MAD and Spearman per
 objective, SA, PAINS+Brenk, rings of 8+ atoms, uniqueness, novelty against the model's own
 record, and FCD against ``--fcd_reference`` MOSES test molecules (0: skipped); with
 ``--alerts N``, the N most frequent PAINS/Brenk alerts too. Beside them
@@ -37,20 +37,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from dt import metrics  # noqa: E402
-from dt.cli import machine_line  # noqa: E402
-from dt.corpus_limits import parse_preferences  # noqa: E402
-from dt.corpus import sample_smiles  # noqa: E402
-from dt.dataset import load_trajectories  # noqa: E402
-from dt.evaluation import (TOLERANCE, data_at_targets, evaluate_set,  # noqa: E402
+from dt.chem import metrics# noqa: E402
+from dt.utils.cli import machine_line  # noqa: E402
+from dt.data.limits import parse_preferences  # noqa: E402
+from dt.data.corpus import sample_smiles  # noqa: E402
+from dt.data.dataset import load_trajectories  # noqa: E402
+from dt.generate.evaluation import (TOLERANCE, data_at_targets, evaluate_set,  # noqa: E402
                            prepare_screen, run_policy, target_levels, training_reference)
-from dt.files import write_text_atomic  # noqa: E402
-from dt.policy import Policy  # noqa: E402
-from dt.report import fmt, json_safe, markdown  # noqa: E402
-from dt.sampling import (DEFAULT_PREFERENCES, DEFAULT_SCREEN_DRAWS,  # noqa: E402
+from dt.utils.files import write_text_atomic  # noqa: E402
+from dt.generate.policy import Policy  # noqa: E402
+from dt.generate.report import fmt, json_safe, markdown  # noqa: E402
+from dt.generate.rollout import (DEFAULT_PREFERENCES, DEFAULT_SCREEN_DRAWS,  # noqa: E402
                          DEFAULT_SCREEN_TOLERANCE, DEFAULT_SCREEN_UNCERTAINTY,
                          SamplingConfig, sampling_at)
-from dt.scoring import Scorer, default_workers  # noqa: E402
+from dt.mdp.scorer import Scorer, default_workers  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 

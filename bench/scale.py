@@ -31,9 +31,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from dt.cli import HelpFormatter, machine_line  # noqa: E402
-from dt.corpus import DEFAULT_CORPUS  # noqa: E402
-from dt.report import write_json  # noqa: E402
+from dt.utils.cli import HelpFormatter, machine_line  # noqa: E402
+from dt.data.corpus import DEFAULT_CORPUS  # noqa: E402
+from dt.generate.report import write_json  # noqa: E402
 
 MOSES = ROOT.parent / "shared" / "data" / "moses_train.csv.gz"  # as priors/train_moses.sh
 
@@ -44,10 +44,10 @@ _CHILD = """
 import json, sys, time
 sys.path.insert(0, {root!r})
 from contextlib import nullcontext
-from dt.trajectories import BuildConfig, build_dataset
+from dt.data.builder import BuildConfig, build_dataset
 t0 = time.perf_counter()
 if {engine!r} == "ray":
-    from dt.ray_engine import ray_connection
+    from dt.data.ray_engine import ray_connection
     ray = ray_connection(None, {workers})
 else:
     ray = nullcontext()

@@ -6,10 +6,10 @@ where the kept one is predicted far, at equal rollouts, on one pool of candidate
         --dataset bench/out/quality-work/datasets/qed-cf82028754 \
         --tolerances 0.1,0.2,0.3,0.5 --json bench/out/screen-draws-qed.json
 
-Every request of the quality benchmark's sweep (``dt.evaluation``'s target levels,
+Every request of the quality benchmark's sweep (``dt.generate.evaluation``'s target levels,
 ``--per_target`` requests each, seed ``--seed``) gets ``--pool`` candidates, drawn once at the
-screen's sampling (``dt.sampling.screen_sampling``). Each setting then runs the real screen
-(``dt.sampling.screen``) with candidates served from that pool in order, so the settings
+screen's sampling (``dt.generate.rollout.screen_sampling``). Each setting then runs the real screen
+(``dt.generate.rollout.screen``) with candidates served from that pool in order, so the settings
 differ only in how many of a request's candidates they look at and which one they keep:
 
 * ``k N``: one draw of the first N candidates of every request (N = k, 2k, ... up to the
@@ -20,12 +20,12 @@ differ only in how many of a request's candidates they look at and which one the
 Each setting runs at each weight u of ``--uncertainties`` (``--screen_uncertainty``: the
 surrogate's spread in the screen's distance; ``u 0`` the predictions alone). With
 ``--descriptor_weight s`` the surrogate is refitted from the dataset with that weight of its
-descriptors' linear part (``dt.kernel.KernelConfig``; 0: the MinMax kernel alone) instead of
+descriptors' linear part (``dt.surrogates.kernel.KernelConfig``; 0: the MinMax kernel alone) instead of
 the model's own, so that two surrogates can be compared on the same pool.
 
 The pool's candidates come from other random streams than ``generate.py``'s own draws, so a
 row matches ``bench/sampling.py``'s figures up to sampling noise, not exactly. Printed: the
-rollouts a compound, MAD and Spearman per objective and novelty (``dt.evaluation.evaluate_set``).
+rollouts a compound, MAD and Spearman per objective and novelty (``dt.generate.evaluation.evaluate_set``).
 Nothing is trained; the model is read only.
 """
 
@@ -42,17 +42,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from dt.cli import machine_line  # noqa: E402
-from dt.dataset import load_trajectories  # noqa: E402
-from dt.evaluation import TOLERANCE, evaluate_set, prepare_screen, target_levels  # noqa: E402
-from dt.files import write_text_atomic  # noqa: E402
-from dt.kernel import KernelConfig  # noqa: E402
-from dt.policy import Policy  # noqa: E402
-from dt.report import fmt, json_safe, markdown  # noqa: E402
-from dt.sampling import (DEFAULT_RERANK, Rollout, SamplingConfig, rollout,  # noqa: E402
+from dt.utils.cli import machine_line  # noqa: E402
+from dt.data.dataset import load_trajectories  # noqa: E402
+from dt.generate.evaluation import TOLERANCE, evaluate_set, prepare_screen, target_levels  # noqa: E402
+from dt.utils.files import write_text_atomic  # noqa: E402
+from dt.surrogates.kernel import KernelConfig  # noqa: E402
+from dt.generate.policy import Policy  # noqa: E402
+from dt.generate.report import fmt, json_safe, markdown  # noqa: E402
+from dt.generate.rollout import (DEFAULT_RERANK, Rollout, SamplingConfig, rollout,  # noqa: E402
                          sampling_at, screen)
-from dt.scoring import Scorer, default_workers  # noqa: E402
-from dt.surrogate import fit_for_screen, r2_text  # noqa: E402
+from dt.mdp.scorer import Scorer, default_workers  # noqa: E402
+from dt.surrogates.surrogate import fit_for_screen, r2_text  # noqa: E402
 
 
 def parse_numbers(text: str, flag: str) -> list[float]:
@@ -68,7 +68,7 @@ def parse_numbers(text: str, flag: str) -> list[float]:
 
 
 def pooled_draw(pool: list[Rollout], n: int, size: int, k: int):
-    """A ``draw`` for :func:`dt.sampling.screen` that serves each of ``n`` requests the next
+    """A ``draw`` for :func:`dt.generate.rollout.screen` that serves each of ``n`` requests the next
     k of its ``size`` pooled candidates (request i's are ``pool[i size:(i + 1) size]``)."""
     served = np.zeros(n, dtype=np.int64)
 

@@ -49,7 +49,7 @@ sys.path.append(str(Path(__file__).resolve().parent))  # train_models
 import torch  # noqa: E402
 import transformers  # noqa: E402
 
-from dt.cli import machine_info  # noqa: E402
+from dt.utils.cli import machine_info  # noqa: E402
 from train_models import (DROPOUT, HEADS, HIDDEN, LAYERS, LR, MODELS, NUM_ACTIONS,  # noqa: E402
                           RETURN_DIM, STATE_DIM, STEPS, TOKENS_PER_STEP, Trainer, make_data)
 

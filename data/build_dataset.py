@@ -14,15 +14,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
 
-from dt.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
 
 from transformers import HfArgumentParser  # noqa: E402
 
-from dt.corpus import BuildError  # noqa: E402
-from dt.trajectories import BuildConfig, build_dataset  # noqa: E402
+from dt.data.corpus import BuildError  # noqa: E402
+from dt.data.builder import BuildConfig, build_dataset  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

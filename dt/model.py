@@ -25,7 +25,7 @@ step gets the same embedding in a training window and in a long cached rollout.
 
 A checkpoint directory (``save_pretrained``) holds ``config.json`` (with the free-form
 ``metadata`` dict the training code fills: grammar vocabulary, objectives, return scaling) and
-``model.safetensors``; :func:`dt.checkpoint.load_model` is the one way to read it back.
+``model.safetensors``; :func:`dt.train.checkpoint.load_model` is the one way to read it back.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from torch import nn
 from transformers import PretrainedConfig, PreTrainedModel
 from transformers.utils import ModelOutput
 
-from dt.sequences import IGNORE_INDEX
+from dt.data.sequences import IGNORE_INDEX
 
 MODEL_TYPE = "moldt_decision_transformer"
 TOKEN_LAYOUTS = ("triple", "single")
@@ -347,7 +347,7 @@ class DecisionTransformerModel(PreTrainedModel):
         if config.return_dim and config.objective_dropout > 0:
             # [K, H]: row k stands in for objective k's term W[:, k] r_k of embed(R̂) when it
             # is masked. Fine-tuning on a subset folds the others' rows into the bias
-            # (dt.prior), so only a conditional prior carries them.
+            # (dt.train.prior), so only a conditional prior carries them.
             self.null_objectives = nn.Parameter(torch.zeros(config.return_dim, h))
         # A plain Linear: ``embed_ln`` below normalises every token after the sum anyway.
         self.embed_state = nn.Linear(config.state_dim, h)

@@ -14,7 +14,7 @@ PAINS+Brenk pass rate, the share of molecules with a ring of 8+ atoms, and the F
 molecules (what a perfect sampler would score).
 
 A conditional prior (trained with ``--objective_dropout``) is sampled unconditionally with
-every objective masked (guidance w = 0 of :func:`dt.prior.restrict`), and its card adds how
+every objective masked (guidance w = 0 of :func:`dt.train.prior.restrict`), and its card adds how
 well it conditions on each objective alone: ``--per_target`` rollouts at each of 7 targets
 evenly from p05 to p95 of its training returns, at temperature 1 and w = 1 (the raw prior,
 uncalibrated), against the no-conditioning floor (its unconditional samples' error at the
@@ -35,17 +35,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from dt.cli import machine_line  # noqa: E402
-from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit  # noqa: E402
-from dt.files import write_text_atomic  # noqa: E402
-from dt.metrics import (drift_profile, fcd, internal_diversity, novelty, uniqueness,  # noqa: E402
+from dt.utils.cli import machine_line  # noqa: E402
+from dt.chem.molecules import canonical_smiles, molecule_hashes, quiet_rdkit  # noqa: E402
+from dt.utils.files import write_text_atomic  # noqa: E402
+from dt.chem.metrics import (drift_profile, fcd, internal_diversity, novelty, uniqueness,  # noqa: E402
                         validity)
-from dt.metrics import spearman  # noqa: E402
-from dt.objectives import ObjectiveSet  # noqa: E402
-from dt.policy import Policy  # noqa: E402
-from dt.sampling import SamplingConfig, rollout  # noqa: E402
-from dt.scoring import Scorer  # noqa: E402
-from dt.corpus import read_smiles, sample_smiles  # noqa: E402
+from dt.chem.metrics import spearman  # noqa: E402
+from dt.mdp.objectives import ObjectiveSet  # noqa: E402
+from dt.generate.policy import Policy  # noqa: E402
+from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
+from dt.mdp.scorer import Scorer  # noqa: E402
+from dt.data.corpus import read_smiles, sample_smiles  # noqa: E402
 
 
 def _canonical_chunk(chunk: list[str]) -> list[str]:
@@ -192,7 +192,7 @@ grammar fits: an objective the dataset shares with it (the same score with the s
 form: QED and SA as `build_dataset.py` builds them by default, logP and TPSA with
 `--rewards terminal`) keeps what it learned of it, the others stay masked, and with nothing
 shared fine-tuning starts from its unconditional model."""
-        how = ("with every objective masked (guidance w = 0 of `dt.prior.restrict`), at "
+        how = ("with every objective masked (guidance w = 0 of `dt.train.prior.restrict`), at "
                f"temperature {policy.default_temperature}")
     else:
         title = "MOSES"

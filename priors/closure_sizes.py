@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Add ``closure_sizes`` to a dataset's grammar (datasets built before the builder recorded
 them): replay every logged episode through the grammar and collect the cycle size of each
-one-token ring closure (see dt.grammar). Prints the sizes with their counts.
+one-token ring closure (see dt.mdp.grammar). Prints the sizes with their counts.
 
     python priors/closure_sizes.py data/moses-prior-traj [--model priors/moses]
 
@@ -21,9 +21,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import pyarrow.parquet as pq  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from dt.cli import bar_options  # noqa: E402
-from dt.files import write_text_atomic  # noqa: E402
-from dt.grammar import Grammar  # noqa: E402
+from dt.utils.cli import bar_options  # noqa: E402
+from dt.utils.files import write_text_atomic  # noqa: E402
+from dt.mdp.grammar import Grammar  # noqa: E402
 
 
 def main(argv=None) -> int:

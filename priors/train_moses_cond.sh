@@ -38,5 +38,5 @@ python train.py --dataset "$DATA" --init_from "$INIT" --objective_dropout 0.5 \
   --save_total_limit 2 --eval_episodes 2000 --logging_steps 100 --report_to none \
   --disable_tqdm true --seed 0 --output_dir "$OUT" "${resume[@]}"
 if [ "$STAGE" != 1 ]; then  # both stages' molecules: short hashes keep the record under 5 MB
-  python -c "import sys; from dt.dataset import shorten_training_molecules as s; s(sys.argv[1])" "$OUT"
+  python -c "import sys; from dt.data.dataset import shorten_training_molecules as s; s(sys.argv[1])" "$OUT"
 fi

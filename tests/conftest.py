@@ -16,7 +16,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def _build(tmp_path_factory, name: str, **cfg) -> Path:
-    from dt.trajectories import BuildConfig, build_dataset
+    from dt.data.builder import BuildConfig, build_dataset
 
     out = tmp_path_factory.mktemp("ds") / name
     build_dataset(BuildConfig(out=str(out), progress=False, **cfg))
@@ -24,8 +24,8 @@ def _build(tmp_path_factory, name: str, **cfg) -> Path:
 
 
 def _train_tiny(dataset: Path, out: Path, **model_kw) -> Path:
-    from dt.dataset import load_trajectories
-    from dt.training import DTTrainingArguments, ModelArguments, train
+    from dt.data.dataset import load_trajectories
+    from dt.train.trainer import DTTrainingArguments, ModelArguments, train
 
     args = DTTrainingArguments(output_dir=str(out), max_steps=6, eval_steps=3, save_steps=3,
                                logging_steps=1, per_device_train_batch_size=16, seed=0,
@@ -98,7 +98,7 @@ def save_version1_surrogate(directory: Path, smiles: list[str], y, names: list[s
     descriptors, no descriptor weight in its fit record); returns the fitted surrogate."""
     import json
 
-    from dt import kernel
+    from dt.surrogates import kernel
 
     s = kernel.fit_kernel(kernel.featurize(smiles), y, names, kernel.featurize(smiles), y,
                           kernel.KernelConfig(descriptor_weight=0))

@@ -1,7 +1,7 @@
 """The uncached reference loop of rollouts, for the tests: the usual Decision Transformer
 evaluation, which appends each new step to the history and runs the whole sequence again.
 
-It has the interface of :class:`dt.sampling.CachedSteps` (pass it as ``rollout(...,
+It has the interface of :class:`dt.generate.rollout.CachedSteps` (pass it as ``rollout(...,
 steps=FullHistorySteps)``), so the cached path can be checked against it action for action.
 """
 

@@ -1,4 +1,4 @@
-"""bench/quality.py: the helpers it uses (now in dt.evaluation and dt.report), its flags, and
+"""bench/quality.py: the helpers it uses (now in dt.generate.evaluation and dt.generate.report), its flags, and
 one end-to-end smoke run as a subprocess."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dt import evaluation
-from dt.report import write_json
+from dt.generate import evaluation
+from dt.generate.report import write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "bench" / "quality.py"
@@ -154,7 +154,7 @@ def test_cache_key_of_a_config_matches_its_build_json(quality, tmp_path):
     build's build.json, so a built dataset is reused (build.json leaves out the engine)."""
     from dataclasses import asdict
 
-    from dt.trajectories import BuildConfig, build_dataset
+    from dt.data.builder import BuildConfig, build_dataset
 
     cfg = BuildConfig(max_molecules=6, out=str(tmp_path / "ds"), progress=False)
     build_dataset(cfg)

@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from dt import metrics
-from dt.calibration import (_best, calibrate_checkpoint, calibrate_temperature,
+from dt.chem import metrics
+from dt.generate.calibration import (_best, calibrate_checkpoint, calibrate_temperature,
                             calibration_error, calibration_targets, choose_sampling,
                             loglik_threshold, molecule_logliks, realism_checks,
                             realism_reference)
-from dt.chem import to_mol
-from dt.policy import Policy
-from dt.sampling import SamplingConfig
-from dt.scoring import Scorer
+from dt.chem.molecules import to_mol
+from dt.generate.policy import Policy
+from dt.generate.rollout import SamplingConfig
+from dt.mdp.scorer import Scorer
 
 
 def test_molecule_logliks_known_answer_for_a_uniform_model(tiny_model):
@@ -178,7 +178,7 @@ def test_calibrate_grid_skips_a_pair_that_fails_the_checks(monkeypatch):
     """Known answers with each pair's error and checks set by hand (no rollouts): a pair
     that fails a check loses to a worse-calibrated one that passes, fewer failures beat
     more, and the grid is extended above its highest temperature while that is the best."""
-    import dt.calibration as cal
+    import dt.generate.calibration as cal
 
     def fake(table):
         def point(policy, targets, cfg, scorer, reference=None):

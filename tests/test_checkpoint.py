@@ -1,11 +1,11 @@
-"""Tests for dt/checkpoint.py: a checkpoint loads completely or not at all, one-line errors."""
+"""Tests for dt/train/checkpoint.py: a checkpoint loads completely or not at all, one-line errors."""
 
 import json
 
 import pytest
 import torch
 
-from dt.checkpoint import load_model
+from dt.train.checkpoint import load_model
 from test_model import A, D, H, make_batch, make_model  # the tiny odd sizes of the model tests
 
 LAYOUTS = ["triple", "single"]

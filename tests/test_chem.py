@@ -1,4 +1,4 @@
-"""dt.chem: parsing, the one canonical SMILES, stable hashes, log silencing (known answers)."""
+"""dt.chem.molecules: parsing, the one canonical SMILES, stable hashes, log silencing (known answers)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from dt.chem import canonical_smiles, molecule_hashes, quiet_rdkit, short_hashes, to_mol
+from dt.chem.molecules import canonical_smiles, molecule_hashes, quiet_rdkit, short_hashes, to_mol
 
 # RDKit's parse-error line for an unclosed ring, as it prints it to stderr.
 _PARSE_ERROR = "SMILES Parse Error"

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from conftest import ROOT
-from dt.cli import run
+from dt.utils.cli import run
 
 
 def test_run_exits_with_main_s_code():

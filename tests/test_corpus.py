@@ -8,7 +8,7 @@ import math
 import pytest
 from rdkit import Chem
 
-from dt.corpus import BuildError, parse_value, read_records, read_smiles, sdf_properties
+from dt.data.corpus import BuildError, parse_value, read_records, read_smiles, sdf_properties
 
 
 def _sdf(path, entries):

@@ -1,4 +1,4 @@
-"""dt.corpus_limits: the corpus's alert record by known answers, which compounds stay within
+"""dt.data.limits: the corpus's alert record by known answers, which compounds stay within
 a corpus, the screen's preference tiers and their parsing."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dt.chem import canonical_smiles, molecule_hashes
-from dt.corpus_limits import (CorpusLimits, LimitsError, corpus_alerts, parse_preferences,
+from dt.chem.molecules import canonical_smiles, molecule_hashes
+from dt.data.limits import (CorpusLimits, LimitsError, corpus_alerts, parse_preferences,
                               screen_tier)
 
 # 1,000 molecules: 10 anilines (1%), one thiol (0.1%), the rest ethanol and benzene

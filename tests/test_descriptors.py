@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from dt.descriptors import DESCRIPTORS, FragmentTable, describe, skeletons
+from dt.surrogates.descriptors import DESCRIPTORS, FragmentTable, describe, skeletons
 
 
 def _describe(smiles, table_smiles=None, leave_out=False):

@@ -1,4 +1,4 @@
-"""The edit MDP as a Gymnasium environment (dt/env.py): the checker, masks, rewards against
+"""The edit MDP as a Gymnasium environment (dt/online/env.py): the checker, masks, rewards against
 the datasets' and RDKit's, start fragments, episode ends, oracle counting, grammar sources."""
 
 from __future__ import annotations
@@ -12,13 +12,13 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from rdkit import Chem
 
-from dt.chem import to_mol
-from dt.env import (DEFAULT_GRAMMAR_SOURCE, ENV_ID, EnvError, IllegalActionError, MolEditEnv,
+from dt.chem.molecules import to_mol
+from dt.online.env import (DEFAULT_GRAMMAR_SOURCE, ENV_ID, EnvError, IllegalActionError, MolEditEnv,
                     Oracle, load_grammar)
-from dt.grammar import STOP
-from dt.objectives import ObjectiveSet
-from dt.scoring import Scorer
-from dt.trajectories import rollout_episode
+from dt.mdp.grammar import STOP
+from dt.mdp.objectives import ObjectiveSet
+from dt.mdp.scorer import Scorer
+from dt.data.builder import rollout_episode
 
 
 def _random_episode(env: MolEditEnv, rng: np.random.Generator, seed: int | None = None):
@@ -193,15 +193,15 @@ def test_grammar_sources_and_bad_input(tmp_path):
         MolEditEnv("logp", oracle=Oracle(ObjectiveSet.parse("qed")))
 
 
-@pytest.mark.slow  # importing dt.prior loads transformers
+@pytest.mark.slow  # importing dt.train.prior loads transformers
 def test_the_default_grammar_source_is_the_shipped_prior():
-    from dt.prior import DEFAULT_PRIOR
+    from dt.train.prior import DEFAULT_PRIOR
 
     assert DEFAULT_GRAMMAR_SOURCE == DEFAULT_PRIOR
 
 
 def test_a_measured_objective_is_refused():
-    from dt.env import EnvError, MolEditEnv
+    from dt.online.env import EnvError, MolEditEnv
 
     with pytest.raises(EnvError, match="measured objective"):
         MolEditEnv(objective="qed,column=pIC50")

@@ -1,4 +1,4 @@
-"""dt.evaluation and dt.report: known answers on hand-made data, and the entry point on the
+"""dt.generate.evaluation and dt.generate.report: known answers on hand-made data, and the entry point on the
 tiny fixture model."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from dt import evaluation, report
-from dt.dataset import Episodes, LoadedData
+from dt.generate import evaluation; from dt.generate import report
+from dt.data.dataset import Episodes, LoadedData
 
 
 def _episodes(returns, smiles=None) -> Episodes:
@@ -204,10 +204,10 @@ def test_evaluate_a_checkpoint(tiny_model, tiny_dataset, tiny_dataset_multi):
 
 def test_prepare_screen_refits_a_surrogate_that_predates_the_descriptors(tiny_model,
                                                                           tiny_dataset):
-    from dt.dataset import load_trajectories
-    from dt.kernel import KernelConfig, featurize, fit_kernel
-    from dt.policy import Policy
-    from dt.surrogate import predates_descriptors
+    from dt.data.dataset import load_trajectories
+    from dt.surrogates.kernel import KernelConfig, featurize, fit_kernel
+    from dt.generate.policy import Policy
+    from dt.surrogates.surrogate import predates_descriptors
 
     policy, data = Policy.load(tiny_model), load_trajectories(tiny_dataset)
     assert policy.surrogate is not None and not predates_descriptors(policy.surrogate)

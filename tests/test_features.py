@@ -1,7 +1,7 @@
-"""dt.features: layout and known values of the state vector for tiny molecules.
+"""dt.mdp.features: layout and known values of the state vector for tiny molecules.
 
 Every expected number is written out here, derived by hand from the grammar (SELFIES bond
-capacities) and from RDKit's documented Morgan algorithm, not recomputed with dt.features.
+capacities) and from RDKit's documented Morgan algorithm, not recomputed with dt.mdp.features.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dt.features import (
+from dt.mdp.features import (
     CHEM_FEATURES,
     FP_BITS,
     GRAMMAR_FEATURES,
@@ -21,8 +21,8 @@ from dt.features import (
     feature_names,
     state_features,
 )
-from dt.grammar import STOP, Grammar
-from dt.tokens import GrammarState
+from dt.mdp.grammar import STOP, Grammar
+from dt.mdp.tokens import GrammarState
 
 # Hand-written SELFIES (kekulé) of the test molecules: the grammar is learned from these
 # alone, so the test needs no corpus and the action sequences are exactly these tokens.

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from dt.files import write_atomic, write_text_atomic
+from dt.utils.files import write_atomic, write_text_atomic
 
 
 def test_write_text_atomic_replaces_with_usual_permissions(tmp_path):
@@ -37,7 +37,7 @@ def test_failed_write_keeps_the_old_file(tmp_path):
 
 
 def test_write_dir_atomic_replaces_a_directory_whole_or_not_at_all(tmp_path):
-    from dt.files import write_dir_atomic
+    from dt.utils.files import write_dir_atomic
 
     target = tmp_path / "model"
 

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from dt.chem import canonical_smiles
-from dt.scores import describe
+from dt.chem.molecules import canonical_smiles
+from dt.chem.scores import describe
 
 from conftest import load_script
 
@@ -116,7 +116,7 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     assert "preferring" not in cap.out and "predates" not in cap.out
     # a model whose surrogate predates the descriptors (format 1) screens with it, and says so
     from conftest import save_version1_surrogate
-    from dt.surrogate import SURROGATE_DIR
+    from dt.surrogates.surrogate import SURROGATE_DIR
 
     v1 = tmp_path / "v1"
     shutil.copytree(tiny_model, v1, ignore=shutil.ignore_patterns("checkpoint-*"))
@@ -151,7 +151,7 @@ def test_tolerance_keeps_only_compounds_within_it(tiny_model, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_model, tmp_path):
-    from dt.metrics import passes_filters
+    from dt.chem.metrics import passes_filters
 
     out = tmp_path / "f.csv"
     r = _gen("--model", str(tiny_model), "--target", "0.8", "--num", "4", "--filters",
@@ -161,8 +161,8 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
     assert r.returncode == 0, r.stderr[-2000:]
     rows = list(csv.DictReader(open(out)))
     assert rows and all(passes_filters(Chem.MolFromSmiles(x["smiles"])) for x in rows)
-    from dt.grammar import ring_sizes_of
-    from dt.policy import Policy
+    from dt.mdp.grammar import ring_sizes_of
+    from dt.generate.policy import Policy
     known = set(Policy.load(tiny_model).grammar.ring_sizes)
     assert all(set(ring_sizes_of([x["smiles"]])) <= known for x in rows)
     assert all(x["novel"] == "True" for x in rows)  # none of the training molecules ...
@@ -174,8 +174,8 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
 @pytest.mark.slow
 def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path, capsys):
 
-    from dt.calibration import calibrate_checkpoint, loglik_threshold
-    from dt.policy import Policy
+    from dt.generate.calibration import calibrate_checkpoint, loglik_threshold
+    from dt.generate.policy import Policy
 
     model = tmp_path / "m"
     shutil.copytree(tiny_model, model)
@@ -316,8 +316,8 @@ def measured_model(tmp_path_factory) -> Path:
     from itertools import islice
 
     from conftest import _train_tiny
-    from dt.corpus import DEFAULT_CORPUS, read_smiles
-    from dt.trajectories import BuildConfig, build_dataset
+    from dt.data.corpus import DEFAULT_CORPUS, read_smiles
+    from dt.data.builder import BuildConfig, build_dataset
 
     tmp = tmp_path_factory.mktemp("measured")
     smis = list(islice(read_smiles(DEFAULT_CORPUS), 30))
@@ -331,9 +331,9 @@ def measured_model(tmp_path_factory) -> Path:
 
 @pytest.mark.slow
 def test_a_measured_objective_is_held_and_reported_unmeasured(measured_model, tmp_path, capsys):
-    from dt.policy import Policy
-    from dt.sampling import SamplingConfig, rollout
-    from dt.scoring import Scorer
+    from dt.generate.policy import Policy
+    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.mdp.scorer import Scorer
 
     policy = Policy.load(measured_model)  # the measured objective travelled with the model
     assert policy.names == ["pIC50", "qed"] and policy.measured_names == ["pIC50"]
@@ -380,10 +380,10 @@ def test_a_terminal_reward_model_holds_its_target_end_to_end(tmp_path, capsys):
     """build_dataset --rewards terminal -> train -> generate: the flag travels with the data
     and the model, R̂ is held at the target, and the table's qed is the compound's."""
     from conftest import _train_tiny
-    from dt.policy import Policy
-    from dt.sampling import SamplingConfig, rollout
-    from dt.scoring import Scorer
-    from dt.trajectories import BuildConfig, build_dataset
+    from dt.generate.policy import Policy
+    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.mdp.scorer import Scorer
+    from dt.data.builder import BuildConfig, build_dataset
 
     build_dataset(BuildConfig(out=str(tmp_path / "ds"), progress=False, max_molecules=30,
                               objective="qed", rewards="terminal", val_fraction=0.2,

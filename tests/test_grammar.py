@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import selfies as sf
 
-from dt.chem import canonical_smiles
-from dt.grammar import STOP, STOP_TOKEN, Grammar, GrammarError
-from dt.tokens import selfies_orderings
-from dt.tokens import encode_smiles
-from dt.corpus import DEFAULT_CORPUS, read_smiles
+from dt.chem.molecules import canonical_smiles
+from dt.mdp.grammar import STOP, STOP_TOKEN, Grammar, GrammarError
+from dt.mdp.tokens import selfies_orderings
+from dt.mdp.tokens import encode_smiles
+from dt.data.corpus import DEFAULT_CORPUS, read_smiles
 
 
 @pytest.fixture(scope="module")
@@ -228,6 +228,6 @@ def test_closure_size_limit_masks_closures_of_unseen_sizes(grammar):
 
 
 def test_ring_sizes_of_known_molecules():
-    from dt.grammar import ring_sizes_of
+    from dt.mdp.grammar import ring_sizes_of
 
     assert ring_sizes_of(["C1CCCCCCC1", "c1ccccc1", "C1CC1", "CCO", "xx"]) == [3, 6, 8]

@@ -10,10 +10,10 @@ import pytest
 from rdkit import Chem
 from rdkit.Chem import Descriptors, rdFingerprintGenerator
 
-from dt import kernel
-from dt.kernel import (COUNT_CAP, Counts, KernelConfig, KernelError, KernelSurrogate, featurize,
+from dt.surrogates import kernel
+from dt.surrogates.kernel import (COUNT_CAP, Counts, KernelConfig, KernelError, KernelSurrogate, featurize,
                        fit_kernel, minmax_kernel)
-from dt.proxy import ProxyError
+from dt.mdp.proxy import ProxyError
 
 SMILES = ["CCO", "CCCO", "c1ccccc1", "c1ccccc1O", "CC(=O)Nc1ccc(O)cc1", "CCN(CC)CC",
           "O=C(O)c1ccccc1O", "CC(C)Cc1ccc(C(C)C(=O)O)cc1", "C1CCCCC1", "CCOC(=O)C",
@@ -132,7 +132,7 @@ def test_the_descriptors_reach_what_the_fingerprint_does_not():
     # extrapolate to a molecule made only of foreign environments.
     train = SMILES[:20]
     y = featurize(train)
-    from dt.descriptors import FragmentTable, describe
+    from dt.surrogates.descriptors import FragmentTable, describe
     unseen = describe(y.skeletons, FragmentTable.count(y.skeletons), leave_out=True)[:, 1:2]
     errors = {}
     for weight in (0.0, 1.0):

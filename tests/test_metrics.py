@@ -1,4 +1,4 @@
-"""Known-answer tests for dt/metrics.py on small hand-made sets."""
+"""Known-answer tests for dt/chem/metrics.py on small hand-made sets."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from rdkit import DataStructs
 from rdkit.Chem import rdFingerprintGenerator
 from rdkit.Chem.FilterCatalog import FilterCatalog, FilterCatalogParams
 
-from dt.chem import canonical_smiles, molecule_hashes, short_hashes, to_mol
-from dt.metrics import (
+from dt.chem.molecules import canonical_smiles, molecule_hashes, short_hashes, to_mol
+from dt.chem.metrics import (
     alert_frequencies,
     calibration,
     calibration_table,
@@ -31,7 +31,7 @@ from dt.metrics import (
     uniqueness,
     validity,
 )
-from dt.scores import score_mol
+from dt.chem.scores import score_mol
 
 RHODANINE = "O=C1NC(=S)SC1=Cc1ccccc1"  # PAINS ene_rhod
 ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"

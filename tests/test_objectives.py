@@ -1,4 +1,4 @@
-"""Known-answer and behaviour tests for dt/objectives.py."""
+"""Known-answer and behaviour tests for dt/mdp/objectives.py."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from rdkit.Chem import QED, Crippen
 
-from dt import scores
-from dt.chem import to_mol
-from dt.objectives import Component, Objective, ObjectiveError, ObjectiveSet, apply_transform
-from dt.scores import SCORE_NAMES, _sascorer, describe, score_mol
+from dt.chem import scores
+from dt.chem.molecules import to_mol
+from dt.mdp.objectives import Component, Objective, ObjectiveError, ObjectiveSet, apply_transform
+from dt.chem.scores import SCORE_NAMES, _sascorer, describe, score_mol
 
 ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"
 CAFFEINE = "Cn1c(=O)c2c(ncn2C)n(C)c1=O"

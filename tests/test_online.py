@@ -1,4 +1,4 @@
-"""Online agents (dt/agents.py, reinforce.py, a2c.py, ppo.py, odt.py) and online.py: the top-10
+"""Online agents (dt/online/agents.py, reinforce.py, a2c.py, ppo.py, odt.py) and online.py: the top-10
 curve, learning a trivial objective, seeded runs, the command's outputs, one-line errors."""
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from conftest import load_script
-from dt.env import MolEditEnv, Oracle
-from dt.objectives import ObjectiveSet
-from dt.agents import METHODS, Budget, RunningMeanStd, method_module
-from dt.online_outputs import auc, top_k_curve
+from dt.online.env import MolEditEnv, Oracle
+from dt.mdp.objectives import ObjectiveSet
+from dt.online.agents import METHODS, Budget, RunningMeanStd, method_module
+from dt.online.outputs import auc, top_k_curve
 
 ROOT = Path(__file__).resolve().parent.parent
 OUTPUTS = ("best.csv", "oracle_calls.csv", "top10.png", "summary.json")
@@ -138,17 +138,17 @@ def test_an_unwritable_out_is_refused_before_any_work(tmp_path, capsys):
         assert err.startswith(f"error: cannot write --out {out}") and err.count("\n") == 1
 
 
-# -- dt-online (dt/odt.py): online fine-tuning of a trained DT ----------------------------------
+# -- dt-online (dt/online/odt.py): online fine-tuning of a trained DT ----------------------------------
 
 ODT_SMALL = ["--rollouts_per_round", "2", "--updates_per_round", "2", "--batch_size", "4"]
 
 
 def test_dt_online_relabels_its_rollouts_exactly_and_bounds_its_buffer(tiny_model):
-    from dt.agents import Meter
-    from dt.grammar import STOP
-    from dt.odt import OracleScorer, ReplayBuffer, relabel
-    from dt.policy import Policy
-    from dt.sampling import SamplingConfig, rollout
+    from dt.online.agents import Meter
+    from dt.mdp.grammar import STOP
+    from dt.online.odt import OracleScorer, ReplayBuffer, relabel
+    from dt.generate.policy import Policy
+    from dt.generate.rollout import SamplingConfig, rollout
 
     policy = Policy.load(tiny_model)
     oracle = Oracle(policy.objectives)
@@ -189,12 +189,12 @@ def test_dt_online_fine_tunes_a_terminal_reward_model_with_its_own_reward_form(t
     against the dense environment: its rollouts are relabelled with terminal rewards (0 until
     STOP, whose reward is the final QED), from the oracle's cache."""
     from conftest import _train_tiny
-    from dt.agents import Meter
-    from dt.grammar import STOP
-    from dt.odt import OracleScorer, relabel
-    from dt.policy import Policy
-    from dt.sampling import SamplingConfig, rollout
-    from dt.trajectories import BuildConfig, build_dataset
+    from dt.online.agents import Meter
+    from dt.mdp.grammar import STOP
+    from dt.online.odt import OracleScorer, relabel
+    from dt.generate.policy import Policy
+    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.data.builder import BuildConfig, build_dataset
 
     data = tmp_path / "term"
     build_dataset(BuildConfig(out=str(data), max_molecules=40, val_fraction=0.2, progress=False))
@@ -219,8 +219,8 @@ def test_dt_online_fine_tunes_a_terminal_reward_model_with_its_own_reward_form(t
 
 def test_dt_online_masks_are_the_rollouts_masks_and_the_entropy_a_known_answer(tiny_model):
     import torch
-    from dt.odt import legal_masks, mean_entropy
-    from dt.policy import Policy
+    from dt.online.odt import legal_masks, mean_entropy
+    from dt.generate.policy import Policy
 
     policy = Policy.load(tiny_model)
     grammar = policy.grammar
@@ -257,7 +257,7 @@ def test_dt_online_masks_are_the_rollouts_masks_and_the_entropy_a_known_answer(t
 def test_dt_online_entropy_constraint_raises_its_weight_below_the_target(tiny_model, tmp_path):
     """An unreachable entropy target (100 nats) makes the learned weight grow every update;
     'off' trains on the cross-entropy alone (no entropy in the history)."""
-    from dt.odt import Args, train
+    from dt.online.odt import Args, train
 
     def run(target: str):
         oracle = Oracle(ObjectiveSet.parse("qed"))
@@ -267,7 +267,7 @@ def test_dt_online_entropy_constraint_raises_its_weight_below_the_target(tiny_mo
                                  illegal_action="raise")
         return train(env, args, 0, Budget(300, 1500))
 
-    from dt.policy import Policy
+    from dt.generate.policy import Policy
     high = run("100").history
     weights = [h["entropy_weight"] for h in high]
     assert len(weights) >= 3 and all(b > a for a, b in zip(weights, weights[1:]))
@@ -280,8 +280,8 @@ def test_dt_online_entropy_constraint_raises_its_weight_below_the_target(tiny_mo
 
 
 def test_dt_online_targets_lie_above_the_best_seen(tiny_model):
-    from dt.odt import Args, target_returns
-    from dt.policy import Policy
+    from dt.online.odt import Args, target_returns
+    from dt.generate.policy import Policy
 
     policy = Policy.load(tiny_model)
     scale = policy.spec.return_scale[0]
@@ -327,7 +327,7 @@ def test_online_py_runs_dt_online_end_to_end_in_a_subprocess(tiny_model, tmp_pat
     assert summary["oracle_calls"] == 80 and summary["method_args"]["model"] == str(tiny_model)
     assert "Traceback" not in proc.stderr
     # the fine-tuned checkpoint: its weights moved, its run recorded, and generate.py reads it
-    from dt.checkpoint import load_model
+    from dt.train.checkpoint import load_model
     tuned, offline = load_model(str(out / "model")), load_model(str(tiny_model))
     assert tuned.config.metadata["online_fine_tuning"]["oracle_calls"] == 80
     assert any(not np.allclose(a.detach().numpy(), b.detach().numpy())
@@ -367,9 +367,9 @@ def test_dt_online_bad_input_is_one_line_and_exit_2(tiny_model, tiny_dataset, tm
 def test_the_online_checkpoint_drops_the_offline_target_map(tiny_model, tmp_path):
     """The target map describes the offline weights; online fine-tuning changes them, so
     the saved checkpoint has none (its other sampling defaults stay)."""
-    from dt.checkpoint import load_model
-    from dt.odt import save_model
-    from dt.policy import Policy
+    from dt.train.checkpoint import load_model
+    from dt.online.odt import save_model
+    from dt.generate.policy import Policy
 
     model = load_model(str(tiny_model))
     model.config.metadata["sampling"] = {**model.config.metadata.get("sampling", {}),

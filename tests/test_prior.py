@@ -13,15 +13,15 @@ import pytest
 import torch
 from rdkit import Chem
 
-from dt.checkpoint import load_model
-from dt.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, PriorError, action_map, grammar_misfit,
+from dt.train.checkpoint import load_model
+from dt.train.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, PriorError, action_map, grammar_misfit,
                       load_prior, merge_normalization)
-from dt.policy import Policy
-from dt.sampling import SamplingConfig, rollout
-from dt.scoring import Scorer
-from dt.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
-from dt.dataset import load_trajectories
-from dt.training import PRIOR_LEARNING_RATE, ModelArguments, _from_prior, choose_prior
+from dt.generate.policy import Policy
+from dt.generate.rollout import SamplingConfig, rollout
+from dt.mdp.scorer import Scorer
+from dt.data.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
+from dt.data.dataset import load_trajectories
+from dt.train.trainer import PRIOR_LEARNING_RATE, ModelArguments, _from_prior, choose_prior
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -85,7 +85,7 @@ def test_grammar_misfit_names_the_missing_tokens(tiny_prior, tiny_dataset):
         choose_prior(str(tiny_prior), meta)
     assert "\n" not in str(err.value)
     # auto falls back to training from scratch, and says why
-    import dt.training as training
+    import dt.train.trainer as training
     prior_path, cond_path = training.DEFAULT_PRIOR, training.CONDITIONAL_PRIOR
     try:
         training.DEFAULT_PRIOR = Path(tiny_prior)
@@ -242,7 +242,7 @@ def test_a_model_without_objective_masking_is_not_a_prior(tiny_guided_model):
 
 
 def test_restrict_gives_the_prior_on_a_subset_and_unconditionally(tiny_conditional_prior):
-    from dt.prior import restrict
+    from dt.train.prior import restrict
     prior = _perturbed(tiny_conditional_prior)
     model = restrict(prior, ["logp"])
     meta = model.config.metadata
@@ -273,7 +273,7 @@ def test_restrict_gives_the_prior_on_a_subset_and_unconditionally(tiny_condition
 
 def test_auto_prefers_the_conditional_prior(
         tiny_conditional_prior, tiny_prior, tiny_dataset, tmp_path_factory, monkeypatch):
-    import dt.training as training
+    import dt.train.trainer as training
     from tests.conftest import _build
     monkeypatch.setattr(training, "CONDITIONAL_PRIOR", Path(tiny_conditional_prior))
     monkeypatch.setattr(training, "DEFAULT_PRIOR", Path(tiny_prior))
@@ -293,7 +293,7 @@ def test_auto_prefers_the_conditional_prior(
 
 
 def test_the_shipped_conditional_prior_samples_and_conditions():
-    from dt.prior import CONDITIONAL_PRIOR
+    from dt.train.prior import CONDITIONAL_PRIOR
     prior = load_prior(CONDITIONAL_PRIOR)
     names = [o["name"] for o in prior.config.metadata["objectives"]["objectives"]]
     assert names == ["qed", "sa", "logp", "tpsa"] and prior.has_null_objectives

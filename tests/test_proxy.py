@@ -1,4 +1,4 @@
-"""Learned proxies (dt/proxy.py, build_dataset.py --proxy): a known answer, the file format
+"""Learned proxies (dt/mdp/proxy.py, build_dataset.py --proxy): a known answer, the file format
 (round trip, nothing executed on load, corruption), the domain flag, dense rewards that
 telescope to the measured value, bad input, and the scripts end to end."""
 
@@ -17,8 +17,8 @@ import pytest
 from rdkit import Chem
 from rdkit.Chem import Crippen
 
-from dt.corpus import DEFAULT_CORPUS, BuildError, read_smiles
-from dt.proxy import (CONFIG, DOMAIN_THRESHOLD, WEIGHTS, FitConfig, Proxy, ProxyError,
+from dt.data.corpus import DEFAULT_CORPUS, BuildError, read_smiles
+from dt.mdp.proxy import (CONFIG, DOMAIN_THRESHOLD, WEIGHTS, FitConfig, Proxy, ProxyError,
                       fit_proxy, smiles_fingerprints)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -154,8 +154,8 @@ def _write_csv(path: Path, smiles: list[str]) -> dict[str, float]:
 def proxy_build(tmp_path_factory):
     """build_dataset --proxy on 40 corpus molecules with objective column=clogp,qed and no
     validation split (so the proxy is scored on held-out training molecules)."""
-    from dt.chem import canonical_smiles
-    from dt.trajectories import BuildConfig, build_dataset
+    from dt.chem.molecules import canonical_smiles
+    from dt.data.builder import BuildConfig, build_dataset
 
     tmp = tmp_path_factory.mktemp("proxy")
     values = _write_csv(tmp / "m.csv", _smiles(40))
@@ -168,7 +168,7 @@ def proxy_build(tmp_path_factory):
 
 @pytest.mark.slow
 def test_a_proxy_build_has_dense_measured_rewards_that_sum_to_the_value(proxy_build):
-    from dt.dataset import load_meta, load_trajectories
+    from dt.data.dataset import load_meta, load_trajectories
 
     out, summary, values = proxy_build
     proxy = Proxy.load(out / "proxy")
@@ -198,7 +198,7 @@ def test_a_proxy_build_has_dense_measured_rewards_that_sum_to_the_value(proxy_bu
 
 
 def test_proxy_without_a_measured_objective_or_enough_molecules_is_refused(tmp_path):
-    from dt.trajectories import BuildConfig, build_dataset
+    from dt.data.builder import BuildConfig, build_dataset
 
     _write_csv(tmp_path / "m.csv", _smiles(12))
     with pytest.raises(BuildError, match="--proxy learns measured objectives"):
@@ -250,9 +250,9 @@ def test_scripts_end_to_end_build_train_generate_with_a_proxy(tmp_path):
 @pytest.mark.slow
 def test_generation_decrements_the_return_to_go_by_the_predicted_change(proxy_build, tmp_path):
     from conftest import _train_tiny
-    from dt.policy import Policy, SamplingError
-    from dt.sampling import SamplingConfig, rollout
-    from dt.scoring import Scorer
+    from dt.generate.policy import Policy, SamplingError
+    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.mdp.scorer import Scorer
 
     out, _, _ = proxy_build
     model = _train_tiny(out, tmp_path / "model", init_from="none", return_dropout=0.0)

@@ -13,9 +13,9 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from dt.ray_engine import ray_connection, ray_mapper  # noqa: E402
-from dt.trajectories import BuildConfig, build_dataset  # noqa: E402
-from dt.workers import WorkerDied  # noqa: E402
+from dt.data.ray_engine import ray_connection, ray_mapper  # noqa: E402
+from dt.data.builder import BuildConfig, build_dataset  # noqa: E402
+from dt.utils.workers import WorkerDied  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,4 +1,4 @@
-"""REINVENT (dt/reinvent.py): likelihoods against the sampler's own, the agent starts as its
+"""REINVENT (dt/online/reinvent.py): likelihoods against the sampler's own, the agent starts as its
 prior, one oracle call per new finished molecule, learning a trivial objective, online.py end
 to end and its one-line errors."""
 
@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from conftest import load_script
-from dt.agents import Budget
-from dt.env import MolEditEnv, Oracle
-from dt.objectives import ObjectiveSet
-from dt import reinvent
+from dt.online.agents import Budget
+from dt.online.env import MolEditEnv, Oracle
+from dt.mdp.objectives import ObjectiveSet
+from dt.online import reinvent
 
 SMALL = dict(batch_size=8, replay=4, memory_size=10)
 
@@ -32,10 +32,10 @@ def _run(objective: str, budget: Budget, seed: int = 0, start: str | None = None
 def _first_round(batch: int = 8, seed: int = 0) -> list[str]:
     """The distinct SMILES of round 0's rollouts, drawn from the prior itself (the agent
     before any step), in order of first appearance."""
-    from dt.odt import _round_seed
-    from dt.policy import Policy
-    from dt.sampling import SamplingConfig, rollout
-    from dt.scoring import Scorer
+    from dt.online.odt import _round_seed
+    from dt.generate.policy import Policy
+    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.mdp.scorer import Scorer
 
     policy = Policy.load(reinvent.DEFAULT_PRIOR)
     cfg = SamplingConfig(temperature=1.0, batch_size=batch, seed=_round_seed(seed, 0))
@@ -46,9 +46,9 @@ def _first_round(batch: int = 8, seed: int = 0) -> list[str]:
 def test_sequence_logliks_are_the_samplers_own():
     """The batched teacher-forced likelihood equals what the rollout itself recorded (masked,
     temperature 1), fragment steps left out; padding changes nothing."""
-    from dt.policy import Policy
-    from dt.sampling import SamplingConfig, rollout
-    from dt.scoring import Scorer
+    from dt.generate.policy import Policy
+    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.mdp.scorer import Scorer
 
     policy = Policy.load(reinvent.DEFAULT_PRIOR)
     for start in (None, "c1ccccc1"):
@@ -81,8 +81,8 @@ def test_the_agent_starts_as_the_prior_and_pays_one_call_per_new_molecule():
     scores = np.array([c.score for c in oracle.log[:first["oracle_calls"]]])
     assert first["loss"] == pytest.approx(float(np.mean((10.0 * scores) ** 2)), rel=1e-4)
     assert oracle.calls == 40 and result.stopped_by == "oracle budget"
-    from dt.scores import score_mol
-    from dt.chem import to_mol
+    from dt.chem.scores import score_mol
+    from dt.chem.molecules import to_mol
     for c in oracle.log[:5]:
         assert c.score == pytest.approx(score_mol("qed", to_mol(c.smiles)))
 
@@ -114,7 +114,7 @@ def test_a_seed_repeats_the_run_and_a_fragment_is_kept():
             for s in (0, 0, 1)]
     assert logs[0] == logs[1] and logs[0] != logs[2]
     _, oracle = _run("qed", Budget(20), start="c1ccccc1")
-    from dt.chem import to_mol
+    from dt.chem.molecules import to_mol
     ring = to_mol("c1ccccc1")
     assert all(to_mol(c.smiles).HasSubstructMatch(ring) for c in oracle.log)
 
@@ -142,7 +142,7 @@ def test_online_py_runs_reinvent_and_generate_py_samples_its_agent(tmp_path, cap
     assert len(rows) == 50
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "reinvent" and summary["oracle_calls"] == 50
-    from dt.checkpoint import load_model
+    from dt.train.checkpoint import load_model
     agent, prior = load_model(str(out / "model")), load_model(str(reinvent.DEFAULT_PRIOR))
     assert agent.config.metadata["online_fine_tuning"]["method"] == "reinvent"
     assert any(not np.allclose(a.detach().numpy(), b.detach().numpy())

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from dt.policy import Policy, SamplingError, extrapolation_warning, parse_target
-from dt.sampling import SamplingConfig, check_config, rollout, screen_sampling
-from dt.scoring import Scorer
+from dt.generate.policy import Policy, SamplingError, extrapolation_warning, parse_target
+from dt.generate.rollout import SamplingConfig, check_config, rollout, screen_sampling
+from dt.mdp.scorer import Scorer
 from full_history import FullHistorySteps
 
 
@@ -41,7 +41,7 @@ def test_cached_rollouts_equal_uncached(policy):
 def test_scoring_workers_and_lanes_give_the_same_compounds(policy, monkeypatch, workers, kw):
     # With workers a batch runs as two lanes, one scored in another process while the other
     # steps; the rollouts must equal the single-process run (targets differ per row).
-    import dt.sampling as sampling
+    import dt.generate.rollout as sampling
 
     n = kw.pop("n")
     steps = None if kw.pop("use_cache", True) else FullHistorySteps
@@ -257,9 +257,9 @@ def test_a_measured_objective_holds_its_return_to_go_while_a_computed_one_decrem
     # built and scored once) build phenol; qed is observed, pIC50 never is.
     from types import SimpleNamespace
 
-    from dt.features import CHEM_FEATURES
-    from dt.objectives import ObjectiveSet
-    from dt.sampling import _Batch
+    from dt.mdp.features import CHEM_FEATURES
+    from dt.mdp.objectives import ObjectiveSet
+    from dt.generate.rollout import _Batch
 
     objectives = ObjectiveSet.parse("qed,column=pIC50")
     batch = _Batch(SimpleNamespace(grammar=policy.grammar, objectives=objectives),
@@ -278,7 +278,7 @@ def test_a_measured_objective_holds_its_return_to_go_while_a_computed_one_decrem
 def test_rollouts_of_a_measured_only_model_hold_the_target_and_measure_nothing(policy, workers):
     import copy
 
-    from dt.objectives import ObjectiveSet
+    from dt.mdp.objectives import ObjectiveSet
 
     measured = copy.copy(policy)  # the tiny model's one return input, read as a measured value
     measured.objectives = ObjectiveSet.parse("column=pIC50")
@@ -300,10 +300,10 @@ def test_rollouts_of_a_terminal_reward_model_hold_the_target_and_score_the_resul
 
     from rdkit.Chem import QED
 
-    from dt.chem import to_mol
-    from dt.features import CHEM_FEATURES
-    from dt.objectives import ObjectiveSet
-    from dt.sampling import _Batch
+    from dt.chem.molecules import to_mol
+    from dt.mdp.features import CHEM_FEATURES
+    from dt.mdp.objectives import ObjectiveSet
+    from dt.generate.rollout import _Batch
 
     terminal = copy.copy(policy)
     terminal.objectives = ObjectiveSet.parse("qed").with_rewards("terminal")
@@ -339,8 +339,8 @@ def test_rollouts_of_a_terminal_reward_model_hold_the_target_and_score_the_resul
 def test_which_policies_score_their_final_molecules_only(spec, rewards, proxy, expect):
     from types import SimpleNamespace
 
-    from dt.objectives import ObjectiveSet
-    from dt.sampling import scores_final_only
+    from dt.mdp.objectives import ObjectiveSet
+    from dt.generate.rollout import scores_final_only
 
     objectives = ObjectiveSet.parse(spec).with_rewards(rewards)
     assert scores_final_only(SimpleNamespace(objectives=objectives, proxy=proxy)) is expect
@@ -353,8 +353,8 @@ def test_final_only_scoring_gives_the_rollouts_of_scoring_every_step(policy, mon
     achieved values and returns as scoring every step, with fewer molecules scored."""
     import copy
 
-    import dt.sampling as sampling
-    from dt.objectives import ObjectiveSet
+    import dt.generate.rollout as sampling
+    from dt.mdp.objectives import ObjectiveSet
 
     terminal = copy.copy(policy)
     terminal.objectives = ObjectiveSet.parse("qed").with_rewards("terminal")
@@ -384,7 +384,7 @@ def test_final_only_scoring_gives_the_rollouts_of_scoring_every_step(policy, mon
 
 import torch  # noqa: E402  (this section's own imports, kept with the section)
 
-from dt.sampling import _choose, _filter_logits  # noqa: E402
+from dt.generate.rollout import _choose, _filter_logits  # noqa: E402
 
 NEG = float("-inf")
 # softmax([2, 1, 0, -1]) = e^x / (e^2 + e + 1 + e^-1) = e^x / 11.4752

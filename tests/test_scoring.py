@@ -8,10 +8,10 @@ import signal
 import numpy as np
 import pytest
 
-from dt.chem import canonical_smiles, to_mol
-from dt.objectives import ObjectiveSet
-from dt.scoring import Scorer, ScoringError, _score_task
-from dt.workers import WorkerPool
+from dt.chem.molecules import canonical_smiles, to_mol
+from dt.mdp.objectives import ObjectiveSet
+from dt.mdp.scorer import Scorer, ScoringError, _score_task
+from dt.utils.workers import WorkerPool
 
 from test_objectives import ASPIRIN, CAFFEINE, DRUGS
 
@@ -203,7 +203,7 @@ def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
     assert all(_ended(pid) for pid in pids)
     other.close()
     # a main process killed outright (no close, no atexit): its workers see the pipe close
-    code = ("import os; from dt.objectives import ObjectiveSet; from dt.scoring import Scorer\n"
+    code = ("import os; from dt.mdp.objectives import ObjectiveSet; from dt.mdp.scorer import Scorer\n"
             "s = Scorer(ObjectiveSet.parse('mw'), workers=2); s.start()\n"
             "print(*[p.pid for p in s._pool.procs], flush=True); os._exit(0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,

@@ -1,4 +1,4 @@
-"""dt.selection: which compounds --tolerance and --filters keep, on hand-made rollouts, and
+"""dt.generate.selection: which compounds --tolerance and --filters keep, on hand-made rollouts, and
 draw's rounds of resampling."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dt.chem import canonical_smiles, molecule_hashes
-from dt.corpus_limits import CorpusLimits, corpus_alerts
-from dt.policy import SamplingError
-from dt.sampling import Rollout, SamplingConfig
-from dt.selection import Acceptance, draw
+from dt.chem.molecules import canonical_smiles, molecule_hashes
+from dt.data.limits import CorpusLimits, corpus_alerts
+from dt.generate.policy import SamplingError
+from dt.generate.rollout import Rollout, SamplingConfig
+from dt.generate.selection import Acceptance, draw
 
 # all that Acceptance reads of a policy without --reject_unlikely: a corpus of 6-rings, of
 # 5-rings and a few anilines
@@ -77,7 +77,7 @@ def test_draw_tells_each_round_what_earlier_rounds_kept(monkeypatch):
         seen.append((cfg.seed, set(exclude)))
         a, b = next(rounds)
         return [_r(a), _r(b, achieved=0.9)]
-    monkeypatch.setattr("dt.selection.rollout", fake_rollout)
+    monkeypatch.setattr("dt.generate.selection.rollout", fake_rollout)
     kept, drawn, _ = draw(POLICY, np.array([0.5]), 2, SamplingConfig(batch_size=2, seed=4),
                           None, Acceptance(POLICY, tolerance=0.1), progress=False)
     assert [r.smiles for r in kept] == ["CCN", "CCC"] and drawn == 4

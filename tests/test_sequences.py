@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from dt.dataset import Episodes, load_meta
-from dt.sequences import IGNORE_INDEX, SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
+from dt.data.dataset import Episodes, load_meta
+from dt.data.sequences import IGNORE_INDEX, SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def test_top_fraction_and_unconditioned_spec(episodes, tiny_dataset):
 
 
 def test_top_fraction_respects_lower_is_better():
-    from dt.objectives import ObjectiveSet
+    from dt.mdp.objectives import ObjectiveSet
 
     def episodes(returns):
         n = len(returns)

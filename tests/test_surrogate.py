@@ -7,14 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dt.corpus_limits import screen_tier
-from dt.dataset import load_trajectories
-from dt.policy import Policy, SamplingError
-from dt.kernel import KernelSurrogate
-from dt.proxy import Proxy, ProxyError, fit_proxy, smiles_fingerprints
-from dt.sampling import DEFAULT_SCREEN_UNCERTAINTY, SamplingConfig, check_config, rollout
-from dt.scoring import Scorer
-from dt.surrogate import (SURROGATE_DIR, choose, expected_squared_distance, fit_surrogate,
+from dt.data.limits import screen_tier
+from dt.data.dataset import load_trajectories
+from dt.generate.policy import Policy, SamplingError
+from dt.surrogates.kernel import KernelSurrogate
+from dt.mdp.proxy import Proxy, ProxyError, fit_proxy, smiles_fingerprints
+from dt.generate.rollout import DEFAULT_SCREEN_UNCERTAINTY, SamplingConfig, check_config, rollout
+from dt.mdp.scorer import Scorer
+from dt.surrogates.surrogate import (SURROGATE_DIR, choose, expected_squared_distance, fit_surrogate,
                           load_surrogate, predicted_distance, save_surrogate)
 
 
@@ -106,7 +106,7 @@ def test_files_round_trip_and_removal(tiny_dataset, tmp_path):
 
 
 def test_a_ridge_surrogate_saved_before_the_kernel_still_loads(tiny_dataset, tmp_path):
-    # models saved before the kernel surrogate hold dt.proxy's ridge ensemble in surrogate/
+    # models saved before the kernel surrogate hold dt.mdp.proxy's ridge ensemble in surrogate/
     data = load_trajectories(str(tiny_dataset))
     fps, _ = smiles_fingerprints(data.train.smiles)
     val_fps, _ = smiles_fingerprints(data.validation.smiles)

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dt.calibration import MAP_MIN_Z, calibrate_checkpoint, map_grid
-from dt.policy import Policy, SamplingError
-from dt.sampling import SamplingConfig, rollout
-from dt.scoring import Scorer
-from dt.target_map import TargetMap, fit_target_map
+from dt.generate.calibration import MAP_MIN_Z, calibrate_checkpoint, map_grid
+from dt.generate.policy import Policy, SamplingError
+from dt.generate.rollout import SamplingConfig, rollout
+from dt.mdp.scorer import Scorer
+from dt.generate.target_map import TargetMap, fit_target_map
 
 
 def test_a_compressed_linear_response_is_inverted():
@@ -127,7 +127,7 @@ def test_calibration_keeps_a_map_only_when_the_paired_test_says_so(tiny_model, t
 
 
 def test_the_keep_rule_is_a_paired_test():
-    from dt.calibration import paired_z
+    from dt.generate.calibration import paired_z
 
     rng = np.random.default_rng(0)
     before = rng.uniform(0, 1, (256, 1))

@@ -18,9 +18,9 @@ import torch
 from safetensors.torch import load_file
 from transformers import TrainerCallback
 
-from dt.checkpoint import load_model
-from dt.dataset import load_training_molecules, load_trajectories
-from dt.training import (PRIOR_LEARNING_RATE, SCRATCH_DROPOUT, SCRATCH_LEARNING_RATE,
+from dt.train.checkpoint import load_model
+from dt.data.dataset import load_training_molecules, load_trajectories
+from dt.train.trainer import (PRIOR_LEARNING_RATE, SCRATCH_DROPOUT, SCRATCH_LEARNING_RATE,
                          DTTrainingArguments, ModelArguments, train)
 
 from conftest import load_script
@@ -70,9 +70,9 @@ def test_train_script_smoke(tiny_dataset, tmp_path):
 
 
 def test_a_short_prior_record_makes_a_short_record_and_records_can_be_shortened(tmp_path):
-    from dt.chem import canonical_smiles, molecule_hashes, short_hashes
-    from dt.dataset import save_training_molecules, shorten_training_molecules
-    from dt.metrics import novelty
+    from dt.chem.molecules import canonical_smiles, molecule_hashes, short_hashes
+    from dt.data.dataset import save_training_molecules, shorten_training_molecules
+    from dt.chem.metrics import novelty
 
     ours, prior = ["CCO", "CCN"], ["c1ccccc1", "CCO"]
     key = [canonical_smiles(s) for s in ours + prior]
@@ -94,8 +94,8 @@ def test_a_short_prior_record_makes_a_short_record_and_records_can_be_shortened(
 def test_same_seed_same_model_whatever_came_before(tiny_dataset, tmp_path):
     # Each run starts from a different global RNG state, as two fresh processes would: the
     # seed alone must decide the weights (they are drawn before Trainer seeds anything).
-    from dt.dataset import load_trajectories
-    from dt.training import DTTrainingArguments, ModelArguments, train
+    from dt.data.dataset import load_trajectories
+    from dt.train.trainer import DTTrainingArguments, ModelArguments, train
 
     weights = []
     for k, noise in enumerate((123, 456)):
@@ -222,7 +222,7 @@ def test_two_processes_with_torchrun(tiny_dataset, tmp_path):
 def test_a_default_dataset_built_before_auto_rewards_gets_a_note():
     """data/default-traj built with dense QED (the default before --rewards auto) is still
     trained on, with a note saying how to rebuild it; a current build gets none."""
-    from dt.objectives import ObjectiveSet
+    from dt.mdp.objectives import ObjectiveSet
 
     stale_default_note = load_script("train.py").stale_default_note
     dense = ObjectiveSet.parse("qed").to_json()

@@ -14,12 +14,12 @@ import pytest
 from rdkit import Chem
 
 from conftest import load_script
-from dt.chem import canonical_smiles
-from dt.grammar import STOP, Grammar
-from dt.objectives import ObjectiveSet
-from dt.corpus import read_smiles
-from dt.dataset import load_meta
-from dt.trajectories import BuildConfig, build_dataset, split_of
+from dt.chem.molecules import canonical_smiles
+from dt.mdp.grammar import STOP, Grammar
+from dt.mdp.objectives import ObjectiveSet
+from dt.data.corpus import read_smiles
+from dt.data.dataset import load_meta
+from dt.data.builder import BuildConfig, build_dataset, split_of
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -49,7 +49,7 @@ def test_rebuild_in_place_is_not_read_from_a_stale_cache(tmp_path):
 def test_skip_molecules_builds_the_slice_of_the_corpus_after_them(tmp_path):
     """--skip_molecules N --max_molecules M: the dataset of a corpus file holding just those
     M molecules (the conditional prior's second stage is built so from MOSES train)."""
-    from dt.trajectories import DEFAULT_CORPUS
+    from dt.data.builder import DEFAULT_CORPUS
 
     smiles = list(read_smiles(DEFAULT_CORPUS))[10:22]
     sliced = tmp_path / "slice.smi"
@@ -87,7 +87,7 @@ def test_terminal_rewards_hold_the_return_and_zero_the_objective_feature(tmp_pat
     """--rewards terminal: the same molecules and final returns as dense rewards, but the
     reward comes at STOP only (the return-to-go is the final value on every step, the
     condition MolGPT prepends) and the objective's state feature stays 0."""
-    from dt.dataset import load_trajectories
+    from dt.data.dataset import load_trajectories
 
     data = {}
     for rewards in ("dense", "terminal", "auto"):
@@ -289,7 +289,7 @@ def test_the_real_script_reports_bad_input_in_one_line(tmp_path):
 def test_return_free_dataset_has_no_reward_columns(tiny_prior_dataset, tiny_dataset):
     import datasets
 
-    from dt.dataset import load_trajectories
+    from dt.data.dataset import load_trajectories
 
     ds = datasets.load_dataset(str(tiny_prior_dataset))
     assert "rewards" not in ds["train"].column_names and "returns" not in ds["train"].column_names
@@ -318,7 +318,7 @@ def test_exclude_leaves_out_the_listed_molecules(tmp_path):
 
 
 def test_grammar_records_ring_and_closure_sizes_and_its_mask_admits_the_corpus(tiny_dataset):
-    from dt.dataset import load_trajectories
+    from dt.data.dataset import load_trajectories
 
     spec = json.loads((tiny_dataset / "grammar.json").read_text())
     assert 6 in spec["ring_sizes"] and max(spec["ring_sizes"]) <= 7
@@ -346,7 +346,7 @@ def _noop_init():
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_dying_worker_loses_only_its_item_and_never_hangs(workers):
-    from dt.workers import WorkerDied, pool_map as _pool_map
+    from dt.utils.workers import WorkerDied, pool_map as _pool_map
 
     chunks = [["A", "B"], ["C", "X", "D"], ["E"], ["F", "G"]]
     out = list(_pool_map(_crash_on_x, chunks, workers, _noop_init, (),
@@ -408,8 +408,8 @@ def test_leftovers_of_a_killed_build_are_removed(tmp_path):
 
 @pytest.mark.slow
 def test_a_corrupted_shard_is_refused_not_served_from_the_cache(tmp_path):
-    from dt.dataset import load_trajectories
-    from dt.corpus import BuildError
+    from dt.data.dataset import load_trajectories
+    from dt.data.corpus import BuildError
 
     out = tmp_path / "ds"
     assert _run("--max_molecules", "20", "--out", str(out)).returncode == 0
@@ -428,7 +428,7 @@ def test_a_corrupted_shard_is_refused_not_served_from_the_cache(tmp_path):
 def _corpus_smiles(n: int) -> list[str]:
     from itertools import islice
 
-    from dt.corpus import DEFAULT_CORPUS
+    from dt.data.corpus import DEFAULT_CORPUS
     return list(islice(read_smiles(DEFAULT_CORPUS), n))
 
 
@@ -456,7 +456,7 @@ def measured_build(tmp_path_factory):
 
 
 def test_measured_column_gives_terminal_rewards_and_counts_skips_and_duplicates(measured_build):
-    from dt.dataset import load_trajectories
+    from dt.data.dataset import load_trajectories
 
     out, summary, expected = measured_build
     data = load_trajectories(str(out)).train
@@ -488,7 +488,7 @@ def test_measured_column_gives_terminal_rewards_and_counts_skips_and_duplicates(
 
 
 def test_combined_objective_has_dense_qed_and_terminal_measured_rewards(measured_build):
-    from dt.dataset import load_trajectories
+    from dt.data.dataset import load_trajectories
 
     out, _, expected = measured_build
     data = load_trajectories(str(out)).train
@@ -521,7 +521,7 @@ def test_sdf_property_is_a_measured_objective(tmp_path):
         assert row["rewards"][-1] == pytest.approx(values[row["smiles"]])
     assert ObjectiveSet.from_json(load_meta(out).objectives).signs().tolist() == [-1.0]
     assert "SDF property `clearance` | lower" in (out / "README.md").read_text()
-    from dt.corpus import BuildError
+    from dt.data.corpus import BuildError
     with pytest.raises(BuildError, match=r"no record has property 'pIC50'.*properties: "
                                          r"clearance"):
         build_dataset(BuildConfig(input=str(sdf), out=str(tmp_path / "o2"), progress=False,

@@ -1,4 +1,4 @@
-"""The suggest/observe workbench (dt/workbench.py, workbench.py): a round end to end, kill -9
+"""The suggest/observe workbench (dt/campaign/workbench.py, workbench.py): a round end to end, kill -9
 during update, the lock, and one-line errors for bad results files."""
 
 from __future__ import annotations
@@ -25,14 +25,14 @@ TINY = ["--init_from", "none", "--hidden_size", "32", "--n_layer", "2", "--n_hea
 def _qed(smiles: str) -> float:
     from rdkit.Chem import QED
 
-    from dt.chem import to_mol
+    from dt.chem.molecules import to_mol
 
     return round(QED.qed(to_mol(smiles)), 4)
 
 
 def _write_logs(path: Path, n: int = 40) -> Path:
     """n molecules of the embedded corpus with a 'measured' column (their QED)."""
-    from dt.corpus import DEFAULT_CORPUS, sample_smiles
+    from dt.data.corpus import DEFAULT_CORPUS, sample_smiles
 
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -107,7 +107,7 @@ for argv in steps:
     assert "round 1: 6 of 6 rows accepted (5 suggested, 1 never suggested" in proc.stdout
     assert "| 1 | 5 | 6 |" in proc.stdout  # round 1: 5 suggested, 6 observed
     assert (w / "progress.png").stat().st_size > 0
-    from dt.workbench import Workbench
+    from dt.campaign.workbench import Workbench
 
     wbk = Workbench(w)
     obs = wbk.observations()
@@ -119,7 +119,7 @@ for argv in steps:
 
 
 def test_suggest_is_new_diverse_and_reproducible(wb_dir, tmp_path):
-    from dt.workbench import Workbench
+    from dt.campaign.workbench import Workbench
 
     other = tmp_path / "W2"
     shutil.copytree(wb_dir, other)
@@ -138,8 +138,8 @@ def test_suggest_is_new_diverse_and_reproducible(wb_dir, tmp_path):
 
 
 def test_kill_9_during_update_leaves_the_workbench_usable(wb_dir):
-    from dt.policy import Policy
-    from dt.workbench import Workbench
+    from dt.generate.policy import Policy
+    from dt.campaign.workbench import Workbench
 
     proc = subprocess.Popen([sys.executable, str(ROOT / "workbench.py"), "update", "--dir",
                              str(wb_dir), "--steps", "100000", "--minutes", "5", "--progress",
@@ -166,7 +166,7 @@ def test_kill_9_during_update_leaves_the_workbench_usable(wb_dir):
 
 
 def test_a_model_caught_between_the_swap_renames_is_restored(wb_dir):
-    from dt.workbench import Workbench
+    from dt.campaign.workbench import Workbench
 
     wb = Workbench(wb_dir)
     (wb_dir / "model").rename(wb_dir / ".model.old-999999")
@@ -212,7 +212,7 @@ def test_bad_results_files_give_one_line_errors(wb_dir, tmp_path, capsys, text, 
 
 
 def test_observe_counts_what_it_skips_and_flags(wb_dir, tmp_path):
-    from dt.workbench import Workbench
+    from dt.campaign.workbench import Workbench
 
     f = tmp_path / "r.csv"
     f.write_text("SMILES,score\nCCO,0.4\nnot_a_smiles,0.3\nCCN,\nCCC,n/a\nCCCl,high\n")
@@ -238,7 +238,7 @@ def test_a_workbench_with_a_proxy_refits_it_and_suggests_with_predictions(tmp_pa
                     "column=score", "--proxy", "true", "--val_fraction", "0.2", *TINY]) == 0
     meta = json.loads((w / "model" / "proxy" / "proxy.json").read_text())
     assert meta["objectives"] == ["score"]
-    from dt.workbench import Workbench
+    from dt.campaign.workbench import Workbench
 
     rows = Workbench(w).suggest(4, oversample=2, out=str(tmp_path / "b.csv"), progress=False)
     assert rows and all(np.isfinite(r["score_predicted"]) and "proxy_in_domain" in r
@@ -255,9 +255,9 @@ def test_prior_misfits_checks_every_ordering_the_build_writes(tmp_path):
     trained from scratch."""
     import json
 
-    from dt.tokens import token_roles
-    from dt.trajectories import encode_molecule
-    from dt.workbench import _prior_misfits
+    from dt.mdp.tokens import token_roles
+    from dt.data.builder import encode_molecule
+    from dt.campaign.workbench import _prior_misfits
 
     smi = "CC(=O)Nc1ccc(O)cc1"
     _, (canonical,) = encode_molecule(smi, 1, 0, 60)
@@ -287,5 +287,5 @@ def test_an_update_with_too_few_molecules_for_a_proxy_trains_without_one(tmp_pat
                     "column=score", "--proxy", "true", "--val_fraction", "0.2", *TINY]) == 0
     assert "fitted no proxy (--proxy needs at least" in capsys.readouterr().err
     assert not (w / "model" / "proxy").exists()
-    from dt.workbench import MODEL_STAMP
+    from dt.campaign.workbench import MODEL_STAMP
     assert json.loads((w / "model" / MODEL_STAMP).read_text())["proxy"] is False

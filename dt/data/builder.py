@@ -1,0 +1,690 @@
+"""Building trajectories: corpus molecules -> logged edit episodes -> a dataset directory.
+
+Each accepted molecule becomes one episode per atom ordering (canonical first, then seeded
+random orders). Step t has the state s_t (the partial molecule before action a_t, as a
+feature vector, see ``dt.mdp.features``), the action a_t (a grammar id; the last one is STOP)
+and the reward r_t = f(s_{t+1}) - f(s_t). f of the empty molecule is defined as 0 for every
+objective, and STOP leaves the molecule unchanged (r = 0), so the rewards of an episode sum
+to the score of its final molecule. With K objectives f and r are vectors of K entries.
+
+A computed objective with a terminal reward form is treated as a measured one (see the next
+paragraph, and ``dt.mdp.objectives.ObjectiveSet``): 0 on every step but STOP, whose reward is the
+final molecule's score, so its return-to-go is that score on every step and its state feature
+stays 0; only the final molecule is scored for it. ``--rewards terminal`` gives every
+computed objective that form, ``--rewards auto`` (the default) QED and SA only
+(``dt.mdp.objectives.auto_form``), ``--rewards dense`` none.
+
+A measured objective (``dt.mdp.objectives.Measured``: a value logged in the input, such as an
+assay's pIC50) is known only for the whole molecule, so it gives a terminal reward: 0 on every
+step but the last (STOP), whose reward is the molecule's value. Its rewards still sum to the
+final value, and its return-to-go is that value on every step. Its state feature stays 0
+(unobserved), as it does during generation. Rows whose value is missing or not a number are
+skipped (counted by reason); duplicate molecules, the same canonical SMILES on several input
+rows, become one molecule whose value is the mean of theirs (counted in the card).
+
+With ``--proxy`` a learned proxy p (``dt.mdp.proxy``: an ensemble over Morgan fingerprints) is
+fitted after pass 1 on the training split's measured molecules, scored on the validation
+split (or, when that has too few molecules, a seeded tenth of the training split held out
+of the fit), and saved under ``proxy/``. Pass 2 then gives a measured objective dense,
+telescoping rewards: with p(empty molecule) = 0, step t's reward is p(s_{t+1}) - p(s_t), and
+the STOP step's is value - p(s_T), so the rewards still sum to the measured value, and the
+return-to-go at t is value - p(s_t). Its state feature is p(s_t), as during generation.
+
+The build streams: the input is read lazily, molecules go through a process pool in
+chunks, and rows are written to Parquet shards as they come, into a temporary directory
+that is renamed into place only when everything is written.
+
+The output is a dataset directory in the layout of ``dt.data.dataset``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+import zlib
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from itertools import islice
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from dt.utils.cli import bar_options
+from dt.chem.molecules import molecule_hashes
+from dt.data.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_records
+from dt.data.card import dataset_card
+from dt.data.dataset import (DATASET_FORMAT, DATASET_VERSION, SPLITS, Episode, ShardWriter,
+                        is_dataset_dir, shard_schema)
+from dt.mdp.features import CHEM_FEATURES, GRAMMAR_FEATURES, chem_features, describe_features, \
+    state_features
+from dt.mdp.grammar import STOP, Grammar, GrammarError, ring_sizes_of
+from dt.data.measured import MeasuredValues, average_duplicates
+from dt.mdp.tokens import encode_smiles
+from dt.mdp.objectives import ObjectiveSet
+from dt.mdp.proxy import (MIN_VALIDATION, PROXY_DIR, FitConfig, Proxy, ProxyError, fingerprints,
+                      fit_proxy)
+from dt.mdp.scorer import Scorer
+from dt.utils.workers import chunked, pool_map
+
+
+
+# -- per-molecule work (runs in worker processes) ------------------------------------------------
+
+
+def _molecule_seed(seed: int, canonical: str) -> int:
+    """Seed for one molecule's random orderings: independent of chunking and worker count."""
+    return (zlib.crc32(canonical.encode()) ^ (seed * 2654435761)) & 0x7FFFFFFF
+
+
+def split_of(canonical: str, val_fraction: float, seed: int) -> str:
+    """Deterministic split by molecule: the same molecule always lands in the same split."""
+    h = zlib.crc32(f"{seed}:{canonical}".encode()) / 2**32
+    return "validation" if h < val_fraction else "train"
+
+
+def max_chars(max_length: int) -> int:
+    """The longest SMILES text looked at for a ``max_length``-token limit (a SELFIES token
+    is rarely more than 3 SMILES characters; 8 per token leaves a wide margin)."""
+    return 8 * max_length
+
+
+def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: int
+                    ) -> tuple[str, list[list[str]]]:
+    """Canonicalise one corpus line's molecule and give up to ``orderings`` SELFIES symbol
+    lists for it (:func:`dt.mdp.tokens.encode_smiles`, seeded per molecule).
+
+    Raises GrammarError with the rejection reason (a short phrase counted in the card).
+    """
+    if smiles == "":
+        raise GrammarError("blank line")
+    if not smiles:
+        raise GrammarError("unparseable SMILES")
+    # Cheap limits before RDKit sees the text: RDKit can take minutes, or crash, on a
+    # pathological line (30,000 characters of one chain), and no such molecule fits anyway.
+    if len(smiles) > max_chars(max_length):
+        raise GrammarError(f"SMILES longer than {max_chars(max_length)} characters")
+    return encode_smiles(smiles, orderings, lambda canonical: _molecule_seed(seed, canonical),
+                         max_length)
+
+
+def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
+                    measured: np.ndarray | None = None, proxy: Proxy | None = None,
+                    objectives: ObjectiveSet | None = None) -> Episode:
+    """Replay ``actions`` through the grammar, scoring each new state.
+
+    A state is rescored only when the action changed the molecule; with no objective
+    (K = 0, a prior's dataset) nothing is scored. ``measured`` [K] holds the input's value of
+    each measured objective of ``scorer.objectives`` (other entries are ignored): those are
+    never scored, their f stays 0 until STOP, whose reward is the value (a terminal reward).
+    With a ``proxy`` (predicting the measured objectives, in order) their f is the proxy's
+    prediction instead, batched over the episode's states, and STOP's reward is the value
+    minus the last prediction (dense rewards that still sum to the value). A computed
+    objective with a terminal form (``ObjectiveSet.forms``) is treated as a measured one whose
+    value is the final molecule's score: only that molecule is scored for it. ``objectives``
+    (default ``scorer.objectives``) gives the reward forms instead: the scorer's objectives,
+    in its order, with other forms (a terminal model relabelled with a dense oracle's scorer).
+    Raises GrammarError if a score is NaN or RDKit rejects an intermediate state, ValueError
+    if a measured objective has no finite value in ``measured``.
+    """
+    k = len(scorer.names)
+    objectives = scorer.objectives if objectives is None else objectives
+    is_measured = objectives.measured()
+    held = objectives.held()  # terminal rewards: measured, or a terminal form
+    if is_measured.any():
+        if measured is None or not np.isfinite(np.asarray(measured)[is_measured]).all():
+            raise ValueError("rollout_episode needs a finite value of every measured objective")
+        measured = np.where(is_measured, measured, 0.0)
+    computed = k and not held.all()  # some objective is scored on every state
+    state = grammar.new_state()
+    values = np.zeros(k)  # f(empty molecule) = 0
+    chem = chem_features(state, values)
+    states, rewards, closures = [], [], []
+    proxied: list = []  # the molecules the proxy predicts, one per change of the molecule
+    at = [-1]  # [T + 1] which of them state s_t holds (-1: the empty molecule, p = 0)
+    for a in actions:
+        states.append(state_features(state, chem))
+        if state.reading_index:
+            size = grammar.closure_size(state, a)
+            if size is not None:
+                closures.append(size)
+        changed = grammar.apply(state, a)
+        new_values = values
+        if changed:
+            mol = state.mol()
+            if mol is None:
+                raise GrammarError("RDKit rejects an intermediate state")
+            if computed:
+                # a measured value is not observed before the end (the scorer gives NaN),
+                # a terminal one not used before it
+                new_values = np.where(held, 0.0, scorer.score_mols([mol], [state.smiles()])[0])
+            if np.isnan(new_values).any():
+                raise GrammarError("objective is NaN")
+            chem = chem_features(state, new_values)
+            if proxy is not None and is_measured.any():
+                proxied.append(mol)
+        at.append(len(proxied) - 1)
+        rewards.append(new_values - values)
+        values = new_values
+    if actions[-1] != STOP:
+        raise GrammarError("episode does not end with STOP")
+    states, rewards = np.stack(states), np.stack(rewards)  # [T, D], [T, K]
+    if proxied:  # dense measured rewards: p(s_{t+1}) - p(s_t), one batched prediction
+        pred = proxy.predict_mols(proxied)[0]  # [C, M]
+        if not np.isfinite(pred).all():
+            raise GrammarError("proxy prediction is NaN")
+        p = np.vstack([pred, np.zeros((1, pred.shape[1]))])[at]  # [T + 1, M]; at = -1: p = 0
+        rewards[:, is_measured] = np.diff(p, axis=0)
+        values = np.where(is_measured, 0.0, values)
+        values[is_measured] = p[-1]
+        states[:, _OBJ_BASE + np.flatnonzero(is_measured)] = p[:-1]  # feature: p(s_t)
+    terminal = held & ~is_measured  # computed, but scored on the final molecule only
+    if terminal.any():
+        final = scorer.score_mols([state.mol()], [state.smiles()])[0]
+        if np.isnan(final[terminal]).any():
+            raise GrammarError("objective is NaN")
+        measured = np.where(terminal, final, 0.0 if measured is None else measured)
+    if held.any():  # the terminal reward: value - f(s_T), on the STOP step
+        rewards[-1] = rewards[-1] + measured - np.where(held, values, 0.0)
+        values = np.where(held, measured, values)
+    return Episode(state.smiles(), list(actions), states, rewards, values, tuple(closures))
+
+
+_OBJ_BASE = len(GRAMMAR_FEATURES) + len(CHEM_FEATURES)  # the first objective's feature
+
+
+_WORKER: dict = {}
+
+
+def _init_encode_worker(orderings: int, seed: int, max_length: int) -> None:
+    _WORKER.update(orderings=orderings, seed=seed, max_length=max_length)
+
+
+def _encode_chunk(chunk: list[tuple[str | None, tuple[float, ...]]]) -> list[tuple]:
+    """(SMILES, measured values) -> ("ok", canonical, symbol lists, values) or ("reject",
+    reason, SMILES, None), in order."""
+    out = []
+    for smi, values in chunk:
+        try:
+            canonical, symbol_lists = encode_molecule(smi, _WORKER["orderings"], _WORKER["seed"],
+                                                      _WORKER["max_length"])
+            out.append(("ok", canonical, symbol_lists, values))
+        except GrammarError as err:
+            out.append(("reject", str(err), smi, None))
+    return out
+
+
+def _init_rollout_worker(grammar_json: dict, objectives_json: dict,
+                         proxy_payload: tuple | None = None) -> None:
+    _WORKER["grammar"] = Grammar.from_json(grammar_json)
+    _WORKER["proxy"] = None
+    if proxy_payload is not None:  # (config, tensors) of Proxy.payload, without training fps
+        import torch
+        torch.set_num_threads(1)  # one core per worker: the pool already uses them all
+        _WORKER["proxy"] = Proxy.from_payload(*proxy_payload)
+    # A small LRU suffices: the states that repeat across molecules are short common
+    # prefixes, which stay hot; a bounded cache keeps the builder's memory flat.
+    objectives = ObjectiveSet.from_json(objectives_json)
+    _WORKER["scorer"] = Scorer(objectives, workers=0, cache_size=20_000)
+    _WORKER["measured"] = objectives.measured()
+
+
+def _rollout_chunk(chunk: list[tuple[str, list[list[str]], list[float]]]) -> list[tuple]:
+    grammar, scorer, is_measured = _WORKER["grammar"], _WORKER["scorer"], _WORKER["measured"]
+    out = []
+    for canonical, symbol_lists, values in chunk:
+        measured = np.zeros(len(is_measured))
+        measured[is_measured] = values  # the measured objectives' values, in their order
+        try:
+            eps = [rollout_episode(grammar, grammar.encode_symbols(s), scorer, measured,
+                                   _WORKER["proxy"]) for s in symbol_lists]
+            out.append(("ok", canonical, eps))
+        except GrammarError as err:
+            out.append(("reject", str(err), canonical))
+    return out
+
+
+# -- the build ------------------------------------------------------------------------------------
+
+
+def _arg(default, help: str):
+    """A dataclass field with --help text (read by HfArgumentParser)."""
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class BuildConfig:
+    """Everything that determines a dataset build (recorded in build.json)."""
+
+    input: str = _arg(str(DEFAULT_CORPUS), "Corpus: .smi, .csv (a 'smiles' column) or .sdf, "
+                      "optionally .gz. Default: the embedded corpus (20,000 MOSES molecules).")
+    objective: str = _arg("qed", "One score name (qed), several separated by commas "
+                          "(qed,logp: vector rewards), similarity=SMILES, column=NAME (a value "
+                          "measured in the input: a CSV column or SDF property; "
+                          "column=NAME:lower when lower is better, column=NAME:higher:UNITS), "
+                          "or a .json/.toml spec file. Names: qed logp sa plogp tpsa mw hbd hba "
+                          "rotb rings similarity.")
+    out: str = _arg("data/default-traj", "Output dataset directory (Hugging Face Hub layout).")
+    max_molecules: int | None = _arg(None, "Read at most this many molecules of the corpus.")
+    skip_molecules: int = _arg(0, "Skip the first N molecules of the corpus (before "
+                               "--max_molecules counts): builds over consecutive slices of a "
+                               "large corpus, as the conditional prior's second stage.")
+    augment: int = _arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
+                        "seeded random ones (data augmentation).")
+    workers: int = _arg(min(2, os.cpu_count() or 1), "Worker processes for encoding, scoring "
+                        "and featurising (the output does not depend on it).")
+    seed: int = _arg(0, "Seed for random orderings and the train/validation split.")
+    val_fraction: float = _arg(0.05, "Fraction of molecules in the validation split.")
+    max_length: int = _arg(60, "Longest SELFIES (in tokens) accepted; longer molecules are "
+                           "skipped and counted.")
+    shard_rows: int = _arg(2_000, "Rows per Parquet shard (bounds the builder's memory).")
+    chunk_size: int = _arg(32, "Molecules per work item sent to a worker.")
+    exclude: str | None = _arg(None, "A corpus file (same formats as --input) whose molecules "
+                               "are left out, e.g. a benchmark's or another dataset's molecules "
+                               "(a prior is built with the embedded corpus excluded).")
+    engine: str = _arg("local", "Where the encoding and scoring run: local (worker "
+                       "processes on this machine) or ray (Ray Data tasks: a local Ray, or a "
+                       "cluster with --address). Same input and seed: the same rows.")
+    address: str | None = _arg(None, "--engine ray only: the Ray cluster to join ('auto', or "
+                               "HOST:PORT); default: start a local Ray on this machine.")
+    rewards: str | None = _arg(None, "How a computed objective's reward is spread: dense (the "
+                        "change of its score at each step; the return-to-go is what is still "
+                        "to gain), terminal (its final score at STOP only, as a measured "
+                        "objective; the return-to-go is the final value on every step, held "
+                        "at the target during generation, and only final molecules are "
+                        "scored), or auto (terminal for qed and sa, dense for the others). "
+                        "Default: a .json/.toml spec file's own \"rewards\", else auto; given, "
+                        "it overrides the file's.")
+    proxy: bool = _arg(False, "Fit a learned proxy of the measured objectives (column=NAME) "
+                       "on the training split (a ridge ensemble over Morgan fingerprints, "
+                       "scored on the validation split) and give their intermediate states "
+                       "dense proxy rewards; saved under proxy/ and used by generation.")
+    overwrite: bool = _arg(False, "Replace an existing output directory.")
+    progress: bool = _arg(True, "Progress bars (on by default; --progress false or "
+                          "--no_progress turns them off).")
+
+
+class _Stats:
+    """Streaming mean / std of state features over the training split (float64 sums)."""
+
+    def __init__(self) -> None:
+        self.n, self.s, self.ss = 0, None, None
+
+    def add(self, x: np.ndarray) -> None:
+        x = x.astype(np.float64)
+        if self.s is None:
+            self.s, self.ss = np.zeros(x.shape[1]), np.zeros(x.shape[1])
+        self.n += len(x)
+        self.s += x.sum(0)
+        self.ss += (x * x).sum(0)
+
+    def result(self) -> dict:
+        mean = self.s / max(self.n, 1)
+        std = np.sqrt(np.maximum(self.ss / max(self.n, 1) - mean**2, 0.0))
+        return {"mean": mean.tolist(), "std": np.where(std < 1e-6, 1.0, std).tolist(), "count": self.n}
+
+
+@dataclass
+class BuildSummary:
+    """What a build did: counts, rejections by reason (with examples), return quantiles."""
+
+    out: str
+    molecules_read: int = 0
+    molecules_accepted: int = 0
+    trajectories: dict = field(default_factory=dict)
+    molecules_per_split: dict = field(default_factory=dict)
+    rejected: dict = field(default_factory=dict)
+    rejected_examples: dict = field(default_factory=dict)
+    returns: dict = field(default_factory=dict)
+    steps: dict = field(default_factory=dict)
+    proxy: dict = field(default_factory=dict)
+    """--proxy builds only: what proxy.json records of the fit (objectives, model, training
+    molecules, validation R² and MAE)."""
+    duplicates: dict = field(default_factory=dict)
+    """Measured builds only: {"rows": input rows merged into another row of the same molecule,
+    "molecules": molecules on more than one row, "differing": those whose values differed
+    (each value is the mean of its rows)}."""
+
+
+def _quantiles(x: np.ndarray) -> dict:
+    qs = [0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0]
+    names = ["min", "p05", "p25", "p50", "p75", "p95", "max"]
+    vals = np.quantile(x, qs) if len(x) else [float("nan")] * len(qs)
+    out = {n: round(float(v), 4) for n, v in zip(names, vals)}
+    out["mean"] = round(float(np.mean(x)), 4) if len(x) else float("nan")
+    return out
+
+
+def check_output_dir(out: Path, overwrite: bool) -> None:
+    """BuildError (one line), before any work, for an output that cannot or must not be
+    written: an existing path without --overwrite, --overwrite of anything but a molDT
+    dataset (it would be deleted), or a parent that is a file or not writable."""
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise BuildError(f"output exists: {out} (pass --overwrite to replace it)")
+        if not out.is_dir() or not is_dataset_dir(out):
+            raise BuildError(f"refusing to overwrite {out}: it is not a molDT dataset (no "
+                             "build.json of one), and --overwrite would delete it")
+    parent = out.parent
+    while not parent.exists():  # the nearest existing ancestor decides
+        parent = parent.parent
+    if not parent.is_dir():
+        raise BuildError(f"cannot write {out}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise BuildError(f"cannot write {out}: {parent} is not writable")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def remove_leftovers(out: Path) -> list[str]:
+    """Remove what an interrupted or killed build of ``out`` left beside it (``.NAME.tmp-PID-*``
+    and ``.NAME.old-PID`` directories whose process is gone); returns one note per leftover
+    removed, or found and kept (its build still running, or of unknown owner)."""
+    notes = []
+    if not out.parent.is_dir():
+        return notes
+    for path in sorted(out.parent.glob(f".{out.name}.tmp-*")) + sorted(
+            out.parent.glob(f".{out.name}.old-*")):
+        tag = path.name.removeprefix(f".{out.name}.").split("-")
+        pid = int(tag[1]) if len(tag) > 1 and tag[1].isdigit() else None
+        if pid is not None and pid != os.getpid() and not _pid_alive(pid):
+            shutil.rmtree(path, ignore_errors=True)
+            notes.append(f"note: removed {path}, left by an interrupted build (process {pid})")
+        elif pid is None:
+            notes.append(f"note: {path} looks left by an interrupted build of an older molDT; "
+                         "remove it if no build of this output is running")
+    return notes
+
+
+def build_dataset(cfg: BuildConfig) -> BuildSummary:
+    """Build a trajectory dataset directory from a corpus (see the module docstring).
+
+    Raises BuildError (one line) for bad input: missing input, unknown objective, existing
+    output without ``overwrite``, or a corpus with no encodable molecule.
+    """
+    from dt.mdp.objectives import DEFAULT_REWARDS, ObjectiveError
+
+    try:
+        objectives = ObjectiveSet.parse(cfg.objective, rewards=DEFAULT_REWARDS)
+        if cfg.rewards is not None:  # given on the command line: it wins over a spec file's
+            objectives = objectives.with_rewards(cfg.rewards)
+    except ObjectiveError as err:
+        raise BuildError(f"--rewards: {err}" if "rewards must be" in str(err) else str(err)) \
+            from None
+    if cfg.proxy and not objectives.measured().any():
+        raise BuildError(f"--proxy learns measured objectives (column=NAME), and --objective "
+                         f"{cfg.objective} has none")
+    out = Path(cfg.out)
+    check_output_dir(out, cfg.overwrite)
+    if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
+        raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
+    if cfg.skip_molecules < 0 or (cfg.max_molecules is not None and cfg.max_molecules < 0):
+        raise BuildError("need --skip_molecules >= 0 and --max_molecules >= 0")
+    if cfg.engine not in ("local", "ray"):
+        raise BuildError(f"unknown --engine {cfg.engine!r}: choose local or ray")
+    if cfg.address is not None and cfg.engine != "ray":
+        raise BuildError("--address needs --engine ray")
+    records = read_records(cfg.input, [o.column for o in objectives.measured_objectives])
+    excluded = canonical_set(cfg.exclude, cfg.progress) if cfg.exclude else None
+    if cfg.skip_molecules or cfg.max_molecules is not None:
+        stop = None if cfg.max_molecules is None else cfg.skip_molecules + cfg.max_molecules
+        records = islice(records, cfg.skip_molecules, stop)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for note in remove_leftovers(out):
+        print(note, file=sys.stderr)
+    # The PID in the name tells a later build whether its owner is still running.
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
+    try:
+        with _engine(cfg) as mapper:
+            summary = _build_into(cfg, objectives, records, tmp, excluded, mapper)
+        tmp.chmod(0o755)  # mkdtemp makes it private; a dataset is meant to be shared
+        if out.exists():  # --overwrite: swap in the new build, then drop the old one
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+        return summary
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextmanager
+def _engine(cfg: BuildConfig) -> Iterator[Callable]:
+    """The ordered chunk map the build runs its work through, with ``pool_map``'s signature:
+    worker processes here, or Ray (``dt.data.ray_engine``, started and stopped around the build)."""
+    if cfg.engine == "local":
+        yield pool_map
+        return
+    from dt.data.ray_engine import ray_mapper  # Ray is an optional dependency
+
+    with ray_mapper(cfg.address, cfg.workers, cfg.progress) as mapper:
+        yield mapper
+
+
+def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, tmp: Path,
+                excluded: set[str] | None = None, mapper: Callable = pool_map) -> BuildSummary:
+    summary = BuildSummary(out=cfg.out)
+    rejected: Counter = Counter()
+    examples: dict[str, list[str]] = {}
+
+    def reject(reason: str, smi: str | None) -> None:
+        rejected[reason] += 1
+        ex = examples.setdefault(reason, [])
+        if len(ex) < 3:
+            text = str(smi)
+            ex.append(text if len(text) <= 80 else f"{text[:77]}...")
+
+    def skip(reason: str, example: str) -> None:  # a row skipped before encoding
+        summary.molecules_read += 1
+        reject(reason, example)
+
+    measured = objectives.measured_objectives
+    checked = MeasuredValues(measured, skip)
+    # Measured builds merge the rows of one molecule (their values are averaged), which needs
+    # every row's values per molecule. Rather than a dict of canonical SMILES, two compact
+    # arrays are kept: a 64-bit hash of each accepted row's canonical SMILES and its values,
+    # 8 * (1 + M) bytes per row (16 MB for a million rows of one measured column; merging
+    # needs about three times that for a moment); the rows themselves stay in the spool.
+    # Two molecules merge wrongly only if their hashes collide, a chance of about
+    # N^2 / 2^65 (3e-8 for a million molecules).
+    keys: list[np.ndarray] = []
+    kept_values: list[np.ndarray] = []
+
+    # Pass 1: canonicalise and encode; learn the vocabulary; spool accepted molecules.
+    spool_path = tmp / "encoded.jsonl"
+    n_spooled = 0
+    bar = tqdm(desc="encoding", unit="mol", disable=not cfg.progress, **bar_options())
+    with open(spool_path, "w") as spool:
+        results = mapper(_encode_chunk, chunked(checked(records), cfg.chunk_size * 4),
+                           cfg.workers, _init_encode_worker,
+                           (cfg.augment, cfg.seed, cfg.max_length),
+                           on_death=lambda item: ("reject", "a worker died or failed on it",
+                                                  item[0], None))
+        for chunk in results:
+            accepted, accepted_values = [], []
+            for status, a, b, values in chunk:
+                summary.molecules_read += 1
+                if status == "reject":
+                    reject(a, b)
+                    continue
+                if excluded is not None and a in excluded:
+                    reject("in the --exclude set", a)
+                    continue
+                spool.write(json.dumps([a, b, values]) + "\n")
+                n_spooled += 1
+                accepted.append(a)
+                accepted_values.append(values)
+            if measured and accepted:
+                keys.append(molecule_hashes(accepted))
+                kept_values.append(np.array(accepted_values, dtype=np.float64))
+            bar.update(len(chunk))
+    bar.close()
+    if summary.molecules_read == 0:
+        raise BuildError(f"empty corpus: no molecules in {cfg.input}")
+    checked.check(cfg.input, summary.molecules_read)
+    if n_spooled == 0:
+        raise BuildError(f"no molecule of {cfg.input} could be encoded "
+                         f"(reasons: {dict(rejected)})")
+    keep = mean = None
+    if measured:
+        keep, mean, summary.duplicates = average_duplicates(np.concatenate(keys),
+                                                            np.concatenate(kept_values))
+        del keys, kept_values
+    grammar = _learn_grammar(spool_path, cfg.max_length)
+    proxy = None
+    if cfg.proxy:
+        proxy = _fit_build_proxy(cfg, [o.name for o in measured], spool_path, keep, mean)
+        proxy.save(tmp / PROXY_DIR)
+        summary.proxy = {k: proxy.payload()[0][k] for k in
+                         ("objectives", "model", "fit", "training_molecules", "validation",
+                          "domain")}
+
+    # Pass 2: replay, score and featurise every trajectory; write shards.
+    data_dir = tmp / "data"
+    data_dir.mkdir()
+    schema = shard_schema(len(objectives))
+    writers = {s: ShardWriter(data_dir, s, schema, cfg.shard_rows) for s in SPLITS}
+    stats = _Stats()
+    returns: dict[str, list] = {s: [] for s in SPLITS}
+    lengths: list[int] = []
+    closure_sizes: set[int] = set()
+    mol_counts: Counter = Counter()
+
+    def spooled() -> Iterator[tuple[str, list[list[str]], list[float]]]:
+        """The spooled molecules; in a measured build each molecule once (its first row),
+        with the mean of its rows' values."""
+        with open(spool_path) as f:
+            for i, line in enumerate(f):
+                canonical, symbol_lists, values = json.loads(line)
+                if keep is None:
+                    yield canonical, symbol_lists, values
+                elif keep[i]:
+                    yield canonical, symbol_lists, mean[i].tolist()
+
+    n_molecules = n_spooled if keep is None else int(keep.sum())
+    bar = tqdm(total=n_molecules, desc="trajectories", unit="mol", disable=not cfg.progress,
+                **bar_options())
+    results = mapper(_rollout_chunk, chunked(spooled(), cfg.chunk_size), cfg.workers,
+                        _init_rollout_worker,
+                        (grammar.to_json(), objectives.to_json(),
+                         proxy.payload(with_training=False) if proxy is not None else None),
+                        on_death=lambda item: ("reject", "a worker died or failed on it", item[0]))
+    for chunk in results:
+        for status, canonical, eps in chunk:
+            if status == "reject":  # ("reject", reason, molecule)
+                reject(canonical, eps)
+                continue
+            split = split_of(canonical, cfg.val_fraction, cfg.seed)
+            mol_counts[split] += 1
+            returns[split].append(eps[0].final)
+            for i, ep in enumerate(eps):
+                writers[split].add(ep, i)
+                lengths.append(len(ep.actions))
+                closure_sizes.update(ep.closures)
+                if split == "train":
+                    stats.add(ep.states)
+        bar.update(len(chunk))
+    bar.close()
+    for w in writers.values():
+        w.finish()
+    spool_path.unlink()
+    summary.molecules_accepted = sum(mol_counts.values())
+    if summary.molecules_accepted == 0 or writers["train"].count == 0:
+        raise BuildError(f"no trajectories for the training split (rejected: {dict(rejected)})")
+
+    summary.trajectories = {s: writers[s].count for s in SPLITS}
+    summary.molecules_per_split = {s: mol_counts[s] for s in SPLITS}
+    summary.rejected = dict(rejected.most_common())
+    summary.rejected_examples = examples
+    all_returns = np.array(returns["train"] + returns["validation"],
+                           dtype=np.float64).reshape(-1, max(len(objectives), 1))
+    summary.returns = {n: _quantiles(all_returns[:, j]) for j, n in enumerate(objectives.names)}
+    summary.steps = _quantiles(np.array(lengths))
+    features = describe_features(objectives.names)
+    features["normalization"] = stats.result()
+    grammar.closure_sizes = sorted(closure_sizes)  # what the mask allows (dt.mdp.grammar)
+    _write_json(tmp / "grammar.json", grammar.to_json())
+    _write_json(tmp / "objectives.json", objectives.to_json())
+    _write_json(tmp / "features.json", features)
+    build_cfg = {k: v for k, v in asdict(cfg).items()
+                 if k not in ("progress", "overwrite", "engine", "address")}  # same rows either way
+    _write_json(tmp / "build.json", {"format": DATASET_FORMAT, "version": DATASET_VERSION,
+                                     "config": build_cfg, "summary": asdict(summary)})
+    shards = {s: [p.name for p in w.files] for s, w in writers.items()}
+    (tmp / "README.md").write_text(dataset_card(cfg, objectives, grammar, summary, shards))
+    return summary
+
+
+def _fit_build_proxy(cfg: BuildConfig, names: list[str], spool_path: Path, keep: np.ndarray,
+                     mean: np.ndarray) -> Proxy:
+    """The proxy of a --proxy build: fitted on the training split's molecules (each once,
+    with its averaged value ``mean`` [N, M]), scored on the validation split; when that has
+    fewer than MIN_VALIDATION molecules, on a seeded tenth of the training molecules held out
+    of the fit. BuildError (one line) when there are too few molecules."""
+    from dt.chem.molecules import to_mol, quiet_rdkit
+
+    smiles, split = [], []
+    with open(spool_path) as f:
+        for i, line in enumerate(f):
+            if keep[i]:
+                canonical = json.loads(line)[0]
+                smiles.append(canonical)
+                split.append(split_of(canonical, cfg.val_fraction, cfg.seed))
+    y = mean[keep]  # [N, M]
+    with quiet_rdkit():
+        fps = fingerprints([to_mol(s) for s in smiles])  # [N, 2048] uint8
+    is_val = np.array(split) == "validation"
+    fit, score = ~is_val, is_val  # the validation split is never fitted on
+    source = "validation split"
+    if is_val.sum() < MIN_VALIDATION:
+        train_idx = np.flatnonzero(~is_val)
+        held = np.random.default_rng(cfg.seed).permutation(len(train_idx))
+        n_held = min(max(MIN_VALIDATION, len(train_idx) // 10), len(train_idx))
+        score = np.zeros(len(smiles), dtype=bool)
+        score[train_idx[held[:n_held]]] = True
+        fit = ~is_val & ~score
+        source = f"{n_held} training molecules held out of the fit (the validation split " \
+                 f"had too few)"
+    try:
+        return fit_proxy(fps[fit], y[fit], names, fps[score], y[score],
+                         FitConfig(seed=cfg.seed), progress=cfg.progress,
+                         validation_source=source)
+    except ProxyError as err:
+        raise BuildError(str(err)) from None
+
+
+def _learn_grammar(spool_path: Path, max_length: int) -> Grammar:
+    """Vocabulary, token roles and ring sizes from every accepted molecule (two streaming
+    reads of the spool)."""
+    def sequences() -> Iterator[list[str]]:
+        with open(spool_path) as f:
+            for line in f:
+                yield from json.loads(line)[1]
+
+    def molecules() -> Iterator[str]:
+        with open(spool_path) as f:
+            for line in f:
+                yield json.loads(line)[0]
+    return Grammar.from_token_sequences(sequences(), max_length=max_length,
+                                        ring_sizes=ring_sizes_of(molecules()))
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    path.write_text(json.dumps(obj, indent=1))

@@ -1,0 +1,613 @@
+"""Online fine-tuning of a trained Decision Transformer: the Online Decision Transformer
+recipe (Zheng, Zhang & Grover 2022, "Online Decision Transformer"), in the style of cleanrl:
+one dataclass of arguments, one training loop.
+
+It starts from an offline checkpoint (``--model``) and repeats rounds of:
+
+1. **Rollouts.** ``rollouts_per_round`` closed-loop rollouts of the model (``dt.generate.rollout``:
+   its masks, temperature and guidance), all conditioned on one exploration target above the
+   best return in the replay buffer (:func:`target_returns`; ODT's g_online). Every molecule
+   scored for the first time in the run, intermediate states included, is one oracle call,
+   counted and logged by the run's :class:`dt.online.env.Oracle` exactly as for the other methods
+   (:class:`OracleScorer`): the budget stops a run at the very call that spends it, mid-round
+   (that round's rollouts are not used, as REINFORCE drops its unfinished batch).
+2. **Hindsight relabelling.** Each finished rollout's actions, replayed through the grammar by
+   ``dt.data.builder.rollout_episode`` (every state already scored: no oracle call), give the
+   states and rewards a logged dataset would hold, so the episode is an ordinary
+   :class:`dt.data.dataset.Episode` whose return-to-go is the return it actually reached
+   (:func:`relabel`). A rollout cut at the step limit (only with a ``--max_steps`` below the
+   grammar's) or with a molecule RDKit rejects is left out.
+3. **Replay buffer.** The episodes join a buffer of the ``buffer_size`` most recent
+   trajectories (first in, first out, as ODT). With ``--dataset`` (the model's training data)
+   it starts with that dataset's ``buffer_size`` best training episodes by score, ordered
+   worst first, so that the online episodes replace the weakest logged ones first (ODT seeds
+   its buffer with the top offline trajectories); without it the buffer holds online episodes
+   only. Unlike ODT's, it holds each action sequence once by default (``distinct``): the
+   rollouts are deterministic edits, and a policy that starts remaking its best molecules
+   would otherwise fill the buffer with copies of them, train on nothing else (the loss goes
+   to 0) and stop finding new molecules.
+4. **Training.** ``updates_per_round`` AdamW steps on batches of ``batch_size`` windows drawn
+   uniformly from the buffer's windows (``dt.data.sequences.TrajectoryWindows`` with the model's
+   own ``SequenceSpec``, padded by ``TrajectoryCollator``): the offline training's
+   cross-entropy on the next action, the model's dropout and return dropout on. The
+   optimiser's state starts fresh (a checkpoint keeps only weights).
+
+5. **Entropy constraint** (ODT's, for discrete actions). The policy's mean entropy H at each
+   training step, over the grammar's legal actions of every window step (the masks the
+   rollouts use, replayed once per buffered episode; a start fragment's forced steps are left
+   out) at temperature 1, is kept at or above a target β by a learned weight α on an entropy
+   bonus: the loss is CE − α·H, and log α descends α·(H − β), so α grows while H < β and
+   shrinks towards 0 once the constraint holds (ODT's dual temperature). ``entropy_target``
+   "auto" takes β from the offline model's own H on the first batch, so online training may
+   sharpen the policy only where the cross-entropy gains more than the constraint costs;
+   "off" trains on the cross-entropy alone.
+
+Training runs on one torch thread (``dt.online.agents.one_thread``). The
+rollouts draw from a generator seeded per round from the run's seed, the windows from a
+seeded NumPy generator, dropout from torch's global RNG reseeded inside ``fork_rng`` (restored
+after): the same seed gives the same run on a machine, and no global RNG state changes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Sequence
+from contextlib import closing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from dt.online.agents import Budget, Meter, TrainResult, arg, mean_or_nan, one_thread
+from dt.online.env import EnvError, MolEditEnv, Oracle
+from dt.mdp.grammar import Grammar, GrammarError
+
+# The model's modules are imported where they are used: dt.generate.policy loads transformers, which
+# online.py's parsing (it reads Args), --help and its one-line errors should not wait for.
+if TYPE_CHECKING:
+    from dt.data.dataset import Episode, Episodes
+    from dt.mdp.objectives import ObjectiveSet
+    from dt.generate.policy import Policy
+    from dt.generate.rollout import Rollout
+    from dt.mdp.scorer import Scorer
+    from dt.data.sequences import SequenceSpec
+
+NAME = "dt-online"
+
+
+@dataclass
+class Args:
+    """The online fine-tuning's settings (each is also an ``online.py --method dt-online``
+    flag)."""
+
+    model: str | None = arg(None, "A trained molDT checkpoint directory to start from "
+                            "(required), e.g. runs/default; --objective must be its objective.")
+    dataset: str | None = arg(None, "The model's training dataset: seeds the replay buffer "
+                              "with its buffer_size best training episodes (default: none, the "
+                              "buffer holds the online episodes only).")
+    buffer_size: int = arg(1000, "Trajectories the replay buffer keeps: the most recent ones "
+                           "(first in, first out, as ODT).")
+    distinct: bool = arg(True, "Keep each trajectory once in the buffer: a rollout that "
+                         "repeats one moves it to the newest end instead of adding a copy, so "
+                         "that the molecules the policy keeps remaking do not crowd the buffer "
+                         "and feed its collapse (false: every rollout is added, as ODT).")
+    rollouts_per_round: int = arg(8, "Rollouts per round, run together with one target.")
+    updates_per_round: int = arg(4, "Gradient steps after each round's rollouts (0: no "
+                                 "fine-tuning, the offline model sampled at the ODT targets).")
+    batch_size: int = arg(32, "Windows per gradient step, drawn uniformly from the buffer.")
+    learning_rate: float = arg(3e-5, "AdamW learning rate of the fine-tuning (default 3e-5, a "
+                               "twentieth of the offline peak: at ODT's 1e-4, runs/default "
+                               "without --dataset kept remaking its few best molecules after "
+                               "about 2,000 QED oracle calls).")
+    weight_decay: float = arg(5e-4, "AdamW weight decay (ODT's).")
+    max_grad_norm: float = arg(0.25, "Gradient-norm clip (ODT's).")
+    entropy_target: str = arg("auto", "ODT's entropy constraint: keep the policy's mean "
+                              "entropy per step (nats, over the legal actions, at temperature "
+                              "1) at least this, by a learned weight on an entropy bonus. "
+                              "'auto': the offline model's own entropy on the first training "
+                              "batch; 'off': no constraint (cross-entropy only); or a number.")
+    entropy_weight: float = arg(0.1, "The entropy bonus's starting weight α (ODT's initial "
+                                "temperature, 0.1); learned after, with the constraint.")
+    entropy_weight_lr: float = arg(0.01, "Adam learning rate of log α (higher than ODT's 1e-4: "
+                                   "a run here makes hundreds of updates, not 100,000s).")
+    target_quantile: float = arg(1.0, "The rollouts' target starts from this quantile of the "
+                                 "buffer's returns per objective, in the objective's direction "
+                                 "(1: the best; with an empty buffer, the model's training "
+                                 "return range gives it).")
+    target_boost: float = arg(0.5, "Return scales (the sd of the model's training returns, "
+                              "its SequenceSpec.return_scale) added to that quantile in the "
+                              "better direction: the target lies above the best seen.")
+    temperature: float | None = arg(None, "Sampling temperature (default: the model's "
+                                    "calibrated one).")
+    guidance: float | None = arg(None, "Classifier-free guidance weight (default: the model's "
+                                 "calibrated one, else off).")
+
+    def check(self) -> None:
+        """ValueError (one line) for a setting outside its meaning or a missing --model (the
+        checkpoint itself is read and checked by :func:`check_env`)."""
+        if not self.model:
+            raise ValueError("--method dt-online fine-tunes a trained model: pass --model DIR "
+                             "(a molDT checkpoint, e.g. runs/default)")
+        path = Path(self.model)
+        if not path.is_dir():
+            raise ValueError(f"--model {path}: no such directory")
+        if not (path / "config.json").is_file():
+            raise ValueError(f"--model {path} is not a molDT checkpoint (no config.json)")
+        if min(self.buffer_size, self.rollouts_per_round, self.batch_size) < 1:
+            raise ValueError("--buffer_size, --rollouts_per_round and --batch_size must be at "
+                             "least 1")
+        if self.updates_per_round < 0:
+            raise ValueError(f"--updates_per_round must be at least 0, got "
+                             f"{self.updates_per_round}")
+        if not (self.learning_rate > 0 and math.isfinite(self.learning_rate)):
+            raise ValueError(f"--learning_rate must be a positive number, got "
+                             f"{self.learning_rate}")
+        if not self.weight_decay >= 0 or not self.max_grad_norm > 0:
+            raise ValueError("--weight_decay must be >= 0 and --max_grad_norm > 0")
+        if not 0 <= self.target_quantile <= 1 or not math.isfinite(self.target_boost):
+            raise ValueError("--target_quantile must lie in [0, 1] and --target_boost be a "
+                             "finite number")
+        self.entropy_beta()  # raises for a malformed --entropy_target
+        if not (self.entropy_weight > 0 and math.isfinite(self.entropy_weight)):
+            raise ValueError(f"--entropy_weight must be a positive number, got "
+                             f"{self.entropy_weight}")
+        if not (self.entropy_weight_lr >= 0 and math.isfinite(self.entropy_weight_lr)):
+            raise ValueError(f"--entropy_weight_lr must be >= 0, got {self.entropy_weight_lr}")
+        if self.temperature is not None and not (self.temperature > 0
+                                                 and math.isfinite(self.temperature)):
+            raise ValueError(f"--temperature must be a positive number, got {self.temperature}")
+        if self.guidance is not None and not math.isfinite(self.guidance):
+            raise ValueError(f"--guidance must be a finite number, got {self.guidance}")
+
+
+    def entropy_beta(self) -> float | str | None:
+        """The entropy target: None ("off"), "auto", or a number of nats (>= 0); ValueError
+        (one line) for anything else."""
+        text = str(self.entropy_target).strip().lower()
+        if text in ("off", "none"):
+            return None
+        if text == "auto":
+            return "auto"
+        try:
+            beta = float(text)
+        except ValueError:
+            beta = float("nan")
+        if not (beta >= 0 and math.isfinite(beta)):
+            raise ValueError(f"--entropy_target must be 'auto', 'off' or a number of nats >= 0, "
+                             f"got {self.entropy_target!r}")
+        return beta
+
+
+def grammar_source(args: Args) -> str | None:
+    """Where ``online.py`` reads the environment's grammar when --grammar is not given: the
+    model's (the rollouts act in its action ids)."""
+    return args.model
+
+
+def check_env(args: Args, env: MolEditEnv) -> Policy:
+    """The model of ``args.model``, loaded and checked against the environment; returns it.
+
+    Raises EnvError (one line) when the checkpoint cannot be read, is a prior (no return
+    input), was trained on other objectives or state features, when the environment's grammar
+    is not the model's, or when ``args.dataset`` is not a dataset the model can train on.
+    """
+    from dt.generate.policy import Policy, SamplingError
+
+    try:
+        policy = Policy.load(args.model)
+    except SamplingError as err:
+        raise EnvError(str(err)) from None
+    if not policy.conditional:
+        raise EnvError(f"--model {args.model} is a prior (no return input): dt-online "
+                       "fine-tunes a return-conditioned model")
+    # the reward forms may differ: the environment's rewards are dense, and a model trained
+    # with terminal ones is relabelled with its own forms (relabel)
+    if policy.objectives.with_rewards("dense") != env.objectives.with_rewards("dense"):
+        model_says, env_says = ", ".join(policy.names), ", ".join(env.objectives.names)
+        if model_says == env_says:  # same names, other settings (a similarity reference)
+            model_says, env_says = policy.objectives.to_json(), env.objectives.to_json()
+        raise EnvError(f"--objective must be the model's: {args.model} was trained on "
+                       f"{model_says}, --objective gives {env_says}")
+    if policy.metadata["features"].get("names") != env.feature_names:
+        raise EnvError(f"the model {args.model} reads other state features than this molDT "
+                       "computes (retrain it with this molDT)")
+    if env.grammar.to_json() != policy.grammar.to_json():
+        raise EnvError("the environment's grammar is not the model's: leave --grammar out "
+                       "with --method dt-online (it acts in its model's grammar)")
+    if args.dataset:
+        _check_dataset(args.dataset, policy)
+    return policy
+
+
+def _check_dataset(path: str, policy: Policy) -> None:
+    """EnvError (one line) unless the dataset at ``path`` has the model's objectives, state
+    features and a grammar that maps onto the model's."""
+    from dt.data.corpus import BuildError
+    from dt.data.dataset import load_meta, resolve_dataset
+    from dt.mdp.objectives import ObjectiveError, ObjectiveSet
+    from dt.train.prior import grammar_misfit
+
+    try:
+        meta = load_meta(resolve_dataset(path))
+        objectives = ObjectiveSet.from_json(meta.objectives)
+    except (BuildError, ObjectiveError) as err:
+        raise EnvError(f"--dataset: {err}") from None
+    if objectives != policy.objectives:
+        raise EnvError(f"--dataset {path} has objectives {', '.join(objectives.names) or 'none'}"
+                       f", the model {', '.join(policy.names)}")
+    if meta.features.get("names") != policy.metadata["features"].get("names"):
+        raise EnvError(f"--dataset {path} has other state features than the model")
+    misfit = grammar_misfit(meta.grammar, policy.metadata["grammar"])
+    if misfit:
+        raise EnvError(f"--dataset {path} does not fit the model's grammar (it lacks "
+                       f"{'; '.join(misfit)})")
+
+
+# -- oracle accounting ----------------------------------------------------------------------
+
+
+class BudgetSpent(Exception):
+    """Raised by :class:`OracleScorer` right after the oracle call that spends the budget."""
+
+
+class _Ready:
+    """Scores computed at submission (the ``PendingScores`` interface)."""
+
+    def __init__(self, values: np.ndarray):
+        self.values = values
+
+    def result(self) -> np.ndarray:
+        return self.values
+
+
+class OracleScorer:
+    """What ``dt.generate.rollout.rollout`` needs of a :class:`~dt.mdp.scorer.Scorer` (``submit``,
+    ``names``, ``workers``), scoring through the run's :class:`~dt.online.env.Oracle`: a molecule
+    scored for the first time is one logged oracle call, as in ``MolEditEnv``. After each new
+    call the ``meter`` checks the budget; :class:`BudgetSpent` stops the rollout once it is
+    spent. Molecules in ``free`` (the proper prefixes of a start fragment, which the
+    environment builds without scoring) are scored, uncounted, by the oracle's own scorer."""
+
+    workers = 0  # everything is scored here, in the caller's process
+
+    def __init__(self, oracle: Oracle, meter: Meter, free: Iterable[str] = ()):
+        self.oracle, self.meter, self.free = oracle, meter, frozenset(free)
+
+    @property
+    def names(self) -> list[str]:
+        return self.oracle.names
+
+    def submit(self, mols: Sequence, keys: Sequence[str | None]) -> _Ready:
+        """[N, K] objective values of ``mols`` (canonical SMILES ``keys``), NaN where RDKit
+        rejects one; raises BudgetSpent right after the call that spends the budget."""
+        out = np.full((len(mols), len(self.oracle.objectives)), np.nan)
+        for i, (mol, key) in enumerate(zip(mols, keys)):
+            if mol is None or not key:
+                continue  # as Oracle.score: no value, no call
+            if key in self.free:
+                out[i] = self.oracle.scorer.score_mols([mol], [key])[0]
+                continue
+            before = self.oracle.calls
+            out[i] = self.oracle.score_mol(mol, key)
+            if self.oracle.calls > before and self.meter.step(0):
+                raise BudgetSpent
+        return _Ready(out)
+
+
+def fragment_prefixes(grammar: Grammar, start_actions: Sequence[int]) -> set[str]:
+    """Canonical SMILES of the molecules a start fragment passes through before it is
+    complete (the complete fragment is scored, and counted, as the environment does)."""
+    state, seen = grammar.new_state(), set()
+    for a in list(start_actions)[:-1]:
+        if grammar.apply(state, a) and state.smiles():
+            seen.add(state.smiles())
+    return seen
+
+
+# -- hindsight relabelling and the replay buffer ----------------------------------------------
+
+
+def relabel(grammar: Grammar, r: Rollout, scorer: Scorer,
+            objectives: ObjectiveSet | None = None) -> Episode | None:
+    """The rollout ``r`` as a logged episode: its actions replayed through ``grammar``
+    (``rollout_episode``) give the states [T, D] and rewards [T, K] a dataset would hold, so
+    its return-to-go is what it reached (hindsight), f(final) = ``r.achieved``. ``scorer``
+    holds every state already (the oracle's cache): no oracle call. ``objectives`` (the
+    model's: the scorer's with the model's reward forms, dense or terminal) sets the forms.
+    None for a rollout cut at the step limit or with a molecule RDKit rejects or cannot
+    score."""
+    from dt.data.builder import rollout_episode
+
+    if not r.stopped:
+        return None
+    try:
+        return rollout_episode(grammar, r.actions, scorer, objectives=objectives)
+    except GrammarError:
+        return None
+
+
+def to_episodes(episodes: Sequence[Episode]) -> Episodes:
+    """A ragged :class:`Episodes` store of a list of episodes (in order)."""
+    from dt.data.dataset import Episodes
+
+    lengths = [len(e.actions) for e in episodes]
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    return Episodes(np.concatenate([np.asarray(e.actions, dtype=np.int64) for e in episodes]),
+                    np.concatenate([e.rewards for e in episodes]).astype(np.float32),
+                    np.concatenate([e.states for e in episodes]).astype(np.float32), offsets,
+                    [e.smiles for e in episodes],
+                    np.stack([e.final for e in episodes]).astype(np.float32))
+
+
+def legal_masks(grammar: Grammar, actions: Sequence[int], fragment: int = 0,
+                ring_limits: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The rollouts' legal-action masks along an episode: [T, A] bool, row t the actions
+    legal before a_t (``Grammar.legal_mask``, the fragment protected after its ``fragment``
+    actions, as ``dt.generate.rollout`` does), and [T] bool, True at the steps the policy chose
+    (t >= ``fragment``: a start fragment's actions are forced, not sampled)."""
+    state = grammar.new_state()
+    masks = []
+    for t, a in enumerate(actions):
+        if fragment and t == fragment:
+            state.protected = state.num_atoms  # later edits add to the fragment
+        masks.append(grammar.legal_mask(state, ring_limits))
+        grammar.apply(state, int(a))
+    return np.stack(masks), np.arange(len(actions)) >= fragment
+
+
+def mean_entropy(logits: torch.Tensor, legal: torch.Tensor, steps: torch.Tensor
+                 ) -> torch.Tensor:
+    """The policy's mean entropy (nats) over the weighted steps: logits [B, T, A], legal
+    [B, T, A] bool (every row with at least one True), steps [B, T] float weights (0: a
+    padded or forced step). A scalar, differentiable in ``logits``."""
+    logp = torch.log_softmax(logits.float().masked_fill(~legal, float("-inf")), dim=-1)
+    # p log p with log p set to 0 where illegal: 0 * -inf would be NaN, in the forward and
+    # (through a mask applied after the product) in the gradient
+    h = -(logp.exp() * logp.masked_fill(~legal, 0.0)).sum(-1)  # [B, T]
+    return (h * steps).sum() / steps.sum().clamp_min(1.0)
+
+
+class ReplayBuffer:
+    """The ``capacity`` most recent trajectories (first in, first out), and batches of
+    training windows drawn from them. With ``distinct`` it holds each action sequence once:
+    a trajectory already there is moved to the newest end rather than added again. With
+    ``masks`` (a function of an episode and its forced-step count, :func:`legal_masks`) each
+    added episode's legal-action masks are computed once and every batch carries them."""
+
+    def __init__(self, capacity: int, distinct: bool = False,
+                 masks: Callable[[Episode, int], tuple[np.ndarray, np.ndarray]] | None = None):
+        self.capacity, self.distinct, self.masks = capacity, distinct, masks
+        # key -> (episode, its masks or None), oldest first; the key is the action sequence
+        # (distinct) or a count
+        self._items: OrderedDict[tuple[int, ...] | int, tuple] = OrderedDict()
+        self._added = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    @property
+    def episodes(self) -> list[Episode]:
+        """The trajectories, oldest first."""
+        return [ep for ep, _ in self._items.values()]
+
+    def add(self, episodes: Iterable[Episode], fragment: int = 0) -> None:
+        """Append ``episodes`` (oldest first), whose first ``fragment`` actions were forced (a
+        start fragment); the oldest in the buffer leave to make room."""
+        for ep in episodes:
+            key = tuple(ep.actions) if self.distinct else self._added
+            self._added += 1
+            old = self._items.pop(key, None)
+            masks = (old[1] if old is not None else self.masks(ep, fragment)) \
+                if self.masks is not None else None
+            self._items[key] = (ep, masks)
+            if len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+
+    def returns(self) -> np.ndarray:
+        """[N, K] the final-molecule values of the buffer's trajectories."""
+        return (np.stack([ep.final for ep in self.episodes]) if self._items
+                else np.zeros((0, 0)))
+
+    def sample(self, n: int, spec: SequenceSpec, rng: np.random.Generator
+               ) -> dict[str, torch.Tensor]:
+        """A collated batch of ``n`` windows, each drawn uniformly from all the windows of the
+        buffer (as an offline epoch sees them: an episode longer than the context gives
+        several): returns_to_go [n, T, K], states [n, T, D], actions, timesteps, labels and
+        attention_mask [n, T], scaled and normalised by ``spec``; with masks also
+        legal_actions [n, T, A] bool and entropy_steps [n, T] float (1 at a chosen step)."""
+        from dt.data.sequences import TrajectoryCollator, TrajectoryWindows
+
+        ds = TrajectoryWindows(to_episodes(self.episodes), spec)  # every window of the buffer
+        picks = rng.integers(len(ds), size=n)
+        batch = TrajectoryCollator()([ds[int(j)] for j in picks])
+        if self.masks is not None:
+            stored = [m for _, m in self._items.values()]
+            t, a = batch["actions"].shape[1], stored[0][0].shape[1]
+            legal = torch.ones(n, t, a, dtype=torch.bool)  # padding: any row, weight 0
+            steps = torch.zeros(n, t)
+            for row, j in enumerate(picks):
+                i, start = ds.index[j]
+                length = ds.lengths[j]
+                mask, free = stored[i]
+                legal[row, :length] = torch.from_numpy(mask[start:start + length])
+                steps[row, :length] = torch.from_numpy(free[start:start + length]).float()
+            batch["legal_actions"], batch["entropy_steps"] = legal, steps
+        return batch
+
+
+def offline_episodes(path: str, policy: Policy, weights: np.ndarray, n: int) -> list[Episode]:
+    """The ``n`` best training episodes of the dataset at ``path`` by score (``weights`` @
+    returns, NaN last), worst first, their actions in the model's ids (a model fine-tuned
+    from a prior acts in the prior's grammar)."""
+    from dt.data.dataset import Episode, load_trajectories
+    from dt.train.prior import action_map
+
+    data = load_trajectories(path)
+    ep = data.train
+    mapping = action_map(data.meta.grammar, policy.metadata["grammar"])
+    score = np.nan_to_num(ep.returns.astype(np.float64) @ weights, nan=-np.inf)
+    out = []
+    for i in np.argsort(score, kind="stable")[-n:]:  # ascending: the worst of them first
+        lo, hi = ep.offsets[i], ep.offsets[i + 1]
+        out.append(Episode(ep.smiles[i], mapping[ep.actions[lo:hi]].tolist(), ep.states[lo:hi],
+                           ep.rewards[lo:hi], ep.returns[i].astype(np.float64)))
+    return out
+
+
+def target_returns(returns: np.ndarray, policy: Policy, direction: np.ndarray, args: Args
+                   ) -> np.ndarray:
+    """[K] the rollouts' return-to-go target: the ``target_quantile`` of the buffer's returns
+    [N, K] per objective in its ``direction`` [K] (+1 higher is better, -1 lower is), plus
+    ``target_boost`` return scales in that direction. An empty buffer starts from the model's
+    training return range (its max, or min where lower is better)."""
+    if len(returns):
+        best = direction * np.nanquantile(direction * returns, args.target_quantile, axis=0)
+    else:
+        ranges = policy.return_range()
+        best = np.array([float(ranges.get(name, {}).get("max" if d > 0 else "min", 0.0))
+                         for name, d in zip(policy.names, direction)])
+    return best + direction * args.target_boost * np.asarray(policy.spec.return_scale)
+
+
+def _round_seed(seed: int, iteration: int) -> int:
+    """The rollouts' seed of one round: independent streams per (run seed, round)."""
+    return int(np.random.SeedSequence([seed, iteration]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+# -- the loop ---------------------------------------------------------------------------------
+
+
+def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Budget,
+          progress: bool = False) -> TrainResult:
+    """Fine-tune ``args.model`` online until the budget is spent; ``make_env`` builds an
+    environment whose oracle counts and logs the run's calls (its start fragment, step limit
+    and ring limits are the rollouts'). The model is trained in memory; the returned
+    :class:`~dt.online.agents.TrainResult`'s ``save`` writes it as a checkpoint (:func:`save_model`;
+    ``episode_returns``: each rollout's final score).
+
+    Raises ValueError for bad ``args``, EnvError for a model or dataset that does not fit.
+    """
+    from dt.generate.rollout import SamplingConfig, rollout
+
+    args.check()
+    env = make_env()
+    policy = check_env(args, env)
+    oracle, model, spec = env.oracle, policy.model, policy.spec
+    direction = np.where(oracle.weights < 0, -1.0, 1.0)  # [K] the better way per objective
+    beta = args.entropy_beta()  # None: no constraint; "auto": set from the first batch
+
+    def masks(ep: Episode, forced: int) -> tuple[np.ndarray, np.ndarray]:
+        return legal_masks(policy.grammar, ep.actions, forced, env.ring_limits)
+
+    buffer = ReplayBuffer(args.buffer_size, args.distinct, masks if beta is not None else None)
+    if args.dataset:
+        buffer.add(offline_episodes(args.dataset, policy, oracle.weights, args.buffer_size))
+    meter = Meter(oracle, budget, progress, NAME)
+    scorer = OracleScorer(oracle, meter, fragment_prefixes(policy.grammar, env.start_actions))
+    result = TrainResult(NAME)
+    n, fragment = args.rollouts_per_round, len(env.start_actions)
+    rng = np.random.default_rng(seed)  # training windows
+    iteration = 0
+    with torch.random.fork_rng(devices=[]), one_thread(), closing(meter):
+        torch.manual_seed(seed)  # dropout and return dropout, inside the fork
+        opt = torch.optim.AdamW(model.parameters(), lr=args.learning_rate,
+                                weight_decay=args.weight_decay)
+        log_alpha = torch.tensor(math.log(args.entropy_weight), requires_grad=True)
+        alpha_opt = torch.optim.Adam([log_alpha], lr=args.entropy_weight_lr)
+        while True:
+            # -- rollouts at a target above the best seen ------------------------------------
+            target = target_returns(buffer.returns(), policy, direction, args)  # [K]
+            # target_map off: the target is meant to lie beyond the best seen, where a map
+            # (fitted on the offline weights, which this loop changes) would clip it
+            cfg = SamplingConfig(temperature=args.temperature, guidance=args.guidance,
+                                 max_steps=env.max_steps, batch_size=n,
+                                 seed=_round_seed(seed, iteration), start=env.start,
+                                 ring_limits=env.ring_limits, target_map=False)
+            model.eval()  # no dropout while acting
+            try:
+                outs = rollout(policy, np.tile(target, (n, 1)), cfg, scorer)
+            except BudgetSpent:
+                break  # mid-round: these rollouts are not used
+            # environment steps as MolEditEnv counts them: the start fragment is built in reset
+            spent = meter.step(sum(r.steps - fragment for r in outs))
+            # -- hindsight relabelling into the buffer ---------------------------------------
+            relabelled = (relabel(policy.grammar, r, oracle.scorer, policy.objectives)
+                          for r in outs)
+            new = [ep for ep in relabelled if ep is not None]
+            buffer.add(new, fragment)
+            scores = [oracle.scalar(r.achieved) for r in outs]
+            result.episode_returns += scores
+            if spent:
+                break
+            # -- a few gradient steps on windows of the buffer -------------------------------
+            model.train()
+            losses, entropies = [], []
+            for _ in range(args.updates_per_round if len(buffer) else 0):
+                batch = buffer.sample(args.batch_size, spec, rng)
+                legal, steps = batch.pop("legal_actions", None), batch.pop("entropy_steps", None)
+                out = model(**batch)
+                loss = out.loss  # mean cross-entropy over the real steps
+                total = loss
+                if beta is not None:  # ODT: CE - alpha H, alpha the dual of H >= beta
+                    h = mean_entropy(out.logits, legal, steps)
+                    if beta == "auto":
+                        beta = float(h.item())  # the offline model's own entropy
+                    total = loss - log_alpha.exp().detach() * h
+                    alpha_opt.zero_grad()
+                    (log_alpha.exp() * (h.detach() - beta)).backward()
+                    alpha_opt.step()
+                    entropies.append(h.item())
+                opt.zero_grad()
+                total.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
+                opt.step()
+                losses.append(loss.item())
+            result.history.append({
+                "iteration": iteration, "env_steps": meter.env_steps,
+                "oracle_calls": oracle.calls, "episodes": n, "relabelled": len(new),
+                "mean_return": mean_or_nan(scores), "target": target.tolist(),
+                "buffer": len(buffer), "loss": mean_or_nan(losses),
+                "entropy": mean_or_nan(entropies),
+                "entropy_target": beta if isinstance(beta, float) else None,
+                "entropy_weight": float(log_alpha.detach().exp())})
+            iteration += 1
+    model.eval()
+    result.env_steps, result.stopped_by = meter.env_steps, meter.stopped_by
+    info = {"source": str(args.model), "objective": oracle.objectives.to_json(),
+            "oracle_calls": oracle.calls, "rounds": iteration, "seed": seed,
+            "dataset": args.dataset}
+    result.save = lambda directory: save_model(model, Path(args.model), Path(directory), info)
+    return result
+
+
+def save_model(model, source: Path, directory: Path, info: dict) -> None:
+    """Write the online fine-tuned ``model`` as a checkpoint at ``directory``, replaced as a
+    whole: the files of the offline checkpoint ``source`` (its grammar, proxy, training
+    molecules and card; not its checkpoint-N directories), the new weights and config, with
+    ``info`` (the run) as ``metadata["online_fine_tuning"]`` and a line atop the card."""
+    import shutil
+
+    from dt.utils.files import write_dir_atomic
+
+    def fill(tmp: Path) -> None:
+        shutil.copytree(source, tmp, ignore=shutil.ignore_patterns("checkpoint-*"),
+                        dirs_exist_ok=True)
+        # the target map was fitted on the offline weights: it does not describe these
+        sampling = {k: v for k, v in model.config.metadata.get("sampling", {}).items()
+                    if k not in ("target_map", "target_map_mad")}
+        model.config.metadata = {**model.config.metadata, "sampling": sampling,
+                                 "online_fine_tuning": info}
+        model.save_pretrained(tmp)
+        card = tmp / "README.md"
+        head = (f"# Fine-tuned online (molDT {info.get('method', NAME)})\n\nThe model "
+                f"{info['source']}, fine-tuned online with {info['oracle_calls']} oracle calls "
+                f"over {info['rounds']} rounds (seed {info['seed']}); `config.json` has the run "
+                "under `metadata.online_fine_tuning`. The card below is the starting "
+                "model's.\n\n")
+        card.write_text(head + (card.read_text(encoding="utf-8") if card.is_file() else ""),
+                        encoding="utf-8")
+
+    write_dir_atomic(directory, fill)

@@ -1,0 +1,509 @@
+"""Kernel ridge regression over Morgan count fingerprints and descriptors (the surrogate
+screen's model).
+
+The surrogate screen (``dt.surrogates.surrogate``) ranks a policy's candidates by predicted objective
+values, so it needs the most accurate regressor the logs allow. Kernel ridge regression with
+the MinMax kernel (the Tanimoto kernel generalised to counts,
+k(a, b) = Σ min(a_i, b_i) / Σ max(a_i, b_i)) is the standard QSAR kernel on count
+fingerprints. On 9,500 MOSES molecules, held-out R² against the ridge ensemble on bit
+fingerprints (``dt.mdp.proxy``): QED 0.81 / 0.54, SA 0.93 / 0.85, logP 0.96 / 0.81, TPSA 0.98 /
+0.85; with noise of sd 0.3 (``bench/proxy_models.py``) 10 x QED 0.71 / 0.47 and, on a
+stand-in assay that is no sum of atom contributions (10 x the atom-pair similarity to
+celecoxib), 0.66 / 0.61 (BENCHMARKS.md, "The kernel surrogate").
+
+The MinMax kernel reads a fragment no training molecule has as nothing, so it predicts a
+policy's unusual candidates as ordinary ones. Since format version 2 the kernel is MinMax
+plus a linear kernel on eight standardised descriptors of fragment commonness and skeletal
+complexity (``dt.surrogates.descriptors``): k = k_MinMax + s / D φ(a)·φ(b), s =
+``KernelConfig.descriptor_weight`` (default 1; 0 gives the MinMax kernel alone). On the sa
+task's logs it takes the validation R² from 0.95 to 0.99 and the error on a pool of the
+policy's candidates from 0.151 to 0.061 (BENCHMARKS.md, "The surrogate's descriptors").
+
+* Input: Morgan count fingerprints, radius 2, 2048 bits, each count capped at
+  :data:`COUNT_CAP`. A capped count vector is a set of *tokens* (bit, level): bit i with count
+  c contributes the tokens (i, 1) .. (i, c). Then Σ min(a_i, b_i) is the number of tokens two
+  molecules share, and the kernel is a Tanimoto similarity of token sets, computed as a
+  sparse [N, T] by dense [T, B] product (T = FP_BITS COUNT_CAP token ids).
+* Model: α solves (K + U Uᵀ + λI) α = z, with K [N, N] the training molecules' MinMax kernel,
+  U [N, D] their scaled descriptors (:class:`LinearPart`) and z their standardised values; a
+  prediction is k(x, training) α + u(x) Uᵀα, undone to the objectives' units. One Cholesky
+  factorisation of K + λI in float32, in place: [N, N] once in memory (1.4 GB at 19,000
+  molecules), so at most :data:`MAX_MOLECULES` training molecules are used (a seeded sample
+  of more); the rank-D linear part enters by the Woodbury identity, a [D, D] solve.
+* Spread: the kernel ridge's prediction is the posterior mean of a Gaussian process on the
+  standardised values (prior covariance k, noise λ), and the posterior's standard deviation,
+  sd(x) = sqrt(k(x, x) − k_Sᵀ (K_SS + λI)⁻¹ k_S) training sd (k the whole kernel, MinMax and
+  linear), says how far the data leave the prediction uncertain: near 0 for a training
+  molecule's close analogue, near one training sd for a molecule like none of them. It is
+  conditioned on a seeded sample S of at most
+  :data:`SPREAD_MOLECULES` training molecules (a Cholesky factor of [S, S], built when first
+  asked for, nothing stored); conditioning on fewer molecules can only widen it, so it is
+  an upper bound of the whole set's. ``bench/screen_draws.py`` prints how the prediction's
+  error grows with it on a pool of candidates (BENCHMARKS.md, "The screen weighs the
+  surrogate's uncertainty").
+
+On disk: ``surrogate.safetensors`` (the training molecules' sparse counts, α [N, M] float32;
+with descriptors also the fragment table and U [N, D]) and ``surrogate.json`` (format,
+objectives, normalisation, the descriptors' names, mean, std and weight, fit settings,
+validation R² and MAE, and a digest of the weights file). Loading reads safetensors and JSON
+only. A version-1 file (no descriptors) still loads and predicts as before.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from rdkit.Chem import rdFingerprintGenerator
+
+from dt.chem.molecules import quiet_rdkit, to_mol
+from dt.surrogates.descriptors import (DESCRIPTORS, ENV_RADIUS, FragmentTable, Skeletons, csr_rows, describe,
+                            pack_rows, run_index, skeleton_row, skeletons_of_rows)
+from dt.utils.files import file_digest, read_config_and_tensors, write_atomic, write_text_atomic
+from dt.mdp.proxy import ProxyError, metrics
+
+WEIGHTS = "surrogate.safetensors"
+CONFIG = "surrogate.json"
+FORMAT = "moldt-kernel-surrogate"
+VERSION = 2  # 2: the descriptors' linear part; version 1 (the MinMax kernel alone) still loads
+READS = (1, 2)
+FP_RADIUS = 2
+FP_BITS = 2048
+COUNT_CAP = 16  # counts above this are read as this (a token id is bit * COUNT_CAP + level - 1)
+MAX_MOLECULES = 20_000  # the kernel matrix [N, N] float32: 1.6 GB at this size
+SPREAD_MOLECULES = 2_000  # the spread's Gaussian process is conditioned on this many at most
+MIN_TRAIN = 20
+MIN_VALIDATION = 5
+TOKENS = FP_BITS * COUNT_CAP  # token ids: bit * COUNT_CAP + level - 1
+_TENSORS = ("indptr", "bits", "counts", "alpha")
+_LINEAR_TENSORS = ("fragment_ids", "fragment_molecules", "linear")
+_FPGEN = rdFingerprintGenerator.GetMorganGenerator(radius=FP_RADIUS, fpSize=FP_BITS)
+
+
+class KernelError(ProxyError):
+    """A one-line, user-facing error: too little data to fit, a missing or corrupt file (a
+    ProxyError, so that a caller handles both learned regressors alike)."""
+
+
+@dataclass
+class KernelConfig:
+    """How the kernel ridge is fitted (recorded in surrogate.json)."""
+
+    ridge: float = 0.03  # λ on standardised targets: on a plateau from 0.01 to 0.1 (README)
+    seed: int = 0  # the sample of MAX_MOLECULES when there are more
+    # s, the linear part's weight: k = MinMax + s / D φ·φ over the D standardised descriptors
+    # (dt.surrogates.descriptors); 0: the MinMax kernel alone. At 1 the linear part has the MinMax
+    # part's prior variance; its D weights then shrink by a penalty λ D / s, which thousands
+    # of molecules outweigh, so a larger s changes little
+    descriptor_weight: float = 1.0
+
+
+# -- sparse count fingerprints ---------------------------------------------------------------
+
+
+@dataclass
+class Counts:
+    """Sparse capped Morgan counts of N molecules, CSR: molecule n's on bits are
+    ``bits[indptr[n]:indptr[n + 1]]`` with their ``counts``; ``ok`` [N] says which parsed
+    (a blank or unparseable SMILES has no bits)."""
+
+    indptr: np.ndarray  # [N + 1] int64
+    bits: np.ndarray  # [nnz] int32
+    counts: np.ndarray  # [nnz] uint8, 1 .. COUNT_CAP
+    ok: np.ndarray  # [N] bool
+
+    def __len__(self) -> int:
+        return len(self.indptr) - 1
+
+    @property
+    def sizes(self) -> np.ndarray:
+        """[N] float64: the tokens of each molecule (Σ of its capped counts)."""
+        return np.add.reduceat(np.append(self.counts, 0).astype(np.float64),
+                               self.indptr[:-1]) * (np.diff(self.indptr) > 0)
+
+    def take(self, rows: np.ndarray) -> Counts:
+        """The molecules ``rows``, in that order."""
+        indptr, idx = csr_rows(self.indptr, rows)
+        return Counts(indptr, self.bits[idx], self.counts[idx], self.ok[rows])
+
+    def token_columns(self) -> tuple[np.ndarray, np.ndarray]:
+        """The molecules' token sets in CSR form: (row pointers [N + 1], token ids [Σ sizes])."""
+        reps = self.counts.astype(np.int64)
+        # bit i with count c gives the tokens i COUNT_CAP + 0 .. c - 1
+        col = np.repeat(self.bits.astype(np.int64) * COUNT_CAP, reps) + run_index(reps)
+        crow = np.concatenate([[0], np.cumsum(self.sizes.astype(np.int64))])
+        return crow, col
+
+    def tokens(self) -> torch.Tensor:
+        """[N, FP_BITS COUNT_CAP] sparse CSR float32 0/1: the molecules' token sets."""
+        crow, col = self.token_columns()
+        row = np.repeat(np.arange(len(self)), np.diff(crow))
+        coo = torch.sparse_coo_tensor(torch.from_numpy(np.stack([row, col])),
+                                      torch.ones(len(col)), size=(len(self), TOKENS),
+                                      is_coalesced=True, check_invariants=True)
+        with warnings.catch_warnings():  # CSR is "beta", but its product is 20x COO's speed
+            warnings.filterwarnings("ignore", "Sparse CSR tensor support", UserWarning)
+            return coo.to_sparse_csr()
+
+
+def _fingerprint_row(mol) -> tuple[np.ndarray, np.ndarray] | None:
+    """One molecule's (on bits int32, capped counts) of the count fingerprint; None for none."""
+    if mol is None:
+        return None
+    fp = _FPGEN.GetCountFingerprintAsNumPy(mol)  # [FP_BITS] folded counts
+    on = np.flatnonzero(fp)
+    return on.astype(np.int32), np.minimum(fp[on], COUNT_CAP)
+
+
+def _counts_of_rows(rows: Sequence[tuple[np.ndarray, np.ndarray] | None]) -> Counts:
+    """The :class:`Counts` of :func:`_fingerprint_row` results, in order."""
+    indptr, (bits, counts) = pack_rows(rows, (np.int32, np.uint8))
+    return Counts(indptr, bits, counts, np.array([r is not None for r in rows], dtype=bool))
+
+
+@dataclass
+class Molecules:
+    """N molecules as the surrogate reads them, from one parse: their count fingerprints (the
+    MinMax kernel's) and their :class:`dt.surrogates.descriptors.Skeletons` (the linear part's)."""
+
+    counts: Counts
+    skeletons: Skeletons
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    @property
+    def ok(self) -> np.ndarray:
+        """[N] bool: the molecules that parsed."""
+        return self.counts.ok & self.skeletons.ok
+
+    def take(self, rows: np.ndarray) -> Molecules:
+        """The molecules ``rows``, in that order."""
+        return Molecules(self.counts.take(rows), self.skeletons.take(rows))
+
+
+def featurize(smiles: Sequence[str]) -> Molecules:
+    """The :class:`Molecules` of SMILES (a blank or unparseable one is not ``ok``), one
+    molecule at a time, so that no more than one parsed molecule is held at once."""
+    counts, skel = [], []
+    with quiet_rdkit():
+        for smi in smiles:
+            mol = to_mol(smi) if smi else None
+            counts.append(_fingerprint_row(mol))
+            skel.append(skeleton_row(mol))
+    return Molecules(_counts_of_rows(counts), skeletons_of_rows(skel))
+
+
+def minmax_kernel(a: Counts, b: Counts, chunk: int = 512) -> torch.Tensor:
+    """[len(a), len(b)] float32 MinMax similarities (0 where either molecule has no bits).
+    The larger set is the sparse side and the smaller is made dense ``chunk`` molecules at a
+    time: memory [chunk, FP_BITS COUNT_CAP], work Σ tokens of the larger times the smaller."""
+    if len(a) < len(b):
+        return minmax_kernel(b, a, chunk).T.contiguous()
+    ta = a.tokens()  # [Na, T] sparse
+    crow, col = b.token_columns()
+    size_a = torch.from_numpy(a.sizes).float()[:, None]  # [Na, 1]
+    size_b = torch.from_numpy(b.sizes).float()  # [Nb]
+    out = torch.empty(len(a), len(b))
+    for lo in range(0, len(b), chunk):
+        hi = min(lo + chunk, len(b))
+        dense = torch.zeros(hi - lo, TOKENS)  # [C, T] the token sets of b[lo:hi]
+        rows = np.repeat(np.arange(hi - lo), np.diff(crow[lo:hi + 1]))
+        dense[torch.from_numpy(rows), torch.from_numpy(col[crow[lo]:crow[hi]])] = 1.0
+        common = ta @ dense.T  # [Na, C] shared tokens (Na >= Nb > 0 here)
+        union = (size_a + size_b[None, lo:hi]).sub_(common).clamp_min_(1)  # 0 only if both
+        out[:, lo:hi] = common.div_(union)  # are empty, and then common is 0 too
+    return out
+
+
+# -- the model -------------------------------------------------------------------------------
+
+
+@dataclass
+class LinearPart:
+    """The kernel's linear part, k_lin(a, b) = u(a)·u(b) with u = sqrt(s / D) (φ − mean) / std,
+    φ the D raw descriptors (``dt.surrogates.descriptors``) and s the weight: the fragment table they
+    are counted against, and the training molecules' mean and std [D] of each."""
+
+    table: FragmentTable
+    mean: np.ndarray  # [D] float64
+    std: np.ndarray  # [D] float64, > 0
+    weight: float  # s > 0
+
+    @classmethod
+    def fit(cls, train: Skeletons, weight: float) -> tuple[LinearPart, torch.Tensor]:
+        """The part of the parsed molecules ``train`` (each left out of its own fragment
+        frequencies) and their features u [N, D] float32."""
+        table = FragmentTable.count(train)
+        raw = describe(train, table, leave_out=True)  # [N, D]
+        std = raw.std(0)
+        part = cls(table, raw.mean(0), np.where(std > 1e-12, std, 1.0), float(weight))
+        return part, part._scaled(raw)
+
+    def features(self, sk: Skeletons) -> torch.Tensor:
+        """[N, D] float32 u of new molecules (0 rows for one that did not parse)."""
+        return self._scaled(describe(sk, self.table))
+
+    def _scaled(self, raw: np.ndarray) -> torch.Tensor:
+        u = (raw - self.mean) / self.std * np.sqrt(self.weight / len(self.mean))
+        return torch.from_numpy(np.nan_to_num(u, nan=0.0)).float()
+
+
+class KernelSurrogate:
+    """Kernel ridge over N training molecules, predicting M objectives: the MinMax kernel of
+    their count fingerprints plus, where ``linear`` is given, the linear kernel of their
+    descriptors.
+
+    ``train`` the training molecules' counts, ``alpha`` [N, M] float32 the dual weights on
+    standardised targets, ``mean`` / ``std`` [M] undo the standardisation; ``linear`` the
+    descriptors' part and ``train_linear`` [N, D] the training molecules' u (both None for the
+    MinMax kernel alone); ``info`` holds what surrogate.json records besides (fit settings,
+    validation metrics).
+    """
+
+    def __init__(self, names: list[str], train: Counts, alpha: np.ndarray, mean: np.ndarray,
+                 std: np.ndarray, info: dict | None = None, linear: LinearPart | None = None,
+                 train_linear: torch.Tensor | None = None):
+        self.names = list(names)
+        self.train = train
+        self.alpha = torch.from_numpy(np.ascontiguousarray(alpha, np.float32))
+        self.mean = np.asarray(mean, dtype=np.float64)
+        self.std = np.asarray(std, dtype=np.float64)
+        self.info = dict(info or {})
+        self.linear = linear
+        self.train_linear = train_linear  # [N, D] float32
+        # the linear part's primal weights, Σ_n u_n α_n [D, M]: a prediction is k α + u(x) w
+        self._linear_weights = (None if linear is None else train_linear.T @ self.alpha)
+        self._spread_basis: tuple[np.ndarray, torch.Tensor] | None = None  # (rows, factor)
+
+    @property
+    def validation(self) -> dict:
+        """{"r2": {name: R²}, "mae": {name: MAE}, "molecules": n, "source": ...}."""
+        return self.info.get("validation", {})
+
+    def predict_molecules(self, mols: Molecules) -> np.ndarray:
+        """[N, M] float64 predictions in the objectives' units; NaN rows where ``ok`` is False."""
+        return self._predict(mols, spread=False)[0]
+
+    def predict(self, smiles: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(predictions [N, M], spreads [N, M]) of SMILES in the objectives' units, the
+        interface of ``dt.mdp.proxy.Proxy.predict``: the spread is the Gaussian process's posterior
+        standard deviation (module docstring). NaN rows for a blank or unparseable SMILES."""
+        return self._predict(featurize(smiles), spread=True)
+
+    @torch.no_grad()
+    def _predict(self, mols: Molecules, spread: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        k = minmax_kernel(mols.counts, self.train)  # [N, Ntrain]
+        z = k @ self.alpha  # [N, M]
+        u = None
+        if self.linear is not None:
+            u = self.linear.features(mols.skeletons)  # [N, D]
+            z += u @ self._linear_weights
+        y = z.double().numpy() * self.std + self.mean
+        bad = ~mols.ok
+        y[bad] = np.nan
+        if not spread:
+            return y, None
+        rows, factor = self._spread_factor()
+        # v = k(x, x) - k_S^T (K_SS + λI)^-1 k_S, with k(x, x) = 1 + |u(x)|² for a molecule
+        # with bits: h = L^-1 k_S [S, N], v = k(x, x) - Σ h²; rounding may take it below 0
+        k_s = k[:, rows].T.contiguous()  # [S, N]
+        prior = torch.ones(len(k))
+        if u is not None:
+            k_s += self.train_linear[rows] @ u.T
+            prior += u.square().sum(1)
+        h = torch.linalg.solve_triangular(factor, k_s, upper=False)
+        var = (prior - h.square().sum(0)).clamp_min_(0.0).double().numpy()  # [N]
+        sd = np.sqrt(var)[:, None] * self.std  # [N, M]: one kernel, so one v for every objective
+        sd[bad] = np.nan
+        return y, sd
+
+    def _spread_factor(self) -> tuple[np.ndarray, torch.Tensor]:
+        """(rows S of the training molecules, the Cholesky factor of K_SS + λI), built once."""
+        if self._spread_basis is None:
+            n = len(self.train)
+            rows = (np.arange(n) if n <= SPREAD_MOLECULES else
+                    np.sort(np.random.default_rng(0).choice(n, SPREAD_MOLECULES, replace=False)))
+            sub = self.train.take(rows)
+            gram = minmax_kernel(sub, sub)  # [S, S]
+            if self.linear is not None:
+                gram += self.train_linear[rows] @ self.train_linear[rows].T
+            gram.diagonal().add_(float(self.info.get("fit", {}).get("ridge", KernelConfig.ridge)))
+            factor, info = torch.linalg.cholesky_ex(gram)
+            if int(info) != 0:
+                raise KernelError("the surrogate's kernel matrix is not positive definite")
+            self._spread_basis = (rows, factor)
+        return self._spread_basis
+
+    # -- files -------------------------------------------------------------------------------
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``directory/surrogate.safetensors`` and ``surrogate.json``, each atomically
+        (the JSON last: it holds the weights' digest, so a torn pair fails to load)."""
+        from safetensors.numpy import save_file
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        tensors = {"indptr": self.train.indptr, "bits": self.train.bits,
+                   "counts": self.train.counts, "alpha": self.alpha.numpy()}
+        descriptors = None
+        if self.linear is not None:
+            tensors |= {"fragment_ids": self.linear.table.ids,
+                        "fragment_molecules": self.linear.table.molecules,
+                        "linear": self.train_linear.numpy()}
+            descriptors = {"names": list(DESCRIPTORS), "mean": self.linear.mean.tolist(),
+                           "std": self.linear.std.tolist(), "weight": self.linear.weight,
+                           "environment_radius": ENV_RADIUS}
+        write_atomic(d / WEIGHTS, lambda tmp: save_file(tensors, tmp))
+        config = {"format": FORMAT, "version": VERSION, "objectives": self.names,
+                  "fingerprint": {"type": "morgan_counts", "radius": FP_RADIUS, "bits": FP_BITS,
+                                  "count_cap": COUNT_CAP},
+                  "model": ("minmax_kernel_ridge" if self.linear is None else
+                            "minmax_plus_linear_descriptor_kernel_ridge"),
+                  "normalization": {"mean": self.mean.tolist(), "std": self.std.tolist()},
+                  "descriptors": descriptors,
+                  **{k: v for k, v in self.info.items()
+                     if k not in ("format", "version", "objectives", "fingerprint", "model",
+                                  "normalization", "descriptors", "weights_blake2b")},
+                  "weights_blake2b": file_digest(d / WEIGHTS)}
+        write_text_atomic(d / CONFIG, json.dumps(config, indent=1))
+        return d
+
+    @classmethod
+    def load(cls, directory: str | Path) -> KernelSurrogate:
+        """Read a surrogate directory: safetensors and JSON only, nothing unpickled.
+        KernelError (one line) when a file is missing, unreadable, altered or inconsistent."""
+        d = Path(directory)
+        config, t = read_config_and_tensors(d, CONFIG, WEIGHTS, KernelError, "surrogate")
+        if config.get("format") != FORMAT:
+            raise KernelError(f"{d}: not a molDT kernel surrogate")
+        if config.get("version") not in READS:
+            raise KernelError(f"{d}: surrogate version {config.get('version')!r}, this molDT "
+                              f"reads versions {', '.join(map(str, READS))}")
+        if not isinstance(config.get("weights_blake2b"), str):
+            raise KernelError(f"{d / CONFIG} records no digest of {WEIGHTS}")
+        try:
+            names = [str(n) for n in config["objectives"]]
+            mean = np.asarray(config["normalization"]["mean"], dtype=np.float64)
+            std = np.asarray(config["normalization"]["std"], dtype=np.float64)
+            desc = config.get("descriptors")  # None: the MinMax kernel alone (and version 1)
+            if desc is not None:
+                if list(desc["names"]) != list(DESCRIPTORS):
+                    raise ValueError(f"descriptors {desc['names']}")
+                desc_mean = np.asarray(desc["mean"], dtype=np.float64)
+                desc_std = np.asarray(desc["std"], dtype=np.float64)
+                weight = float(desc["weight"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise KernelError(f"{d}: surrogate.json lacks or garbles {err}") from None
+        expected = _TENSORS + (_LINEAR_TENSORS if desc is not None else ())
+        if sorted(t) != sorted(expected):
+            raise KernelError(f"{d}: surrogate tensors {sorted(t)}, expected {list(expected)}")
+        indptr, alpha = t["indptr"], t["alpha"]
+        n, m = len(indptr) - 1, len(names)
+        ok = (n >= 1 and alpha.shape == (n, m) and mean.shape == (m,) and std.shape == (m,)
+              and indptr[0] == 0 and indptr[-1] == len(t["bits"]) == len(t["counts"])
+              and (np.diff(indptr) >= 0).all() and np.isfinite(alpha).all()
+              and (std > 0).all() and ((t["bits"] >= 0) & (t["bits"] < FP_BITS)).all()
+              and ((t["counts"] >= 1) & (t["counts"] <= COUNT_CAP)).all())
+        linear = train_linear = None
+        if ok and desc is not None:
+            dims = len(DESCRIPTORS)
+            ids, with_id = t["fragment_ids"], t["fragment_molecules"]
+            ok = (desc_mean.shape == desc_std.shape == (dims,) and (desc_std > 0).all()
+                  and weight > 0 and t["linear"].shape == (n, dims)
+                  and np.isfinite(t["linear"]).all() and ids.ndim == 1
+                  and with_id.shape == ids.shape and (np.diff(ids) > 0).all()
+                  and (with_id >= 1).all())
+            if ok:
+                linear = LinearPart(FragmentTable(ids.astype(np.int64), with_id.astype(np.int64)),
+                                    desc_mean, desc_std, weight)
+                train_linear = torch.from_numpy(np.ascontiguousarray(t["linear"], np.float32))
+        if not ok:
+            raise KernelError(f"{d}: surrogate arrays do not fit together (alpha "
+                              f"{alpha.shape}, {n} molecules, {m} objectives)")
+        train = Counts(indptr.astype(np.int64), t["bits"].astype(np.int32),
+                       t["counts"].astype(np.uint8), np.diff(indptr) > 0)
+        info = {k: v for k, v in config.items() if k not in ("normalization", "descriptors")}
+        return cls(names, train, alpha, mean, std, info, linear, train_linear)
+
+
+# -- fitting ---------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules,
+               val_y: np.ndarray, cfg: KernelConfig | None = None,
+               validation_source: str = "validation split") -> KernelSurrogate:
+    """Fit the kernel ridge on the parsed molecules of ``train`` with values ``y`` [N, M] and
+    score it on ``val`` / ``val_y`` (R², MAE per objective, in ``info``). More than
+    :data:`MAX_MOLECULES` molecules: a seeded sample of that many. With
+    ``cfg.descriptor_weight`` s > 0 the kernel is MinMax + the descriptors' linear kernel
+    (:class:`LinearPart`, its fragment table counted on the molecules used).
+
+    The same data and seed give the same surrogate (on one machine). Raises KernelError for
+    fewer than MIN_TRAIN training or MIN_VALIDATION validation molecules, or non-finite values.
+    """
+    cfg = cfg or KernelConfig()
+    if not cfg.descriptor_weight >= 0:
+        raise KernelError(f"descriptor_weight must be >= 0, got {cfg.descriptor_weight}")
+    y = np.asarray(y, dtype=np.float64).reshape(len(train), len(names))
+    val_y = np.asarray(val_y, dtype=np.float64).reshape(len(val), len(names))
+    rows, val_rows = np.flatnonzero(train.ok), np.flatnonzero(val.ok)
+    if len(rows) < MIN_TRAIN:
+        raise KernelError(f"a surrogate needs at least {MIN_TRAIN} training molecules, got "
+                          f"{len(rows)}")
+    if len(val_rows) < MIN_VALIDATION:
+        raise KernelError(f"a surrogate needs at least {MIN_VALIDATION} validation molecules, "
+                          f"got {len(val_rows)}")
+    if not (np.isfinite(y[rows]).all() and np.isfinite(val_y[val_rows]).all()):
+        raise KernelError("a surrogate's training value is not finite")
+    t0 = time.perf_counter()
+    if len(rows) > MAX_MOLECULES:
+        rng = np.random.default_rng(cfg.seed)
+        rows = np.sort(rng.choice(rows, MAX_MOLECULES, replace=False))
+    train, y = train.take(rows), y[rows]
+    mean, std = y.mean(0), y.std(0)
+    std = np.where(std > 1e-12, std, 1.0)  # a constant column: predict its mean
+    z = torch.from_numpy((y - mean) / std).float()  # [N, M]
+    linear = u = None
+    rhs = z
+    if cfg.descriptor_weight > 0:
+        linear, u = LinearPart.fit(train.skeletons, cfg.descriptor_weight)  # u [N, D]
+        rhs = torch.cat([z, u], 1)  # [N, M + D]
+    gram = minmax_kernel(train.counts, train.counts)  # [N, N]
+    gram.diagonal().add_(cfg.ridge)
+    # Factorised in place, A = K + λI = L Lᵀ, with no second [N, N]: the symmetric matrix's
+    # transpose is column-major, as LAPACK wants it (the matrix itself would be copied), and
+    # two triangular solves (cholesky_solve copies its factor).
+    col_major = gram.mT
+    chol, info = torch.linalg.cholesky_ex(col_major, out=(col_major,
+                                                          torch.empty((), dtype=torch.int32)))
+    if int(info) != 0:  # λ > 0 keeps K + λI positive definite; float32 rounding might not
+        raise KernelError(f"the surrogate's kernel matrix is not positive definite (ridge "
+                          f"{cfg.ridge}); raise KernelConfig.ridge")
+    half = torch.linalg.solve_triangular(chol, rhs, upper=False)
+    solved = torch.linalg.solve_triangular(chol.mT, half, upper=True).double()  # A⁻¹ rhs
+    del gram, col_major, chol, half
+    alpha = solved[:, :len(names)]  # [N, M] A⁻¹ z
+    if u is not None:
+        # Woodbury, with the linear part's low rank D: (A + U Uᵀ)⁻¹ z =
+        # A⁻¹z − A⁻¹U (I + Uᵀ A⁻¹ U)⁻¹ Uᵀ A⁻¹ z, all of it [N, D] or [D, D]
+        a_u, u64 = solved[:, len(names):], u.double()  # [N, D]
+        inner = torch.eye(u.shape[1], dtype=torch.float64) + u64.T @ a_u  # [D, D]
+        alpha = alpha - a_u @ torch.linalg.solve(inner, u64.T @ alpha)
+    surrogate = KernelSurrogate(names, train.counts, alpha.numpy(), mean, std,
+                                linear=linear, train_linear=u)
+    val = val.take(val_rows)
+    pred = surrogate.predict_molecules(val)
+    surrogate.info = {"fit": asdict(cfg), "fit_seconds": round(time.perf_counter() - t0, 2),
+                      "training_molecules": int(len(rows)),
+                      "validation": {**metrics(val_y[val_rows], pred, names),
+                                     "molecules": int(len(val_rows)),
+                                     "source": validation_source}}
+    return surrogate
