@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "bench" / "online.py"
 METHODS = ("random", "reinforce", "a2c", "ppo", "reinvent", "dt-offline", "dt-offline+data",
            "dt-online")

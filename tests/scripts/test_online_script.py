@@ -18,7 +18,7 @@ from dt.mdp.objectives import ObjectiveSet
 from dt.online.agents import METHODS, Budget, RunningMeanStd, method_module
 from dt.online.outputs import auc, top_k_curve
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 OUTPUTS = ("best.csv", "oracle_calls.csv", "top10.png", "summary.json")
 
 # Settings that learn molecular weight (about heavy atoms: the agent must learn not to STOP

@@ -192,6 +192,7 @@ def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
     import gc
     import subprocess
     import sys
+from pathlib import Path
 
     scorer = Scorer(ObjectiveSet.parse("mw"), workers=2)
     scorer.start()
@@ -207,6 +208,6 @@ def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
             "s = Scorer(ObjectiveSet.parse('mw'), workers=2); s.start()\n"
             "print(*[p.pid for p in s._pool.procs], flush=True); os._exit(0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                         cwd=str(Path(__file__).resolve().parents[2]))
     pids = [int(x) for x in out.stdout.split()]
     assert len(pids) == 2 and all(_ended(pid) for pid in pids)

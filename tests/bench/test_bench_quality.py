@@ -17,7 +17,7 @@ import pytest
 from dt.generate import evaluation
 from dt.generate.report import write_json
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "bench" / "quality.py"
 
 

@@ -21,7 +21,7 @@ from dt.data.corpus import read_smiles
 from dt.data.dataset import load_meta
 from dt.data.builder import BuildConfig, build_dataset, split_of
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _load(path):

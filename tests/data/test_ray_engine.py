@@ -17,7 +17,7 @@ from dt.data.ray_engine import ray_connection, ray_mapper  # noqa: E402
 from dt.data.builder import BuildConfig, build_dataset  # noqa: E402
 from dt.utils.workers import WorkerDied  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

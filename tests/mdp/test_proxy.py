@@ -21,7 +21,7 @@ from dt.data.corpus import DEFAULT_CORPUS, BuildError, read_smiles
 from dt.mdp.proxy import (CONFIG, DOMAIN_THRESHOLD, WEIGHTS, FitConfig, Proxy, ProxyError,
                       fit_proxy, smiles_fingerprints)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _smiles(n: int, skip: int = 0) -> list[str]:

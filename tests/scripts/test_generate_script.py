@@ -20,7 +20,7 @@ from dt.chem.scores import describe
 
 from conftest import load_script
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 GENERATE = load_script("generate.py")
 
 

@@ -30,7 +30,7 @@ DRUGS = [
     "OC(=O)c1ccccc1O",  # salicylic acid
     "c1ccc2ccccc2c1",
 ]
-EXAMPLE_SPEC = Path(__file__).resolve().parents[1] / "examples" / "objective_spec.json"
+EXAMPLE_SPEC = Path(__file__).resolve().parents[2] / "examples" / "objective_spec.json"
 
 
 def mol(smiles: str):

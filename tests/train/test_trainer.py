@@ -25,7 +25,7 @@ from dt.train.trainer import (PRIOR_LEARNING_RATE, SCRATCH_DROPOUT, SCRATCH_LEAR
 
 from conftest import load_script
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--hidden_size", "32", "--n_layer", "1", "--n_head", "2",
         "--per_device_train_batch_size", "16", "--disable_tqdm", "true", "--logging_steps", "1",
         "--calibrate_rollouts", "0", "--init_from", "none"]

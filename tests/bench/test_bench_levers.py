@@ -12,7 +12,7 @@ import pytest
 
 pytestmark = pytest.mark.slow  # a full bench run (trains and samples): ~30 s
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_levers_smoke(tiny_dataset, tiny_prior, tmp_path):
