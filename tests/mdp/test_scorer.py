@@ -192,7 +192,7 @@ def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
     import gc
     import subprocess
     import sys
-from pathlib import Path
+    from pathlib import Path
 
     scorer = Scorer(ObjectiveSet.parse("mw"), workers=2)
     scorer.start()
