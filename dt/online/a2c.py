@@ -55,8 +55,9 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
     Raises ValueError for bad ``args``, EnvError for environments that do not fit.
     """
     args.check()
-    envs, oracle, net, opt, gen, obs_rms, ret_rms, meter, result = start_run(
-        make_env, args, seed, budget, progress, "a2c")
+    run = start_run(make_env, args, seed, budget, progress, "a2c")
+    envs, oracle, net, opt, gen = run.envs, run.oracle, run.net, run.opt, run.gen
+    obs_rms, ret_rms, meter, result = run.obs_rms, run.ret_rms, run.meter, run.result
     n, t_max = args.num_envs, args.n_steps
     obs, masks = [None] * n, [None] * n
     for i, env in enumerate(envs):

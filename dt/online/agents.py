@@ -268,18 +268,32 @@ def actor_critic_update(net: ActorCritic, opt: torch.optim.Optimizer, x: torch.T
             "entropy": entropy.mean().item()}
 
 
+@dataclass
+class ActorCriticRun:
+    """What REINFORCE and A2C set up alike, by name: ``num_envs`` environments sharing one
+    oracle, the seeded network and its Adam optimizer, the sampling generator, running
+    normalisers of states and returns, the budget meter and the result record."""
+
+    envs: list[MolEditEnv]
+    oracle: Oracle
+    net: ActorCritic
+    opt: torch.optim.Optimizer
+    gen: torch.Generator
+    obs_rms: RunningMeanStd
+    ret_rms: RunningMeanStd
+    meter: Meter
+    result: TrainResult
+
+
 def start_run(make_env: Callable[[], MolEditEnv], args: Any, seed: int, budget: Budget,
-              progress: bool, name: str) -> tuple:
-    """What REINFORCE and A2C set up alike: ``args.num_envs`` environments sharing one oracle,
-    the seeded network and its Adam optimizer (``args.learning_rate``, ``args.hidden_size``),
-    the sampling generator, running normalisers of states and returns, the budget meter and
-    the result record. Returns (envs, oracle, net, opt, gen, obs_rms, ret_rms, meter, result).
-    """
+              progress: bool, name: str) -> ActorCriticRun:
+    """Set up an actor-critic run (``args.num_envs``, ``args.hidden_size``,
+    ``args.learning_rate``) seeded by ``seed``."""
     envs, oracle = make_envs(make_env, args.num_envs)
     obs_dim, n_actions = envs[0].observation_space.shape[0], int(envs[0].action_space.n)
     net = build_network(obs_dim, n_actions, args.hidden_size, seed)
-    opt = torch.optim.Adam(net.parameters(), lr=args.learning_rate)
-    gen = torch.Generator().manual_seed(seed)
-    obs_rms, ret_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
-    return (envs, oracle, net, opt, gen, obs_rms, ret_rms, Meter(oracle, budget, progress, name),
-            TrainResult(name))
+    return ActorCriticRun(envs=envs, oracle=oracle, net=net,
+                          opt=torch.optim.Adam(net.parameters(), lr=args.learning_rate),
+                          gen=torch.Generator().manual_seed(seed),
+                          obs_rms=RunningMeanStd((obs_dim,)), ret_rms=RunningMeanStd(()),
+                          meter=Meter(oracle, budget, progress, name), result=TrainResult(name))

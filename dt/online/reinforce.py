@@ -63,8 +63,9 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
     Raises ValueError for bad ``args``, EnvError for environments that do not fit.
     """
     args.check()
-    envs, oracle, net, opt, gen, obs_rms, ret_rms, meter, result = start_run(
-        make_env, args, seed, budget, progress, "reinforce")
+    run = start_run(make_env, args, seed, budget, progress, "reinforce")
+    envs, oracle, net, opt, gen = run.envs, run.oracle, run.net, run.opt, run.gen
+    obs_rms, ret_rms, meter, result = run.obs_rms, run.ret_rms, run.meter, run.result
     n = args.num_envs
     iteration = 0
     with one_thread(), closing(meter):  # the bar closes however the loop ends
