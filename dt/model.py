@@ -2,15 +2,18 @@
 
 The model knows nothing about chemistry. It sees float return vectors ``R̂_t`` [R], float state
 vectors ``s_t`` [D] and integer action ids ``a_t`` in ``0..num_actions-1``, and predicts a
-distribution over the next action. Two token layouts are supported:
+distribution over the next action. Each step is one token (the ``"single"`` layout):
 
-- ``"triple"``: three tokens per step, ``(R̂_1, s_1, a_1, R̂_2, s_2, a_2, ...)``, as in the
-  original Decision Transformer; ``a_t`` is predicted from the ``s_t`` token.
-- ``"single"``: one token per step, ``embed(R̂_t) + embed(s_t) + embed(a_{t-1})`` with
-  ``a_0`` a learned BOS id (``num_actions``); ``a_t`` is predicted from token ``t``. The
-  sequence is a third as long, so attention is about nine times cheaper.
+    token_t = LayerNorm(embed(R̂_t) + embed(s_t) + embed(a_{t-1}) + 2 embed(t))    [B, T, H]
 
-``return_dim = 0`` is a return-free model (a prior: states and actions only, single layout).
+where the action before the first step of a window is a learned BOS id (``num_actions``),
+and ``a_t`` is predicted from token t.
+The original Decision Transformer's three tokens per step, ``(R̂_1, s_1, a_1, R̂_2, ...)``,
+make the sequence three times as long (attention about nine times dearer) and trained to a
+higher loss and calibration error per minute, so molDT has the one layout; a checkpoint of
+another is a one-line error at load.
+
+``return_dim = 0`` is a return-free model (a prior: states and actions only).
 A conditional model may also be unconditional: with ``return_dropout`` p > 0, training replaces
 a sequence's return embedding by a learned null embedding with probability p, and the same
 null embedding gives the unconditional half of classifier-free guidance
@@ -44,7 +47,7 @@ from transformers.utils import ModelOutput
 from dt.data.sequences import IGNORE_INDEX
 
 MODEL_TYPE = "moldt_decision_transformer"
-TOKEN_LAYOUTS = ("triple", "single")
+TOKEN_LAYOUT = "single"  # one token per step, the one layout (recorded in config.json)
 MODEL_VERSION = 2  # 2: own transformer blocks (1: transformers' GPT2Model backbone)
 
 
@@ -55,14 +58,15 @@ class DecisionTransformerConfig(PretrainedConfig):
         state_dim: size D of a state feature vector.
         num_actions: size of the action vocabulary (ids ``0..num_actions-1``; STOP is one of them).
         return_dim: size R of a return-to-go vector (one entry per objective); 0 = a
-            return-free model (a prior), which needs the single layout.
+            return-free model (a prior).
         hidden_size: width H of every token embedding and of the blocks.
         n_layer: number of transformer blocks.
         n_head: attention heads per block (must divide ``hidden_size``).
         max_timestep: size of the timestep embedding table; larger timesteps are clamped to
             ``max_timestep - 1`` (steps past it share the last embedding).
         context_steps: the most steps T one training forward sees.
-        token_layout: ``"triple"`` (3 tokens per step) or ``"single"`` (1 token per step).
+        token_layout: ``"single"`` (one token per step), the only layout; any other is a
+            ValueError naming the command that retrains the model.
         dropout: dropout of embeddings and residual paths.
         attn_dropout: dropout of attention weights. 0 by default: any other value pushes
             PyTorch's CPU attention off its fused kernel, which makes training markedly
@@ -89,7 +93,7 @@ class DecisionTransformerConfig(PretrainedConfig):
         n_head: int = 4,
         max_timestep: int = 256,
         context_steps: int = 64,
-        token_layout: str = "triple",
+        token_layout: str = TOKEN_LAYOUT,
         dropout: float = 0.1,
         attn_dropout: float = 0.0,
         return_dropout: float = 0.0,
@@ -97,12 +101,12 @@ class DecisionTransformerConfig(PretrainedConfig):
         metadata: dict | None = None,
         **kwargs,
     ):
-        if token_layout not in TOKEN_LAYOUTS:
-            raise ValueError(f"token_layout must be one of {TOKEN_LAYOUTS}, got {token_layout!r}")
+        if token_layout != TOKEN_LAYOUT:
+            raise ValueError(f"token layout {token_layout!r} is an older molDT's (this one has "
+                             f"the {TOKEN_LAYOUT!r} layout only); retrain the model with python "
+                             "train.py --dataset DATASET --output_dir DIR")
         if hidden_size % n_head != 0:
             raise ValueError(f"hidden_size ({hidden_size}) must be divisible by n_head ({n_head})")
-        if return_dim == 0 and token_layout != "single":
-            raise ValueError("a return-free model (return_dim 0) needs token_layout 'single'")
         if not 0.0 <= return_dropout < 1.0:
             raise ValueError(f"return_dropout must lie in [0, 1), got {return_dropout}")
         if not 0.0 <= objective_dropout < 1.0:
@@ -125,10 +129,6 @@ class DecisionTransformerConfig(PretrainedConfig):
         self.model_version = kwargs.pop("model_version", MODEL_VERSION)
         super().__init__(**kwargs)
 
-    @property
-    def tokens_per_step(self) -> int:
-        return 3 if self.token_layout == "triple" else 1
-
 
 @dataclass
 class DecisionTransformerOutput(ModelOutput):
@@ -149,8 +149,8 @@ class RolloutCache:
     """Preallocated keys and values of lockstep rollouts for :meth:`generation_step`.
 
     ``kv`` is [layers, 2, rows, heads, capacity, head_dim], allocated whole up front
-    (float32, 4 layers of width 128, batch 256, 61 steps: 64 MB, three times that in the
-    triple layout, twice that with guidance, whose cache holds two rows per rollout:
+    (float32, 4 layers of width 128, batch 256, 61 steps: 64 MB, twice that with
+    guidance, whose cache holds two rows per rollout:
     conditional rows first, then their unconditional twins in the same order). Rows
     ``:batch_size`` (times two when ``paired``) and tokens ``:length`` are in use.
 
@@ -436,21 +436,15 @@ class DecisionTransformerModel(PreTrainedModel):
 
     def _embed(self, returns_to_go, states, actions, timesteps, attention_mask, drop,
                mask=None):
-        """Token embeddings [B, tokens_per_step * T, H]."""
-        b, t = actions.shape
+        """Token embeddings [B, T, H], one a step."""
+        b = actions.shape[0]
         time = self._time(timesteps)  # [B, T, H]
         r = self._returns(returns_to_go, drop, mask) + time
         s = self.embed_state(states.to(self.dtype)) + time
         actions = self._action_inputs(actions, attention_mask)
-        if self.config.token_layout == "single":
-            bos = actions.new_full((b, 1), self.bos_action)
-            prev = torch.cat([bos, actions[:, :-1]], dim=1)  # a_{t-1}, BOS at the window start
-            tokens = r + s + self.embed_action(prev)
-        else:
-            a = self.embed_action(actions) + time
-            # (R̂_1, s_1, a_1, R̂_2, s_2, a_2, ...): [B, T, 3, H] -> [B, 3T, H]
-            tokens = torch.stack([r, s, a], dim=2).reshape(b, 3 * t, -1)
-        return self.embed_ln(tokens)
+        bos = actions.new_full((b, 1), self.bos_action)
+        prev = torch.cat([bos, actions[:, :-1]], dim=1)  # a_{t-1}, BOS at the window start
+        return self.embed_ln(r + s + self.embed_action(prev))
 
     def _transformer(self, x: torch.Tensor, cache: RolloutCache | None = None) -> torch.Tensor:
         """Embedded tokens [B, n, H] through dropout, the blocks and ``ln_f`` -> [B, n, H].
@@ -516,7 +510,7 @@ class DecisionTransformerModel(PreTrainedModel):
             ``(loss, logits)`` without a None loss if ``return_dict`` is False. Other
             ``kwargs`` are ignored.
         """
-        b, t = actions.shape
+        b = actions.shape[0]
         if drop_returns is None and self.training and self.has_null_return:
             drop_returns = torch.rand(b, device=states.device) < self.config.return_dropout
         if mask_objectives is None and self.training and self.has_null_objectives:
@@ -524,9 +518,7 @@ class DecisionTransformerModel(PreTrainedModel):
                                < self.config.objective_dropout)
         tokens = self._embed(returns_to_go, states, actions, timesteps, attention_mask,
                              drop_returns, mask_objectives)
-        hidden = self._transformer(tokens)
-        if self.config.token_layout == "triple":
-            hidden = hidden.reshape(b, t, 3, -1)[:, :, 1]  # the s_t tokens predict a_t
+        hidden = self._transformer(tokens)  # [B, T, H]: token t predicts a_t
         logits = self.action_head(hidden)  # [B, T, num_actions]
 
         loss = None
@@ -568,9 +560,8 @@ class DecisionTransformerModel(PreTrainedModel):
                 conditional policy, w = 0 the unconditional one.
 
         Returns:
-            logits [B, num_actions] for a_t. Only the new tokens (triple layout:
-            ``a_{t-1}`` when t > 0, then ``R̂_t, s_t``; single layout: the one token of step t)
-            go through the transformer.
+            logits [B, num_actions] for a_t. Only the one new token of step t goes through
+            the transformer.
         """
         if (prev_actions is None) != (cache.length == 0):
             raise ValueError("prev_actions must be None exactly when the cache is empty "
@@ -585,22 +576,14 @@ class DecisionTransformerModel(PreTrainedModel):
             r = self._returns(torch.cat([returns_to_go, returns_to_go]),
                               torch.arange(2 * b, device=states.device) >= b)
             s, time = torch.cat([s, s]), torch.cat([time, time])
-            timesteps = torch.cat([timesteps, timesteps])
             if prev_actions is not None:
                 prev_actions = torch.cat([prev_actions, prev_actions])
         else:
             r = self._returns(returns_to_go, None)
         r = r + time
-        if self.config.token_layout == "single":
-            if prev_actions is None:
-                prev_actions = torch.full((s.shape[0],), self.bos_action, device=states.device)
-            tokens = (r + s + self.embed_action(prev_actions.long()))[:, None]  # [B', 1, H]
-        else:
-            parts = [r, s]
-            if prev_actions is not None:
-                a = self.embed_action(prev_actions.long()) + self._time(timesteps.long() - 1)
-                parts.insert(0, a)
-            tokens = torch.stack(parts, dim=1)  # [B', 2 or 3, H]
+        if prev_actions is None:
+            prev_actions = torch.full((s.shape[0],), self.bos_action, device=states.device)
+        tokens = (r + s + self.embed_action(prev_actions.long()))[:, None]  # [B', 1, H]
         hidden = self._transformer(self.embed_ln(tokens), cache)
         logits = self.action_head(hidden[:, -1])  # [B', A]
         if guidance is None:
@@ -617,5 +600,5 @@ class DecisionTransformerModel(PreTrainedModel):
             raise ValueError("guidance needs a model trained with --return_dropout > 0")
         cfg = self.config
         return RolloutCache(cfg.n_layer, batch_size, cfg.n_head, cfg.hidden_size // cfg.n_head,
-                            cfg.tokens_per_step * max_steps, self.dtype, self.device,
+                            max_steps, self.dtype, self.device,
                             paired=guidance, weights=[b.transposed() for b in self.blocks])

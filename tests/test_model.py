@@ -1,5 +1,8 @@
 """Tests for dt/model.py, at tiny odd sizes so that shape bugs cannot hide."""
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -11,10 +14,10 @@ from dt.model import (
 )
 
 B, T, H, D, A, R = 3, 7, 24, 5, 11, 2
-LAYOUTS = ["triple", "single"]
+ROOT = Path(__file__).resolve().parent.parent
 
 
-def make_model(layout: str, **overrides) -> DecisionTransformerModel:
+def make_model(**overrides) -> DecisionTransformerModel:
     torch.manual_seed(0)
     kwargs = {
         "state_dim": D,
@@ -25,7 +28,6 @@ def make_model(layout: str, **overrides) -> DecisionTransformerModel:
         "n_head": 2,
         "max_timestep": 16,
         "context_steps": T,
-        "token_layout": layout,
         **overrides,
     }
     return DecisionTransformerModel(DecisionTransformerConfig(**kwargs)).eval()
@@ -44,9 +46,8 @@ def make_batch(seed: int = 1) -> dict:
     }
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_logits_shape_and_token_count(layout):
-    model = make_model(layout)
+def test_logits_shape_and_token_count():
+    model = make_model()
     seen = {}
 
     def hook(module, args):
@@ -56,15 +57,14 @@ def test_logits_shape_and_token_count(layout):
     out = model(**make_batch())
     handle.remove()
     assert out.logits.shape == (B, T, A)
-    tokens = 3 * T if layout == "triple" else T
-    assert seen["shape"] == (B, tokens, H)
+    assert seen["shape"] == (B, T, H)  # one token a step
     assert out.loss.ndim == 0
 
 
 def test_no_position_embedding_only_timesteps():
     """The same steps give the same logits wherever they sit in the window: shifting a
     window's content by one token position changes nothing but what it sees."""
-    model = make_model("single")
+    model = make_model()
     assert not any("wpe" in name or "position" in name for name in model.state_dict())
     batch = make_batch()
     full = model(**batch).logits
@@ -93,9 +93,8 @@ def test_attention_known_answer():
                                                            w1 @ v3.flatten()]), atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_padding_is_ignored(layout):
-    model = make_model(layout)
+def test_padding_is_ignored():
+    model = make_model()
     batch = make_batch()
     pad = 3  # the last 3 steps of row 1 are padding
     batch["attention_mask"][1, -pad:] = 0
@@ -113,9 +112,8 @@ def test_padding_is_ignored(layout):
     torch.testing.assert_close(out2.loss, out.loss, atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_loss_is_cross_entropy_over_kept_labels(layout):
-    model = make_model(layout)
+def test_loss_is_cross_entropy_over_kept_labels():
+    model = make_model()
     batch = make_batch()
     batch["labels"][0, 2] = -100
     batch["labels"][2, -2:] = -100
@@ -131,7 +129,7 @@ def test_loss_is_cross_entropy_over_kept_labels(layout):
 
 
 def test_no_labels_no_loss_and_tuple_output():
-    model = make_model("triple")
+    model = make_model()
     batch = make_batch()
     del batch["labels"]
     out = model(**batch)
@@ -158,23 +156,21 @@ def rollout(model, batch, drop_after=None, keep=None, guidance=None):
     return logits, cache
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_cached_generation_matches_full_forward(layout):
-    model = make_model(layout)
+def test_cached_generation_matches_full_forward():
+    model = make_model()
     batch = make_batch()
     full = model(**batch).logits
     logits, cache = rollout(model, batch)
     assert all(step.shape == (B, A) for step in logits)
     torch.testing.assert_close(torch.stack(logits, dim=1), full, atol=1e-5, rtol=0)
-    tokens_in_cache = 3 * T - 1 if layout == "triple" else T  # a_T is never fed
-    assert cache.get_seq_length() == tokens_in_cache
+    assert cache.get_seq_length() == T and cache.capacity == T  # one token a step
 
 
 def test_the_cache_holds_the_weights_of_the_moment_it_was_made():
     """The cached step multiplies by [in, out] copies of the block weights; they equal the
     parameters' transposes, carry no gradient, and stepping with them gives the same logits
     as stepping with the parameters' own (transposed) views."""
-    model = make_model("single").eval()
+    model = make_model().eval()
     cache = model.new_cache(B, T)
     for block, w in zip(model.blocks, cache.weights):
         for name, copy in w._asdict().items():
@@ -197,9 +193,8 @@ def test_the_cache_holds_the_weights_of_the_moment_it_was_made():
 
 
 @pytest.mark.parametrize("guidance", [None, 2.0])
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_select_drops_rows(layout, guidance):
-    model = make_model(layout, return_dropout=0.1)
+def test_select_drops_rows(guidance):
+    model = make_model(return_dropout=0.1)
     batch = make_batch()
     reference, _ = rollout(model, batch, guidance=guidance)
     keep = torch.tensor([0, 2])
@@ -211,20 +206,17 @@ def test_select_drops_rows(layout, guidance):
 
 
 def test_return_free_model_cached_matches_full():
-    model = make_model("single", return_dim=0)
+    model = make_model(return_dim=0)
     assert not any("return" in n for n in model.state_dict())
     batch = make_batch()
     del batch["returns_to_go"]
     full = model(None, **batch).logits
     logits, _ = rollout(model, dict(batch, returns_to_go=None))
     torch.testing.assert_close(torch.stack(logits, 1), full, atol=1e-5, rtol=0)
-    with pytest.raises(ValueError, match="single"):
-        DecisionTransformerConfig(return_dim=0, token_layout="triple")
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_guidance_zero_is_unconditional_and_one_is_conditional(layout):
-    model = make_model(layout, return_dropout=0.2)
+def test_guidance_zero_is_unconditional_and_one_is_conditional():
+    model = make_model(return_dropout=0.2)
     with torch.no_grad():  # trained weights are larger than the initial ones
         for p in model.parameters():
             p.normal_(0, 0.3)
@@ -245,7 +237,7 @@ def test_guidance_zero_is_unconditional_and_one_is_conditional(layout):
 
 
 def test_return_dropout_drops_whole_rows_in_training():
-    model = make_model("single", return_dropout=0.5, dropout=0.0).train()
+    model = make_model(return_dropout=0.5, dropout=0.0).train()
     batch = make_batch()
     torch.manual_seed(3)
     out = model(**batch).logits
@@ -253,12 +245,11 @@ def test_return_dropout_drops_whole_rows_in_training():
     drop = torch.rand(B) < 0.5
     torch.testing.assert_close(out, model(**batch, drop_returns=drop).logits)
     with pytest.raises(ValueError, match="return_dropout"):
-        make_model("single").new_cache(B, T, guidance=True)
+        make_model().new_cache(B, T, guidance=True)
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_rollout_cache_keep_moves_only_the_dropped_rows(layout):
-    model = make_model(layout)
+def test_rollout_cache_keep_moves_only_the_dropped_rows():
+    model = make_model()
     batch = make_batch()
     reference, _ = rollout(model, batch)
     mask = np.array([False, True, True, False])[:B]
@@ -278,9 +269,8 @@ def test_rollout_cache_keep_moves_only_the_dropped_rows(layout):
         cache.keep(np.ones(3, dtype=bool))
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_static_cache_rejects_overflow_and_wrong_batch(layout):
-    model = make_model(layout)
+def test_static_cache_rejects_overflow_and_wrong_batch():
+    model = make_model()
     batch = make_batch()
     args = (batch["returns_to_go"][:, 0], batch["states"][:, 0], None, batch["timesteps"][:, 0])
     cache = model.new_cache(B, 1)
@@ -292,9 +282,8 @@ def test_static_cache_rejects_overflow_and_wrong_batch(layout):
                               model.new_cache(B, 4))
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_timesteps_beyond_table_are_clamped(layout):
-    model = make_model(layout, max_timestep=4)
+def test_timesteps_beyond_table_are_clamped():
+    model = make_model(max_timestep=4)
     batch = make_batch()
     batch["timesteps"] = batch["timesteps"] + 1000
     out = model(**batch)
@@ -306,9 +295,8 @@ def test_timesteps_beyond_table_are_clamped(layout):
     torch.testing.assert_close(logits, out.logits[:, 0], atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_a_masked_objective_is_its_null_vector(layout):
-    model = make_model(layout, return_dim=3, objective_dropout=0.5)
+def test_a_masked_objective_is_its_null_vector():
+    model = make_model(return_dim=3, objective_dropout=0.5)
     with torch.no_grad():  # non-zero nulls and return weights: a known answer to check
         model.null_objectives.copy_(torch.randn(3, H, generator=torch.Generator().manual_seed(5)))
     batch = make_batch()
@@ -330,13 +318,13 @@ def test_a_masked_objective_is_its_null_vector(layout):
     torch.testing.assert_close(model._returns(batch["returns_to_go"], None),
                                model.embed_return(batch["returns_to_go"]))
     with pytest.raises(ValueError, match="objective_dropout"):
-        make_model(layout)(**make_batch(), mask_objectives=torch.zeros(B, R, dtype=torch.bool))
+        make_model()(**make_batch(), mask_objectives=torch.zeros(B, R, dtype=torch.bool))
     with pytest.raises(ValueError, match="objective_dropout"):
         DecisionTransformerConfig(objective_dropout=1.0)
 
 
 def test_objective_dropout_masks_single_objectives_in_training():
-    model = make_model("single", return_dim=3, objective_dropout=0.5, dropout=0.0).train()
+    model = make_model(return_dim=3, objective_dropout=0.5, dropout=0.0).train()
     batch = make_batch()
     batch["returns_to_go"] = torch.randn(B, T, 3, generator=torch.Generator().manual_seed(6))
     torch.manual_seed(3)
@@ -349,7 +337,7 @@ def test_objective_dropout_masks_single_objectives_in_training():
 
 @pytest.mark.parametrize("return_dropout", [0.0, 0.3])
 def test_training_step_gives_gradients(return_dropout):
-    model = make_model("triple", return_dropout=return_dropout,
+    model = make_model(return_dropout=return_dropout,
                        objective_dropout=return_dropout).train()
     model(**make_batch()).loss.backward()
     # Every parameter gets a gradient (no unused tables), as distributed training requires.
@@ -358,14 +346,14 @@ def test_training_step_gives_gradients(return_dropout):
 
 
 def test_bad_config_is_rejected():
-    with pytest.raises(ValueError, match="token_layout"):
+    with pytest.raises(ValueError, match="token layout 'pairs'"):
         DecisionTransformerConfig(token_layout="pairs")
     with pytest.raises(ValueError, match="divisible"):
         DecisionTransformerConfig(hidden_size=25, n_head=2)
 
 
 def test_rollout_cache_refuses_misuse():
-    model = make_model("single")
+    model = make_model()
     batch = make_batch()
     args = (batch["returns_to_go"][:, 0], batch["states"][:, 0])
     ts = batch["timesteps"][:, 0]
@@ -378,3 +366,19 @@ def test_rollout_cache_refuses_misuse():
     model.train()
     with pytest.raises(ValueError, match="model.eval"):
         model.new_cache(B, 4)
+
+
+def test_the_one_layout_is_recorded_and_another_is_a_one_line_error(tmp_path):
+    model = make_model()
+    model.save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["token_layout"] == "single"
+    with pytest.raises(ValueError, match="older molDT") as err:
+        DecisionTransformerConfig.from_dict({**config, "token_layout": "triple"})
+    assert "python train.py" in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("prior", ["moses", "moses-cond"])
+def test_the_shipped_priors_configs_are_of_the_one_layout(prior):
+    config = json.loads((ROOT / "priors" / prior / "config.json").read_text())
+    assert DecisionTransformerConfig.from_dict(config).token_layout == "single"

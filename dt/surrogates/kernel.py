@@ -12,7 +12,7 @@ stand-in assay that is no sum of atom contributions (10 x the atom-pair similari
 celecoxib), 0.66 / 0.61 (BENCHMARKS.md, "The kernel surrogate").
 
 The MinMax kernel reads a fragment no training molecule has as nothing, so it predicts a
-policy's unusual candidates as ordinary ones. Since format version 2 the kernel is MinMax
+policy's unusual candidates as ordinary ones. So the kernel is MinMax
 plus a linear kernel on eight standardised descriptors of fragment commonness and skeletal
 complexity (``dt.surrogates.descriptors``): k = k_MinMax + s / D φ(a)·φ(b), s =
 ``KernelConfig.descriptor_weight`` (default 1; 0 gives the MinMax kernel alone). On the sa
@@ -46,7 +46,7 @@ On disk: ``surrogate.safetensors`` (the training molecules' sparse counts, α [N
 with descriptors also the fragment table and U [N, D]) and ``surrogate.json`` (format,
 objectives, normalisation, the descriptors' names, mean, std and weight, fit settings,
 validation R² and MAE, and a digest of the weights file). Loading reads safetensors and JSON
-only. A version-1 file (no descriptors) still loads and predicts as before.
+only; a file of another format version is a one-line :class:`OutdatedSurrogate` error.
 """
 
 from __future__ import annotations
@@ -61,6 +61,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from rdkit.Chem import rdFingerprintGenerator
+from tqdm.auto import tqdm
 
 from dt.chem.molecules import quiet_rdkit, to_mol
 from dt.surrogates.descriptors import (DESCRIPTORS, ENV_RADIUS, FragmentTable, Skeletons, csr_rows, describe,
@@ -71,13 +72,19 @@ from dt.mdp.proxy import ProxyError, metrics
 WEIGHTS = "surrogate.safetensors"
 CONFIG = "surrogate.json"
 FORMAT = "moldt-kernel-surrogate"
-VERSION = 2  # 2: the descriptors' linear part; version 1 (the MinMax kernel alone) still loads
-READS = (1, 2)
+VERSION = 2  # the format written and the only one read (1, without the descriptors, is not)
 FP_RADIUS = 2
 FP_BITS = 2048
 COUNT_CAP = 16  # counts above this are read as this (a token id is bit * COUNT_CAP + level - 1)
 MAX_MOLECULES = 20_000  # the kernel matrix [N, N] float32: 1.6 GB at this size
 SPREAD_MOLECULES = 2_000  # the spread's Gaussian process is conditioned on this many at most
+# The fit's progress bar (dt.surrogates.surrogate.fit_surrogate) counts work in units of one
+# molecule's fingerprint. On the 2-core machine under load one took about 1.5 ms, a kernel
+# entry 0.2 µs, and the Cholesky factorisation ran at about 10 GFLOP/s: its time left is an
+# estimate from these ratios, and the factorisation (one LAPACK call, 2/3 of the work at 18,000
+# molecules) moves the bar once, when it ends.
+KERNEL_PAIRS_PER_UNIT = 7_500
+CHOLESKY_FLOPS_PER_UNIT = 1.5e7
 MIN_TRAIN = 20
 MIN_VALIDATION = 5
 TOKENS = FP_BITS * COUNT_CAP  # token ids: bit * COUNT_CAP + level - 1
@@ -89,6 +96,15 @@ _FPGEN = rdFingerprintGenerator.GetMorganGenerator(radius=FP_RADIUS, fpSize=FP_B
 class KernelError(ProxyError):
     """A one-line, user-facing error: too little data to fit, a missing or corrupt file (a
     ProxyError, so that a caller handles both learned regressors alike)."""
+
+
+class OutdatedSurrogate(KernelError):
+    """A surrogate file of an older format version (``version``), which this molDT does not
+    read: the caller names the command that rebuilds it."""
+
+    def __init__(self, message: str, version: object):
+        super().__init__(message)
+        self.version = version
 
 
 @dataclass
@@ -188,24 +204,29 @@ class Molecules:
         return Molecules(self.counts.take(rows), self.skeletons.take(rows))
 
 
-def featurize(smiles: Sequence[str]) -> Molecules:
+def featurize(smiles: Sequence[str], bar: tqdm | None = None) -> Molecules:
     """The :class:`Molecules` of SMILES (a blank or unparseable one is not ``ok``), one
-    molecule at a time, so that no more than one parsed molecule is held at once."""
+    molecule at a time, so that no more than one parsed molecule is held at once. ``bar``, if
+    given, advances by one a molecule."""
     counts, skel = [], []
     with quiet_rdkit():
         for smi in smiles:
             mol = to_mol(smi) if smi else None
             counts.append(_fingerprint_row(mol))
             skel.append(skeleton_row(mol))
+            if bar is not None:
+                bar.update(1)
     return Molecules(_counts_of_rows(counts), skeletons_of_rows(skel))
 
 
-def minmax_kernel(a: Counts, b: Counts, chunk: int = 512) -> torch.Tensor:
+def minmax_kernel(a: Counts, b: Counts, chunk: int = 512, bar: tqdm | None = None
+                  ) -> torch.Tensor:
     """[len(a), len(b)] float32 MinMax similarities (0 where either molecule has no bits).
     The larger set is the sparse side and the smaller is made dense ``chunk`` molecules at a
-    time: memory [chunk, FP_BITS COUNT_CAP], work Σ tokens of the larger times the smaller."""
+    time: memory [chunk, FP_BITS COUNT_CAP], work Σ tokens of the larger times the smaller.
+    ``bar``, if given, advances by each chunk's entries / KERNEL_PAIRS_PER_UNIT."""
     if len(a) < len(b):
-        return minmax_kernel(b, a, chunk).T.contiguous()
+        return minmax_kernel(b, a, chunk, bar).T.contiguous()
     ta = a.tokens()  # [Na, T] sparse
     crow, col = b.token_columns()
     size_a = torch.from_numpy(a.sizes).float()[:, None]  # [Na, 1]
@@ -219,7 +240,24 @@ def minmax_kernel(a: Counts, b: Counts, chunk: int = 512) -> torch.Tensor:
         common = ta @ dense.T  # [Na, C] shared tokens (Na >= Nb > 0 here)
         union = (size_a + size_b[None, lo:hi]).sub_(common).clamp_min_(1)  # 0 only if both
         out[:, lo:hi] = common.div_(union)  # are empty, and then common is 0 too
+        if bar is not None:
+            bar.update(len(a) * (hi - lo) / KERNEL_PAIRS_PER_UNIT)
     return out
+
+
+def fit_work(n_train: int, n_val: int) -> float:
+    """The work of :func:`fit_kernel` on ``n_train`` molecules scored on ``n_val``, in the
+    progress bar's units (one molecule's fingerprint): the [n, n] kernel, its Cholesky
+    factorisation (n³/3 operations) and the validation kernel, n = min(n_train, MAX_MOLECULES)."""
+    n = min(n_train, MAX_MOLECULES)
+    return (n * n + n_val * n) / KERNEL_PAIRS_PER_UNIT + n ** 3 / 3 / CHOLESKY_FLOPS_PER_UNIT
+
+
+def _stage(bar: tqdm | None, stage: str) -> None:
+    """Name the fit's stage in the bar's postfix, redrawn within the bar's own interval."""
+    if bar is not None:
+        bar.set_postfix_str(stage, refresh=False)
+        bar.update(0)
 
 
 # -- the model -------------------------------------------------------------------------------
@@ -383,16 +421,20 @@ class KernelSurrogate:
         config, t = read_config_and_tensors(d, CONFIG, WEIGHTS, KernelError, "surrogate")
         if config.get("format") != FORMAT:
             raise KernelError(f"{d}: not a molDT kernel surrogate")
-        if config.get("version") not in READS:
-            raise KernelError(f"{d}: surrogate version {config.get('version')!r}, this molDT "
-                              f"reads versions {', '.join(map(str, READS))}")
+        version = config.get("version")
+        if isinstance(version, int) and 1 <= version < VERSION:
+            raise OutdatedSurrogate(f"{d} was written by an older molDT (format {version})",
+                                    version)
+        if version != VERSION:
+            raise KernelError(f"{d}: surrogate version {version!r}, this molDT reads version "
+                              f"{VERSION}")
         if not isinstance(config.get("weights_blake2b"), str):
             raise KernelError(f"{d / CONFIG} records no digest of {WEIGHTS}")
         try:
             names = [str(n) for n in config["objectives"]]
             mean = np.asarray(config["normalization"]["mean"], dtype=np.float64)
             std = np.asarray(config["normalization"]["std"], dtype=np.float64)
-            desc = config.get("descriptors")  # None: the MinMax kernel alone (and version 1)
+            desc = config.get("descriptors")  # None: the MinMax kernel alone (weight 0)
             if desc is not None:
                 if list(desc["names"]) != list(DESCRIPTORS):
                     raise ValueError(f"descriptors {desc['names']}")
@@ -439,7 +481,8 @@ class KernelSurrogate:
 @torch.no_grad()
 def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules,
                val_y: np.ndarray, cfg: KernelConfig | None = None,
-               validation_source: str = "validation split") -> KernelSurrogate:
+               validation_source: str = "validation split", bar: tqdm | None = None
+               ) -> KernelSurrogate:
     """Fit the kernel ridge on the parsed molecules of ``train`` with values ``y`` [N, M] and
     score it on ``val`` / ``val_y`` (R², MAE per objective, in ``info``). More than
     :data:`MAX_MOLECULES` molecules: a seeded sample of that many. With
@@ -448,6 +491,7 @@ def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules
 
     The same data and seed give the same surrogate (on one machine). Raises KernelError for
     fewer than MIN_TRAIN training or MIN_VALIDATION validation molecules, or non-finite values.
+    ``bar``, if given, advances by :func:`fit_work` (its total is set to what is left).
     """
     cfg = cfg or KernelConfig()
     if not cfg.descriptor_weight >= 0:
@@ -468,6 +512,8 @@ def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules
         rng = np.random.default_rng(cfg.seed)
         rows = np.sort(rng.choice(rows, MAX_MOLECULES, replace=False))
     train, y = train.take(rows), y[rows]
+    if bar is not None:
+        bar.total = bar.n + fit_work(len(rows), len(val_rows))
     mean, std = y.mean(0), y.std(0)
     std = np.where(std > 1e-12, std, 1.0)  # a constant column: predict its mean
     z = torch.from_numpy((y - mean) / std).float()  # [N, M]
@@ -476,7 +522,9 @@ def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules
     if cfg.descriptor_weight > 0:
         linear, u = LinearPart.fit(train.skeletons, cfg.descriptor_weight)  # u [N, D]
         rhs = torch.cat([z, u], 1)  # [N, M + D]
-    gram = minmax_kernel(train.counts, train.counts)  # [N, N]
+    _stage(bar, f"kernel {len(rows)} x {len(rows)}")
+    gram = minmax_kernel(train.counts, train.counts, bar=bar)  # [N, N]
+    _stage(bar, "factorising it")
     gram.diagonal().add_(cfg.ridge)
     # Factorised in place, A = K + λI = L Lᵀ, with no second [N, N]: the symmetric matrix's
     # transpose is column-major, as LAPACK wants it (the matrix itself would be copied), and
@@ -487,6 +535,8 @@ def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules
     if int(info) != 0:  # λ > 0 keeps K + λI positive definite; float32 rounding might not
         raise KernelError(f"the surrogate's kernel matrix is not positive definite (ridge "
                           f"{cfg.ridge}); raise KernelConfig.ridge")
+    if bar is not None:
+        bar.update(len(rows) ** 3 / 3 / CHOLESKY_FLOPS_PER_UNIT)
     half = torch.linalg.solve_triangular(chol, rhs, upper=False)
     solved = torch.linalg.solve_triangular(chol.mT, half, upper=True).double()  # A⁻¹ rhs
     del gram, col_major, chol, half
@@ -500,7 +550,10 @@ def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules
     surrogate = KernelSurrogate(names, train.counts, alpha.numpy(), mean, std,
                                 linear=linear, train_linear=u)
     val = val.take(val_rows)
+    _stage(bar, "validation")
     pred = surrogate.predict_molecules(val)
+    if bar is not None:  # the validation kernel, at once: predict_molecules draws no bar
+        bar.update(len(val_rows) * len(rows) / KERNEL_PAIRS_PER_UNIT)
     surrogate.info = {"fit": asdict(cfg), "fit_seconds": round(time.perf_counter() - t0, 2),
                       "training_molecules": int(len(rows)),
                       "validation": {**metrics(val_y[val_rows], pred, names),

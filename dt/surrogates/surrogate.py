@@ -13,15 +13,14 @@ allow.
   training split's final molecules and their returns (a return is the final molecule's
   value: dense rewards sum to it, a terminal one is it). Scored on the validation split (R²,
   MAE in ``surrogate/surrogate.json`` and the model's metadata). Fitting takes seconds to a
-  minute (one Cholesky factorisation of the [N, N] kernel). Models saved before it have the
-  ridge ensemble of ``dt.mdp.proxy`` (``surrogate/proxy.json``), and models saved before the
-  descriptors a MinMax-only kernel surrogate (format version 1); both still load and screen
-  as they did, and a benchmark refits them (:func:`predates_descriptors`).
+  minute (one Cholesky factorisation of the [N, N] kernel). The surrogate of an older molDT
+  (the ridge ensemble of ``dt.mdp.proxy`` in ``surrogate/proxy.json``, or the MinMax-only
+  kernel of format 1) is a one-line error at load that names the command rebuilding it.
 * Choice: the smallest sum over objectives of ((prediction − target) / training sd)²; the
   first such candidate on a tie, a candidate that is no molecule never. With
   ``--screen_uncertainty`` u > 0 (default 0), u spread² / training sd² is added for each
-  objective, where the spread is the kernel's posterior standard deviation (``dt.surrogates.kernel``; a
-  ridge ensemble's spread for an old model); u 1 makes it the expected squared distance.
+  objective, where the spread is the kernel's posterior standard deviation
+  (``dt.surrogates.kernel``); u 1 makes it the expected squared distance.
   Weighing the spread guards the screen against the winner's curse (among many candidates,
   the one predicted nearest is often one the surrogate misjudges), but it also prefers the
   simple molecules the training set covers densely, so it is off by default (BENCHMARKS.md,
@@ -52,15 +51,17 @@ from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from dt.data.dataset import LoadedData
-from dt.surrogates.kernel import (CONFIG, MIN_TRAIN, MIN_VALIDATION, KernelConfig, KernelSurrogate, featurize,
-                       fit_kernel)
 from dt.mdp.proxy import CONFIG as PROXY_CONFIG
-from dt.mdp.proxy import Proxy
+from dt.surrogates.kernel import (CONFIG, MIN_TRAIN, MIN_VALIDATION, KernelConfig, KernelError,
+                                  KernelSurrogate, OutdatedSurrogate, featurize, fit_kernel,
+                                  fit_work)
+from dt.utils.cli import bar_options
 
 SURROGATE_DIR = "surrogate"  # inside a model directory
-Surrogate = KernelSurrogate | Proxy  # a Proxy: the ridge ensemble of a model saved before
+Surrogate = KernelSurrogate  # the one surrogate a model directory holds
 
 
 def _finite_rows(smiles, returns: np.ndarray) -> tuple[list[str], np.ndarray]:
@@ -76,15 +77,21 @@ def fit_surrogate(data: LoadedData, names: list[str],
     :class:`dt.surrogates.kernel.KernelConfig`) on the training split's final molecules and returns,
     scored on the validation split. None for a dataset without objectives (a prior's),
     without a validation split, or with fewer usable molecules than
-    :data:`dt.surrogates.kernel.MIN_TRAIN` / :data:`dt.surrogates.kernel.MIN_VALIDATION`."""
+    :data:`dt.surrogates.kernel.MIN_TRAIN` / :data:`dt.surrogates.kernel.MIN_VALIDATION`.
+    A progress bar shows the share done and the time left (an estimate:
+    :func:`dt.surrogates.kernel.fit_work`)."""
     if not names or data.validation is None:
         return None
     smiles, y = _finite_rows(data.train.smiles, data.train.returns)
     val_smiles, val_y = _finite_rows(data.validation.smiles, data.validation.returns)
-    mols, val_mols = featurize(smiles), featurize(val_smiles)
-    if mols.ok.sum() < MIN_TRAIN or val_mols.ok.sum() < MIN_VALIDATION:
-        return None
-    return fit_kernel(mols, y, list(names), val_mols, val_y, cfg)
+    work = len(smiles) + len(val_smiles) + fit_work(len(smiles), len(val_smiles))
+    with tqdm(total=work, desc="surrogate fit", dynamic_ncols=True, postfix="fingerprints",
+              bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}{postfix}]",
+              **bar_options()) as bar:
+        mols, val_mols = featurize(smiles, bar), featurize(val_smiles, bar)
+        if mols.ok.sum() < MIN_TRAIN or val_mols.ok.sum() < MIN_VALIDATION:
+            return None
+        return fit_kernel(mols, y, list(names), val_mols, val_y, cfg, bar=bar)
 
 
 def fit_for_screen(data: LoadedData, names: list[str],
@@ -115,23 +122,26 @@ def save_surrogate(surrogate: Surrogate | None, model_dir: str | Path) -> None:
 
 
 def load_surrogate(model_dir: str | Path) -> Surrogate | None:
-    """The surrogate in ``model_dir/surrogate`` (a :class:`KernelSurrogate`, or the ridge
-    ensemble of a model saved before it), or None if the model has none. Raises ProxyError
-    (one line) for a corrupt one."""
+    """The :class:`KernelSurrogate` in ``model_dir/surrogate``, or None if the model has none.
+    Raises KernelError (a ProxyError, one line) for a corrupt one, and for one an older molDT
+    wrote (the ridge ensemble, or kernel format 1), naming the command that rebuilds it."""
     d = Path(model_dir) / SURROGATE_DIR
     if not d.exists():
         return None
-    if (d / PROXY_CONFIG).exists() and not (d / CONFIG).exists():  # saved before the kernel
-        return Proxy.load(d)
-    return KernelSurrogate.load(d)
+    if (d / PROXY_CONFIG).exists() and not (d / CONFIG).exists():
+        raise KernelError(f"{d} was written by an older molDT (the ridge-ensemble surrogate); "
+                          f"{retrain_command(model_dir)}")
+    try:
+        return KernelSurrogate.load(d)
+    except OutdatedSurrogate as err:
+        raise KernelError(f"{err}; {retrain_command(model_dir)}") from None
 
 
-def predates_descriptors(surrogate: Surrogate) -> bool:
-    """Whether a model's surrogate was fitted before the kernel had its descriptors' linear
-    part (``dt.surrogates.descriptors``): the ridge ensemble, or a version-1 kernel surrogate. One fitted
-    with ``descriptor_weight`` 0 on purpose does not."""
-    return (not isinstance(surrogate, KernelSurrogate)
-            or "descriptor_weight" not in surrogate.info.get("fit", {}))
+def retrain_command(model_dir: str | Path) -> str:
+    """What rebuilds a model's surrogate: train.py fits it at the end of training, and has
+    no refit-only mode, so the model is retrained into its own directory."""
+    return (f"retrain the model to refit it: python train.py --dataset DATASET "
+            f"--output_dir {model_dir} (DATASET: the one it was trained on)")
 
 
 def summary(surrogate: Surrogate) -> dict:

@@ -1,10 +1,13 @@
 """Reading a saved model back safely: a checkpoint directory loads completely or not at all,
-and nothing in it is unpickled."""
+and nothing in it is unpickled; a Trainer checkpoint is checked whole before training resumes
+from it."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
+from pathlib import Path
 
 import torch
 from safetensors.torch import load_file
@@ -72,3 +75,71 @@ def load_model(path: str, device: str | torch.device = "cpu") -> DecisionTransfo
             raise ValueError(f"{weights}: {name} holds NaN or infinite values")
     model.load_state_dict(state, strict=True)
     return model.to(device).eval()
+
+
+# What Trainer reads when it resumes, besides the weights: the JSON state it cannot go on
+# without, and the torch files it loads if present (weights_only=True, as it does).
+TRAINER_STATE = "trainer_state.json"
+TORCH_STATE_FILES = ("optimizer.pt", "scheduler.pt", "rng_state.pth")
+
+
+def resume_problem(path: str | os.PathLike) -> str | None:
+    """Why Trainer cannot resume from the checkpoint directory ``path`` (a ``checkpoint-N``),
+    in a few words naming the damaged file, or None when it can: its trainer_state.json must
+    be a JSON object with a global_step, its config and weights must load as
+    :func:`load_model` loads them, and each of optimizer.pt, scheduler.pt and rng_state.pth
+    present must load as Trainer loads it: ``torch.load(weights_only=True)``, which builds
+    only tensors and plain containers (nothing is unpickled into code)."""
+    from transformers.trainer_pt_utils import safe_globals  # Trainer's numpy allowlist
+
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        return "no such directory"
+    state = os.path.join(path, TRAINER_STATE)
+    if not os.path.isfile(state):
+        return f"it has no {TRAINER_STATE}"
+    try:
+        with open(state, encoding="utf-8") as f:
+            if not isinstance(json.load(f).get("global_step"), int):
+                raise ValueError("no global_step")
+    except (OSError, ValueError, AttributeError) as err:
+        return f"its {TRAINER_STATE} is damaged ({str(err).splitlines()[0][:80]})"
+    try:
+        load_model(path)
+    except ValueError as err:
+        return str(err)
+    for name in TORCH_STATE_FILES:
+        file = os.path.join(path, name)
+        if not os.path.isfile(file):
+            continue  # Trainer starts that part afresh (save_only_model checkpoints lack them)
+        try:
+            with safe_globals():
+                torch.load(file, map_location="cpu", weights_only=True)
+        except Exception as err:  # truncated zip, foreign pickle (refused), ...: all damage
+            why = (str(err).strip().splitlines() or [type(err).__name__])[0][:80]
+            return f"its {name} is damaged ({type(err).__name__}: {why})"
+    return None
+
+
+def check_resumable(path: str | os.PathLike) -> None:
+    """ValueError (one line) unless Trainer can resume from the checkpoint ``path``
+    (:func:`resume_problem`): it names the damaged file and, when there is one, the newest
+    earlier checkpoint beside it that can be resumed from instead."""
+    problem = resume_problem(path)
+    if problem is None:
+        return
+    path = Path(path)
+    step = _step(path)
+    earlier = sorted((p for p in path.parent.glob("checkpoint-*")
+                      if _step(p) is not None and step is not None and _step(p) < step),
+                     key=_step, reverse=True)
+    good = next((p for p in earlier if resume_problem(p) is None), None)
+    instead = (f"; --resume_from_checkpoint {good} resumes from an earlier one" if good else
+               "; no earlier checkpoint beside it can be resumed from: train afresh (without "
+               "--resume_from_checkpoint)")
+    raise ValueError(f"cannot resume from {path}: {problem}{instead}")
+
+
+def _step(path: Path) -> int | None:
+    m = re.fullmatch(r"checkpoint-(\d+)", path.name)
+    return int(m.group(1)) if m else None

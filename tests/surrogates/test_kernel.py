@@ -190,14 +190,27 @@ def test_files_round_trip(saved):
     assert config["descriptors"]["names"] == list(kernel.DESCRIPTORS)
 
 
-def test_a_version_1_surrogate_still_loads_as_the_minmax_kernel(tmp_path):
-    from conftest import save_version1_surrogate
+def test_a_surrogate_of_an_older_format_is_an_outdated_error(saved, tmp_path):
+    import shutil
 
-    d = tmp_path / "surrogate"
-    s = save_version1_surrogate(d, SMILES[:20], _logp(SMILES[:20]), ["logp"])
-    old = KernelSurrogate.load(d)
-    assert old.linear is None
-    assert np.array_equal(old.predict(SMILES)[0], s.predict(SMILES)[0])
+    _, d = saved
+    copy = tmp_path / "surrogate"
+    shutil.copytree(d, copy)
+    config = json.loads((copy / kernel.CONFIG).read_text())
+    (copy / kernel.CONFIG).write_text(json.dumps({**config, "version": 1}))
+    with pytest.raises(kernel.OutdatedSurrogate, match="older molDT \\(format 1\\)") as err:
+        KernelSurrogate.load(copy)
+    assert err.value.version == 1 and "\n" not in str(err.value)
+
+
+def test_a_minmax_only_surrogate_of_the_current_format_loads(tmp_path):
+    y = _logp(SMILES[:20])
+    s = kernel.fit_kernel(kernel.featurize(SMILES[:20]), y, ["logp"],
+                          kernel.featurize(SMILES[:20]), y,
+                          kernel.KernelConfig(descriptor_weight=0))
+    again = KernelSurrogate.load(s.save(tmp_path / "surrogate"))
+    assert again.linear is None
+    assert np.array_equal(again.predict(SMILES)[0], s.predict(SMILES)[0])
 
 
 @pytest.mark.parametrize("damage, message", [

@@ -11,7 +11,7 @@ from dt.data.limits import screen_tier
 from dt.data.dataset import load_trajectories
 from dt.generate.policy import Policy, SamplingError
 from dt.surrogates.kernel import KernelSurrogate
-from dt.mdp.proxy import Proxy, ProxyError, fit_proxy, smiles_fingerprints
+from dt.mdp.proxy import ProxyError, fit_proxy, smiles_fingerprints
 from dt.generate.rollout import DEFAULT_SCREEN_UNCERTAINTY, SamplingConfig, check_config, rollout
 from dt.mdp.scorer import Scorer
 from dt.surrogates.surrogate import (SURROGATE_DIR, choose, expected_squared_distance, fit_surrogate,
@@ -105,20 +105,34 @@ def test_files_round_trip_and_removal(tiny_dataset, tmp_path):
     assert load_surrogate(tmp_path) is None
 
 
-def test_a_ridge_surrogate_saved_before_the_kernel_still_loads(tiny_dataset, tmp_path):
-    # models saved before the kernel surrogate hold dt.mdp.proxy's ridge ensemble in surrogate/
+def test_a_surrogate_an_older_molDT_wrote_is_one_line_naming_train_py(tiny_dataset,
+                                                                        tmp_path):
+    import json
+
+    from dt.surrogates.kernel import CONFIG
+
     data = load_trajectories(str(tiny_dataset))
+    model_dir = tmp_path / "model"
+    command = f"python train.py --dataset DATASET --output_dir {model_dir}"
+    # the ridge ensemble of dt.mdp.proxy, which models held in surrogate/ before the kernel
     fps, _ = smiles_fingerprints(data.train.smiles)
     val_fps, _ = smiles_fingerprints(data.validation.smiles)
-    ridge = fit_proxy(fps, data.train.returns, ["qed"], val_fps, data.validation.returns)
-    ridge.save(tmp_path / SURROGATE_DIR)
-    again = load_surrogate(tmp_path)
-    assert isinstance(again, Proxy) and again.names == ["qed"]
-    assert np.allclose(again.predict(["CCO"])[0], ridge.predict(["CCO"])[0])
-    # and a kernel surrogate saved into that directory replaces it whole
-    save_surrogate(fit_surrogate(data, ["qed"]), tmp_path)
-    assert isinstance(load_surrogate(tmp_path), KernelSurrogate)
-    assert not (tmp_path / SURROGATE_DIR / "proxy.json").exists()
+    fit_proxy(fps, data.train.returns, ["qed"], val_fps,
+              data.validation.returns).save(model_dir / SURROGATE_DIR)
+    with pytest.raises(ProxyError, match="older molDT \\(the ridge-ensemble surrogate\\)") as err:
+        load_surrogate(model_dir)
+    assert command in str(err.value) and "\n" not in str(err.value)
+    # a kernel surrogate saved into that directory replaces it whole
+    save_surrogate(fit_surrogate(data, ["qed"]), model_dir)
+    assert isinstance(load_surrogate(model_dir), KernelSurrogate)
+    assert not (model_dir / SURROGATE_DIR / "proxy.json").exists()
+    # the kernel surrogate of format 1 (before the descriptors)
+    path = model_dir / SURROGATE_DIR / CONFIG
+    path.write_text(json.dumps({**json.loads(path.read_text()), "version": 1}))
+    with pytest.raises(ProxyError, match="older molDT \\(format 1\\)") as err:
+        load_surrogate(model_dir)
+    assert command in str(err.value) and "\n" not in str(err.value)
+    assert str(err.value).startswith(f"{model_dir / SURROGATE_DIR} was written by")
 
 
 def test_training_saves_a_surrogate(tiny_model):

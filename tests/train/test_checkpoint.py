@@ -8,13 +8,10 @@ import torch
 from dt.train.checkpoint import load_model
 from test_model import A, D, H, make_batch, make_model  # the tiny odd sizes of the model tests
 
-LAYOUTS = ["triple", "single"]
 
-
-@pytest.mark.parametrize("layout", LAYOUTS)
-def test_save_and_load_round_trip(tmp_path, layout):
+def test_save_and_load_round_trip(tmp_path):
     metadata = {"grammar": {"vocab": ["[C]", "[O]", "STOP"]}, "return_scale": 0.5}
-    model = make_model(layout, metadata=metadata)
+    model = make_model(metadata=metadata)
     model.save_pretrained(tmp_path)
     assert (tmp_path / "config.json").is_file()
     assert (tmp_path / "model.safetensors").is_file()
@@ -22,7 +19,7 @@ def test_save_and_load_round_trip(tmp_path, layout):
     loaded = load_model(str(tmp_path))
     assert not loaded.training
     assert loaded.config.metadata == metadata
-    assert loaded.config.token_layout == layout
+    assert loaded.config.token_layout == "single"
     batch = make_batch()
     torch.testing.assert_close(loaded(**batch).logits, model(**batch).logits, atol=0, rtol=0)
 
@@ -40,7 +37,7 @@ def test_load_model_errors(tmp_path):
         load_model(str(other))
 
     no_weights = tmp_path / "no_weights"
-    make_model("single").config.save_pretrained(no_weights)
+    make_model().config.save_pretrained(no_weights)
     with pytest.raises(ValueError, match="model.safetensors") as weightless:
         load_model(str(no_weights))
 
@@ -49,7 +46,7 @@ def test_load_model_errors(tmp_path):
 
 
 def _saved(tmp_path, name="m"):
-    model = make_model("single")
+    model = make_model()
     d = tmp_path / name
     model.save_pretrained(d)
     return model, d
@@ -96,3 +93,63 @@ def test_an_invalid_config_is_a_one_line_error(tmp_path):
     (d / "config.json").write_text(json.dumps({**cfg, "model_version": 1}))
     with pytest.raises(ValueError, match="model version 1"):
         load_model(str(d))
+    # the retired three-tokens-a-step layout names the command that retrains the model
+    (d / "config.json").write_text(json.dumps({**cfg, "token_layout": "triple"}))
+    with pytest.raises(ValueError, match="token layout 'triple' is an older molDT's") as err:
+        load_model(str(d))
+    assert "python train.py" in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.fixture
+def run_copy(tiny_model, tmp_path):
+    """A copy of a tiny training run (checkpoint-3 and checkpoint-6 beside the model)."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_model, run)
+    assert (run / "checkpoint-3").is_dir() and (run / "checkpoint-6").is_dir()
+    return run
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda c: _truncate(c / "optimizer.pt"), r"its optimizer\.pt is damaged"),
+    (lambda c: _truncate(c / "scheduler.pt"), r"its scheduler\.pt is damaged"),
+    (lambda c: _truncate(c / "rng_state.pth"), r"its rng_state\.pth is damaged"),
+    (lambda c: _truncate(c / "model.safetensors"), r"model\.safetensors is not a readable"),
+    (lambda c: (c / "trainer_state.json").unlink(), r"it has no trainer_state\.json"),
+    (lambda c: (c / "trainer_state.json").write_text("{"), r"trainer_state\.json is damaged"),
+])
+def test_a_damaged_checkpoint_names_its_file_and_an_earlier_one_that_resumes(run_copy, damage,
+                                                                            message):
+    from dt.train.checkpoint import check_resumable, resume_problem
+
+    ckpt = run_copy / "checkpoint-6"
+    assert resume_problem(ckpt) is None
+    damage(ckpt)
+    with pytest.raises(ValueError, match=message) as err:
+        check_resumable(ckpt)
+    text = str(err.value)
+    assert "\n" not in text and str(ckpt) in text
+    assert f"--resume_from_checkpoint {run_copy / 'checkpoint-3'} resumes" in text
+    damage(run_copy / "checkpoint-3")  # no good one left: say so
+    with pytest.raises(ValueError, match="no earlier checkpoint beside it can be resumed"):
+        check_resumable(ckpt)
+
+
+def test_a_pickle_in_place_of_the_optimizer_is_refused_not_run(run_copy, tmp_path):
+    from dt.train.checkpoint import resume_problem
+
+    marker = tmp_path / "ran"
+
+    class Payload:  # unpickling this would create the marker file
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    torch.save({"state": Payload()}, run_copy / "checkpoint-6" / "optimizer.pt")
+    assert "its optimizer.pt is damaged" in resume_problem(run_copy / "checkpoint-6")
+    assert not marker.exists()
