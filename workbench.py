@@ -5,6 +5,7 @@
     python workbench.py init --dir W --model runs/pic50            # or --dataset data/pic50-traj
     python workbench.py suggest --dir W --n 96 --out batch.csv     # --target pIC50=8.5
     python workbench.py observe --dir W results.csv
+    python workbench.py retract --dir W CCOc1ccccc1                # or --file results.csv
     python workbench.py update --dir W
     python workbench.py status --dir W
 
@@ -18,88 +19,138 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import typing
+from dataclasses import dataclass, field
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.utils.cli import (HelpFormatter, OneLineParser, UsageError, parse_bool,  # noqa: E402
-                    quiet_interrupts, run)
+from dt.utils.cli import (Commands, Group, Parser, UsageError, answer_early,  # noqa: E402
+                          cap_workers, quiet_interrupts, run, usage_error)
+from dt.utils.settings import arg  # noqa: E402
+
+DIR_HELP = "The workbench directory."
+PROGRESS_HELP = "Progress bars (true/false)."
+
+
+@dataclass
+class InitArguments:
+    """Create a workbench from a model, a dataset or logs."""
+
+    dir: str = field(metadata={"help": "The workbench directory (new or empty)."})
+    model: str | None = arg(None, "A trained molDT checkpoint with a measured objective "
+                            "(copied into the workbench).")
+    dataset: str | None = arg(None, "A molDT dataset with a measured objective, trained on; "
+                              "its molecules and values are the observations of round 0.")
+    logs: str | None = arg(None, "Logged results (.csv with a SMILES column and the measured "
+                           "columns, or .sdf): the observations of round 0; with --objective "
+                           "and no --model, a first model is trained on them.")
+    objective: str | None = arg(None, "With --logs: the objective, as build_dataset.py "
+                                "--objective, with at least one measured column (column=pIC50, "
+                                "column=clearance:lower, qed,column=pIC50, or a spec file).")
+    seed: int = arg(0, "Seed of every build, training and suggestion of the campaign.")
+    proxy: bool = arg(False, "Also fit the learned proxy of the measured objectives at every "
+                      "update (true/false).")
+    progress: bool = arg(True, PROGRESS_HELP)
+
+
+@dataclass
+class SuggestArguments:
+    """Propose a batch of new, diverse candidates."""
+
+    dir: str = field(metadata={"help": DIR_HELP})
+    n: int = arg(96, "Candidates in the batch.")
+    target: str | None = arg(None, "Target, as generate.py --target (0.9, or name=value for "
+                             "each objective). Default: the best value observed so far, per "
+                             "objective.")
+    out: str | None = arg(None, "The batch as CSV (generate.py's columns plus round, rank).")
+    oversample: int = arg(4, "Rollouts drawn per candidate kept: the diverse subset is picked "
+                          "from n x this many.")
+    filters: str | None = arg(None, "As generate.py --filters (pains,brenk,rings...).")
+    progress: bool = arg(True, PROGRESS_HELP)
+
+
+@dataclass
+class ObserveArguments:
+    """Add measured results (SMILES plus measured columns)."""
+
+    dir: str = field(metadata={"help": DIR_HELP})
+    results: str = field(metadata={"positional": True, "help": "A .csv (a SMILES column, any "
+                                   "case, and each measured column of the objective) or .sdf "
+                                   "file."})
+
+
+@dataclass
+class RetractArguments:
+    """Take observations back (of compounds, or of a results file); the next update trains
+    without them."""
+
+    dir: str = field(metadata={"help": DIR_HELP})
+    smiles: list[str] = field(default_factory=list, metadata={
+        "positional": True, "nargs": "*",
+        "help": "Compounds whose observations are taken back (any SMILES of each)."})
+    file: str | None = arg(None, "Take back every observation of this results file instead.")
+    round: int | None = arg(None, "Only observations of this round.")
+
+
+@dataclass
+class UpdateArguments:
+    """Fine-tune on everything observed so far."""
+
+    dir: str = field(metadata={"help": DIR_HELP})
+    progress: bool = arg(True, PROGRESS_HELP)
+
+
+@dataclass
+class StatusArguments:
+    """Rounds, best per objective, progress.png."""
+
+    dir: str = field(metadata={"help": DIR_HELP})
+    png: bool = arg(True, "Write W/progress.png (true/false).")
+
+
+def _with_settings(name: str, cls: type, **group) -> callable:
+    """A parser of command ``name``: ``cls`` and the UpdateSettings flags (``group``: which,
+    how), made when the command is used (UpdateSettings comes with the workbench's imports)."""
+
+    def make() -> Parser:
+        from dt.campaign.workbench import UpdateSettings
+
+        return Parser(f"workbench.py {name}", [Group(cls, name),
+                                               Group(UpdateSettings, "training of updates",
+                                                     **group)])
+    return make
+
+
+def build_parser() -> Commands:
+    """workbench.py's command line: one command each, its settings a dataclass above."""
+    plain = {name: (cls.__doc__.split("\n\n")[0].replace("\n", ""),
+                    Parser(f"workbench.py {name}", [Group(cls, name)]))
+             for name, cls in (("suggest", SuggestArguments), ("observe", ObserveArguments),
+                               ("retract", RetractArguments), ("status", StatusArguments))}
+    return Commands("workbench.py", {
+        "init": (InitArguments.__doc__.strip(), _with_settings("init", InitArguments)),
+        "suggest": plain["suggest"], "observe": plain["observe"], "retract": plain["retract"],
+        "update": (UpdateArguments.__doc__.strip(), _with_settings(
+            "update", UpdateArguments, only=("steps", "minutes"),
+            unset="Default: the value recorded at init.")),
+        "status": plain["status"]}, description=__doc__.split("\n\n")[0])
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    """The command and its settings, one attribute each (``command``, ``dir``, ...);
+    UsageError (one line) for a bad command line."""
+    command, parts = build_parser().parse(argv)
+    args = argparse.Namespace(command=command)
+    for part in parts:
+        vars(args).update(part if isinstance(part, dict) else dataclasses.asdict(part))
+    return args
+
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+    answer_early(build_parser(), parse=False)  # --help before RDKit and pandas load
 
 from dt.campaign.workbench import UpdateSettings, Workbench, WorkbenchError  # noqa: E402
-
-
-
-
-def _settings_flags(parser: argparse.ArgumentParser, only: tuple[str, ...] | None = None,
-                    defaults: bool = True) -> None:
-    """One flag per field of UpdateSettings (``only``: those fields); without ``defaults``
-    each defaults to None, meaning "as recorded in the workbench"."""
-    hints = typing.get_type_hints(UpdateSettings)
-    group = parser.add_argument_group("training of updates")
-    for f in dataclasses.fields(UpdateSettings):
-        if only is not None and f.name not in only:
-            continue
-        group.add_argument(f"--{f.name}", type=hints[f.name],
-                           default=f.default if defaults else None, help=f.metadata["help"]
-                           + ("" if defaults else " Default: the value recorded at init."))
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter,
-                     allow_abbrev=False)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
-    common = {"formatter_class": HelpFormatter, "allow_abbrev": False}
-
-    p = sub.add_parser("init", help="Create a workbench from a model, a dataset or logs.",
-                       **common)
-    p.add_argument("--dir", required=True, help="The workbench directory (new or empty).")
-    p.add_argument("--model", help="A trained molDT checkpoint with a measured objective "
-                   "(copied into the workbench).")
-    p.add_argument("--dataset", help="A molDT dataset with a measured objective, trained on; "
-                   "its molecules and values are the observations of round 0.")
-    p.add_argument("--logs", help="Logged results (.csv with a SMILES column and the measured "
-                   "columns, or .sdf): the observations of round 0; with --objective and no "
-                   "--model, a first model is trained on them.")
-    p.add_argument("--objective", help="With --logs: the objective, as build_dataset.py "
-                   "--objective, with at least one measured column (column=pIC50, "
-                   "column=clearance:lower, qed,column=pIC50, or a spec file).")
-    p.add_argument("--seed", type=int, default=0, help="Seed of every build, training and "
-                   "suggestion of the campaign.")
-    p.add_argument("--proxy", type=parse_bool, default=False, help="Also fit the learned proxy of "
-                   "the measured objectives at every update (true/false).")
-    p.add_argument("--progress", type=parse_bool, default=True, help="Progress bars (true/false).")
-    _settings_flags(p)
-
-    p = sub.add_parser("suggest", help="Propose a batch of new, diverse candidates.", **common)
-    p.add_argument("--dir", required=True, help="The workbench directory.")
-    p.add_argument("--n", type=int, default=96, help="Candidates in the batch.")
-    p.add_argument("--target", help="Target, as generate.py --target (0.9, or name=value for "
-                   "each objective). Default: the best value observed so far, per objective.")
-    p.add_argument("--out", help="The batch as CSV (generate.py's columns plus round, rank).")
-    p.add_argument("--oversample", type=int, default=4, help="Rollouts drawn per candidate "
-                   "kept: the diverse subset is picked from n x this many.")
-    p.add_argument("--filters", help="As generate.py --filters (pains,brenk,rings...).")
-    p.add_argument("--progress", type=parse_bool, default=True, help="Progress bars (true/false).")
-
-    p = sub.add_parser("observe", help="Add measured results (SMILES plus measured columns).",
-                       **common)
-    p.add_argument("--dir", required=True, help="The workbench directory.")
-    p.add_argument("results", help="A .csv (a SMILES column, any case, and each measured "
-                   "column of the objective) or .sdf file.")
-
-    p = sub.add_parser("update", help="Fine-tune on everything observed so far.", **common)
-    p.add_argument("--dir", required=True, help="The workbench directory.")
-    p.add_argument("--progress", type=parse_bool, default=True, help="Progress bars (true/false).")
-    _settings_flags(p, only=("steps", "minutes"), defaults=False)
-
-    p = sub.add_parser("status", help="Rounds, best per objective, progress.png.", **common)
-    p.add_argument("--dir", required=True, help="The workbench directory.")
-    p.add_argument("--png", type=parse_bool, default=True, help="Write W/progress.png (true/false).")
-    return parser
 
 
 def _fmt(x: float) -> str:
@@ -142,21 +193,17 @@ def _quiet_libraries() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     try:
-        args = parser.parse_args(argv)
-        if args.command is None:
-            raise UsageError("give a command: init, suggest, observe, update or status "
-                             "(--help explains each)")
+        args = parse(argv)
     except UsageError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return usage_error(err)
     if args.command in ("init", "update"):
         _quiet_libraries()
     try:
         if args.command == "init":
             settings = UpdateSettings(**{f.name: getattr(args, f.name)
                                          for f in dataclasses.fields(UpdateSettings)})
+            settings.workers = cap_workers(settings.workers)
             wb = Workbench.create(args.dir, model=args.model, dataset=args.dataset,
                                   logs=args.logs, objective=args.objective, seed=args.seed,
                                   proxy=args.proxy, settings=settings, progress=args.progress)
@@ -193,6 +240,11 @@ def main(argv: list[str] | None = None) -> int:
             if rep.ignored_columns:
                 print(f"note: ignored columns {', '.join(rep.ignored_columns)} (not measured "
                       "objectives of this workbench)", file=sys.stderr)
+        elif args.command == "retract":
+            rep = Workbench(args.dir).retract(args.smiles or None, args.file, args.round)
+            print(f"retracted {rep.observations} observation(s) of {rep.molecules} compound(s) "
+                  f"(round {', '.join(map(str, rep.rounds))}; kept in "
+                  f"{Path(args.dir) / 'retracted.parquet'}): run update to retrain without them")
         elif args.command == "update":
             stamp = Workbench(args.dir).update(args.steps, args.minutes, progress=args.progress)
             print(f"model version {stamp['version']}: {stamp['steps']} steps on "

@@ -49,9 +49,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
 from dt.chem.molecules import canonical_smiles, to_mol  # noqa: E402
-from dt.utils.cli import machine_info, machine_line  # noqa: E402
+from dt.utils.cli import bar_options, machine_info, machine_line  # noqa: E402
 from dt.data.corpus import sample_smiles  # noqa: E402
 from dt.utils.files import write_atomic, write_text_atomic  # noqa: E402
 from dt.chem.metrics import drift_profile  # noqa: E402
@@ -124,7 +125,8 @@ def run_workbench(args, oracle: Oracle, start: list[str], start_values: list[flo
     print(f"init: first model trained on {len(start)} logs in {time.perf_counter() - t0:.0f} s",
           flush=True)
     rows, suggested_values, calls_before = [], [], oracle.calls
-    for r in range(1, args.rounds + 1):
+    bar = tqdm(range(1, args.rounds + 1), desc="campaign rounds", unit="round", **bar_options())
+    for r in bar:
         t = time.perf_counter()
         batch = wb.suggest(args.n, out=str(work / f"batch-{r}.csv"), progress=False)
         t_suggest = time.perf_counter() - t
@@ -149,9 +151,9 @@ def run_workbench(args, oracle: Oracle, start: list[str], start_values: list[flo
                "wall_s": round(time.perf_counter() - t, 1), "update_steps": stamp["steps"],
                "warm_start": stamp["warm_start"]}
         rows.append(row)
-        print(f"round {r}: best {row['batch_best']:.3f}, top-10 so far {row['top10_so_far']:.3f}"
-              f" (suggested only {row['suggested_top10']:.3f}), {row['oracle_calls']} calls, "
-              f"{row['wall_s']:.0f} s", flush=True)
+        bar.write(f"round {r}: best {row['batch_best']:.3f}, top-10 so far "
+                  f"{row['top10_so_far']:.3f} (suggested only {row['suggested_top10']:.3f}), "
+                  f"{row['oracle_calls']} calls, {row['wall_s']:.0f} s")
     return rows
 
 
@@ -274,8 +276,9 @@ def main(argv: list[str] | None = None) -> int:
     random_rows = run_random(args, start_values, calls)
     write_text_atomic(work / "oracle.json", json.dumps(ORACLE_SPEC, indent=1))
     online = []
-    for m in methods:
-        print(f"online {m}: budget {calls[-1]} oracle calls ...", flush=True)
+    bar = tqdm(methods, desc="online baselines", unit="method", **bar_options())
+    for m in bar:
+        bar.write(f"online {m}: budget {calls[-1]} oracle calls ...")
         online.append(run_online(args, m, calls[-1], calls, work))
     start_drift = drift_profile(start, max_molecules=None)
 

@@ -1,0 +1,148 @@
+"""Updates (dt/campaign/update.py): kill -9 during an update, the prior the trainer starts
+from, molecules the prior cannot spell, observations training cannot use, learned proxies."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from campaign_helpers import TINY, results, trained_workbench, write_logs
+from conftest import ROOT, load_script
+
+
+@pytest.fixture
+def wb_dir(tmp_path_factory, tmp_path) -> Path:
+    shutil.copytree(trained_workbench(tmp_path_factory), tmp_path / "W")
+    return tmp_path / "W"
+
+
+def test_kill_9_during_update_leaves_the_workbench_usable(wb_dir):
+    from dt.campaign.workbench import Workbench
+    from dt.generate.policy import Policy
+
+    proc = subprocess.Popen([sys.executable, str(ROOT / "workbench.py"), "update", "--dir",
+                             str(wb_dir), "--steps", "100000", "--minutes", "5", "--progress",
+                             "false"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        # wait until the dataset is built and training has started in W's temporary dir
+        while time.monotonic() < deadline and proc.poll() is None:
+            if any((p / "data" / "build.json").is_file() for p in wb_dir.glob(".update-*")):
+                break
+            time.sleep(0.2)
+        time.sleep(1.0)
+        assert proc.poll() is None, "update ended before it could be killed"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert list(wb_dir.glob(".update-*"))  # the killed update left its temporary directory
+    wb = Workbench(wb_dir)
+    assert wb.status(png=False)["model"]["version"] == 0  # the old model, still complete
+    Policy.load(wb.model_dir)
+    stamp = wb.update(steps=2, progress=False)  # a rerun cleans up and succeeds
+    assert stamp["version"] == 1 and not list(wb_dir.glob(".update-*"))
+    Policy.load(wb.model_dir)
+
+
+def test_the_prior_is_the_one_the_trainer_starts_from():
+    """--init_from auto is resolved once (dt.train.prior.resolve_prior): the conditional prior
+    first, as train.py does, so the molecules left out are those that prior cannot spell."""
+    from dt.campaign.update import prior_grammar
+    from dt.train.prior import CONDITIONAL_PRIOR, PriorError, load_prior, resolve_prior
+
+    assert resolve_prior("auto", 1)[1] == CONDITIONAL_PRIOR
+    assert prior_grammar("auto", 1) == load_prior(CONDITIONAL_PRIOR).config.metadata["grammar"]
+    assert prior_grammar("none", 1) is None
+    with pytest.raises(PriorError, match="cannot use"):
+        prior_grammar(str(ROOT / "no-such-prior"), 1)
+
+
+def test_prior_misfits_checks_every_ordering_the_build_writes():
+    """A molecule that fits a prior in its canonical ordering but not in a random one is left
+    out only when the build writes random orderings (--augment > 1): before, such a build
+    trained from scratch."""
+    from dt.campaign.update import prior_misfits
+    from dt.data.builder import encode_molecule
+    from dt.mdp.tokens import token_roles
+
+    smi = "CC(=O)Nc1ccc(O)cc1"
+    _, (canonical,) = encode_molecule(smi, 1, 0, 60)
+    roles: dict[str, list[str]] = {"atom": [], "branch": [], "ring": [], "index": []}
+    for token, role in token_roles(canonical):
+        if token not in roles[role]:
+            roles[role].append(token)
+    tokens = ["[STOP]", *sorted({t for ts in roles.values() for t in ts})]
+    grammar = {"tokens": tokens, "roles": roles, "max_length": 60}
+    assert prior_misfits([smi], grammar, augment=1) == ([], set())
+    out, lacking = prior_misfits([smi], grammar, augment=4, seed=0)
+    assert out == [smi] and lacking  # tokens in roles the canonical ordering never has
+    assert prior_misfits([smi], None, augment=4) == ([], set())
+
+
+@pytest.mark.slow
+def test_an_observation_training_cannot_use_names_retract_and_retract_fixes_it(wb_dir):
+    """An observation accepted before values were checked (here written straight into the
+    table) used to end every update with "training loss became nan at step 1"."""
+    from dt.campaign.workbench import Workbench, WorkbenchError
+
+    wb = Workbench(wb_dir)
+    obs = wb.observations()
+    poisoned = obs.iloc[:1].assign(canonical="CCN", smiles="CCN", score=-1e308)
+    wb.write_table("observations.parquet", pd.concat([obs, poisoned]))
+    with pytest.raises(WorkbenchError) as err:
+        wb.update(steps=2, progress=False)
+    message = str(err.value)
+    assert message.startswith("the observation of CCN (round 0): score = -1e+308 is beyond")
+    assert f"take it back with workbench.py retract --dir {wb_dir} SMILES" in message
+    assert not list(wb_dir.glob(".update-*"))
+    wb.retract(["CCN"])
+    stamp = wb.update(steps=2, progress=False)
+    assert stamp["version"] == 1 and stamp["observations"] == 40
+
+
+@pytest.mark.slow
+def test_a_workbench_with_a_proxy_refits_it_and_suggests_with_predictions(tmp_path):
+    """init --proxy true: the model carries a proxy fitted on the logs, its suggestions the
+    predicted value, spread and domain flag, and an update refits it on the observations."""
+    from dt.campaign.workbench import Workbench
+
+    wb = load_script("workbench.py")
+    logs = write_logs(tmp_path / "logs.csv", 60)
+    w = tmp_path / "W"
+    assert wb.main(["init", "--dir", str(w), "--logs", str(logs), "--objective",
+                    "column=score", "--proxy", "true", "--val_fraction", "0.2", *TINY]) == 0
+    meta = json.loads((w / "model" / "proxy" / "proxy.json").read_text())
+    assert meta["objectives"] == ["score"]
+    rows = Workbench(w).suggest(4, oversample=2, out=str(tmp_path / "b.csv"), progress=False)
+    assert rows and all(np.isfinite(r["score_predicted"]) and "proxy_in_domain" in r
+                        for r in rows)
+    Workbench(w).observe(results(tmp_path / "b.csv", tmp_path / "rb.csv"))
+    Workbench(w).update(progress=False)
+    refit = json.loads((w / "model" / "proxy" / "proxy.json").read_text())
+    assert (refit["domain"]["training_molecules"] > meta["domain"]["training_molecules"])
+
+
+@pytest.mark.slow
+def test_an_update_with_too_few_molecules_for_a_proxy_trains_without_one(tmp_path, capsys):
+    """init --proxy true on 12 logged molecules: too few to fit a proxy, so the first model
+    is trained without one (and says so) instead of failing."""
+    from dt.campaign.workbench import MODEL_STAMP
+
+    wb = load_script("workbench.py")
+    logs = write_logs(tmp_path / "logs.csv", 12)
+    w = tmp_path / "W"
+    assert wb.main(["init", "--dir", str(w), "--logs", str(logs), "--objective",
+                    "column=score", "--proxy", "true", "--val_fraction", "0.2", *TINY]) == 0
+    assert "fitted no proxy (--proxy needs at least" in capsys.readouterr().err
+    assert not (w / "model" / "proxy").exists()
+    assert json.loads((w / "model" / MODEL_STAMP).read_text())["proxy"] is False
