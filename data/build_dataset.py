@@ -9,26 +9,42 @@ With no flags: the embedded default corpus, objective qed, output data/default-t
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
 
-from dt.utils.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
+from dt.data.settings import BuildConfig  # noqa: E402
+from dt.utils.cli import (Group, Parser, UsageError, answer_early, cap_workers,  # noqa: E402
+                          interrupt_code, output_problem, quiet_interrupts, run, usage_error)
+
+
+def build_parser() -> Parser:
+    """build_dataset.py's command line: BuildConfig."""
+    return Parser("data/build_dataset.py", [Group(BuildConfig, "the build (BuildConfig)")],
+                  description=__doc__.split("\n\n")[0],
+                  brief=[f.name for f in dataclasses.fields(BuildConfig)])
+
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
-
-from transformers import HfArgumentParser  # noqa: E402
+    answer_early(build_parser())  # --help and a bad flag, before RDKit and torch load
 
 from dt.data.corpus import BuildError  # noqa: E402
-from dt.data.builder import BuildConfig, build_dataset  # noqa: E402
+from dt.data.builder import build_dataset  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = HfArgumentParser(BuildConfig, description=__doc__.split("\n\n")[0],
-                              formatter_class=HelpFormatter)
-    (cfg,) = parser.parse_args_into_dataclasses(args=argv)
+    try:
+        (cfg,) = build_parser().parse(argv)
+    except UsageError as err:
+        return usage_error(err)
+    cfg.workers = cap_workers(cfg.workers)
+    reason = output_problem(cfg.out, directory=True)
+    if reason:  # before any work (the builder's own checks follow: an existing output...)
+        print(f"error: cannot write --out {cfg.out}: {reason}", file=sys.stderr)
+        return 2
     try:
         summary = build_dataset(cfg)
     except BuildError as err:

@@ -30,6 +30,11 @@ telescoping rewards: with p(empty molecule) = 0, step t's reward is p(s_{t+1}) -
 the STOP step's is value - p(s_T), so the rewards still sum to the measured value, and the
 return-to-go at t is value - p(s_t). Its state feature is p(s_t), as during generation.
 
+Every episode is stepped by the MDP's one step (``dt.mdp.step``), which gives these reward
+forms and its one rule for a failed score: a state RDKit rejects, or a NaN score or proxy
+prediction, ends the episode there. A molecule with such an episode is rejected, counted in
+the card as "episode ended: <reason>".
+
 The build streams: the input is read lazily, molecules go through a process pool in
 chunks, and rows are written to Parquet shards as they come, into a temporary directory
 that is renamed into place only when everything is written.
@@ -57,19 +62,20 @@ from tqdm.auto import tqdm
 
 from dt.utils.cli import bar_options
 from dt.chem.molecules import molecule_hashes
-from dt.data.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_records
+from dt.data.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_records  # noqa: F401
+from dt.data.settings import BuildConfig
 from dt.data.card import dataset_card
 from dt.data.dataset import (DATASET_FORMAT, DATASET_VERSION, SPLITS, Episode, ShardWriter,
                         is_dataset_dir, shard_schema)
-from dt.mdp.features import CHEM_FEATURES, GRAMMAR_FEATURES, chem_features, describe_features, \
-    state_features
-from dt.mdp.grammar import STOP, Grammar, GrammarError, ring_sizes_of
+from dt.mdp.features import describe_features
+from dt.mdp.grammar import Grammar, GrammarError, ring_sizes_of
 from dt.data.measured import MeasuredValues, average_duplicates
 from dt.mdp.tokens import encode_smiles
 from dt.mdp.objectives import ObjectiveSet
 from dt.mdp.proxy import (MIN_VALIDATION, PROXY_DIR, FitConfig, Proxy, ProxyError, fingerprints,
                       fit_proxy)
 from dt.mdp.scorer import Scorer
+from dt.mdp.step import replay
 from dt.utils.workers import chunked, pool_map
 
 
@@ -101,8 +107,8 @@ def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: i
 
     Raises GrammarError with the rejection reason (a short phrase counted in the card).
     """
-    if smiles == "":
-        raise GrammarError("blank line")
+    if smiles == "":  # a CSV row with other cells but no SMILES (blank lines are skipped)
+        raise GrammarError("empty SMILES cell")
     if not smiles:
         raise GrammarError("unparseable SMILES")
     # Cheap limits before RDKit sees the text: RDKit can take minutes, or crash, on a
@@ -115,8 +121,10 @@ def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: i
 
 def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
                     measured: np.ndarray | None = None, proxy: Proxy | None = None,
-                    objectives: ObjectiveSet | None = None) -> Episode:
-    """Replay ``actions`` through the grammar, scoring each new state.
+                    objectives: ObjectiveSet | None = None, ended: Counter | None = None
+                    ) -> Episode | None:
+    """Replay ``actions`` (ending with STOP) through the MDP's one step
+    (:func:`dt.mdp.step.replay`), scoring each new state, as a logged episode.
 
     A state is rescored only when the action changed the molecule; with no objective
     (K = 0, a prior's dataset) nothing is scored. ``measured`` [K] holds the input's value of
@@ -129,73 +137,18 @@ def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
     value is the final molecule's score: only that molecule is scored for it. ``objectives``
     (default ``scorer.objectives``) gives the reward forms instead: the scorer's objectives,
     in its order, with other forms (a terminal model relabelled with a dense oracle's scorer).
-    Raises GrammarError if a score is NaN or RDKit rejects an intermediate state, ValueError
-    if a measured objective has no finite value in ``measured``.
+
+    A failed score (a state RDKit rejects, a NaN score or proxy prediction) ends the episode:
+    None is returned and its reason counted in ``ended``. Raises GrammarError for actions that
+    do not end with STOP, ValueError if a measured objective has no finite value in
+    ``measured``.
     """
-    k = len(scorer.names)
-    objectives = scorer.objectives if objectives is None else objectives
-    is_measured = objectives.measured()
-    held = objectives.held()  # terminal rewards: measured, or a terminal form
-    if is_measured.any():
-        if measured is None or not np.isfinite(np.asarray(measured)[is_measured]).all():
-            raise ValueError("rollout_episode needs a finite value of every measured objective")
-        measured = np.where(is_measured, measured, 0.0)
-    computed = k and not held.all()  # some objective is scored on every state
-    state = grammar.new_state()
-    values = np.zeros(k)  # f(empty molecule) = 0
-    chem = chem_features(state, values)
-    states, rewards, closures = [], [], []
-    proxied: list = []  # the molecules the proxy predicts, one per change of the molecule
-    at = [-1]  # [T + 1] which of them state s_t holds (-1: the empty molecule, p = 0)
-    for a in actions:
-        states.append(state_features(state, chem))
-        if state.reading_index:
-            size = grammar.closure_size(state, a)
-            if size is not None:
-                closures.append(size)
-        changed = grammar.apply(state, a)
-        new_values = values
-        if changed:
-            mol = state.mol()
-            if mol is None:
-                raise GrammarError("RDKit rejects an intermediate state")
-            if computed:
-                # a measured value is not observed before the end (the scorer gives NaN),
-                # a terminal one not used before it
-                new_values = np.where(held, 0.0, scorer.score_mols([mol], [state.smiles()])[0])
-            if np.isnan(new_values).any():
-                raise GrammarError("objective is NaN")
-            chem = chem_features(state, new_values)
-            if proxy is not None and is_measured.any():
-                proxied.append(mol)
-        at.append(len(proxied) - 1)
-        rewards.append(new_values - values)
-        values = new_values
-    if actions[-1] != STOP:
-        raise GrammarError("episode does not end with STOP")
-    states, rewards = np.stack(states), np.stack(rewards)  # [T, D], [T, K]
-    if proxied:  # dense measured rewards: p(s_{t+1}) - p(s_t), one batched prediction
-        pred = proxy.predict_mols(proxied)[0]  # [C, M]
-        if not np.isfinite(pred).all():
-            raise GrammarError("proxy prediction is NaN")
-        p = np.vstack([pred, np.zeros((1, pred.shape[1]))])[at]  # [T + 1, M]; at = -1: p = 0
-        rewards[:, is_measured] = np.diff(p, axis=0)
-        values = np.where(is_measured, 0.0, values)
-        values[is_measured] = p[-1]
-        states[:, _OBJ_BASE + np.flatnonzero(is_measured)] = p[:-1]  # feature: p(s_t)
-    terminal = held & ~is_measured  # computed, but scored on the final molecule only
-    if terminal.any():
-        final = scorer.score_mols([state.mol()], [state.smiles()])[0]
-        if np.isnan(final[terminal]).any():
-            raise GrammarError("objective is NaN")
-        measured = np.where(terminal, final, 0.0 if measured is None else measured)
-    if held.any():  # the terminal reward: value - f(s_T), on the STOP step
-        rewards[-1] = rewards[-1] + measured - np.where(held, values, 0.0)
-        values = np.where(held, measured, values)
-    return Episode(state.smiles(), list(actions), states, rewards, values, tuple(closures))
-
-
-_OBJ_BASE = len(GRAMMAR_FEATURES) + len(CHEM_FEATURES)  # the first objective's feature
+    ep = replay(grammar, actions, scorer, objectives, measured, proxy)
+    if ep.ended is not None:
+        if ended is not None:
+            ended[ep.ended] += 1
+        return None
+    return Episode(ep.smiles, ep.actions, ep.states, ep.rewards, ep.final, ep.closures)
 
 
 _WORKER: dict = {}
@@ -240,73 +193,25 @@ def _rollout_chunk(chunk: list[tuple[str, list[list[str]], list[float]]]) -> lis
     for canonical, symbol_lists, values in chunk:
         measured = np.zeros(len(is_measured))
         measured[is_measured] = values  # the measured objectives' values, in their order
+        ended: Counter = Counter()
         try:
-            eps = [rollout_episode(grammar, grammar.encode_symbols(s), scorer, measured,
-                                   _WORKER["proxy"]) for s in symbol_lists]
-            out.append(("ok", canonical, eps))
+            eps = []
+            for s in symbol_lists:  # a failed score ends an episode: the molecule is rejected
+                eps.append(rollout_episode(grammar, grammar.encode_symbols(s), scorer,
+                                           measured, _WORKER["proxy"], ended=ended))
+                if ended:
+                    break
         except GrammarError as err:
             out.append(("reject", str(err), canonical))
+            continue
+        if ended:
+            out.append(("reject", f"episode ended: {next(iter(ended))}", canonical))
+        else:
+            out.append(("ok", canonical, eps))
     return out
 
 
 # -- the build ------------------------------------------------------------------------------------
-
-
-def _arg(default, help: str):
-    """A dataclass field with --help text (read by HfArgumentParser)."""
-    return field(default=default, metadata={"help": help})
-
-
-@dataclass
-class BuildConfig:
-    """Everything that determines a dataset build (recorded in build.json)."""
-
-    input: str = _arg(str(DEFAULT_CORPUS), "Corpus: .smi, .csv (a 'smiles' column) or .sdf, "
-                      "optionally .gz. Default: the embedded corpus (20,000 MOSES molecules).")
-    objective: str = _arg("qed", "One score name (qed), several separated by commas "
-                          "(qed,logp: vector rewards), similarity=SMILES, column=NAME (a value "
-                          "measured in the input: a CSV column or SDF property; "
-                          "column=NAME:lower when lower is better, column=NAME:higher:UNITS), "
-                          "or a .json/.toml spec file. Names: qed logp sa plogp tpsa mw hbd hba "
-                          "rotb rings similarity.")
-    out: str = _arg("data/default-traj", "Output dataset directory (Hugging Face Hub layout).")
-    max_molecules: int | None = _arg(None, "Read at most this many molecules of the corpus.")
-    skip_molecules: int = _arg(0, "Skip the first N molecules of the corpus (before "
-                               "--max_molecules counts): builds over consecutive slices of a "
-                               "large corpus, as the conditional prior's second stage.")
-    augment: int = _arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
-                        "seeded random ones (data augmentation).")
-    workers: int = _arg(min(2, os.cpu_count() or 1), "Worker processes for encoding, scoring "
-                        "and featurising (the output does not depend on it).")
-    seed: int = _arg(0, "Seed for random orderings and the train/validation split.")
-    val_fraction: float = _arg(0.05, "Fraction of molecules in the validation split.")
-    max_length: int = _arg(60, "Longest SELFIES (in tokens) accepted; longer molecules are "
-                           "skipped and counted.")
-    shard_rows: int = _arg(2_000, "Rows per Parquet shard (bounds the builder's memory).")
-    chunk_size: int = _arg(32, "Molecules per work item sent to a worker.")
-    exclude: str | None = _arg(None, "A corpus file (same formats as --input) whose molecules "
-                               "are left out, e.g. a benchmark's or another dataset's molecules "
-                               "(a prior is built with the embedded corpus excluded).")
-    engine: str = _arg("local", "Where the encoding and scoring run: local (worker "
-                       "processes on this machine) or ray (Ray Data tasks: a local Ray, or a "
-                       "cluster with --address). Same input and seed: the same rows.")
-    address: str | None = _arg(None, "--engine ray only: the Ray cluster to join ('auto', or "
-                               "HOST:PORT); default: start a local Ray on this machine.")
-    rewards: str | None = _arg(None, "How a computed objective's reward is spread: dense (the "
-                        "change of its score at each step; the return-to-go is what is still "
-                        "to gain), terminal (its final score at STOP only, as a measured "
-                        "objective; the return-to-go is the final value on every step, held "
-                        "at the target during generation, and only final molecules are "
-                        "scored), or auto (terminal for qed and sa, dense for the others). "
-                        "Default: a .json/.toml spec file's own \"rewards\", else auto; given, "
-                        "it overrides the file's.")
-    proxy: bool = _arg(False, "Fit a learned proxy of the measured objectives (column=NAME) "
-                       "on the training split (a ridge ensemble over Morgan fingerprints, "
-                       "scored on the validation split) and give their intermediate states "
-                       "dense proxy rewards; saved under proxy/ and used by generation.")
-    overwrite: bool = _arg(False, "Replace an existing output directory.")
-    progress: bool = _arg(True, "Progress bars (on by default; --progress false or "
-                          "--no_progress turns them off).")
 
 
 class _Stats:
@@ -358,6 +263,15 @@ def _quantiles(x: np.ndarray) -> dict:
     out = {n: round(float(v), 4) for n, v in zip(names, vals)}
     out["mean"] = round(float(np.mean(x)), 4) if len(x) else float("nan")
     return out
+
+
+def check_sizes(cfg: BuildConfig) -> None:
+    """BuildError (one line) for a size setting below 1: a chunk of 0 molecules would read
+    nothing, and a 0-token limit reject every molecule."""
+    for name in ("chunk_size", "max_length", "shard_rows"):
+        value = getattr(cfg, name)
+        if value < 1:
+            raise BuildError(f"--{name} must be at least 1, got {value}")
 
 
 def check_output_dir(out: Path, overwrite: bool) -> None:
@@ -433,6 +347,7 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
         raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
     if cfg.skip_molecules < 0 or (cfg.max_molecules is not None and cfg.max_molecules < 0):
         raise BuildError("need --skip_molecules >= 0 and --max_molecules >= 0")
+    check_sizes(cfg)
     if cfg.engine not in ("local", "ray"):
         raise BuildError(f"unknown --engine {cfg.engine!r}: choose local or ray")
     if cfg.address is not None and cfg.engine != "ray":

@@ -29,10 +29,27 @@ class BuildError(ValueError):
     load)."""
 
 
-def _open_text(path: Path) -> io.TextIOBase:
-    if path.suffix == ".gz":
-        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8", errors="replace")
-    return open(path, encoding="utf-8", errors="replace")
+def open_text(path: str | Path) -> io.TextIOBase:
+    """A text file, optionally gzipped, opened for reading as every corpus reader reads it:
+    UTF-8 with a byte-order mark at its start dropped (spreadsheets write one before the
+    header), or UTF-16 when such a mark says so; undecodable bytes replaced. Raises OSError
+    (and gzip.BadGzipFile) as ``open`` does."""
+    path = Path(path)
+    binary = gzip.open(path, "rb") if path.suffix.lower() == ".gz" else open(path, "rb")
+    try:
+        head = binary.peek(2)[:2] if hasattr(binary, "peek") else b""
+    except BaseException:
+        binary.close()
+        raise
+    # "utf-8-sig" drops a UTF-8 mark; "utf-16" reads its mark and drops it
+    encoding = "utf-16" if head in (b"\xff\xfe", b"\xfe\xff") else "utf-8-sig"
+    return io.TextIOWrapper(binary, encoding=encoding, errors="replace")
+
+
+def _blank(fields: Sequence[str]) -> bool:
+    """Whether a line or CSV row holds nothing (a blank line is no molecule: it is neither
+    counted nor read towards --max_molecules)."""
+    return not any(f.strip() for f in fields)
 
 
 _FORMATS = (".smi", ".txt", ".csv", ".sdf")
@@ -51,9 +68,14 @@ def input_format(path: str | Path) -> str:
     return ".smi" if kind == ".txt" else kind
 
 
+def _csv_rows(f: io.TextIOBase) -> Iterator[list[str]]:
+    """The rows of a CSV file that hold something (blank rows skipped)."""
+    return (row for row in csv.reader(f) if not _blank(row))
+
+
 def _csv_header(path: Path) -> list[str] | None:
-    with _open_text(path) as f:
-        return next(csv.reader(f), None)
+    with open_text(path) as f:
+        return next(_csv_rows(f), None)
 
 
 def read_records(path: str | Path, columns: Sequence[str] = ()
@@ -104,8 +126,8 @@ def _records(path: Path, kind: str, columns: tuple[str, ...]
                     yield Chem.MolToSmiles(mol), tuple(mol.GetProp(c) if mol.HasProp(c)
                                                        else None for c in columns)
         elif kind == ".csv":
-            with _open_text(path) as f:
-                reader = csv.reader(f)
+            with open_text(path) as f:
+                reader = _csv_rows(f)
                 header = next(reader, None)
                 if header is None:
                     return
@@ -116,12 +138,17 @@ def _records(path: Path, kind: str, columns: tuple[str, ...]
                     yield (row[col].strip() if len(row) > col else None,
                            tuple(row[j] if len(row) > j else None for j in wanted))
         else:
-            with _open_text(path) as f:
-                for i, line in enumerate(f):
+            with open_text(path) as f:
+                first = True
+                for line in f:
                     fields = line.split()
-                    if i == 0 and fields and fields[0].lower() == "smiles":
+                    if not fields:
+                        continue  # a blank line is not a molecule
+                    if first and fields[0].lower() == "smiles":
+                        first = False
                         continue  # a header line is not a molecule
-                    yield (fields[0] if fields else ""), ()  # "": a blank line, counted as such
+                    first = False
+                    yield fields[0], ()
     except (OSError, EOFError, UnicodeError, gzip.BadGzipFile) as err:
         raise BuildError(f"cannot read {path}: {err}") from None
 
@@ -130,8 +157,10 @@ def read_smiles(path: str | Path) -> Iterator[str | None]:
     """Stream SMILES strings from a corpus file, one per molecule, without loading it.
 
     Formats, optionally gzipped: ``.smi``/``.txt`` (first whitespace-separated field of each
-    line; a header line "smiles" is skipped), ``.csv`` (the column named smiles, any case)
-    and ``.sdf`` (records RDKit cannot read yield None, counted as unparseable).
+    line; a header line "smiles" is skipped), ``.csv`` (the column named smiles, any case;
+    a row whose SMILES cell is empty yields "") and ``.sdf`` (records RDKit cannot read yield
+    None, counted as unparseable). Text is read by :func:`open_text` (a byte-order mark is
+    dropped); blank lines and blank CSV rows are skipped: they are not molecules.
     Raises BuildError (on the first ``next``) for a missing or unreadable file or an
     unknown format.
     """

@@ -242,7 +242,11 @@ class Episodes:
                         [self.smiles[i] for i in rows], self.returns[rows])
 
     def sample(self, n: int, seed: int = 0) -> Episodes:
-        """A seeded random subset of ``n`` episodes (all of them when n >= len), in order."""
+        """A seeded random subset of ``n`` episodes (all of them when n >= len), in order.
+        BuildError for n < 1 (an evaluation on no episode has nothing to average)."""
+        if n < 1:
+            raise BuildError(f"cannot sample {n} episodes: need at least 1 (--eval_episodes "
+                             "must be at least 1)")
         if n >= len(self):
             return self
         rows = np.random.default_rng(seed).choice(len(self), n, replace=False)
@@ -357,6 +361,20 @@ def _write_record(directory: str | Path, hashes: np.ndarray) -> None:
 
 def load_training_molecules(directory: str | Path) -> np.ndarray | None:
     """Sorted hashes of the training molecules (int64, or int32 for a short record: see
-    :func:`save_training_molecules`), or None if the record is absent."""
+    :func:`save_training_molecules`), or None if the record is absent. BuildError (one
+    line, naming the file) for a record that is damaged: unreadable as safetensors (a
+    truncated copy), or holding anything but one vector of hashes."""
     p = Path(directory) / TRAINING_MOLECULES
-    return load_file(str(p))["hashes"] if p.is_file() else None
+    if not p.is_file():
+        return None
+    try:
+        hashes = load_file(str(p)).get("hashes")
+    except Exception as err:  # SafetensorError, OSError, ...: a truncated or foreign file
+        reason = f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:120]}"
+    else:
+        if hashes is not None and hashes.ndim == 1 and hashes.dtype in (np.int64, np.int32):
+            return hashes
+        reason = "no vector of int64 or int32 hashes in it"
+    raise BuildError(f"{p} is damaged ({reason}): it is the record of the training molecules "
+                     "that novelty is checked against; copy it from one of the run's "
+                     "checkpoint-N directories, or retrain")

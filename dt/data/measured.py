@@ -27,7 +27,7 @@ class MeasuredValues:
 
     def __call__(self, records: Iterator[tuple]) -> Iterator[tuple[str | None, tuple]]:
         for smi, raw in records:
-            if not smi:  # no molecule at all: the SMILES's reason (blank, unparseable) wins
+            if not smi:  # no molecule at all: the SMILES's reason (empty, unparseable) wins
                 yield smi, ()
                 continue
             values, reason = [], None

@@ -33,7 +33,7 @@ class SequenceSpec:
     state_clip: float = 10.0
     condition: bool = True  # False: the model never sees returns (behaviour cloning)
     # [K] subtracted before scaling (the mean of final returns), so that the model sees
-    # returns centred on 0; None (models before it) = 0
+    # returns centred on 0; None: no objective is centred (make_spec's centre mask is empty)
     return_shift: list[float] | None = None
 
     def scale_returns(self, rtg: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:

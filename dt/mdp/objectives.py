@@ -392,12 +392,20 @@ class Measured:
                    units=units or None)
 
 
-def _drop_comments(x: Any) -> Any:
-    """Copy of a parsed spec without "_"-prefixed keys (JSON has no comment syntax)."""
+MAX_SPEC_DEPTH = 32  # nesting a spec may have; a real one has about 5 levels
+
+
+def _drop_comments(x: Any, depth: int = 0) -> Any:
+    """Copy of a parsed spec without "_"-prefixed keys (JSON has no comment syntax).
+    ObjectiveError for a spec nested deeper than MAX_SPEC_DEPTH (no spec is; recursing into
+    one would end in a RecursionError)."""
+    if isinstance(x, (dict, list)) and depth >= MAX_SPEC_DEPTH:
+        raise ObjectiveError(f"spec is nested deeper than {MAX_SPEC_DEPTH} levels")
     if isinstance(x, dict):
-        return {k: _drop_comments(v) for k, v in x.items() if not str(k).startswith("_")}
+        return {k: _drop_comments(v, depth + 1) for k, v in x.items()
+                if not str(k).startswith("_")}
     if isinstance(x, list):
-        return [_drop_comments(v) for v in x]
+        return [_drop_comments(v, depth + 1) for v in x]
     return x
 
 
@@ -553,16 +561,26 @@ class ObjectiveSet:
             raise ObjectiveError(f"objective spec file {str(path)!r} not found")
         try:
             if path.suffix.lower() == ".json":
-                data = json.loads(path.read_text())
+                data = json.loads(path.read_text(encoding="utf-8-sig"))  # a BOM dropped
             else:
                 try:
                     import tomllib
                 except ModuleNotFoundError:  # Python 3.10
                     import tomli as tomllib  # type: ignore[no-redef]
-                data = tomllib.loads(path.read_text())
+                data = tomllib.loads(path.read_text(encoding="utf-8-sig"))
         except ValueError as e:  # JSONDecodeError and TOMLDecodeError are ValueErrors
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ObjectiveError(f"{path}: malformed {path.suffix[1:].upper()}: {msg}") from None
+        except RecursionError:  # both parsers recurse once per bracket
+            raise ObjectiveError(f"{path}: malformed {path.suffix[1:].upper()}: nested too "
+                                 "deeply to be an objective spec") from None
+        except OSError as e:
+            raise ObjectiveError(f"cannot read objective spec file {path}: {e}") from None
+        if isinstance(data, dict) and data.get("objectives") == []:
+            # from_json reads [] as a return-free set (a prior's dataset); a user's file that
+            # lists nothing is more likely a mistake than a way to ask for that
+            raise ObjectiveError(f"{path}: 'objectives' is empty; a return-free dataset (a "
+                                 "prior's) is built with --objective none")
         try:
             return cls.from_json(data, rewards)
         except ObjectiveError as e:

@@ -223,6 +223,25 @@ def test_readers_csv_sdf_gzip_and_rejections(tmp_path):
     assert "| several fragments | 1 | `CCN.Cl` |" in card
 
 
+def test_a_spreadsheet_csv_builds_and_blank_lines_do_not_count_as_molecules(tmp_path):
+    # a UTF-8 mark before the header and CRLF, as Excel saves; blank lines between the rows
+    rows = ["CCO", "c1ccccc1O", "CC(=O)O", "CCN", "c1ccncc1", "CCCl"]
+    text = "\ufeffSmiles,name\r\n" + "".join(f"{s},m{i}\r\n\r\n" for i, s in enumerate(rows))
+    path = tmp_path / "m.csv"
+    path.write_bytes(text.encode("utf-8"))
+    summary = build_dataset(BuildConfig(input=str(path), out=str(tmp_path / "o"),
+                                        max_molecules=4, progress=False, val_fraction=0.0))
+    # --max_molecules counts molecules, not lines: 4 asked, the first 4 rows read
+    assert summary.molecules_read == 4 and summary.rejected == {}
+    assert summary.molecules_accepted == 4
+    smi = tmp_path / "m.smi"
+    smi.write_bytes(("\ufeffsmiles\n\n" + "\n\n".join(rows) + "\n").encode("utf-8"))
+    summary = build_dataset(BuildConfig(input=str(smi), out=str(tmp_path / "s"),
+                                        progress=False, val_fraction=0.0))
+    # the marked header is a header, not an unparseable SMILES
+    assert summary.molecules_read == 6 and summary.rejected == {}
+
+
 def _run(*args):
     return subprocess.run([sys.executable, str(ROOT / "data" / "build_dataset.py"), *args,
                            "--progress", "false"], capture_output=True, text=True, cwd=ROOT)
@@ -253,13 +272,24 @@ def test_script_smoke(tmp_path):
      "column 'pIC50' is never numeric (e.g. 'active', '>10'"),
     (["--input", "SMI", "--objective", "column=pIC50"], "SMILES file, which has no columns"),
     (["--rewards", "sparse"], "--rewards: rewards must be one of dense, terminal"),
+    (["--input", "BLANKS"], "empty corpus"),  # blank lines are no molecules
+    (["--chunk_size", "0"], "--chunk_size must be at least 1, got 0"),
+    (["--chunk_size", "-1"], "--chunk_size must be at least 1, got -1"),
+    (["--max_length", "0"], "--max_length must be at least 1, got 0"),
+    (["--max_length", "-5"], "--max_length must be at least 1, got -5"),
+    (["--shard_rows", "0"], "--shard_rows must be at least 1, got 0"),
+    (["--objective", "NOOBJ"], "'objectives' is empty; a return-free dataset (a prior's) is "
+                               "built with --objective none"),
+    (["--objective", "DEEP"], "malformed JSON: nested too deeply"),
 ])
 def test_bad_input_is_one_line_error(tmp_path, args, message, capsys):
     files = {"EMPTY": ("e.smi", ""), "BADSPEC": ("s.json", "{oops"),
              "NOSMILES": ("n.csv", "a,b\n1,2\n"), "ALLBAD": ("bad.smi", "xx\nyy\n"),
              "NOCOL": ("c.csv", "smiles,IC50\nCCO,1\n"),
              "NONNUM": ("v.csv", "smiles,pIC50\nCCO,active\nCCN,>10\n"),
-             "SMI": ("m.smi", "CCO\n")}
+             "SMI": ("m.smi", "CCO\n"), "BLANKS": ("b.smi", "\n  \n\n"),
+             "NOOBJ": ("none.json", '{"objectives": []}'),
+             "DEEP": ("deep.json", "[" * 100_000 + "]" * 100_000)}
     args = list(args)
     for i, a in enumerate(args):
         if a in files:
@@ -364,9 +394,8 @@ def test_pathological_lines_are_counted_not_fed_to_rdkit(tmp_path):
              "--workers", "1")
     assert r.returncode == 0, r.stderr
     build = json.loads((tmp_path / "o" / "build.json").read_text())
-    assert build["summary"]["molecules_read"] == 4  # every line of the file
-    assert build["summary"]["rejected"] == {"blank line": 1,
-                                           "SMILES longer than 480 characters": 1}
+    assert build["summary"]["molecules_read"] == 3  # every molecule's line (not the blank one)
+    assert build["summary"]["rejected"] == {"SMILES longer than 480 characters": 1}
     example = build["summary"]["rejected_examples"]["SMILES longer than 480 characters"][0]
     assert len(example) == 80 and example.endswith("...")
 

@@ -59,3 +59,43 @@ def test_parse_value():
     for bad in (">10", "active", "inf", "1,5"):
         with pytest.raises(ValueError):
             parse_value(bad)
+
+
+BOM = "\ufeff"
+
+
+@pytest.mark.parametrize("name", ["m.csv", "m.csv.gz"])
+@pytest.mark.parametrize("encoding", ["utf-8", "utf-16"])
+def test_a_byte_order_mark_and_blank_rows_do_not_reach_the_records(tmp_path, name, encoding):
+    # as spreadsheets save a table: a mark before the header, CRLF, blank rows among the rest
+    text = f"{BOM}Smiles,name,pIC50\r\nCCO,a,7.5\r\n\r\n,,\r\nCCN,b,6\r\n\r\n"
+    data = text.encode(encoding) if encoding == "utf-8" else text[1:].encode("utf-16")
+    path = tmp_path / name
+    path.write_bytes(gzip.compress(data) if name.endswith(".gz") else data)
+    assert list(read_records(path, ["pIC50"])) == [("CCO", ("7.5",)), ("CCN", ("6",))]
+
+
+def test_a_byte_order_mark_before_a_smiles_header_and_blank_lines_are_skipped(tmp_path):
+    path = tmp_path / "m.smi"
+    path.write_text(f"{BOM}smiles id\n\nCCO 1\n   \nc1ccccc1 2\n\n", encoding="utf-8")
+    assert list(read_smiles(path)) == ["CCO", "c1ccccc1"]
+    path.write_text(f"{BOM}CCO\n\nCCN\n", encoding="utf-8")  # no header: the mark goes alone
+    assert list(read_smiles(path)) == ["CCO", "CCN"]
+    path.write_text("\n\nsmiles\nCCO\n", encoding="utf-8")  # the header is the first line read
+    assert list(read_smiles(path)) == ["CCO"]
+
+
+def test_a_csv_header_after_blank_rows_and_an_empty_smiles_cell(tmp_path):
+    path = tmp_path / "m.csv"
+    path.write_text("\n\nsmiles,v\nCCO,1\n,2\n", encoding="utf-8")
+    # a row with a value but no SMILES is a row (counted as such), not a blank one
+    assert list(read_records(path, ["v"])) == [("CCO", ("1",)), ("", ("2",))]
+
+
+def test_open_text_reads_every_corpus_encoding(tmp_path):
+    from dt.data.corpus import open_text
+
+    for data in (b"\xef\xbb\xbfsmiles\n", "smiles\n".encode("utf-16"), b"smiles\n"):
+        (tmp_path / "x.csv").write_bytes(data)
+        with open_text(tmp_path / "x.csv") as f:
+            assert f.read() == "smiles\n"

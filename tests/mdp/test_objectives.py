@@ -280,6 +280,36 @@ def test_malformed_json_file(tmp_path, text, match):
     assert str(path) in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.parametrize("name, text, match", [
+    ("deep.json", "[" * 100_000 + "]" * 100_000, "malformed JSON: nested too deeply"),
+    ("deep.toml", "a = " + "[" * 100_000 + "]" * 100_000, "malformed TOML: nested too deeply"),
+    # parsable, but deeper than any spec: refused before anything recurses into it
+    ("deep2.json", '{"objectives": [{"name": "qed", "x": ' + "[" * 200 + "]" * 200 + "}]}",
+     "nested deeper than 32 levels"),
+    ("empty.json", '{"objectives": []}', "'objectives' is empty.*--objective none"),
+    ("empty.toml", "objectives = []", "'objectives' is empty.*--objective none"),
+])
+def test_spec_files_nested_too_deep_or_listing_nothing_are_one_line_errors(tmp_path, name,
+                                                                           text, match):
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(ObjectiveError, match=match) as e:
+        ObjectiveSet.parse(str(path))
+    assert str(path) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_an_empty_objective_list_is_still_a_saved_prior_set():
+    # what a return-free dataset's objectives.json holds: only a user's spec file must not
+    assert len(ObjectiveSet.from_json({"objectives": []})) == 0
+    assert ObjectiveSet.parse("none") == ObjectiveSet.from_json({"objectives": []})
+
+
+def test_a_spec_file_with_a_byte_order_mark_reads(tmp_path):
+    path = tmp_path / "bom.json"
+    path.write_bytes(b"\xef\xbb\xbf" + b'{"objectives": [{"name": "qed"}]}')
+    assert ObjectiveSet.parse(str(path)).names == ["qed"]
+
+
 def test_malformed_toml_file(tmp_path):
     path = tmp_path / "bad.toml"
     path.write_text("[[objectives]\nname = 'qed'\n")
