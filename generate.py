@@ -20,73 +20,91 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.utils.cli import HelpFormatter, quiet_interrupts, run  # noqa: E402
-
-if __name__ == "__main__":
-    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
-
-import numpy as np  # noqa: E402
-from transformers import HfArgumentParser  # noqa: E402
-
-from dt.data.limits import PREFERRED, parse_preferences  # noqa: E402
-from dt.utils.files import unwritable_reason  # noqa: E402
-from dt.chem.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
-                        internal_diversity, novelty, uniqueness)
-from dt.generate.outputs import compound_rows, plot_calibration, write_csv, write_grid, write_sdf  # noqa: E402
-from dt.mdp.scorer import Scorer, ScoringError, default_workers  # noqa: E402
-from dt.generate.policy import (Policy, SamplingError, extrapolation_warning, parse_target,  # noqa: E402
-                       target_names)
-from dt.generate.rollout import (DEFAULT_RERANK, SamplingConfig, check_config, rollout,  # noqa: E402
-                         sampling_at)
-from dt.generate.selection import Acceptance, draw  # noqa: E402
-from dt.surrogates.surrogate import predates_descriptors, r2_text  # noqa: E402
+from dt.generate.config import GenerationConfig  # noqa: E402
+from dt.utils.cli import (Group, Parser, UsageError, answer_early, cap_workers,  # noqa: E402
+                          output_problem, quiet_interrupts, run, usage_error)
 
 DEFAULT_MODEL = "runs/default"
+MAX_NUM = 100_000  # compounds a run: a larger request is an error before anything is allocated
 
 
 @dataclass
 class GenerateArguments:
-    """What to generate and where to write it (the sampling controls are SamplingConfig's)."""
+    """What to generate and where to write it (the sampling controls are GenerationConfig's)."""
 
     model: str = field(default=DEFAULT_MODEL, metadata={
         "help": "Checkpoint directory written by train.py (default: the main job's model)."})
     target: str | None = field(default=None, metadata={
-        "help": "Target return: one number for a one-objective model (0.9), or name=value "
-                "for each objective (qed=0.9,logp=2.5). Omit it to see the training range."})
-    num: int = field(default=100, metadata={"help": "Compounds to return."})
+        "help": "Target return: 0.9 (one objective) or qed=0.9,logp=2.5 (each objective). "
+                "Omit it to see the training range."})
+    num: int = field(default=100, metadata={
+        "help": f"Compounds to return (at most {MAX_NUM:,}: run more seeds for more)."})
     out: str | None = field(default=None, metadata={
         "help": "Output table (.csv). With --sweep: the calibration table."})
     sdf: str | None = field(default=None, metadata={"help": "Also write the compounds as SDF."})
     grid: str | None = field(default=None, metadata={
         "help": "PNG file: a grid of the top compounds (closest to the target) with scores."})
     sweep: str | None = field(default=None, metadata={
-        "help": "LOW:HIGH:N: N targets across a range (one-objective models, or the first "
-                "objective with the others at their training median); writes a calibration "
-                "table (--out) and plot (PNG beside it)."})
+        "help": "LOW:HIGH:N: a calibration table (--out) and plot over N targets. One-objective "
+                "models, or the first objective with the others at their training median; "
+                "the plot is a PNG beside the table."})
     tolerance: float | None = field(default=None, metadata={
-        "help": "Keep only compounds whose achieved value lies within this of the target "
-                "(every objective), sampling more until --num are found or --max_draws."})
+        "help": "Keep only compounds within this of the target (every objective). Samples "
+                "more until --num are found or --max_draws."})
     max_draws: int | None = field(default=None, metadata={
         "help": "Cap on rollouts drawn with --tolerance (default 20 x --num)."})
     workers: int | None = field(default=None, metadata={
         "help": "Scoring processes beside the main one (0: score in the main process). With "
                 "workers a batch runs as two lanes, one scored while the other steps, so "
-                "rollouts cost little more than their scoring. Default: one per CPU core "
-                "beside the main process, at most 8."})
+                "rollouts cost little more than their scoring. Default: one per core beside "
+                "the main one, at most 8; more than the cores available are capped at them."})
     filters: str | None = field(default=None, metadata={
-        "help": "Keep only compounds that pass these filters (comma-separated): the RDKit "
-                "FilterCatalogs pains, brenk, nih, zinc; rings (every ring of a size the "
-                "training corpus has); alerts (no PAINS/Brenk alert that fewer than 1 in "
-                "1,000 training molecules carry); novel (none of the model's training "
-                "molecules); "
-                "unique (no compound twice); sampling more until --num pass or --max_draws."})
+        "help": "Keep only compounds that pass these filters, comma-separated, sampling more "
+                "until --num pass or --max_draws. The RDKit FilterCatalogs pains, brenk, nih, "
+                "zinc; rings (every ring of a size the training corpus has); alerts (no "
+                "PAINS/Brenk alert that fewer than 1 in 1,000 training molecules carry); "
+                "novel (none of the model's training molecules); unique (no compound twice)."})
     reject_unlikely: bool = field(default=False, metadata={
-        "help": "Reject a compound whose least likely step is less likely (under the model) "
-                "than that of all but --loglik_quantile of the validation molecules, and "
-                "sample more: the analogue of a SMILES model discarding invalid strings."})
+        "help": "Reject compounds less likely under the model than most validation molecules, "
+                "and sample more. A compound is rejected when its least likely step is less "
+                "likely than that of all but --loglik_quantile of the validation molecules: "
+                "the analogue of a SMILES model discarding invalid strings."})
     loglik_quantile: float = field(default=0.05, metadata={
         "help": "With --reject_unlikely: the share of real (validation) molecules that would "
                 "be rejected; higher rejects more."})
+
+
+# What --help shows; --help_all and docs/cli.md list the other GenerationConfig settings.
+BRIEF = ("model", "target", "num", "out", "sdf", "grid", "sweep", "tolerance", "max_draws",
+         "workers", "filters", "reject_unlikely", "temperature", "guidance", "seed", "start",
+         "max_steps", "batch_size", "rerank")
+
+
+def build_parser() -> Parser:
+    """generate.py's command line: what to generate, then GenerationConfig (also from
+    --config FILE.json)."""
+    return Parser("generate.py", [Group(GenerateArguments, "what to generate and where"),
+                                  Group(GenerationConfig, "sampling and the screen "
+                                        "(GenerationConfig)")],
+                  description=__doc__.split("\n\n")[0], brief=BRIEF, config=GenerationConfig)
+
+
+if __name__ == "__main__":
+    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+    answer_early(build_parser())  # --help and a bad flag, before torch and RDKit load
+
+import numpy as np  # noqa: E402
+
+from dt.data.limits import PREFERRED, parse_preferences  # noqa: E402
+from dt.chem.metrics import (calibration, calibration_table, drift_profile,  # noqa: E402
+                        internal_diversity, novelty, uniqueness)
+from dt.generate.outputs import compound_rows, plot_calibration, write_csv, write_grid, write_sdf  # noqa: E402
+from dt.mdp.scorer import Scorer, ScoringError, default_workers  # noqa: E402
+from dt.generate.policy import (Policy, SamplingError, extrapolation_warning, parse_target,  # noqa: E402
+                       target_error, target_names)
+from dt.generate.rollout import check_config, rollout, sampling_at  # noqa: E402
+from dt.generate.selection import Acceptance, draw  # noqa: E402
+from dt.surrogates.surrogate import r2_text  # noqa: E402
 
 
 def _fail(msg: str) -> int:
@@ -144,21 +162,16 @@ def _summary(policy, results, training, drawn: int, rejected: Counter,
     if not policy.conditional or unconditional:
         return "\n".join(lines)
     ach = np.stack([r.achieved for r in results]) if results else np.zeros((0, len(policy.names)))
+    from dt.generate.outputs import measured_predictions, prediction_line
+
     unmeasured = policy.measured_names
-    proxy = policy.proxy if unmeasured and results else None
-    if proxy is not None:
-        predicted, spread = proxy.predict([r.smiles for r in results])
-        in_domain = proxy.in_domain([r.smiles for r in results])
+    # the one prediction of each measured objective the table has (dt.generate.outputs)
+    predictions = ({p.name: p for p in measured_predictions(policy, results)}
+                   if unmeasured and results else {})
     for j, name in enumerate(policy.names):
         tgt = results[0].target[j] if results else float("nan")
-        if name in unmeasured and proxy is not None:  # predicted, still unmeasured
-            m = proxy.names.index(name)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                lines.append(f"{name}: unmeasured, predicted {np.nanmean(predicted[:, m]):.3f} ± "
-                             f"{np.nanstd(predicted[:, m]):.3f} by the proxy (mean ensemble "
-                             f"spread {np.nanmean(spread[:, m]):.3f}; target {tgt:g}); "
-                             f"{in_domain.mean():.0%} in the proxy's domain")
+        if name in predictions:  # predicted, still unmeasured
+            lines.append(prediction_line(policy, predictions[name], tgt))
             continue
         if name in unmeasured:  # nothing was observed: no achieved value to report
             lines.append(f"{name}: unmeasured (target {tgt:g}; a measured objective, not "
@@ -191,15 +204,23 @@ def _sweep(policy, args, cfg, scorer, training) -> int:
     try:
         lo, hi, n = args.sweep.split(":")
         lo, hi, n = float(lo), float(hi), int(n)
-        if n < 2 or hi <= lo:
+        if n < 2 or not np.isfinite(lo) or not np.isfinite(hi) or hi <= lo:
             raise ValueError
     except ValueError:
-        return _fail(f"cannot read --sweep {args.sweep!r}: use LOW:HIGH:N with LOW < HIGH, N >= 2")
+        return _fail(f"cannot read --sweep {args.sweep!r}: use LOW:HIGH:N with finite "
+                     "LOW < HIGH, N >= 2")
+    if n * args.num > MAX_NUM:
+        return _fail(f"--sweep {args.sweep} with --num {args.num} draws {n * args.num:,} "
+                     f"compounds: at most {MAX_NUM:,}")
     names = policy.names
     if names[0] in policy.measured_names:
         return _fail(f"--sweep calibrates the first objective, {names[0]}, which is measured: "
                      "generation cannot observe it, so no achieved value exists to compare")
     base = np.array([policy.return_range().get(k, {}).get("p50", 0.0) for k in names])
+    for end in (lo, hi):
+        far = target_error(policy, np.concatenate([[end], base[1:]]))
+        if far:
+            return _fail(far.replace("--target", "--sweep", 1))
     all_t, all_a, stopped = [], [], []
     for value in np.linspace(lo, hi, n):
         target = base.copy()
@@ -228,16 +249,23 @@ def _sweep(policy, args, cfg, scorer, training) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = HfArgumentParser((GenerateArguments, SamplingConfig),
-                              description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter)
     try:
-        args, cfg = parser.parse_args_into_dataclasses(args=argv)
-    except ValueError as err:
-        return _fail(str(err).splitlines()[0])
-    if args.num < 1:
-        return _fail("--num must be at least 1")
+        args, cfg = build_parser().parse(argv)
+    except UsageError as err:
+        return usage_error(err)
+    if not 1 <= args.num <= MAX_NUM:
+        return _fail(f"--num must lie in [1, {MAX_NUM:,}], got {args.num:,} (run more seeds "
+                     "for more compounds)")
     if args.workers is not None and args.workers < 0:
         return _fail("--workers must be at least 0")
+    outputs = [("--out", args.out), ("--sdf", args.sdf), ("--grid", args.grid)]
+    if args.sweep:  # the sweep writes its table and a PNG beside it
+        table = args.out or "sweep.csv"
+        outputs = [("--out", table), ("--out (its plot)", str(Path(table).with_suffix(".png")))]
+    for flag, path in outputs:  # before any work: a run must not end in a lost result
+        reason = path and output_problem(path)
+        if reason:
+            return _fail(f"cannot write {flag} {path}: {reason}")
     try:
         policy = Policy.load(args.model)
     except SamplingError as err:
@@ -252,14 +280,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.tolerance is not None and policy.measured_names:
             raise SamplingError(f"--tolerance cannot check {', '.join(policy.measured_names)}: "
                                 "a measured objective is not observable during generation")
-        outputs = [("--out", args.out), ("--sdf", args.sdf), ("--grid", args.grid)]
-        if args.sweep:  # the sweep writes its table and a PNG beside it
-            table = args.out or "sweep.csv"
-            outputs = [("--out", table), ("--out (its plot)", str(Path(table).with_suffix(".png")))]
-        for flag, path in outputs:  # before any work: a run must not end in a lost result
-            reason = path and unwritable_reason(path)
-            if reason:
-                raise SamplingError(f"cannot write {flag} {path}: {reason}")
     except SamplingError as err:
         return _fail(str(err))
     unconditional = False  # a conditional prior sampled with every objective masked
@@ -277,10 +297,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"objective masked); condition with e.g. --target {names[0]}=VALUE")
         elif cfg.guidance is None:
             cfg.guidance = 1.0  # the conditional policy: a prior is not calibrated
-    if cfg.rerank is None:  # the surrogate screen, wherever the model has a surrogate
-        cfg.rerank = DEFAULT_RERANK if policy.surrogate is not None else 1
+    # every default decided (dt.generate.config): the screen wherever the model has a
+    # surrogate, the calibrated temperature and guidance, the step limit
+    cfg = cfg.resolved(policy.generation_config)
     training = policy.training
-    workers = default_workers() if args.workers is None else args.workers
+    workers = default_workers() if args.workers is None else cap_workers(args.workers)
     scorer = Scorer(policy.objectives, workers=workers)
     try:
         if cfg.start:
@@ -299,6 +320,9 @@ def main(argv: list[str] | None = None) -> int:
             target = np.zeros(len(policy.names))
         else:
             target = parse_target(args.target, policy.names)
+            far = target_error(policy, target)
+            if far:
+                raise SamplingError(far)
             msg = extrapolation_warning(policy, target)
             if msg:
                 print(f"warning: {msg}", file=sys.stderr)
@@ -327,10 +351,6 @@ def main(argv: list[str] | None = None) -> int:
                  f"{cfg.screen_uncertainty:g} x its uncertainty)" if cfg.screen_uncertainty else
                  " by predicted distance to the target")
               + f" ({r2_text(policy.surrogate.validation)})")
-        if predates_descriptors(policy.surrogate):
-            print("note: this model's surrogate predates the surrogate's descriptors "
-                  "(dt/surrogates/descriptors.py) and screens as it did; retraining fits the current one, "
-                  "which predicts unusual candidates better (README, \"Training\")")
     if args.out:
         write_csv(args.out, rows)
         print(f"wrote {args.out}")

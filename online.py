@@ -20,25 +20,17 @@ return-free model). The same seed gives the same output.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 import time
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.utils.cli import (HelpFormatter, OneLineParser, UsageError, parse_bool,  # noqa: E402
-                    quiet_interrupts, run)
-
-if __name__ == "__main__":
-    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
-
-from dt.online.agents import METHODS, method_module  # noqa: E402
-from dt.utils.files import unwritable_dir_reason  # noqa: E402
+from dt.online.methods import METHODS, method_module  # noqa: E402
+from dt.utils.cli import (HELP_MARKDOWN, Group, Parser, UsageError, answer_early,  # noqa: E402
+                          output_problem, quiet_interrupts, run, usage_error)
 
 DEFAULT_METHOD = "ppo"
 ENV_STEPS_PER_CALL = 100  # the default cap on environment steps: this many per budgeted call
@@ -78,41 +70,57 @@ class OnlineArguments:
     progress: bool = field(default=True, metadata={"help": "A progress bar (true/false)."})
 
 
+METHOD_NOTE = ("Each method has its own flags: "
+               + ", ".join(f"--method {m} --help" for m in METHODS) + f" (default {DEFAULT_METHOD}).")
 
 
-def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str) -> None:
-    """One flag per field of dataclass ``cls`` (its help from the field's metadata)."""
-    group = parser.add_argument_group(title)
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        kind = hints[f.name]
-        if typing.get_origin(kind) in (typing.Union, types.UnionType):  # X | None
-            kind = next(a for a in typing.get_args(kind) if a is not type(None))
-        convert = parse_bool if kind is bool else kind
-        group.add_argument(f"--{f.name}", type=convert, default=f.default,
-                           choices=f.metadata.get("choices"), help=f.metadata.get("help"),
-                           metavar=None if f.metadata.get("choices") else kind.__name__.upper())
+def build_parser(method: str | None = None) -> Parser:
+    """online.py's command line: the run's settings and, for ``method``, its Args (None:
+    the run's alone, which is what --help shows without --method)."""
+    groups = [Group(OnlineArguments, "the run")]
+    if method is not None:
+        groups.append(Group(method_module(method).Args,
+                            f"{method} ({METHODS[method].replace('.', '/')}.py)"))
+    return Parser("online.py", groups, description=__doc__.split("\n\n")[0],
+                  more="" if method else METHOD_NOTE)
+
+
+def method_of(argv: list[str]) -> str | None:
+    """The --method of ``argv`` (the default when it names none), or None for an unknown one."""
+    name = DEFAULT_METHOD
+    for i, a in enumerate(argv):
+        if a == "--method" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif a.startswith("--method="):
+            name = a.split("=", 1)[1]
+    return name if name in METHODS else None
+
+
+def markdown() -> str:
+    """docs/cli.md's section: the run's flags, then each method's."""
+    parts = [build_parser().markdown()]
+    for m in METHODS:
+        group = build_parser(m).groups[1]
+        parts.append(Parser(f"online.py --method {m}", [group]).markdown(level=3))
+    return "\n".join(parts)
 
 
 def parse(argv: list[str] | None) -> tuple[OnlineArguments, object]:
     """(OnlineArguments, the method's Args) from the command line; UsageError if bad."""
-    pre = OneLineParser(add_help=False, allow_abbrev=False)
-    pre.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS))
-    known, _ = pre.parse_known_args(argv)
-    method_args = method_module(known.method).Args
-    clash = {f.name for f in dataclasses.fields(OnlineArguments)} & {
-        f.name for f in dataclasses.fields(method_args)}
-    assert not clash, f"flags defined twice: {clash}"
-    parser = OneLineParser(description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter,
-                     allow_abbrev=False, epilog="Each method has its own flags: "
-                     + ", ".join(f"--method {m} --help" for m in METHODS) + ".")
-    _add_fields(parser, OnlineArguments, "run")
-    _add_fields(parser, method_args,
-                f"{known.method} ({METHODS[known.method].replace('.', '/')}.py)")
-    ns = vars(parser.parse_args(argv))
-    names = {f.name for f in dataclasses.fields(OnlineArguments)}
-    return (OnlineArguments(**{k: v for k, v in ns.items() if k in names}),
-            method_args(**{k: v for k, v in ns.items() if k not in names}))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if HELP_MARKDOWN in argv:
+        print(markdown())
+        raise SystemExit(0)
+    method = method_of(argv)
+    if method is None:  # the run's parser names the choices
+        build_parser().parse(argv)
+    return build_parser(method).parse(argv)
+
+
+if __name__ == "__main__":
+    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+    if "--method" not in sys.argv and not any(a.startswith("--method=") for a in sys.argv):
+        answer_early(build_parser(), parse=False)  # --help before torch loads
 
 
 def _fail(msg: str) -> int:
@@ -131,9 +139,9 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"--max_env_steps must be at least 1, got {args.max_env_steps}")
         method_args.check()
     except (UsageError, ValueError) as err:
-        return _fail(str(err))
+        return usage_error(err)
     out = Path(args.out)
-    problem = unwritable_dir_reason(out)
+    problem = output_problem(out, directory=True)
     if problem:
         return _fail(f"cannot write --out {out}: {problem}")
 

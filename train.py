@@ -8,34 +8,23 @@ it is missing) for a few minutes (BENCHMARKS.md, "Main job"). Every Hugging Face
 flag works (--max_steps, --num_train_epochs, --learning_rate, --per_device_train_batch_size,
 --seed, --report_to, --resume_from_checkpoint, ...). Several processes: launch this same
 script with `torchrun --nproc_per_node N train.py ...` or `accelerate launch train.py ...`.
+The sampling defaults that calibration chooses go to generation_config.json beside the model.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.utils.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
-
-if __name__ == "__main__":
-    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
-
-import transformers  # noqa: E402
-from transformers import HfArgumentParser  # noqa: E402
-
-from dt.generate.calibration import CALIBRATION_MOLECULES, MAP_MIN_Z, calibrate_on_data  # noqa: E402
-from dt.train.prior import PriorError  # noqa: E402
-from dt.generate.rollout import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS  # noqa: E402
-from dt.mdp.scorer import ScoringError  # noqa: E402
-from dt.surrogates.surrogate import r2_text  # noqa: E402
-from dt.data.corpus import BuildError  # noqa: E402
-from dt.data.dataset import load_trajectories  # noqa: E402
-from dt.data.builder import BuildConfig, build_dataset  # noqa: E402
-from dt.train.trainer import (DTTrainingArguments, ModelArguments, TimeBudgetCallback,  # noqa: E402
-                         TrainingError, is_main_process, last_checkpoint, train)
+from dt.generate.config import (CALIBRATION_MOLECULES, DEFAULT_RERANK,  # noqa: E402
+                                DEFAULT_SCREEN_DRAWS, GENERATION_CONFIG, save_model_file)
+from dt.train.settings import ModelArguments, TrainingDefaults  # noqa: E402
+from dt.utils.cli import (Group, Parser, UsageError, answer_early, interrupt_code,  # noqa: E402
+                          output_problem, quiet_interrupts, run, usage_error)
 
 DEFAULT_DATASET = "data/default-traj"
 PRESETS = {
@@ -46,31 +35,131 @@ PRESETS = {
 
 @dataclass
 class ScriptArguments:
+    """The run: its data, budget and calibration."""
+
     dataset: str = field(default=DEFAULT_DATASET, metadata={
         "help": "Trajectory dataset: a directory built by data/build_dataset.py or a Hub "
                 "dataset id of the same layout. The default is built if it is missing."})
     calibrate_rollouts: int = field(default=CALIBRATION_MOLECULES, metadata={
-        "help": "After training, choose the default sampling temperature (0.5/0.7/1.0) and, "
-                "with --return_dropout, the guidance weight (1/2/4) by the calibration error "
-                "on this many targets (one objective: evenly spaced from p05 to p95 of the "
-                "validation returns; several: drawn validation molecules' returns), and "
-                "record as many validation molecules' likelihoods for generate.py "
-                "--reject_unlikely (0: skip)."})
+        "help": "Calibration targets after training: the sampling temperature and guidance "
+                "with the lowest calibration error on this many are saved (0: skip). The "
+                "temperatures 0.5/0.7/1.0 and, with --return_dropout, the guidance weights "
+                "1/2/4 are tried on targets evenly spaced from p05 to p95 of the validation "
+                "returns (one objective) or drawn validation molecules' returns (several); "
+                "as many validation molecules' likelihoods are recorded for generate.py "
+                "--reject_unlikely. The chosen values go to generation_config.json."})
     target_map: bool = field(default=False, metadata={
-        "help": "With calibration: also fit the target map (which return to condition on so "
-                "that the mean achieved value meets a target, dt.generate.target_map) on as many more "
-                "validation returns, and save it when it lowers the calibration error "
-                "significantly. Off by default: on logP it lowered MAD by 12%% but cost "
-                "uniqueness and SA; on the main job's QED it was noise (BENCHMARKS.md)."})
+        "help": "With calibration: also fit a target map, kept where it lowers the calibration "
+                "error significantly. The map (dt.generate.target_map) says which return to "
+                "condition on so that the mean achieved value meets a target; it is fitted on "
+                "as many more validation returns. Off by default: on logP it lowered MAD by "
+                "12%% but cost uniqueness and SA; on the main job's QED it was noise "
+                "(BENCHMARKS.md)."})
     max_minutes: float | None = field(default=None, metadata={
-        "help": "Stop training after this many minutes of wall time (the model is saved as "
-                "after the last step); for equal-time comparisons and fixed budgets."})
+        "help": "Stop training after this many minutes of wall time. The model is saved as "
+                "after the last step; for equal-time comparisons and fixed budgets."})
     eval_episodes: int | None = field(default=None, metadata={
-        "help": "Evaluate on this many validation episodes (a seeded random subset), so that "
-                "evaluation on a large dataset stays cheap. Default: all of them."})
+        "help": "Evaluate on this many validation episodes, a seeded random subset (default: "
+                "all). Evaluation on a large dataset stays cheap so."})
     preset: str | None = field(default=None, metadata={
-        "help": "Named budget: 'plateau' trains to a plateau of validation loss (its values "
-                "override --max_steps/--eval_steps/--save_steps).", "choices": [None, "plateau"]})
+        "help": "Named budget: 'plateau' trains to a plateau of validation loss. Its values "
+                "override --max_steps/--eval_steps/--save_steps.", "choices": [None, "plateau"]})
+
+
+# What --help shows (the script's own options first); --help_all lists every Trainer flag.
+BRIEF = ("dataset", "preset", "max_minutes", "calibrate_rollouts", "target_map", "eval_episodes",
+         "init_from", "hidden_size", "n_layer", "n_head", "return_dropout",
+         "condition_on_returns", "top_fraction", "output_dir", "overwrite_output_dir",
+         "resume_from_checkpoint", "max_steps", "learning_rate", "per_device_train_batch_size",
+         "seed")
+TRAINER_NOTE = ("Every Hugging Face TrainingArguments flag works too (--num_train_epochs, "
+                "--gradient_accumulation_steps, --report_to, ...): --help_all lists them.")
+
+
+def build_parser(training: type = TrainingDefaults) -> Parser:
+    """train.py's command line. ``training``: TrainingDefaults (light: --help before
+    transformers loads) or DTTrainingArguments (every Trainer flag)."""
+    return Parser("train.py", [Group(ScriptArguments, "the run"),
+                               Group(ModelArguments, "the model (ModelArguments)"),
+                               Group(training, "training (Hugging Face TrainingArguments)")],
+                  description=__doc__.split("\n\n")[0], brief=BRIEF, more=TRAINER_NOTE,
+                  answers_help_all=training is not TrainingDefaults)
+
+
+def trainer_flags() -> set[str]:
+    """The flags of Hugging Face's TrainingArguments, read from its source file without
+    importing transformers (which loads torch), so that a misspelt flag is answered at once;
+    empty when the source cannot be read (the full parser answers then)."""
+    import ast
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec("transformers")
+        source = Path(next(iter(spec.submodule_search_locations))) / "training_args.py"
+        tree = ast.parse(source.read_text(encoding="utf-8"))
+        body = next(n for n in tree.body
+                    if isinstance(n, ast.ClassDef) and n.name == "TrainingArguments").body
+    except (AttributeError, ImportError, OSError, StopIteration, SyntaxError, TypeError,
+            ValueError):
+        return set()
+    names = [n.target.id for n in body
+             if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]
+    return {f"--{prefix}{spelling}" for n in names for prefix in ("", "no_")
+            for spelling in {n, n.replace("_", "-")}}
+
+
+if __name__ == "__main__":
+    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+    # --help, and a misspelt flag where the Trainer's flags are known, before torch loads
+    known = trainer_flags()
+    answer_early(build_parser(), parse=bool(known), tolerate=known)
+
+import transformers  # noqa: E402
+
+from dt.generate.calibration import MAP_MIN_Z, calibrate_on_data  # noqa: E402
+from dt.train.prior import PriorError  # noqa: E402
+from dt.mdp.scorer import ScoringError  # noqa: E402
+from dt.surrogates.surrogate import r2_text  # noqa: E402
+from dt.data.corpus import BuildError  # noqa: E402
+from dt.data.dataset import load_trajectories  # noqa: E402
+from dt.data.builder import BuildConfig, build_dataset  # noqa: E402
+from dt.model import MODEL_TYPE  # noqa: E402
+from dt.train.trainer import (DTTrainingArguments, TimeBudgetCallback,  # noqa: E402
+                         TrainingError, is_main_process, last_checkpoint, train)
+
+
+def _is_run_dir(path: Path) -> bool:
+    """True when ``path`` holds a molDT model (its config.json, or a checkpoint's)."""
+    for config in [path / "config.json", *sorted(path.glob("checkpoint-*/config.json"))]:
+        try:
+            if json.loads(config.read_text(encoding="utf-8")).get("model_type") == MODEL_TYPE:
+                return True
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+            continue
+    return False
+
+
+def output_dir_problem(out: str, overwrite: bool) -> str | None:
+    """Why train.py must not write into ``out``, checked before any work, or None: it cannot
+    be written (a parent is a file, a read-only place), or it holds files but no molDT model
+    and ``overwrite`` (--overwrite_output_dir) is off: its config.json and any other file of
+    the names a run writes would be replaced."""
+    p = Path(out)
+    reason = output_problem(p, directory=True)
+    if reason:
+        return f"cannot write --output_dir {p}: {reason}"
+    if overwrite or not p.is_dir() or not any(p.iterdir()) or _is_run_dir(p):
+        return None
+    return (f"--output_dir {p} holds files and is not a molDT run directory: pass "
+            "--overwrite_output_dir to train into it anyway (its config.json and other files "
+            "of the names a run writes are replaced)")
+
+
+def save_generation_config(output_dir: str | Path) -> Path:
+    """Write the model's sampling defaults (calibrated, or training's) from its config.json
+    to generation_config.json beside it (dt.generate.config)."""
+    meta = json.loads(Path(output_dir, "config.json").read_text(encoding="utf-8"))["metadata"]
+    return save_model_file(output_dir, meta, int(meta.get("grammar", {}).get("max_length", 60)))
 
 
 def _calibration_line(what: str, symbol: str, sweep: dict, calibration: dict) -> str:
@@ -140,15 +229,12 @@ def stale_default_note(objectives: dict) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = HfArgumentParser((ScriptArguments, ModelArguments, DTTrainingArguments),
-                              description=__doc__.split("\n\n")[0],
-                              formatter_class=HelpFormatter)
-    try:
-        script, model_args, args = parser.parse_args_into_dataclasses(args=argv)
-    except ValueError as err:  # unknown flags or invalid combinations of TrainingArguments
-        print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
-        return 2
-    bad = _check_model_args(model_args)
+    try:  # unknown flags or invalid combinations of TrainingArguments: one line
+        script, model_args, args = build_parser(DTTrainingArguments).parse(argv)
+    except UsageError as err:
+        return usage_error(err)
+    bad = _check_model_args(model_args) or output_dir_problem(args.output_dir,
+                                                              args.overwrite_output_dir)
     if bad:
         print(f"error: {bad}", file=sys.stderr)
         return 2
@@ -186,11 +272,15 @@ def main(argv: list[str] | None = None) -> int:
             if resume is None:
                 raise BuildError(f"--resume_from_checkpoint last: no checkpoint in {args.output_dir}")
         callbacks = [TimeBudgetCallback(60 * script.max_minutes)] if script.max_minutes else []
+        if is_main_process():  # an earlier model's sampling defaults are not this one's
+            Path(args.output_dir, GENERATION_CONFIG).unlink(missing_ok=True)
         result = train(data, model_args, args, resume_from_checkpoint=resume, callbacks=callbacks)
         calibration = None
         if is_main_process() and script.calibrate_rollouts > 0:
             calibration = calibrate_on_data(result.output_dir, data, script.calibrate_rollouts,
                                             seed=args.seed, target_map=script.target_map)
+        if is_main_process():
+            save_generation_config(result.output_dir)
     except (BuildError, TrainingError, PriorError, ValueError, ScoringError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

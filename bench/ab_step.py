@@ -19,7 +19,14 @@ import json
 import os
 import subprocess
 import sys
+from itertools import product
 from pathlib import Path
+
+from tqdm.auto import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
+
+from dt.utils.cli import bar_options  # noqa: E402  (the standard library only: loads at once)
 
 SNIPPET = r"""
 import json, sys, time, torch
@@ -69,10 +76,11 @@ def main() -> None:
     here = Path(__file__).resolve().parent.parent
     other = Path(args.other).resolve()
     times: dict[str, dict[int, list[float]]] = {"this": {}, "other": {}}
-    for _ in range(args.repeats):
-        for name, tree in (("this", here), ("other", other)):
-            for b, t in run(tree, args.threads, args.steps, args.batches).items():
-                times[name].setdefault(b, []).append(t)
+    # one bar over the child processes; it waits while each one times (nothing runs beside it)
+    runs = list(product(range(args.repeats), (("this", here), ("other", other))))
+    for _, (name, tree) in tqdm(runs, desc="ab_step", unit="run", **bar_options()):
+        for b, t in run(tree, args.threads, args.steps, args.batches).items():
+            times[name].setdefault(b, []).append(t)
     print(f"cached generation step, 4x128 single layout, {args.steps} steps, {args.threads} "
           f"thread(s), best of {args.repeats} alternating runs (x3 inside each)\n")
     print(f"| batch | this checkout mol/s | {other.name} mol/s | ratio (this / other) |")

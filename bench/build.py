@@ -21,6 +21,8 @@ import time
 from itertools import islice
 from pathlib import Path
 
+from tqdm.auto import tqdm
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from dt.mdp.grammar import Grammar  # noqa: E402
@@ -28,6 +30,7 @@ from dt.mdp.objectives import ObjectiveSet  # noqa: E402
 from dt.mdp.scorer import Scorer  # noqa: E402
 from dt.data.corpus import DEFAULT_CORPUS, read_smiles  # noqa: E402
 from dt.data.builder import BuildConfig, build_dataset, encode_molecule  # noqa: E402
+from dt.utils.cli import bar_options  # noqa: E402
 
 
 def timed_build(n: int, workers: int, objective: str, out: Path) -> float:
@@ -82,14 +85,23 @@ def main() -> None:
     args = ap.parse_args()
     n = args.molecules
     sizes = [int(x) for x in args.memory_sizes.split(",")]
-    rss = {s: peak_rss_mb(s, args.objective) for s in sizes}  # first, from a small parent
+    # one bar over the measurements, advanced between them (never inside a timed one)
+    bar = tqdm(total=len(sizes) + 3, desc="build bench", unit="run", **bar_options())
+    rss = {}
+    for size in sizes:  # first, from a small parent
+        rss[size] = peak_rss_mb(size, args.objective)
+        bar.update()
     with tempfile.TemporaryDirectory() as d:
         t1 = timed_build(n, 1, args.objective, Path(d) / "w1")
+        bar.update()
         t2 = timed_build(n, 2, args.objective, Path(d) / "w2")
+        bar.update()
         meta = json.loads((Path(d) / "w1" / "build.json").read_text())["summary"]
         trajs = sum(meta["trajectories"].values())
         grammar = Grammar.load(Path(d) / "w1" / "grammar.json")
     ts, n_states = scoring_alone(n, args.objective, grammar)
+    bar.update()
+    bar.close()
     res = {
         "molecules": n, "objective": args.objective, "trajectories": trajs,
         "build_1_worker_s": round(t1, 2), "build_2_workers_s": round(t2, 2),

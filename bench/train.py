@@ -4,7 +4,7 @@
     python bench/train.py                      # CPU, 2 threads, batch 64, 20 timed iterations
     python bench/train.py --iters 10 --rounds 2 --json /tmp/train_bench.json
     python bench/train.py --device cuda --bf16 --batch 256
-    python bench/train.py --compile            # also ours (triple) under torch.compile (compiling adds to the run)
+    python bench/train.py --compile            # also ours under torch.compile (compiling adds to the run)
 
 Measured side by side in one run, on the same seeded synthetic batch, at the same size
 (4 layers, hidden 128, 4 heads, 50 steps per trajectory, 32-float states, 64 actions, 1 return,
@@ -13,11 +13,9 @@ dropout 0.1, AdamW lr 1e-4):
   hf      transformers.DecisionTransformerModel, triple layout (150 tokens per trajectory). The
           action ids go in one-hot as its continuous ``actions`` input (act_dim 64) and
           ``action_preds`` (``action_tanh=False``) is trained as logits with cross-entropy.
-  triple  ours, token_layout="triple" (150 tokens per trajectory), its defaults (attention
+  single  ours, one token per step (50 tokens per trajectory), its defaults (attention
           dropout 0; embedding/residual dropout 0.1 as HF).
-  triple-attn0.1  the same with attention dropout 0.1, exactly HF's dropout everywhere.
-  single  ours, token_layout="single" (50 tokens per trajectory).
-  triple-compile  ours, triple, under torch.compile (only with --compile).
+  single-compile  ours under torch.compile (only with --compile).
 
 Each timed iteration is forward + backward + optimizer step. The models are interleaved in
 rounds (the order rotates every round) and each model's median round is reported, because the
@@ -63,7 +61,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast (meant for --device cuda)")
-    p.add_argument("--compile", action="store_true", help="also time ours (triple) compiled")
+    p.add_argument("--compile", action="store_true", help="also time ours compiled")
     p.add_argument("--hf-activation", choices=("match", "default"), default="match",
                    help="HF MLP activation: 'match' = ours (GPT-2's gelu_new), "
                         "'default' = the HF Decision Transformer's own default (relu)")
@@ -155,7 +153,7 @@ def machine(args) -> dict:
 def main(args) -> dict:
     load_before = os.getloadavg()
     t_start = time.perf_counter()
-    names = list(MODELS) + (["triple-compile"] if args.compile else [])
+    names = list(MODELS) + (["single-compile"] if args.compile else [])
     # Memory first, one fresh child per model, while this process is still small (see rss_mb).
     mem = {} if args.no_memory else {name: memory(args, name) for name in names}
 
@@ -278,7 +276,7 @@ def print_table(report: dict, args) -> None:
     print("HF: one-hot actions, action_tanh=False, cross-entropy on action_preds; HF MLP "
           f"activation: {'gelu_new (as ours)' if args.hf_activation == 'match' else 'relu (HF default)'}"
           "; memory baseline = after imports and data, in a fresh process per model; "
-          "target: ours >= 1.2x HF tokens/s (triple) / steps/s.")
+          "target: ours >= 1.2x HF steps/s.")
 
 
 if __name__ == "__main__":

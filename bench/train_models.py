@@ -1,5 +1,5 @@
 """The seeded synthetic batch and the models that ``bench/train.py`` times: Hugging Face's
-Decision Transformer and molDT's in each token layout, at the same size, each with its
+Decision Transformer and molDT's, at the same size, each with its
 optimizer (:class:`Trainer`, one forward + backward + step per call)."""
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ HEADS = 4
 DROPOUT = 0.1
 MAX_TIMESTEP = 256
 LR = 1e-4
-MODELS = ("hf", "triple", "triple-attn0.1", "single")
-TOKENS_PER_STEP = {"hf": 3, "triple": 3, "triple-attn0.1": 3, "single": 1, "triple-compile": 3}
+MODELS = ("hf", "single")
+TOKENS_PER_STEP = {"hf": 3, "single": 1, "single-compile": 1}
 
 
 def make_data(batch: int, seed: int, device: torch.device) -> dict:
@@ -54,14 +54,12 @@ def make_model(name: str, args) -> torch.nn.Module:
         )
         model = transformers.DecisionTransformerModel(config)
     else:
-        layout = "single" if name == "single" else "triple"
-        # Ours at its defaults (attention dropout 0, which keeps the fused attention kernel),
-        # and "triple-attn0.1" with HF's attention dropout for a like-for-like comparison.
-        attn = DROPOUT if name.startswith("triple-attn") else 0.0
+        # Ours at its defaults (one token a step; attention dropout 0, which keeps the fused
+        # attention kernel)
         config = DecisionTransformerConfig(
             state_dim=STATE_DIM, num_actions=NUM_ACTIONS, return_dim=RETURN_DIM,
             hidden_size=HIDDEN, n_layer=LAYERS, n_head=HEADS, max_timestep=MAX_TIMESTEP,
-            context_steps=STEPS, token_layout=layout, dropout=DROPOUT, attn_dropout=attn,
+            context_steps=STEPS, dropout=DROPOUT,
         )
         model = DecisionTransformerModel(config)
     return model.to(args.device).train()

@@ -18,7 +18,7 @@ if [ ! -d "$DATA" ]; then
   python data/build_dataset.py --input "$MOSES" --objective none --out "$DATA" \
     --exclude data/default_corpus.smi.gz --max_molecules 520000 --workers 2
 fi
-common=(--dataset "$DATA" --init_from none --dropout 0 --token_layout single
+common=(--dataset "$DATA" --init_from none --dropout 0
         --eval_steps 1000 --save_steps 1000 --save_total_limit 2 --eval_episodes 2000
         --logging_steps 100 --max_minutes "$MINUTES" --report_to none --disable_tqdm true
         --seed 0)

@@ -93,23 +93,6 @@ def tiny_prior(tiny_prior_dataset, tmp_path_factory) -> Path:
     return _train_tiny(tiny_prior_dataset, tmp_path_factory.mktemp("runs") / "prior")
 
 
-def save_version1_surrogate(directory: Path, smiles: list[str], y, names: list[str]):
-    """Fit a MinMax-only kernel surrogate and save it as format version 1 wrote it (no
-    descriptors, no descriptor weight in its fit record); returns the fitted surrogate."""
-    import json
-
-    from dt.surrogates import kernel
-
-    s = kernel.fit_kernel(kernel.featurize(smiles), y, names, kernel.featurize(smiles), y,
-                          kernel.KernelConfig(descriptor_weight=0))
-    d = s.save(directory)
-    config = json.loads((d / kernel.CONFIG).read_text())
-    del config["descriptors"], config["fit"]["descriptor_weight"]
-    config.update(version=1, model="minmax_kernel_ridge")
-    (d / kernel.CONFIG).write_text(json.dumps(config))
-    return s
-
-
 def load_script(name: str):
     """Import a top-level script (train.py, generate.py) as a module, to call its main()
     in-process: the bad-input checks need its exit code and stderr, not a new interpreter."""

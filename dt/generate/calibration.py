@@ -19,6 +19,7 @@ Three things are chosen from measurements after training and saved in the checkp
 
 from __future__ import annotations
 
+import time
 import warnings
 from dataclasses import replace
 from collections.abc import Sequence
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from dt.chem import metrics
 from dt.data.dataset import LoadedData
@@ -33,11 +35,12 @@ from dt.generate.evaluation import data_at_targets, sampled_targets, target_swee
 from dt.mdp.features import chem_features, state_features
 from dt.utils.files import write_text_atomic
 from dt.mdp.grammar import GrammarError
-from dt.generate.policy import Policy
+from dt.generate.policy import CALIBRATION_FINISHED, CALIBRATION_STARTED, Policy
 from dt.generate.report import PROJECT_TARGETS
 from dt.generate.rollout import Rollout, SamplingConfig, rollout
 from dt.mdp.scorer import Scorer, default_workers
 from dt.generate.target_map import fit_target_map
+from dt.utils.cli import bar_options
 
 TEMPERATURES = (0.5, 0.7, 1.0)
 GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
@@ -156,7 +159,7 @@ def _best(errors: dict, checks: dict | None = None):
 def calibrate_grid(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
                    weights: Sequence[float | None] = (None,), seed: int = 0,
                    scorer: Scorer | None = None, extend: int = 2,
-                   reference: dict | None = None) -> dict:
+                   reference: dict | None = None, bar: tqdm | None = None) -> dict:
     """The calibration error and realism checks (:func:`realism_checks` against
     ``reference``) of every (temperature, guidance weight) pair; the best pair has the fewest
     failed checks, then the lowest error (``weights`` (None,): no guidance). Returns {"best":
@@ -169,7 +172,8 @@ def calibrate_grid(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURE
     "extended"). It is not extended below its lowest value: colder sampling lowers the error
     by collapsing onto the most common molecules, losing uniqueness without calibrating
     better (BENCHMARKS.md, "The levers on the default QED task"), so a best at the lower edge
-    is reported as such instead."""
+    is reported as such instead. ``bar``, if given, advances by the rollouts of each point
+    (and grows by an extension's)."""
     scorer = scorer or Scorer(policy.objectives)
     points: dict = {}
 
@@ -177,6 +181,8 @@ def calibrate_grid(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURE
         for w in weights:
             points[(t, w)] = sweep_point(policy, targets, SamplingConfig(
                 temperature=t, seed=seed, guidance=w, target_map=False), scorer, reference)
+            if bar is not None:
+                bar.update(len(targets))
 
     def best() -> tuple:
         return _best({k: v[0] for k, v in points.items()},
@@ -185,6 +191,8 @@ def calibrate_grid(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURE
         measure(t)
     extended = 0
     while extended < extend and best()[0] == max(t for t, _ in points):
+        if bar is not None:
+            bar.total += len(targets) * len(weights)
         measure(round(best()[0] * 1.3, 3))
         extended += 1
     chosen = best()
@@ -220,7 +228,8 @@ def calibrate_temperature(policy: Policy, targets: np.ndarray, temperatures=TEMP
 
 def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURES,
                     weights=GUIDANCE_WEIGHTS, seed: int = 0, scorer: Scorer | None = None,
-                    grid: np.ndarray | None = None, reference: dict | None = None) -> dict:
+                    grid: np.ndarray | None = None, reference: dict | None = None,
+                    bar: tqdm | None = None) -> dict:
     """The sampling defaults by calibration error on ``targets`` [N, K] (a conditional
     model), among the settings that pass the realism checks against ``reference``
     (:func:`realism_reference`; None: uniqueness only): the temperature and, for a model
@@ -230,17 +239,18 @@ def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATUR
     "target_map": :func:`calibrate_target_map`'s result or None, "reference": reference};
     the two sweeps run through the chosen pair ({"best", "mad", "checks"}; the
     temperature's also "extended" and "at_lower_edge"). Nothing is saved
-    (:func:`calibrate_checkpoint` does that)."""
+    (:func:`calibrate_checkpoint` does that). ``bar``, if given, advances by the rollouts."""
     scorer = scorer or Scorer(policy.objectives)
     guided = policy.model.has_null_return  # else a saved guidance is not used
     found = calibrate_grid(policy, targets, temperatures, tuple(weights) if guided else (None,),
-                           seed, scorer, reference=reference)
+                           seed, scorer, reference=reference, bar=bar)
     temp = _temperature_sweep(found)
     guide = _slice(found, 1) if guided else None
     mapped = None
     if grid is not None and len(grid):
         w = guide["best"] if guide is not None else None
-        mapped = calibrate_target_map(policy, grid, targets, temp["best"], w, seed, scorer)
+        mapped = calibrate_target_map(policy, grid, targets, temp["best"], w, seed, scorer,
+                                      bar)
     return {"temperature": temp, "guidance": guide,
             "grid": [{"temperature": t, "guidance": w, "mad": v[0], **v[1]}
                      for (t, w), v in found["points"].items()],
@@ -249,7 +259,7 @@ def choose_sampling(policy: Policy, targets: np.ndarray, temperatures=TEMPERATUR
 
 def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
                          temperature: float, guidance: float | None, seed: int = 0,
-                         scorer: Scorer | None = None) -> dict:
+                         scorer: Scorer | None = None, bar: tqdm | None = None) -> dict:
     """Fit a target map on rollouts conditioned on ``grid`` [M, K] (wider than the targets,
     so that a target the model undershoots can be reached by conditioning beyond it), at the
     chosen temperature and guidance, and measure the calibration error on ``targets`` [N, K]
@@ -260,23 +270,33 @@ def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
     map fitted to noise conditions on extreme returns and can do worse at the ends than no
     map (BENCHMARKS.md, "The target map"). Returns {"map": TargetMap or None (not kept), "mad":
     error with the map or None, "baseline": error without, "z": improvement / its standard
-    error or None}."""
+    error or None}. ``bar``, if given, advances by the rollouts (len(grid) + 2 len(targets);
+    its total shrinks by the last two when no map is fitted)."""
     scorer = scorer or Scorer(policy.objectives)
     cfg = SamplingConfig(temperature=temperature, seed=seed + 1, guidance=guidance,
                          target_map=False)
     res = rollout(policy, grid, cfg, scorer)
+    if bar is not None:
+        bar.update(len(grid))
     computed = ~policy.objectives.measured()  # [K]: a measured objective is not observed
     achieved = np.stack([r.achieved for r in res])  # [M, K]
     achieved[:, ~computed] = np.nan
     fitted = fit_target_map(grid, achieved)
     out: dict = {"map": None, "mad": None, "baseline": None, "z": None}
     if fitted is None:
+        if bar is not None:
+            bar.total -= 2 * len(targets)
+            bar.refresh()
         return out
     sampling = {**policy.metadata.get("sampling", {}), "target_map": fitted.to_json()}
     mapped = replace(policy, metadata={**policy.metadata, "sampling": sampling})
     cfg = SamplingConfig(temperature=temperature, seed=seed, guidance=guidance)
     off = calibration_errors(policy, targets, replace(cfg, target_map=False), scorer)  # [N, Kc]
+    if bar is not None:
+        bar.update(len(targets))
     on = calibration_errors(mapped, targets, cfg, scorer)
+    if bar is not None:
+        bar.update(len(targets))
     out.update(mad=float(_nanmean(on)), baseline=float(_nanmean(off)), z=paired_z(off, on))
     if out["z"] is not None and out["z"] > MAP_MIN_Z:
         out["map"] = fitted
@@ -309,19 +329,22 @@ def map_grid(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
 
 @torch.no_grad()
 def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
-                     guidance: float | None = None, returns: np.ndarray | None = None
-                     ) -> np.ndarray:
+                     guidance: float | None = None, returns: np.ndarray | None = None,
+                     bar: tqdm | None = None) -> np.ndarray:
     """[n, 2] (sum, least likely step) of the log-likelihood of each molecule's canonical
     action sequence under the model, teacher-forced with the returns it actually reaches,
     masked by the grammar at every step, at temperature 1 (as ``Rollout.loglik`` and
     ``Rollout.min_step_loglik`` are). ``returns`` [n, K], the molecules' logged returns, give
     a measured objective its value (a terminal reward, as in the datasets); without them its
-    return-to-go is 0. Molecules the grammar cannot encode are skipped."""
+    return-to-go is 0. Molecules the grammar cannot encode are skipped. ``bar``, if given,
+    advances by one a molecule."""
     measured = policy.objectives.measured()  # [K]
     terminal = policy.objectives.held() & ~measured  # [K] computed, with terminal rewards
     grammar, spec, model = policy.grammar, policy.spec, policy.model
     out = []
     for i, smi in enumerate(smiles):
+        if bar is not None:
+            bar.update(1)
         try:
             actions = grammar.encode(smi)[0]
         except GrammarError:
@@ -384,6 +407,19 @@ def calibration_targets(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarra
     return sampled_targets(returns, n, seed)
 
 
+def mark_calibration_started(path: str | Path) -> None:
+    """Record in a checkpoint's config that its calibration has begun
+    (``metadata.sampling.calibration``; the file is replaced atomically), so that a run
+    killed before the calibration ends is refused by ``Policy.load`` rather than used with
+    its uncalibrated defaults. ValueError (one line) if the checkpoint does not load."""
+    from dt.train.checkpoint import load_model
+
+    config = load_model(str(path)).config
+    config.metadata["sampling"] = {**config.metadata.get("sampling", {}),
+                                   "calibration": CALIBRATION_STARTED}
+    write_text_atomic(Path(path) / "config.json", config.to_json_string())
+
+
 def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence[str] = (),
                          temperatures=TEMPERATURES, weights=GUIDANCE_WEIGHTS,
                          seed: int = 0, smiles_returns: np.ndarray | None = None,
@@ -402,21 +438,30 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
     guidance, and is dropped). ``reference`` (:func:`realism_reference`) is what real
     molecules give at the targets, for the realism checks (None: uniqueness only). Returns
     {"temperature": sweep, "guidance": sweep or None, "target_map": result or None,
-    "reference": reference, "loglik": n molecules}.
+    "reference": reference, "loglik": n molecules, "seconds": wall time}; the time is also
+    saved as ``metadata.stage_seconds.calibration``. A progress bar counts the rollouts and
+    likelihoods (``dt.utils.cli.bar_options``).
     """
-    policy = Policy.load(path)
+    started = time.perf_counter()
+    mark_calibration_started(path)  # until the choices below are saved
+    policy = Policy.load(path, unfinished_ok=True)
     sampling = dict(policy.model.config.metadata.get("sampling", {}))
     result: dict = {"temperature": None, "guidance": None, "target_map": None,
                     "reference": reference, "loglik": 0,
                     # the errors are in units of the training returns' sd; one objective:
                     # multiply by this to read them in the objective's own units
                     "scale": policy.spec.return_scale, "names": policy.names}
-    with Scorer(policy.objectives, workers=default_workers()) as scorer:
-        # a model of measured objectives only has nothing to calibrate against: its
-        # defaults (temperature, no guidance) stay
-        if policy.conditional and len(targets) and not policy.objectives.measured().all():
+    # a model of measured objectives only has nothing to calibrate against: its defaults
+    # (temperature, no guidance) stay
+    sweep = bool(policy.conditional and len(targets) and not policy.objectives.measured().all())
+    pairs = len(temperatures) * (len(weights) if policy.model.has_null_return else 1)
+    total = ((pairs * len(targets) + (len(grid) + 2 * len(targets) if grid is not None
+                                      and len(grid) else 0)) if sweep else 0) + len(smiles)
+    with Scorer(policy.objectives, workers=default_workers()) as scorer, \
+            tqdm(total=total, desc="calibration", unit="mol", **bar_options()) as bar:
+        if sweep:
             chosen = choose_sampling(policy, targets, temperatures, weights, seed, scorer, grid,
-                                     reference)
+                                     reference, bar)
             temp, guide, mapped = chosen["temperature"], chosen["guidance"], chosen["target_map"]
             for stale in ("target_map", "target_map_mad", "guidance_checks"):
                 sampling.pop(stale, None)
@@ -437,13 +482,16 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
             result.update(chosen)
         if len(smiles):
             ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"),
-                                  smiles_returns)
+                                  smiles_returns, bar)
             finite = np.isfinite(ll[:, 1])  # -inf: a step the mask forbids (an older grammar)
             sampling["validation_min_step_loglik"] = sorted(round(v, 4) for v in ll[finite, 1])
             sampling["validation_illegal_steps"] = int((~finite).sum())
             result["loglik"] = int(finite.sum())
     config = policy.model.config
-    config.metadata["sampling"] = sampling
+    config.metadata["sampling"] = {**sampling, "calibration": CALIBRATION_FINISHED}
+    result["seconds"] = round(time.perf_counter() - started, 1)
+    config.metadata["stage_seconds"] = {**config.metadata.get("stage_seconds", {}),
+                                        "calibration": result["seconds"]}
     write_text_atomic(Path(path) / "config.json", config.to_json_string())  # never half-written
     return result
 
@@ -455,7 +503,11 @@ def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
     against that split's molecules nearest them (:func:`realism_reference`), with
     ``target_map`` a target map fitted on n more (:func:`map_grid`), and, with
     ``likelihoods``, the least-likely-step log-likelihoods of a seeded sample of n of its
-    molecules. The result also says which split was used ("source")."""
+    molecules. The result also says which split was used ("source"). ValueError for n < 1
+    (a calibration on no target chooses nothing)."""
+    if n < 1:
+        raise ValueError(f"calibration needs at least 1 target, got {n} (0 rollouts: skip it)")
+    mark_calibration_started(path)  # before the realism reference, which takes a while too
     source = data.validation if data.validation is not None and len(data.validation) else None
     name = "validation" if source is not None else "train"
     source = source if source is not None else data.train

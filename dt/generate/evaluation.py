@@ -50,7 +50,7 @@ from dt.mdp.objectives import ObjectiveSet
 from dt.generate.policy import Policy
 from dt.generate.rollout import SamplingConfig, rollout, sampling_at
 from dt.mdp.scorer import Scorer, default_workers
-from dt.surrogates.surrogate import fit_for_screen, predates_descriptors, r2_text
+from dt.surrogates.surrogate import fit_for_screen, r2_text
 
 if TYPE_CHECKING:
     from dt.data.dataset import LoadedData
@@ -150,18 +150,14 @@ def run_policy(policy: Policy, targets: np.ndarray, scorer: Scorer, seed: int,
 
 
 def prepare_screen(policy: Policy, data: LoadedData, seed: int = 0) -> list[str]:
-    """Give a model that predates them what the screen needs, in memory (nothing is
-    written): a surrogate fitted from ``data`` as train.py fits it (also for a model whose
-    surrogate predates the descriptors, :func:`dt.surrogates.surrogate.predates_descriptors`), and the
-    record of its corpus's alerts from the training molecules. Returns a line for each thing
-    done; raises ValueError (one line) when no surrogate can be fitted."""
+    """Give a model that lacks them what the screen needs, in memory (nothing is written): a
+    surrogate fitted from ``data`` as train.py fits it, and the record of its corpus's alerts
+    from the training molecules. Returns a line for each thing done; raises ValueError (one
+    line) when no surrogate can be fitted."""
     done = []
-    if policy.surrogate is None or predates_descriptors(policy.surrogate):
-        why = ("" if policy.surrogate is None else
-               " (the model's own predates the surrogate's descriptors)")
+    if policy.surrogate is None:
         policy.surrogate = fit_for_screen(data, policy.names)
-        done.append(f"surrogate fitted from the dataset{why}: "
-                    f"{r2_text(policy.surrogate.validation)}")
+        done.append(f"surrogate fitted from the dataset: {r2_text(policy.surrogate.validation)}")
     if policy.ensure_corpus_alerts(data.train.smiles, seed):
         done.append("the corpus's alerts recorded from the dataset (the model predates them)")
     return done

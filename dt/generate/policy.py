@@ -18,11 +18,34 @@ from dt.mdp.objectives import ObjectiveSet
 from dt.mdp.proxy import Proxy, ProxyError, load_proxy
 from dt.data.sequences import SequenceSpec
 from dt.surrogates.surrogate import Surrogate, load_surrogate
+from dt.generate.config import ConfigError, GenerationConfig, checkpoint_config, read_model_file
 from dt.generate.target_map import TargetMap
 
 
 class SamplingError(ValueError):
     """A user-facing, one-line error about generation input (model, target, start)."""
+
+
+# metadata.sampling.calibration of a checkpoint: "started" while a calibration runs
+# (dt.generate.calibration writes it first), "finished" once it has saved its choices. A
+# checkpoint without the key was never calibrated (train.py --calibrate_rollouts 0, or
+# dt.train.trainer.train alone): that is deliberate, and it loads.
+CALIBRATION_STARTED, CALIBRATION_FINISHED = "started", "finished"
+
+
+def unfinished_calibration(path: str | Path) -> str:
+    """The one-line refusal of a checkpoint whose calibration was interrupted, with the
+    command that finishes it."""
+    from dt.train.trainer import last_checkpoint  # only on this error path: it imports Trainer
+
+    ckpt = last_checkpoint(path)
+    finish = (f"run the same train.py command again with --resume_from_checkpoint last "
+              f"added: it goes on from {ckpt} and calibrates" if ckpt is not None else
+              "run the same command that trained it again (it has no checkpoint-N to resume "
+              "from)")
+    return (f"model {path} is unfinished: it was stopped while calibrating (its sampling "
+            f"defaults were never chosen); {finish} (train.py --calibrate_rollouts 0 trains "
+            "a model meant to go uncalibrated)")
 
 
 @dataclass
@@ -41,18 +64,28 @@ class Policy:
     surrogate: Surrogate | None = None
     """The surrogate of every objective (``surrogate/``, fitted by train.py) that
     ``--rerank`` screens candidates with (:mod:`dt.surrogates.surrogate`), or None."""
+    saved_generation: dict | None = None
+    """The checkpoint's ``generation_config.json`` (:func:`dt.generate.config.read_model_file`),
+    or None; :attr:`generation_config` reads it."""
 
     @classmethod
-    def load(cls, path: str | Path) -> Policy:
+    def load(cls, path: str | Path, unfinished_ok: bool = False) -> Policy:
         """Read a checkpoint directory (and its ``proxy/`` and ``surrogate/``, if any);
         SamplingError (one line) if it is missing or not a molDT checkpoint with the metadata
         generation needs, or its proxy or surrogate is corrupt or predicts other objectives
-        than the model's (measured ones, for the proxy)."""
+        than the model's (measured ones, for the proxy), or its record of training molecules
+        (``training_molecules.safetensors``, what novelty is checked against) is missing or
+        damaged, or its calibration was interrupted (:func:`unfinished_calibration`; unless
+        ``unfinished_ok``, as calibration itself loads it)."""
         try:
             model = load_model(str(path))
         except (ValueError, OSError) as err:
             raise SamplingError(str(err)) from None
         meta = model.config.metadata
+        sampling = meta.get("sampling")
+        calibration = sampling.get("calibration") if isinstance(sampling, dict) else None
+        if calibration == CALIBRATION_STARTED and not unfinished_ok:
+            raise SamplingError(unfinished_calibration(path))
         missing = [k for k in ("grammar", "objectives", "sequence", "features") if k not in meta]
         if missing:
             raise SamplingError(f"model {path} lacks metadata: {', '.join(missing)}")
@@ -84,7 +117,23 @@ class Policy:
             raise SamplingError(f"model {path}: its surrogate predicts "
                                 f"{', '.join(surrogate.names)}, the model's objectives are "
                                 f"{', '.join(objectives.names)}")
-        policy = cls(model, grammar, objectives, spec, meta, str(path), proxy, surrogate)
+        # Read (and so checked) here, not at the first novelty check: a model without its
+        # record would otherwise generate with a blank novelty column and no word of why.
+        try:
+            training = load_training_molecules(path)
+        except ValueError as err:  # BuildError: a damaged record
+            raise SamplingError(str(err)) from None
+        if training is None:
+            raise SamplingError(f"model {path} lacks training_molecules.safetensors, the record "
+                                "of its training molecules that novelty is checked against: "
+                                "copy it from one of the run's checkpoint-N directories, or "
+                                "retrain")
+        try:
+            saved = read_model_file(path)
+        except ConfigError as err:
+            raise SamplingError(str(err)) from None
+        policy = cls(model, grammar, objectives, spec, meta, str(path), proxy, surrogate, saved)
+        policy.__dict__["training"] = training  # the cached property, already read
         try:
             policy.target_map  # noqa: B018 -- a corrupt map is an error at load, not mid-run
         except (KeyError, TypeError, ValueError) as err:
@@ -116,8 +165,16 @@ class Policy:
         return self.objectives.names
 
     @property
+    def generation_config(self) -> GenerationConfig:
+        """The checkpoint's sampling defaults (:func:`dt.generate.config.checkpoint_config`:
+        its generation_config.json, else what config.json records; the screen where it has a
+        surrogate), read afresh from :attr:`metadata` each time."""
+        return checkpoint_config(self.metadata, self.grammar.max_length,
+                                 self.surrogate is not None, self.saved_generation)
+
+    @property
     def default_temperature(self) -> float:
-        return float(self.metadata.get("sampling", {}).get("temperature", 1.0))
+        return self.generation_config.temperature
 
     @property
     def measured_names(self) -> list[str]:
@@ -156,8 +213,7 @@ class Policy:
     def default_guidance(self) -> float | None:
         """The calibrated guidance weight, or None (no guidance) for a model trained without
         return dropout or not calibrated for it."""
-        w = self.metadata.get("sampling", {}).get("guidance")
-        return None if w is None else float(w)
+        return self.generation_config.guidance
 
     @property
     def target_map(self) -> TargetMap | None:
@@ -168,7 +224,7 @@ class Policy:
 
     @property
     def default_max_steps(self) -> int:
-        return int(self.metadata.get("sampling", {}).get("max_steps", self.grammar.max_length + 1))
+        return self.generation_config.max_steps
 
     def return_range(self) -> dict[str, dict]:
         """Training return distribution per objective (min, p05 ... max)."""
@@ -215,9 +271,10 @@ def parse_target(text: str, names: list[str]) -> np.ndarray:
     if missing:
         raise SamplingError(f"--target lacks a value for {', '.join(missing)}")
     try:
-        return _finite_target(np.array([float(pairs[n]) for n in names]), text)
+        values = [float(pairs[n]) for n in names]
     except ValueError:
         raise SamplingError(f"cannot read --target {text!r}: values must be numbers") from None
+    return _finite_target(np.array(values), text)
 
 
 def target_names(text: str) -> list[str]:
@@ -232,7 +289,31 @@ def target_names(text: str) -> list[str]:
 def _finite_target(values: np.ndarray, text: str) -> np.ndarray:
     if not np.isfinite(values).all():
         raise SamplingError(f"--target {text!r}: values must be finite numbers")
+    if (np.abs(values) > np.finfo(np.float32).max).any():  # the model computes in float32
+        raise SamplingError(f"--target {text!r}: values must lie within float32's range "
+                            f"(±{np.finfo(np.float32).max:.1e})")
     return values
+
+
+FAR_OUTSIDE = 10.0  # widths of the training return range: a target farther outside it is refused
+
+
+def target_error(policy: Policy, target: np.ndarray) -> str | None:
+    """Why ``target`` [K] cannot be asked of the model, or None: a value farther outside its
+    training return range than :data:`FAR_OUTSIDE` times the range's width (the return input
+    would be tens of training sd from anything the model saw; a value merely outside the
+    range gets :func:`extrapolation_warning`)."""
+    for name, value in zip(policy.names, target):
+        q = policy.return_range().get(name)
+        if not q or q.get("min") is None or q.get("max") is None:
+            continue
+        lo, hi = float(q["min"]), float(q["max"])
+        width = (hi - lo) or max(abs(hi), 1.0)
+        if not lo - FAR_OUTSIDE * width <= value <= hi + FAR_OUTSIDE * width:
+            return (f"--target {name}={value:g} is far outside the training range "
+                    f"[{lo:g}, {hi:g}] (more than {FAR_OUTSIDE:g} times its width): the model "
+                    "cannot be conditioned on it")
+    return None
 
 
 def extrapolation_warning(policy: Policy, target: np.ndarray) -> str | None:

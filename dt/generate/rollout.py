@@ -57,101 +57,18 @@ from dt.mdp.features import chem_features, state_features
 from dt.mdp.grammar import STOP
 from dt.mdp.tokens import GrammarState
 from dt.model import DecisionTransformerModel
+from dt.generate.config import (DEFAULT_PREFERENCES, DEFAULT_RERANK,  # noqa: F401
+                                DEFAULT_SCREEN_DRAWS, DEFAULT_SCREEN_GUIDANCE,
+                                DEFAULT_SCREEN_TEMPERATURE, DEFAULT_SCREEN_TOLERANCE,
+                                DEFAULT_SCREEN_UNCERTAINTY, GenerationConfig)
 from dt.generate.policy import Policy, SamplingError
 from dt.mdp.scorer import PendingScores, Scorer, available_cores
 from dt.surrogates.surrogate import choose, predicted_distance
 
 
-DEFAULT_PREFERENCES = "limits,novel"  # the screen's (dt.data.limits); BENCHMARKS.md,
-# "The screen's preferences"
-DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 against 4 met 30 of
-# the quality benchmark's 34 targets against 25, for 1.44x the main job's generation time
-# (BENCHMARKS.md, "Distinct compounds under the screen")
-DEFAULT_SCREEN_TOLERANCE = 0.3  # training sd; with 4 draws at most (BENCHMARKS.md, "The
-# screen draws again where it is far")
-DEFAULT_SCREEN_DRAWS = 4
-DEFAULT_SCREEN_UNCERTAINTY = 0.0  # off: weighing the spread calibrates better where the
-# surrogate is weak (sa MAD 0.134 -> 0.111 at 0.5 on one pool of candidates) but prefers the
-# simple molecules the training set covers densely (the main job's SA 2.41 -> 2.19, training
-# molecules 2.43; BENCHMARKS.md, "The screen weighs the surrogate's uncertainty")
-# The screen's candidates are drawn hotter and unguided unless --temperature / --guidance say
-# otherwise: the calibration sharpens the policy so that one rollout meets its target, and the
-# screen does that by choice, so its candidates are better drawn nearer the model's own
-# distribution (BENCHMARKS.md, "The screen samples nearer the model").
-DEFAULT_SCREEN_TEMPERATURE = 0.7
-DEFAULT_SCREEN_GUIDANCE = 1.0
-
-
-def _arg(default, help: str):
-    """A dataclass field with --help text (generate.py parses this class with HfArgumentParser)."""
-    return field(default=default, metadata={"help": help})
-
-
-@dataclass
-class SamplingConfig:
-    """How rollouts sample: one field per control, each also a ``generate.py`` flag."""
-
-    temperature: float | None = _arg(None, "Sampling temperature. Default: the value saved "
-                                     "with the model, chosen by train.py from a calibration "
-                                     "sweep on the validation molecules.")
-    top_k: int = _arg(0, "Sample from the k most likely actions (0: off).")
-    top_p: float = _arg(1.0, "Nucleus sampling mass (1: off).")
-    greedy: bool = _arg(False, "Take the most likely action.")
-    max_steps: int | None = _arg(None, "Step limit per rollout (default: the grammar's max "
-                                 "length + 1).")
-    batch_size: int = _arg(256, "Rollouts run together.")
-    seed: int = _arg(0, "Seed: the same seed gives the same compounds.")
-    start: str | None = _arg(None, "SMILES of a start fragment: every compound begins with "
-                             "its actions (scaffold decoration).")
-    closed_loop: bool = _arg(True, "Decrement the return-to-go by the observed reward after "
-                             "each edit (false: hold it at the target, an ablation).")
-    uniform: bool = _arg(False, "Sample uniformly over the legal actions (the random-policy "
-                         "baseline).")
-    guidance: float | None = _arg(None, "Classifier-free guidance weight w: logits = uncond + "
-                                  "w (cond - uncond), for models trained with "
-                                  "--return_dropout (1: the conditional policy, 0: the "
-                                  "unconditional one). Default: the value calibrated by "
-                                  "train.py, else off.")
-    ring_limits: bool = _arg(True, "Allow only ring closures of cycle sizes the training "
-                             "corpus has (when the grammar records them).")
-    target_map: bool = _arg(True, "Condition on the return that reached the target on "
-                            "validation molecules, for a model whose calibration saved a "
-                            "target map (train.py --target_map); false: condition on the "
-                            "target itself.")
-    rerank: int | None = _arg(None, "Draw this many rollouts per compound and keep the one "
-                              "whose values the model's surrogate (a fingerprint regressor "
-                              "fitted by train.py on the training molecules) predicts nearest "
-                              "the target, a molecule once per call where the candidates "
-                              "allow; no objective is called (1: off). Default: "
-                              f"{DEFAULT_RERANK} in generate.py for a model with a surrogate, "
-                              "else 1.")
-    screen_tolerance: float = _arg(DEFAULT_SCREEN_TOLERANCE, "The screen draws --rerank "
-                                   "more candidates for a compound whose kept candidate is "
-                                   "predicted farther than this from its target, in the "
-                                   "objectives' training sd (root of the summed squares), up "
-                                   "to --screen_draws draws; inf: never.")
-    screen_draws: int = _arg(DEFAULT_SCREEN_DRAWS, "Draws of --rerank candidates a compound "
-                             "at most (1: one draw, k candidates for every compound).")
-    screen_uncertainty: float = _arg(DEFAULT_SCREEN_UNCERTAINTY, "The weight of the "
-                                     "surrogate's uncertainty (its posterior sd) in the "
-                                     "screen's choice: each candidate is ranked by the sum of "
-                                     "its squared predicted distance from the target and this "
-                                     "times its squared sd, in training sd (1: the expected "
-                                     "squared distance; 0, the default: the predictions "
-                                     "alone). It calibrates better where the surrogate is "
-                                     "weak, and prefers simpler molecules.")
-    screen_temperature: float = _arg(DEFAULT_SCREEN_TEMPERATURE, "With the screen and no "
-                                     "--temperature, candidates are drawn at the calibrated "
-                                     "temperature or this, whichever is higher (0: the "
-                                     "calibrated one).")
-    screen_guidance: float = _arg(DEFAULT_SCREEN_GUIDANCE, "With the screen and no "
-                                  "--guidance, the guidance weight of a guided model's "
-                                  "candidates (1: the conditional policy, one row a rollout).")
-    screen_prefers: str = _arg(DEFAULT_PREFERENCES, "What the screen ranks before the "
-                               "predicted distance, comma-separated, first first: 'limits' "
-                               "(no PAINS/Brenk alert fewer than 1 in 1,000 training molecules "
-                               "carry, no ring size the corpus lacks), 'novel' (not a training "
-                               "or prior molecule); 'none': the distance alone.")
+# The sampling settings and their defaults live in dt.generate.config: one GenerationConfig,
+# which the rollouts below read as SamplingConfig.
+SamplingConfig = GenerationConfig
 
 
 @dataclass
@@ -400,25 +317,18 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
 
 def screen_sampling(policy: Policy, cfg: SamplingConfig) -> SamplingConfig:
     """``cfg`` with the screen's temperature and guidance filled in where it leaves them to
-    the model: with ``cfg.rerank`` above 1, temperature max(calibrated, screen_temperature)
-    and, for a guided model, guidance screen_guidance. Without the screen, or where ``cfg``
-    sets them, unchanged."""
-    if (cfg.rerank or 1) <= 1:
-        return cfg
-    if cfg.temperature is None:
-        cfg = replace(cfg, temperature=max(policy.default_temperature, cfg.screen_temperature))
-    if cfg.guidance is None and policy.default_guidance is not None:
-        cfg = replace(cfg, guidance=cfg.screen_guidance)
-    return cfg
+    the model (:meth:`GenerationConfig.screened`: with ``cfg.rerank`` above 1, temperature
+    max(calibrated, screen_temperature) and, for a guided model, guidance screen_guidance).
+    Without the screen, or where ``cfg`` sets them, unchanged."""
+    return cfg.screened(policy.generation_config)
 
 
 def sampling_at(policy: Policy, cfg: SamplingConfig) -> tuple[float, float | None]:
-    """The temperature and guidance weight the rollouts of ``cfg`` are drawn at: cfg's own,
-    else the screen's (:func:`screen_sampling`), else the model's calibrated ones (guidance
-    None: none)."""
-    cfg = screen_sampling(policy, cfg)
-    return (policy.default_temperature if cfg.temperature is None else cfg.temperature,
-            policy.default_guidance if cfg.guidance is None else cfg.guidance)
+    """The temperature and guidance weight the rollouts of ``cfg`` are drawn at
+    (:meth:`GenerationConfig.resolved`; a ``rerank`` left at None is no screen here): cfg's
+    own, else the screen's, else the model's calibrated ones (guidance None: none)."""
+    cfg = replace(cfg, rerank=cfg.rerank or 1).resolved(policy.generation_config)
+    return cfg.temperature, cfg.guidance
 
 
 def screen(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,

@@ -27,10 +27,8 @@ its core count.
 from __future__ import annotations
 
 import contextlib
-import importlib
 import math
 from collections.abc import Callable, Iterator
-from types import ModuleType
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,16 +41,9 @@ from tqdm.auto import tqdm
 
 from dt.utils.cli import bar_options
 from dt.online.env import EnvError, MolEditEnv, Oracle
+from dt.online.methods import METHODS, method_module  # noqa: F401 (the methods by name)
 
 MASKED_LOGIT = -1e9  # an illegal action's logit: exp() underflows to exactly 0 in float32
-# method name -> module (imported on use: dt.online.ppo needs stable-baselines3 and sb3-contrib)
-METHODS: dict[str, str] = {"reinforce": "dt.online.reinforce", "a2c": "dt.online.a2c", "ppo": "dt.online.ppo",
-                           "reinvent": "dt.online.reinvent", "dt-online": "dt.online.odt"}
-
-
-def method_module(name: str) -> ModuleType:
-    """The module of a method (it has ``Args`` and ``train``); KeyError for an unknown name."""
-    return importlib.import_module(METHODS[name])
 
 
 def arg(default: Any, help: str) -> Any:

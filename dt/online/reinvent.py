@@ -49,13 +49,15 @@ import numpy as np
 import torch
 
 from dt.online.agents import Budget, Meter, TrainResult, arg, mean_or_nan, one_thread
-from dt.online.env import EnvError, MolEditEnv
+from dt.online.env import DEFAULT_GRAMMAR_SOURCE, EnvError, MolEditEnv
 
 if TYPE_CHECKING:  # dt.generate.policy loads transformers: imported where used (see dt/online/odt.py)
     from dt.generate.policy import Policy
 
 NAME = "reinvent"
-DEFAULT_PRIOR = Path(__file__).resolve().parents[2] / "priors" / "moses"
+# dt.train.prior.DEFAULT_PRIOR, through the environment's copy of it (importing dt.train.prior
+# here would load transformers before online.py parses a flag).
+DEFAULT_PRIOR = DEFAULT_GRAMMAR_SOURCE
 
 
 @dataclass

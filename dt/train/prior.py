@@ -31,6 +31,7 @@ Fine-tuning (:func:`init_from_prior`) builds a conditional model that starts out
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +45,7 @@ from dt.data.sequences import SequenceSpec
 
 DEFAULT_PRIOR = Path(__file__).resolve().parents[2] / "priors" / "moses"
 # The conditional prior of the same molecules (QED, SA, logP, TPSA; terminal rewards):
-# ``--init_from auto`` prefers it whenever a dataset's grammar fits (dt.train.trainer.choose_prior).
+# ``--init_from auto`` prefers it whenever a dataset's grammar fits (:func:`resolve_prior`).
 CONDITIONAL_PRIOR = DEFAULT_PRIOR.parent / "moses-cond"
 
 
@@ -84,6 +85,59 @@ def grammar_misfit(dataset_grammar: dict, prior_grammar: dict) -> list[str]:
         if extra:
             problems.append(f"{' '.join(extra)} as {role}")
     return problems
+
+
+def resolve_prior(init_from: str, objectives: int, grammar: dict | None = None,
+                  priors: Sequence[Path] = (CONDITIONAL_PRIOR, DEFAULT_PRIOR)
+                  ) -> tuple[DecisionTransformerModel | None, Path | None, str]:
+    """What ``--init_from`` means for a dataset with ``objectives`` objectives and the grammar
+    ``grammar``: the prior (loaded), its path and "", or (None, None, why) from scratch. The
+    one place that answers it (training, the workbench and the sweeps ask here).
+
+    "none": from scratch. A path: that prior; PriorError if it cannot be read, if the dataset
+    has no objectives (a return-free dataset trains a prior) or if ``grammar`` does not fit it.
+    "auto": from scratch for a return-free dataset; else the first of ``priors`` (the
+    conditional priors/moses-cond, then the return-free priors/moses) that exists, loads and
+    fits ``grammar``, any but the last passed over silently; the last one missing, or not
+    fitting, is from scratch with the reason, unreadable a PriorError. ``grammar`` None (no
+    dataset yet) checks no fit: it names the prior that a dataset's molecules must fit.
+    """
+    if init_from == "none":
+        return None, None, "from scratch (--init_from none)"
+    if init_from != "auto":
+        if objectives == 0:
+            raise PriorError("--init_from needs a dataset with objectives: a return-free dataset "
+                             "trains a prior from scratch (--init_from none)")
+        path = Path(init_from)
+        prior = load_prior(path)
+        problems = [] if grammar is None else grammar_misfit(grammar,
+                                                             prior.config.metadata["grammar"])
+        if problems:
+            raise PriorError(f"the dataset's grammar does not fit the prior {path}: the prior "
+                             f"lacks {'; '.join(problems)} (rebuild the dataset from molecules "
+                             "the prior's corpus covers, or train with --init_from none)")
+        return prior, path, ""
+    if objectives == 0:
+        return None, None, "from scratch (a return-free dataset trains a prior)"
+    *preferred, last = [Path(p) for p in priors]
+    for path in preferred:
+        if not (path / "model.safetensors").is_file():
+            continue
+        try:
+            prior = load_prior(path)
+        except PriorError:
+            continue  # unreadable: the next prior decides
+        if grammar is None or not grammar_misfit(grammar, prior.config.metadata["grammar"]):
+            return prior, path, ""
+    if not (last / "model.safetensors").is_file():
+        return None, None, f"from scratch (no prior at {last})"
+    prior = load_prior(last)
+    problems = [] if grammar is None else grammar_misfit(grammar,
+                                                         prior.config.metadata["grammar"])
+    if problems:
+        return None, None, (f"from scratch: the dataset's grammar does not fit the prior {last} "
+                            f"(it lacks {'; '.join(problems)})")
+    return prior, last, ""
 
 
 def action_map(dataset_grammar: dict, prior_grammar: dict) -> np.ndarray:

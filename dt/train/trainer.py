@@ -28,6 +28,7 @@ from transformers.trainer_pt_utils import LengthGroupedSampler
 from dt.data.limits import corpus_alerts
 from dt.data.dataset import DatasetMeta, LoadedData, load_training_molecules, save_training_molecules
 from dt.utils.files import write_text_atomic
+from dt.train.checkpoint import check_resumable
 from dt.mdp.grammar import STOP
 from dt.chem.metrics import drift_profile
 from dt.model import DecisionTransformerConfig, DecisionTransformerModel
@@ -35,10 +36,11 @@ from dt.mdp.objectives import ObjectiveSet
 from dt.mdp.proxy import PROXY_DIR, ProxyError, load_proxy
 from dt.surrogates.surrogate import fit_surrogate, save_surrogate
 from dt.surrogates.surrogate import summary as surrogate_summary
-from dt.train.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, PriorError, action_map, grammar_misfit,
-                      init_from_prior, load_prior, merge_normalization, objective_slots,
-                      remap_actions)
+from dt.train.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, action_map, init_from_prior,
+                      merge_normalization, objective_slots, remap_actions, resolve_prior)
+from dt.train.progress import use_progress_bar
 from dt.data.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
+from dt.train.settings import ModelArguments, TrainingDefaults
 
 DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is calibrated
 # Unset --dropout and --learning_rate: from scratch these; fine-tuned from a prior, the prior's
@@ -59,91 +61,9 @@ class TrainingError(RuntimeError):
 
 
 @dataclass
-class ModelArguments:
-    """Size and layout of the Decision Transformer."""
-
-    hidden_size: int = field(default=128, metadata={"help": "Width of every token embedding."})
-    n_layer: int = field(default=4, metadata={"help": "Transformer blocks."})
-    n_head: int = field(default=4, metadata={"help": "Attention heads (must divide hidden_size)."})
-    dropout: float | None = field(default=None, metadata={
-        "help": "Dropout of embeddings and blocks. Default: 0.1 from scratch; fine-tuned from a "
-                "prior, the prior's own (0 for the shipped ones: a dropout it was not trained "
-                "with costs it its held-out likelihood)."})
-    attn_dropout: float = field(default=0.0, metadata={
-        "help": "Dropout of attention weights (non-zero values disable the fused attention "
-                "kernel on CPU)."})
-    token_layout: str = field(default="single", metadata={
-        "help": "'single' (default): one token per step, embed(R̂_t)+embed(s_t)+embed(a_{t-1}), a "
-                "third of the sequence; 'triple': tokens (R̂_t, s_t, a_t) per step, as the original "
-                "Decision Transformer. Single gave lower validation loss and calibration error "
-                "per minute of training (BENCHMARKS.md)."})
-    context_steps: int = field(default=64, metadata={
-        "help": "Steps per training window; episodes longer than this are windowed."})
-    condition_on_returns: bool = field(default=True, metadata={
-        "help": "Feed returns-to-go to the model (false: behaviour cloning, the baseline)."})
-    init_from: str = field(default="auto", metadata={
-        "help": "Start from a prior (priors/moses-cond, conditional, or priors/moses, "
-                "return-free): its weights and grammar, the objectives it shares with the "
-                "dataset keeping its conditioning and the others added at zero, so that the "
-                "model starts out as the prior. 'auto' (default): the shipped conditional prior "
-                "(else the return-free one) when the dataset's grammar fits it and the dataset "
-                "has objectives, else from scratch; 'none': from scratch; a path: that prior (a "
-                "one-line error if the grammar does not fit)."})
-    return_dropout: float = field(default=0.1, metadata={
-        "help": "Probability of replacing a training sequence's return by a learned null "
-                "return, so that one model is conditional and unconditional (needed for "
-                "generate.py --guidance; 0 turns it off). Default 0.1."})
-    center_returns: bool = field(default=True, metadata={
-        "help": "For objectives whose return-to-go is held at the final value (terminal "
-                "rewards, measured values), subtract the mean final return before scaling, so "
-                "that the model's return input is centred on 0 (false: scaled only, as "
-                "before this option; dense returns are never centred)."})
-    objective_dropout: float = field(default=0.0, metadata={
-        "help": "Probability of masking each objective of a training sequence on its own "
-                "(STGG+-style), so that the model conditions on any subset of its objectives: "
-                "how a conditional prior is trained (priors/train_moses_cond.sh uses 0.5, "
-                "which makes every subset equally likely). Default 0."})
-    return_lr_scale: float | None = field(default=None, metadata={
-        "help": "Learning-rate multiplier of the return embedding (and null return), to let a "
-                "fine-tuned prior's new return input learn faster than its trunk. Default: 1, "
-                "but 20 when fine-tuning at the default learning rate and the dataset has an "
-                "objective the prior does not condition on (its return weights start at zero: "
-                "they learn at 6e-4, the trunk at 3e-5)."})
-    top_fraction: float = field(default=1.0, metadata={
-        "help": "Train on this best fraction (0 < f <= 1) of training trajectories: ranked by "
-                "the mean over objectives of return / p95, each in its own direction (lower "
-                "SA counts as better). 0.1 with --condition_on_returns false is behaviour "
-                "cloning on the top 10%% (the quality bench's BC)."})
-
-
-@dataclass
-class DTTrainingArguments(TrainingArguments):
-    """Hugging Face ``TrainingArguments`` with defaults that suit a small Decision
-    Transformer on two CPU cores (every standard flag still works)."""
-
-    output_dir: str = field(default="runs/default", metadata={"help": "Where the model goes."})
-    learning_rate: float | None = field(default=None, metadata={
-        "help": "Peak AdamW learning rate. Default: 6e-4 from scratch, 3e-5 fine-tuned from a "
-                "prior (a larger peak undoes what the prior learned; BENCHMARKS.md)."})
-    weight_decay: float = field(default=0.1, metadata={"help": "AdamW weight decay."})
-    warmup_steps: float = field(default=0.05, metadata={"help": "Warm-up steps (or fraction)."})
-    lr_scheduler_type: str = field(default="cosine", metadata={"help": "Learning-rate schedule."})
-    per_device_train_batch_size: int = field(default=64, metadata={"help": "Batch per device."})
-    per_device_eval_batch_size: int = field(default=128, metadata={"help": "Eval batch."})
-    max_steps: int = field(default=1200, metadata={
-        "help": "Optimiser steps (overrides epochs); BENCHMARKS.md (\"Main job\") gives the "
-                "default's time."})
-    eval_strategy: str = field(default="steps", metadata={"help": "When to evaluate."})
-    eval_steps: float = field(default=300, metadata={"help": "Evaluate every N steps."})
-    save_steps: float = field(default=300, metadata={"help": "Checkpoint every N steps."})
-    save_total_limit: int | None = field(default=2, metadata={"help": "Checkpoints kept."})
-    logging_steps: float = field(default=25, metadata={"help": "Log every N steps."})
-    train_sampling_strategy: str = field(default="group_by_length", metadata={
-        "help": "'group_by_length' batches episodes of similar length (less padding).",
-        "choices": ["random", "sequential", "group_by_length", "batch_rebalance"]})
-    max_grad_norm: float = field(default=1.0, metadata={"help": "Gradient clipping."})
-    dataloader_pin_memory: bool = field(default=False, metadata={
-        "help": "Pin host memory (only useful with a GPU)."})
+class DTTrainingArguments(TrainingDefaults, TrainingArguments):
+    """Hugging Face ``TrainingArguments`` with the defaults of
+    :class:`dt.train.settings.TrainingDefaults` (every standard flag still works)."""
 
 
 # -- model --------------------------------------------------------------------------------------
@@ -178,13 +98,11 @@ def build_model(data: LoadedData, args: ModelArguments, spec: SequenceSpec
     meta = data.meta
     max_length = int(meta.grammar.get("max_length", 60))
     return_dim = len(meta.objectives["objectives"])
-    if return_dim == 0 and args.token_layout != "single":
-        raise TrainingError("a return-free dataset (a prior's) trains with --token_layout single")
     config = DecisionTransformerConfig(
         state_dim=int(meta.features["dim"]), num_actions=len(meta.grammar["tokens"]),
         return_dim=return_dim, hidden_size=args.hidden_size,
         n_layer=args.n_layer, n_head=args.n_head, max_timestep=max_length + 2,
-        context_steps=args.context_steps, token_layout=args.token_layout,
+        context_steps=args.context_steps,
         dropout=SCRATCH_DROPOUT if args.dropout is None else args.dropout,
         attn_dropout=args.attn_dropout, return_dropout=args.return_dropout,
         objective_dropout=args.objective_dropout,
@@ -203,37 +121,13 @@ def choose_prior(init_from: str, meta: DatasetMeta
     others from its unconditional model, and it fine-tuned better than the return-free prior
     on dense QED and logP data too (BENCHMARKS.md, "Conditional prior"). Else the shipped
     return-free prior (priors/moses) when the grammar fits, else from scratch. Raises
-    PriorError for an explicit path that cannot be read or does not fit.
+    PriorError for an explicit path that cannot be read or does not fit
+    (:func:`dt.train.prior.resolve_prior` decides all of it).
     """
-    k = len(meta.objectives.get("objectives", []))
-    if init_from == "none":
-        return None, "from scratch (--init_from none)", None
-    auto = init_from == "auto"
-    if auto and k and (CONDITIONAL_PRIOR / "model.safetensors").is_file():
-        try:
-            prior = load_prior(CONDITIONAL_PRIOR)
-        except PriorError:
-            prior = None  # unreadable: the return-free prior below decides
-        fits = prior is not None and not grammar_misfit(meta.grammar,
-                                                        prior.config.metadata["grammar"])
-        if fits:
-            return prior, _prior_note(prior, CONDITIONAL_PRIOR, meta), str(CONDITIONAL_PRIOR)
-    path = DEFAULT_PRIOR if auto else Path(init_from)
-    if auto and (k == 0 or not (path / "model.safetensors").is_file()):
-        return None, ("from scratch (a return-free dataset trains a prior)" if k == 0
-                      else f"from scratch (no prior at {path})"), None
-    if k == 0:
-        raise PriorError("--init_from needs a dataset with objectives: a return-free dataset "
-                         "trains a prior from scratch (--init_from none)")
-    prior = load_prior(path)
-    problems = grammar_misfit(meta.grammar, prior.config.metadata["grammar"])
-    if problems:
-        if auto:
-            return None, (f"from scratch: the dataset's grammar does not fit the prior {path} "
-                          f"(it lacks {'; '.join(problems)})"), None
-        raise PriorError(f"the dataset's grammar does not fit the prior {path}: the prior "
-                         f"lacks {'; '.join(problems)} (rebuild the dataset from molecules the "
-                         "prior's corpus covers, or train with --init_from none)")
+    prior, path, why = resolve_prior(init_from, len(meta.objectives.get("objectives", [])),
+                                     meta.grammar, priors=(CONDITIONAL_PRIOR, DEFAULT_PRIOR))
+    if prior is None:
+        return None, why, None
     return prior, _prior_note(prior, path, meta), str(path)
 
 
@@ -358,9 +252,12 @@ class _CheckpointCallback(TrainerCallback):
 
 
 class TimeBudgetCallback(TrainerCallback):
-    """Stops training once ``seconds`` of wall time have passed (for equal-time comparisons)."""
+    """Stops training once ``seconds`` of wall time have passed (for equal-time comparisons).
+    TrainingError for a budget that is not positive."""
 
     def __init__(self, seconds: float):
+        if not seconds > 0:  # also NaN; a budget of none would train one step and stop
+            raise TrainingError(f"--max_minutes must be positive, got {seconds / 60:g}")
         self.seconds = seconds
         self.start: float | None = None
 
@@ -406,6 +303,9 @@ class TrainResult:
     best_step: int | None = None  # the step whose weights were kept (best-model selection)
     init: str = ""  # how the weights started: from scratch or from which prior, and why
     surrogate: dict | None = None  # dt.surrogates.surrogate.summary of the screen's regressor, if fitted
+    # wall seconds of each stage: {"training", "surrogate"} (also metadata["stage_seconds"];
+    # dt.generate.calibration adds "calibration" there)
+    stage_seconds: dict = field(default_factory=dict)
 
 
 def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArguments,
@@ -415,8 +315,22 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
 
     A ``--proxy`` dataset's ``proxy/`` is copied into the model directory. Raises
     NonFiniteLossError (nothing more is saved) when the loss stops being finite, TrainingError
-    (before any training) when the dataset's proxy is corrupt.
+    (before any training) when the dataset's proxy is corrupt, ``max_steps`` is 0, or the
+    checkpoint to resume from is damaged (``dt.train.checkpoint.check_resumable``: the message
+    names the file, and an earlier checkpoint that resumes).
     """
+    if args.max_steps == 0:  # Trainer would train for an epoch's worth, unasked
+        raise TrainingError("--max_steps must be at least 1 (or -1: train for "
+                            "--num_train_epochs)")
+    if resume_from_checkpoint:  # checked whole before any work; True: the newest, as Trainer
+        ckpt = (last_checkpoint(args.output_dir) if resume_from_checkpoint is True
+                else resume_from_checkpoint)
+        if ckpt is None:
+            raise TrainingError(f"no checkpoint to resume from in {args.output_dir}")
+        try:
+            check_resumable(ckpt)
+        except ValueError as err:
+            raise TrainingError(str(err)) from None
     # A --proxy dataset's proxy goes with the model (generate.py loads it from there); it is
     # read, and so checked, before any training: a corrupt one stops here.
     try:
@@ -472,7 +386,10 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
         callbacks=[_CheckpointCallback(data.train.smiles, prior_molecules, proxy),
                    *(callbacks or [])])
     trainer.return_lr_scale = return_lr_scale
+    use_progress_bar(trainer)  # one bar with step/total and time left, not printed log dicts
+    started = time.perf_counter()
     out = trainer.train(resume_from_checkpoint=resume_from_checkpoint)
+    stages = {"training": round(time.perf_counter() - started, 1)}
     evals = [r for r in trainer.state.log_history if "eval_loss" in r]
     # best_global_step is recent (transformers >= 4.51); older ones name the checkpoint only
     best = None
@@ -498,8 +415,12 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
     model.config.metadata["corpus_alerts"] = corpus_alerts(data.train.smiles, args.seed)
     # generate.py --rerank's screen (dt.surrogates.surrogate): kernel ridge, under a minute, no objective
     # call; by the process that saves the model only (under torchrun the others need none)
+    started = time.perf_counter()
     surrogate = (fit_surrogate(data, ObjectiveSet.from_json(data.meta.objectives).names)
                  if trainer.is_world_process_zero() else None)
+    if surrogate is not None:
+        stages["surrogate"] = round(time.perf_counter() - started, 1)
+    model.config.metadata["stage_seconds"] = stages
     model.config.metadata.pop("surrogate", None)  # a prior's is not this model's
     if surrogate is not None:
         model.config.metadata["surrogate"] = surrogate_summary(surrogate)
@@ -513,15 +434,14 @@ def train(data: LoadedData, model_args: ModelArguments, args: DTTrainingArgument
             shutil.rmtree(Path(args.output_dir) / PROXY_DIR, ignore_errors=True)
         save_surrogate(surrogate, args.output_dir)  # None: an earlier one is removed
         write_log(trainer.state.log_history, args.output_dir)
-    steps_per_window = model.config.tokens_per_step
-    tokens = float(np.mean(train_ds.lengths)) * steps_per_window
+    tokens = float(np.mean(train_ds.lengths))  # one token a step
     samples_per_s = out.metrics.get("train_samples_per_second", float("nan"))
     return TrainResult(
         output_dir=args.output_dir, train_loss=float(out.training_loss), eval=metrics,
         steps=int(trainer.state.global_step), train_runtime_s=out.metrics.get("train_runtime", 0.0),
         tokens_per_s=samples_per_s * tokens, parameters=model.num_parameters(),
         best_step=best or None, init=note,
-        surrogate=model.config.metadata.get("surrogate"))
+        surrogate=model.config.metadata.get("surrogate"), stage_seconds=dict(stages))
 
 
 def write_log(log_history: list[dict], output_dir: str | Path) -> Path | None:

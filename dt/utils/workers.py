@@ -5,6 +5,9 @@
   depend on scheduling.
 - :class:`WorkerPool`: persistent workers, one pipe each, for many small batches (scoring
   during rollouts); :meth:`WorkerPool.submit` returns a :class:`Pending` with ``result()``.
+
+Workers of both die with the process that started them, however it ends (kill -9 included):
+an orphan blocked on a pipe would otherwise hold its memory for ever (:func:`die_with_parent`).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 import weakref
 from collections.abc import Callable, Iterable, Iterator
@@ -21,7 +25,10 @@ from typing import Any
 
 
 def chunked(items: Iterable, size: int) -> Iterator[list]:
-    """Consecutive lists of ``size`` items (the last one shorter)."""
+    """Consecutive lists of ``size`` items (the last one shorter). ValueError for a size
+    below 1 (it would end the stream at once, as if it were empty)."""
+    if size < 1:
+        raise ValueError(f"chunk size must be at least 1, got {size}")
     it = iter(items)
     while chunk := list(islice(it, size)):
         yield chunk
@@ -29,6 +36,52 @@ def chunked(items: Iterable, size: int) -> Iterator[list]:
 
 class WorkerDied(RuntimeError):
     """A worker process died on one item (RDKit crashed on a molecule, say)."""
+
+
+PARENT_POLL_S = 0.5  # how often a worker's watchdog looks for its parent
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(parent: int, parent_main_thread: int | None = None) -> None:
+    """In a worker process: make it end when ``parent`` (the pid of the process that
+    started it) dies, however that dies. Two ways, because neither covers every case:
+
+    - Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, immediate even while the worker is busy in
+      C code that holds the GIL. The kernel ties it to the parent *thread* that forked the
+      worker, so it is set only when that was the parent's main thread (whose end is the
+      process's end): ``parent_main_thread`` is that thread's ident, which a forked child
+      keeps as its own.
+    - Everywhere: a daemon thread that exits the worker once its parent pid changes (the
+      orphan is re-parented), within :data:`PARENT_POLL_S` seconds.
+
+    Exits at once if the parent is already gone."""
+    if os.getppid() != parent:
+        os._exit(1)
+    if sys.platform.startswith("linux") and parent_main_thread == threading.get_ident():
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no libc prctl: the watchdog alone
+            pass
+        if os.getppid() != parent:  # it died between the check above and prctl
+            os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent,), name="parent-watchdog",
+                     daemon=True).start()
+
+
+def _watch_parent(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(PARENT_POLL_S)
+    os._exit(1)  # the whole worker, whatever its main thread is doing
+
+
+def _start_pool_worker(parent: int, parent_main_thread: int, initializer: Callable | None,
+                       initargs: tuple) -> None:
+    """A ``pool_map`` worker's initializer: tie it to its parent, then the caller's."""
+    die_with_parent(parent, parent_main_thread)
+    if initializer is not None:
+        initializer(*initargs)
 
 
 def pool_map(fn: Callable[[list], list], chunks: Iterable[list], workers: int,
@@ -49,8 +102,10 @@ def pool_map(fn: Callable[[list], list], chunks: Iterable[list], workers: int,
     ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
 
     def new_pool() -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer,
-                                   initargs=initargs)
+        return ProcessPoolExecutor(max(1, workers), mp_context=ctx,
+                                   initializer=_start_pool_worker,
+                                   initargs=(os.getpid(), threading.main_thread().ident,
+                                             initializer, initargs))
 
     def one_by_one(chunk: list) -> list:
         out = []
@@ -110,10 +165,14 @@ class WorkerError(RuntimeError):
     """A worker process died, or a task raised in it."""
 
 
-def _serve(conn: Any, fn: Callable, state: Any) -> None:
+def _serve(conn: Any, fn: Callable, state: Any, parent: int | None = None,
+           parent_main_thread: int | None = None) -> None:
     """A worker's loop: a task tuple in, ("ok", fn(state, *task)) or ("error", message) out,
-    until None or the pipe closes (the main process closed it, or died)."""
+    until None or the pipe closes (the main process closed it, or died). With ``parent``, the
+    worker also dies with that process (:func:`die_with_parent`), even mid-task."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    if parent is not None:
+        die_with_parent(parent, parent_main_thread)
     while True:
         try:
             task = conn.recv()
@@ -168,9 +227,10 @@ class Pending:
 class WorkerPool:
     """``n`` persistent worker processes that run ``fn(state, *task)``; ``state`` is given to
     each worker once, at start; ``error`` is the exception class raised on failure, ``what``
-    names the workers in its messages and ``hint`` ends them. Any exception while talking to them (a dead worker, or Ctrl-C
-    mid-message) leaves the pool unusable: close it and start another. Dropping the pool (or
-    the death of this process) closes the pipes, and the workers exit."""
+    names the workers in its messages and ``hint`` ends them. Any exception while talking to
+    them (a dead worker, or Ctrl-C mid-message) leaves the pool unusable: close it and start
+    another. Dropping the pool closes the pipes, and the workers exit; the death of this
+    process ends them too, even mid-task (:func:`die_with_parent`)."""
 
     def __init__(self, n: int, fn: Callable, state: Any, error: type[Exception] = WorkerError,
                  what: str = "worker", hint: str = ""):
@@ -191,7 +251,9 @@ class WorkerPool:
             for _ in range(n):
                 parent, child = ctx.Pipe()
                 self.conns.append(parent)
-                proc = ctx.Process(target=_serve, args=(child, fn, state), daemon=True)
+                proc = ctx.Process(target=_serve, daemon=True,
+                                   args=(child, fn, state, os.getpid(),
+                                         threading.main_thread().ident))
                 try:
                     proc.start()
                 finally:

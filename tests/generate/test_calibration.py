@@ -247,3 +247,52 @@ def test_temperature_and_guidance_are_chosen_together(tiny_guided_model):
     assert (t, w) == min(grid, key=key.get)
     assert chosen["guidance"]["mad"] == {v: grid[(t, v)]["mad"] for v in (1.0, 4.0)}
     assert chosen["temperature"]["mad"] == {v: grid[(v, w)]["mad"] for v in temps}
+
+
+def test_a_run_killed_while_calibrating_is_refused_until_a_resume_finishes_it(
+        tiny_model, tiny_dataset, tmp_path, monkeypatch):
+    """kill -9 during train.py's calibration leaves config.json, weights and surrogate/: the
+    checkpoint says its calibration started, so it is refused; re-running train.py with
+    --resume_from_checkpoint last (here its two calls: train, then calibrate_on_data) goes on
+    from the last checkpoint, trains no further step and finishes it."""
+    from safetensors.torch import load_file
+
+    from dt.data.dataset import load_trajectories
+    from dt.generate import calibration
+    from dt.generate.policy import CALIBRATION_FINISHED, SamplingError
+    from dt.train.trainer import DTTrainingArguments, ModelArguments, last_checkpoint, train
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_model, run)
+    data = load_trajectories(str(tiny_dataset))
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt  # the process ends here: nothing after it is written
+
+    monkeypatch.setattr(calibration, "choose_sampling", killed)
+    with pytest.raises(KeyboardInterrupt):
+        calibration.calibrate_on_data(run, data, 3)
+    monkeypatch.undo()
+    with pytest.raises(SamplingError, match="stopped while calibrating.*--resume_from_checkpoint"):
+        Policy.load(run)
+    # the same arguments as the run's (conftest._train_tiny), resumed from its last checkpoint
+    args = DTTrainingArguments(output_dir=str(run), max_steps=6, eval_steps=3, save_steps=3,
+                               logging_steps=1, per_device_train_batch_size=16, seed=0,
+                               disable_tqdm=True, report_to="none")
+    result = train(data, ModelArguments(hidden_size=32, n_layer=2, n_head=2, init_from="none",
+                                        return_dropout=0.0), args,
+                   resume_from_checkpoint=last_checkpoint(run))
+    assert result.steps == 6
+    calibration.calibrate_on_data(run, data, 3)
+    sampling = Policy.load(run).metadata["sampling"]
+    assert sampling["calibration"] == CALIBRATION_FINISHED and sampling["calibrated"]
+    before, after = load_file(tiny_model / "model.safetensors"), load_file(run / "model.safetensors")
+    assert all(torch.equal(before[k], after[k]) for k in before)  # no step was trained again
+
+
+def test_calibration_on_no_target_is_an_error(tiny_model, tiny_dataset):
+    from dt.data.dataset import load_trajectories
+    from dt.generate.calibration import calibrate_on_data
+
+    with pytest.raises(ValueError, match="calibration needs at least 1 target, got -1"):
+        calibrate_on_data(tiny_model, load_trajectories(str(tiny_dataset)), -1)

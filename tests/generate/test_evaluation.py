@@ -202,27 +202,17 @@ def test_evaluate_a_checkpoint(tiny_model, tiny_dataset, tiny_dataset_multi):
         evaluation.evaluate(tiny_model, tiny_dataset_multi, per_target=1)
 
 
-def test_prepare_screen_refits_a_surrogate_that_predates_the_descriptors(tiny_model,
-                                                                          tiny_dataset):
+def test_prepare_screen_fits_a_surrogate_only_where_the_model_has_none(tiny_model,
+                                                                      tiny_dataset):
     from dt.data.dataset import load_trajectories
-    from dt.surrogates.kernel import KernelConfig, featurize, fit_kernel
     from dt.generate.policy import Policy
-    from dt.surrogates.surrogate import predates_descriptors
 
     policy, data = Policy.load(tiny_model), load_trajectories(tiny_dataset)
-    assert policy.surrogate is not None and not predates_descriptors(policy.surrogate)
+    own = policy.surrogate
+    assert own is not None
     assert not [line for line in evaluation.prepare_screen(policy, data) if "surrogate" in line]
-    # as a version-1 file loads: no linear part, and a fit record without the weight
-    smiles = data.train.smiles
-    old = fit_kernel(featurize(smiles), data.train.returns, policy.names, featurize(smiles),
-                     data.train.returns, KernelConfig(descriptor_weight=0))
-    del old.info["fit"]["descriptor_weight"]
-    policy.surrogate = old
+    assert policy.surrogate is own
+    policy.surrogate = None
     lines = evaluation.prepare_screen(policy, data)
-    assert any("predates the surrogate's descriptors" in line for line in lines)
-    assert policy.surrogate.linear is not None and not predates_descriptors(policy.surrogate)
-    # one fitted without descriptors on purpose is kept
-    policy.surrogate = fit_kernel(featurize(smiles), data.train.returns, policy.names,
-                                  featurize(smiles), data.train.returns,
-                                  KernelConfig(descriptor_weight=0))
-    assert not [line for line in evaluation.prepare_screen(policy, data) if "surrogate" in line]
+    assert any(line.startswith("surrogate fitted from the dataset") for line in lines)
+    assert policy.surrogate is not None and policy.surrogate.linear is not None

@@ -170,9 +170,8 @@ def test_open_loop_holds_the_return_to_go_and_uniform_policy_is_legal(policy):
             g.apply(state, a)
 
 
-@pytest.mark.parametrize("layout", ["triple", "single"])
 @pytest.mark.slow
-def test_cached_equals_uncached_in_both_layouts(policy, layout):
+def test_cached_equals_uncached(policy):
     import copy
 
     import torch
@@ -180,7 +179,6 @@ def test_cached_equals_uncached_in_both_layouts(policy, layout):
     from dt.model import DecisionTransformerModel
 
     config = copy.deepcopy(policy.model.config)
-    config.token_layout = layout
     torch.manual_seed(0)
     other = copy.copy(policy)
     other.model = DecisionTransformerModel(config).eval()

@@ -114,18 +114,19 @@ def test_rerank_draws_k_candidates_a_compound_and_says_so(tiny_model, tmp_path, 
     assert code == 0 and ("by expected distance to the target (the prediction and 0.5 x its "
                           "uncertainty)") in cap.out
     assert "preferring" not in cap.out and "predates" not in cap.out
-    # a model whose surrogate predates the descriptors (format 1) screens with it, and says so
-    from conftest import save_version1_surrogate
+    # a model whose surrogate an older molDT wrote (format 1) is one line naming train.py
+    from dt.surrogates.kernel import CONFIG
     from dt.surrogates.surrogate import SURROGATE_DIR
 
     v1 = tmp_path / "v1"
     shutil.copytree(tiny_model, v1, ignore=shutil.ignore_patterns("checkpoint-*"))
-    smiles = ["CCO", "CCN", "c1ccccc1", "CC(=O)O", "CCCC", "OCCO"] * 4
-    y = np.arange(len(smiles), dtype=float)[:, None] / len(smiles)
-    save_version1_surrogate(v1 / SURROGATE_DIR, smiles, y, ["qed"])
+    config = json.loads((v1 / SURROGATE_DIR / CONFIG).read_text())
+    (v1 / SURROGATE_DIR / CONFIG).write_text(json.dumps({**config, "version": 1}))
     code, cap = _main(capsys, "--model", str(v1), "--target", "0.7", "--num", "2",
                       "--max_steps", "20", "--workers", "0")
-    assert code == 0 and "best of 8" in cap.out and "predates the surrogate's descriptors" in cap.out
+    assert code == 2 and "older molDT (format 1)" in cap.err
+    assert f"python train.py --dataset DATASET --output_dir {v1}" in cap.err
+    assert cap.err.count("\n") == 1 and not cap.out
     # a model without a surrogate (trained before the screen) samples as before
     old = tmp_path / "old"
     shutil.copytree(tiny_model, old, ignore=shutil.ignore_patterns("checkpoint-*"))

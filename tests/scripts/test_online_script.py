@@ -120,7 +120,7 @@ def test_online_py_runs_ppo_end_to_end_in_a_subprocess(tmp_path):
     (["--objective", "nonsense"], "unknown score 'nonsense'"),
     (["--start", "C.C"], "invalid start"),
     (["--method", "a2c", "--n_steps", "0"], "--n_steps must be at least 1"),
-    (["--method", "reinforce", "--clip_range", "0.1"], "unrecognized arguments"),
+    (["--method", "reinforce", "--clip_range", "0.1"], "unrecognized argument --clip_range"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     assert _main([*argv, "--out", str(tmp_path / "out")]) == 2

@@ -198,6 +198,50 @@ def test_out_of_range_model_flags_are_one_line_errors(capsys, tmp_path, flags, m
     assert message in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--max_steps", "0"], "--max_steps must be at least 1 (or -1: train for --num_train_epochs)"),
+    (["--max_minutes", "-1"], "--max_minutes must be positive, got -1"),
+    (["--max_minutes", "nan"], "--max_minutes must be positive, got nan"),
+    (["--eval_episodes", "0"], "cannot sample 0 episodes: need at least 1 (--eval_episodes"),
+])
+def test_out_of_range_training_numbers_are_one_line_errors(tiny_dataset, capsys, tmp_path,
+                                                          flags, message):
+    out = tmp_path / "o"
+    code = load_script("train.py").main([*TINY, "--dataset", str(tiny_dataset),
+                                         "--output_dir", str(out), *flags])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0] == f"error: {lines[0][7:]}", lines
+    assert message in lines[0], lines
+    assert not (out / "model.safetensors").exists()  # refused before any training
+
+
+def test_time_budget_and_max_steps_are_checked_where_they_are_used(tiny_dataset, tmp_path):
+    from dt.train.trainer import TimeBudgetCallback, TrainingError
+
+    for minutes in (0, -1, float("nan")):
+        with pytest.raises(TrainingError, match="--max_minutes must be positive"):
+            TimeBudgetCallback(60 * minutes)
+    assert TimeBudgetCallback(0.5).seconds == 0.5
+    args = DTTrainingArguments(output_dir=str(tmp_path / "o"), max_steps=0, report_to="none")
+    with pytest.raises(TrainingError, match="--max_steps must be at least 1"):
+        train(load_trajectories(str(tiny_dataset)), ModelArguments(), args)
+
+
+def test_resuming_from_a_damaged_checkpoint_names_the_file_and_an_earlier_one(
+        tiny_model, tiny_dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_model, run)
+    optimizer = run / "checkpoint-6" / "optimizer.pt"
+    optimizer.write_bytes(optimizer.read_bytes()[:100])  # truncated, as by a full disk
+    code = load_script("train.py").main([*TINY, "--dataset", str(tiny_dataset),
+                                         "--output_dir", str(run),
+                                         "--resume_from_checkpoint", "last"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, lines
+    assert f"cannot resume from {run / 'checkpoint-6'}: its optimizer.pt is damaged" in lines[0]
+    assert f"--resume_from_checkpoint {run / 'checkpoint-3'} resumes from an earlier one" in lines[0]
+
+
 @pytest.mark.slow
 def test_help_works():
     r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], capture_output=True,
