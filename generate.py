@@ -21,8 +21,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
 from dt.generate.config import GenerationConfig  # noqa: E402
-from dt.utils.cli import (Group, Parser, UsageError, answer_early, cap_workers,  # noqa: E402
-                          output_problem, quiet_interrupts, run, usage_error)
+from dt.utils.cli import cap_workers, output_problem, quiet_interrupts, run  # noqa: E402
+from dt.utils.parser import Group, Parser, UsageError, answer_early, usage_error  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
 MAX_NUM = 100_000  # compounds a run: a larger request is an error before anything is allocated

@@ -29,8 +29,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
 from dt.online.methods import METHODS, method_module  # noqa: E402
-from dt.utils.cli import (HELP_MARKDOWN, Group, Parser, UsageError, answer_early,  # noqa: E402
-                          output_problem, quiet_interrupts, run, usage_error)
+from dt.utils.cli import output_problem, quiet_interrupts, run  # noqa: E402
+from dt.utils.parser import (HELP_MARKDOWN, Group, Parser, UsageError, answer_early,  # noqa: E402
+                             usage_error)
 
 DEFAULT_METHOD = "ppo"
 ENV_STEPS_PER_CALL = 100  # the default cap on environment steps: this many per budgeted call
@@ -119,8 +120,11 @@ def parse(argv: list[str] | None) -> tuple[OnlineArguments, object]:
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
-    if "--method" not in sys.argv and not any(a.startswith("--method=") for a in sys.argv):
-        answer_early(build_parser(), parse=False)  # --help before torch loads
+    # --help before torch loads; a method's flags (and --help_markdown, which lists every
+    # method's) need its module, which imports torch: parse() answers them
+    if HELP_MARKDOWN not in sys.argv and "--method" not in sys.argv and not any(
+            a.startswith("--method=") for a in sys.argv):
+        answer_early(build_parser(), parse=False)
 
 
 def _fail(msg: str) -> int:

@@ -4,7 +4,7 @@
     python train.py --dataset data/qed-traj --output_dir runs/qed
 
 With no flags: trains a small model on the embedded default dataset (building it first if
-it is missing) for a few minutes (BENCHMARKS.md, "Main job"). Every Hugging Face TrainingArguments
+it is missing) for a few minutes (docs/training.md). Every Hugging Face TrainingArguments
 flag works (--max_steps, --num_train_epochs, --learning_rate, --per_device_train_batch_size,
 --seed, --report_to, --resume_from_checkpoint, ...). Several processes: launch this same
 script with `torchrun --nproc_per_node N train.py ...` or `accelerate launch train.py ...`.
@@ -23,12 +23,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 from dt.generate.config import (CALIBRATION_MOLECULES, DEFAULT_RERANK,  # noqa: E402
                                 DEFAULT_SCREEN_DRAWS, GENERATION_CONFIG, save_model_file)
 from dt.train.settings import ModelArguments, TrainingDefaults  # noqa: E402
-from dt.utils.cli import (Group, Parser, UsageError, answer_early, interrupt_code,  # noqa: E402
-                          output_problem, quiet_interrupts, run, usage_error)
+from dt.utils.cli import interrupt_code, output_problem, quiet_interrupts, run  # noqa: E402
+from dt.utils.parser import Group, Parser, UsageError, answer_early, usage_error  # noqa: E402
 
 DEFAULT_DATASET = "data/default-traj"
 PRESETS = {
-    # Trains to a plateau of validation loss on the default dataset (see README).
+    # Long enough for the default dataset's validation loss to stop falling, which the default
+    # budget is not (docs/levers.md, "Training to a plateau").
     "plateau": {"max_steps": 10000, "eval_steps": 500, "save_steps": 500},
 }
 
@@ -52,9 +53,9 @@ class ScriptArguments:
         "help": "With calibration: also fit a target map, kept where it lowers the calibration "
                 "error significantly. The map (dt.generate.target_map) says which return to "
                 "condition on so that the mean achieved value meets a target; it is fitted on "
-                "as many more validation returns. Off by default: on logP it lowered MAD by "
-                "12%% but cost uniqueness and SA; on the main job's QED it was noise "
-                "(BENCHMARKS.md)."})
+                "as many more validation returns. Off by default: where it lowers the error it "
+                "costs uniqueness and SA, and where the achieved value hardly rises with the "
+                "return it is noise (docs/levers.md)."})
     max_minutes: float | None = field(default=None, metadata={
         "help": "Stop training after this many minutes of wall time. The model is saved as "
                 "after the last step; for equal-time comparisons and fixed budgets."})

@@ -3,7 +3,7 @@
 the best trials by calibration error.
 
     python tune.py --dataset data/qed-traj --output_dir runs/qed-tune --num_samples 16
-    python tune.py --address auto ...   # on a Ray cluster (README.md, "Running on a cluster")
+    python tune.py --address auto ...   # on a Ray cluster (docs/cluster.md)
 
 Writes best_config.json, best_model/ (a checkpoint for generate.py), results.csv and
 curves.png under --output_dir; run it again with the same --output_dir to resume an
@@ -18,27 +18,31 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.utils.cli import HelpFormatter, interrupt_code, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import interrupt_code, quiet_interrupts, run  # noqa: E402
+from dt.utils.parser import Group, Parser, UsageError, usage_error  # noqa: E402
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
 
-from transformers import HfArgumentParser  # noqa: E402
-
+# SweepConfig borrows fields of DTTrainingArguments, so reading the command line, --help
+# included, waits for transformers to load.
+from dt.campaign.sweeps import SweepConfig, TuneError, best_config_line, run_sweep  # noqa: E402
 from dt.data.corpus import BuildError  # noqa: E402
 from dt.train.prior import PriorError  # noqa: E402
 from dt.train.trainer import TrainingError  # noqa: E402
-from dt.campaign.sweeps import SweepConfig, TuneError, best_config_line, run_sweep  # noqa: E402
+
+
+def build_parser() -> Parser:
+    """tune.py's command line: SweepConfig."""
+    return Parser("tune.py", [Group(SweepConfig, "the sweep (SweepConfig)")],
+                  description=__doc__.split("\n\n")[0])
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = HfArgumentParser(SweepConfig, description=__doc__.split("\n\n")[0],
-                              formatter_class=HelpFormatter)
     try:
-        (cfg,) = parser.parse_args_into_dataclasses(args=argv)
-    except ValueError as err:
-        print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
-        return 2
+        (cfg,) = build_parser().parse(argv)
+    except UsageError as err:
+        return usage_error(err)
     if importlib.util.find_spec("ray") is None:
         print('error: tune.py needs Ray Tune: pip install -e ".[ray]"', file=sys.stderr)
         return 2

@@ -24,8 +24,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.utils.cli import (Commands, Group, Parser, UsageError, answer_early,  # noqa: E402
-                          cap_workers, quiet_interrupts, run, usage_error)
+from dt.utils.cli import cap_workers, quiet_interrupts, run  # noqa: E402
+from dt.utils.parser import (Commands, Group, Parser, UsageError, answer_early,  # noqa: E402
+                             usage_error)
 from dt.utils.settings import arg  # noqa: E402
 
 DIR_HELP = "The workbench directory."
@@ -123,7 +124,7 @@ def _with_settings(name: str, cls: type, **group) -> callable:
 
 def build_parser() -> Commands:
     """workbench.py's command line: one command each, its settings a dataclass above."""
-    plain = {name: (cls.__doc__.split("\n\n")[0].replace("\n", ""),
+    plain = {name: (" ".join(cls.__doc__.split("\n\n")[0].split()),  # one line
                     Parser(f"workbench.py {name}", [Group(cls, name)]))
              for name, cls in (("suggest", SuggestArguments), ("observe", ObserveArguments),
                                ("retract", RetractArguments), ("status", StatusArguments))}

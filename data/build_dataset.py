@@ -16,8 +16,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
 
 from dt.data.settings import BuildConfig  # noqa: E402
-from dt.utils.cli import (Group, Parser, UsageError, answer_early, cap_workers,  # noqa: E402
-                          interrupt_code, output_problem, quiet_interrupts, run, usage_error)
+from dt.utils.cli import (cap_workers, interrupt_code, output_problem,  # noqa: E402
+                          quiet_interrupts, run)
+from dt.utils.parser import Group, Parser, UsageError, answer_early, usage_error  # noqa: E402
 
 
 def build_parser() -> Parser:

@@ -6,7 +6,6 @@ before RDKit or torch load. The build itself is ``dt.data.builder``.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,8 +34,9 @@ class BuildConfig:
                               "large corpus, as the conditional prior's second stage.")
     augment: int = arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
                        "seeded random ones (data augmentation).")
-    workers: int = arg(min(2, os.cpu_count() or 1), "Worker processes for encoding, scoring "
-                       "and featurising (the output does not depend on it).")
+    workers: int = arg(2, "Worker processes for encoding, scoring and featurising (the "
+                       "output does not depend on it; more than the cores available are "
+                       "capped at them).")
     seed: int = arg(0, "Seed for random orderings and the train/validation split.")
     val_fraction: float = arg(0.05, "Fraction of molecules in the validation split.")
     max_length: int = arg(60, "Longest SELFIES (in tokens) accepted; longer molecules are "

@@ -1,17 +1,36 @@
-"""The scripts' shared entry point: exit codes, and Ctrl-C or SIGTERM as one line."""
+"""The scripts' shared entry point: exit codes, Ctrl-C or SIGTERM as one line, and the
+parser's names still importable from here."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
 import sys
 import time
+from typing import Literal
 
 import pytest
 
 from conftest import ROOT
 from dt.utils.cli import run
+from dt.utils.parser import Parser
+
+
+def test_cli_and_parser_load_only_the_standard_library():
+    """Both load at once (a script's --help waits for nothing else), and the parser's names
+    are still importable from dt.utils.cli."""
+    code = ("import sys; import dt.utils.cli as cli, dt.utils.parser as parser; "
+            "assert all(getattr(cli, n) is getattr(parser, n) for n in ('Parser', 'Commands', "
+            "'Group', 'UsageError', 'answer_early', 'usage_error', 'HelpFormatter', "
+            "'HELP_MARKDOWN')), 're-export'; "
+            "extra = sorted({m.split('.')[0] for m in sys.modules} - set(sys.stdlib_module_names) "
+            "- {'dt', '__main__', '_distutils_hack'} - {m for m in sys.modules if m.startswith('_')}); "
+            "assert not extra, extra")
+    proc = subprocess.run([sys.executable, "-S", "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
 
 
 def test_run_exits_with_main_s_code():
@@ -72,3 +91,24 @@ def test_sigterm_during_a_build_cleans_up_like_ctrl_c(tmp_path):
     time.sleep(1.0)
     assert not [w for w in workers if os.path.exists(f"/proc/{w}") and
                 open(f"/proc/{w}/stat").read().split()[2] != "Z"]
+
+
+@dataclasses.dataclass
+class Odd:
+    """Odd settings."""
+
+    steps: int = dataclasses.field(default=13, metadata={"help": "Steps."})
+    rate: float | None = dataclasses.field(default=None, metadata={"help": "Rate."})
+    bar: bool = dataclasses.field(default=True, metadata={"help": "A bar."})
+    mode: Literal["a", "b"] = dataclasses.field(default="a", metadata={"help": "Mode."})
+    names: list[str] = dataclasses.field(default_factory=list, metadata={"help": "Names."})
+
+
+def test_the_flag_reference_gives_each_flag_s_type_and_default():
+    rows = [line for line in Parser("odd.py", [Odd]).markdown().splitlines()
+            if line.startswith("| `")]
+    assert rows == ["| `--steps` | int | `13` | Steps. |",
+                    "| `--rate` | float | `None` | Rate. |",
+                    "| `--bar` / `--no_bar` | bool | `True` | A bar. |",
+                    "| `--mode` | choice | `a` | Mode. Choices: `a`, `b`. |",
+                    "| `--names` | text ... | `[]` | Names. |"]
