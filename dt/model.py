@@ -1,34 +1,26 @@
 """The Decision Transformer: return-to-go, state and action tokens through a causal transformer.
 
 The model knows nothing about chemistry. It sees float return vectors ``R̂_t`` [R], float state
-vectors ``s_t`` [D] and integer action ids ``a_t`` in ``0..num_actions-1``, and predicts a
-distribution over the next action. Each step is one token (the ``"single"`` layout):
+vectors ``s_t`` [D] and action ids ``a_t`` in ``0..num_actions-1``, and predicts the next action
+from one token per step (the ``"single"`` layout; a checkpoint of another is an error at load):
 
     token_t = LayerNorm(embed(R̂_t) + embed(s_t) + embed(a_{t-1}) + 2 embed(t))    [B, T, H]
 
-where the action before the first step of a window is a learned BOS id (``num_actions``),
-and ``a_t`` is predicted from token t.
-The original Decision Transformer's three tokens per step, ``(R̂_1, s_1, a_1, R̂_2, ...)``,
-make the sequence three times as long (attention about nine times dearer) and trained to a
-higher loss and calibration error per minute, so molDT has the one layout; a checkpoint of
-another is a one-line error at load.
+with a learned BOS id (``num_actions``) as the action before a window's first step. The
+original Decision Transformer's three tokens a step make sequences three times as long for a
+worse model per minute of training (docs/levers.md, "Token layout").
 
-``return_dim = 0`` is a return-free model (a prior: states and actions only).
-A conditional model may also be unconditional: with ``return_dropout`` p > 0, training replaces
-a sequence's return embedding by a learned null embedding with probability p, and the same
-null embedding gives the unconditional half of classifier-free guidance
-(:meth:`DecisionTransformerModel.generation_step` with ``guidance``).
+``return_dim = 0`` is a return-free model (a prior). With ``return_dropout`` p > 0 training
+replaces a sequence's return embedding by a learned null embedding with probability p, which
+also gives the unconditional half of classifier-free guidance (``generation_step``).
 
-The transformer is this module's own (pre-LayerNorm GPT-2 blocks, as in nanoGPT): one
-attention and one MLP implementation that training, scoring, cached rollouts and guidance all
-run through. Time is carried only by a learned timestep embedding added to every token of a
-step; there is no position embedding: a training window starts at an arbitrary step of a
-trajectory, so "token 0 of the window" means nothing, while the timestep does, and the same
-step gets the same embedding in a training window and in a long cached rollout.
+The transformer is this module's own (pre-LayerNorm GPT-2 blocks, as in nanoGPT), one code
+path for training, scoring, cached rollouts and guidance. Time is a learned timestep embedding,
+not a position one: a training window starts at an arbitrary step, so its token 0 means
+nothing, and a step gets the same embedding in a window and in a long cached rollout.
 
-A checkpoint directory (``save_pretrained``) holds ``config.json`` (with the free-form
-``metadata`` dict the training code fills: grammar vocabulary, objectives, return scaling) and
-``model.safetensors``; :func:`dt.train.checkpoint.load_model` is the one way to read it back.
+A checkpoint directory (``save_pretrained``: ``config.json``, with the training code's
+``metadata``, and ``model.safetensors``) is read back by :func:`dt.train.checkpoint.load_model`.
 """
 
 from __future__ import annotations
@@ -57,73 +49,46 @@ class DecisionTransformerConfig(PretrainedConfig):
     Args:
         state_dim: size D of a state feature vector.
         num_actions: size of the action vocabulary (ids ``0..num_actions-1``; STOP is one of them).
-        return_dim: size R of a return-to-go vector (one entry per objective); 0 = a
-            return-free model (a prior).
+        return_dim: size R of a return-to-go vector (one per objective); 0: a return-free prior.
         hidden_size: width H of every token embedding and of the blocks.
         n_layer: number of transformer blocks.
         n_head: attention heads per block (must divide ``hidden_size``).
-        max_timestep: size of the timestep embedding table; larger timesteps are clamped to
-            ``max_timestep - 1`` (steps past it share the last embedding).
+        max_timestep: size of the timestep embedding table; later steps share its last row.
         context_steps: the most steps T one training forward sees.
-        token_layout: ``"single"`` (one token per step), the only layout; any other is a
-            ValueError naming the command that retrains the model.
+        token_layout: ``"single"``, the only layout (any other: ValueError saying how to retrain).
         dropout: dropout of embeddings and residual paths.
-        attn_dropout: dropout of attention weights. 0 by default: any other value pushes
-            PyTorch's CPU attention off its fused kernel, which makes training markedly
-            slower (BENCHMARKS.md, "Training throughput").
+        attn_dropout: dropout of attention weights; 0 by default, as any other value takes
+            PyTorch's CPU attention off its fused kernel.
         return_dropout: probability that training replaces a sequence's return embedding by
-            the learned null return (classifier-free guidance); 0 = never.
-        objective_dropout: probability that training masks each objective of a sequence
-            independently (STGG+-style): a masked objective's term of the return embedding is
-            replaced by its own learned null vector, so that one model conditions on any
-            subset of its objectives (a conditional prior; 0.5 makes all subsets equally
-            likely). 0 = never.
+            the learned null return (classifier-free guidance).
+        objective_dropout: probability that training masks each objective of a sequence on
+            its own (STGG+-style), its return term replaced by a learned null vector, so one
+            model conditions on any subset (a conditional prior; 0.5: all subsets alike).
         metadata: free-form JSON-serialisable dict stored in ``config.json``.
     """
 
     model_type = MODEL_TYPE
 
-    def __init__(
-        self,
-        state_dim: int = 32,
-        num_actions: int = 64,
-        return_dim: int = 1,
-        hidden_size: int = 128,
-        n_layer: int = 4,
-        n_head: int = 4,
-        max_timestep: int = 256,
-        context_steps: int = 64,
-        token_layout: str = TOKEN_LAYOUT,
-        dropout: float = 0.1,
-        attn_dropout: float = 0.0,
-        return_dropout: float = 0.0,
-        objective_dropout: float = 0.0,
-        metadata: dict | None = None,
-        **kwargs,
-    ):
+    def __init__(self, state_dim: int = 32, num_actions: int = 64, return_dim: int = 1,
+                 hidden_size: int = 128, n_layer: int = 4, n_head: int = 4,
+                 max_timestep: int = 256, context_steps: int = 64,
+                 token_layout: str = TOKEN_LAYOUT, dropout: float = 0.1,
+                 attn_dropout: float = 0.0, return_dropout: float = 0.0,
+                 objective_dropout: float = 0.0, metadata: dict | None = None, **kwargs):
         if token_layout != TOKEN_LAYOUT:
             raise ValueError(f"token layout {token_layout!r} is an older molDT's (this one has "
                              f"the {TOKEN_LAYOUT!r} layout only); retrain the model with python "
                              "train.py --dataset DATASET --output_dir DIR")
         if hidden_size % n_head != 0:
             raise ValueError(f"hidden_size ({hidden_size}) must be divisible by n_head ({n_head})")
-        if not 0.0 <= return_dropout < 1.0:
-            raise ValueError(f"return_dropout must lie in [0, 1), got {return_dropout}")
-        if not 0.0 <= objective_dropout < 1.0:
-            raise ValueError(f"objective_dropout must lie in [0, 1), got {objective_dropout}")
-        self.state_dim = state_dim
-        self.num_actions = num_actions
-        self.return_dim = return_dim
-        self.hidden_size = hidden_size
-        self.n_layer = n_layer
-        self.n_head = n_head
-        self.max_timestep = max_timestep
-        self.context_steps = context_steps
-        self.token_layout = token_layout
-        self.dropout = dropout
-        self.attn_dropout = attn_dropout
-        self.return_dropout = return_dropout
-        self.objective_dropout = objective_dropout
+        for name, p in (("return_dropout", return_dropout), ("objective_dropout", objective_dropout)):
+            if not 0.0 <= p < 1.0:
+                raise ValueError(f"{name} must lie in [0, 1), got {p}")
+        self.state_dim, self.num_actions, self.return_dim = state_dim, num_actions, return_dim
+        self.hidden_size, self.n_layer, self.n_head = hidden_size, n_layer, n_head
+        self.max_timestep, self.context_steps = max_timestep, context_steps
+        self.token_layout, self.dropout, self.attn_dropout = token_layout, dropout, attn_dropout
+        self.return_dropout, self.objective_dropout = return_dropout, objective_dropout
         self.metadata = dict(metadata) if metadata else {}
         self.initializer_range = kwargs.pop("initializer_range", 0.02)
         self.model_version = kwargs.pop("model_version", MODEL_VERSION)
@@ -132,38 +97,28 @@ class DecisionTransformerConfig(PretrainedConfig):
 
 @dataclass
 class DecisionTransformerOutput(ModelOutput):
-    """Output of :class:`DecisionTransformerModel`.
-
-    loss: mean cross-entropy over labels != -100 (None without labels).
-    logits: [B, T, num_actions] scores for the action of each step.
-    """
+    """Output of :class:`DecisionTransformerModel`: ``loss``, the mean cross-entropy over labels
+    != -100 (None without labels), and ``logits`` [B, T, num_actions] for each step's action."""
 
     loss: torch.Tensor | None = None
     logits: torch.Tensor | None = None
 
 
-# -- the transformer block ---------------------------------------------------------------------
+# -- the rollout cache and the transformer block --------------------------------------------
 
 
 class RolloutCache:
     """Preallocated keys and values of lockstep rollouts for :meth:`generation_step`.
 
-    ``kv`` is [layers, 2, rows, heads, capacity, head_dim], allocated whole up front
-    (float32, 4 layers of width 128, batch 256, 61 steps: 64 MB, twice that with
-    guidance, whose cache holds two rows per rollout:
-    conditional rows first, then their unconditional twins in the same order). Rows
-    ``:batch_size`` (times two when ``paired``) and tokens ``:length`` are in use.
+    ``kv`` [layers, 2, rows, heads, capacity, head_dim] is allocated whole up front; rows
+    ``:batch_size`` (twice that when ``paired``, for guidance: conditional rows, then their
+    unconditional twins in the same order) and tokens ``:length`` are in use. Finished
+    rollouts are dropped in place (:meth:`keep`, :meth:`select`), so they cost nothing further.
 
-    Finished rollouts are dropped in place, copying only the tokens written so far, so they
-    cost nothing further: :meth:`keep` (what rollouts use) moves only as many rows as were
-    dropped and reorders the rest; :meth:`select` keeps a given order.
-
-    ``weights`` (set by :meth:`DecisionTransformerModel.new_cache`) holds each block's four
-    weight matrices transposed to [in, out] and contiguous, copied when the cache is made:
-    the cached step multiplies by them directly, which CPU BLAS does faster at these small
-    sizes than by the transposed view of an ``nn.Linear`` weight (BENCHMARKS.md, "Generation
-    speed of the own blocks"). A cache therefore belongs to the weights of the moment it was
-    made: make a new one after a training step (rollouts always do).
+    ``weights`` (from ``new_cache``): each block's matmul weights copied as [in, out] contiguous
+    matrices, which CPU BLAS multiplies faster at these sizes than an ``nn.Linear`` weight's
+    transposed view. So a cache belongs to the weights it was made with: make a new one after
+    a training step (rollouts always do).
     """
 
     def __init__(self, layers: int, batch_size: int, heads: int, head_dim: int, capacity: int,
@@ -171,25 +126,17 @@ class RolloutCache:
                  paired: bool = False, weights: list[BlockWeights] | None = None):
         rows = 2 * batch_size if paired else batch_size
         # empty, not zeros: only written slots (tokens :length) are ever read
-        self.kv = torch.empty(layers, 2, rows, heads, capacity, head_dim, dtype=dtype,
-                              device=device)
-        self.batch_size, self.heads, self.head_dim = batch_size, heads, head_dim
-        self.capacity = capacity
-        self.paired = paired
+        self.kv = torch.empty(layers, 2, rows, heads, capacity, head_dim, dtype=dtype, device=device)
+        self.batch_size, self.capacity, self.paired, self.weights = batch_size, capacity, paired, weights
         self.length = 0
-        self.weights = weights
 
     @property
     def rows(self) -> int:
         """Rows in use: ``batch_size``, twice that when paired."""
         return 2 * self.batch_size if self.paired else self.batch_size
 
-    def get_seq_length(self) -> int:
-        return self.length
-
     def select(self, index: torch.LongTensor) -> RolloutCache:
-        """Keep only the rollouts ``index`` (in that order; a paired cache keeps both rows of
-        each), in place; returns self."""
+        """Keep only the rollouts ``index``, in that order (both rows of each when paired)."""
         index = index.to(self.kv.device).long()
         if self.paired:
             index = torch.cat([index, index + self.batch_size])
@@ -199,14 +146,11 @@ class RolloutCache:
         return self
 
     def keep(self, mask: np.ndarray) -> np.ndarray:
-        """Keep the rollouts where ``mask`` [batch_size] (bool) is True, in place. Returns
-        the new order: ``order[j]`` is the old position of the rollout now at position j
-        (apply it to whatever is indexed like the rows).
-
-        Unpaired, only as many rows as were dropped move: the last kept rows fill the holes
-        the dropped ones leave among the first ``mask.sum()``; cheaper than :meth:`select`,
-        which copies every kept row, when a few of many rows finish. A paired cache keeps
-        the order (a :meth:`select`), so that row j and its twin stay ``batch_size`` apart.
+        """Keep the rollouts where ``mask`` [batch_size] is True, in place; returns the new
+        order (``order[j]``: the old position of the rollout now at j). Unpaired, only as many
+        rows move as were dropped (kept rows from the end fill the holes), cheaper than
+        :meth:`select` when a few of many finish; a paired cache keeps the order, so that
+        row j and its twin stay ``batch_size`` apart.
         """
         if len(mask) != self.batch_size:
             raise ValueError(f"mask has {len(mask)} rows, the cache holds {self.batch_size}")
@@ -229,12 +173,10 @@ class RolloutCache:
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, past: int,
            dropout: float = 0.0) -> torch.Tensor:
-    """Causal attention of n new queries over ``past`` cached plus n new keys.
-
-    q: [B, heads, n, d]; k, v: [B, heads, past + n, d]. Query i sees keys ``0..past + i``.
-    Returns [B, heads, n, d]. A whole sequence (``past`` 0, n > 1: training, scoring) goes
-    through PyTorch's fused kernel; a few new queries after a cache (rollouts) through two
-    plain matmuls, which are faster on CPU for so few queries and equal within 1e-6.
+    """Causal attention of n new queries q [B, heads, n, d] over ``past`` cached plus n new keys
+    (k, v [B, heads, past + n, d]): query i sees keys ``0..past + i``.
+    Returns [B, heads, n, d]. A whole sequence (``past`` 0) goes through PyTorch's fused
+    kernel; a few queries after a cache through two plain matmuls, faster on CPU for so few.
     """
     n = q.shape[2]
     if past == 0:
@@ -256,22 +198,17 @@ class BlockWeights(NamedTuple):
 
 
 class Block(nn.Module):
-    """A pre-LayerNorm transformer block: x + attn(ln_1(x)), then x + mlp(ln_2(x)).
-
-    The forward calls the functional ops on the block's own parameters rather than going
-    through its submodules: at one token per rollout per step, ``nn.Module`` dispatch would
-    cost as much as the arithmetic of a small model.
-    """
+    """A pre-LayerNorm transformer block: x + attn(ln_1(x)), then x + mlp(ln_2(x)). The forward
+    calls functional ops on its own parameters: at one token per rollout per step, submodule
+    dispatch would cost as much as a small model's arithmetic."""
 
     def __init__(self, hidden: int, heads: int, dropout: float, attn_dropout: float):
         super().__init__()
         self.heads = heads
-        self.ln_1 = nn.LayerNorm(hidden)
-        self.qkv = nn.Linear(hidden, 3 * hidden)
-        self.attn_proj = nn.Linear(hidden, hidden)
-        self.ln_2 = nn.LayerNorm(hidden)
-        self.fc = nn.Linear(hidden, 4 * hidden)
-        self.mlp_proj = nn.Linear(4 * hidden, hidden)
+        # in this order (the parameters' order, and the draws of a seeded initialisation)
+        self.ln_1, self.qkv = nn.LayerNorm(hidden), nn.Linear(hidden, 3 * hidden)
+        self.attn_proj, self.ln_2 = nn.Linear(hidden, hidden), nn.LayerNorm(hidden)
+        self.fc, self.mlp_proj = nn.Linear(hidden, 4 * hidden), nn.Linear(4 * hidden, hidden)
         for proj in (self.attn_proj, self.mlp_proj):  # GPT-2 scales their initialisation
             proj.residual_projection = True
         self.dropout, self.attn_dropout = dropout, attn_dropout
@@ -284,14 +221,10 @@ class Block(nn.Module):
 
     def forward(self, x: torch.Tensor, kv: torch.Tensor | None = None, past: int = 0,
                 weights: BlockWeights | None = None) -> torch.Tensor:
-        """x: [B, n, H] -> [B, n, H].
-
-        kv: None (no cache: the n tokens are a whole causal sequence), or this layer's slice
-        of a :class:`RolloutCache` [2, rows >= B, heads, capacity, d], holding ``past``
-        tokens; the n new keys and values are written after them. ``weights``: the
-        :meth:`transposed` copies to multiply by instead of the parameters' transposed
-        views (the same values; inference only, as they carry no gradient).
-        """
+        """x: [B, n, H] -> [B, n, H]. ``kv``: None (the n tokens are a whole causal sequence)
+        or this layer's slice of a :class:`RolloutCache` [2, rows >= B, heads, capacity, d]
+        holding ``past`` tokens, the new keys and values written after them. ``weights``:
+        :meth:`transposed` copies to use instead of the parameters (inference only)."""
         b, n, h = x.shape
         heads, d = self.heads, h // self.heads
         drop = self.dropout if self.training else 0.0
@@ -315,8 +248,7 @@ class Block(nn.Module):
     @staticmethod
     def _residual(x: torch.Tensor, y: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
                   drop: float) -> torch.Tensor:
-        """x + dropout(y @ weight + bias) on [B*n, ...] rows (weight [in, out]); without
-        dropout one fused addmm."""
+        """x + dropout(y @ weight + bias) (weight [in, out]); one fused addmm without dropout."""
         if drop > 0:
             return x + F.dropout(torch.addmm(bias, y, weight), drop, True)
         return torch.addmm(x, y, weight).add_(bias)
@@ -340,14 +272,12 @@ class DecisionTransformerModel(PreTrainedModel):
         if config.return_dim:
             self.embed_return = nn.Linear(config.return_dim, h)
         if config.return_dim and config.return_dropout > 0:
-            # Stands in for embed(R̂) when the return is dropped (guidance's unconditional
-            # half). Only a model trained with return dropout has it: it would learn nothing
-            # otherwise, and an unused parameter breaks distributed training.
+            # embed(R̂) of a dropped return (guidance's unconditional half); only with return
+            # dropout, as it would learn nothing else and an unused parameter breaks DDP
             self.null_return = nn.Parameter(torch.zeros(h))
         if config.return_dim and config.objective_dropout > 0:
-            # [K, H]: row k stands in for objective k's term W[:, k] r_k of embed(R̂) when it
-            # is masked. Fine-tuning on a subset folds the others' rows into the bias
-            # (dt.train.prior), so only a conditional prior carries them.
+            # [K, H]: row k replaces objective k's term W[:, k] r_k of embed(R̂) when masked;
+            # fine-tuning folds them into the bias (dt.train.prior), so only a prior has them
             self.null_objectives = nn.Parameter(torch.zeros(config.return_dim, h))
         # A plain Linear: ``embed_ln`` below normalises every token after the sum anyway.
         self.embed_state = nn.Linear(config.state_dim, h)
@@ -361,8 +291,8 @@ class DecisionTransformerModel(PreTrainedModel):
         self.post_init()
 
     def _init_weights(self, module: nn.Module) -> None:
-        """GPT-2's initialisation: N(0, 0.02) weights, zero biases, residual projections
-        scaled by 1/sqrt(2 n_layer), LayerNorms at identity, null return 0."""
+        """GPT-2's: N(0, 0.02) weights, zero biases, residual projections scaled by
+        1/sqrt(2 n_layer), LayerNorms at identity, null vectors 0."""
         std = self.config.initializer_range
         if isinstance(module, nn.Linear):
             if getattr(module, "residual_projection", False):
@@ -388,7 +318,7 @@ class DecisionTransformerModel(PreTrainedModel):
 
     @property
     def has_null_objectives(self) -> bool:
-        """Whether the model can mask single objectives (trained with ``objective_dropout``)."""
+        """Whether it can mask single objectives (trained with ``objective_dropout`` > 0)."""
         return hasattr(self, "null_objectives")
 
     # -- embeddings --------------------------------------------------------------------------
@@ -405,19 +335,16 @@ class DecisionTransformerModel(PreTrainedModel):
 
     def _returns(self, returns_to_go: torch.Tensor | None, drop: torch.Tensor | None,
                  mask: torch.Tensor | None = None) -> torch.Tensor | float:
-        """embed(R̂) [B, ..., H], with the null return on rows where ``drop`` [B] is True and
-        objective k's null vector in place of its term where ``mask`` [B, K] is True; 0 for a
-        return-free model."""
+        """embed(R̂) [B, ..., H]: the null return on rows where ``drop`` [B], objective k's null
+        vector for its term where ``mask`` [B, K]; 0 for a return-free model."""
         if not self.config.return_dim:
             return 0.0
         rtg = returns_to_go.to(self.dtype)
         if mask is not None and not self.has_null_objectives:
-            raise ValueError("this model cannot mask objectives: train it with "
-                             "--objective_dropout > 0")
+            raise ValueError("this model cannot mask objectives: train it with --objective_dropout > 0")
         if self.has_null_objectives:  # always in the graph, as the null return below
             if mask is None:
-                mask = torch.zeros(rtg.shape[0], rtg.shape[-1], dtype=torch.bool,
-                                   device=rtg.device)
+                mask = torch.zeros(rtg.shape[0], rtg.shape[-1], dtype=torch.bool, device=rtg.device)
             middle = (1,) * (rtg.dim() - 2)  # the time axis, if any
             keep = (~mask).to(rtg.dtype).view(mask.shape[0], *middle, -1)  # [B, (1,) K]
             nulls = mask.to(rtg.dtype) @ self.null_objectives.to(rtg.dtype)  # [B, H]
@@ -434,21 +361,19 @@ class DecisionTransformerModel(PreTrainedModel):
             r = torch.where(drop.view(shape), self.null_return.to(r.dtype), r)
         return r
 
-    def _embed(self, returns_to_go, states, actions, timesteps, attention_mask, drop,
-               mask=None):
+    def _embed(self, returns_to_go, states, actions, timesteps, attention_mask, drop, mask=None):
         """Token embeddings [B, T, H], one a step."""
-        b = actions.shape[0]
         time = self._time(timesteps)  # [B, T, H]
         r = self._returns(returns_to_go, drop, mask) + time
         s = self.embed_state(states.to(self.dtype)) + time
         actions = self._action_inputs(actions, attention_mask)
-        bos = actions.new_full((b, 1), self.bos_action)
+        bos = actions.new_full((actions.shape[0], 1), self.bos_action)
         prev = torch.cat([bos, actions[:, :-1]], dim=1)  # a_{t-1}, BOS at the window start
         return self.embed_ln(r + s + self.embed_action(prev))
 
     def _transformer(self, x: torch.Tensor, cache: RolloutCache | None = None) -> torch.Tensor:
-        """Embedded tokens [B, n, H] through dropout, the blocks and ``ln_f`` -> [B, n, H].
-        With a cache, the n tokens follow its ``length`` tokens, and it grows by n."""
+        """Tokens [B, n, H] through dropout, the blocks and ``ln_f``; with a cache, after its
+        ``length`` tokens (it grows by n)."""
         x = F.dropout(x, self.config.dropout, self.training)
         if cache is None:
             for block in self.blocks:
@@ -459,8 +384,7 @@ class DecisionTransformerModel(PreTrainedModel):
                 raise ValueError(f"{x.shape[0]} new rows but the cache holds {cache.rows}")
             if past + n > cache.capacity:
                 raise ValueError(f"cache full: {past} + {n} tokens > capacity {cache.capacity}")
-            # .forward, not the module call: at one token per rollout per step, nn.Module's
-            # dispatch (hooks) is a measurable share of a small model's time
+            # .forward, not the module call: nn.Module's hook dispatch is dear at one token
             weights = cache.weights or [None] * len(self.blocks)
             for layer, block in enumerate(self.blocks):
                 x = block.forward(x, cache.kv[layer], past, weights[layer])
@@ -469,46 +393,33 @@ class DecisionTransformerModel(PreTrainedModel):
 
     # -- training / scoring ------------------------------------------------------------------
 
-    def forward(
-        self,
-        returns_to_go: torch.Tensor | None,
-        states: torch.Tensor,
-        actions: torch.Tensor,
-        timesteps: torch.Tensor,
-        attention_mask: torch.Tensor | None = None,
-        labels: torch.Tensor | None = None,
-        drop_returns: torch.Tensor | None = None,
-        mask_objectives: torch.Tensor | None = None,
-        return_dict: bool = True,
-        num_items_in_batch: int | torch.Tensor | None = None,
-        **kwargs,
-    ) -> DecisionTransformerOutput | tuple:
+    def forward(self, returns_to_go: torch.Tensor | None, states: torch.Tensor,
+                actions: torch.Tensor, timesteps: torch.Tensor,
+                attention_mask: torch.Tensor | None = None, labels: torch.Tensor | None = None,
+                drop_returns: torch.Tensor | None = None,
+                mask_objectives: torch.Tensor | None = None, return_dict: bool = True,
+                num_items_in_batch: int | torch.Tensor | None = None,
+                **kwargs) -> DecisionTransformerOutput | tuple:
         """Score T steps at once.
 
         Args:
-            returns_to_go: [B, T, R] float (ignored, and may be None, when R is 0).
+            returns_to_go: [B, T, R] float (may be None when R is 0).
             states: [B, T, D] float.
-            actions: [B, T] long, the action taken at each step (an input token).
+            actions: [B, T] long, the action taken at each step.
             timesteps: [B, T] long, 0-based step index (clamped to ``max_timestep - 1``).
-            attention_mask: [B, T], 1 for a real step and 0 for padding. Padding must be on
-                the right: causal attention then never lets a real step see a padded one,
-                and padded steps' outputs are ignored (their labels are -100).
+            attention_mask: [B, T], 1 for a real step, 0 for padding, which must be on the
+                right (causal attention then never lets a real step see it).
             labels: [B, T] long, -100 where ignored.
-            drop_returns: [B] bool, rows whose returns are replaced by the null return. In
-                training mode with ``return_dropout`` p > 0 and no ``drop_returns``, each row
-                is dropped with probability p (torch's seeded RNG).
-            mask_objectives: [B, K] bool, objectives replaced by their null vectors. In
-                training mode with ``objective_dropout`` q > 0 and no ``mask_objectives``,
-                each objective of each row is masked with probability q.
-            num_items_in_batch: set by ``Trainer`` (because ``forward`` takes ``**kwargs``): the
-                number of non-ignored labels over all gradient-accumulation micro-batches. The
-                loss is then the summed cross-entropy divided by it, so accumulation gives the
-                same gradient as one large batch.
+            drop_returns: [B] bool, rows given the null return; in training with
+                ``return_dropout`` p > 0 and none given, each row with probability p.
+            mask_objectives: [B, K] bool, objectives given their null vectors; in training
+                with ``objective_dropout`` q > 0 and none given, each with probability q.
+            num_items_in_batch: set by ``Trainer``: the non-ignored labels over all
+                gradient-accumulation micro-batches; the loss is then the summed
+                cross-entropy over it, so accumulation gives one large batch's gradient.
 
-        Returns:
-            :class:`DecisionTransformerOutput` with logits [B, T, num_actions], or a tuple
-            ``(loss, logits)`` without a None loss if ``return_dict`` is False. Other
-            ``kwargs`` are ignored.
+        Returns :class:`DecisionTransformerOutput` (logits [B, T, num_actions]), or
+        ``(loss, logits)`` without a None loss if ``return_dict`` is False.
         """
         b = actions.shape[0]
         if drop_returns is None and self.training and self.has_null_return:
@@ -518,17 +429,12 @@ class DecisionTransformerModel(PreTrainedModel):
                                < self.config.objective_dropout)
         tokens = self._embed(returns_to_go, states, actions, timesteps, attention_mask,
                              drop_returns, mask_objectives)
-        hidden = self._transformer(tokens)  # [B, T, H]: token t predicts a_t
-        logits = self.action_head(hidden)  # [B, T, num_actions]
-
+        logits = self.action_head(self._transformer(tokens))  # [B, T, A]: token t predicts a_t
         loss = None
         if labels is not None:
-            loss = F.cross_entropy(
-                logits.reshape(-1, logits.shape[-1]).float(),
-                labels.reshape(-1).long(),
-                ignore_index=IGNORE_INDEX,
-                reduction="mean" if num_items_in_batch is None else "sum",
-            )
+            loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(),
+                                   labels.reshape(-1).long(), ignore_index=IGNORE_INDEX,
+                                   reduction="mean" if num_items_in_batch is None else "sum")
             if num_items_in_batch is not None:
                 loss = loss / num_items_in_batch
         output = DecisionTransformerOutput(loss=loss, logits=logits)
@@ -537,16 +443,11 @@ class DecisionTransformerModel(PreTrainedModel):
     # -- closed-loop generation --------------------------------------------------------------
 
     @torch.no_grad()
-    def generation_step(
-        self,
-        returns_to_go: torch.Tensor | None,
-        states: torch.Tensor,
-        prev_actions: torch.Tensor | None,
-        timesteps: torch.Tensor,
-        cache: RolloutCache,
-        guidance: float | None = None,
-    ) -> torch.Tensor:
-        """Advance B lockstep rollouts by one step and score the action of that step.
+    def generation_step(self, returns_to_go: torch.Tensor | None, states: torch.Tensor,
+                        prev_actions: torch.Tensor | None, timesteps: torch.Tensor,
+                        cache: RolloutCache, guidance: float | None = None) -> torch.Tensor:
+        """Advance B lockstep rollouts one step: logits [B, num_actions] for a_t, with only
+        step t's new token through the transformer.
 
         Args:
             returns_to_go: [B, R] float, R̂_t (None for a return-free model).
@@ -554,14 +455,9 @@ class DecisionTransformerModel(PreTrainedModel):
             prev_actions: [B] long, a_{t-1}; None at t == 0.
             timesteps: [B] long, t.
             cache: a :meth:`new_cache` (empty at t == 0), advanced in place.
-            guidance: classifier-free guidance weight w (needs a cache made with
-                ``guidance=True``): logits = uncond + w (cond − uncond), where the
-                unconditional rows replace embed(R̂) by the null return. w = 1 is the
-                conditional policy, w = 0 the unconditional one.
-
-        Returns:
-            logits [B, num_actions] for a_t. Only the one new token of step t goes through
-            the transformer.
+            guidance: classifier-free guidance weight w (a cache made with ``guidance=True``):
+                uncond + w (cond − uncond), the unconditional rows with the null return;
+                w = 1 is the conditional policy, w = 0 the unconditional one.
         """
         if (prev_actions is None) != (cache.length == 0):
             raise ValueError("prev_actions must be None exactly when the cache is empty "
@@ -588,8 +484,7 @@ class DecisionTransformerModel(PreTrainedModel):
         logits = self.action_head(hidden[:, -1])  # [B', A]
         if guidance is None:
             return logits
-        cond, uncond = logits[:b], logits[b:]
-        return uncond + guidance * (cond - uncond)
+        return logits[b:] + guidance * (logits[:b] - logits[b:])  # uncond + w (cond - uncond)
 
     def new_cache(self, batch_size: int, max_steps: int, guidance: bool = False) -> RolloutCache:
         """An empty preallocated key/value cache for ``batch_size`` rollouts of at most

@@ -163,7 +163,7 @@ def test_cached_generation_matches_full_forward():
     logits, cache = rollout(model, batch)
     assert all(step.shape == (B, A) for step in logits)
     torch.testing.assert_close(torch.stack(logits, dim=1), full, atol=1e-5, rtol=0)
-    assert cache.get_seq_length() == T and cache.capacity == T  # one token a step
+    assert cache.length == T and cache.capacity == T  # one token a step
 
 
 def test_the_cache_holds_the_weights_of_the_moment_it_was_made():

@@ -2,8 +2,8 @@
 molecules carry, and the order in which the surrogate screen prefers candidates by them.
 
 A model's output carries PAINS/Brenk alerts its training molecules never do (imines, Michael
-acceptors, O-N single bonds, thiols, polyenes: MOSES was built by filtering such patterns out,
-BENCHMARKS.md, "Distinct compounds under the screen"), and rings of sizes the corpus lacks.
+acceptors, O-N single bonds, thiols, polyenes: MOSES was built by filtering such patterns out;
+docs/screen.md, "The preferences"), and rings of sizes the corpus lacks.
 Those are the compounds a chemist would discard first. ``train.py`` records which alerts the
 training molecules carry and how often (:func:`corpus_alerts`, ``metadata["corpus_alerts"]``);
 an alert carried by fewer than :data:`FOREIGN_SHARE` of them is *foreign* to the corpus.
@@ -28,7 +28,9 @@ from dt.mdp.grammar import mol_ring_sizes
 from dt.chem.metrics import DEFAULT_FILTERS, Training, alert_frequencies, alerts_of, is_novel
 
 FOREIGN_SHARE = 0.001  # an alert fewer than 1 in 1,000 training molecules carry is foreign
-ALERT_SAMPLE = 3000  # training molecules matched (a seeded sample): ~10 s on two cores
+# training molecules matched (a seeded sample), so that recording a large corpus's alerts
+# costs train.py seconds rather than minutes
+ALERT_SAMPLE = 3000
 PREFERENCES = ("limits", "novel")  # --screen_prefers names, in order of priority
 PREFERRED = {"limits": "compounds within the corpus's alerts and ring sizes",
              "novel": "new molecules"}  # what each preference keeps, for printed lines

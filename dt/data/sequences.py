@@ -77,8 +77,8 @@ def make_spec(train: Episodes, features: dict, context_steps: int, condition: bo
     objectives first. Training centres the held ones (terminal and measured rewards, whose
     return-to-go is the final value on every step): a constant input far from 0 learns
     slowly, its offset dominating the gradient of the return weights. A dense return-to-go
-    falls to 0 over an episode, so centring it on the final mean helps nothing (measured:
-    BENCHMARKS.md, "Conditional prior")."""
+    falls to 0 over an episode, so centring it on the final mean does not help (docs/priors.md,
+    "How the conditional prior was trained")."""
     k = train.returns.shape[1]
     scale = train.returns.std(axis=0) if len(train) else np.ones(k)
     scale = np.where(scale > 1e-6, scale, 1.0)

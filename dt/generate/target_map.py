@@ -1,9 +1,9 @@
 """The calibrated target map: which return to condition on so that a target is reached.
 
 A return-conditioned policy's mean achieved value rises with the return it is conditioned
-on, but not one for one: the logP model of BENCHMARKS.md ("The target map") undershoots
-its high targets by up to 0.44. The map measures that function on validation rollouts and
-inverts it, one objective at a time:
+on, but not one for one: a logP model undershoots its high targets (docs/levers.md, "The
+target map"). The map measures that function on validation rollouts and inverts it, one
+objective at a time:
 
     achieved_k(c)  ~  a_k(c)        (binned means of validation rollouts, made monotone)
     condition on   c = a_k^-1(t)    for a requested target t

@@ -7,7 +7,7 @@ scored. Decoding is :class:`dt.mdp.tokens.GrammarState`'s (an incremental SELFIE
 applying one action costs O(1) work); encoding a molecule is :func:`dt.mdp.tokens.encode_smiles`,
 in molDT's canonical form (see ``dt.mdp.tokens``).
 
-Conventions (see the README for the user-facing version):
+Conventions (docs/dataset.md, "Conventions", has the user-facing version):
 
 * The legal-action mask follows the decoder: atoms only from tokens the corpus used as
   atoms; an index token only where SELFIES reads an index, and only tokens the corpus used

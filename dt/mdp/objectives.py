@@ -41,12 +41,13 @@ value from the input row, and generation holds its return-to-go. It cannot be a 
 of a composite, and its name may not be one of SCORE_NAMES (the compound table has a column
 of each).
 
-A failed score is NaN, never 0, and a composite with a NaN component is NaN.
+A failed score is NaN, never 0, and a composite with a NaN component is NaN. The computed
+objectives themselves (:class:`Component`, :class:`Objective`) are ``dt.mdp.composite``'s, the
+desirability transforms ``dt.mdp.transforms``'; both are importable from here too.
 """
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 from collections.abc import Sequence
@@ -57,268 +58,10 @@ from typing import Any
 import numpy as np
 from rdkit import Chem
 
-from dt.chem.scores import (LOWER_IS_BETTER, SCORE_NAMES, UNIT_SCORES, ObjectiveError, check_name,
-                       raw_score, reference_fingerprint)
-
-
-AGGREGATES: tuple[str, ...] = ("arithmetic", "geometric")
-
-
-# ----------------------------------------------------------------------------- transforms
-
-# type -> (required params, optional params with defaults)
-_TRANSFORMS: dict[str, tuple[tuple[str, ...], dict[str, float]]] = {
-    "sigmoid": (("low", "high"), {"k": 10.0}),
-    "reverse_sigmoid": (("low", "high"), {"k": 10.0}),
-    "double_sigmoid": (("low", "high"), {"k": 10.0}),
-    "window": (("low", "high"), {"k": 10.0}),  # alias of double_sigmoid
-    "step": ((), {"low": -math.inf, "high": math.inf}),
-}
-
-
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and not math.isnan(x)
-
-
-def _check_transform(t: Any) -> None:
-    """Validate a transform dict; raises ObjectiveError saying what is wrong."""
-    if not isinstance(t, dict):
-        raise ObjectiveError(f"transform must be a table/object, got {t!r}")
-    kind = t.get("type")
-    if kind not in _TRANSFORMS:
-        raise ObjectiveError(
-            f"transform type {kind!r} unknown; known types: {', '.join(_TRANSFORMS)}"
-        )
-    required, optional = _TRANSFORMS[kind]
-    unknown = set(t) - {"type", *required, *optional}
-    if unknown:
-        raise ObjectiveError(f"{kind} transform: unknown parameter(s) {sorted(unknown)}")
-    for p in required:
-        if p not in t:
-            raise ObjectiveError(f"{kind} transform needs '{p}'")
-    for p, v in t.items():
-        if p != "type" and not _is_number(v):
-            raise ObjectiveError(f"{kind} transform: '{p}' must be a number, got {v!r}")
-    if kind == "step" and "low" not in t and "high" not in t:
-        raise ObjectiveError("step transform needs 'low' and/or 'high'")
-    low, high = t.get("low", -math.inf), t.get("high", math.inf)
-    if not low < high:
-        raise ObjectiveError(f"{kind} transform needs low < high, got low={low}, high={high}")
-    if t.get("k", 1.0) <= 0:
-        raise ObjectiveError(f"{kind} transform needs k > 0, got k={t['k']}")
-
-
-def _sigmoid(z: float) -> float:
-    if z >= 0:
-        return 1.0 / (1.0 + math.exp(-z))
-    e = math.exp(z)
-    return e / (1.0 + e)
-
-
-def apply_transform(t: dict, x: float) -> float:
-    """Map a raw value to [0, 1] (NaN stays NaN). ``t`` must have passed validation.
-
-    With w = high - low and k the steepness (default 10):
-    - sigmoid: 1 / (1 + exp(-k (x - mid) / w)), mid = (low + high) / 2; rises through 0.5 at
-      mid, ~0.007 at low, ~0.993 at high.
-    - reverse_sigmoid: 1 - sigmoid; falls from ~1 at low to ~0 at high.
-    - double_sigmoid / window: sig(k (x - low) / w) * sig(k (high - x) / w); ~1 well inside
-      [low, high], ~0.5 at either edge, falling to 0 outside.
-    - step: 1 if low <= x <= high (either bound may be omitted), else 0.
-    """
-    if math.isnan(x):
-        return math.nan
-    kind, low, high = t["type"], t.get("low", -math.inf), t.get("high", math.inf)
-    if kind == "step":
-        return 1.0 if low <= x <= high else 0.0
-    k, w = t.get("k", 10.0), high - low
-    if kind in ("double_sigmoid", "window"):
-        return _sigmoid(k * (x - low) / w) * _sigmoid(k * (high - x) / w)
-    s = _sigmoid(k * (x - (low + high) / 2) / w)
-    return s if kind == "sigmoid" else 1.0 - s
-
-
-# ----------------------------------------------------------------------------- objectives
-
-
-@dataclass
-class Component:
-    """One scored term of a composite objective."""
-
-    name: str
-    """One of SCORE_NAMES."""
-    weight: float = 1.0
-    """Positive weight in the aggregate (irrelevant for a single component)."""
-    transform: dict | None = None
-    """Desirability transform (see ``apply_transform``); None keeps the raw value."""
-    reference: str | None = None
-    """Reference SMILES; required by, and only allowed for, 'similarity'."""
-
-    def __post_init__(self) -> None:
-        check_name(self.name)
-        if not _is_number(self.weight) or not 0 < self.weight < math.inf:
-            raise ObjectiveError(
-                f"component {self.name!r}: weight must be > 0, got {self.weight!r}"
-            )
-        if self.transform is not None:
-            _check_transform(self.transform)
-        if self.name == "similarity":
-            if not isinstance(self.reference, str):
-                raise ObjectiveError("component 'similarity' needs a 'reference' SMILES")
-            reference_fingerprint(self.reference)  # raises on an unparseable reference
-        elif self.reference is not None:
-            raise ObjectiveError(f"component {self.name!r}: 'reference' is only for similarity")
-
-    def __call__(self, mol: Chem.Mol) -> float:
-        """Raw score, then transform; NaN on failure."""
-        ref_fp = reference_fingerprint(self.reference) if self.name == "similarity" else None
-        x = raw_score(self.name, mol, ref_fp)
-        return x if self.transform is None else apply_transform(self.transform, x)
-
-    def to_dict(self) -> dict:
-        d: dict[str, Any] = {"name": self.name}
-        if self.weight != 1.0:
-            d["weight"] = self.weight
-        if self.transform is not None:
-            d["transform"] = copy.deepcopy(self.transform)
-        if self.reference is not None:
-            d["reference"] = self.reference
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Any) -> Component:
-        if not isinstance(d, dict):
-            raise ObjectiveError(f"a component must be a table/object, got {d!r}")
-        unknown = set(d) - {"name", "weight", "transform", "reference"}
-        if unknown:
-            raise ObjectiveError(f"component {d.get('name')!r}: unknown key(s) {sorted(unknown)}")
-        if "name" not in d:
-            raise ObjectiveError("a component needs a 'name'")
-        return cls(
-            name=d["name"],
-            weight=d.get("weight", 1.0),
-            transform=copy.deepcopy(d.get("transform")),
-            reference=d.get("reference"),
-        )
-
-
-DIRECTIONS: tuple[str, ...] = ("higher", "lower")
-
-
-def _check_direction(direction: Any, what: str) -> None:
-    if direction not in DIRECTIONS:
-        raise ObjectiveError(f"{what}: direction must be 'higher' or 'lower', got {direction!r}")
-
-
-@dataclass
-class Objective:
-    """One scalar objective: a single (transformed) score or a weighted aggregate.
-
-    aggregate="arithmetic": sum(w_i v_i) / sum(w_i).
-    aggregate="geometric": exp(sum(w_i log v_i) / sum(w_i)); every component must lie in
-    [0, 1] (qed, similarity, or any transformed score), and one zero makes the whole 0.
-    A NaN component makes the objective NaN.
-    """
-
-    name: str
-    """Column name in datasets and reports, e.g. "qed" or "drug_likeness"."""
-    components: list[Component]
-    aggregate: str = "arithmetic"
-    direction: str | None = None
-    """Which value is the better molecule, "higher" or "lower"; None: the default (lower
-    for LOWER_IS_BETTER names, else higher)."""
-
-    measured = False  # computed from the structure (see Measured)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise ObjectiveError(f"objective name must be a non-empty string, got {self.name!r}")
-        if self.direction is not None:
-            _check_direction(self.direction, f"objective {self.name!r}")
-        if not self.components:
-            raise ObjectiveError(f"objective {self.name!r} has no components")
-        if self.aggregate not in AGGREGATES:
-            raise ObjectiveError(
-                f"objective {self.name!r}: aggregate {self.aggregate!r} unknown; "
-                f"known: {', '.join(AGGREGATES)}"
-            )
-        if self.aggregate == "geometric":
-            for c in self.components:
-                if c.transform is None and c.name not in UNIT_SCORES:
-                    raise ObjectiveError(
-                        f"objective {self.name!r}: geometric aggregate needs values in [0, 1]; "
-                        f"give component {c.name!r} a transform"
-                    )
-
-    def __call__(self, mol: Chem.Mol) -> float:
-        if mol is None:
-            return math.nan
-        values = np.array([c(mol) for c in self.components], dtype=np.float64)
-        if len(values) == 1:
-            return float(values[0])
-        if np.isnan(values).any():
-            return math.nan
-        w = np.array([c.weight for c in self.components], dtype=np.float64)
-        if self.aggregate == "arithmetic":
-            return float(w @ values / w.sum())
-        if (values == 0).any():
-            return 0.0
-        return float(math.exp(w @ np.log(values) / w.sum()))
-
-    @property
-    def sign(self) -> float:
-        """+1.0 where a higher value is the better molecule, -1.0 where a lower one is."""
-        lower = self.direction == "lower" or (self.direction is None
-                                              and self.name in LOWER_IS_BETTER)
-        return -1.0 if lower else 1.0
-
-    def _is_single(self) -> bool:
-        c = self.components[0]
-        return len(self.components) == 1 and c.name == self.name and self.aggregate == "arithmetic"
-
-    def to_dict(self) -> dict:
-        """The compact entry ``{"name": "qed", ...}`` for a single score, else full form;
-        "direction" only when one was given (older specs have none)."""
-        if self._is_single():
-            d = self.components[0].to_dict()
-        else:
-            d = {
-                "name": self.name,
-                "aggregate": self.aggregate,
-                "components": [c.to_dict() for c in self.components],
-            }
-        if self.direction is not None:
-            d["direction"] = self.direction
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Any) -> Objective:
-        if not isinstance(d, dict):
-            raise ObjectiveError(f"an objective must be a table/object, got {d!r}")
-        direction = d.get("direction")
-        if "components" not in d:  # compact single-score entry
-            single = {k: v for k, v in d.items() if k != "direction"}
-            return cls(name=d.get("name"), components=[Component.from_dict(single)],
-                       direction=direction)
-        unknown = set(d) - {"name", "aggregate", "components", "direction"}
-        if unknown:
-            raise ObjectiveError(f"objective {d.get('name')!r}: unknown key(s) {sorted(unknown)}")
-        comps = d["components"]
-        if not isinstance(comps, list):
-            raise ObjectiveError(f"objective {d.get('name')!r}: 'components' must be a list")
-        parsed = []
-        for i, c in enumerate(comps):
-            if isinstance(c, dict) and "column" in c:
-                raise ObjectiveError(f"components[{i}]: a measured column cannot be a component "
-                                     "of a composite (it has no value for a partial molecule)")
-            try:
-                parsed.append(Component.from_dict(c))
-            except ObjectiveError as e:
-                raise ObjectiveError(f"components[{i}]: {e}") from None
-        return cls(
-            name=d.get("name"), components=parsed, aggregate=d.get("aggregate", "arithmetic"),
-            direction=direction,
-        )
+from dt.chem.scores import SCORE_NAMES, ObjectiveError
+# re-exported: callers import the objectives' whole vocabulary from this module
+from dt.mdp.composite import AGGREGATES, DIRECTIONS, Component, Objective, check_direction  # noqa: F401
+from dt.mdp.transforms import apply_transform  # noqa: F401
 
 
 @dataclass
@@ -353,7 +96,7 @@ class Measured:
             raise ObjectiveError(f"measured column {self.column!r}: the name {self.name!r} is "
                                  "an RDKit score's; give it another name in a spec file "
                                  '({"name": ..., "column": ...})')
-        _check_direction(self.direction, f"measured column {self.column!r}")
+        check_direction(self.direction, f"measured column {self.column!r}")
         if self.units is not None and not isinstance(self.units, str):
             raise ObjectiveError(f"measured column {self.column!r}: units must be text, got "
                                  f"{self.units!r}")
@@ -423,9 +166,9 @@ def is_spec_file(spec: str) -> bool:
 
 # --rewards auto gives these scores terminal rewards and every other one dense rewards. QED and
 # SA are not sums over atoms: one edit can move them either way, so the change after each edit
-# says little about the final value, and the conditional prior holds them terminal. Measured
-# (BENCHMARKS.md, "Reward forms"): terminal beats dense for QED and is ahead for SA; dense
-# beats terminal for the additive logP (TPSA, a sum of fragment contributions, follows it).
+# says little about the final value, and the conditional prior holds them terminal; an additive
+# score (logP, TPSA: sums of atom or fragment contributions) is better served dense
+# (docs/priors.md, "Reward forms").
 AUTO_TERMINAL = frozenset({"qed", "sa"})
 
 

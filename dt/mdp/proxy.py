@@ -12,8 +12,8 @@ and ``dt.generate.rollout``).
   The prediction is the members' mean, the *spread* their standard deviation.
   ``bench/proxy_models.py`` compares it with an MLP ensemble and Tanimoto kNN on noisy RDKit
   properties:
-  ridge had the best held-out R² and MAE at a hundredth of the MLP's fit time
-  (README.md, "Learned proxies", has the numbers).
+  ridge had the best held-out R² and MAE at a small fraction of the MLP's fit time
+  (docs/proxy.md, "Why ridge").
 * Domain: a molecule whose largest Tanimoto similarity to the proxy's training molecules is
   under :data:`DOMAIN_THRESHOLD` (0.3) is outside the proxy's domain (flagged in outputs).
 
@@ -117,7 +117,7 @@ class FitConfig:
     """How the ridge ensemble is fitted (recorded in proxy.json)."""
 
     members: int = 5
-    ridge: float = 10.0  # L2 penalty on standardised targets (the best of 3, 10, 30 measured)
+    ridge: float = 10.0  # L2 penalty on standardised targets (docs/proxy.md, "Why ridge")
     seed: int = 0
 
 

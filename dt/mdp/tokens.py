@@ -8,7 +8,7 @@ whole prefix. Tests check it against ``selfies.decoder`` on every prefix of the 
 corpus. The vocabulary, the actions and the legal-action mask are ``dt.mdp.grammar``'s job;
 this module never imports it.
 
-Conventions (see the README for the user-facing version):
+Conventions (docs/dataset.md, "Conventions", has the user-facing version):
 
 * Molecules are handled in molDT's canonical form (:func:`dt.chem.molecules.canonical_smiles`):
   stereochemistry and isotopes are dropped before encoding, formal charges are kept

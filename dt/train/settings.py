@@ -73,15 +73,15 @@ class TrainingDefaults:
     output_dir: str = field(default="runs/default", metadata={"help": "Where the model goes."})
     learning_rate: float | None = field(default=None, metadata={
         "help": "Peak AdamW learning rate. Default: 6e-4 from scratch, 3e-5 fine-tuned from a "
-                "prior (a larger peak undoes what the prior learned; BENCHMARKS.md)."})
+                "prior (a larger peak undoes what the prior learned; see docs/priors.md)."})
     weight_decay: float = field(default=0.1, metadata={"help": "AdamW weight decay."})
     warmup_steps: float = field(default=0.05, metadata={"help": "Warm-up steps (or fraction)."})
     lr_scheduler_type: str = field(default="cosine", metadata={"help": "Learning-rate schedule."})
     per_device_train_batch_size: int = field(default=64, metadata={"help": "Batch per device."})
     per_device_eval_batch_size: int = field(default=128, metadata={"help": "Eval batch."})
     max_steps: int = field(default=1200, metadata={
-        "help": "Optimiser steps (overrides epochs). BENCHMARKS.md (\"Main job\") gives "
-                "the default's time."})
+        "help": "Optimiser steps (overrides epochs). The default is the main job's budget "
+                "(see docs/levers.md)."})
     eval_strategy: str = field(default="steps", metadata={"help": "When to evaluate."})
     eval_steps: float = field(default=300, metadata={"help": "Evaluate every N steps."})
     save_steps: float = field(default=300, metadata={"help": "Checkpoint every N steps."})

@@ -44,13 +44,12 @@ from dt.train.settings import ModelArguments, TrainingDefaults
 
 DEFAULT_TEMPERATURE = 0.7  # replaced by a calibration sweep when generation is calibrated
 # Unset --dropout and --learning_rate: from scratch these; fine-tuned from a prior, the prior's
-# own dropout and PRIOR_LEARNING_RATE. The shipped priors were trained without dropout, and
-# the main job's held-out loss starts at the prior's 0.624: dropout 0.1 lifts it to 0.647
-# within 20 steps at 3e-5, a 6e-4 peak without dropout to 0.717 by step 300, and neither run
-# comes back below 0.645; without dropout at 3e-5 it falls to 0.612 (BENCHMARKS.md,
-# "Fine-tuning that keeps the prior"). A return input the prior lacks still learns at
-# SCRATCH_LEARNING_RATE (the unset --return_lr_scale): all at 3e-5, dense logP, which starts
-# from zero return weights, reached a calibration MAD of 0.52 against 0.37 at 6e-4.
+# own dropout and PRIOR_LEARNING_RATE. The shipped priors were trained without dropout: adding
+# dropout, or a from-scratch peak, throws the held-out loss above the prior's and it does not
+# come back, while the prior's own dropout at a small peak keeps lowering it (docs/priors.md,
+# "Fine-tuning that keeps the prior"). A return input the prior lacks starts from zero weights
+# and still learns at SCRATCH_LEARNING_RATE (the unset --return_lr_scale): at the small peak
+# it conditions markedly worse.
 SCRATCH_DROPOUT = 0.1
 SCRATCH_LEARNING_RATE = 6e-4
 PRIOR_LEARNING_RATE = 3e-5
@@ -119,9 +118,9 @@ def choose_prior(init_from: str, meta: DatasetMeta
     takes the shipped conditional prior (priors/moses-cond) when its grammar fits: it keeps
     the objectives the dataset shares with it (same score, same reward form) and starts the
     others from its unconditional model, and it fine-tuned better than the return-free prior
-    on dense QED and logP data too (BENCHMARKS.md, "Conditional prior"). Else the shipped
-    return-free prior (priors/moses) when the grammar fits, else from scratch. Raises
-    PriorError for an explicit path that cannot be read or does not fit
+    on dense QED and logP data too (docs/priors.md, "What fine-tuning from a prior buys").
+    Else the shipped return-free prior (priors/moses) when the grammar fits, else from
+    scratch. Raises PriorError for an explicit path that cannot be read or does not fit
     (:func:`dt.train.prior.resolve_prior` decides all of it).
     """
     prior, path, why = resolve_prior(init_from, len(meta.objectives.get("objectives", [])),

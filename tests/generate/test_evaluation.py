@@ -1,5 +1,5 @@
-"""dt.generate.evaluation and dt.generate.report: known answers on hand-made data, and the entry point on the
-tiny fixture model."""
+"""dt.generate.evaluation and dt.generate.report: known answers on hand-made data, and the entry
+point on the tiny fixture model (the targets are in test_targets.py)."""
 
 from __future__ import annotations
 
@@ -9,32 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from dt.generate import evaluation; from dt.generate import report
-from dt.data.dataset import Episodes, LoadedData
-
-
-def _episodes(returns, smiles=None) -> Episodes:
-    """One-step episodes with the given final returns [N, K] (all that the sweeps read)."""
-    r = np.asarray(returns, dtype=np.float32).reshape(len(returns), -1)
-    n, k = r.shape
-    return Episodes(np.zeros(n, dtype=np.int64), np.zeros((n, k), np.float32),
-                    np.zeros((n, 1), np.float32), np.arange(n + 1, dtype=np.int64),
-                    smiles or [f"C{i}" for i in range(n)], r)
-
-
-def test_target_levels_sweep_one_objective_and_sample_several():
-    one = LoadedData(None, _episodes(np.arange(101.0)), None)
-    levels, how = evaluation.target_levels(one, 3, seed=0)
-    np.testing.assert_allclose(levels, [[5.0], [50.0], [95.0]])
-    assert how.startswith("3 values evenly from p05 to p95") and "(5 .. 95)" in how
-    train = np.c_[np.arange(10.0), -np.arange(10.0)]
-    val = np.array([[100.0, 1.0], [200.0, 2.0], [300.0, 3.0]])
-    two = LoadedData(None, _episodes(train), _episodes(val))
-    levels, how = evaluation.target_levels(two, 3, seed=0)
-    np.testing.assert_array_equal(levels, val)  # every held-out row, sorted by the first
-    assert "held-out validation" in how
-    levels, how = evaluation.target_levels(LoadedData(None, _episodes(train), None), 2, seed=0)
-    assert {tuple(r) for r in levels} <= {tuple(r) for r in train} and "training" in how
+from dt.generate import evaluation, report
 
 
 def test_evaluate_set_known_answers():

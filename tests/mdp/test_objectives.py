@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from rdkit.Chem import QED, Crippen
 
-from dt.chem import scores
 from dt.chem.molecules import to_mol
-from dt.mdp.objectives import Component, Objective, ObjectiveError, ObjectiveSet, apply_transform
+from dt.mdp import composite, transforms
+from dt.mdp.objectives import ObjectiveError, ObjectiveSet
 from dt.chem.scores import SCORE_NAMES, _sascorer, describe, score_mol
 
 ASPIRIN = "CC(=O)Oc1ccccc1C(=O)O"
@@ -105,86 +105,15 @@ def test_describe_keys_and_values():
     assert describe(mol(ASPIRIN)) == d
 
 
-# ----------------------------------------------------------------------------- transforms
-
-
-def test_transforms_at_known_points():
-    sig = {"type": "sigmoid", "low": 2, "high": 6}
-    assert apply_transform(sig, 4.0) == pytest.approx(0.5)
-    assert apply_transform(sig, 2.0) == pytest.approx(1 / (1 + math.exp(5)))
-    assert apply_transform(sig, 6.0) == pytest.approx(1 / (1 + math.exp(-5)))
-    assert apply_transform({**sig, "k": 2}, 6.0) == pytest.approx(1 / (1 + math.exp(-1)))
-    rev = {"type": "reverse_sigmoid", "low": 2, "high": 6}
-    assert apply_transform(rev, 3.0) == pytest.approx(1 - apply_transform(sig, 3.0))
-    win = {"type": "window", "low": 200, "high": 500}
-    assert apply_transform(win, 350.0) > 0.98
-    assert apply_transform(win, 200.0) == pytest.approx(0.5, abs=1e-4)
-    assert apply_transform(win, 1000.0) < 1e-6
-    assert apply_transform({**win, "type": "double_sigmoid"}, 321.0) == apply_transform(win, 321.0)
-    step = {"type": "step", "low": 1, "high": 3}
-    assert [apply_transform(step, x) for x in (0.5, 1, 2, 3, 3.5)] == [0, 1, 1, 1, 0]
-    assert apply_transform({"type": "step", "high": 3}, -1e9) == 1.0
-    assert math.isnan(apply_transform(sig, math.nan))
-    assert apply_transform(sig, 1e6) == 1.0 and apply_transform(sig, -1e6) == 0.0  # no overflow
-
-
-@pytest.mark.parametrize(
-    "transform, match",
-    [
-        ({"type": "cubic"}, "unknown"),
-        ({"type": "sigmoid", "low": 1}, "needs 'high'"),
-        ({"type": "sigmoid", "low": 5, "high": 1}, "low < high"),
-        ({"type": "sigmoid", "low": 1, "high": "x"}, "number"),
-        ({"type": "sigmoid", "low": 1, "high": 2, "k": -1}, "k > 0"),
-        ({"type": "step"}, "low' and/or 'high"),
-        ({"type": "window", "low": 1, "high": 2, "width": 3}, "unknown parameter"),
-    ],
-)
-def test_malformed_transform(transform, match):
-    with pytest.raises(ObjectiveError, match=match):
-        Component("logp", transform=transform)
-
-
-# ----------------------------------------------------------------------------- aggregates
-
-
-def test_aggregates_on_hand_numbers():
-    # Transforms with known outputs on aspirin (logp 1.3101): sigmoid mid 1.3101 -> 0.5,
-    # step -> 1, and qed ~0.5501 raw.
-    m = mol(ASPIRIN)
-    half = Component("logp", weight=3, transform={"type": "sigmoid", "low": 0.3101, "high": 2.3101})
-    one = Component("logp", weight=1, transform={"type": "step", "low": 0})
-    q = Component("qed", weight=2)
-    qv = QED.qed(m)
-    arith = Objective("a", [half, one, q])(m)
-    geo = Objective("g", [half, one, q], aggregate="geometric")(m)
-    assert arith == pytest.approx((3 * 0.5 + 1 * 1 + 2 * qv) / 6)
-    assert geo == pytest.approx((0.5**3 * 1 * qv**2) ** (1 / 6))
-    zero = Component("logp", transform={"type": "step", "high": 0})
-    assert Objective("z", [q, zero], aggregate="geometric")(m) == 0.0
-
-
-def test_nan_component_makes_aggregate_nan(monkeypatch):
-    o = Objective("a", [Component("qed"), Component("logp")])
-    assert math.isnan(o(None))
-
-    def broken(m):
-        raise RuntimeError("RDKit failed")
-
-    monkeypatch.setitem(scores._SCORERS, "logp", broken)  # a score that raises -> NaN
-    assert math.isnan(score_mol("logp", mol(ASPIRIN)))
-    assert math.isnan(o(mol(ASPIRIN)))
-    assert math.isnan(Objective("g", [Component("qed")] * 2, aggregate="geometric")(None))
-
-
-def test_geometric_needs_unit_values():
-    with pytest.raises(ObjectiveError, match="transform"):
-        Objective("g", [Component("qed"), Component("mw")], aggregate="geometric")
-    with pytest.raises(ObjectiveError, match="aggregate"):
-        Objective("g", [Component("qed")], aggregate="harmonic")
-
-
 # ----------------------------------------------------------------------------- spec parsing
+
+
+def test_the_computed_objectives_and_transforms_are_importable_from_here_too():
+    from dt.mdp import objectives
+
+    assert objectives.Component is composite.Component
+    assert objectives.Objective is composite.Objective
+    assert objectives.apply_transform is transforms.apply_transform
 
 
 def test_parse_names_and_similarity():
