@@ -19,23 +19,25 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
 from dt.utils.cli import interrupt_code, quiet_interrupts, run  # noqa: E402
-from dt.utils.parser import Group, Parser, UsageError, usage_error  # noqa: E402
+from dt.utils.parser import Group, Parser, UsageError, answer_early, usage_error  # noqa: E402
 
-if __name__ == "__main__":
-    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
-
-# SweepConfig borrows fields of DTTrainingArguments, so reading the command line, --help
-# included, waits for transformers to load.
-from dt.campaign.sweeps import SweepConfig, TuneError, best_config_line, run_sweep  # noqa: E402
-from dt.data.corpus import BuildError  # noqa: E402
-from dt.train.prior import PriorError  # noqa: E402
-from dt.train.trainer import TrainingError  # noqa: E402
+from dt.campaign.sweep_settings import SweepConfig  # noqa: E402  (settings only: no torch)
 
 
 def build_parser() -> Parser:
     """tune.py's command line: SweepConfig."""
     return Parser("tune.py", [Group(SweepConfig, "the sweep (SweepConfig)")],
                   description=__doc__.split("\n\n")[0])
+
+
+if __name__ == "__main__":
+    quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
+    answer_early(build_parser())  # --help and a bad flag, before torch and Ray load
+
+from dt.campaign.sweeps import TuneError, best_config_line, run_sweep  # noqa: E402
+from dt.data.corpus import BuildError  # noqa: E402
+from dt.train.prior import PriorError  # noqa: E402
+from dt.train.trainer import TrainingError  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -114,7 +114,7 @@ def _with_settings(name: str, cls: type, **group) -> callable:
     how), made when the command is used (UpdateSettings comes with the workbench's imports)."""
 
     def make() -> Parser:
-        from dt.campaign.workbench import UpdateSettings
+        from dt.campaign.update_settings import UpdateSettings  # settings only: no torch
 
         return Parser(f"workbench.py {name}", [Group(cls, name),
                                                Group(UpdateSettings, "training of updates",

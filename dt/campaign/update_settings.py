@@ -1,14 +1,15 @@
 """How an ``update`` builds and trains: :class:`UpdateSettings`, made of the scripts' own
 settings classes.
 
-The model fields are ``train.py``'s (:class:`dt.train.trainer.ModelArguments`) and the build
-fields ``data/build_dataset.py``'s (:class:`dt.data.builder.BuildConfig`), borrowed with
+The model fields are ``train.py``'s (:class:`dt.train.settings.ModelArguments`) and the build
+fields ``data/build_dataset.py``'s (:class:`dt.data.settings.BuildConfig`), borrowed with
 their types and help (``dt.utils.settings.borrow``), so they cannot drift from the
 scripts'. The workbench's own fields are an update's budget (steps, minutes, batch size,
 learning rate): they become ``DTTrainingArguments`` in :meth:`UpdateSettings.training_arguments`.
 The settings are recorded in workbench.json at creation, flat, by field name.
 
-Importing this module loads ``dt.train.trainer`` (torch, transformers).
+Imports only settings modules (no torch, RDKit or pandas), so that ``workbench.py init --help``
+answers at once; Trainer's arguments and the campaign's error load when they are used.
 """
 
 from __future__ import annotations
@@ -16,10 +17,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from dt.campaign.state import WorkbenchError
-from dt.data.builder import BuildConfig
-from dt.train.trainer import DTTrainingArguments, ModelArguments
+from typing import TYPE_CHECKING
+
+from dt.data.settings import BuildConfig
+from dt.train.settings import ModelArguments
 from dt.utils.settings import arg, borrow, borrowing
+
+if TYPE_CHECKING:
+    from dt.train.trainer import DTTrainingArguments
 
 MODEL_FIELDS = ("init_from", "hidden_size", "n_layer", "n_head", "return_dropout")
 BUILD_FIELDS = ("augment", "val_fraction", "workers")
@@ -44,6 +49,8 @@ class UpdateSettings:
 
     def check(self) -> None:
         """WorkbenchError (one line) for a setting outside its meaning."""
+        from dt.campaign.state import WorkbenchError  # pandas: not for --help
+
         if self.steps < 1 or self.batch_size < 1 or self.augment < 1 or self.workers < 1:
             raise WorkbenchError("--steps, --batch_size, --augment and --workers must be at "
                                  "least 1")
@@ -60,6 +67,8 @@ class UpdateSettings:
                            ) -> DTTrainingArguments:
         """An update's Trainer settings: its budget, no evaluation or checkpoints (an update
         is short and its model is swapped in whole)."""
+        from dt.train.trainer import DTTrainingArguments  # torch and transformers
+
         return DTTrainingArguments(
             output_dir=output_dir, max_steps=self.steps,
             per_device_train_batch_size=self.batch_size, learning_rate=self.learning_rate,
@@ -75,6 +84,8 @@ class UpdateSettings:
     def from_json(cls, data: dict) -> UpdateSettings:
         """The settings recorded in workbench.json; WorkbenchError for a field this molDT
         does not know (a workbench of another version)."""
+        from dt.campaign.state import WorkbenchError
+
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

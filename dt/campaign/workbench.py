@@ -74,22 +74,12 @@ from dt.campaign.status import status as campaign_status
 from dt.campaign.suggest import diverse_subset
 from dt.campaign.suggest import suggest as suggest_batch
 from dt.campaign.update import WarmStart, build_has_proxy, train_model
+from dt.campaign.update_settings import UpdateSettings
 from dt.mdp.objectives import ObjectiveError, ObjectiveSet
 from dt.utils.files import unwritable_reason, write_text_atomic
 
 __all__ = ["MODEL_STAMP", "ObserveReport", "RetractReport", "UpdateSettings", "WarmStart",
            "Workbench", "WorkbenchBusy", "WorkbenchError", "diverse_subset", "plot_progress"]
-
-
-def __getattr__(name: str):
-    # UpdateSettings is made of train.py's and build_dataset.py's settings classes, whose
-    # modules load torch and transformers: imported when asked for, so that reading a
-    # workbench (status, observe) does not wait for them.
-    if name == "UpdateSettings":
-        from dt.campaign.update_settings import UpdateSettings
-
-        return UpdateSettings
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class Workbench(WorkbenchDir):

@@ -241,10 +241,11 @@ def test_scripts_end_to_end_build_train_generate_with_a_proxy(tmp_path):
     for row in rows:
         assert row["clogp"] == "" and row["unmeasured"] == "clogp"
         if row["smiles"]:
-            float(row["clogp_predicted"]), float(row["clogp_spread"])
-            assert row["proxy_in_domain"] in ("True", "False")
-            assert 0 <= float(row["proxy_similarity"]) <= 1
-    assert "predicted" in r.stdout and "in the proxy's domain" in r.stdout
+            assert float(row["clogp_predicted_sd"]) >= 0
+            float(row["clogp_predicted"])
+            assert row["clogp_in_domain"] in ("True", "False")
+        assert not any(k.startswith("surrogate_clogp") for k in row)  # one prediction only
+    assert "clogp: unmeasured" in r.stdout and "in the proxy's domain" in r.stdout
 
 
 @pytest.mark.slow

@@ -57,9 +57,8 @@ def _imported(stderr: str) -> set[str]:
     (["online.py"], "--method"),
     (["workbench.py", "suggest"], "--dir"),
     (["workbench.py", "status"], "--dir"),
-    pytest.param(["tune.py"], "--dataset", marks=[SLOW, pytest.mark.xfail(
-        reason="SweepConfig borrows DTTrainingArguments' fields (dt/campaign/sweeps.py): its "
-               "parser needs transformers, so tune.py --help loads torch")]),
+    (["tune.py"], "--dataset"),
+    (["workbench.py", "init"], "--dir"),
 ])
 def test_help_is_the_script_s_own_options_first_without_heavy_imports(args, first):
     r = _run(*args, "--help", importtime=True)
