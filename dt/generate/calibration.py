@@ -9,12 +9,10 @@ Three things are chosen from measurements after training and saved in the checkp
 - on request, the target map (:mod:`dt.generate.target_map`): which return to condition on so that
   the mean achieved value meets a target, fitted at that temperature and guidance and kept
   only when it lowers the calibration error significantly (``train.py --target_map``; off
-  by default: where it helps calibration it costs realism, BENCHMARKS.md, "The target
-  map");
-- the likelihood of real molecules: the least likely step of each validation molecule under
-  the model (teacher-forced, masked, temperature 1). ``generate.py --reject_unlikely``
-  rejects a compound whose least likely step is less likely than that of all but a small
-  quantile of real molecules — the analogue of a SMILES model discarding invalid strings.
+  by default: where it helps calibration it costs realism, docs/levers.md);
+- the likelihood of real molecules (:mod:`dt.generate.likelihood`): the least likely step of
+  each validation molecule under the model (teacher-forced through the edit MDP's replay,
+  masked, temperature 1), for ``generate.py --reject_unlikely``.
 """
 
 from __future__ import annotations
@@ -26,15 +24,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from dt.chem import metrics
 from dt.data.dataset import LoadedData
 from dt.generate.evaluation import data_at_targets, sampled_targets, target_sweep
-from dt.mdp.features import chem_features, state_features
 from dt.utils.files import write_text_atomic
-from dt.mdp.grammar import GrammarError
+from dt.generate.likelihood import loglik_threshold, molecule_logliks  # noqa: F401 (re-exported)
 from dt.generate.policy import CALIBRATION_FINISHED, CALIBRATION_STARTED, Policy
 from dt.generate.report import PROJECT_TARGETS
 from dt.generate.rollout import Rollout, SamplingConfig, rollout
@@ -48,14 +44,14 @@ GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
 # recorded, by default (train.py, tune.py and the benchmarks). 64 targets drawn from
 # validation molecules made the choice noise: on the 100k-molecule QED model five draws
 # chose three different (T, w); 256 evenly spaced targets chose the setting the
-# 336-compound sweep ranks first in five of five (BENCHMARKS.md, "Calibration targets"), for
-# about 3x the time (19-25 s against 6-7 s on that model, 2-vCPU machine).
+# 336-compound sweep ranks first in five of five (docs/levers.md), for about 3x the time
+# (19-25 s against 6-7 s on that model, 2-vCPU machine).
 CALIBRATION_MOLECULES = 256
 # A target map is kept when it lowers the calibration error by more than this many standard
 # errors of the paired per-target differences: a one-sided test at 5%. With one rollout per
-# target the test has little power; the logP model of BENCHMARKS.md ("The target map"), whose
-# map lowered MAD by 12% on an independent sweep, scored z = 1.97 on its 256 targets, the
-# main job's QED model, whose map was noise, 0.52.
+# target the test has little power; the logP model of docs/levers.md, whose map lowered MAD
+# by 12% on an independent sweep, scored z = 1.97 on its 256 targets, the main job's QED
+# model, whose map was noise, 0.52.
 MAP_MIN_Z = 1.645
 # What chooses the defaults, recorded with a benchmark's reused models so that a changed rule
 # recalibrates them (the weights stay).
@@ -65,7 +61,7 @@ CALIBRATION_RULE = ("temperature and guidance together: the lowest error among t
 # quality benchmark's drift targets and uniqueness target (dt.generate.report.PROJECT_TARGETS). A
 # hotter or more strongly guided setting can calibrate better by reaching the targets with
 # molecules unlike real ones at those targets (more PAINS/Brenk alerts, higher SA), a colder
-# one by repeating itself; BENCHMARKS.md, "Calibration that checks realism".
+# one by repeating itself (docs/quality.md).
 SA_DRIFT = PROJECT_TARGETS["sa_drift"]
 PASS_DRIFT = PROJECT_TARGETS["pass_drift"]
 MIN_UNIQUENESS = PROJECT_TARGETS["uniqueness"]
@@ -171,7 +167,7 @@ def calibrate_grid(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURE
     highest tried, the grid is extended above it (x1.3, at most ``extend`` times, counted in
     "extended"). It is not extended below its lowest value: colder sampling lowers the error
     by collapsing onto the most common molecules, losing uniqueness without calibrating
-    better (BENCHMARKS.md, "The levers on the default QED task"), so a best at the lower edge
+    better (docs/levers.md), so a best at the lower edge
     is reported as such instead. ``bar``, if given, advances by the rollouts of each point
     (and grows by an extension's)."""
     scorer = scorer or Scorer(policy.objectives)
@@ -268,7 +264,7 @@ def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
     kept only when it lowers the error by more than MAP_MIN_Z standard errors of the paired
     per-target differences: on a model whose achieved value hardly rises with the return, a
     map fitted to noise conditions on extreme returns and can do worse at the ends than no
-    map (BENCHMARKS.md, "The target map"). Returns {"map": TargetMap or None (not kept), "mad":
+    map (docs/levers.md). Returns {"map": TargetMap or None (not kept), "mad":
     error with the map or None, "baseline": error without, "z": improvement / its standard
     error or None}. ``bar``, if given, advances by the rollouts (len(grid) + 2 len(targets);
     its total shrinks by the last two when no map is fitted)."""
@@ -327,67 +323,6 @@ def map_grid(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return sampled_targets(returns, n, seed + 1)
 
 
-@torch.no_grad()
-def molecule_logliks(policy: Policy, smiles: Sequence[str], scorer: Scorer,
-                     guidance: float | None = None, returns: np.ndarray | None = None,
-                     bar: tqdm | None = None) -> np.ndarray:
-    """[n, 2] (sum, least likely step) of the log-likelihood of each molecule's canonical
-    action sequence under the model, teacher-forced with the returns it actually reaches,
-    masked by the grammar at every step, at temperature 1 (as ``Rollout.loglik`` and
-    ``Rollout.min_step_loglik`` are). ``returns`` [n, K], the molecules' logged returns, give
-    a measured objective its value (a terminal reward, as in the datasets); without them its
-    return-to-go is 0. Molecules the grammar cannot encode are skipped. ``bar``, if given,
-    advances by one a molecule."""
-    measured = policy.objectives.measured()  # [K]
-    terminal = policy.objectives.held() & ~measured  # [K] computed, with terminal rewards
-    grammar, spec, model = policy.grammar, policy.spec, policy.model
-    out = []
-    for i, smi in enumerate(smiles):
-        if bar is not None:
-            bar.update(1)
-        try:
-            actions = grammar.encode(smi)[0]
-        except GrammarError:
-            continue
-        state = grammar.new_state()
-        values = np.zeros(len(policy.names))
-        chem = chem_features(state, values)
-        feats, masks, rewards = [], [], []
-        for a in actions:
-            feats.append(state_features(state, chem))
-            masks.append(grammar.legal_mask(state))
-            reward = np.zeros(len(values))
-            if grammar.apply(state, a):  # features (and scores) change only with the molecule
-                if len(values):
-                    new = scorer.score_mols([state.mol()], [state.smiles()])[0]
-                    new = np.where(np.isfinite(new), new, values)
-                    reward, values = new - values, new
-                chem = chem_features(state, np.where(terminal, np.nan, values))  # 0 if held
-            rewards.append(reward)
-        r = np.asarray(rewards).reshape(len(actions), -1)
-        if terminal.any():  # the final score, on the last step only
-            r[:, terminal] = 0.0
-            r[-1, terminal] = values[terminal]
-        if returns is not None and measured.any():  # its value arrives on the last step only
-            r[:, measured] = 0.0
-            r[-1, measured] = np.asarray(returns[i], dtype=np.float64)[measured]
-        rtg = np.flip(np.cumsum(np.flip(r, 0), 0), 0)  # [T, K] R̂_t
-        inputs = {
-            "returns_to_go": torch.from_numpy(spec.scale_returns(rtg)).float()[None],
-            "states": torch.from_numpy(spec.normalize_states(np.stack(feats)))[None],
-            "actions": torch.tensor(actions)[None],
-            "timesteps": torch.arange(len(actions))[None],
-        }
-        logits = model(**inputs).logits[0]
-        if guidance is not None:
-            uncond = model(**inputs, drop_returns=torch.ones(1, dtype=torch.bool)).logits[0]
-            logits = uncond + guidance * (logits - uncond)
-        masked = logits.float().masked_fill(~torch.from_numpy(np.stack(masks)), float("-inf"))
-        ll = masked.log_softmax(-1).gather(1, torch.tensor(actions)[:, None])[:, 0].numpy()
-        out.append((float(ll.sum()), float(ll.min())))
-    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
-
-
 def calibration_targets(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     """The [n, K] targets the sampling defaults are chosen on, from validation ``returns``
     [N, K]: for one objective n values evenly spaced from p05 to p95 (the range users ask
@@ -395,7 +330,7 @@ def calibration_targets(returns: np.ndarray, n: int, seed: int = 0) -> np.ndarra
     rollouts are random); for several, the return vectors of n validation molecules drawn
     (seeded, :func:`dt.generate.evaluation.sampled_targets`), so that every combination is one a real
     molecule has. bench/calibration.py measured the evenly spaced targets as the steadier
-    judge (BENCHMARKS.md, "Calibration targets"). A prior (K = 0) gets [n, 0]; no complete
+    judge (docs/levers.md). A prior (K = 0) gets [n, 0]; no complete
     row, or n < 1, gives no targets (calibration is skipped)."""
     returns = np.asarray(returns, dtype=np.float64).reshape(len(returns), -1)
     if n < 1 or not (~np.isnan(returns).any(1)).any():
@@ -521,12 +456,3 @@ def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
                                                               targets))
     result["source"] = name
     return result
-
-
-def loglik_threshold(policy: Policy, quantile: float) -> float | None:
-    """The least-likely-step log-likelihood that all but ``quantile`` of the validation
-    molecules reach (None when the checkpoint has no record: calibrate it first)."""
-    values = policy.metadata.get("sampling", {}).get("validation_min_step_loglik")
-    if not values:
-        return None
-    return float(np.quantile(np.asarray(values), quantile))

@@ -5,7 +5,11 @@ step the model sees (R̂_t, s_t), the legal-action mask of the grammar is applie
 is sampled and applied, the new partial molecule is scored with the objectives the model
 was trained on, and the return-to-go is decremented by the reward actually observed:
 R̂_{t+1} = R̂_t − (f(s_{t+1}) − f(s_t)). STOP ends a rollout; a rollout still running at the
-step limit is cut there (and reported as cut, not as stopped).
+step limit is cut there (and reported as cut, not as stopped). The step itself (grammar,
+scoring, rewards) is the edit MDP's one step, :class:`dt.mdp.step.EditStep`, so a rollout's
+rewards are a dataset's. Its one rule for a failed score holds here too: a rollout whose new
+molecule RDKit rejects, or whose due score is NaN, ends there (``Rollout.ended`` says why;
+not stopped, its achieved value NaN where unknown, its R̂ the one before that step).
 
 A computed objective of a model trained with terminal rewards (``build_dataset.py``'s default
 for QED and SA, or ``--rewards terminal``) is conditioned as in its data: its return-to-go is
@@ -53,16 +57,15 @@ from tqdm.auto import tqdm
 
 from dt.utils.cli import bar_options
 from dt.data.limits import LimitsError, parse_preferences, screen_tier
-from dt.mdp.features import chem_features, state_features
 from dt.mdp.grammar import STOP
-from dt.mdp.tokens import GrammarState
+from dt.mdp.step import Edit, EditStep, Observed
 from dt.model import DecisionTransformerModel
 from dt.generate.config import (DEFAULT_PREFERENCES, DEFAULT_RERANK,  # noqa: F401
                                 DEFAULT_SCREEN_DRAWS, DEFAULT_SCREEN_GUIDANCE,
                                 DEFAULT_SCREEN_TEMPERATURE, DEFAULT_SCREEN_TOLERANCE,
                                 DEFAULT_SCREEN_UNCERTAINTY, GenerationConfig)
 from dt.generate.policy import Policy, SamplingError
-from dt.mdp.scorer import PendingScores, Scorer, available_cores
+from dt.mdp.scorer import Scorer, available_cores
 from dt.surrogates.surrogate import choose, predicted_distance
 
 
@@ -92,6 +95,7 @@ class Rollout:
     predicted: np.ndarray | None = None  # [K] with --rerank: the surrogate's prediction
     predicted_sd: np.ndarray | None = None  # [K] with --rerank: its spread (NaN: none known)
     candidates: int = 1  # with --rerank: the candidates its request drew (k per draw)
+    ended: str | None = None  # why a failed score ended it early (dt.mdp.step; stopped False)
 
 
 def _filter_logits(logits: torch.Tensor, cfg: SamplingConfig, temperature: float) -> torch.Tensor:
@@ -138,121 +142,25 @@ def scores_final_only(policy: Policy) -> bool:
     return bool(held.all() and not measured.all()) and _proxy(policy) is None
 
 
-class _Batch:
-    """Grammar states, objective values and returns-to-go of B lockstep rollouts."""
+class _Batch(EditStep):
+    """B lockstep rollouts: the edit MDP's step (:class:`dt.mdp.step.EditStep`, which applies
+    the actions, scores the changed molecules, forms the rewards and ends a row on a failed
+    score) and the rows' returns-to-go [B, K], decremented (closed loop) by each observed
+    reward (0 for a held objective, so its R̂ stays at the target)."""
 
-    def __init__(self, policy: Policy, targets: np.ndarray):
-        self.policy = policy
-        self.states: list[GrammarState] = [policy.grammar.new_state() for _ in targets]
-        k = targets.shape[1]
-        self.measured = policy.objectives.measured()  # [K] never observed
-        self.proxy = _proxy(policy)  # predicts the measured objectives, in order
-        # [K] terminal rewards of computed objectives (rewards="terminal"): scored, for the
-        # achieved value, but their R̂ is held and their state feature reads 0, as in training
-        self.terminal = policy.objectives.held() & ~self.measured
-        # [K] whose R̂ is held: those, and the measured ones unless a proxy predicts them
-        self.hold = self.terminal | (self.measured if self.proxy is None else False)
-        # Every R̂ held: the steps' scores would change nothing, so only the final molecules
-        # are scored (:meth:`submit_final`); `touched` marks the rows whose molecule changed.
-        self.final_only = scores_final_only(policy)
-        self.touched = np.zeros(len(targets), dtype=bool)
-        self.values = np.zeros((len(targets), k))  # f(empty molecule) = 0 (p(empty) = 0 too)
-        if self.proxy is None:  # R̂ held
-            self.values[:, self.measured] = np.nan  # unknown (its state feature reads 0)
-        self.chem = [chem_features(self.states[0], self.values[0])] * len(targets)
+    def __init__(self, policy: Policy, targets: np.ndarray, closed_loop: bool = True):
+        # a final-only policy scores no changed state: nothing it sees depends on them
+        super().__init__(policy.grammar, policy.objectives, len(targets), proxy=_proxy(policy),
+                         score_steps=not scores_final_only(policy))
         self.rtg = targets.astype(np.float64).copy()  # [B, K] raw returns-to-go
+        self.closed_loop = closed_loop
 
-    def features(self, rows: np.ndarray) -> np.ndarray:
-        return np.stack([state_features(self.states[i], self.chem[i]) for i in rows])
-
-    def submit(self, rows: np.ndarray, actions: np.ndarray, scorer: Scorer) -> _Edit | None:
-        """Apply actions[j] to rollout rows[j] and start scoring the molecules that changed,
-        each distinct one once; returns what :meth:`finish` needs (None: nothing changed)."""
-        grammar = self.policy.grammar
-        changed, mols, keys = [], [], []
-        # Rollouts in lockstep that took the same actions so far (common in the first steps)
-        # hold the same molecule: build, canonicalise, score and featurise it once per step.
-        first: dict[tuple[int, ...], int] = {}  # actions -> its position in `changed`
-        twins: list[tuple[int, int]] = []  # (row, position of the row it copies)
-        for i, a in zip(rows, actions):
-            state = self.states[i]
-            if grammar.apply(state, int(a)):
-                pos = first.setdefault(tuple(state.actions), len(changed))
-                if pos < len(changed):
-                    twins.append((i, pos))
-                    continue
-                changed.append(i)
-                mols.append(state.mol())
-                keys.append(state.smiles())
-        if not changed:
-            return None
-        for i, pos in twins:
-            self.states[i].share_molecule(self.states[changed[pos]])
-        self.touched[changed] = True
-        self.touched[[i for i, _ in twins]] = True
-        predicted = self.proxy.predict_mols(mols)[0] if self.proxy is not None else None
-        # a prior or measured objectives only: nothing to score; every R̂ held: not yet
-        if self.measured.all() or self.final_only:
-            return _Edit(changed, twins, _NoScores(len(changed), len(self.measured)), predicted)
-        return _Edit(changed, twins, scorer.submit(mols, keys), predicted)  # cached by SMILES
-
-    def submit_final(self, scorer: Scorer) -> tuple[np.ndarray, PendingScores] | None:
-        """With :attr:`final_only`, once every rollout has ended: start scoring the final
-        molecule of each row whose molecule changed (the others keep f(empty) = 0); returns
-        the rows and their pending [R, K] scores for :meth:`finish_final` (None: no row)."""
-        rows = np.flatnonzero(self.touched)
-        if not self.final_only or len(rows) == 0:
-            return None
-        states = [self.states[i] for i in rows]
-        return rows, scorer.submit([st.mol() for st in states], [st.smiles() for st in states])
-
-    def finish_final(self, final: tuple[np.ndarray, PendingScores] | None) -> None:
-        """Record the final molecules' scores started by :meth:`submit_final`."""
-        if final is not None:
-            rows, pending = final
-            self.values[rows] = pending.result()
-
-    def finish(self, edit: _Edit, closed_loop: bool = True) -> None:
-        """Take the scores of a submitted edit: record the new objective values, (closed loop)
-        decrement the returns-to-go by the observed reward (never a measured objective's:
-        nothing of it is observed), refresh the chemistry features."""
-        new = edit.scores.result()  # [C, K]
-        if edit.predicted is not None:  # [C, M] the proxy's predictions of the measured ones
-            new[:, self.measured] = edit.predicted
-        chem_from = list(range(len(edit.changed))) + [pos for _, pos in edit.twins]
-        changed = edit.changed + [i for i, _ in edit.twins]
-        new = new[chem_from]  # [C + twins, K]
-        rewards = new - self.values[changed]  # [C, K]
-        rewards[~np.isfinite(rewards)] = 0.0  # a failed score leaves R̂ as it is
-        rewards[:, self.hold] = 0.0  # held, whatever a scorer returned for it
-        if closed_loop:
-            self.rtg[changed] -= rewards
-        self.values[changed] = new
-        for j, i in enumerate(changed):
-            source = chem_from[j]
-            # a twin gets the very array of the row it copies (never modified in place)
-            self.chem[i] = (chem_features(self.states[i], np.where(self.terminal, np.nan,
-                                                                   new[j]))
-                            if source == j else self.chem[changed[source]])
-
-
-class _NoScores:
-    """The scores when nothing is computable (K = 0, or measured objectives only): [n, K]
-    NaN, ready at once."""
-
-    def __init__(self, n: int, k: int = 0):
-        self.n, self.k = n, k
-
-    def result(self) -> np.ndarray:
-        return np.full((self.n, self.k), np.nan)
-
-
-@dataclass
-class _Edit:
-    changed: list[int]  # rows whose molecule changed, one per distinct new molecule
-    twins: list[tuple[int, int]]  # (row, position in `changed` of the row it copies)
-    scores: PendingScores | _NoScores  # [len(changed), K] once ready
-    predicted: np.ndarray | None = None  # [len(changed), M] proxy predictions, or None
+    def observe(self, edit: Edit) -> Observed:
+        seen = super().observe(edit)
+        if self.closed_loop:  # a row the step ended keeps the R̂ it had
+            ok = ~seen.failed
+            self.rtg[seen.rows[ok]] -= seen.rewards[ok]
+        return seen
 
 
 @torch.no_grad()
@@ -290,7 +198,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     threads = torch.get_num_threads()
     if scorer.workers > 0 and policy.conditional:  # a prior scores nothing
         # Leave the workers their cores: torch's OpenMP threads spin-wait, and one spinning on
-        # a core a worker needs slows both (BENCHMARKS.md, "Generation throughput").
+        # a core a worker needs slows both.
         torch.set_num_threads(max(1, min(threads, available_cores() - scorer.workers)))
 
     def draw(rows: np.ndarray) -> list[Rollout]:  # one rollout per row of ``rows`` [B, K]
@@ -405,9 +313,10 @@ def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, sco
     running = lanes
     while running:
         running = [lane for lane in running if lane.step()]
-    finals = [lane.batch.submit_final(scorer) for lane in lanes]  # all sent, then collected
-    for lane, final in zip(lanes, finals):
-        lane.batch.finish_final(final)
+    # the end: a final-only policy's final molecules, every lane's sent before any is read
+    ends = [lane.batch.submit_end(np.arange(len(lane.targets)), scorer) for lane in lanes]
+    for lane, end in zip(lanes, ends):
+        lane.batch.finish_end(end)
     return [r for lane in lanes for r in lane.results()]
 
 
@@ -450,22 +359,25 @@ class _Lane:
         if guidance == 1.0:  # uncond + 1 (cond - uncond) is the conditional policy itself:
             guidance = None  # one row per rollout instead of two, and exactly cond's logits
         b = len(targets)
-        self.batch = _Batch(policy, targets)
+        self.batch = _Batch(policy, targets, cfg.closed_loop)
         self.active = np.arange(b)  # rows still running, in the stepper's row order
         self.stopped = np.zeros(b, dtype=bool)
         self.loglik = np.zeros(b)
         self.min_loglik = np.zeros(b)
         self.model_steps = steps(policy.model, b, max_steps, guidance)
         self.prev: torch.Tensor | None = None  # [len(active)] the last actions
-        self.edit: _Edit | None = None  # the last step's edit, being scored
+        self.edit: Edit | None = None  # the last step's edit, being scored
         self.t = 0
 
     def step(self) -> bool:
         """One step of every running rollout; False once all have stopped or been cut."""
-        batch, cfg, active = self.batch, self.cfg, self.active
+        batch, cfg = self.batch, self.cfg
         if self.edit is not None:
-            batch.finish(self.edit, cfg.closed_loop)
+            seen = batch.observe(self.edit)
             self.edit = None
+            if seen.failed.any():  # a failed score ends its rollout there (dt.mdp.step)
+                self._keep(~batch.failed[self.active])
+        active = self.active
         if len(active) == 0 or self.t >= self.max_steps:
             return False
         t, policy = self.t, self.policy
@@ -489,23 +401,29 @@ class _Lane:
             self.loglik[active] += step_ll
             self.min_loglik[active] = np.minimum(self.min_loglik[active], step_ll)
         acts = actions.numpy()
-        self.edit = batch.submit(active, acts, self.scorer)
+        # the new molecules go to the scorer; the next call collects their scores
+        self.edit = batch.apply(active, acts, self.scorer)
         if t == len(self.start) - 1:
             for i in active:  # later edits may add to the fragment, never change it
                 batch.states[i].protected = batch.states[i].num_atoms
         done = acts == STOP
         self.stopped[active[done]] = True
-        if done.any():
-            order = self.model_steps.keep(~done)
-            self.active = active[order]
-            actions = actions[torch.from_numpy(order)]
         self.prev = actions
+        if done.any():
+            self._keep(~done)
         self.t += 1
         return True
 
+    def _keep(self, alive: np.ndarray) -> None:
+        """Drop the running rows not ``alive`` [len(active)] from the batch and the cache."""
+        order = self.model_steps.keep(alive)
+        self.active = self.active[order]
+        if self.prev is not None:
+            self.prev = self.prev[torch.from_numpy(order)]
+
     def results(self) -> list[Rollout]:
-        """The B rollouts, in target order (after :meth:`step` has returned False and, for a
-        final-only policy, :meth:`_Batch.finish_final`)."""
+        """The B rollouts, in target order (after :meth:`step` has returned False and the
+        batch's end, ``EditStep.finish_end``)."""
         batch = self.batch
         out = []
         for i in range(len(self.targets)):
@@ -516,7 +434,8 @@ class _Lane:
                                achieved=achieved, steps=len(st.actions),
                                stopped=bool(self.stopped[i]), actions=list(st.actions),
                                final_rtg=batch.rtg[i].copy(), loglik=float(self.loglik[i]),
-                               min_step_loglik=float(self.min_loglik[i])))
+                               min_step_loglik=float(self.min_loglik[i]),
+                               ended=batch.ended[i]))
         return out
 
 

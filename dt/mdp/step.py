@@ -212,6 +212,18 @@ class EditStep:
         edit = self.apply(rows, actions, scorer)
         return None if edit is None else self.observe(edit)
 
+    def step_one(self, row: int, action: int, scorer: SubmitScorer) -> np.ndarray:
+        """One row's step (the environment's): [K] its rewards, 0 where the molecule did not
+        change (a held objective's until the end, :meth:`end`), NaN where a failed score left
+        one unknown (the row has then ended: ``failed[row]``, ``ended[row]``)."""
+        seen = self.step(np.array([row], dtype=np.int64), (int(action),), scorer)
+        return np.zeros(len(self.objectives)) if seen is None else seen.rewards[0]
+
+    def features(self, rows: Sequence[int]) -> np.ndarray:
+        """[n, D] float32 the state features of ``rows``, as the model and the datasets see
+        them (``dt.mdp.features.state_features``)."""
+        return np.stack([state_features(self.states[i], self.chem[i]) for i in rows])
+
     def start(self, rows: np.ndarray, actions: Sequence[int], scorer: SubmitScorer) -> None:
         """Build the start fragment ``actions`` in each of ``rows`` without scoring its
         prefixes, keep it (later edits may add to it, never change it) and observe it as the

@@ -1,11 +1,12 @@
 """The edit MDP as a Gymnasium environment: ``moldt/MolEdit-v0``.
 
 One episode builds one molecule, one SELFIES token per step, exactly as the logged episodes
-of a dataset do (``dt.data.builder.rollout_episode``): the same grammar, the same legal-action
-masks, the same state features and the same rewards. Importing this module registers the
+of a dataset do: each step is the edit MDP's one step (:class:`dt.mdp.step.EditStep`, one
+row), so the grammar, the legal-action masks, the state features, the rewards and what a
+failed score does are the datasets' and the rollouts'. Importing this module registers the
 environment, so ``gymnasium.make("moldt/MolEdit-v0", objective="qed")`` works.
 
-Conventions (the README's "Online RL" section is the user-facing version):
+Conventions (docs/online.md has the user-facing version):
 
 * **Grammar.** ``grammar=None`` takes the grammar of the shipped prior (``priors/moses``),
   read from the ``metadata`` of its ``config.json`` (JSON only: no weights, no corpus pass, so
@@ -20,14 +21,21 @@ Conventions (the README's "Online RL" section is the user-facing version):
 * **Action.** ``Discrete(grammar.num_actions)``; id 0 is STOP. The legal-action mask
   (``Grammar.legal_mask``) is in ``info["action_mask"]`` and from :meth:`MolEditEnv.action_masks`
   (the protocol of sb3-contrib's ``MaskablePPO``).
-* **Reward.** r_t = f(s_{t+1}) - f(s_t) per objective, f(empty molecule) = 0, STOP 0, as in
-  the datasets (``info["rewards"]`` holds that vector). The scalar Gymnasium reward is
+* **Reward.** ``rewards="dense"`` (the default): r_t = f(s_{t+1}) - f(s_t) per objective,
+  f(empty molecule) = 0, STOP 0, as in the datasets (``info["rewards"]`` holds that vector).
+  ``rewards="terminal"``: 0 on every step, then f(final) when the episode ends (on STOP, or
+  on the step that truncates it); only final molecules are scored (``info["scores"]`` is NaN
+  in between). A list gives each objective its form. The scalar Gymnasium reward is
   ``weights @ r_t``; the default weights are ``ObjectiveSet.signs()`` (+1, or -1 for a
   lower-is-better score such as ``sa``), so the scalar is "higher is better" and, for one
   objective like ``qed``, the rewards of an episode sum to the final molecule's score. With a
-  start fragment the fragment is built inside :meth:`reset`, so the rewards sum to
-  f(final) - f(fragment) (``info["scores"]`` at reset holds f(fragment)). A score RDKit fails
-  on (NaN) gives reward 0 and the next reward is measured from the last finite score.
+  start fragment the fragment is built inside :meth:`reset`, so the dense rewards sum to
+  f(final) - f(fragment) (``info["scores"]`` at reset holds f(fragment)).
+* **A failed score** (a molecule RDKit rejects, a NaN score where one is due) ends the
+  episode there, as it ends a dataset's episode: ``terminated``, ``info["ended"]`` names the
+  reason, ``info["rewards"]`` and ``info["scores"]`` hold NaN where unknown and the scalar
+  reward counts the unknown entries as 0 (an agent needs a number). A start fragment that
+  cannot be scored is an EnvError at :meth:`MolEditEnv.reset`.
 * **Episode end.** ``terminated`` on STOP; ``truncated`` once ``max_steps`` actions (start
   fragment included, as ``generate.py --max_steps`` counts them) are taken. The default
   ``max_steps`` is the grammar's max length + 1, and from max length on only STOP is legal, so
@@ -59,11 +67,11 @@ import numpy as np
 from gymnasium import spaces
 from rdkit import Chem
 
-from dt.mdp.features import CHEM_FEATURES, FP_BITS, GRAMMAR_FEATURES, chem_features, feature_names, \
-    state_features
+from dt.mdp.features import CHEM_FEATURES, FP_BITS, GRAMMAR_FEATURES, feature_names
 from dt.mdp.grammar import STOP, Grammar, GrammarError, GrammarState
 from dt.mdp.objectives import ObjectiveError, ObjectiveSet
 from dt.mdp.scorer import Scorer
+from dt.mdp.step import EditStep, ReadyScores
 
 __all__ = ["DEFAULT_GRAMMAR_SOURCE", "ENV_ID", "EnvError", "IllegalActionError", "MolEditEnv",
            "Oracle", "OracleCall", "load_grammar"]
@@ -73,6 +81,7 @@ ENV_ID = "moldt/MolEdit-v0"
 # transformers, which an environment does not need.
 DEFAULT_GRAMMAR_SOURCE = Path(__file__).resolve().parents[2] / "priors" / "moses"
 _FLOAT_MAX = float(np.finfo(np.float32).max)
+_ROW = np.zeros(1, dtype=np.int64)  # the episode's one row of the MDP's step
 
 
 class EnvError(ValueError):
@@ -187,6 +196,14 @@ class Oracle:
             self.log.append(OracleCall(len(self.log) + 1, key, values.copy(), self.scalar(values)))
         return values
 
+    def submit(self, mols: Sequence[Chem.Mol | None], keys: Sequence[str | None]
+               ) -> ReadyScores:
+        """[N, K] :meth:`score_mol` of each molecule, ready at once (what the edit MDP's step,
+        ``dt.mdp.step.EditStep``, asks of a scorer)."""
+        k = len(self.objectives)
+        return ReadyScores(np.stack([self.score_mol(m, key) for m, key in zip(mols, keys)])
+                           if len(mols) else np.zeros((0, k)))
+
 
 class MolEditEnv(gymnasium.Env):
     """Build a molecule token by token under the SELFIES edit grammar (see the module doc).
@@ -196,12 +213,13 @@ class MolEditEnv(gymnasium.Env):
     ``grammar`` (see :func:`load_grammar`), ``start`` (a start fragment SMILES, as
     ``generate.py --start``), ``max_steps``, ``observation`` ("box" or "dict"), ``oracle`` (an
     :class:`Oracle` shared with other environments), ``weights`` (the scalar reward's weights
-    per objective; not with ``oracle``), ``illegal_action`` ("stop" or "raise"),
+    per objective; not with ``oracle``), ``rewards`` (the reward form: "dense", "terminal",
+    or one per objective), ``illegal_action`` ("stop" or "raise"),
     ``ring_limits`` (the grammar's ring-closure size limits, on by default as in generation)
     and ``render_mode`` (None or "ansi": the SMILES and the score as text).
 
     Raises EnvError (one line) for an unknown objective, an unreadable grammar, a start
-    fragment the grammar cannot encode, or settings out of range.
+    fragment the grammar cannot encode, an unknown reward form, or settings out of range.
     """
 
     # render_fps means nothing to a text render; declared so that Gymnasium's checker is quiet
@@ -212,7 +230,7 @@ class MolEditEnv(gymnasium.Env):
                  max_steps: int | None = None, observation: str = "box",
                  oracle: Oracle | None = None, weights: Sequence[float] | None = None,
                  illegal_action: str = "stop", ring_limits: bool = True,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, rewards: str | Sequence[str] = "dense"):
         if oracle is None:
             objective = "qed" if objective is None else objective
             try:
@@ -240,6 +258,10 @@ class MolEditEnv(gymnasium.Env):
             raise EnvError(f"render_mode must be None or 'ansi', got {render_mode!r}")
         self.oracle = oracle
         self.objectives = oracle.objectives
+        try:  # the oracle's objectives with the episode's reward forms
+            self.reward_objectives = oracle.objectives.with_rewards(rewards)
+        except (ObjectiveError, ValueError) as err:
+            raise EnvError(f"rewards: {err}") from None
         self.grammar = load_grammar(grammar)
         self.start = start
         if start:
@@ -268,7 +290,7 @@ class MolEditEnv(gymnasium.Env):
                 "tokens": spaces.MultiDiscrete(np.full(self.max_steps, self.grammar.num_actions + 1),
                                                dtype=np.int64)})
         self.illegal_actions = 0  # illegal actions taken, over all episodes
-        self._state: GrammarState | None = None
+        self._step: EditStep | None = None  # the episode: one row of the MDP's step
         self._ended = True
 
     # -- spaces -------------------------------------------------------------------------------
@@ -298,29 +320,27 @@ class MolEditEnv(gymnasium.Env):
     @property
     def smiles(self) -> str:
         """Canonical SMILES of the current molecule ('' when empty)."""
-        return "" if self._state is None else (self._state.smiles() or "")
+        return "" if self._step is None else (self._state.smiles() or "")
+
+    @property
+    def _state(self) -> GrammarState:
+        return self._step.states[0]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None
               ) -> tuple[Any, dict]:
         """Start a new episode: the empty molecule, or the start fragment (scored once, so its
-        value is where the rewards start from). Returns (observation, info)."""
+        value is where the dense rewards start from). Returns (observation, info). Raises
+        EnvError when the start fragment cannot be scored."""
         super().reset(seed=seed)
-        grammar = self.grammar
-        state = grammar.new_state()
-        k = len(self.objectives)
-        values = np.zeros(k)  # f(empty molecule) = 0
-        if self.start_actions:
-            for a in self.start_actions:
-                grammar.apply(state, a)
-            state.protected = state.num_atoms  # later edits may add to it, never change it
-            values = self.oracle.score(state)
-        self._state = state
-        self._values = values  # [K] the current molecule's values (NaN where a score failed)
-        self._base = np.where(np.isfinite(values), values, 0.0)  # last finite values: rewards' origin
-        self._chem = chem_features(state, values)
-        self._mask = grammar.legal_mask(state, self.ring_limits)
+        self._step = step = EditStep(self.grammar, self.reward_objectives, 1)
+        if self.start_actions:  # protected: later edits may add to it, never change it
+            step.start(_ROW, self.start_actions, self.oracle)
+            if step.failed[0]:
+                raise EnvError(f"the start fragment {self.start!r} cannot be scored: "
+                               f"{step.ended[0]}")
+        self._mask = self.grammar.legal_mask(step.states[0], self.ring_limits)
         self._ended = False
-        return self._observation(), self._info(np.zeros(k), illegal=False)
+        return self._observation(), self._info(np.zeros(len(self.objectives)), illegal=False)
 
     def step(self, action: int) -> tuple[Any, float, bool, bool, dict]:
         """Apply one action. Returns (observation, reward, terminated, truncated, info).
@@ -328,9 +348,9 @@ class MolEditEnv(gymnasium.Env):
         Raises RuntimeError before :meth:`reset` or after the episode ended, and
         IllegalActionError for an illegal action with ``illegal_action="raise"``.
         """
-        if self._ended or self._state is None:
+        if self._ended or self._step is None:
             raise RuntimeError("step() needs a running episode: call reset() first")
-        state, grammar = self._state, self.grammar
+        step, grammar = self._step, self.grammar
         a = int(action)
         illegal = not (0 <= a < grammar.num_actions and self._mask[a])
         if illegal:
@@ -341,19 +361,15 @@ class MolEditEnv(gymnasium.Env):
                     f"{np.flatnonzero(self._mask).tolist()} (info['action_mask'])")
             self.illegal_actions += 1
             a = STOP  # ends the episode with the molecule as it is (module doc)
-        rewards = np.zeros(len(self.objectives))
-        if grammar.apply(state, a):  # the molecule changed: score it
-            new = self.oracle.score(state)
-            finite = np.isfinite(new)
-            rewards = np.where(finite, new - self._base, 0.0)
-            self._base = np.where(finite, new, self._base)
-            self._values = new
-            self._chem = chem_features(state, new)
-        terminated = a == STOP
-        truncated = not terminated and len(state.actions) >= self.max_steps
+        rewards = step.step_one(0, a, self.oracle)  # [K]; scores the molecule if it changed
+        failed = bool(step.failed[0])  # a failed score ends the episode here
+        terminated = a == STOP or failed
+        truncated = not terminated and len(step.states[0].actions) >= self.max_steps
+        if (terminated or truncated) and not failed:  # the end: terminal rewards come now
+            rewards = np.where(step.held, rewards + step.end(_ROW, self.oracle)[0], rewards)
         self._ended = terminated or truncated
-        self._mask = grammar.legal_mask(state, self.ring_limits)
-        reward = float(self.oracle.weights @ rewards)
+        self._mask = grammar.legal_mask(step.states[0], self.ring_limits)
+        reward = float(self.oracle.weights @ np.nan_to_num(rewards, nan=0.0))
         return self._observation(), reward, bool(terminated), bool(truncated), \
             self._info(rewards, illegal)
 
@@ -365,7 +381,7 @@ class MolEditEnv(gymnasium.Env):
         """With ``render_mode="ansi"``: the current SMILES and scalar score as a line."""
         if self.render_mode != "ansi":
             return None
-        score = self.oracle.scalar(self._values) if self._state is not None else 0.0
+        score = self.oracle.scalar(self._step.values[0]) if self._step is not None else 0.0
         return f"{self.smiles or '(empty)'}  score {score:.4f}\n"
 
     def close(self) -> None:
@@ -375,7 +391,7 @@ class MolEditEnv(gymnasium.Env):
     # -- internals ----------------------------------------------------------------------------
 
     def _observation(self) -> Any:
-        feats = state_features(self._state, self._chem)  # [D] float32, a new array each call
+        feats = self._step.features(_ROW)[0]  # [D] float32, a new array each call
         if self.observation_mode == "box":
             return feats
         tokens = np.full(self.max_steps, self.grammar.num_actions, dtype=np.int64)
@@ -385,9 +401,10 @@ class MolEditEnv(gymnasium.Env):
 
     def _info(self, rewards: np.ndarray, illegal: bool) -> dict:
         return {"action_mask": self._mask.copy(), "smiles": self.smiles,
-                "scores": np.array(self._values, dtype=np.float64),
+                "scores": np.array(self._step.values[0], dtype=np.float64),
                 "rewards": np.array(rewards, dtype=np.float64),
-                "oracle_calls": self.oracle.calls, "illegal_action": bool(illegal)}
+                "oracle_calls": self.oracle.calls, "illegal_action": bool(illegal),
+                "ended": self._step.ended[0]}
 
 
 if ENV_ID not in gymnasium.registry:

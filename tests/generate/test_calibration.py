@@ -21,6 +21,27 @@ from dt.generate.rollout import SamplingConfig
 from dt.mdp.scorer import Scorer
 
 
+def test_molecule_logliks_skip_a_molecule_a_failed_score_ends(tiny_model):
+    """The edit MDP's one rule: a NaN score ends the replay there, so that molecule has no
+    teacher-forced likelihood (rather than one computed from its last finite score)."""
+    policy = Policy.load(tiny_model)
+
+    class NanScorer(Scorer):
+        def submit(self, mols, keys):
+            pending = super().submit(mols, keys)
+            out = pending.result()
+            out[[k == "CC" for k in keys]] = np.nan  # a state of CCO, not of benzene
+            from dt.mdp.step import ReadyScores
+
+            return ReadyScores(out)
+
+    with Scorer(policy.objectives) as scorer:
+        both = molecule_logliks(policy, ["CCO", "c1ccccc1"], scorer)
+    ll = molecule_logliks(policy, ["CCO", "c1ccccc1"], NanScorer(policy.objectives))
+    assert both.shape == (2, 2) and ll.shape == (1, 2)
+    np.testing.assert_array_equal(ll[0], both[1])
+
+
 def test_molecule_logliks_known_answer_for_a_uniform_model(tiny_model):
     """A model whose logits are all equal gives each step -log(number of legal actions)."""
     policy = Policy.load(tiny_model)

@@ -243,10 +243,10 @@ def _build_in_lockstep(batch, objectives, grammar, smiles: str) -> int:
     rows = np.arange(len(batch.states))
     with Scorer(objectives) as scorer:
         for a in grammar.encode(smiles)[0]:
-            edit = batch.submit(rows, np.full(len(rows), a), scorer)
+            edit = batch.apply(rows, np.full(len(rows), a), scorer)
             if edit is not None:
-                batch.finish(edit)
-        batch.finish_final(batch.submit_final(scorer))
+                batch.observe(edit)
+        batch.finish_end(batch.submit_end(rows, scorer))
         return scorer.misses
 
 
@@ -263,7 +263,7 @@ def test_a_measured_objective_holds_its_return_to_go_while_a_computed_one_decrem
     batch = _Batch(SimpleNamespace(grammar=policy.grammar, objectives=objectives),
                    np.array([[0.8, 7.0], [0.6, 5.0]]))
     scored = _build_in_lockstep(batch, objectives, policy.grammar, "c1ccccc1O")
-    assert not batch.final_only and scored > 1  # qed decrements: every step is scored
+    assert batch.score_steps and scored > 1  # qed decrements: every step is scored
     qed = objectives.score_mol(Chem.MolFromSmiles("Oc1ccccc1"))[0]
     assert batch.rtg[:, 0] == pytest.approx([0.8 - qed, 0.6 - qed], abs=1e-9)  # decremented
     assert batch.rtg[:, 1].tolist() == [7.0, 5.0]  # held at the target
@@ -318,7 +318,7 @@ def test_rollouts_of_a_terminal_reward_model_hold_the_target_and_score_the_resul
     batch = _Batch(SimpleNamespace(grammar=policy.grammar, objectives=objectives),
                    np.array([[0.8, 2.0], [0.6, 1.0]]))
     scored = _build_in_lockstep(batch, objectives, policy.grammar, "c1ccccc1O")
-    assert batch.final_only and scored == 1  # every R̂ held: phenol alone is scored
+    assert not batch.score_steps and scored == 1  # every R̂ held: phenol alone is scored
     assert batch.rtg.tolist() == [[0.8, 2.0], [0.6, 1.0]]  # held at the targets
     expect = objectives.score_mol(Chem.MolFromSmiles("Oc1ccccc1"))
     np.testing.assert_allclose(batch.values, np.tile(expect, (2, 1)))  # scored: achieved
@@ -583,3 +583,57 @@ def test_the_screen_draws_hotter_and_unguided_unless_told(tiny_guided_model):
                          (dict(screen_guidance=float("nan")), "--screen_guidance must be")):
         with pytest.raises(SamplingError, match=message):
             check_config(SamplingConfig(**bad))
+
+
+# ============================================================================================
+# The edit MDP's failed-score rule (dt.mdp.step) in rollouts: a NaN score ends a rollout there.
+# ============================================================================================
+
+
+class _FailingScorer(Scorer):
+    """A scorer that fails (NaN) on the molecules in ``bad``."""
+
+    def __init__(self, objectives, bad, workers=0):
+        super().__init__(objectives, workers=workers)
+        self.bad = set(bad)
+
+    def submit(self, mols, keys):
+        pending = super().submit(mols, keys)
+        out = pending.result()
+        out[[k in self.bad for k in keys]] = np.nan
+        from dt.mdp.step import ReadyScores
+
+        return ReadyScores(out)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_failed_score_ends_the_rollout_there_and_leaves_the_others_as_they_were(policy,
+                                                                                  workers):
+    from dt.mdp.step import NAN_SCORE
+
+    cfg = SamplingConfig(batch_size=8, max_steps=30, seed=5)
+    targets = np.full((8, 1), 0.8)
+    with Scorer(policy.objectives) as scorer:
+        normal = rollout(policy, targets, cfg, scorer)
+    # fail on the third molecule the first long rollout passes through
+    r0 = next(r for r in normal if r.steps > 6)
+    state, path = policy.grammar.new_state(), []
+    for a in r0.actions:
+        if policy.grammar.apply(state, a):
+            path.append((len(state.actions), state.smiles()))
+    _, bad = path[2]
+    with _FailingScorer(policy.objectives, {bad}, workers=workers) as scorer:
+        failed = rollout(policy, targets, cfg, scorer)
+    assert normal[0].ended is None
+    hit = 0
+    for a, b in zip(normal, failed):
+        passes = any(policy.grammar.decode(a.actions[:t]) == bad
+                     for t in range(1, len(a.actions) + 1))
+        if not passes:  # untouched by the failure: the same rollout
+            assert b.actions == a.actions and b.ended is None
+            continue
+        hit += 1
+        assert b.ended == NAN_SCORE and not b.stopped  # ended there, neither stopped nor cut
+        assert policy.grammar.decode(b.actions) == bad and np.isnan(b.achieved).all()
+        assert b.actions == a.actions[:len(b.actions)]  # the same steps up to the failure
+    assert hit >= 1

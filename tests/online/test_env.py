@@ -205,3 +205,56 @@ def test_a_measured_objective_is_refused():
 
     with pytest.raises(EnvError, match="measured objective"):
         MolEditEnv(objective="qed,column=pIC50")
+
+
+def test_the_terminal_form_pays_the_final_score_at_the_end_and_scores_only_finals():
+    env = MolEditEnv("qed", rewards="terminal")
+    qed = ObjectiveSet.parse("qed")
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        _, rewards, infos, _ = _random_episode(env, rng)
+        assert rewards[:-1] == [0.0] * (len(rewards) - 1)
+        final = qed.score_mol(to_mol(infos[-1]["smiles"]))[0]
+        assert rewards[-1] == pytest.approx(final, abs=1e-12)
+        assert all(np.isnan(i["scores"][0]) for i in infos[1:-1])  # unscored in between
+        assert infos[-1]["scores"][0] == pytest.approx(final, abs=1e-12)
+    assert env.oracle_calls <= 8  # one final molecule an episode
+    # cut at max_steps: the step that truncates the episode pays
+    cut = MolEditEnv("qed", max_steps=3, rewards="terminal")
+    cut.reset()
+    c = cut.grammar.token_to_id["[C]"]
+    out = [cut.step(c) for _ in range(3)]
+    assert [o[1] for o in out[:2]] == [0.0, 0.0] and out[2][3]  # truncated
+    assert out[2][1] == pytest.approx(qed.score_mol(Chem.MolFromSmiles("CCC"))[0], abs=1e-12)
+    with pytest.raises(EnvError, match="rewards"):
+        MolEditEnv("qed", rewards="sparse")
+
+
+class _NanScorer(Scorer):
+    """Fails (NaN) on the molecules in ``bad``."""
+
+    def __init__(self, objectives, bad):
+        super().__init__(objectives)
+        self.bad = set(bad)
+
+    def score_mols(self, mols, keys):
+        out = super().score_mols(mols, keys)
+        out[[k in self.bad for k in keys]] = np.nan
+        return out
+
+
+def test_a_failed_score_ends_the_episode_there():
+    qed = ObjectiveSet.parse("qed")
+    env = MolEditEnv(oracle=Oracle(qed, scorer=_NanScorer(qed, {"CC"})))
+    c = env.grammar.token_to_id["[C]"]
+    env.reset()
+    _, r, terminated, _, info = env.step(c)
+    assert not terminated and info["ended"] is None and r > 0
+    _, r, terminated, truncated, info = env.step(c)  # CC: its score fails
+    assert terminated and not truncated and info["ended"] == "objective is NaN"
+    assert r == 0.0 and np.isnan(info["rewards"][0]) and np.isnan(info["scores"][0])
+    with pytest.raises(RuntimeError):
+        env.step(c)  # the episode has ended
+    fragment = MolEditEnv(oracle=Oracle(qed, scorer=_NanScorer(qed, {"CC"})), start="CC")
+    with pytest.raises(EnvError, match="cannot be scored"):
+        fragment.reset()
