@@ -25,7 +25,7 @@ contributions from PubChem frequencies, penalties for size, stereocentres, spiro
 bridgehead atoms and macrocycles). Here the frequencies are counted in the user's own
 training molecules and the weights are learned from their logged values, so no score is
 computed; but the SA objective gains most from them, because its form is theirs
-(BENCHMARKS.md, "The surrogate's descriptors").
+(docs/surrogate.md).
 """
 
 from __future__ import annotations

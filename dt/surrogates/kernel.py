@@ -1,51 +1,35 @@
 """Kernel ridge regression over Morgan count fingerprints and descriptors (the surrogate
-screen's model).
+screen's model; its accuracy, cost and the solvers compared for it: docs/surrogate.md).
 
-The surrogate screen (``dt.surrogates.surrogate``) ranks a policy's candidates by predicted objective
-values, so it needs the most accurate regressor the logs allow. Kernel ridge regression with
-the MinMax kernel (the Tanimoto kernel generalised to counts,
-k(a, b) = Σ min(a_i, b_i) / Σ max(a_i, b_i)) is the standard QSAR kernel on count
-fingerprints. On 9,500 MOSES molecules, held-out R² against the ridge ensemble on bit
-fingerprints (``dt.mdp.proxy``): QED 0.81 / 0.54, SA 0.93 / 0.85, logP 0.96 / 0.81, TPSA 0.98 /
-0.85; with noise of sd 0.3 (``bench/proxy_models.py``) 10 x QED 0.71 / 0.47 and, on a
-stand-in assay that is no sum of atom contributions (10 x the atom-pair similarity to
-celecoxib), 0.66 / 0.61 (BENCHMARKS.md, "The kernel surrogate").
-
-The MinMax kernel reads a fragment no training molecule has as nothing, so it predicts a
-policy's unusual candidates as ordinary ones. So the kernel is MinMax
-plus a linear kernel on eight standardised descriptors of fragment commonness and skeletal
-complexity (``dt.surrogates.descriptors``): k = k_MinMax + s / D φ(a)·φ(b), s =
-``KernelConfig.descriptor_weight`` (default 1; 0 gives the MinMax kernel alone). On the sa
-task's logs it takes the validation R² from 0.95 to 0.99 and the error on a pool of the
-policy's candidates from 0.151 to 0.061 (BENCHMARKS.md, "The surrogate's descriptors").
+The screen (``dt.surrogates.surrogate``) ranks a policy's candidates by predicted objective
+values, so it needs the most accurate regressor the logs allow. The MinMax kernel (the
+Tanimoto kernel generalised to counts, k(a, b) = Σ min(a_i, b_i) / Σ max(a_i, b_i)) is the
+standard QSAR kernel on count fingerprints, but it reads a fragment no training molecule has
+as nothing, so it predicts a policy's unusual candidates as ordinary ones. So the kernel is
+MinMax plus a linear kernel on eight standardised descriptors of fragment commonness and
+skeletal complexity (``dt.surrogates.descriptors``): k = k_MinMax + s / D φ(a)·φ(b), s =
+``KernelConfig.descriptor_weight`` (0 gives the MinMax kernel alone).
 
 * Input: Morgan count fingerprints, radius 2, 2048 bits, each count capped at
-  :data:`COUNT_CAP`. A capped count vector is a set of *tokens* (bit, level): bit i with count
-  c contributes the tokens (i, 1) .. (i, c). Then Σ min(a_i, b_i) is the number of tokens two
-  molecules share, and the kernel is a Tanimoto similarity of token sets, computed as a
-  sparse [N, T] by dense [T, B] product (T = FP_BITS COUNT_CAP token ids).
-* Model: α solves (K + U Uᵀ + λI) α = z, with K [N, N] the training molecules' MinMax kernel,
-  U [N, D] their scaled descriptors (:class:`LinearPart`) and z their standardised values; a
-  prediction is k(x, training) α + u(x) Uᵀα, undone to the objectives' units. One Cholesky
-  factorisation of K + λI in float32, in place: [N, N] once in memory (1.4 GB at 19,000
-  molecules), so at most :data:`MAX_MOLECULES` training molecules are used (a seeded sample
-  of more); the rank-D linear part enters by the Woodbury identity, a [D, D] solve.
-* Spread: the kernel ridge's prediction is the posterior mean of a Gaussian process on the
-  standardised values (prior covariance k, noise λ), and the posterior's standard deviation,
-  sd(x) = sqrt(k(x, x) − k_Sᵀ (K_SS + λI)⁻¹ k_S) training sd (k the whole kernel, MinMax and
-  linear), says how far the data leave the prediction uncertain: near 0 for a training
-  molecule's close analogue, near one training sd for a molecule like none of them. It is
-  conditioned on a seeded sample S of at most
-  :data:`SPREAD_MOLECULES` training molecules (a Cholesky factor of [S, S], built when first
-  asked for, nothing stored); conditioning on fewer molecules can only widen it, so it is
-  an upper bound of the whole set's. ``bench/screen_draws.py`` prints how the prediction's
-  error grows with it on a pool of candidates (BENCHMARKS.md, "The screen weighs the
-  surrogate's uncertainty").
+  :data:`COUNT_CAP`, and their MinMax kernel (``dt.surrogates.minmax``).
+* Model: α solves (K + U Uᵀ + λI) α = z, K [N, N] the training molecules' MinMax kernel, U
+  [N, D] their scaled descriptors (:class:`LinearPart`), z their standardised values; a
+  prediction is k(x, training) α + u(x) Uᵀα, in the objectives' units. One float32 Cholesky
+  factorisation of K + λI, in place (:func:`solve_dual`): [N, N] once in memory, so at most
+  :data:`MAX_MOLECULES` training molecules (a seeded sample of more); the rank-D linear part
+  enters by the Woodbury identity, a [D, D] solve.
+* Spread: the prediction is the posterior mean of a Gaussian process on the standardised
+  values (prior covariance k, noise λ); its posterior sd, sqrt(k(x, x) − k_Sᵀ (K_SS + λI)⁻¹
+  k_S) training sd (k the whole kernel), is near 0 for a training molecule's close analogue
+  and near one training sd for a molecule like none of them. It is conditioned on a seeded
+  sample S of at most :data:`SPREAD_MOLECULES` training molecules (a Cholesky factor of
+  [S, S], built when first asked for): fewer molecules can only widen it, so it is an upper
+  bound of the whole set's.
 
 On disk: ``surrogate.safetensors`` (the training molecules' sparse counts, α [N, M] float32;
 with descriptors also the fragment table and U [N, D]) and ``surrogate.json`` (format,
 objectives, normalisation, the descriptors' names, mean, std and weight, fit settings,
-validation R² and MAE, and a digest of the weights file). Loading reads safetensors and JSON
+validation R² and MAE, a digest of the weights file). Loading reads safetensors and JSON
 only; a file of another format version is a one-line :class:`OutdatedSurrogate` error.
 """
 
@@ -53,44 +37,37 @@ from __future__ import annotations
 
 import json
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from rdkit.Chem import rdFingerprintGenerator
 from tqdm.auto import tqdm
 
-from dt.chem.molecules import quiet_rdkit, to_mol
-from dt.surrogates.descriptors import (DESCRIPTORS, ENV_RADIUS, FragmentTable, Skeletons, csr_rows, describe,
-                            pack_rows, run_index, skeleton_row, skeletons_of_rows)
-from dt.utils.files import file_digest, read_config_and_tensors, write_atomic, write_text_atomic
 from dt.mdp.proxy import ProxyError, metrics
+from dt.surrogates.descriptors import DESCRIPTORS, ENV_RADIUS, FragmentTable, Skeletons, describe
+# the count fingerprints and their MinMax kernel, re-exported: callers import them from here
+from dt.surrogates.minmax import (COUNT_CAP, FP_BITS, FP_RADIUS, KERNEL_PAIRS_PER_UNIT,  # noqa: F401
+                                  TOKENS, Counts, Molecules, featurize, minmax_kernel)
+from dt.utils.files import file_digest, read_config_and_tensors, write_atomic, write_text_atomic
 
 WEIGHTS = "surrogate.safetensors"
 CONFIG = "surrogate.json"
 FORMAT = "moldt-kernel-surrogate"
 VERSION = 2  # the format written and the only one read (1, without the descriptors, is not)
-FP_RADIUS = 2
-FP_BITS = 2048
-COUNT_CAP = 16  # counts above this are read as this (a token id is bit * COUNT_CAP + level - 1)
 MAX_MOLECULES = 20_000  # the kernel matrix [N, N] float32: 1.6 GB at this size
 SPREAD_MOLECULES = 2_000  # the spread's Gaussian process is conditioned on this many at most
 # The fit's progress bar (dt.surrogates.surrogate.fit_surrogate) counts work in units of one
-# molecule's fingerprint. On the 2-core machine under load one took about 1.5 ms, a kernel
-# entry 0.2 µs, and the Cholesky factorisation ran at about 10 GFLOP/s: its time left is an
-# estimate from these ratios, and the factorisation (one LAPACK call, 2/3 of the work at 18,000
-# molecules) moves the bar once, when it ends.
-KERNEL_PAIRS_PER_UNIT = 7_500
+# molecule's fingerprint (KERNEL_PAIRS_PER_UNIT kernel entries). On the 2-core machine under
+# load the Cholesky factorisation ran at about 10 GFLOP/s: its time left is an estimate from
+# these ratios, and the factorisation (one LAPACK call, 2/3 of the work at 18,000 molecules)
+# moves the bar once, when it ends.
 CHOLESKY_FLOPS_PER_UNIT = 1.5e7
 MIN_TRAIN = 20
 MIN_VALIDATION = 5
-TOKENS = FP_BITS * COUNT_CAP  # token ids: bit * COUNT_CAP + level - 1
 _TENSORS = ("indptr", "bits", "counts", "alpha")
 _LINEAR_TENSORS = ("fragment_ids", "fragment_molecules", "linear")
-_FPGEN = rdFingerprintGenerator.GetMorganGenerator(radius=FP_RADIUS, fpSize=FP_BITS)
 
 
 class KernelError(ProxyError):
@@ -111,138 +88,13 @@ class OutdatedSurrogate(KernelError):
 class KernelConfig:
     """How the kernel ridge is fitted (recorded in surrogate.json)."""
 
-    ridge: float = 0.03  # λ on standardised targets: on a plateau from 0.01 to 0.1 (README)
+    ridge: float = 0.03  # λ on standardised targets: on a plateau from 0.01 to 0.1
     seed: int = 0  # the sample of MAX_MOLECULES when there are more
     # s, the linear part's weight: k = MinMax + s / D φ·φ over the D standardised descriptors
     # (dt.surrogates.descriptors); 0: the MinMax kernel alone. At 1 the linear part has the MinMax
     # part's prior variance; its D weights then shrink by a penalty λ D / s, which thousands
     # of molecules outweigh, so a larger s changes little
     descriptor_weight: float = 1.0
-
-
-# -- sparse count fingerprints ---------------------------------------------------------------
-
-
-@dataclass
-class Counts:
-    """Sparse capped Morgan counts of N molecules, CSR: molecule n's on bits are
-    ``bits[indptr[n]:indptr[n + 1]]`` with their ``counts``; ``ok`` [N] says which parsed
-    (a blank or unparseable SMILES has no bits)."""
-
-    indptr: np.ndarray  # [N + 1] int64
-    bits: np.ndarray  # [nnz] int32
-    counts: np.ndarray  # [nnz] uint8, 1 .. COUNT_CAP
-    ok: np.ndarray  # [N] bool
-
-    def __len__(self) -> int:
-        return len(self.indptr) - 1
-
-    @property
-    def sizes(self) -> np.ndarray:
-        """[N] float64: the tokens of each molecule (Σ of its capped counts)."""
-        return np.add.reduceat(np.append(self.counts, 0).astype(np.float64),
-                               self.indptr[:-1]) * (np.diff(self.indptr) > 0)
-
-    def take(self, rows: np.ndarray) -> Counts:
-        """The molecules ``rows``, in that order."""
-        indptr, idx = csr_rows(self.indptr, rows)
-        return Counts(indptr, self.bits[idx], self.counts[idx], self.ok[rows])
-
-    def token_columns(self) -> tuple[np.ndarray, np.ndarray]:
-        """The molecules' token sets in CSR form: (row pointers [N + 1], token ids [Σ sizes])."""
-        reps = self.counts.astype(np.int64)
-        # bit i with count c gives the tokens i COUNT_CAP + 0 .. c - 1
-        col = np.repeat(self.bits.astype(np.int64) * COUNT_CAP, reps) + run_index(reps)
-        crow = np.concatenate([[0], np.cumsum(self.sizes.astype(np.int64))])
-        return crow, col
-
-    def tokens(self) -> torch.Tensor:
-        """[N, FP_BITS COUNT_CAP] sparse CSR float32 0/1: the molecules' token sets."""
-        crow, col = self.token_columns()
-        row = np.repeat(np.arange(len(self)), np.diff(crow))
-        coo = torch.sparse_coo_tensor(torch.from_numpy(np.stack([row, col])),
-                                      torch.ones(len(col)), size=(len(self), TOKENS),
-                                      is_coalesced=True, check_invariants=True)
-        with warnings.catch_warnings():  # CSR is "beta", but its product is 20x COO's speed
-            warnings.filterwarnings("ignore", "Sparse CSR tensor support", UserWarning)
-            return coo.to_sparse_csr()
-
-
-def _fingerprint_row(mol) -> tuple[np.ndarray, np.ndarray] | None:
-    """One molecule's (on bits int32, capped counts) of the count fingerprint; None for none."""
-    if mol is None:
-        return None
-    fp = _FPGEN.GetCountFingerprintAsNumPy(mol)  # [FP_BITS] folded counts
-    on = np.flatnonzero(fp)
-    return on.astype(np.int32), np.minimum(fp[on], COUNT_CAP)
-
-
-def _counts_of_rows(rows: Sequence[tuple[np.ndarray, np.ndarray] | None]) -> Counts:
-    """The :class:`Counts` of :func:`_fingerprint_row` results, in order."""
-    indptr, (bits, counts) = pack_rows(rows, (np.int32, np.uint8))
-    return Counts(indptr, bits, counts, np.array([r is not None for r in rows], dtype=bool))
-
-
-@dataclass
-class Molecules:
-    """N molecules as the surrogate reads them, from one parse: their count fingerprints (the
-    MinMax kernel's) and their :class:`dt.surrogates.descriptors.Skeletons` (the linear part's)."""
-
-    counts: Counts
-    skeletons: Skeletons
-
-    def __len__(self) -> int:
-        return len(self.counts)
-
-    @property
-    def ok(self) -> np.ndarray:
-        """[N] bool: the molecules that parsed."""
-        return self.counts.ok & self.skeletons.ok
-
-    def take(self, rows: np.ndarray) -> Molecules:
-        """The molecules ``rows``, in that order."""
-        return Molecules(self.counts.take(rows), self.skeletons.take(rows))
-
-
-def featurize(smiles: Sequence[str], bar: tqdm | None = None) -> Molecules:
-    """The :class:`Molecules` of SMILES (a blank or unparseable one is not ``ok``), one
-    molecule at a time, so that no more than one parsed molecule is held at once. ``bar``, if
-    given, advances by one a molecule."""
-    counts, skel = [], []
-    with quiet_rdkit():
-        for smi in smiles:
-            mol = to_mol(smi) if smi else None
-            counts.append(_fingerprint_row(mol))
-            skel.append(skeleton_row(mol))
-            if bar is not None:
-                bar.update(1)
-    return Molecules(_counts_of_rows(counts), skeletons_of_rows(skel))
-
-
-def minmax_kernel(a: Counts, b: Counts, chunk: int = 512, bar: tqdm | None = None
-                  ) -> torch.Tensor:
-    """[len(a), len(b)] float32 MinMax similarities (0 where either molecule has no bits).
-    The larger set is the sparse side and the smaller is made dense ``chunk`` molecules at a
-    time: memory [chunk, FP_BITS COUNT_CAP], work Σ tokens of the larger times the smaller.
-    ``bar``, if given, advances by each chunk's entries / KERNEL_PAIRS_PER_UNIT."""
-    if len(a) < len(b):
-        return minmax_kernel(b, a, chunk, bar).T.contiguous()
-    ta = a.tokens()  # [Na, T] sparse
-    crow, col = b.token_columns()
-    size_a = torch.from_numpy(a.sizes).float()[:, None]  # [Na, 1]
-    size_b = torch.from_numpy(b.sizes).float()  # [Nb]
-    out = torch.empty(len(a), len(b))
-    for lo in range(0, len(b), chunk):
-        hi = min(lo + chunk, len(b))
-        dense = torch.zeros(hi - lo, TOKENS)  # [C, T] the token sets of b[lo:hi]
-        rows = np.repeat(np.arange(hi - lo), np.diff(crow[lo:hi + 1]))
-        dense[torch.from_numpy(rows), torch.from_numpy(col[crow[lo]:crow[hi]])] = 1.0
-        common = ta @ dense.T  # [Na, C] shared tokens (Na >= Nb > 0 here)
-        union = (size_a + size_b[None, lo:hi]).sub_(common).clamp_min_(1)  # 0 only if both
-        out[:, lo:hi] = common.div_(union)  # are empty, and then common is 0 too
-        if bar is not None:
-            bar.update(len(a) * (hi - lo) / KERNEL_PAIRS_PER_UNIT)
-    return out
 
 
 def fit_work(n_train: int, n_val: int) -> float:
@@ -335,16 +187,21 @@ class KernelSurrogate:
         standard deviation (module docstring). NaN rows for a blank or unparseable SMILES."""
         return self._predict(featurize(smiles), spread=True)
 
-    @torch.no_grad()
     def _predict(self, mols: Molecules, spread: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        k = minmax_kernel(mols.counts, self.train)  # [N, Ntrain]
+        u = None if self.linear is None else self.linear.features(mols.skeletons)  # [N, D]
+        return self.predict_kernel(minmax_kernel(mols.counts, self.train), u, mols.ok, spread)
+
+    @torch.no_grad()
+    def predict_kernel(self, k: torch.Tensor, u: torch.Tensor | None, ok: np.ndarray,
+                       spread: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`predict` from N molecules' MinMax kernel ``k`` [N, Ntrain] against the
+        training molecules, their linear part's features ``u`` [N, D] (None without one) and
+        ``ok`` [N]; (predictions, spreads or None)."""
         z = k @ self.alpha  # [N, M]
-        u = None
-        if self.linear is not None:
-            u = self.linear.features(mols.skeletons)  # [N, D]
+        if u is not None:
             z += u @ self._linear_weights
         y = z.double().numpy() * self.std + self.mean
-        bad = ~mols.ok
+        bad = ~ok
         y[bad] = np.nan
         if not spread:
             return y, None
@@ -518,35 +375,15 @@ def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules
     std = np.where(std > 1e-12, std, 1.0)  # a constant column: predict its mean
     z = torch.from_numpy((y - mean) / std).float()  # [N, M]
     linear = u = None
-    rhs = z
     if cfg.descriptor_weight > 0:
         linear, u = LinearPart.fit(train.skeletons, cfg.descriptor_weight)  # u [N, D]
-        rhs = torch.cat([z, u], 1)  # [N, M + D]
     _stage(bar, f"kernel {len(rows)} x {len(rows)}")
     gram = minmax_kernel(train.counts, train.counts, bar=bar)  # [N, N]
     _stage(bar, "factorising it")
-    gram.diagonal().add_(cfg.ridge)
-    # Factorised in place, A = K + λI = L Lᵀ, with no second [N, N]: the symmetric matrix's
-    # transpose is column-major, as LAPACK wants it (the matrix itself would be copied), and
-    # two triangular solves (cholesky_solve copies its factor).
-    col_major = gram.mT
-    chol, info = torch.linalg.cholesky_ex(col_major, out=(col_major,
-                                                          torch.empty((), dtype=torch.int32)))
-    if int(info) != 0:  # λ > 0 keeps K + λI positive definite; float32 rounding might not
-        raise KernelError(f"the surrogate's kernel matrix is not positive definite (ridge "
-                          f"{cfg.ridge}); raise KernelConfig.ridge")
+    alpha = solve_dual(gram, z, u, cfg.ridge)
+    del gram
     if bar is not None:
         bar.update(len(rows) ** 3 / 3 / CHOLESKY_FLOPS_PER_UNIT)
-    half = torch.linalg.solve_triangular(chol, rhs, upper=False)
-    solved = torch.linalg.solve_triangular(chol.mT, half, upper=True).double()  # A⁻¹ rhs
-    del gram, col_major, chol, half
-    alpha = solved[:, :len(names)]  # [N, M] A⁻¹ z
-    if u is not None:
-        # Woodbury, with the linear part's low rank D: (A + U Uᵀ)⁻¹ z =
-        # A⁻¹z − A⁻¹U (I + Uᵀ A⁻¹ U)⁻¹ Uᵀ A⁻¹ z, all of it [N, D] or [D, D]
-        a_u, u64 = solved[:, len(names):], u.double()  # [N, D]
-        inner = torch.eye(u.shape[1], dtype=torch.float64) + u64.T @ a_u  # [D, D]
-        alpha = alpha - a_u @ torch.linalg.solve(inner, u64.T @ alpha)
     surrogate = KernelSurrogate(names, train.counts, alpha.numpy(), mean, std,
                                 linear=linear, train_linear=u)
     val = val.take(val_rows)
@@ -560,3 +397,32 @@ def fit_kernel(train: Molecules, y: np.ndarray, names: list[str], val: Molecules
                                      "molecules": int(len(val_rows)),
                                      "source": validation_source}}
     return surrogate
+
+
+@torch.no_grad()
+def solve_dual(gram: torch.Tensor, z: torch.Tensor, u: torch.Tensor | None, ridge: float
+               ) -> torch.Tensor:
+    """The dual weights α [N, M] float64 of (K + U Uᵀ + λI) α = z, with K [N, N] float32
+    ``gram`` (overwritten: K + λI, then its Cholesky factor), z [N, M] float32 and U [N, D]
+    float32 ``u`` (None: no linear part). KernelError if K + λI is not positive definite."""
+    gram.diagonal().add_(ridge)
+    # Factorised in place, A = K + λI = L Lᵀ, with no second [N, N]: the symmetric matrix's
+    # transpose is column-major, as LAPACK wants it (the matrix itself would be copied), and
+    # two triangular solves (cholesky_solve copies its factor).
+    col_major = gram.mT
+    chol, info = torch.linalg.cholesky_ex(col_major, out=(col_major,
+                                                          torch.empty((), dtype=torch.int32)))
+    if int(info) != 0:  # λ > 0 keeps K + λI positive definite; float32 rounding might not
+        raise KernelError(f"the surrogate's kernel matrix is not positive definite (ridge "
+                          f"{ridge}); raise KernelConfig.ridge")
+    rhs = z if u is None else torch.cat([z, u], 1)  # [N, M + D]
+    half = torch.linalg.solve_triangular(chol, rhs, upper=False)
+    solved = torch.linalg.solve_triangular(chol.mT, half, upper=True).double()  # A⁻¹ rhs
+    alpha = solved[:, :z.shape[1]]  # [N, M] A⁻¹ z
+    if u is None:
+        return alpha
+    # Woodbury, with the linear part's low rank D: (A + U Uᵀ)⁻¹ z =
+    # A⁻¹z − A⁻¹U (I + Uᵀ A⁻¹ U)⁻¹ Uᵀ A⁻¹ z, all of it [N, D] or [D, D]
+    a_u, u64 = solved[:, z.shape[1]:], u.double()  # [N, D]
+    inner = torch.eye(u.shape[1], dtype=torch.float64) + u64.T @ a_u  # [D, D]
+    return alpha - a_u @ torch.linalg.solve(inner, u64.T @ alpha)

@@ -23,14 +23,13 @@ allow.
   (``dt.surrogates.kernel``); u 1 makes it the expected squared distance.
   Weighing the spread guards the screen against the winner's curse (among many candidates,
   the one predicted nearest is often one the surrogate misjudges), but it also prefers the
-  simple molecules the training set covers densely, so it is off by default (BENCHMARKS.md,
-  "The screen weighs the surrogate's uncertainty"). Among the compounds
-  of one call the screen keeps a molecule once where it can: a request whose nearest
-  candidate an earlier request already kept takes its nearest one not yet kept, and a round
-  of resampling (``dt.generate.selection.draw``) avoids the earlier rounds' compounds alike. Without
-  that, a sharper screen returns the same well-predicted compound for several requests
-  (BENCHMARKS.md, "Distinct compounds under the screen"); the policy's own repeats stay
-  visible with ``--rerank 1``.
+  simple molecules the training set covers densely, so it is off by default (figures in
+  docs/screen.md). Among the compounds of one call the screen keeps a molecule once where it
+  can: a request whose nearest candidate an earlier request already kept takes its nearest
+  one not yet kept, and a round of resampling (``dt.generate.selection.draw``) avoids the
+  earlier rounds' compounds alike. Without that, a sharper screen returns the same
+  well-predicted compound for several requests; the policy's own repeats stay visible with
+  ``--rerank 1``.
 * Preferences (``--screen_prefers``, :func:`dt.data.limits.screen_tier`): before the
   distance, a request prefers its candidates within the training corpus's limits (no alert
   the corpus lacks, no ring size it lacks), then new molecules; the nearest of the best such
