@@ -21,7 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
 from dt.generate.config import GenerationConfig  # noqa: E402
-from dt.utils.cli import cap_workers, output_problem, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import cap_workers, output_problem, quiet_interrupts, run, storage_errors  # noqa: E402
 from dt.utils.parser import Group, Parser, UsageError, answer_early, usage_error  # noqa: E402
 
 DEFAULT_MODEL = "runs/default"
@@ -248,6 +248,7 @@ def _sweep(policy, args, cfg, scorer, training) -> int:
     return 0
 
 
+@storage_errors
 def main(argv: list[str] | None = None) -> int:
     try:
         args, cfg = build_parser().parse(argv)

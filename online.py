@@ -29,7 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
 from dt.online.methods import METHODS, method_module  # noqa: E402
-from dt.utils.cli import output_problem, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import output_problem, quiet_interrupts, run, storage_errors  # noqa: E402
 from dt.utils.parser import (HELP_MARKDOWN, Group, Parser, UsageError, answer_early,  # noqa: E402
                              usage_error)
 
@@ -132,6 +132,7 @@ def _fail(msg: str) -> int:
     return 2
 
 
+@storage_errors
 def main(argv: list[str] | None = None) -> int:
     try:
         args, method_args = parse(argv)

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 from dt.generate.config import (CALIBRATION_MOLECULES, DEFAULT_RERANK,  # noqa: E402
                                 DEFAULT_SCREEN_DRAWS, GENERATION_CONFIG, save_model_file)
 from dt.train.settings import ModelArguments, TrainingDefaults  # noqa: E402
-from dt.utils.cli import interrupt_code, output_problem, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import interrupt_code, output_problem, quiet_interrupts, run, storage_errors  # noqa: E402
 from dt.utils.parser import Group, Parser, UsageError, answer_early, usage_error  # noqa: E402
 
 DEFAULT_DATASET = "data/default-traj"
@@ -229,13 +229,24 @@ def stale_default_note(objectives: dict) -> str | None:
             f"python data/build_dataset.py --overwrite rebuilds it")
 
 
+def _check_script_args(script: ScriptArguments) -> str | None:
+    """A one-line problem with train.py's own numbers, or None."""
+    if script.calibrate_rollouts < 0:
+        return (f"--calibrate_rollouts must be at least 0 (0: no calibration), got "
+                f"{script.calibrate_rollouts}")
+    if script.max_minutes is not None and not script.max_minutes > 0:
+        return f"--max_minutes must be positive, got {script.max_minutes:g}"
+    return None
+
+
+@storage_errors
 def main(argv: list[str] | None = None) -> int:
     try:  # unknown flags or invalid combinations of TrainingArguments: one line
         script, model_args, args = build_parser(DTTrainingArguments).parse(argv)
     except UsageError as err:
         return usage_error(err)
-    bad = _check_model_args(model_args) or output_dir_problem(args.output_dir,
-                                                              args.overwrite_output_dir)
+    bad = (_check_script_args(script) or _check_model_args(model_args)
+           or output_dir_problem(args.output_dir, args.overwrite_output_dir))
     if bad:
         print(f"error: {bad}", file=sys.stderr)
         return 2
@@ -272,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
             resume = last_checkpoint(args.output_dir)
             if resume is None:
                 raise BuildError(f"--resume_from_checkpoint last: no checkpoint in {args.output_dir}")
-        callbacks = [TimeBudgetCallback(60 * script.max_minutes)] if script.max_minutes else []
+        callbacks = ([] if script.max_minutes is None
+                     else [TimeBudgetCallback(60 * script.max_minutes)])
         if is_main_process():  # an earlier model's sampling defaults are not this one's
             Path(args.output_dir, GENERATION_CONFIG).unlink(missing_ok=True)
         result = train(data, model_args, args, resume_from_checkpoint=resume, callbacks=callbacks)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.utils.cli import interrupt_code, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import interrupt_code, quiet_interrupts, run, storage_errors  # noqa: E402
 from dt.utils.parser import Group, Parser, UsageError, answer_early, usage_error  # noqa: E402
 
 from dt.campaign.sweep_settings import SweepConfig  # noqa: E402  (settings only: no torch)
@@ -40,6 +40,7 @@ from dt.train.prior import PriorError  # noqa: E402
 from dt.train.trainer import TrainingError  # noqa: E402
 
 
+@storage_errors
 def main(argv: list[str] | None = None) -> int:
     try:
         (cfg,) = build_parser().parse(argv)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.utils.cli import cap_workers, quiet_interrupts, run  # noqa: E402
+from dt.utils.cli import cap_workers, quiet_interrupts, run, storage_errors  # noqa: E402
 from dt.utils.parser import (Commands, Group, Parser, UsageError, answer_early,  # noqa: E402
                              usage_error)
 from dt.utils.settings import arg  # noqa: E402
@@ -193,6 +193,7 @@ def _quiet_libraries() -> None:
         transformers.utils.logging.disable_progress_bar()
 
 
+@storage_errors
 def main(argv: list[str] | None = None) -> int:
     try:
         args = parse(argv)

@@ -16,8 +16,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout
 
 from dt.data.settings import BuildConfig  # noqa: E402
-from dt.utils.cli import (cap_workers, interrupt_code, output_problem,  # noqa: E402
-                          quiet_interrupts, run)
+from dt.utils.cli import (cap_workers, interrupt_code, output_problem, quiet_interrupts, run,  # noqa: E402
+                          storage_errors)
 from dt.utils.parser import Group, Parser, UsageError, answer_early, usage_error  # noqa: E402
 
 
@@ -36,6 +36,7 @@ from dt.data.corpus import BuildError  # noqa: E402
 from dt.data.builder import build_dataset  # noqa: E402
 
 
+@storage_errors
 def main(argv: list[str] | None = None) -> int:
     try:
         (cfg,) = build_parser().parse(argv)

@@ -35,9 +35,9 @@ import pandas as pd
 from dt.campaign.state import OBSERVATIONS, RETRACTED, WorkbenchDir, WorkbenchError, now
 from dt.chem.molecules import canonical_smiles
 from dt.data.corpus import BuildError, input_format, open_text, parse_value, read_records
+from dt.data.measured import FLOAT32_MAX
 from dt.mdp.objectives import ObjectiveSet
 
-FLOAT32_MAX = float(np.finfo(np.float32).max)
 # A value this many spreads from its column's median is a typo or a sentinel, not a
 # measurement: assay values span a few orders of magnitude, and the spread has a floor of
 # max(|median|, 1), so only numbers no assay gives (1e20 beside pIC50s of 7) are refused.

@@ -12,6 +12,8 @@ import numpy as np
 from dt.data.corpus import BuildError, input_format, parse_value, sdf_properties
 from dt.mdp.objectives import Measured, ObjectiveSet
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # the model holds returns in float32
+
 
 class MeasuredValues:
     """The measured values of each input row, checked as the rows stream by (in the main
@@ -26,7 +28,9 @@ class MeasuredValues:
         self.texts: list[list[str]] = [[] for _ in objectives]  # a few non-numbers, for errors
 
     def __call__(self, records: Iterator[tuple]) -> Iterator[tuple[str | None, tuple]]:
-        for smi, raw in records:
+        """(SMILES, values) for each usable record; BuildError for a value beyond float32,
+        which would make every return-to-go infinite and the training loss NaN."""
+        for record, (smi, raw) in enumerate(records, start=1):
             if not smi:  # no molecule at all: the SMILES's reason (empty, unparseable) wins
                 yield smi, ()
                 continue
@@ -42,6 +46,10 @@ class MeasuredValues:
                 if v != v:  # NaN: missing
                     reason = reason or (f"missing {o.name}", smi)
                     continue
+                if abs(v) > FLOAT32_MAX:
+                    raise BuildError(f"record {record} ({smi}): {o.column} = {v:.4g} is "
+                                     f"beyond what the model can represent (|value| > "
+                                     f"{FLOAT32_MAX:.3g}); correct or remove it")
                 self.numeric[j] += 1
                 values.append(v)
             if reason is not None:

@@ -19,6 +19,7 @@ target (the best of k predictions), so an independent measurement is what tests 
 from __future__ import annotations
 
 import csv
+import io
 import math
 import warnings
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dt.chem.molecules import to_mol
-from dt.utils.files import write_atomic
+from dt.utils.files import write_atomic, write_text_atomic
 from dt.chem.metrics import is_novel
 from dt.chem.scores import describe
 from dt.generate.policy import Policy
@@ -195,18 +196,21 @@ def write_sdf(path: str, rows: list[dict]) -> None:
     """The compounds as SDF, every other column a property; written atomically."""
     from rdkit import Chem
 
-    def write(tmp):
-        w = Chem.SDWriter(tmp)
-        for row in rows:
-            mol = to_mol(row["smiles"])
-            if mol is None:
-                continue
-            for k, v in row.items():
-                if k != "smiles":
-                    mol.SetProp(k, str(v))
-            w.write(mol)
-        w.close()
-    write_atomic(path, write)
+    # Into memory first: RDKit's SDWriter on a path ignores failed writes (a full disk gave
+    # a truncated file and no error); the text is then written atomically, and any OSError
+    # is raised.
+    text = io.StringIO()
+    w = Chem.SDWriter(text)
+    for row in rows:
+        mol = to_mol(row["smiles"])
+        if mol is None:
+            continue
+        for k, v in row.items():
+            if k != "smiles":
+                mol.SetProp(k, str(v))
+        w.write(mol)
+    w.close()
+    write_text_atomic(path, text.getvalue())
 
 
 GRID_CELL = (300, 240)  # one molecule's drawing, pixels

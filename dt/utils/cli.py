@@ -15,6 +15,8 @@ library (and :mod:`dt.utils.files`), so that it loads at once.
 
 from __future__ import annotations
 
+import errno
+import functools
 import os
 import signal
 import sys
@@ -32,7 +34,7 @@ __all__ = [
     "CONFIG", "HELP", "HELP_ALL", "HELP_MARKDOWN", "Commands", "Group", "HelpFormatter",
     "OneLineParser", "Parser", "UsageError", "answer_early", "parse_bool", "usage_error",
     # interrupts, progress bars, resources and output paths, the machine
-    "quiet_interrupts", "Terminated", "interrupt_code", "run", "LOG_INTERVAL_S",
+    "quiet_interrupts", "Terminated", "interrupt_code", "run", "storage_errors", "LOG_INTERVAL_S",
     "NO_PROGRESS_ENV", "set_progress", "progress_enabled", "bar_options", "available_cores",
     "cap_workers", "output_problem", "machine_info", "machine_line",
 ]
@@ -81,6 +83,29 @@ def run(main: Callable[[], int], interrupted: str = "interrupted") -> NoReturn:
         print(interrupted, file=sys.stderr)
         code = interrupt_code(err)
     sys.exit(code)
+
+
+def storage_errors(main: Callable[..., int]) -> Callable[..., int]:
+    """Decorate a script's ``main``: an OSError that storage raises mid-run (a full disk, a
+    file-size or quota limit, an I/O error) becomes one line and exit code 2 instead of a
+    traceback. Every writer is atomic (a temporary file renamed into place), so nothing the
+    user had is lost or half-written."""
+
+    @functools.wraps(main)
+    def guarded(*args, **kwargs) -> int:
+        try:
+            return main(*args, **kwargs)
+        except OSError as err:
+            if err.errno not in _STORAGE_ERRORS:
+                raise
+            where = f" {err.filename}" if err.filename else ""
+            print(f"error: cannot write{where}: {err.strerror or err}", file=sys.stderr)
+            return 2
+    return guarded
+
+
+# What storage, rather than the program, can refuse mid-run
+_STORAGE_ERRORS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EIO}
 
 
 LOG_INTERVAL_S = 30.0  # progress updates written to a file or pipe: one per 30 s

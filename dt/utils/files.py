@@ -31,6 +31,10 @@ def write_atomic(path: str | os.PathLike, write: Callable[[str], object]) -> Non
         write(tmp)
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, p)
+    except OSError as err:
+        if err.errno is not None and err.filename in (tmp, None):  # the user's file, not ours
+            raise OSError(err.errno, err.strerror, str(p)) from err
+        raise
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -35,10 +35,20 @@ class UsageError(Exception):
 
 class OneLineParser(argparse.ArgumentParser):
     """An ArgumentParser whose own errors raise :class:`UsageError` (the script prints one
-    line and exits 2) instead of printing usage and exiting itself."""
+    line and exits 2) instead of printing usage and exiting itself. A negative number in
+    exponent form (``--target -1e3``) is read as a value, as ``-5`` and ``-0.5`` are: no
+    molDT flag looks like a number."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        # argparse's own pattern (``^-\d+$|^-\d*\.\d+$``) misses "-1e3" and "-2.5E-1"
+        self._negative_number_matcher = _NEGATIVE_NUMBER
 
     def error(self, message: str) -> NoReturn:
         raise UsageError(message)
+
+
+_NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
 
 def parse_bool(text: str | bool) -> bool:

@@ -124,7 +124,7 @@ def test_a_workbench_with_a_proxy_refits_it_and_suggests_with_predictions(tmp_pa
     meta = json.loads((w / "model" / "proxy" / "proxy.json").read_text())
     assert meta["objectives"] == ["score"]
     rows = Workbench(w).suggest(4, oversample=2, out=str(tmp_path / "b.csv"), progress=False)
-    assert rows and all(np.isfinite(r["score_predicted"]) and "proxy_in_domain" in r
+    assert rows and all(np.isfinite(r["score_predicted"]) and "score_in_domain" in r
                         for r in rows)
     Workbench(w).observe(results(tmp_path / "b.csv", tmp_path / "rb.csv"))
     Workbench(w).update(progress=False)

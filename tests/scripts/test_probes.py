@@ -310,8 +310,6 @@ def test_generate_to_an_unwritable_place_writes_nothing(kind, flag, tiny_model, 
 # -- full disks -----------------------------------------------------------------------------------
 
 
-@pytest.mark.xfail(strict=True, reason="issue 40: a build that fills the disk ends in an "
-                   "'OSError: [Errno 28] No space left on device' traceback")
 def test_a_build_that_fills_the_disk_is_one_line_and_keeps_the_old_dataset(tmp_path, monkeypatch,
                                                                           capsys):
     corpus = _corpus(tmp_path / "c.smi", 10)
@@ -332,8 +330,6 @@ def test_a_build_that_fills_the_disk_is_one_line_and_keeps_the_old_dataset(tmp_p
     assert _leftovers(tmp_path) == []
 
 
-@pytest.mark.xfail(strict=True, reason="issue 40: generate.py on a full disk ends in an "
-                   "'OSError: [Errno 28] No space left on device' traceback")
 def test_generate_on_a_full_disk_is_one_line_and_keeps_the_old_table(tiny_model, tmp_path,
                                                                     monkeypatch, capsys):
     out = tmp_path / "hits.csv"
@@ -349,8 +345,6 @@ def test_generate_on_a_full_disk_is_one_line_and_keeps_the_old_table(tiny_model,
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 40: a build that cannot write (full disk, file "
-                   "size limit) ends in an OSError traceback")
 def test_a_build_that_cannot_write_its_files_is_one_line_in_the_real_script(tmp_path):
     corpus = _corpus(tmp_path / "c.smi", 300)
     out = tmp_path / "o"
@@ -362,8 +356,6 @@ def test_a_build_that_cannot_write_its_files_is_one_line_in_the_real_script(tmp_
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 40: RDKit's SDWriter ignores failed writes: on a "
-                   "full disk generate.py writes a truncated SDF, says 'wrote', exits 0")
 def test_an_sdf_that_cannot_be_written_whole_is_an_error_not_a_truncated_file(tiny_model,
                                                                              tmp_path):
     sdf = tmp_path / "hits.sdf"
@@ -513,8 +505,6 @@ def test_a_target_beyond_what_the_model_represents_is_one_line(target, tiny_mode
     assert not out.exists()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 40 (found by this audit): '--target -1e3' is "
-                   "read by argparse as a flag: 'argument --target: expected one argument'")
 def test_a_negative_target_in_exponent_form_is_read_as_a_value(tiny_model, tmp_path, capsys):
     code = _generate("--model", str(tiny_model), "--target", "-1e3", "--num", "2",
                      "--out", str(tmp_path / "hits.csv"))
@@ -523,8 +513,6 @@ def test_a_negative_target_in_exponent_form_is_read_as_a_value(tiny_model, tmp_p
     assert "expected one argument" not in line, line
 
 
-@pytest.mark.xfail(strict=True, reason="issue 40: train.py --calibrate_rollouts -1 silently "
-                   "skips calibration (rc 0)")
 def test_train_refuses_negative_calibrate_rollouts(tiny_dataset, tmp_path, capsys):
     out = tmp_path / "o"
     code = _train("--dataset", str(tiny_dataset), "--output_dir", str(out), "--max_steps", "2",
@@ -534,8 +522,6 @@ def test_train_refuses_negative_calibrate_rollouts(tiny_dataset, tmp_path, capsy
     assert not (out / "model.safetensors").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 40 (found by this audit): train.py --max_minutes 0 "
-                   "is ignored and trains every step, where TimeBudgetCallback refuses 0")
 def test_train_refuses_a_time_budget_of_zero_minutes(tiny_dataset, tmp_path, capsys):
     out = tmp_path / "o"
     code = _train("--dataset", str(tiny_dataset), "--output_dir", str(out), "--max_steps", "2",
@@ -548,9 +534,6 @@ def test_train_refuses_a_time_budget_of_zero_minutes(tiny_dataset, tmp_path, cap
 # -- values that poison a campaign: at the build --------------------------------------------------
 
 
-@pytest.mark.xfail(strict=True, reason="issue 40: the build accepts a measured value of -1e300 "
-                   "(rc 0, 'return pIC50: min -1e+300'); training on it fails with 'training "
-                   "loss became nan at step 1'")
 def test_build_refuses_a_measured_value_no_model_can_represent(tmp_path, capsys):
     with gzip.open(ROOT / "data" / "default_corpus.smi.gz", "rt") as f:
         smiles = [next(f).strip() for _ in range(13)][1:]
@@ -562,5 +545,5 @@ def test_build_refuses_a_measured_value_no_model_can_represent(tmp_path, capsys)
     code = _build("--input", str(path), "--objective", "qed,column=pIC50", "--out", str(out),
                   "--val_fraction", "0", "--workers", "1")
     assert code == 2
-    _one_line_error(capsys.readouterr().err, "pIC50", "row 6")  # the header is row 1
+    _one_line_error(capsys.readouterr().err, "pIC50", "record 5")
     assert not out.exists() and _leftovers(tmp_path) == []
