@@ -1,43 +1,27 @@
 """Building trajectories: corpus molecules -> logged edit episodes -> a dataset directory.
 
-Each accepted molecule becomes one episode per atom ordering (canonical first, then seeded
-random orders). Step t has the state s_t (the partial molecule before action a_t, as a
-feature vector, see ``dt.mdp.features``), the action a_t (a grammar id; the last one is STOP)
-and the reward r_t = f(s_{t+1}) - f(s_t). f of the empty molecule is defined as 0 for every
-objective, and STOP leaves the molecule unchanged (r = 0), so the rewards of an episode sum
-to the score of its final molecule. With K objectives f and r are vectors of K entries.
+What one molecule becomes (its episodes, their rewards for each reward form, the rule for a
+failed score) is ``dt.data.episodes``; this module runs that over a corpus and writes the
+result. ``--rewards terminal`` gives every computed objective a terminal reward,
+``--rewards auto`` (the default) QED and SA only (``dt.mdp.objectives.auto_form``),
+``--rewards dense`` none.
 
-A computed objective with a terminal reward form is treated as a measured one (see the next
-paragraph, and ``dt.mdp.objectives.ObjectiveSet``): 0 on every step but STOP, whose reward is the
-final molecule's score, so its return-to-go is that score on every step and its state feature
-stays 0; only the final molecule is scored for it. ``--rewards terminal`` gives every
-computed objective that form, ``--rewards auto`` (the default) QED and SA only
-(``dt.mdp.objectives.auto_form``), ``--rewards dense`` none.
+Measured objectives (``dt.mdp.objectives.Measured``, a value logged in the input): rows whose
+value is missing or not a number are skipped (counted by reason); duplicate molecules, the same
+canonical SMILES on several input rows, become one molecule whose value is the mean of theirs
+(counted in the card).
 
-A measured objective (``dt.mdp.objectives.Measured``: a value logged in the input, such as an
-assay's pIC50) is known only for the whole molecule, so it gives a terminal reward: 0 on every
-step but the last (STOP), whose reward is the molecule's value. Its rewards still sum to the
-final value, and its return-to-go is that value on every step. Its state feature stays 0
-(unobserved), as it does during generation. Rows whose value is missing or not a number are
-skipped (counted by reason); duplicate molecules, the same canonical SMILES on several input
-rows, become one molecule whose value is the mean of theirs (counted in the card).
-
-With ``--proxy`` a learned proxy p (``dt.mdp.proxy``: an ensemble over Morgan fingerprints) is
+With ``--proxy`` a learned proxy (``dt.mdp.proxy``: an ensemble over Morgan fingerprints) is
 fitted after pass 1 on the training split's measured molecules, scored on the validation
 split (or, when that has too few molecules, a seeded tenth of the training split held out
-of the fit), and saved under ``proxy/``. Pass 2 then gives a measured objective dense,
-telescoping rewards: with p(empty molecule) = 0, step t's reward is p(s_{t+1}) - p(s_t), and
-the STOP step's is value - p(s_T), so the rewards still sum to the measured value, and the
-return-to-go at t is value - p(s_t). Its state feature is p(s_t), as during generation.
+of the fit), and saved under ``proxy/``; pass 2 then gives the measured objectives its dense
+rewards.
 
-Every episode is stepped by the MDP's one step (``dt.mdp.step``), which gives these reward
-forms and its one rule for a failed score: a state RDKit rejects, or a NaN score or proxy
-prediction, ends the episode there. A molecule with such an episode is rejected, counted in
-the card as "episode ended: <reason>".
-
-The build streams: the input is read lazily, molecules go through a process pool in
-chunks, and rows are written to Parquet shards as they come, into a temporary directory
-that is renamed into place only when everything is written.
+The build streams: the input is read lazily, molecules go through a chunk map in chunks (the
+package's worker pool, ``dt.utils.workers.pool_map``, or Ray with ``--engine ray``), and rows
+are written to Parquet shards as they come, in input order, into a temporary directory that is
+renamed into place only when everything is written. The rows do not depend on the number of
+workers (``--workers 0`` runs the work in this process).
 
 The output is a dataset directory in the layout of ``dt.data.dataset``.
 """
@@ -49,9 +33,8 @@ import os
 import shutil
 import sys
 import tempfile
-import zlib
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from itertools import islice
@@ -60,155 +43,28 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from dt.utils.cli import bar_options
 from dt.chem.molecules import molecule_hashes
-from dt.data.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_records  # noqa: F401
-from dt.data.settings import BuildConfig
 from dt.data.card import dataset_card
-from dt.data.dataset import (DATASET_FORMAT, DATASET_VERSION, SPLITS, Episode, ShardWriter,
-                        is_dataset_dir, shard_schema)
-from dt.mdp.features import describe_features
-from dt.mdp.grammar import Grammar, GrammarError, ring_sizes_of
+from dt.data.corpus import DEFAULT_CORPUS, BuildError, canonical_set, read_records  # noqa: F401
+from dt.data.dataset import (DATASET_FORMAT, DATASET_VERSION, SPLITS, ShardWriter,
+                             is_dataset_dir, shard_schema)
+from dt.data.episodes import (_encode_chunk, _init_encode_worker, _init_rollout_worker,
+                              _rollout_chunk, clear_worker)
+from dt.data.episodes import encode_molecule, max_chars, rollout_episode, split_of  # noqa: F401
 from dt.data.measured import MeasuredValues, average_duplicates
-from dt.mdp.tokens import encode_smiles
+from dt.data.settings import BuildConfig
+from dt.mdp.features import describe_features
+from dt.mdp.grammar import Grammar, ring_sizes_of
 from dt.mdp.objectives import ObjectiveSet
-from dt.mdp.proxy import (MIN_VALIDATION, PROXY_DIR, FitConfig, Proxy, ProxyError, fingerprints,
-                      fit_proxy)
-from dt.mdp.scorer import Scorer
-from dt.mdp.step import replay
-from dt.utils.workers import chunked, pool_map
+from dt.mdp.proxy import MIN_VALIDATION, PROXY_DIR, FitConfig, Proxy, ProxyError, fingerprints, \
+    fit_proxy
+from dt.utils.cli import bar_options
+from dt.utils.workers import ChunkMap, chunked, pool_map
 
-
-
-# -- per-molecule work (runs in worker processes) ------------------------------------------------
-
-
-def _molecule_seed(seed: int, canonical: str) -> int:
-    """Seed for one molecule's random orderings: independent of chunking and worker count."""
-    return (zlib.crc32(canonical.encode()) ^ (seed * 2654435761)) & 0x7FFFFFFF
-
-
-def split_of(canonical: str, val_fraction: float, seed: int) -> str:
-    """Deterministic split by molecule: the same molecule always lands in the same split."""
-    h = zlib.crc32(f"{seed}:{canonical}".encode()) / 2**32
-    return "validation" if h < val_fraction else "train"
-
-
-def max_chars(max_length: int) -> int:
-    """The longest SMILES text looked at for a ``max_length``-token limit (a SELFIES token
-    is rarely more than 3 SMILES characters; 8 per token leaves a wide margin)."""
-    return 8 * max_length
-
-
-def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: int
-                    ) -> tuple[str, list[list[str]]]:
-    """Canonicalise one corpus line's molecule and give up to ``orderings`` SELFIES symbol
-    lists for it (:func:`dt.mdp.tokens.encode_smiles`, seeded per molecule).
-
-    Raises GrammarError with the rejection reason (a short phrase counted in the card).
-    """
-    if smiles == "":  # a CSV row with other cells but no SMILES (blank lines are skipped)
-        raise GrammarError("empty SMILES cell")
-    if not smiles:
-        raise GrammarError("unparseable SMILES")
-    # Cheap limits before RDKit sees the text: RDKit can take minutes, or crash, on a
-    # pathological line (30,000 characters of one chain), and no such molecule fits anyway.
-    if len(smiles) > max_chars(max_length):
-        raise GrammarError(f"SMILES longer than {max_chars(max_length)} characters")
-    return encode_smiles(smiles, orderings, lambda canonical: _molecule_seed(seed, canonical),
-                         max_length)
-
-
-def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
-                    measured: np.ndarray | None = None, proxy: Proxy | None = None,
-                    objectives: ObjectiveSet | None = None, ended: Counter | None = None
-                    ) -> Episode | None:
-    """Replay ``actions`` (ending with STOP) through the MDP's one step
-    (:func:`dt.mdp.step.replay`), scoring each new state, as a logged episode.
-
-    A state is rescored only when the action changed the molecule; with no objective
-    (K = 0, a prior's dataset) nothing is scored. ``measured`` [K] holds the input's value of
-    each measured objective of ``scorer.objectives`` (other entries are ignored): those are
-    never scored, their f stays 0 until STOP, whose reward is the value (a terminal reward).
-    With a ``proxy`` (predicting the measured objectives, in order) their f is the proxy's
-    prediction instead, batched over the episode's states, and STOP's reward is the value
-    minus the last prediction (dense rewards that still sum to the value). A computed
-    objective with a terminal form (``ObjectiveSet.forms``) is treated as a measured one whose
-    value is the final molecule's score: only that molecule is scored for it. ``objectives``
-    (default ``scorer.objectives``) gives the reward forms instead: the scorer's objectives,
-    in its order, with other forms (a terminal model relabelled with a dense oracle's scorer).
-
-    A failed score (a state RDKit rejects, a NaN score or proxy prediction) ends the episode:
-    None is returned and its reason counted in ``ended``. Raises GrammarError for actions that
-    do not end with STOP, ValueError if a measured objective has no finite value in
-    ``measured``.
-    """
-    ep = replay(grammar, actions, scorer, objectives, measured, proxy)
-    if ep.ended is not None:
-        if ended is not None:
-            ended[ep.ended] += 1
-        return None
-    return Episode(ep.smiles, ep.actions, ep.states, ep.rewards, ep.final, ep.closures)
-
-
-_WORKER: dict = {}
-
-
-def _init_encode_worker(orderings: int, seed: int, max_length: int) -> None:
-    _WORKER.update(orderings=orderings, seed=seed, max_length=max_length)
-
-
-def _encode_chunk(chunk: list[tuple[str | None, tuple[float, ...]]]) -> list[tuple]:
-    """(SMILES, measured values) -> ("ok", canonical, symbol lists, values) or ("reject",
-    reason, SMILES, None), in order."""
-    out = []
-    for smi, values in chunk:
-        try:
-            canonical, symbol_lists = encode_molecule(smi, _WORKER["orderings"], _WORKER["seed"],
-                                                      _WORKER["max_length"])
-            out.append(("ok", canonical, symbol_lists, values))
-        except GrammarError as err:
-            out.append(("reject", str(err), smi, None))
-    return out
-
-
-def _init_rollout_worker(grammar_json: dict, objectives_json: dict,
-                         proxy_payload: tuple | None = None) -> None:
-    _WORKER["grammar"] = Grammar.from_json(grammar_json)
-    _WORKER["proxy"] = None
-    if proxy_payload is not None:  # (config, tensors) of Proxy.payload, without training fps
-        import torch
-        torch.set_num_threads(1)  # one core per worker: the pool already uses them all
-        _WORKER["proxy"] = Proxy.from_payload(*proxy_payload)
-    # A small LRU suffices: the states that repeat across molecules are short common
-    # prefixes, which stay hot; a bounded cache keeps the builder's memory flat.
-    objectives = ObjectiveSet.from_json(objectives_json)
-    _WORKER["scorer"] = Scorer(objectives, workers=0, cache_size=20_000)
-    _WORKER["measured"] = objectives.measured()
-
-
-def _rollout_chunk(chunk: list[tuple[str, list[list[str]], list[float]]]) -> list[tuple]:
-    grammar, scorer, is_measured = _WORKER["grammar"], _WORKER["scorer"], _WORKER["measured"]
-    out = []
-    for canonical, symbol_lists, values in chunk:
-        measured = np.zeros(len(is_measured))
-        measured[is_measured] = values  # the measured objectives' values, in their order
-        ended: Counter = Counter()
-        try:
-            eps = []
-            for s in symbol_lists:  # a failed score ends an episode: the molecule is rejected
-                eps.append(rollout_episode(grammar, grammar.encode_symbols(s), scorer,
-                                           measured, _WORKER["proxy"], ended=ended))
-                if ended:
-                    break
-        except GrammarError as err:
-            out.append(("reject", str(err), canonical))
-            continue
-        if ended:
-            out.append(("reject", f"episode ended: {next(iter(ended))}", canonical))
-        else:
-            out.append(("ok", canonical, eps))
-    return out
+# Re-exported: ``from dt.data.builder import X`` for what moved to dt.data.episodes.
+__all__ = ["BuildConfig", "BuildError", "BuildSummary", "DEFAULT_CORPUS", "build_dataset",
+           "check_output_dir", "check_sizes", "encode_molecule", "max_chars",
+           "remove_leftovers", "rollout_episode", "split_of"]
 
 
 # -- the build ------------------------------------------------------------------------------------
@@ -343,8 +199,8 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
                          f"{cfg.objective} has none")
     out = Path(cfg.out)
     check_output_dir(out, cfg.overwrite)
-    if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 1:
-        raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 1")
+    if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 0:
+        raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 0")
     if cfg.skip_molecules < 0 or (cfg.max_molecules is not None and cfg.max_molecules < 0):
         raise BuildError("need --skip_molecules >= 0 and --max_molecules >= 0")
     check_sizes(cfg)
@@ -381,20 +237,24 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
 
 
 @contextmanager
-def _engine(cfg: BuildConfig) -> Iterator[Callable]:
-    """The ordered chunk map the build runs its work through, with ``pool_map``'s signature:
-    worker processes here, or Ray (``dt.data.ray_engine``, started and stopped around the build)."""
-    if cfg.engine == "local":
-        yield pool_map
-        return
-    from dt.data.ray_engine import ray_mapper  # Ray is an optional dependency
+def _engine(cfg: BuildConfig) -> Iterator[ChunkMap]:
+    """The ordered chunk map (``dt.utils.workers.ChunkMap``) the build runs its work through:
+    the package's worker pool here, or Ray (``dt.data.ray_engine``, started and stopped around
+    the build; a local Ray gets at least one CPU)."""
+    try:
+        if cfg.engine == "local":
+            yield pool_map
+            return
+        from dt.data.ray_engine import ray_mapper  # Ray is an optional dependency
 
-    with ray_mapper(cfg.address, cfg.workers, cfg.progress) as mapper:
-        yield mapper
+        with ray_mapper(cfg.address, max(1, cfg.workers), cfg.progress) as mapper:
+            yield mapper
+    finally:
+        clear_worker()  # what --workers 0 set up in this process
 
 
 def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, tmp: Path,
-                excluded: set[str] | None = None, mapper: Callable = pool_map) -> BuildSummary:
+                excluded: set[str] | None = None, mapper: ChunkMap = pool_map) -> BuildSummary:
     summary = BuildSummary(out=cfg.out)
     rejected: Counter = Counter()
     examples: dict[str, list[str]] = {}

@@ -1,9 +1,10 @@
 """The dataset builder's work on Ray: a local Ray on this machine, or a cluster.
 
-:func:`ray_mapper` gives a chunk map with :func:`dt.utils.workers.pool_map`'s contract (ordered
-results; a chunk whose worker dies is run again item by item, and an item that fails again
-is replaced by ``on_death(item)``), so that ``build_dataset`` runs unchanged on it
-(``data/build_dataset.py --engine ray [--address auto|HOST:PORT]``).
+:func:`ray_mapper` gives a :class:`dt.utils.workers.ChunkMap`, the interface of the package's
+local worker pool (``pool_map``): ordered results; a chunk whose worker dies is run again item
+by item, and an item that fails again is replaced by ``on_death(item)``. ``build_dataset``
+runs unchanged on it (``data/build_dataset.py --engine ray [--address auto|HOST:PORT]``), and
+the work on a chunk is the same on both (``dt.utils.workers.run_chunk``).
 
 How the work travels: the builder hands over an iterator of chunks, read and streamed on the
 driver (the corpus is read as a stream; reading is cheap next to encoding and scoring). The
@@ -48,7 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from dt.data.corpus import BuildError
-from dt.utils.workers import WorkerDied
+from dt.utils.workers import ChunkMap, WorkerDied, resolve, run_chunk
 
 CONNECT_TIMEOUT_S = 5.0
 """How long joining a cluster may take to reach its address before a one-line error."""
@@ -66,13 +67,6 @@ _ROOT = Path(__file__).resolve().parents[2]  # the checkout: workers import this
 _INITIALIZED: set[str] = set()  # in a worker process: the maps whose initializer ran here
 
 
-class _Failed:
-    """Stands in a task's result for item ``index`` of its chunk, which raised ``message``."""
-
-    def __init__(self, index: int, message: str):
-        self.index, self.message = index, message
-
-
 class _ChunkTask:
     """The work of one map (``fn`` over chunks), as Ray runs it: ``initializer(*initargs)``
     once per worker process and map (``token``) before the first chunk; ``__call__`` is the
@@ -83,22 +77,13 @@ class _ChunkTask:
         self.fn, self.initializer, self.initargs, self.token = fn, initializer, initargs, token
 
     def run(self, chunk: list) -> list:
-        """fn(chunk); when it raises, fn of each item alone, with a _Failed for an item that
-        raises again."""
+        """fn(chunk); when it raises, fn of each item alone, with a ``Failed`` for an item
+        that raises again (:func:`dt.utils.workers.run_chunk`)."""
         if self.token not in _INITIALIZED:
             if self.initializer is not None:
                 self.initializer(*self.initargs)
             _INITIALIZED.add(self.token)
-        try:
-            return self.fn(chunk)
-        except Exception:
-            out: list = []
-            for i, item in enumerate(chunk):
-                try:
-                    out += self.fn([item])
-                except Exception as err:  # counted by the caller, like a rejection
-                    out.append(_Failed(i, f"{type(err).__name__}: {err}"))
-            return out
+        return run_chunk(self.fn, chunk)
 
     def __call__(self, batch: dict) -> dict:
         import numpy as np
@@ -109,18 +94,6 @@ class _ChunkTask:
 
 def _run_remote(task: _ChunkTask, chunk: list) -> list:
     return task.run(chunk)
-
-
-def _resolve(results: list, chunk: list, on_death: Callable | None) -> list:
-    """A task's results with every _Failed replaced by ``on_death`` of its item."""
-    out = []
-    for r in results:
-        if isinstance(r, _Failed):
-            if on_death is None:
-                raise WorkerDied(f"the work failed on {str(chunk[r.index])[:80]}: {r.message}")
-            r = on_death(chunk[r.index])
-        out.append(r)
-    return out
 
 
 def check_address(address: str) -> None:
@@ -259,7 +232,7 @@ def _map_window(ds, task: _ChunkTask, window: list[list], on_death: Callable | N
             for i, y in zip(batch["i"], batch["y"]):
                 if int(i) != done:  # preserve_order is set; a wrong order would corrupt rows
                     raise RuntimeError(f"Ray returned chunk {int(i)} where {done} was due")
-                yield _resolve(pickle.loads(y), window[done], on_death)
+                yield resolve(pickle.loads(y), window[done], on_death)
                 done += 1
     except ray.exceptions.RayError:
         pass  # a worker process died: the rest of the window is run again below
@@ -277,14 +250,14 @@ def _rerun(task: _ChunkTask, chunks: list[list], on_death: Callable | None) -> I
     pending = [remote.remote(ref, c) for c in chunks]
     for chunk, future in zip(chunks, pending):
         try:
-            yield _resolve(ray.get(future), chunk, on_death)
+            yield resolve(ray.get(future), chunk, on_death)
             continue
         except ray.exceptions.RayError:
             pass
         out: list = []
         for item, item_future in [(x, remote.remote(ref, [x])) for x in chunk]:
             try:
-                out += _resolve(ray.get(item_future), [item], on_death)
+                out += resolve(ray.get(item_future), [item], on_death)
             except ray.exceptions.RayError:
                 if on_death is None:
                     raise WorkerDied(f"a worker process died on {str(item)[:80]}") from None
@@ -323,9 +296,9 @@ _END = object()
 
 @contextmanager
 def ray_mapper(address: str | None, workers: int, progress: bool = True
-               ) -> Iterator[Callable[..., Iterator[list]]]:
-    """A chunk map on Ray with :func:`dt.utils.workers.pool_map`'s signature and contract, for the
-    duration of the ``with`` block: Ray is joined at ``address`` ("auto", HOST:PORT) or, with
+               ) -> Iterator[ChunkMap]:
+    """A :class:`dt.utils.workers.ChunkMap` on Ray, as the local pool's, for the duration of
+    the ``with`` block: Ray is joined at ``address`` ("auto", HOST:PORT) or, with
     None, started here with ``workers`` CPUs (and shut down at the end); the ``workers``
     argument of the map itself is ignored (a cluster uses all its CPUs). ``progress``: Ray
     Data's progress bars. Raises BuildError (one line) when Ray is missing or the cluster

@@ -34,9 +34,9 @@ class BuildConfig:
                               "large corpus, as the conditional prior's second stage.")
     augment: int = arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
                        "seeded random ones (data augmentation).")
-    workers: int = arg(2, "Worker processes for encoding, scoring and featurising (the "
-                       "output does not depend on it; more than the cores available are "
-                       "capped at them).")
+    workers: int = arg(2, "Worker processes for encoding, scoring and featurising (0: in this "
+                       "process; the output does not depend on it; more than the cores "
+                       "available are capped at them).")
     seed: int = arg(0, "Seed for random orderings and the train/validation split.")
     val_fraction: float = arg(0.05, "Fraction of molecules in the validation split.")
     max_length: int = arg(60, "Longest SELFIES (in tokens) accepted; longer molecules are "

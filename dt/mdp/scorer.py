@@ -14,8 +14,8 @@ trajectories reach it, and it can hand the work to worker processes:
 RDKit holds Python's GIL while it computes, so threads cannot overlap scoring with anything;
 processes can. Molecules travel to workers as RDKit's binary form (``Mol.ToBinary``, far
 cheaper than re-parsing SMILES), so a submitted molecule gets bit-identical scores whether it
-is scored here or in a worker. How a batch travels is ``dt.utils.workers.WorkerPool``'s business;
-this module chooses what to score and keeps the cache.
+is scored here or in a worker. How a batch travels is the business of the package's one pool,
+``dt.utils.workers.WorkerPool``; this module chooses what to score and keeps the cache.
 
 A measured objective (``dt.mdp.objectives.Measured``: a value read from a dataset's input) is not
 computable: its entry is NaN for every molecule, never an error, and callers that know its
@@ -24,7 +24,6 @@ value (the dataset builder) take it from the input instead.
 
 from __future__ import annotations
 
-import os
 from collections import OrderedDict
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -34,7 +33,7 @@ from rdkit import Chem
 
 from dt.chem.molecules import canonical_smiles, quiet_rdkit, to_mol
 from dt.mdp.objectives import ObjectiveSet
-from dt.utils.workers import Pending, WorkerPool
+from dt.utils.workers import Pending, WorkerPool, available_cores  # noqa: F401 (re-exported)
 
 if TYPE_CHECKING:
     from typing import Self
@@ -45,14 +44,6 @@ _HINT = "; rerun with --workers 0 to score in the main process"
 
 class ScoringError(RuntimeError):
     """A scoring worker process died or failed (a crash inside RDKit, or it was killed)."""
-
-
-def available_cores() -> int:
-    """CPU cores this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
 
 
 def default_workers() -> int:
@@ -131,8 +122,8 @@ class Scorer:
     Only cache misses are computed, each unique key once (``misses`` counts those; ``hits``
     counts every other parseable input, including keys another pending submission is already
     scoring). ``workers`` is the number of scoring processes beside the caller (0: none, all
-    work is done in the calling process); they are started on first need and kept until
-    :meth:`close` (or the end of a ``with`` block). Strings (:meth:`score`,
+    work is done in the calling process; at most the cores available); they are started on
+    first need and kept until :meth:`close` (or the end of a ``with`` block). Strings (:meth:`score`,
     :meth:`score_canonical`) are scored from their canonical SMILES, so a cached value depends
     only on its key; Mol objects (:meth:`score_mols`, :meth:`submit`) are scored as given.
     """
@@ -141,7 +132,7 @@ class Scorer:
         if workers < 0:
             raise ValueError(f"workers must be >= 0, got {workers}")
         self.objectives = objectives
-        self.workers = int(workers)
+        self.workers = min(int(workers), available_cores())
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self._inflight: dict[str, tuple[_Job, int]] = {}  # key -> (job scoring it, index)
@@ -226,7 +217,7 @@ class Scorer:
         if self.workers > 0:
             pool = self._get_pool()
             try:
-                for pending in [pool.submit("keys", [], rows=0) for _ in range(self.workers)]:
+                for pending in [pool.submit("keys", []) for _ in range(self.workers)]:
                     pending.result()
             except BaseException:
                 self.close()
@@ -273,7 +264,7 @@ class Scorer:
         pool = self._get_pool()
         parts = np.array_split(np.arange(len(payload)), min(self.workers, len(payload)))
         try:
-            return [pool.submit(kind, [payload[i] for i in p], rows=len(p)) for p in parts]
+            return [pool.submit(kind, [payload[i] for i in p]) for p in parts]
         except BaseException:  # after any failure mid-message the pool is unusable: start afresh
             self.close()
             raise

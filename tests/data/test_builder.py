@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
-from conftest import load_script
+from tests.conftest import load_script
 from dt.chem.molecules import canonical_smiles
 from dt.mdp.grammar import STOP, Grammar
 from dt.mdp.objectives import ObjectiveSet
@@ -192,14 +192,18 @@ def test_same_seed_same_dataset(tmp_path):
     assert rows[0] == rows[1]
 
 
-def test_two_workers_give_the_same_rows(tmp_path):
-    outs = []
-    for w in (1, 2):
+def test_any_worker_count_gives_the_same_files(tmp_path):
+    # 0: the work in this process; 1 and 2: the worker pool. Every shard and every JSON file
+    # but build.json (which records the worker count) is byte for byte the same.
+    files = []
+    for w in (0, 1, 2):
         out = tmp_path / f"w{w}"
         build_dataset(BuildConfig(max_molecules=70, workers=w, out=str(out), progress=False,
                                   objective="logp", chunk_size=8))
-        outs.append(_load(out)["train"].to_dict())
-    assert outs[0] == outs[1]
+        files.append({p.relative_to(out).as_posix(): p.read_bytes()
+                      for p in sorted(out.rglob("*")) if p.is_file() and p.name != "build.json"})
+    assert any(name.endswith(".parquet") for name in files[0])
+    assert files[0] == files[1] == files[2]
 
 
 def test_readers_csv_sdf_gzip_and_rejections(tmp_path):
@@ -556,3 +560,56 @@ def test_sdf_property_is_a_measured_objective(tmp_path):
         build_dataset(BuildConfig(input=str(sdf), out=str(tmp_path / "o2"), progress=False,
                                   objective="column=pIC50", workers=1))
     assert not (tmp_path / "o2").exists()
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] not in ("Z", "X"):
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_killed_build_leaves_no_worker_behind(tmp_path):
+    import os
+    import signal
+    import time
+
+    build = subprocess.Popen([sys.executable, str(ROOT / "data" / "build_dataset.py"),
+                              "--max_molecules", "5000", "--workers", "2", "--no_progress",
+                              "--out", str(tmp_path / "o")], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and build.poll() is None:
+            workers = _children(build.pid)
+            if len(workers) >= 2:
+                break
+            time.sleep(0.05)
+        time.sleep(0.5)  # well inside the work
+        workers = sorted(set(workers) | set(_children(build.pid)))
+        assert build.poll() is None and len(workers) >= 2, "the build ended before its workers"
+    finally:
+        build.send_signal(signal.SIGKILL)
+        build.wait()
+    time.sleep(2)
+    left = [p for p in workers if _alive(p)]
+    for p in left:  # never leave them behind, even when the test fails
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"workers {left} outlived their killed build"

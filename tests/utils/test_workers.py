@@ -89,3 +89,152 @@ def test_workers_die_with_a_killed_parent(kind, started_from):
     for p in left:  # never leave them behind, even when the test fails
         os.kill(p, signal.SIGKILL)
     assert not left, f"workers {left} outlived their killed parent"
+
+
+# -- the pool's map: order, failures, worker counts ------------------------------------------
+
+_STATE: dict = {}
+
+
+def _init(offset):
+    _STATE["offset"] = offset
+
+
+def _add_offset(chunk):
+    """Items plus the initializer's offset; raises on "bad", dies (as RDKit would) on "die"."""
+    out = []
+    for x in chunk:
+        if x == "die":
+            os._exit(1)
+        if x == "bad":
+            raise ValueError("a bad item")
+        out.append(x + _STATE["offset"])
+    return out
+
+
+@pytest.mark.parametrize("workers", [0, 1, 2])
+def test_pool_map_is_ordered_and_the_same_for_any_worker_count(workers):
+    from dt.utils.workers import pool_map
+
+    chunks = list(chunked(range(200), 7))
+    out = list(pool_map(_add_offset, chunks, workers, _init, (1000,)))
+    assert out == [[x + 1000 for x in c] for c in chunks]
+
+
+@pytest.mark.parametrize("workers", [0, 1, 2])
+def test_an_item_that_raises_costs_only_itself(workers):
+    from dt.utils.workers import WorkerDied, pool_map
+
+    chunks = [[1, 2], [3, "bad", 4], [5]]
+    out = list(pool_map(_add_offset, chunks, workers, _init, (10,),
+                        on_death=lambda item: f"lost:{item}"))
+    assert out == [[11, 12], [13, "lost:bad", 14], [15]]
+    with pytest.raises(WorkerDied, match="failed on bad: ValueError: a bad item"):
+        list(pool_map(_add_offset, chunks, workers, _init, (10,)))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_dead_worker_is_started_again_and_its_other_chunks_rerun(workers):
+    from dt.utils.workers import WorkerPool, _chunk_task
+
+    chunks = [[i, i + 1] for i in range(0, 40, 2)]
+    chunks[3] = [6, "die", 7]
+    chunks[11] = ["die"]
+    pool = WorkerPool(workers, _chunk_task, _add_offset, initializer=_init, initargs=(0,))
+    try:
+        first = [p.pid for p in pool.procs]
+        out = list(pool.map(iter(chunks), on_death=lambda item: None))
+        assert [p.pid for p in pool.procs] != first and len(pool.procs) == workers
+    finally:
+        pool.close()
+    assert out == [[None if x == "die" else x for x in c] for c in chunks]
+
+
+def _failing_init():
+    raise RuntimeError("no model here")
+
+
+def test_a_failing_initializer_is_raised_not_counted_as_lost_items():
+    from dt.utils.workers import WorkerError, pool_map
+
+    with pytest.raises(WorkerError, match="failed to start: RuntimeError: no model here"):
+        list(pool_map(_add_offset, [[1], [2]], 1, _failing_init, (),
+                      on_death=lambda item: None))
+
+
+# Ctrl-C of a process mapping over a long stream: SIGINT to its whole process group, as a
+# terminal sends it. The main process stops with KeyboardInterrupt and its workers (which
+# ignore SIGINT) end with the pool.
+_CTRL_C = """
+import os, sys, time
+from dt.utils.workers import pool_map
+
+def slow(chunk):
+    time.sleep(0.05)
+    return [os.getpid() for _ in chunk]
+
+pids = set()
+try:
+    for out in pool_map(slow, ([i] for i in range(10**9)), 2):
+        pids.update(out)
+        if len(pids) == 2 and not sys.argv[1:]:
+            print(" ".join(map(str, sorted(pids))), flush=True)
+            sys.argv.append("printed")
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(130)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ctrl_c_stops_a_map_and_its_workers():
+    from dt.utils.workers import available_cores
+
+    if available_cores() < 2:
+        pytest.skip("needs 2 cores for 2 workers")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(_CTRL_C)],
+                            stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+                            start_new_session=True)
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert len(pids) == 2
+        os.killpg(proc.pid, signal.SIGINT)
+        rest, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130 and "interrupted" in rest
+    deadline = time.monotonic() + 2
+    while time.monotonic() < deadline and not all(_gone(p) for p in pids):
+        time.sleep(0.05)
+    left = [p for p in pids if not _gone(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"workers {left} outlived an interrupted map"
+
+
+# Tasks and results far larger than a pipe's buffers, many sent before any is read: a worker
+# answers its tasks in order and cannot read the next one while its answer waits to be read,
+# so a plain blocking send would leave both processes waiting on each other for ever.
+_BIG = """
+from dt.utils.workers import WorkerPool
+
+def echo(state, blob):
+    return blob * 2
+
+pool = WorkerPool(2, echo, None)
+blobs = [bytes([i]) * 1_500_000 for i in range(8)]
+pending = [pool.submit(b) for b in blobs]
+assert all(p.result() == b * 2 for p, b in zip(reversed(pending), reversed(blobs)))
+pool.close()
+print("ok")
+"""
+
+
+def test_big_tasks_and_results_never_deadlock():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-c", _BIG], capture_output=True, text=True, env=env,
+                         cwd=ROOT, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
