@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from conftest import load_script, run_script
+from tests.conftest import load_script, run_script
 
 pytestmark = pytest.mark.slow  # rolls out the tiny model a few dozen times
 

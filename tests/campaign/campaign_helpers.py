@@ -70,7 +70,7 @@ def trained_workbench(tmp_path_factory) -> Path:
     """A workbench made from 40 logged molecules with a tiny from-scratch model, made once a
     session (copy it before changing it)."""
     if "W" not in _TRAINED:
-        from conftest import load_script
+        from tests.conftest import load_script
 
         root = tmp_path_factory.mktemp("wb")
         logs = write_logs(root / "logs.csv")

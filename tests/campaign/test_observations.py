@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from campaign_helpers import bare_workbench
+from tests.campaign.campaign_helpers import bare_workbench
 
 
 def _write(path: Path, text: str, newline: str = "\n", bom: bool = False) -> Path:

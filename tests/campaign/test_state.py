@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from campaign_helpers import bare_workbench
+from tests.campaign.campaign_helpers import bare_workbench
 
 
 def test_a_model_caught_between_the_swap_renames_is_restored(tmp_path):

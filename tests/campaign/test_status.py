@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from campaign_helpers import bare_workbench
+from tests.campaign.campaign_helpers import bare_workbench
 
 
 def test_status_reports_the_best_and_top_means_by_round(tmp_path):

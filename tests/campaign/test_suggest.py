@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from campaign_helpers import results, trained_workbench
+from tests.campaign.campaign_helpers import results, trained_workbench
 
 
 @pytest.fixture

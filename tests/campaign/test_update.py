@@ -16,8 +16,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from campaign_helpers import TINY, results, trained_workbench, write_logs
-from conftest import ROOT, load_script
+from tests.campaign.campaign_helpers import TINY, results, trained_workbench, write_logs
+from tests.conftest import ROOT, load_script
 
 
 @pytest.fixture

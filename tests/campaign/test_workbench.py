@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from campaign_helpers import TINY, bare_workbench, write_logs
-from conftest import ROOT, load_script
+from tests.campaign.campaign_helpers import TINY, bare_workbench, write_logs
+from tests.conftest import ROOT, load_script
 
 
 def test_round_end_to_end_in_a_subprocess(tmp_path):
@@ -25,8 +25,8 @@ def test_round_end_to_end_in_a_subprocess(tmp_path):
     driver = f"""
 import sys
 sys.path[:0] = [{str(ROOT)!r}, {str(ROOT / 'tests')!r}, {str(ROOT / 'tests' / 'campaign')!r}]
-from conftest import load_script
-from campaign_helpers import results
+from tests.conftest import load_script
+from tests.campaign.campaign_helpers import results
 from pathlib import Path
 wb = load_script("workbench.py")
 W, tmp = {str(w)!r}, Path({str(tmp_path)!r})

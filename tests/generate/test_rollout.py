@@ -9,7 +9,7 @@ from rdkit import Chem
 from dt.generate.policy import Policy, SamplingError, extrapolation_warning, parse_target
 from dt.generate.rollout import SamplingConfig, check_config, rollout, screen_sampling
 from dt.mdp.scorer import Scorer
-from full_history import FullHistorySteps
+from tests.full_history import FullHistorySteps
 
 
 @pytest.fixture(scope="module")

@@ -250,7 +250,7 @@ def test_scripts_end_to_end_build_train_generate_with_a_proxy(tmp_path):
 
 @pytest.mark.slow
 def test_generation_decrements_the_return_to_go_by_the_predicted_change(proxy_build, tmp_path):
-    from conftest import _train_tiny
+    from tests.conftest import _train_tiny
     from dt.generate.policy import Policy, SamplingError
     from dt.generate.rollout import SamplingConfig, rollout
     from dt.mdp.scorer import Scorer

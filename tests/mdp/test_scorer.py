@@ -11,9 +11,9 @@ import pytest
 from dt.chem.molecules import canonical_smiles, to_mol
 from dt.mdp.objectives import ObjectiveSet
 from dt.mdp.scorer import Scorer, ScoringError, _score_task
-from dt.utils.workers import WorkerPool
+from dt.utils.workers import WorkerPool, available_cores
 
-from test_objectives import ASPIRIN, CAFFEINE, DRUGS
+from tests.mdp.test_objectives import ASPIRIN, CAFFEINE, DRUGS
 
 # enough distinct molecules (>= 256) for a synchronous batch to use the workers
 MANY = ["C" * n + suffix for n in range(1, 60) for suffix in ("O", "N", "c1ccccc1", "C(=O)O", "")]
@@ -137,21 +137,31 @@ def test_a_failing_task_is_a_clear_error_and_the_worker_lives_on():
         workers.close()
 
 
-def test_big_results_are_collected_before_more_is_sent():
-    # A worker holding more than 1,024 rows in flight has its results read before it is sent
-    # more, so that a result larger than the pipe's buffers can never leave both processes
-    # waiting on each other.
+def test_big_tasks_and_results_never_deadlock():
+    # Three tasks whose results are larger than a pipe's buffers, all sent before any is
+    # read, and read last first: a worker reads its tasks as they come (a thread of its own),
+    # so neither side can wait on the other for ever.
     workers = WorkerPool(1, _score_task, ObjectiveSet.parse("mw"))
     try:
-        pending = [workers.submit("keys", MANY * 5, rows=len(MANY) * 5) for _ in range(3)]
-        assert workers.received[0] == 2  # the first two were collected by the later sends
-        assert pending[0].done() and not pending[2].done()
+        pending = [workers.submit("keys", MANY * 20) for _ in range(3)]
         results = [p.result() for p in reversed(pending)]
     finally:
         workers.close()
-    expected = Scorer(ObjectiveSet.parse("mw")).score_canonical(MANY * 5)
+    expected = Scorer(ObjectiveSet.parse("mw")).score_canonical(MANY * 20)
     for r in results:
         np.testing.assert_array_equal(r, expected)
+
+
+def test_worker_counts_are_capped_at_the_cores_available():
+    from dt.utils.workers import available_cores
+
+    scorer = Scorer(ObjectiveSet.parse("mw"), workers=available_cores() + 5)
+    assert scorer.workers == available_cores()
+    workers = WorkerPool(available_cores() + 5, _score_task, ObjectiveSet.parse("mw"))
+    try:
+        assert workers.size == len(workers.procs) == available_cores()
+    finally:
+        workers.close()
 
 
 def test_a_submission_pending_across_close_fails_and_the_scorer_restarts():
@@ -210,4 +220,4 @@ def test_workers_end_when_their_scorer_is_dropped_or_its_process_dies():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          cwd=str(Path(__file__).resolve().parents[2]))
     pids = [int(x) for x in out.stdout.split()]
-    assert len(pids) == 2 and all(_ended(pid) for pid in pids)
+    assert len(pids) == min(2, available_cores()) and all(_ended(pid) for pid in pids)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import load_script
+from tests.conftest import load_script
 from dt.online.agents import Budget
 from dt.online.env import MolEditEnv, Oracle
 from dt.mdp.objectives import ObjectiveSet

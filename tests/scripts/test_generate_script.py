@@ -18,7 +18,7 @@ from rdkit import Chem
 from dt.chem.molecules import canonical_smiles
 from dt.chem.scores import describe
 
-from conftest import load_script
+from tests.conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 GENERATE = load_script("generate.py")
@@ -316,7 +316,7 @@ def measured_model(tmp_path_factory) -> Path:
     column=pIC50 (a made-up measured value, read from a CSV) and qed."""
     from itertools import islice
 
-    from conftest import _train_tiny
+    from tests.conftest import _train_tiny
     from dt.data.corpus import DEFAULT_CORPUS, read_smiles
     from dt.data.builder import BuildConfig, build_dataset
 
@@ -380,7 +380,7 @@ def _read_bytes(path: Path) -> bytes:
 def test_a_terminal_reward_model_holds_its_target_end_to_end(tmp_path, capsys):
     """build_dataset --rewards terminal -> train -> generate: the flag travels with the data
     and the model, R̂ is held at the target, and the table's qed is the compound's."""
-    from conftest import _train_tiny
+    from tests.conftest import _train_tiny
     from dt.generate.policy import Policy
     from dt.generate.rollout import SamplingConfig, rollout
     from dt.mdp.scorer import Scorer

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import load_script
+from tests.conftest import load_script
 from dt.online.env import MolEditEnv, Oracle
 from dt.mdp.objectives import ObjectiveSet
 from dt.online.agents import METHODS, Budget, RunningMeanStd, method_module
@@ -188,7 +188,7 @@ def test_dt_online_fine_tunes_a_terminal_reward_model_with_its_own_reward_form(t
     """A model trained with terminal QED (the --rewards auto default for qed) is fine-tuned
     against the dense environment: its rollouts are relabelled with terminal rewards (0 until
     STOP, whose reward is the final QED), from the oracle's cache."""
-    from conftest import _train_tiny
+    from tests.conftest import _train_tiny
     from dt.online.agents import Meter
     from dt.mdp.grammar import STOP
     from dt.online.odt import OracleScorer, relabel

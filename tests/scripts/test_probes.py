@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, load_script
+from tests.conftest import ROOT, load_script
 
 sys.path.insert(0, str(ROOT / "tests" / "campaign"))  # campaign_helpers.bare_workbench
 
@@ -191,7 +191,7 @@ def test_build_reads_a_measured_column_behind_a_byte_order_mark(tmp_path, capsys
 
 
 def test_workbench_observe_reads_a_results_file_behind_a_byte_order_mark(tmp_path, capsys):
-    from campaign_helpers import bare_workbench
+    from tests.campaign.campaign_helpers import bare_workbench
 
     w = bare_workbench(tmp_path / "W", "column=pIC50")
     results = tmp_path / "results.csv"

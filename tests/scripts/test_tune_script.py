@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import load_script
+from tests.conftest import load_script
 
 pytest.importorskip("ray")
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from dt.train.checkpoint import load_model
-from test_model import A, D, H, make_batch, make_model  # the tiny odd sizes of the model tests
+from tests.test_model import A, D, H, make_batch, make_model  # the tiny odd sizes of the model tests
 
 
 def test_save_and_load_round_trip(tmp_path):

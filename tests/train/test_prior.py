@@ -181,7 +181,7 @@ def _perturbed(prior_dir):
 @pytest.mark.parametrize("rewards", ["terminal", "dense"])
 def test_fine_tuning_a_conditional_prior_starts_as_it_on_the_shared_objective(
         tiny_conditional_prior, tmp_path_factory, rewards):
-    from conftest import _build
+    from tests.conftest import _build
     prior = _perturbed(tiny_conditional_prior)
     data = load_trajectories(str(_build(tmp_path_factory, f"qed-{rewards}", max_molecules=30,
                                         objective="qed", rewards=rewards, val_fraction=0.2)))
@@ -274,7 +274,7 @@ def test_restrict_gives_the_prior_on_a_subset_and_unconditionally(tiny_condition
 def test_auto_prefers_the_conditional_prior(
         tiny_conditional_prior, tiny_prior, tiny_dataset, tmp_path_factory, monkeypatch):
     import dt.train.trainer as training
-    from conftest import _build
+    from tests.conftest import _build
     monkeypatch.setattr(training, "CONDITIONAL_PRIOR", Path(tiny_conditional_prior))
     monkeypatch.setattr(training, "DEFAULT_PRIOR", Path(tiny_prior))
     terminal = load_trajectories(str(_build(tmp_path_factory, "qed-term", max_molecules=20,

@@ -23,7 +23,7 @@ from dt.data.dataset import load_training_molecules, load_trajectories
 from dt.train.trainer import (PRIOR_LEARNING_RATE, SCRATCH_DROPOUT, SCRATCH_LEARNING_RATE,
                          DTTrainingArguments, ModelArguments, train)
 
-from conftest import load_script
+from tests.conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--hidden_size", "32", "--n_layer", "1", "--n_head", "2",
@@ -292,7 +292,7 @@ def test_unset_rates_keep_the_prior_and_teach_a_new_return_input_faster(
     PRIOR_LEARNING_RATE; the return input too when the prior conditions on every objective
     (terminal QED), at SCRATCH_LEARNING_RATE when one is new (dense QED); an explicit rate
     is taken as given."""
-    from conftest import _build
+    from tests.conftest import _build
 
     terminal = _build(tmp_path_factory, "qed-term-rates", max_molecules=20, objective="qed",
                       rewards="terminal")

@@ -13,7 +13,7 @@ from typing import Literal
 
 import pytest
 
-from conftest import ROOT
+from tests.conftest import ROOT
 from dt.utils.cli import run
 from dt.utils.parser import Parser
 
