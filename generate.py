@@ -64,19 +64,11 @@ class GenerateArguments:
                 "zinc; rings (every ring of a size the training corpus has); alerts (no "
                 "PAINS/Brenk alert that fewer than 1 in 1,000 training molecules carry); "
                 "novel (none of the model's training molecules); unique (no compound twice)."})
-    reject_unlikely: bool = field(default=False, metadata={
-        "help": "Reject compounds less likely under the model than most validation molecules, "
-                "and sample more. A compound is rejected when its least likely step is less "
-                "likely than that of all but --loglik_quantile of the validation molecules: "
-                "the analogue of a SMILES model discarding invalid strings."})
-    loglik_quantile: float = field(default=0.05, metadata={
-        "help": "With --reject_unlikely: the share of real (validation) molecules that would "
-                "be rejected; higher rejects more."})
 
 
 # What --help shows; --help_all and docs/cli.md list the other GenerationConfig settings.
 BRIEF = ("model", "target", "num", "out", "sdf", "grid", "sweep", "tolerance", "max_draws",
-         "workers", "filters", "reject_unlikely", "temperature", "guidance", "seed", "start",
+         "workers", "filters", "temperature", "guidance", "seed", "start",
          "max_steps", "batch_size", "rerank")
 
 
@@ -327,8 +319,7 @@ def main(argv: list[str] | None = None) -> int:
             msg = extrapolation_warning(policy, target)
             if msg:
                 print(f"warning: {msg}", file=sys.stderr)
-        accept = Acceptance(policy, args.tolerance, args.filters, args.reject_unlikely,
-                            args.loglik_quantile, training)
+        accept = Acceptance(policy, args.tolerance, args.filters, training)
         results, drawn, rejected = draw(policy, target, args.num, cfg, scorer, accept,
                                         args.max_draws)
     except (SamplingError, ScoringError, ValueError) as err:

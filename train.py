@@ -46,9 +46,8 @@ class ScriptArguments:
                 "with the lowest calibration error on this many are saved (0: skip). The "
                 "temperatures 0.5/0.7/1.0 and, with --return_dropout, the guidance weights "
                 "1/2/4 are tried on targets evenly spaced from p05 to p95 of the validation "
-                "returns (one objective) or drawn validation molecules' returns (several); "
-                "as many validation molecules' likelihoods are recorded for generate.py "
-                "--reject_unlikely. The chosen values go to generation_config.json."})
+                "returns (one objective) or drawn validation molecules' returns (several). "
+                "The chosen values go to generation_config.json."})
     target_map: bool = field(default=False, metadata={
         "help": "With calibration: also fit a target map, kept where it lowers the calibration "
                 "error significantly. The map (dt.generate.target_map) says which return to "

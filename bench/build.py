@@ -47,11 +47,11 @@ def scoring_alone(n: int, objective: str, grammar: Grammar) -> tuple[float, int]
     mols, keys = [], []
     for smi in islice(read_smiles(DEFAULT_CORPUS), n):
         try:
-            _, symbol_lists = encode_molecule(smi, 1, 0, grammar.max_length)
+            _, symbols = encode_molecule(smi, grammar.max_length)
         except Exception:
             continue
         state = grammar.new_state()
-        for a in grammar.encode_symbols(symbol_lists[0]):
+        for a in grammar.encode_symbols(symbols):
             if grammar.apply(state, a):
                 mols.append(state.mol())
                 keys.append(state.smiles())

@@ -5,7 +5,7 @@
         --settings scratch,prior,prior_rd --json bench/out/levers-qed.json
 
 For each training setting a model is trained on ``--dataset`` with the same budget and
-calibrated as train.py does (temperature, guidance, validation likelihoods):
+calibrated as train.py does (temperature, guidance):
 
   scratch     from scratch (--init_from none)
   prior       fine-tuned from the shipped prior (priors/moses, or --prior)
@@ -21,8 +21,6 @@ rollouts each):
   no target map    the same, conditioned on the target itself (dt.generate.target_map)
   w=0/1/2/4        guidance weights (prior_rd only; w=0 is the unconditional policy)
   no ring limits   the legal-action mask without the corpus's ring sizes
-  reject unlikely  rollouts whose least likely step is below the 5% quantile of validation
-                   molecules are rejected and resampled (up to 4x the rollouts)
   filters          only compounds passing PAINS+Brenk are kept (resampled, up to 4x)
   filters rings    only compounds whose rings all have sizes the corpus has (resampled)
 
@@ -49,8 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 from dt.chem import metrics# noqa: E402
-from dt.generate.calibration import (CALIBRATION_MOLECULES, calibrate_on_data,  # noqa: E402
-                            loglik_threshold)
+from dt.generate.calibration import CALIBRATION_MOLECULES, calibrate_on_data  # noqa: E402
 from dt.chem.molecules import to_mol  # noqa: E402
 from dt.utils.cli import machine_line  # noqa: E402
 from dt.data.corpus import sample_smiles  # noqa: E402
@@ -178,10 +175,10 @@ def main(argv=None) -> int:
     ap.add_argument("--recalibrate", action="store_true",
                     help="with --reuse: choose the sampling defaults of reused models again")
     ap.add_argument("--calibrate", type=int, default=CALIBRATION_MOLECULES,
-                    help="calibration targets (and likelihood molecules) of the sampling "
-                    "defaults, as train.py --calibrate_rollouts")
+                    help="calibration targets of the sampling defaults, as train.py "
+                    "--calibrate_rollouts")
     ap.add_argument("--variants", default="all", help="sampling variants to run, comma-"
-                    "separated (default, w, no ring limits, reject unlikely, filters pains,brenk, "
+                    "separated (default, w, no ring limits, filters pains,brenk, "
                     "filters rings) or all")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
@@ -235,9 +232,6 @@ def main(argv=None) -> int:
         if policy.target_map is not None:
             variants["no target map"] = (SamplingConfig(seed=args.seed, target_map=False), None)
         variants["no ring limits"] = (SamplingConfig(seed=args.seed, ring_limits=False), None)
-        threshold = loglik_threshold(policy, 0.05)
-        variants["reject unlikely"] = (SamplingConfig(seed=args.seed),
-                                       lambda r: r.min_step_loglik >= threshold)
         variants["filters pains,brenk"] = (SamplingConfig(seed=args.seed),
                                            lambda r: metrics.passes_filters(to_mol(r.smiles)))
         if policy.grammar.ring_sizes:  # the same check as generate.py --filters rings

@@ -43,6 +43,8 @@ def determining(config: dict) -> dict:
     out = {k: v for k, v in config.items() if k not in ("out", "workers", "progress",
                                                         "overwrite", "chunk_size", "shard_rows",
                                                         "engine", "address")}
+    if out.get("augment") == 1:  # what builds before --augment was retired recorded
+        del out["augment"]
     if out.get("rewards") == "dense":  # the default, and what builds before the option had
         del out["rewards"]
     elif out.get("rewards", "") is None and not is_spec_file(str(out.get("objective", ""))):
@@ -115,7 +117,7 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
                 # target-blind BC has none to choose)
                 log(f"  {kind}: recalibrating ({CALIBRATION_RULE})")
                 record["calibration"] = json_safe(calibrate_on_data(
-                    out, data, args.calibrate, seed=args.seed, likelihoods=False))
+                    out, data, args.calibrate, seed=args.seed))
                 record["calibration_rule"] = CALIBRATION_RULE
                 write_json(record_path, record)
             return {**record, "dir": str(out), "reused": True}
@@ -145,8 +147,7 @@ def ensure_model(args, task: str, data, dataset_info: dict, kind: str, log) -> d
         shutil.rmtree(ckpt, ignore_errors=True)
     calibration = None
     if args.calibrate > 0:
-        calibration = calibrate_on_data(out, data, args.calibrate, seed=args.seed,
-                                        likelihoods=False)
+        calibration = calibrate_on_data(out, data, args.calibrate, seed=args.seed)
     record = {"key": key, "train": {**asdict(result), "wall_s": wall},
               "eval_trajectory": eval_trajectory(out / "training_log.jsonl"),
               "calibration": calibration, "calibration_rule": CALIBRATION_RULE}

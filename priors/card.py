@@ -224,7 +224,7 @@ license: mit
 - corpus: {corpus_text(build)}{args.corpus_note}, with the embedded default corpus
   (`data/default_corpus.smi.gz`) excluded;
   {traj.get('train', '?'):,} training and {traj.get('validation', '?'):,} validation molecules
-  (one canonical SELFIES ordering each, `--augment 1`)
+  (one canonical SELFIES ordering each)
 - grammar: {cfg.num_actions} SELFIES actions (STOP included), molecules of at most
   {policy.grammar.max_length} tokens
 - model: {cfg.n_layer} layers x {cfg.hidden_size} wide, {cfg.n_head} heads, single token

@@ -37,8 +37,8 @@ def _train_tiny(dataset: Path, out: Path, **model_kw) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
-    """60 molecules, objective qed with dense rewards, 2 orderings each, 20% validation."""
-    return _build(tmp_path_factory, "qed", max_molecules=60, augment=2, val_fraction=0.2,
+    """60 molecules, objective qed with dense rewards, 20% validation."""
+    return _build(tmp_path_factory, "qed", max_molecules=60, val_fraction=0.2,
                   rewards="dense")
 
 

@@ -56,8 +56,7 @@ def train_model(wb: WorkbenchDir, state: dict, settings, dataset: str | None = N
                 csv_path, index=False)
             kw = {"proxy": True} if state.get("proxy") and build_has_proxy() else {}
             grammar = prior_grammar(settings.init_from, len(wb.objectives().names))
-            misfits, tokens = prior_misfits(list(usable["canonical"].unique()), grammar,
-                                            settings.augment, state["seed"])
+            misfits, tokens = prior_misfits(list(usable["canonical"].unique()), grammar)
             if misfits:  # one odd molecule must not cost the whole model its prior
                 (tmp / "exclude.smi").write_text("\n".join(misfits) + "\n")
                 kw["exclude"] = str(tmp / "exclude.smi")
@@ -165,12 +164,10 @@ def prior_grammar(init_from: str, objectives: int) -> dict | None:
     return None if prior is None else prior.config.metadata["grammar"]
 
 
-def prior_misfits(smiles: list[str], grammar: dict | None, augment: int = 1, seed: int = 0
-                  ) -> tuple[list[str], set[str]]:
-    """The molecules whose SELFIES, in any of the ``augment`` atom orderings the build will
-    write (``dt.data.builder.encode_molecule``, the same seed), use a token the prior's
-    ``grammar`` (None: no prior) lacks or use it in a role the prior never saw it in, and
-    those tokens. A build that kept one of them would not fit the prior, and training would
+def prior_misfits(smiles: list[str], grammar: dict | None) -> tuple[list[str], set[str]]:
+    """The molecules whose SELFIES, as the build will write them
+    (``dt.data.builder.encode_molecule``), use a token the prior's ``grammar`` (None: no
+    prior) lacks or use it in a role the prior never saw it in, and those tokens. A build that kept one of them would not fit the prior, and training would
     start from scratch."""
     from dt.data.builder import encode_molecule
     from dt.mdp.grammar import GrammarError
@@ -183,11 +180,10 @@ def prior_misfits(smiles: list[str], grammar: dict | None, augment: int = 1, see
     out, tokens = [], set()
     for smi in smiles:
         try:
-            _, symbol_lists = encode_molecule(smi, augment, seed, max_length)
+            _, symbols = encode_molecule(smi, max_length)
         except GrammarError:
             continue  # the build rejects it anyway, and counts why
-        lacking = {t for symbols in symbol_lists for t, role in token_roles(symbols)
-                   if t not in roles.get(role, ())}
+        lacking = {t for t, role in token_roles(symbols) if t not in roles.get(role, ())}
         if lacking:
             out.append(smi)
             tokens |= lacking

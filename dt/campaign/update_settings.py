@@ -27,14 +27,17 @@ if TYPE_CHECKING:
     from dt.train.trainer import DTTrainingArguments
 
 MODEL_FIELDS = ("init_from", "hidden_size", "n_layer", "n_head", "return_dropout")
-BUILD_FIELDS = ("augment", "val_fraction", "workers")
+BUILD_FIELDS = ("val_fraction", "workers")
+# Settings an earlier molDT recorded in workbench.json and this one retired (docs/levers.md),
+# with the value that means what this molDT does (one atom ordering per molecule): that value
+# is accepted and dropped, another is a one-line error.
+RETIRED_FIELDS = {"augment": 1}
 
 
 @dataclass
-@borrowing(augment=borrow(BuildConfig, "augment"),
-           # a campaign's first rounds hold few molecules: 5% would leave the validation
-           # loss one or two of them
-           val_fraction=borrow(BuildConfig, "val_fraction", default=0.1),
+# a campaign's first rounds hold few molecules: a validation fraction of 5% would leave the
+# validation loss one or two of them
+@borrowing(val_fraction=borrow(BuildConfig, "val_fraction", default=0.1),
            workers=borrow(BuildConfig, "workers"))
 @borrowing(**{name: borrow(ModelArguments, name) for name in MODEL_FIELDS})
 class UpdateSettings:
@@ -51,9 +54,8 @@ class UpdateSettings:
         """WorkbenchError (one line) for a setting outside its meaning."""
         from dt.campaign.state import WorkbenchError  # pandas: not for --help
 
-        if self.steps < 1 or self.batch_size < 1 or self.augment < 1 or self.workers < 1:
-            raise WorkbenchError("--steps, --batch_size, --augment and --workers must be at "
-                                 "least 1")
+        if self.steps < 1 or self.batch_size < 1 or self.workers < 1:
+            raise WorkbenchError("--steps, --batch_size and --workers must be at least 1")
         if not self.minutes > 0 or not self.learning_rate > 0:
             raise WorkbenchError("--minutes and --learning_rate must be positive")
         if not 0 <= self.val_fraction < 1 or not 0 <= self.return_dropout < 1:
@@ -83,9 +85,17 @@ class UpdateSettings:
     @classmethod
     def from_json(cls, data: dict) -> UpdateSettings:
         """The settings recorded in workbench.json; WorkbenchError for a field this molDT
-        does not know (a workbench of another version)."""
+        does not know (a workbench of another version), or a retired one recorded with a
+        value other than the one this molDT's behaviour equals."""
         from dt.campaign.state import WorkbenchError
 
+        data = dict(data)
+        for name, value in RETIRED_FIELDS.items():
+            recorded = data.pop(name, value)
+            if recorded != value:
+                raise WorkbenchError(f"workbench.json records {name} {recorded!r}, a setting "
+                                     f"this molDT retired (it builds as {name} {value} did; "
+                                     "docs/levers.md): create a new workbench")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

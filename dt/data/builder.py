@@ -199,8 +199,8 @@ def build_dataset(cfg: BuildConfig) -> BuildSummary:
                          f"{cfg.objective} has none")
     out = Path(cfg.out)
     check_output_dir(out, cfg.overwrite)
-    if cfg.augment < 1 or not 0 <= cfg.val_fraction < 1 or cfg.workers < 0:
-        raise BuildError("need --augment >= 1, 0 <= --val_fraction < 1 and --workers >= 0")
+    if not 0 <= cfg.val_fraction < 1 or cfg.workers < 0:
+        raise BuildError("need 0 <= --val_fraction < 1 and --workers >= 0")
     if cfg.skip_molecules < 0 or (cfg.max_molecules is not None and cfg.max_molecules < 0):
         raise BuildError("need --skip_molecules >= 0 and --max_molecules >= 0")
     check_sizes(cfg)
@@ -289,7 +289,7 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
     with open(spool_path, "w") as spool:
         results = mapper(_encode_chunk, chunked(checked(records), cfg.chunk_size * 4),
                            cfg.workers, _init_encode_worker,
-                           (cfg.augment, cfg.seed, cfg.max_length),
+                           (cfg.max_length,),
                            on_death=lambda item: ("reject", "a worker died or failed on it",
                                                   item[0], None))
         for chunk in results:
@@ -342,16 +342,16 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
     closure_sizes: set[int] = set()
     mol_counts: Counter = Counter()
 
-    def spooled() -> Iterator[tuple[str, list[list[str]], list[float]]]:
+    def spooled() -> Iterator[tuple[str, list[str], list[float]]]:
         """The spooled molecules; in a measured build each molecule once (its first row),
         with the mean of its rows' values."""
         with open(spool_path) as f:
             for i, line in enumerate(f):
-                canonical, symbol_lists, values = json.loads(line)
+                canonical, symbols, values = json.loads(line)
                 if keep is None:
-                    yield canonical, symbol_lists, values
+                    yield canonical, symbols, values
                 elif keep[i]:
-                    yield canonical, symbol_lists, mean[i].tolist()
+                    yield canonical, symbols, mean[i].tolist()
 
     n_molecules = n_spooled if keep is None else int(keep.sum())
     bar = tqdm(total=n_molecules, desc="trajectories", unit="mol", disable=not cfg.progress,
@@ -362,19 +362,18 @@ def _build_into(cfg: BuildConfig, objectives: ObjectiveSet, records: Iterator, t
                          proxy.payload(with_training=False) if proxy is not None else None),
                         on_death=lambda item: ("reject", "a worker died or failed on it", item[0]))
     for chunk in results:
-        for status, canonical, eps in chunk:
+        for status, canonical, ep in chunk:
             if status == "reject":  # ("reject", reason, molecule)
-                reject(canonical, eps)
+                reject(canonical, ep)
                 continue
             split = split_of(canonical, cfg.val_fraction, cfg.seed)
             mol_counts[split] += 1
-            returns[split].append(eps[0].final)
-            for i, ep in enumerate(eps):
-                writers[split].add(ep, i)
-                lengths.append(len(ep.actions))
-                closure_sizes.update(ep.closures)
-                if split == "train":
-                    stats.add(ep.states)
+            returns[split].append(ep.final)
+            writers[split].add(ep, 0)  # the "ordering" column: 0, the canonical one
+            lengths.append(len(ep.actions))
+            closure_sizes.update(ep.closures)
+            if split == "train":
+                stats.add(ep.states)
         bar.update(len(chunk))
     bar.close()
     for w in writers.values():
@@ -451,7 +450,7 @@ def _learn_grammar(spool_path: Path, max_length: int) -> Grammar:
     def sequences() -> Iterator[list[str]]:
         with open(spool_path) as f:
             for line in f:
-                yield from json.loads(line)[1]
+                yield json.loads(line)[1]
 
     def molecules() -> Iterator[str]:
         with open(spool_path) as f:

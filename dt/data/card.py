@@ -61,7 +61,7 @@ def dataset_card(cfg: Any, objectives: ObjectiveSet, grammar: Grammar, summary: 
         "",
         f"- corpus: `{Path(cfg.input).name}`",
         f"- molecules read: {summary.molecules_read}, accepted: {summary.molecules_accepted}",
-        f"- orderings per molecule (--augment): {cfg.augment}, seed: {cfg.seed}",
+        f"- atom orderings: the canonical one per molecule, seed: {cfg.seed}",
         f"- grammar: {grammar.num_actions} actions (STOP = 0), max length {grammar.max_length}"
         " tokens",
         f"- objectives: {json.dumps(objectives.to_json())}"
@@ -103,5 +103,6 @@ def dataset_card(cfg: Any, objectives: ObjectiveSet, grammar: Grammar, summary: 
                  " objective's is 0 but on the STOP step)"),
               "- `states`: per-step state feature vectors; see `features.json`",
               "- `returns`: objective values of the final molecule",
-              "- `length`, `ordering`: steps, and which atom ordering (0 = canonical)", ""]
+              "- `length`, `ordering`: steps, and the atom ordering (0: canonical, the only one "
+              "written)", ""]
     return "\n".join(lines)

@@ -1,8 +1,7 @@
 """One molecule's work in a dataset build: encoding it, and replaying it into episodes.
 
-Each accepted molecule becomes one episode per atom ordering (canonical first, then seeded
-random orders, seeded per molecule: the same whatever the chunking or the number of workers).
-Step t has the state s_t (the partial molecule before action a_t, as a feature vector, see
+Each accepted molecule becomes one episode, in its canonical atom ordering. Step t has the
+state s_t (the partial molecule before action a_t, as a feature vector, see
 ``dt.mdp.features``), the action a_t (a grammar id; the last one is STOP) and the reward
 r_t = f(s_{t+1}) - f(s_t). f of the empty molecule is defined as 0 for every objective, and STOP
 leaves the molecule unchanged (r = 0), so the rewards of an episode sum to the score of its
@@ -49,11 +48,6 @@ from dt.mdp.step import replay
 from dt.mdp.tokens import encode_smiles
 
 
-def _molecule_seed(seed: int, canonical: str) -> int:
-    """Seed for one molecule's random orderings: independent of chunking and worker count."""
-    return (zlib.crc32(canonical.encode()) ^ (seed * 2654435761)) & 0x7FFFFFFF
-
-
 def split_of(canonical: str, val_fraction: float, seed: int) -> str:
     """Deterministic split by molecule: the same molecule always lands in the same split."""
     h = zlib.crc32(f"{seed}:{canonical}".encode()) / 2**32
@@ -66,10 +60,9 @@ def max_chars(max_length: int) -> int:
     return 8 * max_length
 
 
-def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: int
-                    ) -> tuple[str, list[list[str]]]:
-    """Canonicalise one corpus line's molecule and give up to ``orderings`` SELFIES symbol
-    lists for it (:func:`dt.mdp.tokens.encode_smiles`, seeded per molecule).
+def encode_molecule(smiles: str | None, max_length: int) -> tuple[str, list[str]]:
+    """Canonicalise one corpus line's molecule and give (canonical SMILES, its SELFIES symbols
+    in the canonical atom ordering) (:func:`dt.mdp.tokens.encode_smiles`).
 
     Raises GrammarError with the rejection reason (a short phrase counted in the card).
     """
@@ -81,8 +74,8 @@ def encode_molecule(smiles: str | None, orderings: int, seed: int, max_length: i
     # pathological line (30,000 characters of one chain), and no such molecule fits anyway.
     if len(smiles) > max_chars(max_length):
         raise GrammarError(f"SMILES longer than {max_chars(max_length)} characters")
-    return encode_smiles(smiles, orderings, lambda canonical: _molecule_seed(seed, canonical),
-                         max_length)
+    canonical, symbol_lists = encode_smiles(smiles, 1, 0, max_length)
+    return canonical, symbol_lists[0]
 
 
 def rollout_episode(grammar: Grammar, actions: Sequence[int], scorer: Scorer,
@@ -133,19 +126,18 @@ def clear_worker() -> None:
     _WORKER.clear()
 
 
-def _init_encode_worker(orderings: int, seed: int, max_length: int) -> None:
-    _WORKER.update(orderings=orderings, seed=seed, max_length=max_length)
+def _init_encode_worker(max_length: int) -> None:
+    _WORKER.update(max_length=max_length)
 
 
 def _encode_chunk(chunk: list[tuple[str | None, tuple[float, ...]]]) -> list[tuple]:
-    """(SMILES, measured values) -> ("ok", canonical, symbol lists, values) or ("reject",
-    reason, SMILES, None), in order."""
+    """(SMILES, measured values) -> ("ok", canonical, symbols, values) or ("reject", reason,
+    SMILES, None), in order."""
     out = []
     for smi, values in chunk:
         try:
-            canonical, symbol_lists = encode_molecule(smi, _WORKER["orderings"], _WORKER["seed"],
-                                                      _WORKER["max_length"])
-            out.append(("ok", canonical, symbol_lists, values))
+            canonical, symbols = encode_molecule(smi, _WORKER["max_length"])
+            out.append(("ok", canonical, symbols, values))
         except GrammarError as err:
             out.append(("reject", str(err), smi, None))
     return out
@@ -167,25 +159,23 @@ def _init_rollout_worker(grammar_json: dict, objectives_json: dict,
     _WORKER["measured"] = objectives.measured()
 
 
-def _rollout_chunk(chunk: list[tuple[str, list[list[str]], list[float]]]) -> list[tuple]:
+def _rollout_chunk(chunk: list[tuple[str, list[str], list[float]]]) -> list[tuple]:
+    """(canonical, symbols, measured values) -> ("ok", canonical, episode) or ("reject",
+    reason, canonical), in order."""
     grammar, scorer, is_measured = _WORKER["grammar"], _WORKER["scorer"], _WORKER["measured"]
     out = []
-    for canonical, symbol_lists, values in chunk:
+    for canonical, symbols, values in chunk:
         measured = np.zeros(len(is_measured))
         measured[is_measured] = values  # the measured objectives' values, in their order
         ended: Counter = Counter()
-        try:
-            eps = []
-            for s in symbol_lists:  # a failed score ends an episode: the molecule is rejected
-                eps.append(rollout_episode(grammar, grammar.encode_symbols(s), scorer,
-                                           measured, _WORKER["proxy"], ended=ended))
-                if ended:
-                    break
+        try:  # a failed score ends the episode: the molecule is rejected
+            ep = rollout_episode(grammar, grammar.encode_symbols(symbols), scorer, measured,
+                                 _WORKER["proxy"], ended=ended)
         except GrammarError as err:
             out.append(("reject", str(err), canonical))
             continue
         if ended:
             out.append(("reject", f"episode ended: {next(iter(ended))}", canonical))
         else:
-            out.append(("ok", canonical, eps))
+            out.append(("ok", canonical, ep))
     return out

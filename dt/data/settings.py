@@ -32,12 +32,10 @@ class BuildConfig:
     skip_molecules: int = arg(0, "Skip the first N molecules of the corpus (before "
                               "--max_molecules counts): builds over consecutive slices of a "
                               "large corpus, as the conditional prior's second stage.")
-    augment: int = arg(1, "Atom orderings per molecule: the canonical one plus augment-1 "
-                       "seeded random ones (data augmentation).")
     workers: int = arg(2, "Worker processes for encoding, scoring and featurising (0: in this "
                        "process; the output does not depend on it; more than the cores "
                        "available are capped at them).")
-    seed: int = arg(0, "Seed for random orderings and the train/validation split.")
+    seed: int = arg(0, "Seed for the train/validation split (and a --proxy fit).")
     val_fraction: float = arg(0.05, "Fraction of molecules in the validation split.")
     max_length: int = arg(60, "Longest SELFIES (in tokens) accepted; longer molecules are "
                           "skipped and counted.")

@@ -1,6 +1,6 @@
 """Calibration of a checkpoint's sampling defaults on held-out (validation) molecules.
 
-Three things are chosen from measurements after training and saved in the checkpoint's
+Two things are chosen from measurements after training and saved in the checkpoint's
 ``config.json`` (``metadata.sampling``), so that ``generate.py`` uses them by default:
 
 - the temperature and the guidance weight w (models trained with ``--return_dropout``),
@@ -9,10 +9,7 @@ Three things are chosen from measurements after training and saved in the checkp
 - on request, the target map (:mod:`dt.generate.target_map`): which return to condition on so that
   the mean achieved value meets a target, fitted at that temperature and guidance and kept
   only when it lowers the calibration error significantly (``train.py --target_map``; off
-  by default: where it helps calibration it costs realism, docs/levers.md);
-- the likelihood of real molecules (:mod:`dt.generate.likelihood`): the least likely step of
-  each validation molecule under the model (teacher-forced through the edit MDP's replay,
-  masked, temperature 1), for ``generate.py --reject_unlikely``.
+  by default: where it helps calibration it costs realism, docs/levers.md).
 """
 
 from __future__ import annotations
@@ -30,7 +27,6 @@ from dt.chem import metrics
 from dt.data.dataset import LoadedData
 from dt.generate.evaluation import data_at_targets, sampled_targets, target_sweep
 from dt.utils.files import write_text_atomic
-from dt.generate.likelihood import loglik_threshold, molecule_logliks  # noqa: F401 (re-exported)
 from dt.generate.policy import CALIBRATION_FINISHED, CALIBRATION_STARTED, Policy
 from dt.generate.report import PROJECT_TARGETS
 from dt.generate.rollout import Rollout, SamplingConfig, rollout
@@ -40,10 +36,9 @@ from dt.utils.cli import bar_options
 
 TEMPERATURES = (0.5, 0.7, 1.0)
 GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
-# Calibration targets (calibration_targets), and validation molecules whose likelihoods are
-# recorded, by default (train.py, tune.py and the benchmarks). 64 targets drawn from
-# validation molecules made the choice noise: on the 100k-molecule QED model five draws
-# chose three different (T, w); 256 evenly spaced targets chose the setting the
+# Calibration targets (calibration_targets) by default (train.py, tune.py and the
+# benchmarks). 64 targets drawn from validation molecules made the choice noise: on the
+# 100k-molecule QED model five draws chose three different (T, w); 256 evenly spaced targets chose the setting the
 # 336-compound sweep ranks first in five of five (docs/levers.md), for about 3x the time
 # (19-25 s against 6-7 s on that model, 2-vCPU machine).
 CALIBRATION_MOLECULES = 256
@@ -355,34 +350,34 @@ def mark_calibration_started(path: str | Path) -> None:
     write_text_atomic(Path(path) / "config.json", config.to_json_string())
 
 
-def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence[str] = (),
+def calibrate_checkpoint(path: str | Path, targets: np.ndarray,
                          temperatures=TEMPERATURES, weights=GUIDANCE_WEIGHTS,
-                         seed: int = 0, smiles_returns: np.ndarray | None = None,
-                         grid: np.ndarray | None = None, reference: dict | None = None) -> dict:
+                         seed: int = 0, grid: np.ndarray | None = None,
+                         reference: dict | None = None) -> dict:
     """Choose a checkpoint's sampling defaults on validation molecules and save them in its
     config (``metadata.sampling``; the file is replaced atomically).
 
     ``targets`` [N, K] are calibration targets (:func:`calibration_targets`; temperature
     and, for a model trained with return dropout, guidance are chosen by the calibration
-    error on them; a prior, K = 0, skips both); ``smiles`` are validation molecules whose
-    least-likely-step log-likelihoods are recorded for ``--reject_unlikely``, with their
-    logged returns ``smiles_returns`` [len(smiles), K] (what gives a measured objective its
-    value there). ``grid`` [M, K] (:func:`map_grid`) fits a target map, saved when it lowers
-    the error significantly (:func:`calibrate_target_map`); without a grid, or when it does
-    not, the checkpoint has none (a map saved before belongs to the old temperature and
-    guidance, and is dropped). ``reference`` (:func:`realism_reference`) is what real
+    error on them; a prior, K = 0, skips both). ``grid`` [M, K] (:func:`map_grid`) fits a
+    target map, saved when it lowers the error significantly (:func:`calibrate_target_map`);
+    without a grid, or when it does not, the checkpoint has none (a map saved before belongs
+    to the old temperature and guidance, and is dropped). ``reference`` (:func:`realism_reference`) is what real
     molecules give at the targets, for the realism checks (None: uniqueness only). Returns
     {"temperature": sweep, "guidance": sweep or None, "target_map": result or None,
-    "reference": reference, "loglik": n molecules, "seconds": wall time}; the time is also
-    saved as ``metadata.stage_seconds.calibration``. A progress bar counts the rollouts and
-    likelihoods (``dt.utils.cli.bar_options``).
+    "reference": reference, "seconds": wall time}; the time is also saved as
+    ``metadata.stage_seconds.calibration``. A progress bar counts the rollouts
+    (``dt.utils.cli.bar_options``).
     """
     started = time.perf_counter()
     mark_calibration_started(path)  # until the choices below are saved
     policy = Policy.load(path, unfinished_ok=True)
     sampling = dict(policy.model.config.metadata.get("sampling", {}))
+    # validation likelihoods recorded by an older calibration, for a retired --reject_unlikely
+    for retired in ("validation_min_step_loglik", "validation_illegal_steps"):
+        sampling.pop(retired, None)
     result: dict = {"temperature": None, "guidance": None, "target_map": None,
-                    "reference": reference, "loglik": 0,
+                    "reference": reference,
                     # the errors are in units of the training returns' sd; one objective:
                     # multiply by this to read them in the objective's own units
                     "scale": policy.spec.return_scale, "names": policy.names}
@@ -391,7 +386,7 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
     sweep = bool(policy.conditional and len(targets) and not policy.objectives.measured().all())
     pairs = len(temperatures) * (len(weights) if policy.model.has_null_return else 1)
     total = ((pairs * len(targets) + (len(grid) + 2 * len(targets) if grid is not None
-                                      and len(grid) else 0)) if sweep else 0) + len(smiles)
+                                      and len(grid) else 0)) if sweep else 0)
     with Scorer(policy.objectives, workers=default_workers()) as scorer, \
             tqdm(total=total, desc="calibration", unit="mol", **bar_options()) as bar:
         if sweep:
@@ -415,13 +410,6 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
                 if mapped["map"] is not None:
                     sampling["target_map"] = mapped["map"].to_json()
             result.update(chosen)
-        if len(smiles):
-            ll = molecule_logliks(policy, smiles, scorer, sampling.get("guidance"),
-                                  smiles_returns, bar)
-            finite = np.isfinite(ll[:, 1])  # -inf: a step the mask forbids (an older grammar)
-            sampling["validation_min_step_loglik"] = sorted(round(v, 4) for v in ll[finite, 1])
-            sampling["validation_illegal_steps"] = int((~finite).sum())
-            result["loglik"] = int(finite.sum())
     config = policy.model.config
     config.metadata["sampling"] = {**sampling, "calibration": CALIBRATION_FINISHED}
     result["seconds"] = round(time.perf_counter() - started, 1)
@@ -432,25 +420,21 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray, smiles: Sequence
 
 
 def calibrate_on_data(path: str | Path, data: LoadedData, n: int, seed: int = 0,
-                      likelihoods: bool = True, target_map: bool = False) -> dict:
+                      target_map: bool = False) -> dict:
     """:func:`calibrate_checkpoint` on the validation split of ``data`` (on the training split
     when it has none): n :func:`calibration_targets` of its returns, judged for realism
     against that split's molecules nearest them (:func:`realism_reference`), with
-    ``target_map`` a target map fitted on n more (:func:`map_grid`), and, with
-    ``likelihoods``, the least-likely-step log-likelihoods of a seeded sample of n of its
-    molecules. The result also says which split was used ("source"). ValueError for n < 1
-    (a calibration on no target chooses nothing)."""
+    ``target_map`` a target map fitted on n more (:func:`map_grid`). The result also says
+    which split was used ("source"). ValueError for n < 1 (a calibration on no target chooses
+    nothing)."""
     if n < 1:
         raise ValueError(f"calibration needs at least 1 target, got {n} (0 rollouts: skip it)")
     mark_calibration_started(path)  # before the realism reference, which takes a while too
     source = data.validation if data.validation is not None and len(data.validation) else None
     name = "validation" if source is not None else "train"
     source = source if source is not None else data.train
-    pick = np.random.default_rng(seed).choice(len(source), min(n, len(source)), replace=False)
-    smiles = [source.smiles[i] for i in pick] if likelihoods else ()
     targets = calibration_targets(source.returns, n, seed)  # [n, 0]: a prior
-    result = calibrate_checkpoint(path, targets, smiles, seed=seed,
-                                  smiles_returns=source.returns[pick],
+    result = calibrate_checkpoint(path, targets, seed=seed,
                                   grid=map_grid(source.returns, n, seed) if target_map else None,
                                   reference=realism_reference(source.smiles, source.returns,
                                                               targets))

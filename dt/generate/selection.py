@@ -1,6 +1,5 @@
-"""Which generated compounds to keep: a tolerance around the target, structural filters and
-a likelihood threshold, with resampling until enough compounds pass (``generate.py
---tolerance``, ``--filters``, ``--reject_unlikely``)."""
+"""Which generated compounds to keep: a tolerance around the target and structural filters,
+with resampling until enough compounds pass (``generate.py --tolerance``, ``--filters``)."""
 
 from __future__ import annotations
 
@@ -10,7 +9,6 @@ from dataclasses import replace
 
 import numpy as np
 
-from dt.generate.calibration import loglik_threshold
 from dt.chem.molecules import canonical_smiles, to_mol
 from dt.chem.metrics import FILTER_CATALOGS, Training, is_novel, passes_filters
 from dt.generate.policy import Policy, SamplingError
@@ -22,23 +20,20 @@ OWN_FILTERS = ("RINGS", "ALERTS", "NOVEL", "UNIQUE")  # --filters names that are
 
 
 class Acceptance:
-    """Which compounds a tolerance, structural filters and a likelihood threshold keep, and
-    why the others were rejected (``rejected``, counted by reason). Called on a Rollout.
+    """Which compounds a tolerance and structural filters keep, and why the others were
+    rejected (``rejected``, counted by reason). Called on a Rollout.
 
     ``filters``: comma-separated RDKit FilterCatalog names (pains, brenk, nih, zinc),
     ``rings`` (every ring of a size the training corpus has), ``alerts`` (no PAINS/Brenk
     alert foreign to the training corpus, :mod:`dt.data.limits`), ``novel`` (not one of the
     ``training`` molecules: the model's novelty record, sorted hashes or canonical SMILES)
-    and ``unique`` (not a compound this object has already kept, by canonical SMILES).
-    ``reject_unlikely``: reject a compound whose least likely step is below the
-    ``loglik_quantile`` of the validation molecules' (saved by calibration). Raises
-    SamplingError, or ValueError for an unknown filter name, when a setting cannot be
-    applied to ``policy``.
+    and ``unique`` (not a compound this object has already kept, by canonical SMILES). Raises
+    SamplingError, or ValueError for an unknown filter name, when a setting cannot be applied
+    to ``policy``.
     """
 
     def __init__(self, policy: Policy, tolerance: float | None = None,
-                 filters: str | None = None, reject_unlikely: bool = False,
-                 loglik_quantile: float = 0.05, training: Training | None = None):
+                 filters: str | None = None, training: Training | None = None):
         self.tolerance = tolerance
         names = [f.strip().upper() for f in filters.split(",")] if filters else []
         # not catalogs: the corpus's ring sizes, the training record, the kept compounds
@@ -62,20 +57,12 @@ class Acceptance:
                                 "training molecules (training_molecules.safetensors)")
         self.training = training
         self.kept: set[str] = set()  # canonical SMILES of the compounds accepted so far
-        self.threshold = None
-        if reject_unlikely:
-            if not 0 < loglik_quantile < 1:
-                raise SamplingError("--loglik_quantile must lie in (0, 1)")
-            self.threshold = loglik_threshold(policy, loglik_quantile)
-            if self.threshold is None:
-                raise SamplingError(f"model {policy.path} has no validation likelihoods: "
-                                    "train it with --calibrate_rollouts > 0")
         self.rejected = Counter()
 
     @property
     def active(self) -> bool:
         return (self.tolerance is not None or bool(self.filters) or self.rings or self.alerts
-                or self.novel or self.unique or self.threshold is not None)
+                or self.novel or self.unique)
 
     def __call__(self, r: Rollout) -> bool:
         if not r.smiles:
@@ -83,8 +70,6 @@ class Acceptance:
         elif self.tolerance is not None and not np.all(np.abs(r.achieved - r.target)
                                                        <= self.tolerance):
             self.rejected[f"outside --tolerance {self.tolerance}"] += 1
-        elif self.threshold is not None and r.min_step_loglik < self.threshold:
-            self.rejected["unlikely (--reject_unlikely)"] += 1
         elif self.filters and not passes_filters(to_mol(r.smiles), self.filters):
             self.rejected[f"fails {'+'.join(self.filters)}"] += 1
         elif self.rings and self.limits.foreign_rings(r.smiles):

@@ -149,6 +149,14 @@ def test_cache_key_reads_an_unset_rewards_as_auto_for_named_objectives(quality):
     assert quality.determining({**spec, "rewards": None})["rewards"] is None
 
 
+def test_cache_key_reads_a_recorded_augment_1_as_today_s_build(quality):
+    """A build.json of a molDT that had --augment records one ordering (its default) as
+    augment 1: the same data as a build of today, so the same key."""
+    base = {"input": "corpus.smi", "objective": "qed", "seed": 0, "rewards": "auto"}
+    assert quality.determining({**base, "augment": 1}) == quality.determining(base)
+    assert quality.determining({**base, "augment": 2}) != quality.determining(base)
+
+
 def test_cache_key_of_a_config_matches_its_build_json(quality, tmp_path):
     """The key the benchmark computes before a build equals the one it reads back from that
     build's build.json, so a built dataset is reused (build.json leaves out the engine)."""

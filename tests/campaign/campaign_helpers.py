@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 TINY = ["--init_from", "none", "--hidden_size", "32", "--n_layer", "2", "--n_head", "2",
-        "--steps", "3", "--batch_size", "16", "--augment", "1", "--workers", "1",
+        "--steps", "3", "--batch_size", "16", "--workers", "1",
         "--progress", "false"]
 
 _TRAINED: dict[str, Path] = {}

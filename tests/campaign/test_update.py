@@ -67,26 +67,27 @@ def test_the_prior_is_the_one_the_trainer_starts_from():
         prior_grammar(str(ROOT / "no-such-prior"), 1)
 
 
-def test_prior_misfits_checks_every_ordering_the_build_writes():
-    """A molecule that fits a prior in its canonical ordering but not in a random one is left
-    out only when the build writes random orderings (--augment > 1): before, such a build
+def test_prior_misfits_checks_the_selfies_the_build_writes():
+    """A molecule whose canonical SELFIES (what the build writes) uses a token the prior
+    lacks, or one in a role the prior never saw it in, is left out; before, such a build
     trained from scratch."""
     from dt.campaign.update import prior_misfits
     from dt.data.builder import encode_molecule
     from dt.mdp.tokens import token_roles
 
     smi = "CC(=O)Nc1ccc(O)cc1"
-    _, (canonical,) = encode_molecule(smi, 1, 0, 60)
+    _, canonical = encode_molecule(smi, 60)
     roles: dict[str, list[str]] = {"atom": [], "branch": [], "ring": [], "index": []}
     for token, role in token_roles(canonical):
         if token not in roles[role]:
             roles[role].append(token)
     tokens = ["[STOP]", *sorted({t for ts in roles.values() for t in ts})]
     grammar = {"tokens": tokens, "roles": roles, "max_length": 60}
-    assert prior_misfits([smi], grammar, augment=1) == ([], set())
-    out, lacking = prior_misfits([smi], grammar, augment=4, seed=0)
-    assert out == [smi] and lacking  # tokens in roles the canonical ordering never has
-    assert prior_misfits([smi], None, augment=4) == ([], set())
+    assert prior_misfits([smi], grammar) == ([], set())
+    missing = roles["atom"][-1]
+    fewer = {**grammar, "roles": {**roles, "atom": roles["atom"][:-1]}}
+    assert prior_misfits([smi, "C"], fewer) == ([smi], {missing})
+    assert prior_misfits([smi], None) == ([], set())
 
 
 @pytest.mark.slow

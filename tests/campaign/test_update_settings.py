@@ -26,7 +26,7 @@ def test_the_model_and_build_fields_are_the_scripts_own():
     assert UpdateSettings().val_fraction == 0.1
     # the flags workbench.py makes of them, in the order they always had
     assert list(ours) == ["steps", "minutes", "batch_size", "learning_rate", "init_from",
-                          "hidden_size", "n_layer", "n_head", "return_dropout", "augment",
+                          "hidden_size", "n_layer", "n_head", "return_dropout",
                           "val_fraction", "workers"]
 
 
@@ -34,7 +34,7 @@ def test_an_update_trains_and_builds_with_these_settings(tmp_path):
     from dt.campaign.update_settings import UpdateSettings
 
     s = UpdateSettings(steps=40, batch_size=8, learning_rate=1e-3, init_from="none",
-                       hidden_size=48, n_layer=3, n_head=2, return_dropout=0.2, augment=2,
+                       hidden_size=48, n_layer=3, n_head=2, return_dropout=0.2,
                        val_fraction=0.25, workers=1)
     m = s.model_arguments()
     assert (m.init_from, m.hidden_size, m.n_layer, m.n_head, m.return_dropout) == (
@@ -47,7 +47,7 @@ def test_an_update_trains_and_builds_with_these_settings(tmp_path):
         4, True, "no", "no")
     b = s.build_config(input="obs.csv", objective="objective.json", out="data", seed=7,
                        progress=False, exclude="x.smi")
-    assert (b.augment, b.val_fraction, b.workers, b.seed, b.exclude) == (2, 0.25, 1, 7, "x.smi")
+    assert (b.val_fraction, b.workers, b.seed, b.exclude) == (0.25, 1, 7, "x.smi")
 
 
 def test_recorded_settings_come_back_and_unknown_ones_are_one_line():
@@ -56,14 +56,21 @@ def test_recorded_settings_come_back_and_unknown_ones_are_one_line():
 
     recorded = {"steps": 300, "minutes": 3.0, "batch_size": 32, "learning_rate": 3e-4,
                 "init_from": "auto", "hidden_size": 128, "n_layer": 4, "n_head": 4,
-                "return_dropout": 0.1, "augment": 1, "val_fraction": 0.1, "workers": 2}
+                "return_dropout": 0.1, "val_fraction": 0.1, "workers": 2}
     assert dataclasses.asdict(UpdateSettings.from_json(recorded)) == recorded
     with pytest.raises(WorkbenchError, match="settings this molDT lacks: colour"):
         UpdateSettings.from_json({**recorded, "colour": "blue"})
+    # a workbench of a molDT that had --augment: its one ordering is what this one builds ...
+    older = {**recorded, "augment": 1}
+    assert dataclasses.asdict(UpdateSettings.from_json(older)) == recorded
+    assert older["augment"] == 1  # the record itself is left alone
+    # ... and more orderings, which it no longer builds, are a one-line error
+    with pytest.raises(WorkbenchError, match="records augment 2, a setting this molDT retired"):
+        UpdateSettings.from_json({**recorded, "augment": 2})
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"steps": 0}, "--steps, --batch_size, --augment and --workers must be at least 1"),
+    ({"steps": 0}, "--steps, --batch_size and --workers must be at least 1"),
     ({"workers": 0}, "at least 1"),
     ({"minutes": 0}, "--minutes and --learning_rate must be positive"),
     ({"learning_rate": -1.0}, "must be positive"),

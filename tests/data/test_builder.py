@@ -165,15 +165,36 @@ def test_metadata_and_card_are_consistent(tiny_dataset):
     summary = meta.build["summary"]
     assert summary["trajectories"] == {"train": len(ds["train"]),
                                        "validation": len(ds["validation"])}
+    # one episode a molecule, in its canonical atom ordering
+    assert summary["trajectories"] == summary["molecules_per_split"]
+    assert set(ds["train"]["ordering"]) == {0}
+    assert "augment" not in meta.build["config"]
     card = (tiny_dataset / "README.md").read_text()
     assert card.startswith("---\nconfigs:")
     assert f"| train | {summary['molecules_per_split']['train']} | {len(ds['train'])} |" in card
     q = summary["returns"]["qed"]
     finals = np.array([r[0] for r in list(ds["train"]["returns"]) + list(ds["validation"]["returns"])])
-    # returns are recorded once per molecule (ordering 0)
     assert q["max"] == pytest.approx(finals.max(), abs=1e-4)
     assert q["min"] == pytest.approx(finals.min(), abs=1e-4)
     assert "| qed |" in card
+
+
+def test_a_dataset_that_records_augment_1_still_loads(tiny_dataset, tmp_path):
+    """A build of a molDT that had --augment records it in build.json; one ordering a
+    molecule (its default) is what this molDT builds, so such a dataset reads as before."""
+    import shutil
+
+    from dt.data.dataset import load_trajectories
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny_dataset, old)
+    record = json.loads((old / "build.json").read_text())
+    record["config"]["augment"] = 1
+    (old / "build.json").write_text(json.dumps(record))
+    assert load_meta(old).build["config"]["augment"] == 1
+    a, b = load_trajectories(str(old)), load_trajectories(str(tiny_dataset))
+    assert list(a.train.smiles) == list(b.train.smiles)
+    np.testing.assert_array_equal(a.train.returns, b.train.returns)
 
 
 def test_split_is_deterministic_by_molecule():
@@ -186,7 +207,7 @@ def test_same_seed_same_dataset(tmp_path):
     rows = []
     for name in ("a", "b"):
         out = tmp_path / name
-        build_dataset(BuildConfig(max_molecules=12, augment=3, out=str(out), progress=False,
+        build_dataset(BuildConfig(max_molecules=12, out=str(out), progress=False,
                                   objective="logp"))
         rows.append(_load(out)["train"].to_dict())
     assert rows[0] == rows[1]
@@ -470,7 +491,7 @@ def measured_build(tmp_path_factory):
     """A CSV with a measured column pIC50: 8 molecules with values 5.0, 5.5, ..., plus a row
     that repeats molecule 0 (another atom order) with another value, one that repeats
     molecule 1 with its value, one with no value and one whose value is not a number; built
-    with objective qed,column=pIC50 and two orderings per molecule."""
+    with objective qed,column=pIC50."""
     tmp = tmp_path_factory.mktemp("measured")
     smis = _corpus_smiles(8)
     rows = ["id,SMILES,pIC50"] + [f"{i},{s},{5 + 0.5 * i}" for i, s in enumerate(smis)]
@@ -481,7 +502,7 @@ def measured_build(tmp_path_factory):
     out = tmp / "ds"
     summary = build_dataset(BuildConfig(input=str(tmp / "m.csv"), out=str(out), progress=False,
                                         objective="qed,column=pIC50:higher:log units",
-                                        augment=2, val_fraction=0.0, workers=1,
+                                        val_fraction=0.0, workers=1,
                                         rewards="dense"))
     expected = {canonical_smiles(s): 5 + 0.5 * i for i, s in enumerate(smis)}
     expected[canonical_smiles(smis[0])] = (5.0 + 8.0) / 2  # the duplicate rows, averaged
@@ -493,8 +514,7 @@ def test_measured_column_gives_terminal_rewards_and_counts_skips_and_duplicates(
 
     out, summary, expected = measured_build
     data = load_trajectories(str(out)).train
-    assert sorted(set(data.smiles)) == sorted(expected)  # each molecule once (x2 orderings)
-    assert len(data) == 2 * len(expected)
+    assert sorted(data.smiles) == sorted(expected)  # each molecule once
     for i in range(len(data)):
         value = expected[data.smiles[i]]
         r = data.rewards[data.offsets[i]:data.offsets[i + 1], 1]

@@ -25,15 +25,15 @@ Q = {"min": 0.1, "p05": 0.15, "p25": 0.3, "p50": 0.5, "p75": 0.6, "p95": 0.8, "m
 
 def _cfg(**kw) -> SimpleNamespace:
     """The BuildConfig fields the card reads."""
-    return SimpleNamespace(**{"input": "/somewhere/corpus.smi", "augment": 2, "seed": 7,
+    return SimpleNamespace(**{"input": "/somewhere/corpus.smi", "seed": 7,
                               "exclude": None, **kw})
 
 
 def _summary(names=("qed",), **kw) -> SimpleNamespace:
-    """A build record: 5 read, 3 accepted (2 train, 1 validation), 6 trajectories."""
+    """A build record: 5 read, 3 accepted (2 train, 1 validation), one trajectory each."""
     return SimpleNamespace(**{
         "molecules_read": 5, "molecules_accepted": 3,
-        "trajectories": {"train": 4, "validation": 2},
+        "trajectories": {"train": 2, "validation": 1},
         "molecules_per_split": {"train": 2, "validation": 1},
         "returns": {n: Q for n in names}, "steps": {"min": 3, "p50": 9, "max": 21},
         "rejected": {"unparseable SMILES": 1, "several fragments": 1},
@@ -59,7 +59,7 @@ def test_the_yaml_header_names_each_splits_exact_shards():
 
 
 def test_an_empty_split_is_left_out_of_the_header_but_counted_in_the_table():
-    summary = _summary(trajectories={"train": 4, "validation": 0},
+    summary = _summary(trajectories={"train": 3, "validation": 0},
                        molecules_per_split={"train": 3, "validation": 0})
     card = dataset_card(_cfg(), ObjectiveSet.parse("qed"), GRAMMAR, summary,
                         {"train": SHARDS["train"], "validation": []})
@@ -77,12 +77,12 @@ def test_the_card_records_source_grammar_objectives_splits_returns_and_rejection
         "# molDT trajectory dataset: qed, logp",
         "- corpus: `corpus.smi`",  # the file's name, not the builder's path
         "- molecules read: 5, accepted: 3",
-        "- orderings per molecule (--augment): 2, seed: 7",
+        "- atom orderings: the canonical one per molecule, seed: 7",
         f"- grammar: {GRAMMAR.num_actions} actions (STOP = 0), max length 60 tokens",
         '- objectives: {"objectives": [{"name": "qed"}, {"name": "logp"}]}',
         "- excluded: molecules of `test_set.smi`",
-        "| train | 2 | 4 |",
-        "| validation | 1 | 2 |",
+        "| train | 2 | 2 |",
+        "| validation | 1 | 1 |",
         "| qed | 0.1 | 0.15 | 0.3 | 0.5 | 0.6 | 0.8 | 0.9 | 0.45 |",
         "| logp | 0.1 | 0.15 | 0.3 | 0.5 | 0.6 | 0.8 | 0.9 | 0.45 |",
         "Episode length (steps incl. STOP): min 3, median 9, max 21.",
@@ -96,7 +96,7 @@ def test_the_card_records_source_grammar_objectives_splits_returns_and_rejection
     assert sections == ["## Source", "## Splits (by molecule: no molecule is in both)",
                         "## Return distribution (final-molecule score, per objective)",
                         "## Rejected molecules", "## Columns"]
-    assert card.endswith("(0 = canonical)\n")  # the file ends with a newline
+    assert card.endswith("(0: canonical, the only one written)\n")  # ends with a newline
 
 
 def test_a_build_without_rejections_says_none_and_dense_rewards_say_nothing_more():

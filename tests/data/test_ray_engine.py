@@ -41,7 +41,7 @@ def test_ray_and_local_engines_give_the_same_rows(tmp_path, local_ray):
     outs = {}
     for engine in ("local", "ray"):
         out = tmp_path / engine
-        build_dataset(BuildConfig(max_molecules=70, augment=2, workers=2, chunk_size=4,
+        build_dataset(BuildConfig(max_molecules=70, workers=2, chunk_size=4,
                                   shard_rows=37, val_fraction=0.2, objective="logp",
                                   out=str(out), engine=engine, progress=False))
         outs[engine] = out

@@ -1,4 +1,4 @@
-"""Calibration: validation likelihoods, the rejection threshold, temperature and guidance."""
+"""Calibration: temperature and guidance, and the realism checks."""
 
 from __future__ import annotations
 
@@ -12,61 +12,19 @@ import torch
 
 from dt.chem import metrics
 from dt.generate.calibration import (_best, calibrate_checkpoint, calibrate_temperature,
-                            calibration_error, calibration_targets, choose_sampling,
-                            loglik_threshold, molecule_logliks, realism_checks,
-                            realism_reference)
+                                     calibration_error, calibration_targets, choose_sampling,
+                                     realism_checks, realism_reference)
 from dt.chem.molecules import to_mol
 from dt.generate.policy import Policy
 from dt.generate.rollout import SamplingConfig
 from dt.mdp.scorer import Scorer
 
 
-def test_molecule_logliks_skip_a_molecule_a_failed_score_ends(tiny_model):
-    """The edit MDP's one rule: a NaN score ends the replay there, so that molecule has no
-    teacher-forced likelihood (rather than one computed from its last finite score)."""
-    policy = Policy.load(tiny_model)
-
-    class NanScorer(Scorer):
-        def submit(self, mols, keys):
-            pending = super().submit(mols, keys)
-            out = pending.result()
-            out[[k == "CC" for k in keys]] = np.nan  # a state of CCO, not of benzene
-            from dt.mdp.step import ReadyScores
-
-            return ReadyScores(out)
-
-    with Scorer(policy.objectives) as scorer:
-        both = molecule_logliks(policy, ["CCO", "c1ccccc1"], scorer)
-    ll = molecule_logliks(policy, ["CCO", "c1ccccc1"], NanScorer(policy.objectives))
-    assert both.shape == (2, 2) and ll.shape == (1, 2)
-    np.testing.assert_array_equal(ll[0], both[1])
-
-
-def test_molecule_logliks_known_answer_for_a_uniform_model(tiny_model):
-    """A model whose logits are all equal gives each step -log(number of legal actions)."""
-    policy = Policy.load(tiny_model)
-    with torch.no_grad():
-        policy.model.action_head.weight.zero_()
-        policy.model.action_head.bias.zero_()
-    g = policy.grammar
-    smiles = ["CCO", "c1ccccc1"]
-    with Scorer(policy.objectives) as scorer:
-        ll = molecule_logliks(policy, smiles, scorer)
-    for (total, worst), smi in zip(ll, smiles):
-        state, steps = g.new_state(), []
-        for a in g.encode(smi)[0]:
-            steps.append(-np.log(g.legal_mask(state).sum()))
-            g.apply(state, a)
-        assert total == pytest.approx(sum(steps), abs=1e-4)
-        assert worst == pytest.approx(min(steps), abs=1e-4)
-
-
-def test_calibrate_checkpoint_saves_temperature_and_likelihoods(tiny_model, tmp_path):
+def test_calibrate_checkpoint_saves_the_temperature(tiny_model, tmp_path):
     model = tmp_path / "m"
     shutil.copytree(tiny_model, model)
     targets = np.array([[0.6], [0.8], [0.7]])
-    result = calibrate_checkpoint(model, targets, ["CCO", "CCN", "c1ccccc1O"],
-                                  temperatures=(0.5, 1.0))
+    result = calibrate_checkpoint(model, targets, temperatures=(0.5, 1.0))
     policy = Policy.load(model)
     sampling = policy.metadata["sampling"]
     assert sampling["calibrated"] and sampling["temperature"] == result["temperature"]["best"]
@@ -78,8 +36,6 @@ def test_calibrate_checkpoint_saves_temperature_and_likelihoods(tiny_model, tmp_
         assert max(temp["mad"]) > 1.0
     assert temp["at_lower_edge"] == (temp["best"] == 0.5)
     assert result["guidance"] is None and "guidance" not in sampling  # no null return
-    assert len(sampling["validation_min_step_loglik"]) == 3
-    assert loglik_threshold(policy, 0.0) == min(sampling["validation_min_step_loglik"])
     # every candidate's realism checks are saved beside its error (here uniqueness only)
     assert set(sampling["calibration_checks"]) == set(sampling["calibration_mad"])
     assert sampling["calibration_reference"] is None
@@ -90,13 +46,22 @@ def test_calibrate_checkpoint_saves_temperature_and_likelihoods(tiny_model, tmp_
     assert err == pytest.approx(result["temperature"]["mad"][0.5])
 
 
-def test_a_priors_calibration_records_only_likelihoods(tiny_prior, tmp_path):
+def test_a_priors_calibration_chooses_nothing_and_drops_old_likelihoods(tiny_prior, tmp_path):
+    """A checkpoint whose config records the validation likelihoods of the retired
+    --reject_unlikely (as priors/moses does) loads, and a new calibration drops them."""
     model = tmp_path / "p"
     shutil.copytree(tiny_prior, model)
-    result = calibrate_checkpoint(model, np.zeros((2, 0)), ["CCO", "CCCN"])
-    assert result["temperature"] is None and result["loglik"] == 2
+    config = json.loads((model / "config.json").read_text())
+    config["metadata"]["sampling"].update(validation_min_step_loglik=[-3.2, -1.5],
+                                          validation_illegal_steps=0)
+    (model / "config.json").write_text(json.dumps(config))
+    assert Policy.load(model).metadata["sampling"]["validation_min_step_loglik"]
+    result = calibrate_checkpoint(model, np.zeros((2, 0)))
+    assert result["temperature"] is None and result["guidance"] is None
     sampling = Policy.load(model).metadata["sampling"]
     assert sampling["temperature"] == 1.0  # a prior samples its own distribution
+    assert "validation_min_step_loglik" not in sampling
+    assert "validation_illegal_steps" not in sampling
 
 
 def test_choose_sampling_is_for_the_conditional_policy_whatever_is_saved(

@@ -15,7 +15,7 @@ from dt.generate.policy import SamplingError
 from dt.generate.rollout import Rollout, SamplingConfig
 from dt.generate.selection import Acceptance, draw
 
-# all that Acceptance reads of a policy without --reject_unlikely: a corpus of 6-rings, of
+# all that Acceptance reads of a policy: a corpus of 6-rings, of
 # 5-rings and a few anilines
 ALERTS = corpus_alerts(["c1ccccc1", "C1CCCC1", "CCO"] * 33 + ["Nc1ccccc1"])
 POLICY = SimpleNamespace(path=Path("m"), grammar=SimpleNamespace(ring_sizes=[5, 6]),

@@ -160,7 +160,7 @@ def proxy_build(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("proxy")
     values = _write_csv(tmp / "m.csv", _smiles(40))
     summary = build_dataset(BuildConfig(input=str(tmp / "m.csv"), out=str(tmp / "ds"),
-                                        objective="column=clogp,qed", proxy=True, augment=2,
+                                        objective="column=clogp,qed", proxy=True,
                                         val_fraction=0.0, workers=1, progress=False,
                                         rewards="dense"))
     return tmp / "ds", summary, {canonical_smiles(s): v for s, v in values.items()}

@@ -173,32 +173,6 @@ def test_filters_keep_only_passing_compounds_and_say_how_many_were_drawn(tiny_mo
 
 
 @pytest.mark.slow
-def test_reject_unlikely_uses_the_calibrated_likelihoods(tiny_model, tmp_path, capsys):
-
-    from dt.generate.calibration import calibrate_checkpoint, loglik_threshold
-    from dt.generate.policy import Policy
-
-    model = tmp_path / "m"
-    shutil.copytree(tiny_model, model)
-    code = GENERATE.main(["--model", str(model), "--target", "0.8", "--reject_unlikely"])
-    assert code == 2  # not calibrated yet: a one-line error
-    calibrate_checkpoint(model, np.zeros((0, 1)), ["CCO", "c1ccccc1", "CC(=O)Nc1ccccc1", "CCN"])
-    policy = Policy.load(model)
-    lls = policy.metadata["sampling"]["validation_min_step_loglik"]
-    assert len(lls) == 4 and lls == sorted(lls) and all(v <= 0 for v in lls)
-    assert loglik_threshold(policy, 0.5) == pytest.approx(float(np.quantile(lls, 0.5)))
-    out = tmp_path / "u.csv"
-    code, cap = _main(capsys, "--model", str(model), "--target", "0.8", "--num", "3",
-                      "--reject_unlikely", "--loglik_quantile", "0.5", "--max_steps", "20",
-                      "--batch_size", "16", "--max_draws", "64", "--out", str(out),
-                      "--workers", "0")
-    assert code == 0, cap.err[-2000:]
-    threshold = loglik_threshold(policy, 0.5)
-    for row in csv.DictReader(open(out)):
-        assert float(row["min_step_loglik"]) >= threshold - 1e-3
-
-
-@pytest.mark.slow
 def test_a_prior_samples_without_a_target(tiny_prior, tmp_path, capsys):
     out = tmp_path / "prior.csv"
     r = _gen("--model", str(tiny_prior), "--num", "6", "--max_steps", "20", "--out", str(out),
@@ -224,7 +198,7 @@ def test_extrapolation_warns_then_runs(tiny_model):
     (["--target", "high"], "cannot read --target"),
     (["--sweep", "1:0:3"], "--sweep"),
     (["--target", "0.8", "--filters", "mcf"], "unknown filter"),
-    (["--target", "0.8", "--reject_unlikely", "--loglik_quantile", "2"], "--loglik_quantile"),
+    (["--target", "0.8", "--reject_unlikely"], "--reject_unlikely"),  # retired (docs/levers.md)
     (["--target", "0.8", "--guidance", "2"], "return_dropout"),
     (["--target", "nan"], "finite"),
     (["--target", "inf"], "finite"),

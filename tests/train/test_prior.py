@@ -156,7 +156,6 @@ def test_train_script_fine_tunes_the_shipped_prior_by_default(tiny_dataset, tmp_
     prior = load_model(DEFAULT_PRIOR)
     assert model.config.hidden_size == prior.config.hidden_size
     assert model.config.metadata["sampling"]["guidance"] in (1.0, 2.0, 4.0)
-    assert model.config.metadata["sampling"]["validation_min_step_loglik"]
     # unset --dropout and --learning_rate: the prior's own dropout (the shipped ones have
     # none) and the gentler fine-tuning peak
     cond = load_model(CONDITIONAL_PRIOR)
