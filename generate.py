@@ -13,6 +13,7 @@ Without --target it prints what targets make sense (the training return range); 
 from __future__ import annotations
 
 import sys
+import time
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
@@ -259,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         reason = path and output_problem(path)
         if reason:
             return _fail(f"cannot write {flag} {path}: {reason}")
+    began = time.perf_counter()  # the summary's time: loading the model onwards
     try:
         policy = Policy.load(args.model)
     except SamplingError as err:
@@ -320,8 +322,10 @@ def main(argv: list[str] | None = None) -> int:
             if msg:
                 print(f"warning: {msg}", file=sys.stderr)
         accept = Acceptance(policy, args.tolerance, args.filters, training)
+        started = time.perf_counter()
         results, drawn, rejected = draw(policy, target, args.num, cfg, scorer, accept,
                                         args.max_draws)
+        rollout_s = time.perf_counter() - started
     except (SamplingError, ScoringError, ValueError) as err:
         return _fail(str(err))
     finally:
@@ -352,6 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.grid and rows:
         write_grid(args.grid, rows, policy.names)
         print(f"wrote {args.grid}")
+    print(f"time: {time.perf_counter() - began:.1f} s ({rollout_s:.1f} s of rollouts and "
+          "their scoring, the rest loading the scorer, scoring the table and writing it)")
     return 0
 
 

@@ -327,6 +327,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"keeps the best of {DEFAULT_RERANK} rollouts a compound by it, up to "
                   f"{DEFAULT_RERANK * DEFAULT_SCREEN_DRAWS} where they miss; --rerank 1 turns "
                   "it off)")
+        stages = dict(result.stage_seconds)
+        if calibration and calibration.get("seconds") is not None:
+            stages["calibration"] = calibration["seconds"]
+        print("time: " + ", ".join(f"{name} {s:.0f} s" for name, s in stages.items()))
         print(f"model saved to {result.output_dir} (loss curve: {result.output_dir}/loss_curve.png)")
     return 0
 

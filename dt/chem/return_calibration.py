@@ -8,7 +8,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import stats
 
 from dt.chem.sets import _mean, _sd
 
@@ -20,6 +19,8 @@ def _ranks(x: np.ndarray) -> np.ndarray:
     other NaN (the NaNs take the last ranks, one each, in input order), so the correlation
     stays a number rather than NaN; scipy's own NaN policies would propagate or drop it.
     """
+    from scipy import stats  # 0.3 s to import: loaded when a correlation is asked for
+
     nan = np.isnan(x)
     ranks = np.empty(len(x), dtype=np.float64)
     ranks[~nan] = stats.rankdata(x[~nan], method="average")
@@ -40,6 +41,8 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
     rx, ry = _ranks(x), _ranks(y)
     if np.ptp(rx) == 0 or np.ptp(ry) == 0:
         return math.nan
+    from scipy import stats
+
     return float(stats.spearmanr(rx, ry).statistic)
 
 
