@@ -29,8 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
-from dt.utils.cli import machine_line  # noqa: E402
+from dt.utils.cli import bar_options, machine_line  # noqa: E402
 from dt.mdp.scorer import Scorer  # noqa: E402
 from dt.generate.policy import Policy  # noqa: E402
 from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
@@ -144,7 +145,11 @@ def main() -> None:
            "model": args.model, "layout": model.config.token_layout,
            "hidden": model.config.hidden_size, "layers": model.config.n_layer, "runs": {}}
     workers = [int(x) for x in args.workers.split(",")]
-    for b in [int(x) for x in args.batches.split(",")]:
+    batches = [int(x) for x in args.batches.split(",")]
+    # one bar over the measurements, advanced between them (each times itself inside)
+    bar = tqdm(total=len(batches) * ((0 if args.skip_model else 1) + len(workers)),
+               desc="generate bench", unit="run", **bar_options())
+    for b in batches:
         run: dict = {"e2e": {}}
         if not args.skip_model:
             modes = ("static", "full", "padded")
@@ -159,9 +164,12 @@ def main() -> None:
             run.update({**{f"model_{m}_mol_per_s": b / t[m] for m in modes},
                         "speedup_vs_full": t["full"] / t["static"],
                         "speedup_vs_padded": t["padded"] / t["static"]})
+            bar.update()
         for w in workers:
             run["e2e"][w] = end_to_end(policy, b, target, args.seed, args.repeats, w)
+            bar.update()
         out["runs"][b] = run
+    bar.close()
     print(f"machine: {out['machine']}; model {args.model} ({out['layout']}, "
           f"{out['layers']}x{out['hidden']}); (a) {args.steps} steps per rollout\n")
     print("(a) model only, molecules/s; speed-up of the static cache over each baseline\n")

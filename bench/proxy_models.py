@@ -36,12 +36,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
 from dt.chem.molecules import quiet_rdkit, to_mol  # noqa: E402
 from dt.surrogates.kernel import (SPREAD_MOLECULES, KernelConfig, KernelSurrogate, LinearPart,  # noqa: E402
                                   featurize, fit_kernel, minmax_kernel, solve_dual)
 from dt.chem.scores import score_mol  # noqa: E402
 from dt.mdp.proxy import FP_BITS, FitConfig, fingerprints, fit_proxy, metrics  # noqa: E402
+from dt.utils.cli import bar_options  # noqa: E402
 
 CELECOXIB = "Cc1ccc(-c2cc(C(F)(F)F)nn2-c2ccc(S(N)(=O)=O)cc2)cc1"
 
@@ -310,7 +312,8 @@ def compare_solvers(path: str, n_train: int, n_val: int, seed: int = 0) -> list[
                      "max_abs_diff_spread_z": d_sd, "kernels_s": round(shared, 1),
                      "numpy_blas": blas, "torch_blas": "mkl" if torch.backends.mkl.is_available() else "",
                      **_scores(y_va, pred, names)})
-        print(json.dumps(rows[-1]), flush=True)
+        tqdm.write(json.dumps(rows[-1]))  # after the timings and the peak; beside main's bar
+        sys.stdout.flush()
 
     def moldt_fit() -> KernelSurrogate:
         alpha = solve_dual(gram.clone(), z, u, cfg.ridge)
@@ -374,13 +377,16 @@ def main() -> int:
     parser.add_argument("--solvers", action="store_true", help="Compare the surrogate's "
                         "solvers instead: molDT's, scikit-learn's and SciPy's (needs scikit-learn).")
     a = parser.parse_args()
+    # one bar over the training sizes, advanced between them (each times its fits inside)
+    bar = tqdm(a.n_train, desc="solvers" if a.solvers else "proxy models", unit="size",
+               **bar_options())
     if a.solvers:
-        for n in a.n_train:
+        for n in bar:
             compare_solvers(a.input, n, a.n_val, a.seed)  # prints its rows as they come
         return 0
-    for n in a.n_train:
+    for n in bar:
         for row in compare(a.input, n, a.n_val, a.seed, mlp=not a.no_mlp):
-            print(json.dumps(row))
+            bar.write(json.dumps(row))
     return 0
 
 

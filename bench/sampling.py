@@ -36,9 +36,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
 from dt.chem import metrics# noqa: E402
-from dt.utils.cli import machine_line  # noqa: E402
+from dt.utils.cli import bar_options, machine_line  # noqa: E402
 from dt.data.limits import parse_preferences  # noqa: E402
 from dt.data.corpus import sample_smiles  # noqa: E402
 from dt.data.dataset import load_trajectories  # noqa: E402
@@ -143,6 +144,8 @@ def main(argv=None) -> int:
     print(f"{args.model}: {len(targets)} rollouts a setting ({how}); calibrated T "
           f"{policy.default_temperature}, w {policy.default_guidance}", flush=True)
     rows = []
+    # one bar over the settings, advanced between them (run_policy times each inside)
+    bar = tqdm(total=len(settings), desc="sampling settings", unit="setting", **bar_options())
     try:
         with Scorer(policy.objectives, workers=default_workers()) as scorer:
             for t, p, w, k, draws, prefers in settings:
@@ -167,14 +170,19 @@ def main(argv=None) -> int:
                              "rollout_s": r["seconds"], **m})
                 if args.alerts:
                     rows[-1]["alerts"] = metrics.alert_frequencies(r["smiles"])
-                print(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}, k {_k(rows[-1])}"
-                      f"{_prefers(rows[-1])} ({rows[-1]['rollouts_a_compound']:.2f} rollouts a "
-                      "compound): " + ", ".join(
+                bar.write(f"T {t:g}, top-p {p:g}, w {fmt(rows[-1]['guidance'])}, k {_k(rows[-1])}"
+                          f"{_prefers(rows[-1])} ({rows[-1]['rollouts_a_compound']:.2f} rollouts a "
+                          "compound): " + ", ".join(
                     f"{n} MAD {fmt(o['mad'])} Spearman {fmt(o['spearman'])}"
-                    for n, o in m["objectives"].items()), flush=True)
+                    for n, o in m["objectives"].items()))
+                sys.stdout.flush()
+                bar.update()
     except ValueError as err:  # SamplingError, ScoringError
+        bar.close()
         print(f"error: {err}", file=sys.stderr)
         return 2
+    finally:
+        bar.close()
     print(table(rows, names))
     if args.alerts:
         print(alerts_table(rows, near_alerts, args.alerts))

@@ -46,8 +46,9 @@ sys.path.append(str(Path(__file__).resolve().parent))  # train_models
 
 import torch  # noqa: E402
 import transformers  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402  (transformers has loaded it already: costs nothing)
 
-from dt.utils.cli import machine_info  # noqa: E402
+from dt.utils.cli import bar_options, machine_info  # noqa: E402
 from train_models import (DROPOUT, HEADS, HIDDEN, LAYERS, LR, MODELS, NUM_ACTIONS,  # noqa: E402
                           RETURN_DIM, STATE_DIM, STEPS, TOKENS_PER_STEP, Trainer, make_data)
 
@@ -154,8 +155,14 @@ def main(args) -> dict:
     load_before = os.getloadavg()
     t_start = time.perf_counter()
     names = list(MODELS) + (["single-compile"] if args.compile else [])
+    # one bar over the measurements (memory children, warm-ups, rounds), advanced between them
+    bar = tqdm(total=(0 if args.no_memory else len(names)) + len(names) + args.rounds,
+               desc="train bench", unit="run", **bar_options())
     # Memory first, one fresh child per model, while this process is still small (see rss_mb).
-    mem = {} if args.no_memory else {name: memory(args, name) for name in names}
+    mem = {}
+    for name in ([] if args.no_memory else names):
+        mem[name] = memory(args, name)
+        bar.update()
 
     data = make_data(args.batch, args.seed, torch.device(args.device))
 
@@ -168,6 +175,7 @@ def main(args) -> dict:
             trainers[name].step()
         sync(args.device)
         warmup_s[name] = time.perf_counter() - t
+        bar.update()
 
     times = {name: [] for name in names}  # seconds for args.iters iterations, one per round
     for r in range(args.rounds):
@@ -180,9 +188,11 @@ def main(args) -> dict:
                 tr.step()
             sync(args.device)
             times[name].append(time.perf_counter() - t)
-        print(f"round {r + 1}/{args.rounds}: "
-              + ", ".join(f"{n} {times[n][-1] / args.iters * 1e3:.0f} ms/it" for n in order),
-              file=sys.stderr, flush=True)
+        bar.write(f"round {r + 1}/{args.rounds}: "
+                  + ", ".join(f"{n} {times[n][-1] / args.iters * 1e3:.0f} ms/it" for n in order),
+                  file=sys.stderr)
+        bar.update()
+    bar.close()
 
     results = {}
     for name in names:

@@ -28,7 +28,6 @@ import json
 import subprocess
 import sys
 import time
-from multiprocessing import Pool
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -46,6 +45,7 @@ from dt.generate.policy import Policy  # noqa: E402
 from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
 from dt.mdp.scorer import Scorer  # noqa: E402
 from dt.data.corpus import read_smiles, sample_smiles  # noqa: E402
+from dt.utils.workers import pool_map  # noqa: E402
 
 
 def _canonical_chunk(chunk: list[str]) -> list[str]:
@@ -57,8 +57,7 @@ def corpus_hashes(path: str, workers: int = 2) -> np.ndarray:
     """Sorted unique hashes of every canonical molecule of a corpus file."""
     smiles = list(read_smiles(path))
     chunks = [smiles[i:i + 20_000] for i in range(0, len(smiles), 20_000)]
-    with Pool(workers) as pool:
-        canon = [c for part in pool.map(_canonical_chunk, chunks) for c in part]
+    canon = [c for part in pool_map(_canonical_chunk, chunks, workers) for c in part]
     return np.unique(molecule_hashes(canon))
 
 
