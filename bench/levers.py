@@ -20,7 +20,6 @@ rollouts each):
                    target map, when calibration kept one)
   no target map    the same, conditioned on the target itself (dt.generate.target_map)
   w=0/1/2/4        guidance weights (prior_rd only; w=0 is the unconditional policy)
-  no ring limits   the legal-action mask without the corpus's ring sizes
   filters          only compounds passing PAINS+Brenk are kept (resampled, up to 4x)
   filters rings    only compounds whose rings all have sizes the corpus has (resampled)
 
@@ -178,7 +177,7 @@ def main(argv=None) -> int:
                     help="calibration targets of the sampling defaults, as train.py "
                     "--calibrate_rollouts")
     ap.add_argument("--variants", default="all", help="sampling variants to run, comma-"
-                    "separated (default, w, no ring limits, filters pains,brenk, "
+                    "separated (default, w, filters pains,brenk, "
                     "filters rings) or all")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
@@ -231,7 +230,6 @@ def main(argv=None) -> int:
                 variants[f"w={w:g}"] = (SamplingConfig(seed=args.seed, guidance=w), None)
         if policy.target_map is not None:
             variants["no target map"] = (SamplingConfig(seed=args.seed, target_map=False), None)
-        variants["no ring limits"] = (SamplingConfig(seed=args.seed, ring_limits=False), None)
         variants["filters pains,brenk"] = (SamplingConfig(seed=args.seed),
                                            lambda r: metrics.passes_filters(to_mol(r.smiles)))
         if policy.grammar.ring_sizes:  # the same check as generate.py --filters rings

@@ -119,9 +119,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--json", default=None, help="output JSON (default bench/out/online.json, "
                    "online-quick.json, online-smoke.json)")
     p.add_argument("--plot_dir", default=None, help="PNGs, one per task (default bench/out)")
-    p.add_argument("--entropy_target", default="auto",
-                   help="dt-online's entropy constraint (online.py --entropy_target): auto, "
-                        "off or nats")
     p.add_argument("--rerun", action="store_true",
                    help="run every cell again instead of reusing cached run records")
     p.add_argument("--no_progress", action="store_true", help="hide the progress bar")
@@ -429,8 +426,7 @@ def run_cell(args, task: str, objective: str, budget: int, seed: int, method: st
         if method == "dt-online":
             from dt.online.odt import Args as OdtArgs
             odt_args = OdtArgs(model=str(dt["model"]), dataset=str(dt["dataset"]),
-                               temperature=DT_TEMPERATURE,
-                               entropy_target=args.entropy_target)
+                               temperature=DT_TEMPERATURE)
         log, result = run_agent(method, objective, budget, seed, odt_args)
         info = {"env_steps": result.env_steps, "stopped_by": result.stopped_by,
                 "episodes": len(result.episode_returns)}
@@ -515,8 +511,6 @@ def run_key(args, task: str, objective: str, budget: int, seed: int, method: str
         build["objective"] = key["objective"]  # its content, not the spec file's path
         key |= {"dataset": build, "steps": args.steps, "batch_size": args.batch_size,
                 "rollouts": DT_ROLLOUTS, "temperature": DT_TEMPERATURE}
-    if method == "dt-online":
-        key["entropy_target"] = args.entropy_target
     return key
 
 

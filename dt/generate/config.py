@@ -99,8 +99,6 @@ class GenerationConfig:
                                   "uncond + w (cond - uncond), for models trained with "
                                   "--return_dropout. Default: the model's calibrated one, "
                                   "else off.")
-    ring_limits: bool = _arg(True, "Allow only ring closures of cycle sizes the training "
-                             "corpus has (when the grammar records them).")
     target_map: bool = _arg(True, "Condition on the return that reached the target on "
                             "validation molecules, for a model whose calibration saved a "
                             "target map (train.py --target_map); false: condition on the "

@@ -386,8 +386,8 @@ class _Lane:
                if policy.conditional else None)
         logits = self.model_steps.logits(rtg, feats, self.prev,
                                          torch.full((len(active),), t, dtype=torch.long))
-        mask = torch.from_numpy(np.stack([policy.grammar.legal_mask(batch.states[i],
-                                                                     cfg.ring_limits)
+        # the grammar's legal actions, ring closures of the corpus's cycle sizes only
+        mask = torch.from_numpy(np.stack([policy.grammar.legal_mask(batch.states[i])
                                           for i in active]))
         if t < len(self.start):  # forced start fragment: its actions, whatever the model says
             actions = torch.full((len(active),), self.start[t], dtype=torch.long)

@@ -1,12 +1,12 @@
 """Online fine-tuning's data (``dt.online.odt``): hindsight relabelling of rollouts into
 logged episodes through the edit MDP's replay, and the replay buffer of trajectories the
-training windows are drawn from, with each trajectory's legal-action masks for ODT's entropy
-constraint."""
+training windows are drawn from; the legal-action masks along an episode (REINVENT's
+likelihoods)."""
 
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -23,8 +23,7 @@ if TYPE_CHECKING:  # dt.generate and dt.data load torch models and datasets: whe
     from dt.mdp.objectives import ObjectiveSet
     from dt.mdp.scorer import Scorer
 
-__all__ = ["ReplayBuffer", "legal_masks", "mean_entropy", "offline_episodes", "relabel",
-           "to_episodes"]
+__all__ = ["ReplayBuffer", "legal_masks", "offline_episodes", "relabel", "to_episodes"]
 
 
 def relabel(grammar: Grammar, r: Rollout, scorer: Scorer,
@@ -62,8 +61,8 @@ def to_episodes(episodes: Sequence[Episode]) -> Episodes:
                     np.stack([e.final for e in episodes]).astype(np.float32))
 
 
-def legal_masks(grammar: Grammar, actions: Sequence[int], fragment: int = 0,
-                ring_limits: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def legal_masks(grammar: Grammar, actions: Sequence[int], fragment: int = 0
+                ) -> tuple[np.ndarray, np.ndarray]:
     """The rollouts' legal-action masks along an episode: [T, A] bool, row t the actions
     legal before a_t (``Grammar.legal_mask``, the fragment protected after its ``fragment``
     actions, as ``dt.generate.rollout`` does), and [T] bool, True at the steps the policy chose
@@ -73,36 +72,20 @@ def legal_masks(grammar: Grammar, actions: Sequence[int], fragment: int = 0,
     for t, a in enumerate(actions):
         if fragment and t == fragment:
             state.protected = state.num_atoms  # later edits add to the fragment
-        masks.append(grammar.legal_mask(state, ring_limits))
+        masks.append(grammar.legal_mask(state))
         grammar.apply(state, int(a))
     return np.stack(masks), np.arange(len(actions)) >= fragment
-
-
-def mean_entropy(logits: torch.Tensor, legal: torch.Tensor, steps: torch.Tensor
-                 ) -> torch.Tensor:
-    """The policy's mean entropy (nats) over the weighted steps: logits [B, T, A], legal
-    [B, T, A] bool (every row with at least one True), steps [B, T] float weights (0: a
-    padded or forced step). A scalar, differentiable in ``logits``."""
-    logp = torch.log_softmax(logits.float().masked_fill(~legal, float("-inf")), dim=-1)
-    # p log p with log p set to 0 where illegal: 0 * -inf would be NaN, in the forward and
-    # (through a mask applied after the product) in the gradient
-    h = -(logp.exp() * logp.masked_fill(~legal, 0.0)).sum(-1)  # [B, T]
-    return (h * steps).sum() / steps.sum().clamp_min(1.0)
 
 
 class ReplayBuffer:
     """The ``capacity`` most recent trajectories (first in, first out), and batches of
     training windows drawn from them. With ``distinct`` it holds each action sequence once:
-    a trajectory already there is moved to the newest end rather than added again. With
-    ``masks`` (a function of an episode and its forced-step count, :func:`legal_masks`) each
-    added episode's legal-action masks are computed once and every batch carries them."""
+    a trajectory already there is moved to the newest end rather than added again."""
 
-    def __init__(self, capacity: int, distinct: bool = False,
-                 masks: Callable[[Episode, int], tuple[np.ndarray, np.ndarray]] | None = None):
-        self.capacity, self.distinct, self.masks = capacity, distinct, masks
-        # key -> (episode, its masks or None), oldest first; the key is the action sequence
-        # (distinct) or a count
-        self._items: OrderedDict[tuple[int, ...] | int, tuple] = OrderedDict()
+    def __init__(self, capacity: int, distinct: bool = False):
+        self.capacity, self.distinct = capacity, distinct
+        # key -> episode, oldest first; the key is the action sequence (distinct) or a count
+        self._items: OrderedDict[tuple[int, ...] | int, Episode] = OrderedDict()
         self._added = 0
 
     def __len__(self) -> int:
@@ -111,18 +94,15 @@ class ReplayBuffer:
     @property
     def episodes(self) -> list[Episode]:
         """The trajectories, oldest first."""
-        return [ep for ep, _ in self._items.values()]
+        return list(self._items.values())
 
-    def add(self, episodes: Iterable[Episode], fragment: int = 0) -> None:
-        """Append ``episodes`` (oldest first), whose first ``fragment`` actions were forced (a
-        start fragment); the oldest in the buffer leave to make room."""
+    def add(self, episodes: Iterable[Episode]) -> None:
+        """Append ``episodes`` (oldest first); the oldest in the buffer leave to make room."""
         for ep in episodes:
             key = tuple(ep.actions) if self.distinct else self._added
             self._added += 1
-            old = self._items.pop(key, None)
-            masks = (old[1] if old is not None else self.masks(ep, fragment)) \
-                if self.masks is not None else None
-            self._items[key] = (ep, masks)
+            self._items.pop(key, None)
+            self._items[key] = ep
             if len(self._items) > self.capacity:
                 self._items.popitem(last=False)
 
@@ -136,26 +116,12 @@ class ReplayBuffer:
         """A collated batch of ``n`` windows, each drawn uniformly from all the windows of the
         buffer (as an offline epoch sees them: an episode longer than the context gives
         several): returns_to_go [n, T, K], states [n, T, D], actions, timesteps, labels and
-        attention_mask [n, T], scaled and normalised by ``spec``; with masks also
-        legal_actions [n, T, A] bool and entropy_steps [n, T] float (1 at a chosen step)."""
+        attention_mask [n, T], scaled and normalised by ``spec``."""
         from dt.data.sequences import TrajectoryCollator, TrajectoryWindows
 
         ds = TrajectoryWindows(to_episodes(self.episodes), spec)  # every window of the buffer
         picks = rng.integers(len(ds), size=n)
-        batch = TrajectoryCollator()([ds[int(j)] for j in picks])
-        if self.masks is not None:
-            stored = [m for _, m in self._items.values()]
-            t, a = batch["actions"].shape[1], stored[0][0].shape[1]
-            legal = torch.ones(n, t, a, dtype=torch.bool)  # padding: any row, weight 0
-            steps = torch.zeros(n, t)
-            for row, j in enumerate(picks):
-                i, start = ds.index[j]
-                length = ds.lengths[j]
-                mask, free = stored[i]
-                legal[row, :length] = torch.from_numpy(mask[start:start + length])
-                steps[row, :length] = torch.from_numpy(free[start:start + length]).float()
-            batch["legal_actions"], batch["entropy_steps"] = legal, steps
-        return batch
+        return TrajectoryCollator()([ds[int(j)] for j in picks])
 
 
 def offline_episodes(path: str, policy: Policy, weights: np.ndarray, n: int) -> list[Episode]:

@@ -214,9 +214,7 @@ class MolEditEnv(gymnasium.Env):
     ``generate.py --start``), ``max_steps``, ``observation`` ("box" or "dict"), ``oracle`` (an
     :class:`Oracle` shared with other environments), ``weights`` (the scalar reward's weights
     per objective; not with ``oracle``), ``rewards`` (the reward form: "dense", "terminal",
-    or one per objective), ``illegal_action`` ("stop" or "raise"),
-    ``ring_limits`` (the grammar's ring-closure size limits, on by default as in generation)
-    and ``render_mode`` (None or "ansi": the SMILES and the score as text).
+    or one per objective), ``illegal_action`` ("stop" or "raise") and ``render_mode`` (None or "ansi": the SMILES and the score as text).
 
     Raises EnvError (one line) for an unknown objective, an unreadable grammar, a start
     fragment the grammar cannot encode, an unknown reward form, or settings out of range.
@@ -229,7 +227,7 @@ class MolEditEnv(gymnasium.Env):
                  grammar: Grammar | str | Path | None = None, start: str | None = None,
                  max_steps: int | None = None, observation: str = "box",
                  oracle: Oracle | None = None, weights: Sequence[float] | None = None,
-                 illegal_action: str = "stop", ring_limits: bool = True,
+                 illegal_action: str = "stop",
                  render_mode: str | None = None, rewards: str | Sequence[str] = "dense"):
         if oracle is None:
             objective = "qed" if objective is None else objective
@@ -277,7 +275,6 @@ class MolEditEnv(gymnasium.Env):
                            f"actions, got {self.max_steps}")
         self.observation_mode = observation
         self.illegal_action = illegal_action
-        self.ring_limits = bool(ring_limits)
         self.render_mode = render_mode
         self.feature_names = feature_names(self.objectives.names)
         self.action_space = spaces.Discrete(self.grammar.num_actions)
@@ -338,7 +335,7 @@ class MolEditEnv(gymnasium.Env):
             if step.failed[0]:
                 raise EnvError(f"the start fragment {self.start!r} cannot be scored: "
                                f"{step.ended[0]}")
-        self._mask = self.grammar.legal_mask(step.states[0], self.ring_limits)
+        self._mask = self.grammar.legal_mask(step.states[0])
         self._ended = False
         return self._observation(), self._info(np.zeros(len(self.objectives)), illegal=False)
 
@@ -368,7 +365,7 @@ class MolEditEnv(gymnasium.Env):
         if (terminated or truncated) and not failed:  # the end: terminal rewards come now
             rewards = np.where(step.held, rewards + step.end(_ROW, self.oracle)[0], rewards)
         self._ended = terminated or truncated
-        self._mask = grammar.legal_mask(step.states[0], self.ring_limits)
+        self._mask = grammar.legal_mask(step.states[0])
         reward = float(self.oracle.weights @ np.nan_to_num(rewards, nan=0.0))
         return self._observation(), reward, bool(terminated), bool(truncated), \
             self._info(rewards, illegal)

@@ -31,17 +31,9 @@ It starts from an offline checkpoint (``--model``) and repeats rounds of:
    uniformly from the buffer's windows (``dt.data.sequences.TrajectoryWindows`` with the model's
    own ``SequenceSpec``, padded by ``TrajectoryCollator``): the offline training's
    cross-entropy on the next action, the model's dropout and return dropout on. The
-   optimiser's state starts fresh (a checkpoint keeps only weights).
-
-5. **Entropy constraint** (ODT's, for discrete actions). The policy's mean entropy H at each
-   training step, over the grammar's legal actions of every window step (the masks the
-   rollouts use, replayed once per buffered episode; a start fragment's forced steps are left
-   out) at temperature 1, is kept at or above a target β by a learned weight α on an entropy
-   bonus: the loss is CE − α·H, and log α descends α·(H − β), so α grows while H < β and
-   shrinks towards 0 once the constraint holds (ODT's dual temperature). ``entropy_target``
-   "auto" takes β from the offline model's own H on the first batch, so online training may
-   sharpen the policy only where the cross-entropy gains more than the constraint costs;
-   "off" trains on the cross-entropy alone.
+   optimiser's state starts fresh (a checkpoint keeps only weights). ODT's entropy
+   constraint is not used: it made no difference at 1,000 calls (docs/online.md,
+   "Retired: ODT's entropy constraint").
 
 Training runs on one torch thread (``dt.online.agents.one_thread``). The
 rollouts draw from a generator seeded per round from the run's seed, the windows from a
@@ -64,14 +56,12 @@ import torch
 from dt.mdp.grammar import Grammar
 from dt.mdp.step import ReadyScores
 from dt.online.agents import Budget, Meter, TrainResult, arg, mean_or_nan, one_thread
-from dt.online.buffer import (ReplayBuffer, legal_masks, mean_entropy,  # noqa: F401
-                              offline_episodes, relabel, to_episodes)
+from dt.online.buffer import ReplayBuffer, offline_episodes, relabel, to_episodes  # noqa: F401
 from dt.online.env import EnvError, MolEditEnv, Oracle
 
 # The model's modules are imported where they are used: dt.generate.policy loads transformers, which
 # online.py's parsing (it reads Args), --help and its one-line errors should not wait for.
 if TYPE_CHECKING:
-    from dt.data.dataset import Episode
     from dt.generate.policy import Policy
 
 NAME = "dt-online"
@@ -103,15 +93,6 @@ class Args:
                                "about 2,000 QED oracle calls).")
     weight_decay: float = arg(5e-4, "AdamW weight decay (ODT's).")
     max_grad_norm: float = arg(0.25, "Gradient-norm clip (ODT's).")
-    entropy_target: str = arg("auto", "ODT's entropy constraint: keep the policy's mean "
-                              "entropy per step (nats, over the legal actions, at temperature "
-                              "1) at least this, by a learned weight on an entropy bonus. "
-                              "'auto': the offline model's own entropy on the first training "
-                              "batch; 'off': no constraint (cross-entropy only); or a number.")
-    entropy_weight: float = arg(0.1, "The entropy bonus's starting weight α (ODT's initial "
-                                "temperature, 0.1); learned after, with the constraint.")
-    entropy_weight_lr: float = arg(0.01, "Adam learning rate of log α (higher than ODT's 1e-4: "
-                                   "a run here makes hundreds of updates, not 100,000s).")
     target_quantile: float = arg(1.0, "The rollouts' target starts from this quantile of the "
                                  "buffer's returns per objective, in the objective's direction "
                                  "(1: the best; with an empty buffer, the model's training "
@@ -149,35 +130,11 @@ class Args:
         if not 0 <= self.target_quantile <= 1 or not math.isfinite(self.target_boost):
             raise ValueError("--target_quantile must lie in [0, 1] and --target_boost be a "
                              "finite number")
-        self.entropy_beta()  # raises for a malformed --entropy_target
-        if not (self.entropy_weight > 0 and math.isfinite(self.entropy_weight)):
-            raise ValueError(f"--entropy_weight must be a positive number, got "
-                             f"{self.entropy_weight}")
-        if not (self.entropy_weight_lr >= 0 and math.isfinite(self.entropy_weight_lr)):
-            raise ValueError(f"--entropy_weight_lr must be >= 0, got {self.entropy_weight_lr}")
         if self.temperature is not None and not (self.temperature > 0
                                                  and math.isfinite(self.temperature)):
             raise ValueError(f"--temperature must be a positive number, got {self.temperature}")
         if self.guidance is not None and not math.isfinite(self.guidance):
             raise ValueError(f"--guidance must be a finite number, got {self.guidance}")
-
-
-    def entropy_beta(self) -> float | str | None:
-        """The entropy target: None ("off"), "auto", or a number of nats (>= 0); ValueError
-        (one line) for anything else."""
-        text = str(self.entropy_target).strip().lower()
-        if text in ("off", "none"):
-            return None
-        if text == "auto":
-            return "auto"
-        try:
-            beta = float(text)
-        except ValueError:
-            beta = float("nan")
-        if not (beta >= 0 and math.isfinite(beta)):
-            raise ValueError(f"--entropy_target must be 'auto', 'off' or a number of nats >= 0, "
-                             f"got {self.entropy_target!r}")
-        return beta
 
 
 def grammar_source(args: Args) -> str | None:
@@ -336,12 +293,7 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
     policy = check_env(args, env)
     oracle, model, spec = env.oracle, policy.model, policy.spec
     direction = np.where(oracle.weights < 0, -1.0, 1.0)  # [K] the better way per objective
-    beta = args.entropy_beta()  # None: no constraint; "auto": set from the first batch
-
-    def masks(ep: Episode, forced: int) -> tuple[np.ndarray, np.ndarray]:
-        return legal_masks(policy.grammar, ep.actions, forced, env.ring_limits)
-
-    buffer = ReplayBuffer(args.buffer_size, args.distinct, masks if beta is not None else None)
+    buffer = ReplayBuffer(args.buffer_size, args.distinct)
     if args.dataset:
         buffer.add(offline_episodes(args.dataset, policy, oracle.weights, args.buffer_size))
     meter = Meter(oracle, budget, progress, NAME)
@@ -354,8 +306,6 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
         torch.manual_seed(seed)  # dropout and return dropout, inside the fork
         opt = torch.optim.AdamW(model.parameters(), lr=args.learning_rate,
                                 weight_decay=args.weight_decay)
-        log_alpha = torch.tensor(math.log(args.entropy_weight), requires_grad=True)
-        alpha_opt = torch.optim.Adam([log_alpha], lr=args.entropy_weight_lr)
         while True:
             # -- rollouts at a target above the best seen ------------------------------------
             target = target_returns(buffer.returns(), policy, direction, args)  # [K]
@@ -364,7 +314,7 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
             cfg = SamplingConfig(temperature=args.temperature, guidance=args.guidance,
                                  max_steps=env.max_steps, batch_size=n,
                                  seed=_round_seed(seed, iteration), start=env.start,
-                                 ring_limits=env.ring_limits, target_map=False)
+                                 target_map=False)
             model.eval()  # no dropout while acting
             try:
                 outs = rollout(policy, np.tile(target, (n, 1)), cfg, scorer)
@@ -376,31 +326,19 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
             relabelled = (relabel(policy.grammar, r, oracle.scorer, policy.objectives)
                           for r in outs)
             new = [ep for ep in relabelled if ep is not None]
-            buffer.add(new, fragment)
+            buffer.add(new)
             scores = [oracle.scalar(r.achieved) for r in outs]
             result.episode_returns += scores
             if spent:
                 break
             # -- a few gradient steps on windows of the buffer -------------------------------
             model.train()
-            losses, entropies = [], []
+            losses = []
             for _ in range(args.updates_per_round if len(buffer) else 0):
                 batch = buffer.sample(args.batch_size, spec, rng)
-                legal, steps = batch.pop("legal_actions", None), batch.pop("entropy_steps", None)
-                out = model(**batch)
-                loss = out.loss  # mean cross-entropy over the real steps
-                total = loss
-                if beta is not None:  # ODT: CE - alpha H, alpha the dual of H >= beta
-                    h = mean_entropy(out.logits, legal, steps)
-                    if beta == "auto":
-                        beta = float(h.item())  # the offline model's own entropy
-                    total = loss - log_alpha.exp().detach() * h
-                    alpha_opt.zero_grad()
-                    (log_alpha.exp() * (h.detach() - beta)).backward()
-                    alpha_opt.step()
-                    entropies.append(h.item())
+                loss = model(**batch).loss  # mean cross-entropy over the real steps
                 opt.zero_grad()
-                total.backward()
+                loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
                 opt.step()
                 losses.append(loss.item())
@@ -408,10 +346,7 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
                 "iteration": iteration, "env_steps": meter.env_steps,
                 "oracle_calls": oracle.calls, "episodes": n, "relabelled": len(new),
                 "mean_return": mean_or_nan(scores), "target": target.tolist(),
-                "buffer": len(buffer), "loss": mean_or_nan(losses),
-                "entropy": mean_or_nan(entropies),
-                "entropy_target": beta if isinstance(beta, float) else None,
-                "entropy_weight": float(log_alpha.detach().exp())})
+                "buffer": len(buffer), "loss": mean_or_nan(losses)})
             iteration += 1
     model.eval()
     result.env_steps, result.stopped_by = meter.env_steps, meter.stopped_by

@@ -140,14 +140,14 @@ class Sample:
     prior_ll: float = 0.0
 
 
-def replay_actions(policy: Policy, actions: Sequence[int], fragment: int, ring_limits: bool
+def replay_actions(policy: Policy, actions: Sequence[int], fragment: int
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Replay a rollout's ``actions`` (ended by STOP or cut at the step limit) through the
     prior's grammar: the normalised state features [T, D] the model read (computed as
     ``dt.generate.rollout`` does, for a prior's K = 0 objectives), the legal masks [T, A] it sampled
-    under and the chosen steps [T] (``dt.online.odt.legal_masks``)."""
+    under and the chosen steps [T] (``dt.online.buffer.legal_masks``)."""
     from dt.mdp.features import chem_features, state_features
-    from dt.online.odt import legal_masks
+    from dt.online.buffer import legal_masks
 
     grammar, none = policy.grammar, np.zeros(0)
     state = grammar.new_state()
@@ -157,7 +157,7 @@ def replay_actions(policy: Policy, actions: Sequence[int], fragment: int, ring_l
         feats.append(state_features(state, chem))
         if grammar.apply(state, int(a)):  # the features change only with the molecule
             chem = chem_features(state, none)
-    legal, chosen = legal_masks(grammar, actions, fragment, ring_limits)
+    legal, chosen = legal_masks(grammar, actions, fragment)
     return policy.spec.normalize_states(np.stack(feats)), legal, chosen
 
 
@@ -254,7 +254,7 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
             # -- sample a batch of complete molecules from the agent -------------------------
             cfg = SamplingConfig(temperature=1.0, max_steps=env.max_steps,
                                  batch_size=args.batch_size, seed=_round_seed(seed, iteration),
-                                 start=env.start, ring_limits=env.ring_limits)
+                                 start=env.start)
             with torch.no_grad():
                 outs = rollout(policy, np.zeros((args.batch_size, 0)), cfg, no_objective)
             # -- score the final molecules: one oracle call per new one ----------------------
@@ -270,8 +270,7 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
                     break
                 if mol is None or r.smiles in smiles:
                     continue  # nothing to fit, or a duplicate: each molecule once per round
-                states, legal, chosen = replay_actions(policy, r.actions, fragment,
-                                                       env.ring_limits)
+                states, legal, chosen = replay_actions(policy, r.actions, fragment)
                 smiles.append(r.smiles)
                 seqs.append(Sample(np.asarray(r.actions), states, legal, chosen,
                                    score if score == score else 0.0))

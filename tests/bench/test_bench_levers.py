@@ -30,7 +30,7 @@ def test_levers_smoke(tiny_dataset, tiny_prior, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     rows = json.loads(out.read_text())["rows"]
     assert "data (training molecules)" in rows
-    assert {"scratch / default", "scratch / no ring limits", "prior_rd / w=0",
+    assert {"scratch / default", "prior_rd / w=0",
             "prior_rd / w=4", "prior_rd / filters pains,brenk"} <= set(rows)
     for name, row in rows.items():
         for key in ("sa_mean", "qed_mean", "pass_all", "ring8_fraction", "fcd"):

@@ -55,12 +55,6 @@ def test_smoke_run_writes_every_method(tmp_path):
     res2 = json.loads(again.read_text())
     assert res2["reused_runs"] == 7 and "(7 reused from the cache)" in proc.stdout
     assert res2["runs"] == res["runs"] and res2["datasets"] == res["datasets"]
-    # a flag that determines dt-online's run: only that run is made again
-    _smoke(tmp_path, tmp_path / "off.json", "--entropy_target", "off",
-           "--methods", "random,dt-online")
-    res3 = json.loads((tmp_path / "off.json").read_text())
-    assert res3["reused_runs"] == 1
-    assert res3["runs"]["qed"]["40"]["random"] == res["runs"]["qed"]["40"]["random"]
 
 
 def test_bad_flags_are_one_line_errors():

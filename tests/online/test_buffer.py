@@ -1,6 +1,6 @@
 """dt.online.buffer beyond what test_odt.py checks (relabelling, first-in-first-out and
 distinct keeping): the ragged store of episodes, the legal-action masks along an episode,
-the mean entropy over legal actions, and the windows a batch is drawn from, masks included."""
+and the windows a batch is drawn from."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from dt.generate.rollout import Rollout
 from dt.mdp.grammar import STOP, Grammar
 from dt.mdp.objectives import ObjectiveSet
 from dt.mdp.scorer import Scorer
-from dt.online.buffer import ReplayBuffer, legal_masks, mean_entropy, relabel, to_episodes
+from dt.online.buffer import ReplayBuffer, legal_masks, relabel, to_episodes
 
 SEQUENCES = [["[C]", "[C]", "[O]"], ["[C]", "[O]"], ["[C]", "[C]", "[C]", "[N]"], ["[N]"]]
 
@@ -67,58 +67,25 @@ def test_legal_masks_are_the_grammar_s_along_the_episode(grammar, episodes):
     assert forced.tolist() == [False, False] + [True] * (len(ep.actions) - 2)
 
 
-def test_mean_entropy_over_legal_actions_only():
-    legal = torch.tensor([[[True, True, True, False], [True, False, False, False]]])
-    logits = torch.zeros(1, 2, 4, requires_grad=True)
-    steps = torch.tensor([[1.0, 1.0]])
-    h = mean_entropy(logits, legal, steps)
-    assert h.item() == pytest.approx(np.log(3) / 2)  # uniform over 3, then one legal: 0
-    h.backward()
-    assert torch.isfinite(logits.grad).all()  # no NaN from the illegal actions
-    only_first = mean_entropy(logits.detach(), legal, torch.tensor([[1.0, 0.0]]))
-    assert only_first.item() == pytest.approx(np.log(3))  # a weight 0 step does not count
-    peaked = torch.tensor([[[10.0, 0.0, 0.0, 99.0], [0.0, 0.0, 0.0, 0.0]]])
-    assert mean_entropy(peaked, legal, steps).item() < h.item()
-    assert mean_entropy(logits.detach(), legal, torch.zeros(1, 2)).item() == 0.0
-
-
-def test_a_batch_draws_windows_of_the_buffer_with_their_masks(grammar, episodes):
-    masks_made = []
-
-    def masks(ep, fragment):
-        masks_made.append(ep.smiles)
-        return legal_masks(grammar, ep.actions, fragment)
-
-    buffer = ReplayBuffer(10, distinct=True, masks=masks)
-    buffer.add(episodes, fragment=1)
-    buffer.add(episodes[:1])  # already held: moved, its masks not computed again
-    assert len(masks_made) == len(episodes) and len(buffer) == len(episodes)
-    assert buffer.episodes[-1].smiles == episodes[0].smiles
+def test_a_batch_draws_windows_of_the_buffer(episodes):
+    buffer = ReplayBuffer(10, distinct=True)
+    buffer.add(episodes)
+    buffer.add(episodes[:1])  # already held: moved to the newest end, not added again
+    assert len(buffer) == len(episodes) and buffer.episodes[-1].smiles == episodes[0].smiles
     spec = _spec(episodes, context=3)  # the 5-step episode gives two windows
     batch = buffer.sample(32, spec, np.random.default_rng(0))
     n, t = batch["actions"].shape
-    assert n == 32 and t <= 3
-    assert batch["legal_actions"].shape == (32, t, grammar.num_actions)
-    assert batch["entropy_steps"].shape == (32, t)
-    for row in range(n):
-        live = batch["attention_mask"][row].bool()
-        acts = batch["actions"][row][live]
-        # each chosen action was legal where it was taken
-        assert batch["legal_actions"][row][live].gather(1, acts[:, None]).all()
-        assert (batch["entropy_steps"][row][~live] == 0).all()  # padding weighs nothing
-    # the first step of every episode was forced (fragment=1): weight 0 where timestep is 0
-    first = batch["timesteps"] == 0
-    assert (batch["entropy_steps"][first & batch["attention_mask"].bool()] == 0).all()
-    assert (batch["entropy_steps"][(batch["timesteps"] > 0) & batch["attention_mask"].bool()]
-            == 1).all()
+    assert n == 32 and t <= 3 and set(batch) >= {"returns_to_go", "states", "actions",
+                                                 "timesteps", "labels", "attention_mask"}
+    assert "legal_actions" not in batch  # the training loss is the cross-entropy alone
     same = buffer.sample(32, spec, np.random.default_rng(0))
     assert torch.equal(same["actions"], batch["actions"])  # the rng decides the draw
 
 
-def test_a_batch_without_masks_and_the_returns_of_an_empty_buffer(episodes):
+def test_the_returns_of_an_empty_and_a_full_buffer(episodes):
     buffer = ReplayBuffer(2)
     assert buffer.returns().shape == (0, 0) and len(buffer) == 0
     buffer.add(episodes)
     batch = buffer.sample(4, _spec(episodes, 64), np.random.default_rng(1))
-    assert "legal_actions" not in batch and batch["returns_to_go"].shape[-1] == 1
+    assert batch["returns_to_go"].shape[-1] == 1
     np.testing.assert_allclose(buffer.returns(), np.stack([e.final for e in episodes[-2:]]))

@@ -57,7 +57,7 @@ def test_sequence_logliks_are_the_samplers_own():
         fragment = len(policy.start_actions(start)) if start else 0
         seqs = []
         for r in outs:
-            states, legal, chosen = reinvent.replay_actions(policy, r.actions, fragment, True)
+            states, legal, chosen = reinvent.replay_actions(policy, r.actions, fragment)
             assert chosen.sum() == len(r.actions) - fragment
             seqs.append(reinvent.Sample(np.asarray(r.actions), states, legal, chosen, 0.0))
         with torch.no_grad():

@@ -217,9 +217,8 @@ def test_dt_online_fine_tunes_a_terminal_reward_model_with_its_own_reward_form(t
     assert json.loads((out / "summary.json").read_text())["oracle_calls"] == 40
 
 
-def test_dt_online_masks_are_the_rollouts_masks_and_the_entropy_a_known_answer(tiny_model):
-    import torch
-    from dt.online.odt import legal_masks, mean_entropy
+def test_the_replayed_masks_are_the_rollouts_masks(tiny_model):
+    from dt.online.buffer import legal_masks
     from dt.generate.policy import Policy
 
     policy = Policy.load(tiny_model)
@@ -238,45 +237,11 @@ def test_dt_online_masks_are_the_rollouts_masks_and_the_entropy_a_known_answer(t
         actions.append(a)
         _, _, terminated, truncated, info = env.step(a)
         done = terminated or truncated
-    masks, free = legal_masks(grammar, actions, fragment, env.ring_limits)
+    masks, free = legal_masks(grammar, actions, fragment)
     assert masks.shape == (len(actions), grammar.num_actions)
     assert free.tolist() == [False] * fragment + [True] * (len(actions) - fragment)
     for t in range(fragment, len(actions)):
         np.testing.assert_array_equal(masks[t], expected[t])
-    # uniform over 4 legal actions of 6 -> log 4; one legal action -> 0; weight-0 rows ignored
-    logits = torch.zeros(1, 3, 6)
-    legal = torch.zeros(1, 3, 6, dtype=torch.bool)
-    legal[0, 0, :4] = True
-    legal[0, 1, 2] = True
-    legal[0, 2] = True
-    logits[0, 1, 2] = -50.0
-    h = mean_entropy(logits, legal, torch.tensor([[1.0, 1.0, 0.0]]))
-    assert h.item() == pytest.approx(np.log(4) / 2)
-
-
-def test_dt_online_entropy_constraint_raises_its_weight_below_the_target(tiny_model, tmp_path):
-    """An unreachable entropy target (100 nats) makes the learned weight grow every update;
-    'off' trains on the cross-entropy alone (no entropy in the history)."""
-    from dt.online.odt import Args, train
-
-    def run(target: str):
-        oracle = Oracle(ObjectiveSet.parse("qed"))
-        args = Args(model=str(tiny_model), rollouts_per_round=2, updates_per_round=2,
-                    batch_size=4, entropy_target=target)
-        env = lambda: MolEditEnv(oracle=oracle, grammar=Policy.load(tiny_model).grammar,  # noqa: E731
-                                 illegal_action="raise")
-        return train(env, args, 0, Budget(300, 1500))
-
-    from dt.generate.policy import Policy
-    high = run("100").history
-    weights = [h["entropy_weight"] for h in high]
-    assert len(weights) >= 3 and all(b > a for a, b in zip(weights, weights[1:]))
-    assert all(0 < h["entropy"] < 100 and h["entropy_target"] == 100 for h in high)
-    off = run("off").history
-    assert off and all(np.isnan(h["entropy"]) and h["entropy_weight"] == pytest.approx(0.1)
-                       for h in off)
-    auto = run("auto").history  # the target is the offline model's entropy, a positive number
-    assert auto[0]["entropy_target"] > 0
 
 
 def test_dt_online_targets_lie_above_the_best_seen(tiny_model):
@@ -309,6 +274,7 @@ def test_dt_online_a_seed_repeats_its_run_and_the_budget_is_exact(tiny_model, tm
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert summary["method"] == "dt-online" and summary["stopped_by"] == "oracle budget"
     assert summary["history"] and all(np.isfinite(h["loss"]) for h in summary["history"])
+    assert not any("entropy" in k for h in summary["history"] for k in h)  # CE alone
 
 
 @pytest.mark.slow  # a new interpreter (torch, RDKit imports)
@@ -353,8 +319,6 @@ def test_dt_online_bad_input_is_one_line_and_exit_2(tiny_model, tiny_dataset, tm
         (["--model", model, "--dataset", str(tmp_path / "missing")], "--dataset: dataset not "
          "found"),
         (["--model", model, "--updates_per_round", "-1"], "--updates_per_round must be"),
-        (["--model", model, "--entropy_target", "high"], "--entropy_target must be"),
-        (["--model", model, "--entropy_weight", "0"], "--entropy_weight must be"),
     ]
     for argv, message in cases:
         out = tmp_path / "out"
