@@ -44,7 +44,8 @@ class GenerateArguments:
         "help": "Output table (.csv). With --sweep: the calibration table."})
     sdf: str | None = field(default=None, metadata={"help": "Also write the compounds as SDF."})
     grid: str | None = field(default=None, metadata={
-        "help": "PNG file: a grid of the top compounds (closest to the target) with scores."})
+        "help": "PNG file: a grid of 12 compounds spanning the achieved range, each with its "
+                "target and achieved values, MW, logP, SA and its row in the CSV."})
     sweep: str | None = field(default=None, metadata={
         "help": "LOW:HIGH:N: a calibration table (--out) and plot over N targets. One-objective "
                 "models, or the first objective with the others at their training median; "

@@ -252,8 +252,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_steps is not None and args.max_steps < 0:
         print(f"note: --max_steps {args.max_steps}: training for --num_train_epochs "
               f"{args.num_train_epochs:g} epochs instead", file=sys.stderr)
-    if not sys.stderr.isatty() and not any(a.startswith("--disable_tqdm") for a in argv or sys.argv):
-        args.disable_tqdm = True  # a log file gets Trainer's logged lines, not a bar's redraws
     if not sys.stderr.isatty():  # nor the bars of loading a dataset and saving a model
         import datasets
 

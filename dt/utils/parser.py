@@ -101,6 +101,7 @@ def usage_error(err: Exception | str) -> int:
 
 HELP = ("-h", "--help")
 HELP_ALL = "--help_all"
+NO_PROGRESS = "--no_progress"  # every script: its progress bars off
 # Hidden: each script's flag reference in Markdown, what scripts/cli_docs.py puts in docs/cli.md.
 HELP_MARKDOWN = "--help_markdown"
 CONFIG = "--config"
@@ -262,11 +263,20 @@ class Parser:
                            help="These options.")
         extra.add_argument(HELP_ALL, action="store_true", default=argparse.SUPPRESS,
                            help="Every option, each help in full.")
+        if self._own_no_progress():
+            extra.add_argument(NO_PROGRESS, action="store_true", default=argparse.SUPPRESS,
+                               help="No progress bars (for a log file): the same as "
+                                    "MOLDT_NO_PROGRESS=1.")
         if self.config is not None:
             extra.add_argument(CONFIG, metavar="FILE.json", default=argparse.SUPPRESS,
                                help=f"{self.config.__name__} settings from a JSON file "
                                     "(docs/cli.md); flags given beside it win.")
         return ap
+
+    def _own_no_progress(self) -> bool:
+        """Whether the parser adds ``--no_progress``: every script has it, except one whose
+        settings have a ``progress`` field (its ``--no_progress`` is that field's)."""
+        return "progress" not in self.names()
 
     def format_help(self, full: bool = False) -> str:
         """``--help`` (the brief fields) or, ``full``, ``--help_all`` (every one)."""
@@ -296,7 +306,8 @@ class Parser:
 
     def option_names(self) -> list[str]:
         """Every flag spelling a user might have meant (for "did you mean")."""
-        out = [*HELP[1:], HELP_ALL] + ([CONFIG] if self.config is not None else [])
+        out = ([*HELP[1:], HELP_ALL] + ([CONFIG] if self.config is not None else [])
+               + ([NO_PROGRESS] if self._own_no_progress() else []))
         for g in self.groups:
             for f, kind in g.fields():
                 if not f.metadata.get("positional"):
@@ -335,6 +346,10 @@ class Parser:
         given = vars(given)
         for key in ("help", "help_all"):
             given.pop(key, None)
+        if given.pop("no_progress", False) and self._own_no_progress():
+            from dt.utils.cli import set_progress  # (cli imports this module)
+
+            set_progress(False)
         from_file = self._read_config(given.pop("config")) if "config" in given else {}
         out = []
         for g in self.groups:
