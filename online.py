@@ -28,9 +28,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # run from a checkout
 
-from dt.online.methods import METHODS, method_module  # noqa: E402
+from dt.online.methods import METHODS, method_module, method_settings  # noqa: E402
 from dt.utils.cli import output_problem, quiet_interrupts, run, storage_errors  # noqa: E402
-from dt.utils.parser import (HELP_MARKDOWN, Group, Parser, UsageError, answer_early,  # noqa: E402
+from dt.utils.parser import (HELP_MARKDOWN, Group, Parser, UsageError,  # noqa: E402
                              usage_error)
 
 DEFAULT_METHOD = "ppo"
@@ -80,7 +80,7 @@ def build_parser(method: str | None = None) -> Parser:
     the run's alone, which is what --help shows without --method)."""
     groups = [Group(OnlineArguments, "the run")]
     if method is not None:
-        groups.append(Group(method_module(method).Args,
+        groups.append(Group(method_settings(method),
                             f"{method} ({METHODS[method].replace('.', '/')}.py)"))
     return Parser("online.py", groups, description=__doc__.split("\n\n")[0],
                   more="" if method else METHOD_NOTE)
@@ -120,11 +120,10 @@ def parse(argv: list[str] | None) -> tuple[OnlineArguments, object]:
 
 if __name__ == "__main__":
     quiet_interrupts()  # Ctrl-C while the imports below load: stop, no traceback
-    # --help before torch loads; a method's flags (and --help_markdown, which lists every
-    # method's) need its module, which imports torch: parse() answers them
-    if HELP_MARKDOWN not in sys.argv and "--method" not in sys.argv and not any(
-            a.startswith("--method=") for a in sys.argv):
-        answer_early(build_parser(), parse=False)
+    try:  # --help (a method's too), --help_markdown and a bad command line, before torch
+        parse(None)
+    except UsageError as err:
+        sys.exit(usage_error(err))
 
 
 def _fail(msg: str) -> int:

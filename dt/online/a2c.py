@@ -14,37 +14,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from contextlib import closing
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from dt.online.agents import (Budget, TrainResult, actor_critic_update, arg, check_common, mean_or_nan,
+from dt.online.agents import (Budget, TrainResult, actor_critic_update, mean_or_nan,
                        one_thread, sample, start_run)
 from dt.online.env import MolEditEnv
 
 
-@dataclass
-class Args:
-    """A2C's settings (each is also an ``online.py --method a2c`` flag)."""
-
-    learning_rate: float = arg(1e-3, "Adam learning rate of the policy and the critic.")
-    num_envs: int = arg(8, "Environments stepped together.")
-    n_steps: int = arg(8, "Steps per environment between updates (the n of the n-step "
-                       "returns); an update sees num_envs x n_steps transitions.")
-    hidden_size: int = arg(64, "Width of the two hidden layers of the policy and the critic.")
-    gamma: float = arg(1.0, "Discount. 1 keeps the telescoping sum: the return from s_t is "
-                       "the objective still to gain.")
-    ent_coef: float = arg(0.01, "Weight of the entropy bonus (over the legal actions).")
-    vf_coef: float = arg(0.5, "Weight of the critic's squared error in the loss.")
-    norm_adv: bool = arg(True, "Normalise the advantages over each update's transitions.")
-    max_grad_norm: float = arg(0.5, "Gradient-norm clip.")
-
-    def check(self) -> None:
-        """ValueError (one line) for a setting outside its meaning."""
-        check_common(self)
-        if self.n_steps < 1:
-            raise ValueError(f"--n_steps must be at least 1, got {self.n_steps}")
+from dt.online.settings import A2CArgs as Args  # noqa: E402  (online.py --help reads it before torch)
 
 
 def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Budget,

@@ -40,15 +40,12 @@ from torch.distributions import Categorical
 from tqdm.auto import tqdm
 
 from dt.utils.cli import bar_options
+from dt.online.settings import check_common  # noqa: F401 (the methods import it here)
+from dt.utils.settings import arg  # noqa: F401
 from dt.online.env import EnvError, MolEditEnv, Oracle
 from dt.online.methods import METHODS, method_module  # noqa: F401 (the methods by name)
 
 MASKED_LOGIT = -1e9  # an illegal action's logit: exp() underflows to exactly 0 in float32
-
-
-def arg(default: Any, help: str) -> Any:
-    """A dataclass field with its --help text (``online.py`` builds its flags from these)."""
-    return field(default=default, metadata={"help": help})
 
 
 class RunningMeanStd:
@@ -213,19 +210,6 @@ class TrainResult:
     save: Callable[[Path], None] | None = None
     """Writes the trained policy as a directory that outlives the run (dt-online: a molDT
     checkpoint ``generate.py`` reads); None for a method whose policy is not kept."""
-
-
-def check_common(a: Any) -> None:
-    """ValueError (one line) for the settings every method has (learning_rate, num_envs,
-    hidden_size, gamma, ent_coef, vf_coef, max_grad_norm) outside their meaning."""
-    if not (a.learning_rate > 0 and np.isfinite(a.learning_rate)):
-        raise ValueError(f"--learning_rate must be a positive number, got {a.learning_rate}")
-    if a.num_envs < 1 or a.hidden_size < 1:
-        raise ValueError("--num_envs and --hidden_size must be at least 1")
-    if not 0 < a.gamma <= 1:
-        raise ValueError(f"--gamma must lie in (0, 1], got {a.gamma}")
-    if a.ent_coef < 0 or a.vf_coef < 0 or not a.max_grad_norm > 0:
-        raise ValueError("--ent_coef and --vf_coef must be >= 0, --max_grad_norm > 0")
 
 
 def mean_or_nan(x: list[float]) -> float:

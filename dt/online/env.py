@@ -214,7 +214,8 @@ class MolEditEnv(gymnasium.Env):
     ``generate.py --start``), ``max_steps``, ``observation`` ("box" or "dict"), ``oracle`` (an
     :class:`Oracle` shared with other environments), ``weights`` (the scalar reward's weights
     per objective; not with ``oracle``), ``rewards`` (the reward form: "dense", "terminal",
-    or one per objective), ``illegal_action`` ("stop" or "raise") and ``render_mode`` (None or "ansi": the SMILES and the score as text).
+    or one per objective), ``illegal_action`` ("stop" or "raise") and ``render_mode`` (None
+    or "ansi": the SMILES and the score as text).
 
     Raises EnvError (one line) for an unknown objective, an unreadable grammar, a start
     fragment the grammar cannot encode, an unknown reward form, or settings out of range.

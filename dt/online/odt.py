@@ -43,10 +43,8 @@ after): the same seed gives the same run on a machine, and no global RNG state c
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable, Sequence
 from contextlib import closing
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -55,7 +53,7 @@ import torch
 
 from dt.mdp.grammar import Grammar
 from dt.mdp.step import ReadyScores
-from dt.online.agents import Budget, Meter, TrainResult, arg, mean_or_nan, one_thread
+from dt.online.agents import Budget, Meter, TrainResult, mean_or_nan, one_thread
 from dt.online.buffer import ReplayBuffer, offline_episodes, relabel, to_episodes  # noqa: F401
 from dt.online.env import EnvError, MolEditEnv, Oracle
 
@@ -67,74 +65,7 @@ if TYPE_CHECKING:
 NAME = "dt-online"
 
 
-@dataclass
-class Args:
-    """The online fine-tuning's settings (each is also an ``online.py --method dt-online``
-    flag)."""
-
-    model: str | None = arg(None, "A trained molDT checkpoint directory to start from "
-                            "(required), e.g. runs/default; --objective must be its objective.")
-    dataset: str | None = arg(None, "The model's training dataset: seeds the replay buffer "
-                              "with its buffer_size best training episodes (default: none, the "
-                              "buffer holds the online episodes only).")
-    buffer_size: int = arg(1000, "Trajectories the replay buffer keeps: the most recent ones "
-                           "(first in, first out, as ODT).")
-    distinct: bool = arg(True, "Keep each trajectory once in the buffer: a rollout that "
-                         "repeats one moves it to the newest end instead of adding a copy, so "
-                         "that the molecules the policy keeps remaking do not crowd the buffer "
-                         "and feed its collapse (false: every rollout is added, as ODT).")
-    rollouts_per_round: int = arg(8, "Rollouts per round, run together with one target.")
-    updates_per_round: int = arg(4, "Gradient steps after each round's rollouts (0: no "
-                                 "fine-tuning, the offline model sampled at the ODT targets).")
-    batch_size: int = arg(32, "Windows per gradient step, drawn uniformly from the buffer.")
-    learning_rate: float = arg(3e-5, "AdamW learning rate of the fine-tuning (default 3e-5, a "
-                               "twentieth of the offline peak: at ODT's 1e-4, runs/default "
-                               "without --dataset kept remaking its few best molecules after "
-                               "about 2,000 QED oracle calls).")
-    weight_decay: float = arg(5e-4, "AdamW weight decay (ODT's).")
-    max_grad_norm: float = arg(0.25, "Gradient-norm clip (ODT's).")
-    target_quantile: float = arg(1.0, "The rollouts' target starts from this quantile of the "
-                                 "buffer's returns per objective, in the objective's direction "
-                                 "(1: the best; with an empty buffer, the model's training "
-                                 "return range gives it).")
-    target_boost: float = arg(0.5, "Return scales (the sd of the model's training returns, "
-                              "its SequenceSpec.return_scale) added to that quantile in the "
-                              "better direction: the target lies above the best seen.")
-    temperature: float | None = arg(None, "Sampling temperature (default: the model's "
-                                    "calibrated one).")
-    guidance: float | None = arg(None, "Classifier-free guidance weight (default: the model's "
-                                 "calibrated one, else off).")
-
-    def check(self) -> None:
-        """ValueError (one line) for a setting outside its meaning or a missing --model (the
-        checkpoint itself is read and checked by :func:`check_env`)."""
-        if not self.model:
-            raise ValueError("--method dt-online fine-tunes a trained model: pass --model DIR "
-                             "(a molDT checkpoint, e.g. runs/default)")
-        path = Path(self.model)
-        if not path.is_dir():
-            raise ValueError(f"--model {path}: no such directory")
-        if not (path / "config.json").is_file():
-            raise ValueError(f"--model {path} is not a molDT checkpoint (no config.json)")
-        if min(self.buffer_size, self.rollouts_per_round, self.batch_size) < 1:
-            raise ValueError("--buffer_size, --rollouts_per_round and --batch_size must be at "
-                             "least 1")
-        if self.updates_per_round < 0:
-            raise ValueError(f"--updates_per_round must be at least 0, got "
-                             f"{self.updates_per_round}")
-        if not (self.learning_rate > 0 and math.isfinite(self.learning_rate)):
-            raise ValueError(f"--learning_rate must be a positive number, got "
-                             f"{self.learning_rate}")
-        if not self.weight_decay >= 0 or not self.max_grad_norm > 0:
-            raise ValueError("--weight_decay must be >= 0 and --max_grad_norm > 0")
-        if not 0 <= self.target_quantile <= 1 or not math.isfinite(self.target_boost):
-            raise ValueError("--target_quantile must lie in [0, 1] and --target_boost be a "
-                             "finite number")
-        if self.temperature is not None and not (self.temperature > 0
-                                                 and math.isfinite(self.temperature)):
-            raise ValueError(f"--temperature must be a positive number, got {self.temperature}")
-        if self.guidance is not None and not math.isfinite(self.guidance):
-            raise ValueError(f"--guidance must be a finite number, got {self.guidance}")
+from dt.online.settings import ODTArgs as Args  # noqa: E402  (online.py --help reads it before torch)
 
 
 def grammar_source(args: Args) -> str | None:

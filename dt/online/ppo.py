@@ -14,45 +14,15 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from torch import nn
 
-from dt.online.agents import (Budget, Meter, TrainResult, arg, check_common, make_envs, mean_or_nan,
+from dt.online.agents import (Budget, Meter, TrainResult, make_envs, mean_or_nan,
                        one_thread)
 from dt.online.env import MolEditEnv
 
 
-@dataclass
-class Args:
-    """PPO's settings (each is also an ``online.py --method ppo`` flag)."""
-
-    learning_rate: float = arg(3e-4, "Adam learning rate.")
-    num_envs: int = arg(4, "Environments stepped together (SB3 DummyVecEnv).")
-    n_steps: int = arg(128, "Steps per environment per rollout; a rollout is num_envs x "
-                       "n_steps transitions.")
-    batch_size: int = arg(64, "Minibatch size of the PPO epochs.")
-    n_epochs: int = arg(4, "Passes over each rollout.")
-    hidden_size: int = arg(64, "Width of the two hidden layers of the policy and value nets.")
-    gamma: float = arg(1.0, "Discount. 1 keeps the telescoping sum: the return from s_t is "
-                       "the objective still to gain.")
-    gae_lambda: float = arg(0.95, "GAE lambda.")
-    clip_range: float = arg(0.2, "PPO's clipping range.")
-    ent_coef: float = arg(0.01, "Weight of the entropy bonus (over the legal actions).")
-    vf_coef: float = arg(0.5, "Weight of the value loss.")
-    max_grad_norm: float = arg(0.5, "Gradient-norm clip.")
-    normalize: bool = arg(True, "VecNormalize: running normalisation of observations and of "
-                          "rewards (by the running std of the returns).")
-
-    def check(self) -> None:
-        """ValueError (one line) for a setting outside its meaning."""
-        check_common(self)
-        if self.n_steps < 1 or self.batch_size < 1 or self.n_epochs < 1:
-            raise ValueError("--n_steps, --batch_size and --n_epochs must be at least 1")
-        if self.num_envs * self.n_steps < 2:
-            raise ValueError("a rollout needs at least 2 transitions (num_envs x n_steps)")
-        if not 0 <= self.gae_lambda <= 1 or not self.clip_range > 0:
-            raise ValueError("--gae_lambda must lie in [0, 1] and --clip_range be > 0")
+from dt.online.settings import PPOArgs as Args  # noqa: E402  (online.py --help reads it before torch)
 
 
 def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Budget,

@@ -15,34 +15,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from contextlib import closing
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from dt.online.agents import (Budget, TrainResult, actor_critic_update, arg, check_common, mean_or_nan,
+from dt.online.agents import (Budget, TrainResult, actor_critic_update, mean_or_nan,
                        one_thread, sample, start_run)
 from dt.online.env import MolEditEnv
 
 
-@dataclass
-class Args:
-    """REINFORCE's settings (each is also an ``online.py --method reinforce`` flag)."""
-
-    learning_rate: float = arg(1e-3, "Adam learning rate of the policy and the baseline.")
-    num_envs: int = arg(16, "Episodes per update, run in lockstep in as many environments.")
-    hidden_size: int = arg(64, "Width of the two hidden layers of the policy and the baseline.")
-    gamma: float = arg(1.0, "Discount. 1 keeps the telescoping sum: the return from s_t is "
-                       "the objective still to gain.")
-    ent_coef: float = arg(0.0, "Weight of an entropy bonus over the legal actions (0: plain "
-                          "REINFORCE).")
-    vf_coef: float = arg(0.5, "Weight of the baseline's squared error in the loss.")
-    norm_adv: bool = arg(True, "Normalise the advantages G_t - V(s_t) over each batch.")
-    max_grad_norm: float = arg(0.5, "Gradient-norm clip.")
-
-    def check(self) -> None:
-        """ValueError (one line) for a setting outside its meaning."""
-        check_common(self)
+from dt.online.settings import ReinforceArgs as Args  # noqa: E402  (online.py --help reads it before torch)
 
 
 def returns_to_go(rewards: list[float], gamma: float) -> np.ndarray:

@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from dt.online.agents import Budget, Meter, TrainResult, arg, mean_or_nan, one_thread
+from dt.online.agents import Budget, Meter, TrainResult, mean_or_nan, one_thread
 from dt.online.env import DEFAULT_GRAMMAR_SOURCE, EnvError, MolEditEnv
 
 if TYPE_CHECKING:  # dt.generate.policy loads transformers: imported where used (see dt/online/odt.py)
@@ -60,36 +60,7 @@ NAME = "reinvent"
 DEFAULT_PRIOR = DEFAULT_GRAMMAR_SOURCE
 
 
-@dataclass
-class Args:
-    """REINVENT's settings (each is also an ``online.py --method reinvent`` flag)."""
-
-    prior: str = arg(str(DEFAULT_PRIOR), "A return-free molDT prior: the agent starts as it "
-                     "and is held to it (default: the shipped priors/moses).")
-    batch_size: int = arg(64, "Molecules sampled per round (PMO's REINVENT: 64).")
-    sigma: float = arg(500.0, "Weight of the score in the augmented log-likelihood, log "
-                       "P_prior + sigma S (PMO's tuned REINVENT: 500, for scores in [0, 1]).")
-    learning_rate: float = arg(5e-4, "Adam learning rate of the agent (PMO's: 5e-4).")
-    replay: int = arg(24, "Molecules from the memory of the best ones added to each round's "
-                      "loss (0: no experience replay).")
-    memory_size: int = arg(100, "Best distinct molecules the replay memory keeps.")
-    likelihood_penalty: float = arg(5e3, "Weight of Olivecrona's penalty on likely sequences, "
-                                    "the mean of -1 / log P_agent (0: off).")
-
-    def check(self) -> None:
-        """ValueError (one line) for a setting outside its meaning (the prior itself is read
-        and checked by :func:`check_env`)."""
-        if self.batch_size < 1 or self.memory_size < 1:
-            raise ValueError("--batch_size and --memory_size must be at least 1")
-        if self.replay < 0:
-            raise ValueError(f"--replay must be >= 0, got {self.replay}")
-        if not (self.likelihood_penalty >= 0 and np.isfinite(self.likelihood_penalty)):
-            raise ValueError(f"--likelihood_penalty must be >= 0, got {self.likelihood_penalty}")
-        if not (self.sigma > 0 and np.isfinite(self.sigma)):
-            raise ValueError(f"--sigma must be a positive number, got {self.sigma}")
-        if not (self.learning_rate > 0 and np.isfinite(self.learning_rate)):
-            raise ValueError(f"--learning_rate must be a positive number, got "
-                             f"{self.learning_rate}")
+from dt.online.settings import ReinventArgs as Args  # noqa: E402  (online.py --help reads it before torch)
 
 
 def grammar_source(args: Args) -> str:

@@ -28,10 +28,9 @@ def _run(*args: str, importtime: bool = False) -> subprocess.CompletedProcess:
     (["train.py", "--max_stpes", "3"], "--max_steps"),
     (["generate.py", "--targt", "0.9"], "--target"),
     (["generate.py", "--temprature", "0.7"], "--temperature"),  # a GenerationConfig flag
-    pytest.param(["online.py", "--budgit", "10"], "--budget", marks=SLOW),
-    pytest.param(["online.py", "--method", "reinforce", "--num_env", "2"], "--num_envs",
-                 marks=SLOW),
-    pytest.param(["tune.py", "--num_sampels", "2"], "--num_samples", marks=SLOW),
+    (["online.py", "--budgit", "10"], "--budget"),
+    (["online.py", "--method", "reinforce", "--num_env", "2"], "--num_envs"),
+    (["tune.py", "--num_sampels", "2"], "--num_samples"),
     (["workbench.py", "suggest", "--dir", "W", "--oversampel", "2"], "--oversample"),
     (["workbench.py", "sugest", "--dir", "W"], "suggest"),
 ])
@@ -55,6 +54,7 @@ def _imported(stderr: str) -> set[str]:
     (["train.py"], "--dataset"),
     (["generate.py"], "--model"),
     (["online.py"], "--method"),
+    (["online.py", "--method", "ppo"], "--method"),
     (["workbench.py", "suggest"], "--dir"),
     (["workbench.py", "status"], "--dir"),
     (["tune.py"], "--dataset"),
