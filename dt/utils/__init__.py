@@ -1,5 +1,7 @@
-"""Plumbing every layer shares: atomic file writes (``files``), the command-line conventions
-(``cli``) and worker processes (``workers``).
+"""Plumbing every layer shares: atomic file writes (``files``), settings fields (``settings``),
+the command line read from settings dataclasses (``parser``), the progress switch
+(``progress``), the scripts' conventions (``cli``: Ctrl-C, progress bars, storage errors) and
+the one worker pool (``workers``).
 
-Imports nothing from ``dt``; everything else may import it.
+Imports nothing else from ``dt``; everything else may import it.
 """

@@ -28,6 +28,7 @@ from typing import NoReturn
 from dt.utils.parser import (CONFIG, HELP, HELP_ALL, HELP_MARKDOWN, Commands, Group,
                              HelpFormatter, OneLineParser, Parser, UsageError, answer_early,
                              parse_bool, usage_error)
+from dt.utils.progress import NO_PROGRESS_ENV, progress_enabled, set_progress  # noqa: F401 (re-exported)
 
 __all__ = [
     # the command line (dt.utils.parser)
@@ -109,23 +110,6 @@ _STORAGE_ERRORS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EIO}
 
 
 LOG_INTERVAL_S = 30.0  # progress updates written to a file or pipe: one per 30 s
-NO_PROGRESS_ENV = "MOLDT_NO_PROGRESS"  # "1": every progress bar off (a script's --no_progress)
-
-
-def set_progress(on: bool) -> None:
-    """Turn every molDT progress bar on or off (a script's ``--no_progress``: off), in this
-    process and the processes it starts, through the environment (:data:`NO_PROGRESS_ENV`)."""
-    if on:
-        os.environ.pop(NO_PROGRESS_ENV, None)
-    else:
-        os.environ[NO_PROGRESS_ENV] = "1"
-
-
-def progress_enabled() -> bool:
-    """Whether progress bars are on: :data:`NO_PROGRESS_ENV` is unset, empty or "0"."""
-    return os.environ.get(NO_PROGRESS_ENV, "").strip() in ("", "0")
-
-
 class _Nowhere:
     """A text file that keeps nothing: where a bar switched off by :func:`set_progress` goes
     (its callers pass ``disable=`` themselves, so the switch cannot be a second one)."""

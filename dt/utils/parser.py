@@ -28,6 +28,8 @@ from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from dt.utils.progress import set_progress
+
 
 class UsageError(Exception):
     """A bad command line: reported as one line, exit code 2."""
@@ -347,8 +349,6 @@ class Parser:
         for key in ("help", "help_all"):
             given.pop(key, None)
         if given.pop("no_progress", False) and self._own_no_progress():
-            from dt.utils.cli import set_progress  # (cli imports this module)
-
             set_progress(False)
         from_file = self._read_config(given.pop("config")) if "config" in given else {}
         out = []
