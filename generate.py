@@ -295,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg.guidance = 1.0  # the conditional policy: a prior is not calibrated
     # every default decided (dt.generate.config): the screen wherever the model has a
     # surrogate, the calibrated temperature and guidance, the step limit
+    chosen_temperature = cfg.temperature is not None  # by the user (flag or --config)
     cfg = cfg.resolved(policy.generation_config)
     training = policy.training
     workers = default_workers() if args.workers is None else cap_workers(args.workers)
@@ -322,6 +323,13 @@ def main(argv: list[str] | None = None) -> int:
             msg = extrapolation_warning(policy, target)
             if msg:
                 print(f"warning: {msg}", file=sys.stderr)
+        if (policy.conditional and not policy.is_conditional_prior and not unconditional
+                and not policy.metadata.get("sampling", {}).get("calibrated")
+                and not chosen_temperature):
+            print(f"note: {args.model} was trained without calibration (train.py "
+                  f"--calibrate_rollouts 0): sampling at temperature {cfg.temperature:g}"
+                  + ("" if cfg.guidance is None else f", guidance {cfg.guidance:g}")
+                  + "; --temperature and --guidance choose others", file=sys.stderr)
         accept = Acceptance(policy, args.tolerance, args.filters, training)
         started = time.perf_counter()
         results, drawn, rejected = draw(policy, target, args.num, cfg, scorer, accept,

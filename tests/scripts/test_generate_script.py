@@ -418,3 +418,25 @@ def test_a_conditional_prior_conditions_on_the_named_objectives(tiny_conditional
                             ("tpsa=60", "cannot condition it on tpsa")):
         code, cap = _main(capsys, "--model", str(tiny_conditional_prior), "--target", target)
         assert code == 2 and message in cap.err and "\n" not in cap.err.strip()
+
+
+def test_an_uncalibrated_model_says_so_and_a_calibrated_one_does_not(tiny_model, tmp_path,
+                                                                     capsys):
+    """A model trained with --calibrate_rollouts 0 samples at train.py's default temperature:
+    one note on stderr naming it, which --temperature silences; once its config records a
+    calibration, no note."""
+    args = ["--model", str(tiny_model), "--target", "0.8", "--num", "2", "--max_steps", "6",
+            "--workers", "0", "--rerank", "1"]
+    code, out = _main(capsys, *args)
+    assert code == 0
+    assert out.err.count("trained without calibration") == 1
+    assert "--calibrate_rollouts 0" in out.err and "sampling at temperature 0.7" in out.err
+    code, out = _main(capsys, *args, "--temperature", "0.7")
+    assert code == 0 and "without calibration" not in out.err
+    model = tmp_path / "calibrated"
+    shutil.copytree(tiny_model, model)
+    config = json.loads((model / "config.json").read_text())
+    config["metadata"]["sampling"] = {"calibrated": True, "temperature": 0.6}
+    (model / "config.json").write_text(json.dumps(config))
+    code, out = _main(capsys, *args[:1], str(model), *args[2:])
+    assert code == 0 and "without calibration" not in out.err

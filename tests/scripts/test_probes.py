@@ -336,7 +336,8 @@ def test_generate_on_a_full_disk_is_one_line_and_keeps_the_old_table(tiny_model,
     out.write_text("smiles\nCCO\n")  # the user's earlier results
     hit = _fill_disk(monkeypatch, lambda p: p.parent == tmp_path)
     code = _generate("--model", str(tiny_model), "--target", "0.8", "--num", "2",
-                     "--max_steps", "5", "--out", str(out))
+                     "--max_steps", "5", "--out", str(out),
+                     "--temperature", "0.7")  # no note that the tiny model is uncalibrated
     monkeypatch.undo()
     assert hit, "generate.py wrote no file through open(): the simulated full disk was not hit"
     assert code == 2
@@ -360,7 +361,8 @@ def test_an_sdf_that_cannot_be_written_whole_is_an_error_not_a_truncated_file(ti
                                                                              tmp_path):
     sdf = tmp_path / "hits.sdf"
     r = _run("generate.py", "--model", str(tiny_model), "--target", "0.8", "--num", "30",
-             "--max_steps", "10", "--rerank", "1", "--sdf", str(sdf), limit_bytes=3000)
+             "--max_steps", "10", "--rerank", "1", "--temperature", "0.7", "--sdf", str(sdf),
+             limit_bytes=3000)
     assert r.returncode == 2, (r.returncode, r.stdout[-300:],
                                sdf.exists() and sdf.read_text().count("$$$$"))
     _one_line_error(r.stderr)
