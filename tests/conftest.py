@@ -111,3 +111,17 @@ def run_script(path: str, *args: str, timeout: int = 600) -> subprocess.Complete
     fresh interpreter from the root, as a user would; stdout and stderr captured as text."""
     return subprocess.run([sys.executable, str(ROOT / path), *args], capture_output=True,
                           text=True, cwd=ROOT, timeout=timeout)
+
+
+def assert_loads_none_of(statement: str, heavy: tuple[str, ...]) -> None:
+    """Run ``statement`` (imports) in a fresh interpreter at the checkout and fail, naming
+    them, if it loaded any of the modules ``heavy`` (the settings modules that ``--help``
+    reads must not wait for torch or RDKit)."""
+    import subprocess
+    import sys
+
+    code = (f"import sys; {statement}; "
+            f"bad = sorted(m for m in {heavy!r} if m in sys.modules); assert not bad, bad")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]

@@ -5,11 +5,9 @@ own defaults, and that it loads no torch or Ray."""
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 import typing
 
-from tests.conftest import ROOT
+from tests.conftest import assert_loads_none_of
 from dt.campaign.sweep_settings import DEFAULT_DATASET, SweepConfig
 from dt.generate.config import CALIBRATION_MOLECULES
 from dt.train.settings import ModelArguments, TrainingDefaults
@@ -20,12 +18,8 @@ BORROWED = {"max_steps": TrainingDefaults, "init_from": ModelArguments,
 
 
 def test_the_module_loads_no_torch_ray_or_transformers():
-    code = ("import sys, dt.campaign.sweep_settings; "
-            "bad = sorted(m for m in ('torch', 'ray', 'transformers', 'numpy', 'rdkit') "
-            "if m in sys.modules); assert not bad, bad")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_loads_none_of("import dt.campaign.sweep_settings",
+                         ("torch", "ray", "transformers", "numpy", "rdkit"))
 
 
 def test_borrowed_fields_keep_their_source_s_type_and_help():

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from rdkit import Chem
 
+from tests.processes import assert_gone, children
 from tests.conftest import load_script
 from dt.chem.molecules import canonical_smiles
 from dt.mdp.grammar import STOP, Grammar
@@ -582,31 +583,9 @@ def test_sdf_property_is_a_measured_objective(tmp_path):
     assert not (tmp_path / "o2").exists()
 
 
-def _children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (from /proc)."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid and fields[0] not in ("Z", "X"):
-            out.append(int(stat.parent.name))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state not in ("Z", "X")
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_killed_build_leaves_no_worker_behind(tmp_path):
-    import os
     import signal
     import time
 
@@ -618,18 +597,14 @@ def test_a_killed_build_leaves_no_worker_behind(tmp_path):
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and build.poll() is None:
-            workers = _children(build.pid)
+            workers = children(build.pid)
             if len(workers) >= 2:
                 break
             time.sleep(0.05)
         time.sleep(0.5)  # well inside the work
-        workers = sorted(set(workers) | set(_children(build.pid)))
+        workers = sorted(set(workers) | set(children(build.pid)))
         assert build.poll() is None and len(workers) >= 2, "the build ended before its workers"
     finally:
         build.send_signal(signal.SIGKILL)
         build.wait()
-    time.sleep(2)
-    left = [p for p in workers if _alive(p)]
-    for p in left:  # never leave them behind, even when the test fails
-        os.kill(p, signal.SIGKILL)
-    assert not left, f"workers {left} outlived their killed build"
+    assert_gone(workers, "their killed build", timeout=2)

@@ -6,24 +6,18 @@ from __future__ import annotations
 
 import dataclasses
 import gzip
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import assert_loads_none_of
 from dt.data.settings import DEFAULT_CORPUS, BuildConfig
 from dt.utils.parser import Parser
 
 
 def test_the_module_loads_no_rdkit_torch_or_numpy():
-    code = ("import sys, dt.data.settings; "
-            "bad = sorted(m for m in ('rdkit', 'torch', 'numpy', 'pyarrow', 'datasets') "
-            "if m in sys.modules); assert not bad, bad")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_loads_none_of("import dt.data.settings",
+                         ("rdkit", "torch", "numpy", "pyarrow", "datasets"))
 
 
 def test_the_default_input_is_the_embedded_corpus_the_builder_reads():

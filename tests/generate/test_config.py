@@ -7,12 +7,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import assert_loads_none_of
 from dt.generate.config import (CALIBRATED, DEFAULT_RERANK, DEFAULT_SCREEN_GUIDANCE,
                                 DEFAULT_SCREEN_TEMPERATURE, GENERATION_CONFIG, RECORDED,
                                 ConfigError, GenerationConfig, checkpoint_config, model_file,
@@ -185,9 +183,4 @@ def test_a_bad_checkpoint_file_is_one_line(tmp_path, text, message):
 
 def test_every_field_has_help_and_the_module_loads_no_torch_or_rdkit():
     assert all(f.metadata.get("help") for f in dataclasses.fields(GenerationConfig))
-    code = ("import sys, dt.generate.config; "
-            "bad = sorted(m for m in ('torch', 'rdkit', 'numpy', 'transformers') if m in sys.modules); "
-            "assert not bad, bad")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_loads_none_of("import dt.generate.config", ("torch", "rdkit", "numpy", "transformers"))

@@ -13,7 +13,6 @@ import pytest
 from PIL import Image, ImageDraw
 from rdkit import Chem
 
-from dt.generate import outputs
 from dt.generate.outputs import (GRID_CELL, compound_rows, grid_compounds, write_csv, write_grid,
                                  write_sdf)
 from dt.generate.rollout import Rollout

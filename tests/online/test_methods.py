@@ -5,22 +5,16 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import subprocess
-import sys
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import assert_loads_none_of
 from dt.online import methods
 
 
 def test_the_names_load_without_torch():
-    code = ("import sys; from dt.online.methods import METHODS; assert METHODS; "
-            "bad = sorted(m for m in ('torch', 'stable_baselines3', 'gymnasium', 'numpy') "
-            "if m in sys.modules); assert not bad, bad")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_loads_none_of("from dt.online.methods import METHODS; assert METHODS",
+                         ("torch", "stable_baselines3", "gymnasium", "numpy"))
 
 
 @pytest.mark.parametrize("name", sorted(methods.METHODS))

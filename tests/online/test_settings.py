@@ -3,24 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 
 import pytest
 
 from dt.online import settings
 from dt.online.methods import METHODS, SETTINGS, method_module, method_settings
-from tests.conftest import ROOT
+from tests.conftest import assert_loads_none_of
 
 
 def test_importing_the_settings_loads_no_heavy_library():
-    code = ("import sys; import dt.online.settings, dt.online.methods; "
-            "print(sorted(m for m in ('torch', 'rdkit', 'gymnasium', 'stable_baselines3') "
-            "if m in sys.modules))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
-                       timeout=60)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "[]"
+    assert_loads_none_of("import dt.online.settings, dt.online.methods",
+                         ("torch", "rdkit", "gymnasium", "stable_baselines3"))
 
 
 @pytest.mark.parametrize("name", sorted(METHODS))

@@ -445,52 +445,8 @@ def test_a_run_killed_9_while_calibrating_is_refused_by_generate(tiny_dataset, t
     assert not out.exists()
 
 
-def _gone(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-    except FileNotFoundError:
-        return True
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
-
-
-@pytest.mark.slow
-@LINUX_PROC
-@pytest.mark.skipif(not Path(f"/proc/self/task/{os.getpid()}/children").exists(),
-                    reason="needs /proc/PID/task/TID/children")
-def test_the_workers_of_a_build_killed_9_die_with_it(tmp_path):
-    parent = subprocess.Popen([sys.executable, str(ROOT / "data" / "build_dataset.py"),
-                               "--progress", "false", "--workers", "2",
-                               "--out", str(tmp_path / "o")],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT,
-                              env=ENV)
-    workers: list[int] = []
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and parent.poll() is None and len(workers) < 2:
-            workers = _children(parent.pid)
-            time.sleep(0.1)
-        assert parent.poll() is None and workers, "the build started no worker to kill"
-        time.sleep(1.0)  # the workers at work (and blocked on the pool's pipe)
-    finally:
-        parent.send_signal(signal.SIGKILL)
-        parent.wait()
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and not all(_gone(p) for p in workers):
-        time.sleep(0.1)
-    left = [p for p in workers if not _gone(p)]
-    for p in left:  # never leave them behind, even when the test fails
-        os.kill(p, signal.SIGKILL)
-    assert not left, f"workers {left} outlived their killed build"
+# The workers of a build killed with kill -9 die with it:
+# tests/data/test_builder.py::test_a_killed_build_leaves_no_worker_behind.
 
 
 # -- numbers ------------------------------------------------------------------------------------

@@ -5,22 +5,16 @@ of TrainingDefaults over Hugging Face's TrainingArguments."""
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import assert_loads_none_of
 from dt.train.settings import ModelArguments, TrainingDefaults
 
 
 def test_the_module_loads_only_the_standard_library():
-    code = ("import sys, dt.train.settings; "
-            "bad = sorted(m for m in ('torch', 'transformers', 'numpy', 'rdkit', 'accelerate') "
-            "if m in sys.modules); assert not bad, bad")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_loads_none_of("import dt.train.settings",
+                         ("torch", "transformers", "numpy", "rdkit", "accelerate"))
 
 
 def test_every_setting_has_help_and_the_default_model_is_buildable():

@@ -14,6 +14,7 @@ from typing import Literal
 import pytest
 
 from tests.conftest import ROOT
+from tests.processes import assert_gone, children
 from dt.utils.cli import run
 from dt.utils.parser import Parser
 
@@ -60,14 +61,6 @@ def test_ctrl_c_is_one_line_and_exit_130(capsys):
     assert capsys.readouterr().err == "interrupted: nothing written\n"
 
 
-def _children(pid: int) -> list[int]:
-    try:
-        text = open(f"/proc/{pid}/task/{pid}/children").read()
-    except OSError:
-        return []
-    return [int(c) for c in text.split()]
-
-
 @pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="needs Linux's /proc")
 def test_sigterm_during_a_build_cleans_up_like_ctrl_c(tmp_path):
     """kill PID while build_dataset.py works: one line, exit 143, no temporary directory and
@@ -79,18 +72,16 @@ def test_sigterm_during_a_build_cleans_up_like_ctrl_c(tmp_path):
                             text=True, cwd=tmp_path)
     deadline = time.time() + 120
     while time.time() < deadline and not (list(tmp_path.glob(".o.tmp-*"))
-                                          and len(_children(proc.pid)) >= 2):
+                                          and len(children(proc.pid)) >= 2):
         time.sleep(0.2)  # until the build has its temporary directory and its workers
-    workers = _children(proc.pid)
+    workers = children(proc.pid)
     assert workers and proc.poll() is None, "the build ended before it could be signalled"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143
     assert err.strip().count("\n") == 0 and "Traceback" not in err and "interrupted" in err
     assert not out.exists() and not list(tmp_path.glob(".o.*"))
-    time.sleep(1.0)
-    assert not [w for w in workers if os.path.exists(f"/proc/{w}") and
-                open(f"/proc/{w}/stat").read().split()[2] != "Z"]
+    assert_gone(workers, "a terminated build", timeout=1)
 
 
 @dataclasses.dataclass

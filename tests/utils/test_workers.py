@@ -7,12 +7,12 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
 
 from dt.utils.workers import chunked
+from tests.processes import assert_gone, gone
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -59,15 +59,6 @@ else:
 """
 
 
-def _gone(pid: int) -> bool:
-    """True when ``pid`` no longer runs (absent, or a zombie nobody reaped yet)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-    except FileNotFoundError:
-        return True
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("kind", ["pool_map", "WorkerPool"])
 @pytest.mark.parametrize("started_from", ["main", "thread"])
@@ -78,17 +69,11 @@ def test_workers_die_with_a_killed_parent(kind, started_from):
     try:
         pids = [int(p) for p in parent.stdout.readline().split()]
         assert len(pids) >= 1 and parent.pid not in pids
-        assert not any(_gone(p) for p in pids)
+        assert not any(gone(p) for p in pids)
     finally:
         parent.send_signal(signal.SIGKILL)
         parent.wait()
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and not all(_gone(p) for p in pids):
-        time.sleep(0.1)
-    left = [p for p in pids if not _gone(p)]
-    for p in left:  # never leave them behind, even when the test fails
-        os.kill(p, signal.SIGKILL)
-    assert not left, f"workers {left} outlived their killed parent"
+    assert_gone(pids, "their killed parent")
 
 
 # -- the pool's map: order, failures, worker counts ------------------------------------------
@@ -206,13 +191,7 @@ def test_ctrl_c_stops_a_map_and_its_workers():
             proc.kill()
             proc.wait()
     assert proc.returncode == 130 and "interrupted" in rest
-    deadline = time.monotonic() + 2
-    while time.monotonic() < deadline and not all(_gone(p) for p in pids):
-        time.sleep(0.05)
-    left = [p for p in pids if not _gone(p)]
-    for p in left:
-        os.kill(p, signal.SIGKILL)
-    assert not left, f"workers {left} outlived an interrupted map"
+    assert_gone(pids, "an interrupted map", timeout=2)
 
 
 # Tasks and results far larger than a pipe's buffers, many sent before any is read: a worker
