@@ -17,19 +17,21 @@ the result into the settings a rollout runs with. The screen (``rerank`` above 1
 candidates at max(calibrated temperature, ``screen_temperature``) and, for a guided model, at
 guidance ``screen_guidance``, unless the temperature or guidance is given.
 
-Imports only the standard library (and :mod:`dt.utils.files`): ``generate.py --help`` reads
+Imports only the standard library (and :mod:`dt.utils`' light modules): ``generate.py --help`` reads
 this class before torch or RDKit load.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 import typing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+from dt.utils.files import read_json, write_text_atomic
+from dt.utils.parser import closest
 
 GENERATION_CONFIG = "generation_config.json"  # beside a checkpoint's config.json
 
@@ -204,16 +206,12 @@ class GenerationConfig:
     @classmethod
     def from_file(cls, path: str | Path) -> GenerationConfig:
         """:meth:`from_dict` of a JSON file; ConfigError (one line) if it cannot be read."""
-        try:
-            data = json.loads(Path(path).read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, ValueError) as err:
-            raise ConfigError(f"cannot read {path}: {str(err).splitlines()[0]}") from None
-        return cls.from_dict(data)
+        return cls.from_dict(read_json(path, ConfigError))
 
 
 def _unknown(key: str, names: list[str]) -> str:
-    close = difflib.get_close_matches(key, names, n=1)
-    return f"no setting {key!r}" + (f" (did you mean {close[0]}?)" if close else "")
+    close = closest(key, names)
+    return f"no setting {key!r}" + (f" (did you mean {close}?)" if close else "")
 
 
 def _checked(name: str, value: Any, kind: Any) -> Any:
@@ -260,7 +258,6 @@ def model_file(metadata: dict, max_length: int) -> dict:
 
 def save_model_file(directory: str | Path, metadata: dict, max_length: int) -> Path:
     """Write :func:`model_file` to ``directory/generation_config.json`` (atomically)."""
-    from dt.utils.files import write_text_atomic
 
     path = Path(directory) / GENERATION_CONFIG
     write_text_atomic(path, json.dumps(model_file(metadata, max_length), indent=2) + "\n")
@@ -274,12 +271,7 @@ def read_model_file(directory: str | Path) -> dict | None:
     path = Path(directory) / GENERATION_CONFIG
     if not path.is_file():
         return None
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as err:
-        raise ConfigError(f"cannot read {path}: {str(err).splitlines()[0]}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path} is not a JSON object")
+    data = read_json(path, ConfigError)
     other = [k for k in data if k not in (*MODEL_FIELDS, CALIBRATED, RECORDED)]
     if other:
         raise ConfigError(f"{path} sets {other[0]!r}: a checkpoint's file holds its "

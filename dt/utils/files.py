@@ -40,6 +40,21 @@ def write_atomic(path: str | os.PathLike, write: Callable[[str], object]) -> Non
             os.unlink(tmp)
 
 
+def read_json(path: str | os.PathLike, error: Callable[[str], Exception] = ValueError,
+              what: str | None = None) -> dict:
+    """The JSON object in ``path``; ``error`` (one line: "cannot read PATH: why", or "PATH is
+    not a JSON object") raised for a file that is missing, unreadable, not JSON or not an
+    object. ``what`` names the file in the message (default: its path)."""
+    name = what or str(path)
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise error(f"cannot read {name}: {str(err).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise error(f"{name} is not a JSON object")
+    return data
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`write_atomic`)."""
     write_atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
@@ -128,12 +143,7 @@ def read_config_and_tensors(directory: str | os.PathLike, config_name: str, weig
     for p in (cfg_path, weights):
         if not p.is_file():
             raise error(f"{what} {d} lacks {p.name}")
-    try:
-        config = json.loads(cfg_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as err:
-        raise error(f"cannot read {cfg_path}: {str(err).splitlines()[0]}") from None
-    if not isinstance(config, dict):
-        raise error(f"{cfg_path} is not a JSON object")
+    config = read_json(cfg_path, error)
     digest = config.get("weights_blake2b")
     if digest is not None and digest != file_digest(weights):
         raise error(f"{weights} is corrupted: its digest differs from the one {config_name} "

@@ -10,7 +10,8 @@ A misspelt or unknown flag is one line naming the closest valid one, exit code 2
 ``scripts/cli_docs.py`` writes to docs/cli.md; scripts answer all three before their heavy
 imports (:func:`answer_early`).
 
-Imports only the standard library, so that ``--help`` and a bad flag are answered at once.
+Imports only the standard library (and dt.utils.files and dt.utils.progress, which import
+nothing else), so that ``--help`` and a bad flag are answered at once.
 """
 
 from __future__ import annotations
@@ -19,15 +20,14 @@ import argparse
 import dataclasses
 import difflib
 import enum
-import json
 import re
 import sys
 import types
 import typing
 from collections.abc import Callable, Collection, Sequence
-from pathlib import Path
 from typing import Any, NoReturn
 
+from dt.utils.files import read_json
 from dt.utils.progress import set_progress
 
 
@@ -51,6 +51,13 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 _NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
+def closest(name: str, names: Sequence[str]) -> str | None:
+    """The one of ``names`` closest to a misspelt ``name`` (difflib's ratio at least 0.6), or
+    None: every "did you mean" of the command lines and settings files."""
+    close = difflib.get_close_matches(name, list(names), n=1, cutoff=0.6)
+    return close[0] if close else None
 
 
 def parse_bool(text: str | bool) -> bool:
@@ -325,10 +332,9 @@ class Parser:
         if flag is None:
             return f"unexpected argument {extra[0]!r} (see --help)"
         name = flag.split("=", 1)[0]
-        close = difflib.get_close_matches(name.replace("-", "_").replace("__", "--", 1),
-                                          self.option_names(), n=1, cutoff=0.6)
+        close = closest(name.replace("-", "_").replace("__", "--", 1), self.option_names())
         return (f"unrecognized argument {name} "
-                + (f"(did you mean {close[0]}?)" if close else "(see --help)"))
+                + (f"(did you mean {close}?)" if close else "(see --help)"))
 
     def parse(self, argv: Sequence[str] | None = None, tolerate: Collection[str] = ()) -> tuple:
         """The settings of ``argv`` (default ``sys.argv[1:]``): one instance per group.
@@ -368,21 +374,16 @@ class Parser:
     def _read_config(self, path: str) -> dict:
         """The ``--config`` file's settings as field values; UsageError (one line) if it
         cannot be read or names something that is no setting."""
-        try:
-            data = json.loads(Path(path).read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, ValueError) as err:
-            raise UsageError(f"cannot read {CONFIG} {path}: {str(err).splitlines()[0]}") from None
+        data = read_json(path, UsageError, what=f"{CONFIG} {path}")
         try:
             if hasattr(self.config, "from_dict"):
                 return dataclasses.asdict(self.config.from_dict(data))
-            if not isinstance(data, dict):
-                raise ValueError("not a JSON object")
             names = [f.name for f in dataclasses.fields(self.config)]
             bad = [k for k in data if k not in names]
             if bad:
-                close = difflib.get_close_matches(bad[0], names, n=1)
+                close = closest(bad[0], names)
                 raise ValueError(f"no setting {bad[0]!r}"
-                                 + (f" (did you mean {close[0]}?)" if close else ""))
+                                 + (f" (did you mean {close}?)" if close else ""))
             return dict(data)
         except (ValueError, TypeError) as err:
             raise UsageError(f"{CONFIG} {path}: {err}") from None
@@ -472,9 +473,9 @@ class Commands:
             raise UsageError(f"give a command: {names} (--help explains each)")
         name = argv[0]
         if name not in self.commands:
-            close = difflib.get_close_matches(name, list(self.commands), n=1)
+            close = closest(name, list(self.commands))
             raise UsageError(f"unknown command {name!r}"
-                             + (f" (did you mean {close[0]}?)" if close else f"; choose {names}"))
+                             + (f" (did you mean {close}?)" if close else f"; choose {names}"))
         return name, self.parser(name).parse(argv[1:])
 
     def markdown(self, level: int = 2) -> str:
