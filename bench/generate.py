@@ -34,7 +34,8 @@ from tqdm.auto import tqdm  # noqa: E402
 from dt.utils.cli import bar_options, machine_line  # noqa: E402
 from dt.mdp.scorer import Scorer  # noqa: E402
 from dt.generate.policy import Policy  # noqa: E402
-from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
+from dt.generate.config import GenerationConfig  # noqa: E402
+from dt.generate.rollout import rollout  # noqa: E402
 
 
 @torch.no_grad()
@@ -94,10 +95,10 @@ def end_to_end(policy: Policy, batch: int, target: np.ndarray, seed: int, repeat
     scorer of ``workers`` processes (0: in this process). Each repeat times one of each back
     to back, with fresh (empty) scoring caches and the workers already started, so that the
     ratio is taken under the same machine load; the median ratio is reported."""
-    cfg = SamplingConfig(batch_size=batch, seed=seed)
+    cfg = GenerationConfig(batch_size=batch, seed=seed)
     targets = np.tile(target, (batch, 1))
     with Scorer(policy.objectives, workers=workers) as warm:  # first-call costs of torch, RDKit
-        rollout(policy, np.tile(target, (8, 1)), SamplingConfig(batch_size=8, seed=seed + 1), warm)
+        rollout(policy, np.tile(target, (8, 1)), GenerationConfig(batch_size=8, seed=seed + 1), warm)
     t_e2e, t_score, mols = [], [], None
     for _ in range(repeats):
         with Scorer(policy.objectives, workers=workers) as scorer:

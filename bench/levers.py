@@ -46,7 +46,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 from dt.chem import metrics# noqa: E402
-from dt.generate.calibration import CALIBRATION_MOLECULES, calibrate_on_data  # noqa: E402
+from dt.generate.calibration import calibrate_on_data  # noqa: E402
+from dt.generate.config import CALIBRATION_MOLECULES  # noqa: E402
 from dt.chem.molecules import to_mol  # noqa: E402
 from dt.utils.cli import machine_line  # noqa: E402
 from dt.data.corpus import sample_smiles  # noqa: E402
@@ -54,7 +55,8 @@ from dt.utils.files import write_text_atomic  # noqa: E402
 from dt.chem.scores import LOWER_IS_BETTER  # noqa: E402
 from dt.train.prior import DEFAULT_PRIOR  # noqa: E402
 from dt.generate.policy import Policy  # noqa: E402
-from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
+from dt.generate.config import GenerationConfig  # noqa: E402
+from dt.generate.rollout import rollout  # noqa: E402
 from dt.mdp.scorer import Scorer, default_workers  # noqa: E402
 from dt.data.dataset import load_trajectories  # noqa: E402
 from dt.train.trainer import DTTrainingArguments, ModelArguments, train  # noqa: E402
@@ -223,17 +225,17 @@ def main(argv=None) -> int:
         policy = Policy.load(model_dir)
         sampling = policy.metadata.get("sampling", {})
         train_info.update(temperature=sampling.get("temperature"), guidance=sampling.get("guidance"))
-        variants: dict[str, tuple[SamplingConfig, object]] = {
-            "default": (SamplingConfig(seed=args.seed), None)}
+        variants: dict[str, tuple[GenerationConfig, object]] = {
+            "default": (GenerationConfig(seed=args.seed), None)}
         if policy.model.has_null_return:
             for w in (0.0, 1.0, 2.0, 4.0):
-                variants[f"w={w:g}"] = (SamplingConfig(seed=args.seed, guidance=w), None)
+                variants[f"w={w:g}"] = (GenerationConfig(seed=args.seed, guidance=w), None)
         if policy.target_map is not None:
-            variants["no target map"] = (SamplingConfig(seed=args.seed, target_map=False), None)
-        variants["filters pains,brenk"] = (SamplingConfig(seed=args.seed),
+            variants["no target map"] = (GenerationConfig(seed=args.seed, target_map=False), None)
+        variants["filters pains,brenk"] = (GenerationConfig(seed=args.seed),
                                            lambda r: metrics.passes_filters(to_mol(r.smiles)))
         if policy.grammar.ring_sizes:  # the same check as generate.py --filters rings
-            variants["filters rings"] = (SamplingConfig(seed=args.seed),
+            variants["filters rings"] = (GenerationConfig(seed=args.seed),
                                          lambda r: not policy.limits.foreign_rings(r.smiles))
         if args.variants != "all":
             wanted = {v.strip() for v in args.variants.split(",")}

@@ -361,7 +361,8 @@ def run_dt_offline(model_dir: Path, budget: int, seed: int) -> tuple[list, dict]
     from dt.online.env import Oracle
     from dt.online.odt import Args as OdtArgs, BudgetSpent, OracleScorer, target_returns
     from dt.generate.policy import Policy
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
 
     policy = Policy.load(str(model_dir))
     oracle = Oracle(policy.objectives)
@@ -374,7 +375,7 @@ def run_dt_offline(model_dir: Path, budget: int, seed: int) -> tuple[list, dict]
     with torch.random.fork_rng(devices=[]), one_thread():
         while not meter.budget.spent(oracle.calls, meter.env_steps):
             seed_i = int(np.random.SeedSequence([seed, i]).generate_state(1)[0] & 0x7FFFFFFF)
-            cfg = SamplingConfig(temperature=DT_TEMPERATURE, batch_size=DT_ROLLOUTS, seed=seed_i)
+            cfg = GenerationConfig(temperature=DT_TEMPERATURE, batch_size=DT_ROLLOUTS, seed=seed_i)
             try:
                 outs = rollout(policy, np.tile(target, (DT_ROLLOUTS, 1)), cfg, scorer)
             except BudgetSpent:

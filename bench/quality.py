@@ -47,7 +47,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.append(str(Path(__file__).resolve().parent))  # quality_cache, also when imported
 
-from dt.generate.calibration import CALIBRATION_MOLECULES  # noqa: E402
+from dt.generate.config import CALIBRATION_MOLECULES  # noqa: E402
 from dt.utils.cli import machine_info  # noqa: E402
 from dt.generate.evaluation import SCREENED  # noqa: E402
 from dt.generate.report import (MOLGPT, PROJECT_TARGETS, fmt, summary_table, targets_markdown,  # noqa: E402

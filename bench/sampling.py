@@ -48,9 +48,10 @@ from dt.generate.evaluation import (TOLERANCE, data_at_targets, evaluate_set,  #
 from dt.utils.files import write_text_atomic  # noqa: E402
 from dt.generate.policy import Policy  # noqa: E402
 from dt.generate.report import fmt, json_safe, markdown  # noqa: E402
-from dt.generate.rollout import (DEFAULT_PREFERENCES, DEFAULT_SCREEN_DRAWS,  # noqa: E402
-                         DEFAULT_SCREEN_TOLERANCE, DEFAULT_SCREEN_UNCERTAINTY,
-                         SamplingConfig, sampling_at)
+from dt.generate.config import GenerationConfig  # noqa: E402
+from dt.generate.config import (DEFAULT_PREFERENCES, DEFAULT_SCREEN_DRAWS,  # noqa: E402
+                                DEFAULT_SCREEN_TOLERANCE, DEFAULT_SCREEN_UNCERTAINTY)
+from dt.generate.rollout import sampling_at  # noqa: E402
 from dt.mdp.scorer import Scorer, default_workers  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -155,7 +156,7 @@ def main(argv=None) -> int:
                       **({"temperature": t} if t is not None else {}),
                       **({"guidance": w} if w is not None else {})}
                 # "-": the model's calibrated value, or with the screen the screen's default
-                t, w = sampling_at(policy, SamplingConfig(**kw))
+                t, w = sampling_at(policy, GenerationConfig(**kw))
                 r = run_policy(policy, targets, scorer, args.seed, **kw)
                 m = evaluate_set(r["smiles"], r["achieved"], names, signs, targets=targets,
                                  stopped=r["stopped"], training=training, reference=reference,

@@ -49,8 +49,8 @@ from dt.utils.files import write_text_atomic  # noqa: E402
 from dt.surrogates.kernel import KernelConfig  # noqa: E402
 from dt.generate.policy import Policy  # noqa: E402
 from dt.generate.report import fmt, json_safe, markdown  # noqa: E402
-from dt.generate.rollout import (DEFAULT_RERANK, Rollout, SamplingConfig, rollout,  # noqa: E402
-                         sampling_at, screen)
+from dt.generate.config import GenerationConfig  # noqa: E402
+from dt.generate.rollout import DEFAULT_RERANK, Rollout, rollout, sampling_at, screen  # noqa: E402
 from dt.mdp.scorer import Scorer, default_workers  # noqa: E402
 from dt.surrogates.surrogate import fit_for_screen, r2_text  # noqa: E402
 
@@ -157,7 +157,7 @@ def main(argv=None) -> int:
     levels, how = target_levels(data, args.targets, args.seed)
     targets = np.repeat(levels, args.per_target, axis=0)  # [N, K]
     n = len(targets)
-    t, w = sampling_at(policy, SamplingConfig(rerank=args.k, seed=args.seed))
+    t, w = sampling_at(policy, GenerationConfig(rerank=args.k, seed=args.seed))
     print(f"{args.model}: {n} requests ({how}), {args.pool} candidates each at T {t:g}, "
           f"w {fmt(w)}", flush=True)
     tolerance = {m: TOLERANCE.get(m, math.nan) for m in names}
@@ -165,7 +165,7 @@ def main(argv=None) -> int:
     try:
         with Scorer(policy.objectives, workers=default_workers()) as scorer:
             pool = rollout(policy, np.repeat(targets, args.pool, axis=0),
-                           SamplingConfig(seed=args.seed, temperature=t, guidance=w), scorer,
+                           GenerationConfig(seed=args.seed, temperature=t, guidance=w), scorer,
                            progress=True)
     except ValueError as err:  # SamplingError, ScoringError
         print(f"error: {err}", file=sys.stderr)
@@ -177,9 +177,9 @@ def main(argv=None) -> int:
         print(f"{name}: the surrogate's mean |error| on the pool by quarter of its spread, "
               f"lowest first: " + " / ".join(f"{e:.3g} (sd up to {top:.3g})"
                                              for e, top in zip(q["mae"], q["upper"])))
-    draws = ([(f"k {m}", SamplingConfig(rerank=m, screen_draws=1))
+    draws = ([(f"k {m}", GenerationConfig(rerank=m, screen_draws=1))
               for m in range(args.k, args.pool + 1, args.k)]
-             + [(f"tol {t:g}", SamplingConfig(rerank=args.k, screen_tolerance=t,
+             + [(f"tol {t:g}", GenerationConfig(rerank=args.k, screen_tolerance=t,
                                               screen_draws=args.pool // args.k))
                 for t in tolerances])
     settings = [(f"{label} u {u:g}", replace(cfg, screen_uncertainty=u))

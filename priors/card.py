@@ -42,7 +42,8 @@ from dt.chem.metrics import (drift_profile, fcd, internal_diversity, novelty, un
 from dt.chem.metrics import spearman  # noqa: E402
 from dt.mdp.objectives import ObjectiveSet  # noqa: E402
 from dt.generate.policy import Policy  # noqa: E402
-from dt.generate.rollout import SamplingConfig, rollout  # noqa: E402
+from dt.generate.config import GenerationConfig  # noqa: E402
+from dt.generate.rollout import rollout  # noqa: E402
 from dt.mdp.scorer import Scorer  # noqa: E402
 from dt.data.corpus import read_smiles, sample_smiles  # noqa: E402
 from dt.utils.workers import pool_map  # noqa: E402
@@ -84,7 +85,7 @@ def conditioning(prior: Policy, uncond: np.ndarray, per_target: int, seed: int) 
         policy = prior.restricted([name])
         with Scorer(policy.objectives) as scorer:
             res = rollout(policy, np.repeat(targets, per_target)[:, None],
-                          SamplingConfig(seed=seed, temperature=1.0, guidance=1.0), scorer,
+                          GenerationConfig(seed=seed, temperature=1.0, guidance=1.0), scorer,
                           progress=True)
         got = np.array([r.achieved[0] for r in res])
         want = np.repeat(targets, per_target)
@@ -287,7 +288,7 @@ def main(argv=None) -> int:
     # a conditional prior samples unconditionally through its null return (w = 0)
     policy = loaded.restricted(names[:1]) if names else loaded
     targets = np.zeros((args.num, len(names[:1])))
-    cfg = SamplingConfig(seed=args.seed, guidance=0.0 if names else None)
+    cfg = GenerationConfig(seed=args.seed, guidance=0.0 if names else None)
     t0 = time.perf_counter()
     with Scorer(policy.objectives) as scorer:
         res = rollout(policy, targets, cfg, scorer, progress=True)

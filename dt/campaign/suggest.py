@@ -99,7 +99,7 @@ def new_batch(wb: WorkbenchDir, policy, tgt: np.ndarray, n: int, oversample: int
     from dt.data.dataset import load_training_molecules
     from dt.generate.outputs import compound_rows
     from dt.generate.policy import SamplingError
-    from dt.generate.rollout import SamplingConfig
+    from dt.generate.config import GenerationConfig
     from dt.generate.selection import Acceptance, draw
     from dt.mdp.scorer import Scorer, ScoringError
 
@@ -111,7 +111,7 @@ def new_batch(wb: WorkbenchDir, policy, tgt: np.ndarray, n: int, oversample: int
         accept = Acceptance(policy, filters=filters,
                             training=load_training_molecules(wb.model_dir))
         for attempt in range(3):  # more draws when too few new molecules come out
-            cfg = SamplingConfig(seed=seed + 104_729 * attempt, batch_size=256)
+            cfg = GenerationConfig(seed=seed + 104_729 * attempt, batch_size=256)
             results, _, _ = draw(policy, tgt, n * oversample, cfg, scorer, accept,
                                  progress=progress)
             for r in results:

@@ -205,12 +205,12 @@ def calibration_mad(model_dir: str | Path, targets: np.ndarray, seed: int) -> fl
     default sampling), in return sds: :func:`dt.generate.calibration.calibration_error`."""
     from dt.generate.calibration import calibration_error
     from dt.generate.policy import Policy
-    from dt.generate.rollout import SamplingConfig
+    from dt.generate.config import GenerationConfig
     from dt.mdp.scorer import Scorer
 
     policy = Policy.load(model_dir)
     with Scorer(policy.objectives) as scorer:
-        return calibration_error(policy, targets, SamplingConfig(seed=seed), scorer)
+        return calibration_error(policy, targets, GenerationConfig(seed=seed), scorer)
 
 
 def _copy_model(src: Path, dst: Path) -> None:

@@ -167,8 +167,8 @@ def prior_grammar(init_from: str, objectives: int) -> dict | None:
 def prior_misfits(smiles: list[str], grammar: dict | None) -> tuple[list[str], set[str]]:
     """The molecules whose SELFIES, as the build will write them
     (``dt.data.builder.encode_molecule``), use a token the prior's ``grammar`` (None: no
-    prior) lacks or use it in a role the prior never saw it in, and those tokens. A build that kept one of them would not fit the prior, and training would
-    start from scratch."""
+    prior) lacks or use it in a role the prior never saw it in, and those tokens. A build that
+    kept one of them would not fit the prior, and training would start from scratch."""
     from dt.data.builder import encode_molecule
     from dt.mdp.grammar import GrammarError
     from dt.mdp.tokens import token_roles

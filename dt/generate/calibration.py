@@ -29,19 +29,14 @@ from dt.generate.evaluation import data_at_targets, sampled_targets, target_swee
 from dt.utils.files import write_text_atomic
 from dt.generate.policy import CALIBRATION_FINISHED, CALIBRATION_STARTED, Policy
 from dt.generate.report import PROJECT_TARGETS
-from dt.generate.rollout import Rollout, SamplingConfig, rollout
+from dt.generate.config import GenerationConfig
+from dt.generate.rollout import Rollout, rollout
 from dt.mdp.scorer import Scorer, default_workers
 from dt.generate.target_map import fit_target_map
 from dt.utils.cli import bar_options
 
 TEMPERATURES = (0.5, 0.7, 1.0)
 GUIDANCE_WEIGHTS = (1.0, 2.0, 4.0)
-# Calibration targets (calibration_targets) by default (train.py, tune.py and the
-# benchmarks). 64 targets drawn from validation molecules made the choice noise: on the
-# 100k-molecule QED model five draws chose three different (T, w); 256 evenly spaced targets chose the setting the
-# 336-compound sweep ranks first in five of five (docs/levers.md), for about 3x the time
-# (19-25 s against 6-7 s on that model, 2-vCPU machine).
-CALIBRATION_MOLECULES = 256
 # A target map is kept when it lowers the calibration error by more than this many standard
 # errors of the paired per-target differences: a one-sided test at 5%. With one rollout per
 # target the test has little power; the logP model of docs/levers.md, whose map lowered MAD
@@ -108,7 +103,7 @@ def _errors(policy: Policy, res: Sequence[Rollout], targets: np.ndarray) -> np.n
     return np.abs(ach - targets)[:, computed] / scale[computed]
 
 
-def calibration_errors(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
+def calibration_errors(policy: Policy, targets: np.ndarray, cfg: GenerationConfig,
                        scorer: Scorer) -> np.ndarray:
     """[N, Kc] |achieved - target| of one rollout per target row, for the computed objectives
     (a measured one is not observed at generation), each in units of its return scale (NaN:
@@ -122,14 +117,14 @@ def _nanmean(x: np.ndarray, axis=None):
         return np.nanmean(x, axis=axis)
 
 
-def calibration_error(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
+def calibration_error(policy: Policy, targets: np.ndarray, cfg: GenerationConfig,
                       scorer: Scorer) -> float:
     """Mean absolute error between target and achieved (:func:`calibration_errors`),
     averaged over the computed objectives and the targets (NaN scores skipped)."""
     return float(_nanmean(calibration_errors(policy, targets, cfg, scorer)))
 
 
-def sweep_point(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
+def sweep_point(policy: Policy, targets: np.ndarray, cfg: GenerationConfig, scorer: Scorer,
                 reference: dict | None = None) -> tuple[float, dict]:
     """One setting of a calibration sweep: (calibration error as :func:`calibration_error`,
     :func:`realism_checks` of the same rollouts against ``reference``)."""
@@ -170,7 +165,7 @@ def calibrate_grid(policy: Policy, targets: np.ndarray, temperatures=TEMPERATURE
 
     def measure(t: float) -> None:
         for w in weights:
-            points[(t, w)] = sweep_point(policy, targets, SamplingConfig(
+            points[(t, w)] = sweep_point(policy, targets, GenerationConfig(
                 temperature=t, seed=seed, guidance=w, target_map=False), scorer, reference)
             if bar is not None:
                 bar.update(len(targets))
@@ -264,7 +259,7 @@ def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
     error or None}. ``bar``, if given, advances by the rollouts (len(grid) + 2 len(targets);
     its total shrinks by the last two when no map is fitted)."""
     scorer = scorer or Scorer(policy.objectives)
-    cfg = SamplingConfig(temperature=temperature, seed=seed + 1, guidance=guidance,
+    cfg = GenerationConfig(temperature=temperature, seed=seed + 1, guidance=guidance,
                          target_map=False)
     res = rollout(policy, grid, cfg, scorer)
     if bar is not None:
@@ -281,7 +276,7 @@ def calibrate_target_map(policy: Policy, grid: np.ndarray, targets: np.ndarray,
         return out
     sampling = {**policy.metadata.get("sampling", {}), "target_map": fitted.to_json()}
     mapped = replace(policy, metadata={**policy.metadata, "sampling": sampling})
-    cfg = SamplingConfig(temperature=temperature, seed=seed, guidance=guidance)
+    cfg = GenerationConfig(temperature=temperature, seed=seed, guidance=guidance)
     off = calibration_errors(policy, targets, replace(cfg, target_map=False), scorer)  # [N, Kc]
     if bar is not None:
         bar.update(len(targets))
@@ -362,10 +357,10 @@ def calibrate_checkpoint(path: str | Path, targets: np.ndarray,
     error on them; a prior, K = 0, skips both). ``grid`` [M, K] (:func:`map_grid`) fits a
     target map, saved when it lowers the error significantly (:func:`calibrate_target_map`);
     without a grid, or when it does not, the checkpoint has none (a map saved before belongs
-    to the old temperature and guidance, and is dropped). ``reference`` (:func:`realism_reference`) is what real
-    molecules give at the targets, for the realism checks (None: uniqueness only). Returns
-    {"temperature": sweep, "guidance": sweep or None, "target_map": result or None,
-    "reference": reference, "seconds": wall time}; the time is also saved as
+    to the old temperature and guidance, and is dropped). ``reference``
+    (:func:`realism_reference`) is what real molecules give at the targets, for the realism
+    checks (None: uniqueness only). Returns {"temperature": sweep, "guidance": sweep or None,
+    "target_map": result or None, "reference": reference, "seconds": wall time}; the time is also saved as
     ``metadata.stage_seconds.calibration``. A progress bar counts the rollouts
     (``dt.utils.cli.bar_options``).
     """

@@ -36,14 +36,15 @@ from dt.utils.parser import closest
 GENERATION_CONFIG = "generation_config.json"  # beside a checkpoint's config.json
 
 DEFAULT_PREFERENCES = "limits,novel"  # the screen's (dt.data.limits)
-DEFAULT_RERANK = 8  # generate.py's screen. With the kernel surrogate, k 8 met 30 of the quality
-# benchmark's 34 targets where k 4 met 25, for 1.44x the main job's generation time
-DEFAULT_SCREEN_TOLERANCE = 0.3  # training sd; with 4 draws at most
+# The screen's defaults, each chosen by its study in docs/screen.md: k candidates a compound
+# (more meet more targets, for proportionally more rollouts), further draws where the kept
+# one is predicted far (in training sd), and the surrogate's uncertainty left out of the
+# choice (weighing it calibrates better where the surrogate is weak but prefers the simple
+# molecules the training set covers densely, against the realism the project asks for).
+DEFAULT_RERANK = 8
+DEFAULT_SCREEN_TOLERANCE = 0.3
 DEFAULT_SCREEN_DRAWS = 4
-DEFAULT_SCREEN_UNCERTAINTY = 0.0  # off: weighing the spread calibrates better where the
-# surrogate is weak (sa MAD 0.134 -> 0.111 at 0.5 on one pool of candidates) but prefers the
-# simple molecules the training set covers densely (the main job's SA 2.41 -> 2.19, training
-# molecules 2.43)
+DEFAULT_SCREEN_UNCERTAINTY = 0.0
 # The screen's candidates are drawn hotter and unguided unless --temperature / --guidance say
 # otherwise: the calibration sharpens the policy so that one rollout meets its target, and the
 # screen does that by choice, so its candidates are better drawn nearer the model's own
@@ -52,7 +53,10 @@ DEFAULT_SCREEN_TEMPERATURE = 0.7
 DEFAULT_SCREEN_GUIDANCE = 1.0
 UNCALIBRATED_TEMPERATURE = 1.0  # a checkpoint that records no temperature samples its own
 # distribution
-CALIBRATION_MOLECULES = 256  # train.py's default --calibrate_rollouts (= dt.generate.calibration's)
+# Calibration targets by default (train.py, tune.py, the benchmarks): evenly spaced ones, as
+# many as choose the same (T, w) from draw to draw; fewer drawn at random made the choice
+# noise (docs/levers.md, "Calibration targets").
+CALIBRATION_MOLECULES = 256
 
 # The fields the checkpoint decides (None in a GenerationConfig: "the model's").
 MODEL_FIELDS = ("temperature", "guidance", "max_steps")

@@ -49,7 +49,8 @@ from dt.chem import metrics
 from dt.chem.molecules import canonical_smiles
 from dt.mdp.objectives import ObjectiveSet
 from dt.generate.policy import Policy
-from dt.generate.rollout import SamplingConfig, rollout, sampling_at
+from dt.generate.config import GenerationConfig
+from dt.generate.rollout import rollout, sampling_at
 # re-exported: the targets were this module's, and callers import them from here
 from dt.generate.targets import (EXTRAPOLATE_FRACTION, extrapolation_target,  # noqa: F401
                                  sampled_targets, target_levels, target_sweep)
@@ -79,12 +80,12 @@ Log = Callable[[str], None]
 def run_policy(policy: Policy, targets: np.ndarray, scorer: Scorer, seed: int,
                progress: bool = False, **cfg_kw) -> dict:
     """One unfiltered rollout per row of ``targets`` [N, K]; ``cfg_kw`` are
-    :class:`SamplingConfig` fields (closed_loop, uniform, max_steps, ...). Returns {"smiles"
+    :class:`GenerationConfig` fields (closed_loop, uniform, max_steps, ...). Returns {"smiles"
     [N] ("" where invalid), "achieved" [N, K], "stopped" [N] bool, "candidates" [N] (the
     rollouts each compound's screen drew; 1 without it), "seconds"}. Raises what
     :func:`dt.generate.rollout.rollout` raises."""
     t0 = time.perf_counter()
-    res = rollout(policy, targets, SamplingConfig(seed=seed, **cfg_kw), scorer, progress=progress)
+    res = rollout(policy, targets, GenerationConfig(seed=seed, **cfg_kw), scorer, progress=progress)
     return {"smiles": [r.smiles for r in res],
             "achieved": np.stack([r.achieved for r in res]).astype(np.float64),
             "stopped": np.array([r.stopped for r in res]),
@@ -373,7 +374,7 @@ def evaluate_policies(data: LoadedData, policy: Policy, bc_policy: Policy | None
                 if log:
                     log(f"  {line}")
             runs[SCREENED] = run_policy(policy, targets, scorer, seed, progress, rerank=rerank)
-            t, w = sampling_at(policy, SamplingConfig(rerank=rerank))
+            t, w = sampling_at(policy, GenerationConfig(rerank=rerank))
             screen = {"temperature": t, "guidance": w,
                       "rollouts_a_compound": float(np.mean(runs[SCREENED]["candidates"]))}
             if log:

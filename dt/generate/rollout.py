@@ -69,9 +69,6 @@ from dt.mdp.scorer import Scorer, available_cores
 from dt.surrogates.surrogate import choose, predicted_distance
 
 
-# The sampling settings and their defaults live in dt.generate.config: one GenerationConfig,
-# which the rollouts below read as SamplingConfig.
-SamplingConfig = GenerationConfig
 
 
 @dataclass
@@ -98,7 +95,7 @@ class Rollout:
     ended: str | None = None  # why a failed score ended it early (dt.mdp.step; stopped False)
 
 
-def _filter_logits(logits: torch.Tensor, cfg: SamplingConfig, temperature: float) -> torch.Tensor:
+def _filter_logits(logits: torch.Tensor, cfg: GenerationConfig, temperature: float) -> torch.Tensor:
     """Temperature, top-k and top-p on masked logits [B, A] (-inf = illegal)."""
     logits = logits / max(temperature, 1e-6)
     if cfg.top_k and cfg.top_k < logits.shape[-1]:
@@ -164,7 +161,7 @@ class _Batch(EditStep):
 
 
 @torch.no_grad()
-def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
+def rollout(policy: Policy, targets: np.ndarray, cfg: GenerationConfig, scorer: Scorer,
             progress: bool = False, steps: type | None = None,
             exclude: Collection[str] = ()) -> list[Rollout]:
     """Run one rollout per row of ``targets`` [N, K] (raw objective units). ``steps`` runs
@@ -223,7 +220,7 @@ def rollout(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Sc
     return out
 
 
-def screen_sampling(policy: Policy, cfg: SamplingConfig) -> SamplingConfig:
+def screen_sampling(policy: Policy, cfg: GenerationConfig) -> GenerationConfig:
     """``cfg`` with the screen's temperature and guidance filled in where it leaves them to
     the model (:meth:`GenerationConfig.screened`: with ``cfg.rerank`` above 1, temperature
     max(calibrated, screen_temperature) and, for a guided model, guidance screen_guidance).
@@ -231,7 +228,7 @@ def screen_sampling(policy: Policy, cfg: SamplingConfig) -> SamplingConfig:
     return cfg.screened(policy.generation_config)
 
 
-def sampling_at(policy: Policy, cfg: SamplingConfig) -> tuple[float, float | None]:
+def sampling_at(policy: Policy, cfg: GenerationConfig) -> tuple[float, float | None]:
     """The temperature and guidance weight the rollouts of ``cfg`` are drawn at
     (:meth:`GenerationConfig.resolved`; a ``rerank`` left at None is no screen here): cfg's
     own, else the screen's, else the model's calibrated ones (guidance None: none)."""
@@ -239,7 +236,7 @@ def sampling_at(policy: Policy, cfg: SamplingConfig) -> tuple[float, float | Non
     return cfg.temperature, cfg.guidance
 
 
-def screen(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
+def screen(policy: Policy, targets: np.ndarray, cfg: GenerationConfig,
            draw: Callable[[np.ndarray], list[Rollout]], exclude: Collection[str] = (),
            bar: tqdm | None = None) -> list[Rollout]:
     """The surrogate screen: each of the N rows of ``targets`` [N, K] draws k = cfg.rerank
@@ -295,7 +292,7 @@ def screen(policy: Policy, targets: np.ndarray, cfg: SamplingConfig,
     return out
 
 
-def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: SamplingConfig, scorer: Scorer,
+def _rollout_batch(policy: Policy, targets: np.ndarray, cfg: GenerationConfig, scorer: Scorer,
                    gen: torch.Generator, start: list[int], steps: type) -> list[Rollout]:
     max_steps = cfg.max_steps or policy.default_max_steps
     b = len(targets)
@@ -347,7 +344,7 @@ class _Lane:
     overlap one's scoring with the other's model and grammar work."""
 
     def __init__(self, policy: Policy, targets: np.ndarray, u: torch.Tensor,
-                 cfg: SamplingConfig, scorer: Scorer, start: list[int], max_steps: int,
+                 cfg: GenerationConfig, scorer: Scorer, start: list[int], max_steps: int,
                  steps: type):
         self.policy, self.targets, self.u, self.cfg, self.scorer = policy, targets, u, cfg, scorer
         self.start, self.max_steps = start, max_steps
@@ -439,7 +436,7 @@ class _Lane:
         return out
 
 
-def check_config(cfg: SamplingConfig) -> None:
+def check_config(cfg: GenerationConfig) -> None:
     """SamplingError (one line) for sampling settings outside their meaning."""
     checks = [
         (cfg.temperature is not None and not (np.isfinite(cfg.temperature)

@@ -12,7 +12,8 @@ import numpy as np
 from dt.chem.molecules import canonical_smiles, to_mol
 from dt.chem.metrics import FILTER_CATALOGS, Training, is_novel, passes_filters
 from dt.generate.policy import Policy, SamplingError
-from dt.generate.rollout import Rollout, SamplingConfig, rollout
+from dt.generate.config import GenerationConfig
+from dt.generate.rollout import Rollout, rollout
 from dt.mdp.scorer import Scorer
 
 
@@ -88,7 +89,7 @@ class Acceptance:
         return False
 
 
-def draw(policy: Policy, target: np.ndarray, num: int, cfg: SamplingConfig, scorer: Scorer,
+def draw(policy: Policy, target: np.ndarray, num: int, cfg: GenerationConfig, scorer: Scorer,
          accept: Acceptance, max_draws: int | None = None, progress: bool = True
          ) -> tuple[list[Rollout], int, Counter]:
     """``num`` rollouts for one target vector [K]; when ``accept`` is active, sample more

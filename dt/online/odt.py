@@ -217,7 +217,8 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
 
     Raises ValueError for bad ``args``, EnvError for a model or dataset that does not fit.
     """
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
 
     args.check()
     env = make_env()
@@ -242,7 +243,7 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
             target = target_returns(buffer.returns(), policy, direction, args)  # [K]
             # target_map off: the target is meant to lie beyond the best seen, where a map
             # (fitted on the offline weights, which this loop changes) would clip it
-            cfg = SamplingConfig(temperature=args.temperature, guidance=args.guidance,
+            cfg = GenerationConfig(temperature=args.temperature, guidance=args.guidance,
                                  max_steps=env.max_steps, batch_size=n,
                                  seed=_round_seed(seed, iteration), start=env.start,
                                  target_map=False)

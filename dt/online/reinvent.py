@@ -202,7 +202,8 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
     """
     from dt.chem.molecules import quiet_rdkit, to_mol
     from dt.online.odt import _round_seed, save_model
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
     from dt.mdp.scorer import Scorer
 
     args.check()
@@ -223,7 +224,7 @@ def train(make_env: Callable[[], MolEditEnv], args: Args, seed: int, budget: Bud
         spent = False
         while not spent:
             # -- sample a batch of complete molecules from the agent -------------------------
-            cfg = SamplingConfig(temperature=1.0, max_steps=env.max_steps,
+            cfg = GenerationConfig(temperature=1.0, max_steps=env.max_steps,
                                  batch_size=args.batch_size, seed=_round_seed(seed, iteration),
                                  start=env.start)
             with torch.no_grad():

@@ -1,6 +1,6 @@
 """The surrogate screen: draw k rollouts per compound, keep the one predicted nearest its target.
 
-``generate.py --rerank k`` (``SamplingConfig.rerank``) asks the policy for k candidates per
+``generate.py --rerank k`` (``GenerationConfig.rerank``) asks the policy for k candidates per
 requested compound and keeps, for each, the candidate whose *predicted* objective values lie
 nearest the target. The prediction comes from a surrogate fitted by ``train.py`` on the
 training molecules' logged values, never from the objectives themselves, so the screen calls

@@ -16,7 +16,7 @@ from dt.generate.calibration import (_best, calibrate_checkpoint, calibrate_temp
                                      realism_checks, realism_reference)
 from dt.chem.molecules import to_mol
 from dt.generate.policy import Policy
-from dt.generate.rollout import SamplingConfig
+from dt.generate.config import GenerationConfig
 from dt.mdp.scorer import Scorer
 
 
@@ -42,7 +42,7 @@ def test_calibrate_checkpoint_saves_the_temperature(tiny_model, tmp_path):
     assert all(set(c) == {"sa_mean", "pass_all", "uniqueness", "failed"}
                for c in sampling["calibration_checks"].values())
     with Scorer(policy.objectives) as scorer:
-        err = calibration_error(policy, targets, SamplingConfig(temperature=0.5), scorer)
+        err = calibration_error(policy, targets, GenerationConfig(temperature=0.5), scorer)
     assert err == pytest.approx(result["temperature"]["mad"][0.5])
 
 
@@ -80,7 +80,7 @@ def test_choose_sampling_is_for_the_conditional_policy_whatever_is_saved(
         a = choose_sampling(fresh, targets, temperatures=(0.5, 1.0), seed=3, scorer=scorer)
         b = choose_sampling(resaved, targets, temperatures=(0.5, 1.0), seed=3, scorer=scorer)
         t = a["temperature"]["best"]
-        w1 = calibration_error(fresh, targets, SamplingConfig(temperature=t, seed=3,
+        w1 = calibration_error(fresh, targets, GenerationConfig(temperature=t, seed=3,
                                                               guidance=1.0), scorer)
     # precondition: w = 4 samples differently, so a sweep at the saved w = 4 would differ
     assert a["guidance"]["mad"][4.0] != a["guidance"]["mad"][1.0]
@@ -222,7 +222,7 @@ def test_temperature_and_guidance_are_chosen_together(tiny_guided_model):
     with Scorer(policy.objectives) as scorer:
         chosen = choose_sampling(policy, targets, temperatures=(0.5, 1.0), weights=(1.0, 4.0),
                                  seed=1, scorer=scorer)
-        w4 = calibration_error(policy, targets, SamplingConfig(temperature=0.5, seed=1,
+        w4 = calibration_error(policy, targets, GenerationConfig(temperature=0.5, seed=1,
                                                                guidance=4.0), scorer)
     grid = {(p["temperature"], p["guidance"]): p for p in chosen["grid"]}
     temps = {t for t, _ in grid}

@@ -7,7 +7,8 @@ import pytest
 from rdkit import Chem
 
 from dt.generate.policy import Policy, SamplingError, extrapolation_warning, parse_target
-from dt.generate.rollout import SamplingConfig, check_config, rollout, screen_sampling
+from dt.generate.config import GenerationConfig
+from dt.generate.rollout import check_config, rollout, screen_sampling
 from dt.mdp.scorer import Scorer
 from tests.full_history import FullHistorySteps
 
@@ -19,7 +20,7 @@ def policy(tiny_model) -> Policy:
 
 def _run(policy, n=13, workers=0, **kw):
     steps = None if kw.pop("use_cache", True) else FullHistorySteps
-    cfg = SamplingConfig(batch_size=kw.pop("batch_size", 8), max_steps=kw.pop("max_steps", 30), **kw)
+    cfg = GenerationConfig(batch_size=kw.pop("batch_size", 8), max_steps=kw.pop("max_steps", 30), **kw)
     with Scorer(policy.objectives, workers=workers) as scorer:
         return rollout(policy, np.full((n, 1), 0.8), cfg, scorer, steps=steps)
 
@@ -46,7 +47,7 @@ def test_scoring_workers_and_lanes_give_the_same_compounds(policy, monkeypatch, 
     n = kw.pop("n")
     steps = None if kw.pop("use_cache", True) else FullHistorySteps
     targets = np.linspace(0.5, 0.9, n)[:, None]
-    cfg = SamplingConfig(max_steps=kw.pop("max_steps", 30), seed=6, **kw)
+    cfg = GenerationConfig(max_steps=kw.pop("max_steps", 30), seed=6, **kw)
     here = rollout(policy, targets, cfg, Scorer(policy.objectives), steps=steps)
     lanes = []
     real_lane = sampling._Lane
@@ -230,8 +231,8 @@ def test_prior_samples_unconditionally(tiny_prior):
     prior = Policy.load(tiny_prior)
     assert not prior.conditional and prior.names == []
     with Scorer(prior.objectives, workers=1) as scorer:
-        res = rollout(prior, np.zeros((7, 0)), SamplingConfig(seed=3, max_steps=30), scorer)
-        again = rollout(prior, np.zeros((7, 0)), SamplingConfig(seed=3, max_steps=30), scorer)
+        res = rollout(prior, np.zeros((7, 0)), GenerationConfig(seed=3, max_steps=30), scorer)
+        again = rollout(prior, np.zeros((7, 0)), GenerationConfig(seed=3, max_steps=30), scorer)
     assert [r.smiles for r in res] == [r.smiles for r in again]
     assert all(Chem.MolFromSmiles(r.smiles) is not None for r in res if r.smiles)
     assert all(r.achieved.shape == (0,) for r in res)
@@ -356,7 +357,7 @@ def test_final_only_scoring_gives_the_rollouts_of_scoring_every_step(policy, mon
 
     terminal = copy.copy(policy)
     terminal.objectives = ObjectiveSet.parse("qed").with_rewards("terminal")
-    cfg = SamplingConfig(batch_size=8, max_steps=30, seed=4)
+    cfg = GenerationConfig(batch_size=8, max_steps=30, seed=4)
     targets = np.linspace(0.6, 0.9, 11)[:, None]
 
     def run():
@@ -390,8 +391,8 @@ SOFTMAX_2101 = [0.6439, 0.2369, 0.0871, 0.0321]
 
 
 def _filtered(logits: list[list[float]], temperature: float = 1.0, **cfg) -> torch.Tensor:
-    """_filter_logits on a literal [B, A] batch with SamplingConfig(**cfg)."""
-    return _filter_logits(torch.tensor(logits), SamplingConfig(**cfg), temperature)
+    """_filter_logits on a literal [B, A] batch with GenerationConfig(**cfg)."""
+    return _filter_logits(torch.tensor(logits), GenerationConfig(**cfg), temperature)
 
 
 def _kept(row: torch.Tensor) -> list[int]:
@@ -514,7 +515,7 @@ def test_batch_rows_are_filtered_independently():
 
 def test_filter_does_not_modify_its_input():
     logits = torch.tensor([[2.0, 1.0, 0.0, -1.0]])
-    _filter_logits(logits, SamplingConfig(top_k=2, top_p=0.5), 2.0)
+    _filter_logits(logits, GenerationConfig(top_k=2, top_p=0.5), 2.0)
     assert logits.tolist() == [[2.0, 1.0, 0.0, -1.0]]
 
 
@@ -557,32 +558,32 @@ def test_the_screen_draws_hotter_and_unguided_unless_told(tiny_guided_model):
     assert policy.surrogate is not None and policy.model.has_null_return
     policy.metadata["sampling"] = {**policy.metadata.get("sampling", {}),
                                    "temperature": 0.5, "guidance": 2.0}
-    at = screen_sampling(policy, SamplingConfig(rerank=8))
+    at = screen_sampling(policy, GenerationConfig(rerank=8))
     assert (at.temperature, at.guidance) == (0.7, 1.0)  # max(0.5, 0.7); the conditional policy
-    told = screen_sampling(policy, SamplingConfig(rerank=8, temperature=0.4, guidance=3.0))
+    told = screen_sampling(policy, GenerationConfig(rerank=8, temperature=0.4, guidance=3.0))
     assert (told.temperature, told.guidance) == (0.4, 3.0)  # what the user says stands
-    off = screen_sampling(policy, SamplingConfig(rerank=1))
+    off = screen_sampling(policy, GenerationConfig(rerank=1))
     assert (off.temperature, off.guidance) == (None, None)  # no screen: the calibrated ones
-    own = screen_sampling(policy, SamplingConfig(rerank=8, screen_temperature=0.0,
+    own = screen_sampling(policy, GenerationConfig(rerank=8, screen_temperature=0.0,
                                                  screen_guidance=2.0))
     assert (own.temperature, own.guidance) == (0.5, 2.0)
     policy.metadata["sampling"]["temperature"] = 1.2  # calibrated hotter than 0.7: kept
-    assert screen_sampling(policy, SamplingConfig(rerank=8)).temperature == 1.2
+    assert screen_sampling(policy, GenerationConfig(rerank=8)).temperature == 1.2
     policy.metadata["sampling"]["temperature"] = 0.5
     targets = np.array([[0.5], [0.7]])
     cfg = dict(rerank=3, max_steps=20, seed=2, screen_draws=1)
     with Scorer(policy.objectives) as scorer:
-        default = rollout(policy, targets, SamplingConfig(**cfg), scorer)
-        explicit = rollout(policy, targets, SamplingConfig(temperature=0.7, guidance=1.0, **cfg),
+        default = rollout(policy, targets, GenerationConfig(**cfg), scorer)
+        explicit = rollout(policy, targets, GenerationConfig(temperature=0.7, guidance=1.0, **cfg),
                            scorer)
-        calibrated = rollout(policy, targets, SamplingConfig(temperature=0.5, guidance=2.0, **cfg),
+        calibrated = rollout(policy, targets, GenerationConfig(temperature=0.5, guidance=2.0, **cfg),
                              scorer)
     assert [r.actions for r in default] == [r.actions for r in explicit]
     assert [r.actions for r in default] != [r.actions for r in calibrated]
     for bad, message in ((dict(screen_temperature=-1.0), "--screen_temperature must be"),
                          (dict(screen_guidance=float("nan")), "--screen_guidance must be")):
         with pytest.raises(SamplingError, match=message):
-            check_config(SamplingConfig(**bad))
+            check_config(GenerationConfig(**bad))
 
 
 # ============================================================================================
@@ -611,7 +612,7 @@ def test_a_failed_score_ends_the_rollout_there_and_leaves_the_others_as_they_wer
                                                                                   workers):
     from dt.mdp.step import NAN_SCORE
 
-    cfg = SamplingConfig(batch_size=8, max_steps=30, seed=5)
+    cfg = GenerationConfig(batch_size=8, max_steps=30, seed=5)
     targets = np.full((8, 1), 0.8)
     with Scorer(policy.objectives) as scorer:
         normal = rollout(policy, targets, cfg, scorer)

@@ -12,7 +12,8 @@ import pytest
 from dt.chem.molecules import canonical_smiles, molecule_hashes
 from dt.data.limits import CorpusLimits, corpus_alerts
 from dt.generate.policy import SamplingError
-from dt.generate.rollout import Rollout, SamplingConfig
+from dt.generate.config import GenerationConfig
+from dt.generate.rollout import Rollout
 from dt.generate.selection import Acceptance, draw
 
 # all that Acceptance reads of a policy: a corpus of 6-rings, of
@@ -78,7 +79,7 @@ def test_draw_tells_each_round_what_earlier_rounds_kept(monkeypatch):
         a, b = next(rounds)
         return [_r(a), _r(b, achieved=0.9)]
     monkeypatch.setattr("dt.generate.selection.rollout", fake_rollout)
-    kept, drawn, _ = draw(POLICY, np.array([0.5]), 2, SamplingConfig(batch_size=2, seed=4),
+    kept, drawn, _ = draw(POLICY, np.array([0.5]), 2, GenerationConfig(batch_size=2, seed=4),
                           None, Acceptance(POLICY, tolerance=0.1), progress=False)
     assert [r.smiles for r in kept] == ["CCN", "CCC"] and drawn == 4
     # the screen of round 2 avoids round 1's kept compound, not its rejected one

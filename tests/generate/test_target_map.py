@@ -11,7 +11,8 @@ import pytest
 
 from dt.generate.calibration import MAP_MIN_Z, calibrate_checkpoint, map_grid
 from dt.generate.policy import Policy, SamplingError
-from dt.generate.rollout import SamplingConfig, rollout
+from dt.generate.config import GenerationConfig
+from dt.generate.rollout import rollout
 from dt.mdp.scorer import Scorer
 from dt.generate.target_map import TargetMap, fit_target_map
 
@@ -83,11 +84,11 @@ def test_rollouts_condition_on_the_mapped_return_and_report_the_target(tiny_mode
     policy = Policy.load(_with_map(tiny_model, tmp_path, record))
     targets = np.array([[0.5], [0.7]])
     with Scorer(policy.objectives) as scorer:
-        mapped = rollout(policy, targets, SamplingConfig(seed=1, max_steps=6), scorer)
-        plain = rollout(policy, targets, SamplingConfig(seed=1, max_steps=6, target_map=False),
+        mapped = rollout(policy, targets, GenerationConfig(seed=1, max_steps=6), scorer)
+        plain = rollout(policy, targets, GenerationConfig(seed=1, max_steps=6, target_map=False),
                         scorer)
         direct = rollout(policy, np.array([[0.4], [0.8]]),
-                         SamplingConfig(seed=1, max_steps=6, target_map=False), scorer)
+                         GenerationConfig(seed=1, max_steps=6, target_map=False), scorer)
     assert [r.target[0] for r in mapped] == [0.5, 0.7]
     assert [r.conditioned[0] for r in mapped] == pytest.approx([0.4, 0.8])
     assert all(r.conditioned is None for r in plain)

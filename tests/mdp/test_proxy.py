@@ -252,7 +252,8 @@ def test_scripts_end_to_end_build_train_generate_with_a_proxy(tmp_path):
 def test_generation_decrements_the_return_to_go_by_the_predicted_change(proxy_build, tmp_path):
     from tests.conftest import _train_tiny
     from dt.generate.policy import Policy, SamplingError
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
     from dt.mdp.scorer import Scorer
 
     out, _, _ = proxy_build
@@ -261,7 +262,7 @@ def test_generation_decrements_the_return_to_go_by_the_predicted_change(proxy_bu
     assert policy.proxy is not None and policy.proxy.names == ["clogp"]
     target = np.array([3.0, 0.8])
     with Scorer(policy.objectives) as scorer:
-        res = rollout(policy, np.tile(target, (5, 1)), SamplingConfig(seed=1, max_steps=30),
+        res = rollout(policy, np.tile(target, (5, 1)), GenerationConfig(seed=1, max_steps=30),
                       scorer)
     for r in res:
         final = policy.proxy.predict([r.smiles])[0][0, 0] if r.smiles else 0.0

@@ -34,11 +34,12 @@ def _first_round(batch: int = 8, seed: int = 0) -> list[str]:
     before any step), in order of first appearance."""
     from dt.online.odt import _round_seed
     from dt.generate.policy import Policy
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
     from dt.mdp.scorer import Scorer
 
     policy = Policy.load(reinvent.DEFAULT_PRIOR)
-    cfg = SamplingConfig(temperature=1.0, batch_size=batch, seed=_round_seed(seed, 0))
+    cfg = GenerationConfig(temperature=1.0, batch_size=batch, seed=_round_seed(seed, 0))
     outs = rollout(policy, np.zeros((batch, 0)), cfg, Scorer(policy.objectives))
     return list(dict.fromkeys(r.smiles for r in outs if r.smiles))
 
@@ -47,12 +48,13 @@ def test_sequence_logliks_are_the_samplers_own():
     """The batched teacher-forced likelihood equals what the rollout itself recorded (masked,
     temperature 1), fragment steps left out; padding changes nothing."""
     from dt.generate.policy import Policy
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
     from dt.mdp.scorer import Scorer
 
     policy = Policy.load(reinvent.DEFAULT_PRIOR)
     for start in (None, "c1ccccc1"):
-        cfg = SamplingConfig(temperature=1.0, batch_size=6, seed=1, start=start)
+        cfg = GenerationConfig(temperature=1.0, batch_size=6, seed=1, start=start)
         outs = rollout(policy, np.zeros((6, 0)), cfg, Scorer(policy.objectives))
         fragment = len(policy.start_actions(start)) if start else 0
         seqs = []

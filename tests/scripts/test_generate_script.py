@@ -307,14 +307,15 @@ def measured_model(tmp_path_factory) -> Path:
 @pytest.mark.slow
 def test_a_measured_objective_is_held_and_reported_unmeasured(measured_model, tmp_path, capsys):
     from dt.generate.policy import Policy
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
     from dt.mdp.scorer import Scorer
 
     policy = Policy.load(measured_model)  # the measured objective travelled with the model
     assert policy.names == ["pIC50", "qed"] and policy.measured_names == ["pIC50"]
     target = np.array([7.0, 0.8])
     with Scorer(policy.objectives) as scorer:
-        res = rollout(policy, np.tile(target, (6, 1)), SamplingConfig(seed=2, max_steps=20),
+        res = rollout(policy, np.tile(target, (6, 1)), GenerationConfig(seed=2, max_steps=20),
                       scorer)
     for r in res:
         assert r.final_rtg[0] == 7.0 and np.isnan(r.achieved[0])  # held, unmeasured
@@ -356,7 +357,8 @@ def test_a_terminal_reward_model_holds_its_target_end_to_end(tmp_path, capsys):
     and the model, R̂ is held at the target, and the table's qed is the compound's."""
     from tests.conftest import _train_tiny
     from dt.generate.policy import Policy
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
     from dt.mdp.scorer import Scorer
     from dt.data.builder import BuildConfig, build_dataset
 
@@ -368,7 +370,7 @@ def test_a_terminal_reward_model_holds_its_target_end_to_end(tmp_path, capsys):
     policy = Policy.load(model)
     assert policy.objectives.rewards == "terminal"
     with Scorer(policy.objectives) as scorer:
-        res = rollout(policy, np.full((4, 1), 0.8), SamplingConfig(seed=1, max_steps=20), scorer)
+        res = rollout(policy, np.full((4, 1), 0.8), GenerationConfig(seed=1, max_steps=20), scorer)
     assert all(r.final_rtg[0] == 0.8 for r in res)
     out = tmp_path / "hits.csv"
     code, cap = _main(capsys, "--model", str(model), "--target", "0.8", "--num", "4",

@@ -148,12 +148,13 @@ def test_dt_online_relabels_its_rollouts_exactly_and_bounds_its_buffer(tiny_mode
     from dt.mdp.grammar import STOP
     from dt.online.odt import OracleScorer, ReplayBuffer, relabel
     from dt.generate.policy import Policy
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
 
     policy = Policy.load(tiny_model)
     oracle = Oracle(policy.objectives)
     scorer = OracleScorer(oracle, Meter(oracle, Budget(10**6), False, "test"))
-    outs = rollout(policy, np.full((4, 1), 0.9), SamplingConfig(batch_size=4, seed=0), scorer)
+    outs = rollout(policy, np.full((4, 1), 0.9), GenerationConfig(batch_size=4, seed=0), scorer)
     # one oracle call per distinct molecule the rollouts passed through, intermediates included
     seen = set()
     for r in outs:
@@ -193,7 +194,8 @@ def test_dt_online_fine_tunes_a_terminal_reward_model_with_its_own_reward_form(t
     from dt.mdp.grammar import STOP
     from dt.online.odt import OracleScorer, relabel
     from dt.generate.policy import Policy
-    from dt.generate.rollout import SamplingConfig, rollout
+    from dt.generate.config import GenerationConfig
+    from dt.generate.rollout import rollout
     from dt.data.builder import BuildConfig, build_dataset
 
     data = tmp_path / "term"
@@ -203,7 +205,7 @@ def test_dt_online_fine_tunes_a_terminal_reward_model_with_its_own_reward_form(t
     assert policy.objectives.forms == ("terminal",)  # the default for qed
     oracle = Oracle(ObjectiveSet.parse("qed"))  # the environment's: dense
     scorer = OracleScorer(oracle, Meter(oracle, Budget(10**6), False, "test"))
-    outs = rollout(policy, np.full((4, 1), 0.9), SamplingConfig(batch_size=4, seed=0), scorer)
+    outs = rollout(policy, np.full((4, 1), 0.9), GenerationConfig(batch_size=4, seed=0), scorer)
     calls = oracle.calls
     eps = [ep for ep in (relabel(policy.grammar, r, oracle.scorer, policy.objectives)
                          for r in outs) if ep is not None]

@@ -12,7 +12,8 @@ from dt.data.dataset import load_trajectories
 from dt.generate.policy import Policy, SamplingError
 from dt.surrogates.kernel import KernelSurrogate
 from dt.mdp.proxy import ProxyError, fit_proxy, smiles_fingerprints
-from dt.generate.rollout import DEFAULT_SCREEN_UNCERTAINTY, SamplingConfig, check_config, rollout
+from dt.generate.config import GenerationConfig
+from dt.generate.rollout import DEFAULT_SCREEN_UNCERTAINTY, check_config, rollout
 from dt.mdp.scorer import Scorer
 from dt.surrogates.surrogate import (SURROGATE_DIR, choose, expected_squared_distance, fit_surrogate,
                           load_surrogate, predicted_distance, save_surrogate)
@@ -146,11 +147,11 @@ def test_rerank_keeps_each_rows_candidate_nearest_its_target(tiny_model):
     targets = np.array([[0.4], [0.6], [0.8]])
     cfg = dict(batch_size=64, max_steps=30, seed=3)
     with Scorer(policy.objectives) as scorer:
-        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_prefers="none",
+        kept = rollout(policy, targets, GenerationConfig(rerank=4, screen_prefers="none",
                                                        screen_draws=1, screen_uncertainty=0,
                                                        **cfg), scorer)
         # the same seed and batch on the repeated targets draws the very same candidates
-        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), GenerationConfig(**cfg), scorer)
     pred = policy.surrogate.predict([r.smiles for r in cands])[0][:, 0]
     assert len(kept) == 3
     taken: set[str] = set()
@@ -176,10 +177,10 @@ def test_rerank_keeps_distinct_compounds_where_the_candidates_allow(tiny_model):
     cfg["screen_prefers"] = "none"  # the distance alone
     cfg["screen_uncertainty"] = 0.0  # of the predictions alone
     with Scorer(policy.objectives) as scorer:
-        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, **cfg), scorer)
-        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
+        kept = rollout(policy, targets, GenerationConfig(rerank=4, screen_draws=1, **cfg), scorer)
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), GenerationConfig(**cfg), scorer)
         # a later round of the same draw, told what the first kept
-        later = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, **cfg),
+        later = rollout(policy, targets, GenerationConfig(rerank=4, screen_draws=1, **cfg),
                         scorer, exclude={kept[0].smiles})
     smiles = [r.smiles for r in cands]
     pred = policy.surrogate.predict(smiles)[0]
@@ -200,9 +201,9 @@ def test_rerank_prefers_candidates_within_the_corpus_then_new_ones(tiny_model):
     targets = np.full((12, 1), 0.6)
     cfg = dict(batch_size=64, max_steps=30, seed=1)
     with Scorer(policy.objectives) as scorer:
-        kept = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1,
+        kept = rollout(policy, targets, GenerationConfig(rerank=4, screen_draws=1,
                                                        screen_uncertainty=0, **cfg), scorer)
-        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), GenerationConfig(**cfg), scorer)
     smiles = [r.smiles for r in cands]
     tier = screen_tier(("limits", "novel"), policy.limits, policy.training)
     tiers = [tier(s) if s else 9 for s in smiles]
@@ -213,16 +214,16 @@ def test_rerank_prefers_candidates_within_the_corpus_then_new_ones(tiny_model):
     nearest = choose(pred, targets, policy.surrogate.std, 4, smiles)
     assert sum(tiers[i] for i in want) < sum(tiers[i] for i in nearest)
     with pytest.raises(SamplingError, match="--screen_prefers: unknown rings"):
-        check_config(SamplingConfig(screen_prefers="limits,rings"))
+        check_config(GenerationConfig(screen_prefers="limits,rings"))
 
 
 def test_rerank_needs_a_surrogate_and_k_at_least_one(tiny_model):
     with pytest.raises(SamplingError, match="--rerank must be at least 1"):
-        check_config(SamplingConfig(rerank=0))
+        check_config(GenerationConfig(rerank=0))
     policy = Policy.load(tiny_model)
     policy.surrogate = None
     with Scorer(policy.objectives) as scorer, pytest.raises(SamplingError, match="surrogate"):
-        rollout(policy, np.array([[0.5]]), SamplingConfig(rerank=2, max_steps=5), scorer)
+        rollout(policy, np.array([[0.5]]), GenerationConfig(rerank=2, max_steps=5), scorer)
 
 
 def test_the_screen_draws_again_for_rows_predicted_far_from_their_target(tiny_model):
@@ -233,19 +234,19 @@ def test_the_screen_draws_again_for_rows_predicted_far_from_their_target(tiny_mo
     n, scale = len(targets), policy.surrogate.std
     cfg = dict(max_steps=30, seed=5, screen_prefers="none")
     with Scorer(policy.objectives) as scorer:
-        one = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=1, batch_size=4 * n,
+        one = rollout(policy, targets, GenerationConfig(rerank=4, screen_draws=1, batch_size=4 * n,
                                                       **cfg), scorer)
         first = np.array([predicted_distance(r.predicted, t, scale) for r, t in zip(one, targets)])
         tol = float(np.median(first))  # some rows near enough, some not
         far = first > tol
         assert 0 < far.sum() < n
-        again = rollout(policy, targets, SamplingConfig(rerank=4, screen_draws=2,
+        again = rollout(policy, targets, GenerationConfig(rerank=4, screen_draws=2,
                                                         screen_tolerance=tol,
                                                         batch_size=4 * n, **cfg), scorer)
         # the same candidates: the first draw is one batch, the far rows' draw the next
         rows = np.concatenate([np.repeat(targets, 4, axis=0), np.repeat(targets[far], 4, axis=0)])
-        cands = rollout(policy, rows, SamplingConfig(batch_size=4 * n, **cfg), scorer)
-        never = rollout(policy, targets, SamplingConfig(rerank=4, screen_tolerance=float("inf"),
+        cands = rollout(policy, rows, GenerationConfig(batch_size=4 * n, **cfg), scorer)
+        never = rollout(policy, targets, GenerationConfig(rerank=4, screen_tolerance=float("inf"),
                                                         batch_size=4 * n, **cfg), scorer)
     assert [r.candidates for r in one] == [4] * n
     assert [r.candidates for r in again] == [8 if f else 4 for f in far]
@@ -265,9 +266,9 @@ def test_the_screen_draws_again_for_rows_predicted_far_from_their_target(tiny_mo
     assert predicted_distance(np.array([[3.0, 8.0], [np.nan, 0.0]]), np.zeros(2),
                               np.array([1.0, 2.0])).tolist() == [5.0, np.inf]
     with pytest.raises(SamplingError, match="--screen_tolerance must be a number >= 0"):
-        check_config(SamplingConfig(screen_tolerance=float("nan")))
+        check_config(GenerationConfig(screen_tolerance=float("nan")))
     with pytest.raises(SamplingError, match="--screen_draws must be at least 1"):
-        check_config(SamplingConfig(screen_draws=0))
+        check_config(GenerationConfig(screen_draws=0))
 
 
 def test_the_screen_weighs_the_surrogates_uncertainty(tiny_model):
@@ -293,8 +294,8 @@ def test_the_screen_weighs_the_surrogates_uncertainty(tiny_model):
     screened = dict(rerank=4, screen_prefers="none", screen_draws=1)
     with Scorer(policy.objectives) as scorer:
         # the same seed and batch on the repeated targets draws the very same candidates
-        cands = rollout(policy, np.repeat(targets, 4, axis=0), SamplingConfig(**cfg), scorer)
-        kept = {u: rollout(policy, targets, SamplingConfig(screen_uncertainty=u, **screened,
+        cands = rollout(policy, np.repeat(targets, 4, axis=0), GenerationConfig(**cfg), scorer)
+        kept = {u: rollout(policy, targets, GenerationConfig(screen_uncertainty=u, **screened,
                                                            **cfg), scorer) for u in (0.0, 4.0)}
     smiles = [r.smiles for r in cands]
     p, s = policy.surrogate.predict(smiles)
@@ -306,4 +307,4 @@ def test_the_screen_weighs_the_surrogates_uncertainty(tiny_model):
             assert r.predicted_sd.shape == (1,) and r.predicted_sd[0] == pytest.approx(s[i, 0])
     assert [r.smiles for r in kept[0.0]] != [r.smiles for r in kept[4.0]]  # the weight matters
     with pytest.raises(SamplingError, match="--screen_uncertainty must be a number >= 0"):
-        check_config(SamplingConfig(screen_uncertainty=-1))
+        check_config(GenerationConfig(screen_uncertainty=-1))

@@ -17,7 +17,8 @@ from dt.train.checkpoint import load_model
 from dt.train.prior import (CONDITIONAL_PRIOR, DEFAULT_PRIOR, PriorError, action_map, grammar_misfit,
                       load_prior, merge_normalization)
 from dt.generate.policy import Policy
-from dt.generate.rollout import SamplingConfig, rollout
+from dt.generate.config import GenerationConfig
+from dt.generate.rollout import rollout
 from dt.mdp.scorer import Scorer
 from dt.data.sequences import SequenceSpec, TrajectoryCollator, TrajectoryWindows, make_spec
 from dt.data.dataset import load_trajectories
@@ -130,7 +131,7 @@ def test_the_shipped_prior_samples_valid_molecules_of_the_corpus_elements():
     elements = {prior.grammar._info[prior.grammar.token_to_id[t]].element
                 for t in prior.grammar.roles["atom"]}
     with Scorer(prior.objectives) as scorer:
-        res = rollout(prior, np.zeros((32, 0)), SamplingConfig(seed=0), scorer)
+        res = rollout(prior, np.zeros((32, 0)), GenerationConfig(seed=0), scorer)
     for r in res:
         mol = Chem.MolFromSmiles(r.smiles)
         assert mol is not None and mol.GetNumAtoms() > 0, r.smiles
@@ -303,7 +304,7 @@ def test_the_shipped_conditional_prior_samples_and_conditions():
     assert prior.config.metadata["grammar"]["tokens"] == \
         load_prior(DEFAULT_PRIOR).config.metadata["grammar"]["tokens"]
     policy = Policy.load(CONDITIONAL_PRIOR).restricted(["logp"])
-    cfg = SamplingConfig(seed=0, guidance=1.0, temperature=0.7)
+    cfg = GenerationConfig(seed=0, guidance=1.0, temperature=0.7)
     with Scorer(policy.objectives) as scorer:
         low = rollout(policy, np.full((32, 1), 1.0), cfg, scorer)
         high = rollout(policy, np.full((32, 1), 4.0), cfg, scorer)
