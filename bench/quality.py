@@ -52,7 +52,7 @@ from dt.utils.cli import machine_info  # noqa: E402
 from dt.generate.evaluation import SCREENED  # noqa: E402
 from dt.generate.report import (MOLGPT, PROJECT_TARGETS, fmt, summary_table, targets_markdown,  # noqa: E402
                        targets_table, task_report, write_json)
-from dt.generate.rollout import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS, DEFAULT_SCREEN_TOLERANCE  # noqa: E402
+from dt.generate.config import DEFAULT_RERANK, DEFAULT_SCREEN_DRAWS, DEFAULT_SCREEN_TOLERANCE  # noqa: E402
 from quality_cache import (ROOT, build_cfg_for, config_hash, determining,  # noqa: E402
                            ensure_dataset, ensure_model, slug)
 

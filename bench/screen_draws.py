@@ -50,7 +50,8 @@ from dt.surrogates.kernel import KernelConfig  # noqa: E402
 from dt.generate.policy import Policy  # noqa: E402
 from dt.generate.report import fmt, json_safe, markdown  # noqa: E402
 from dt.generate.config import GenerationConfig  # noqa: E402
-from dt.generate.rollout import DEFAULT_RERANK, Rollout, rollout, sampling_at, screen  # noqa: E402
+from dt.generate.config import DEFAULT_RERANK  # noqa: E402
+from dt.generate.rollout import Rollout, rollout, sampling_at, screen  # noqa: E402
 from dt.mdp.scorer import Scorer, default_workers  # noqa: E402
 from dt.surrogates.surrogate import fit_for_screen, r2_text  # noqa: E402
 

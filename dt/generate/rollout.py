@@ -60,10 +60,7 @@ from dt.data.limits import LimitsError, parse_preferences, screen_tier
 from dt.mdp.grammar import STOP
 from dt.mdp.step import Edit, EditStep, Observed
 from dt.model import DecisionTransformerModel
-from dt.generate.config import (DEFAULT_PREFERENCES, DEFAULT_RERANK,  # noqa: F401
-                                DEFAULT_SCREEN_DRAWS, DEFAULT_SCREEN_GUIDANCE,
-                                DEFAULT_SCREEN_TEMPERATURE, DEFAULT_SCREEN_TOLERANCE,
-                                DEFAULT_SCREEN_UNCERTAINTY, GenerationConfig)
+from dt.generate.config import GenerationConfig
 from dt.generate.policy import Policy, SamplingError
 from dt.mdp.scorer import Scorer, available_cores
 from dt.surrogates.surrogate import choose, predicted_distance

@@ -13,7 +13,8 @@ from dt.generate.policy import Policy, SamplingError
 from dt.surrogates.kernel import KernelSurrogate
 from dt.mdp.proxy import ProxyError, fit_proxy, smiles_fingerprints
 from dt.generate.config import GenerationConfig
-from dt.generate.rollout import DEFAULT_SCREEN_UNCERTAINTY, check_config, rollout
+from dt.generate.config import DEFAULT_SCREEN_UNCERTAINTY
+from dt.generate.rollout import check_config, rollout
 from dt.mdp.scorer import Scorer
 from dt.surrogates.surrogate import (SURROGATE_DIR, choose, expected_squared_distance, fit_surrogate,
                           load_surrogate, predicted_distance, save_surrogate)
